@@ -12,8 +12,11 @@ frame, mm) and a :class:`~fabkit.fab.layout.SheetSpec`, and returns a
     Plain MaxRects (rectpack's ``MaxRectsBssf``, first fit over the open sheets,
     largest area first) on the same bounding boxes.
 ``"default"``
-    True shapes: beams are trapezoids, so two of them side by side, one possibly
-    turned by 180°, interlock at their slanted ends. Parts are merged greedily into
+    True shapes. Every part is first turned so that its bounding box is as low as it
+    gets (:func:`_flattest_turn`; the long edges of a planar beam quad need not be
+    parallel, so the beam's own frame is not always the flattest). Beams are then
+    near-trapezoids: two of them side by side, one possibly turned by 180°,
+    interlock at their slanted ends. Parts are merged greedily into
     pairs, pairs of pairs and so on (:func:`_merge_round`) while that saves box area;
     then the boxes of every merge level are packed with several MaxRects heuristics
     and orderings, and the paper's and plain MaxRects' layouts are candidates too. The
@@ -295,6 +298,37 @@ def _single(part: str, outline: np.ndarray) -> _Item:
         float(size[1]),
         polygon_area(outline),
     )
+
+
+def _flattest_turn(outline: np.ndarray) -> float:
+    """The turn (degrees, counter-clockwise) that makes ``outline``'s box lowest.
+
+    The height of a polygon's bounding box is least when an edge of its convex hull
+    lies flat (rotating calipers), so only the hull edges' directions are tried. A
+    beam whose long edges are not parallel (planar quads are not always trapezoids)
+    comes out lying on its longest side, which packs into rows of beams.
+    """
+    hull = shapely.convex_hull(shapely.MultiPoint(outline))
+    ring = np.asarray(getattr(hull, "exterior", hull).coords)
+    if len(ring) < 4:  # degenerate: a segment or a point
+        return 0.0
+    edges = np.diff(ring, axis=0)
+    angles = np.arctan2(edges[:, 1], edges[:, 0])
+    best, best_key = 0.0, None
+    for a in angles:
+        c, s = math.cos(-a), math.sin(-a)
+        x = outline[:, 0] * c - outline[:, 1] * s
+        y = outline[:, 0] * s + outline[:, 1] * c
+        key = (round(float(np.ptp(y)), 6), -float(np.ptp(x)))
+        if best_key is None or key < best_key:
+            best, best_key = -math.degrees(a), key
+    return best
+
+
+def _turned(outline: np.ndarray, angle_deg: float) -> np.ndarray:
+    a = math.radians(angle_deg)
+    c, s = math.cos(a), math.sin(a)
+    return outline @ np.array([[c, s], [-s, c]])
 
 
 def _transformed(item: _Item, angle_deg: int, shift: tuple[float, float]) -> _Item:
@@ -674,11 +708,21 @@ def _checked_outlines(outlines: Mapping[str, np.ndarray]) -> dict[str, np.ndarra
     return checked
 
 
-def _check_fit(items: Sequence[_Item], sheet: SheetSpec, bin_size, sizes) -> None:
-    """Raise NestingError naming every part that fits no sheet in any 90° turn."""
+def _fits(item: _Item, bin_size, sizes_of) -> bool:
+    return len(_misfits([item], bin_size, sizes_of([item]))) == 0
+
+
+def _misfits(items: Sequence[_Item], bin_size, sizes) -> np.ndarray:
+    """Indices of the items that fit no sheet in any 90° turn."""
     bw, bh = bin_size
     w, h = sizes[:, 0], sizes[:, 1]
-    bad = ~(((w <= bw) & (h <= bh)) | ((h <= bw) & (w <= bh)))
+    return np.nonzero(~(((w <= bw) & (h <= bh)) | ((h <= bw) & (w <= bh))))[0]
+
+
+def _check_fit(items: Sequence[_Item], sheet: SheetSpec, bin_size, sizes) -> None:
+    """Raise NestingError naming every part that fits no sheet in any 90° turn."""
+    bad = np.zeros(len(items), bool)
+    bad[_misfits(items, bin_size, sizes)] = True
     if not bad.any():
         return
     usable_w, usable_h = sheet.width - 2 * sheet.margin, sheet.height - 2 * sheet.margin
@@ -689,7 +733,7 @@ def _check_fit(items: Sequence[_Item], sheet: SheetSpec, bin_size, sizes) -> Non
     )
     more = f" and {len(ids) - 5} more" if len(ids) > 5 else ""
     raise NestingError(
-        f"{len(ids)} part(s) fit no sheet in any 90° turn: {sizes_mm}{more}; the usable "
+        f"{len(ids)} part(s) fit no sheet in any turn tried: {sizes_mm}{more}; the usable "
         f"sheet area is {usable_w:g} x {usable_h:g} mm ({sheet.width:g} x "
         f"{sheet.height:g} mm sheet, margin {sheet.margin:g} mm)",
         ids,
@@ -703,7 +747,9 @@ def _layout(
     sheet: SheetSpec,
     spacing: float,
     method: str,
+    pre_turn: Mapping[str, float],
 ) -> Layout:
+    """The placements of the packed items; ``pre_turn`` is each part's turn before."""
     placements = []
     for k, item in enumerate(items):
         angle = 90 if packing.turned[k] else 0
@@ -713,7 +759,13 @@ def _layout(
         )
         placed = _transformed(item, angle, corner)
         placements += [
-            Placement(m.part, int(packing.sheets[k]), float(m.angle_deg), m.dx, m.dy)
+            Placement(
+                m.part,
+                int(packing.sheets[k]),
+                (m.angle_deg + pre_turn[m.part]) % 360.0,
+                m.dx,
+                m.dy,
+            )
             for m in placed.members
         ]
     placements.sort(key=lambda p: (p.sheet, p.part))
@@ -831,6 +883,19 @@ def nest(
         dims = np.array([[it.width, it.height] for it in items])
         return _units_up(dims + spacing)
 
+    # default: every part first turned to its lowest box, unless only the part as
+    # given fits a sheet
+    pre_turn = dict.fromkeys(parts, 0.0)
+    if method == "default":
+        for n, (pid, outline) in enumerate(parts.items()):
+            angle = _flattest_turn(outline)
+            flat = _single(pid, _turned(outline, angle))
+            if angle and (
+                _fits(flat, bin_size, sizes_of)
+                or not _fits(singles[n], bin_size, sizes_of)
+            ):
+                pre_turn[pid] = angle
+                singles[n] = flat
     single_sizes = sizes_of(singles)
     _check_fit(singles, sheet, bin_size, single_sizes)
 
@@ -851,7 +916,7 @@ def nest(
     items, sizes, packing = best
     if packing is None:  # every part fits a sheet, so the packers never drop one
         raise AssertionError("nest: the packer left parts out")
-    layout = _layout(items, sizes, packing, sheet, spacing, method)
+    layout = _layout(items, sizes, packing, sheet, spacing, method, pre_turn)
     if method == "default":
         layout = _empty_last_sheets(
             layout, parts, start + time_budget_s + max(time_budget_s, FILL_BUDGET_S)

@@ -82,10 +82,38 @@ def test_default_saves_sheets_on_beams():
     assert utilisation(default, parts) > utilisation(paper, parts)
 
 
-def test_rotation_angles(layouts):
-    for method, layout in layouts.items():
-        allowed = {0.0, 90.0} if method != "default" else {0.0, 90.0, 180.0, 270.0}
-        assert {p.angle_deg for p in layout.placements} <= allowed
+def lowest_box_height(points):
+    """Least bounding-box height over every turn, sampled every 0.05 degrees."""
+    t = np.radians(np.arange(0.0, 180.0, 0.05))
+    y = points[:, 0, None] * np.sin(t) + points[:, 1, None] * np.cos(t)
+    return float((y.max(axis=0) - y.min(axis=0)).min())
+
+
+def test_rotation_angles(parts, layouts):
+    for method in ("paper", "maxrects"):
+        assert {p.angle_deg for p in layouts[method].placements} <= {0.0, 90.0}
+    # default lays each part on its flattest side first, then turns by 90° steps:
+    # its box is then the lowest one (or the lowest turned by 90°)
+    for p in layouts["default"].placements:
+        placed = p.apply(parts[p.part])
+        w, h = np.ptp(placed, axis=0)
+        assert min(w, h) <= lowest_box_height(parts[p.part]) + 0.01
+
+
+def test_skewed_bar_is_laid_flat_to_fit():
+    # a 300 x 30 mm bar drawn at 25 degrees has a 285 x 154 mm box: it fits a sheet
+    # with a usable height of 40 mm only when it lies flat
+    a = np.radians(25.0)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    bar = np.array([[0.0, 0.0], [300.0, 0.0], [300.0, 30.0], [0.0, 30.0]]) @ rot.T
+    sheet = SheetSpec(340.0, 60.0, 10.0)
+    with pytest.raises(NestingError):
+        nest({"B1": bar}, sheet, 6.0, method="paper")
+    layout = nest({"B1": bar, "B2": bar + 50.0}, sheet, 6.0)
+    assert check_layout(layout, {"B1": bar, "B2": bar + 50.0}) == []
+    assert layout.n_sheets == 2
+    for p in layout.placements:
+        assert abs(np.ptp(p.apply(bar)[:, 1]) - 30.0) < 1e-9
 
 
 def test_interlocked_pair_shares_a_sheet_that_two_boxes_do_not():
