@@ -404,6 +404,39 @@ def _cmd_parts(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _add_booklet(sub: argparse._SubParsersAction) -> None:
+    from fabkit.export.booklet import PAPERS
+
+    p = sub.add_parser(
+        "booklet",
+        help="the assembly booklet (PDF) of a job",
+        description=(
+            "From DIR/parts.json and DIR/design.json: a PDF with a cover and bill of "
+            "materials, the parts table, a map of every sheet, one drawing per "
+            "assembly step in breadth-first order, and the assembly list. Writes "
+            "DIR/assembly.pdf."
+        ),
+    )
+    p.add_argument("design", type=Path, metavar="DIR", help="folder of `fabkit parts`")
+    p.add_argument(
+        "--paper",
+        choices=sorted(PAPERS),
+        default="a4",
+        help="paper size (default: a4)",
+    )
+    p.set_defaults(func=_cmd_booklet)
+
+
+def _cmd_booklet(args: argparse.Namespace) -> int:
+    from fabkit.pipeline import booklet
+
+    with _progress("pages") as progress:
+        r = booklet(args.design, paper=args.paper, progress=progress)
+    print(f"{r.steps} assembly steps and {r.parts} parts on {r.pages} {r.paper} pages")
+    print(f"  wrote {r.path}")
+    return EXIT_OK
+
+
 def _add_design(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "design",
@@ -446,6 +479,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_beams(sub)
     _add_design(sub)
     _add_parts(sub)
+    _add_booklet(sub)
     return parser
 
 

@@ -94,6 +94,7 @@ def tessellate(
     tess = base.tessellation
 
     out_dir.mkdir(parents=True, exist_ok=True)
+    _drop_downstream(out_dir, "tessellate")  # beams, parts, booklet of an old mesh
     obj_path = out_dir / "polymesh.obj"
     png_path = out_dir / "tessellation.png"
     design_path = out_dir / "design.json"
@@ -246,6 +247,7 @@ def beams(
             f"{design_path}: no polymesh section; run `fabkit "
             f"tessellate -o {out_dir}` first"
         )
+    _drop_downstream(out_dir, "beams")  # parts, sheets and booklet of old beams
     options = BeamOptions(
         height_mm=height_mm,
         height_tol_mm=height_tol_mm,
@@ -332,6 +334,28 @@ def beams(
     return BeamsReport(
         beams=len(quads), report=report, files=(*files, report_path, design_path)
     )
+
+
+DOWNSTREAM = {
+    "tessellate": ("beams.obj", "beams.glb", "beams.png", "beams-report.json"),
+    "beams": ("parts.json", "sheets"),
+    "parts": ("assembly.pdf",),
+}
+"""What each stage's later stages made from its output (removed when it runs again)."""
+
+
+def _drop_downstream(out_dir: Path, stage: str) -> None:
+    """Remove what later stages made from ``stage``'s old output, so none outlives it."""
+    import shutil
+
+    stages = list(DOWNSTREAM)
+    for later in stages[stages.index(stage) :]:
+        for name in DOWNSTREAM[later]:
+            path = Path(out_dir) / name
+            if path.is_dir():
+                shutil.rmtree(path)
+            else:
+                path.unlink(missing_ok=True)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -421,9 +445,7 @@ def parts(
     up_vec = parse_axis(up or "+Z")
     parts_path = out_dir / "parts.json"
     sheets_dir = out_dir / "sheets"
-    parts_path.unlink(missing_ok=True)  # stale results must not outlive a new run
-    if sheets_dir.exists():
-        shutil.rmtree(sheets_dir)
+    _drop_downstream(out_dir, "beams")  # old parts, sheets and booklet
 
     b = design["beams"]
     v_minus, v_plus = np.array(b["v_minus_mm"]), np.array(b["v_plus_mm"])
@@ -602,6 +624,61 @@ def parts(
         per_sheet=tuple(d["utilisation"] for d in sheet_docs),
         material=mat.name,
         files=(*files, parts_path),
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class BookletReport:
+    """What ``fabkit booklet`` did."""
+
+    path: Path
+    pages: int
+    steps: int
+    parts: int
+    paper: str
+
+
+def booklet(
+    out_dir: Path, *, paper: str = "a4", progress: Progress | None = None
+) -> BookletReport:
+    """The assembly booklet ``DIR/assembly.pdf`` from ``parts.json`` and ``design.json``.
+
+    The PDF is written beside its final name and renamed over it only when complete,
+    so a failed run leaves no partial booklet (and removes a stale one first).
+    """
+    import json
+
+    from fabkit.export.booklet import load_job, write_booklet
+    from fabkit.export.design import read_design
+
+    out_dir = Path(out_dir)
+    target = out_dir / "assembly.pdf"
+    parts_path = out_dir / "parts.json"
+    target.unlink(missing_ok=True)  # an old booklet must not outlive a failed run
+    if not parts_path.is_file():
+        raise InvalidInputError(
+            f"{parts_path}: not found; run `fabkit parts {out_dir}` first"
+        )
+    try:
+        parts_doc = json.loads(parts_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InvalidInputError(
+            f"{parts_path}: cannot be read as JSON ({exc}); re-run `fabkit parts`"
+        ) from None
+    design = read_design(out_dir / "design.json")
+    job = load_job(parts_doc, design, str(parts_path))
+    partial = out_dir / ".assembly.pdf.partial"
+    try:
+        plan = write_booklet(partial, job, paper, progress)
+        partial.replace(target)
+    finally:
+        partial.unlink(missing_ok=True)
+    return BookletReport(
+        path=target,
+        pages=plan.total,
+        steps=len(job.steps),
+        parts=len(job.parts),
+        paper=paper.lower(),
     )
 
 

@@ -814,6 +814,39 @@ def _candidates(levels: list[list[_Item]], bin_size: tuple[int, int], seed: int)
         )
     for config in _RECT_CONFIGS[1:]:
         yield 0, fixed(*config)
+    # while time is left: every other MaxRects configuration, on every level
+    tried = set(_RECT_CONFIGS)
+    for level in range(len(levels)):
+        for config in _FULL_GRID:
+            if level > 0 or config not in tried:
+                yield level, fixed(*config)
+
+
+_FULL_GRID = tuple(
+    (pack, select, sort)
+    for pack in (
+        rectpack.MaxRectsBssf,
+        rectpack.MaxRectsBaf,
+        rectpack.MaxRectsBlsf,
+        rectpack.MaxRectsBl,
+    )
+    for select in (
+        rectpack.PackingBin.BNF,
+        rectpack.PackingBin.BFF,
+        rectpack.PackingBin.BBF,
+    )
+    for sort in (
+        rectpack.SORT_AREA,
+        rectpack.SORT_PERI,
+        rectpack.SORT_DIFF,
+        rectpack.SORT_SSIDE,
+        rectpack.SORT_LSIDE,
+        rectpack.SORT_RATIO,
+        rectpack.SORT_NONE,
+    )
+)
+"""Every MaxRects heuristic x bin selection x sort: the last candidates ``default``
+tries, so that on small inputs it is never worse than the best of them."""
 
 
 def nest(

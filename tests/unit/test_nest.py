@@ -342,3 +342,47 @@ def test_a_smaller_part_makes_room_for_a_larger_one():
     assert sorted(pl.part for pl in placed) == ["big", "small", "tall"]
     sheet = SheetSpec(100.0, 100.0, 0.0)
     assert check_layout(Layout(sheet, 1.0, tuple(placed), 1, "default"), parts) == []
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    st.lists(
+        st.tuples(st.integers(1, 35), st.integers(1, 35)), min_size=2, max_size=40
+    ),
+)
+def test_default_never_needs_more_bins_than_any_maxrects_configuration(boxes):
+    # Berkey-Wang style: integer rectangles in 40 x 40 bins, no spacing or margin
+    import itertools
+
+    import rectpack
+
+    parts = {
+        f"R{i}": np.array([[0, 0], [w, 0], [w, h], [0, h]], float)
+        for i, (w, h) in enumerate(boxes)
+    }
+    best = len(boxes)
+    algos = (
+        rectpack.MaxRectsBssf,
+        rectpack.MaxRectsBaf,
+        rectpack.MaxRectsBlsf,
+        rectpack.MaxRectsBl,
+    )
+    selections = (
+        rectpack.PackingBin.BNF,
+        rectpack.PackingBin.BFF,
+        rectpack.PackingBin.BBF,
+    )
+    for algo, select, sort in itertools.product(
+        algos, selections, (rectpack.SORT_AREA, rectpack.SORT_PERI, rectpack.SORT_LSIDE)
+    ):
+        packer = rectpack.newPacker(
+            pack_algo=algo, bin_algo=select, sort_algo=sort, rotation=True
+        )
+        for i, (w, h) in enumerate(boxes):
+            packer.add_rect(w, h, rid=i)
+        packer.add_bin(40, 40, count=float("inf"))
+        packer.pack()
+        best = min(best, len(packer))
+    layout = nest(parts, SheetSpec(40.0, 40.0, 0.0), 0.0, time_budget_s=5.0)
+    assert check_layout(layout, parts) == []
+    assert layout.n_sheets <= best

@@ -1,0 +1,948 @@
+"""The assembly booklet: a PDF that walks a workshop through the build (paper §6.3).
+
+The paper suggests printing the assembly order; a person holding a pile of cut parts
+needs more than a list. Following the usual rules for step-by-step instructions (one
+step per diagram, what is built so far, the new part highlighted, the ids that are
+engraved on the parts), the booklet holds, in this order:
+
+1. a **cover**: a drawing of the finished structure, the model's name and size, and
+   the bill of materials (sheets, beams, joints, support disks, cable ties, cut and
+   engraving length);
+2. the **parts table**: every part's id and engraved text, the joints it connects, its
+   length and height, its sheet and the step that uses it;
+3. the **sheet maps**, one page per sheet, every part drawn where it was cut with its
+   id, so that parts can be found and sorted after cutting;
+4. the **steps** in assembly order, :data:`GRID` per page: a line drawing from one
+   fixed viewpoint with the beams already placed in grey, the new beam highlighted,
+   later beams faint, the joint ids at both of its ends, its outer edge drawn thick,
+   and one line of text ("Step 12 of 294: beam B12 joins J5 to J9 - 2 cable ties");
+5. the **assembly list**: every step in one table.
+
+Every drawing is vector graphics. The pages are numbered; :func:`page_plan` says how
+many pages each section takes and on which page each step is, so that tests and
+readers can find them. The output is byte-for-byte the same for the same input
+(reportlab's invariant mode: no time stamps, a fixed document id).
+
+Viewpoint: orthographic, 25° above the horizon of the job's up vector, from the
+azimuth (of 24 tried) at which the structure's outline covers the most area, so that
+the drawing shows the model's broad side.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+import shapely
+from reportlab.lib.colors import Color, HexColor, white
+from reportlab.lib.pagesizes import A4, LETTER
+from reportlab.lib.units import mm
+from reportlab.pdfgen.canvas import Canvas
+
+from fabkit.errors import InvalidInputError
+
+__all__ = [
+    "GRID",
+    "PAPERS",
+    "BookletJob",
+    "PagePlan",
+    "load_job",
+    "page_plan",
+    "step_caption",
+    "write_booklet",
+]
+
+PAPERS = {"a4": A4, "letter": LETTER}
+"""Paper sizes in PostScript points (width, height), portrait."""
+
+GRID = (2, 3)
+"""Step drawings per page: columns, rows."""
+
+MARGIN = 15 * mm
+"""Page margin, points."""
+
+ELEVATION_DEG = 25.0
+"""How far above the horizon (of the up vector) the viewer stands."""
+
+AZIMUTHS = 24
+"""Viewing directions around the up vector tried for the fixed viewpoint."""
+
+FULL_VIEW_MAX = 600
+"""Structures of up to this many beams are drawn whole in every step."""
+
+CONTEXT_BEAMS = 250
+"""Beams drawn around the new one in a step of a larger structure."""
+
+_ROW = 11.0  # table row height, points
+_HEADER = 28.0  # page title band, points
+_FOOTER = 18.0  # page number band, points
+
+_INK = HexColor("#222222")
+_PLACED_EDGE = HexColor("#4d4d4d")
+_LATER_FILL = HexColor("#f4f4f4")
+_LATER_EDGE = HexColor("#d9d9d9")
+_NEW_FILL = HexColor("#f08c00")
+_NEW_EDGE = HexColor("#7a3d00")
+_HOLE = HexColor("#b3007d")
+
+
+# --- the job, as read from parts.json and design.json ---------------------------------
+
+
+@dataclass(frozen=True)
+class PartDoc:
+    """One flat part of ``parts.json``: outline and holes in its own frame, mm."""
+
+    id: str
+    kind: str
+    label: str
+    outline: np.ndarray
+    holes: np.ndarray  # (n, 3): x, y, diameter
+    engraving: tuple[np.ndarray, ...]
+    to_3d: np.ndarray  # (4, 4)
+    sheet: int  # 1-based
+    angle_deg: float
+    x: float
+    y: float
+
+    def on_sheet(self, points: np.ndarray) -> np.ndarray:
+        """Part-frame points -> sheet points (mm)."""
+        a = math.radians(self.angle_deg)
+        c, s = math.cos(a), math.sin(a)
+        return points @ np.array([[c, s], [-s, c]]) + np.array([self.x, self.y])
+
+    def in_space(self, points: np.ndarray) -> np.ndarray:
+        """Part-frame points (z = 0, the mid-plane) -> model space (mm)."""
+        homogeneous = np.column_stack(
+            [points, np.zeros(len(points)), np.ones(len(points))]
+        )
+        return (homogeneous @ self.to_3d.T)[:, :3]
+
+    @property
+    def length(self) -> float:
+        return float(np.ptp(self.outline[:, 0]))
+
+    @property
+    def height(self) -> float:
+        return float(np.ptp(self.outline[:, 1]))
+
+    @property
+    def cut_length(self) -> float:
+        """Outline perimeter plus hole circumferences, mm."""
+        ring = np.vstack([self.outline, self.outline[:1]])
+        perimeter = float(np.linalg.norm(np.diff(ring, axis=0), axis=1).sum())
+        return (
+            perimeter + float(math.pi * self.holes[:, 2].sum())
+            if len(self.holes)
+            else perimeter
+        )
+
+    @property
+    def engraving_length(self) -> float:
+        return float(
+            sum(
+                np.linalg.norm(np.diff(st, axis=0), axis=1).sum()
+                for st in self.engraving
+            )
+        )
+
+
+@dataclass(frozen=True)
+class Step:
+    number: int
+    beam: str
+    start: str  # the joint already built (the lowest joint at step 1)
+    end: str
+    new_joints: tuple[str, ...]  # joints this step reaches first
+
+
+@dataclass(frozen=True)
+class BookletJob:
+    """What the booklet needs of a job directory."""
+
+    model: str
+    material: Mapping
+    up: np.ndarray
+    parts: Mapping[str, PartDoc]
+    beams: Mapping[str, Mapping]  # id -> {"joints": [a, b], "twisted": bool}
+    joints: Mapping[str, Mapping]  # id -> {"centre_mm": [...], "disk": "D3" | None}
+    steps: tuple[Step, ...]
+    sheets: tuple[Mapping, ...]
+    summary: Mapping
+
+    @cached_property
+    def beam_polygons(self) -> dict[str, np.ndarray]:
+        """Beam id -> its trimmed outline in model space (mm), in step order."""
+        return {
+            s.beam: self.parts[s.beam].in_space(self.parts[s.beam].outline)
+            for s in self.steps
+        }
+
+    @cached_property
+    def step_of(self) -> dict[str, int]:
+        """Part id -> the step that uses it (a disk: the step that reaches its joint)."""
+        out = {s.beam: s.number for s in self.steps}
+        for s in self.steps:
+            for j in s.new_joints:
+                disk = self.joints[j].get("disk")
+                if disk:
+                    out[disk] = s.number
+        return out
+
+    @property
+    def disk_joint(self) -> dict[str, str]:
+        """Disk id -> the id of the joint it supports."""
+        return {j["disk"]: jid for jid, j in self.joints.items() if j.get("disk")}
+
+
+def _field(doc: Mapping, key: str, where: str):
+    try:
+        return doc[key]
+    except (KeyError, TypeError):
+        raise InvalidInputError(
+            f"{where}: field {key!r} is missing; re-run `fabkit parts` to rewrite it"
+        ) from None
+
+
+def load_job(
+    parts_doc: Mapping, design_doc: Mapping, where: str = "parts.json"
+) -> BookletJob:
+    """The booklet's view of a job: ``parts.json`` and ``design.json`` as parsed JSON.
+
+    Raises
+    ------
+    InvalidInputError
+        A field is missing or malformed, or a step names a part that is not there;
+        the message names the file and the field.
+    """
+    if parts_doc.get("format") != "fabkit-parts" or parts_doc.get("version") != 1:
+        raise InvalidInputError(
+            f"{where}: not a fabkit parts file of version 1 (format "
+            f"{parts_doc.get('format')!r}, version {parts_doc.get('version')!r}); "
+            "re-run `fabkit parts`"
+        )
+    try:
+        parts = {}
+        for p in _field(parts_doc, "parts", where):
+            placement = _field(p, "placement", f"{where}: part {p.get('id')}")
+            parts[str(p["id"])] = PartDoc(
+                id=str(p["id"]),
+                kind=str(p["kind"]),
+                label=str(p["label"]),
+                outline=np.asarray(p["outline_mm"], float).reshape(-1, 2),
+                holes=np.asarray(p["holes_mm"], float).reshape(-1, 3),
+                engraving=tuple(
+                    np.asarray(st, float).reshape(-1, 2) for st in p["engraving_mm"]
+                ),
+                to_3d=np.asarray(p["to_3d"], float).reshape(4, 4),
+                sheet=int(p["sheet"]),
+                angle_deg=float(placement["angle_deg"]),
+                x=float(placement["x_mm"]),
+                y=float(placement["y_mm"]),
+            )
+        beams = {str(b["id"]): b for b in _field(parts_doc, "beams", where)}
+        joints = {str(j["id"]): j for j in _field(parts_doc, "joints", where)}
+        steps, reached = [], set()
+        for s in _field(parts_doc, "steps", where):
+            start, end = str(s["from"]), str(s["to"])
+            new = tuple(j for j in (start, end) if j not in reached)
+            reached.update(new)
+            steps.append(Step(int(s["step"]), str(s["beam"]), start, end, new))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InvalidInputError(
+            f"{where}: a part, beam, joint or step entry is malformed ({exc}); re-run "
+            "`fabkit parts`"
+        ) from None
+    for s in steps:
+        for name, table in ((s.beam, parts), (s.start, joints), (s.end, joints)):
+            if name not in table:
+                raise InvalidInputError(
+                    f"{where}: step {s.number} names {name}, which the file does not "
+                    "hold; re-run `fabkit parts`"
+                )
+    if [s.number for s in steps] != list(range(1, len(steps) + 1)):
+        raise InvalidInputError(f"{where}: the steps are not numbered 1, 2, 3, ...")
+    source = design_doc.get("source") or {}
+    model = str(
+        source.get("file") or design_doc.get("polymesh", {}).get("file") or "model"
+    )
+    return BookletJob(
+        model=model,
+        material=_field(parts_doc, "material", where),
+        up=np.asarray(parts_doc.get("up", [0.0, 0.0, 1.0]), float),
+        parts=parts,
+        beams=beams,
+        joints=joints,
+        steps=tuple(steps),
+        sheets=tuple(_field(parts_doc, "sheets", where)),
+        summary=_field(parts_doc, "summary", where),
+    )
+
+
+# --- pages --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PagePlan:
+    """How many pages each section takes, in order; pages are numbered from 1."""
+
+    cover: int
+    parts_table: int
+    sheet_maps: int
+    steps: int
+    assembly_list: int
+    steps_per_page: int
+
+    @property
+    def total(self) -> int:
+        """Pages in the booklet."""
+        return (
+            self.cover
+            + self.parts_table
+            + self.sheet_maps
+            + self.steps
+            + self.assembly_list
+        )
+
+    @property
+    def first_step_page(self) -> int:
+        """The page of step 1."""
+        return self.cover + self.parts_table + self.sheet_maps + 1
+
+    def step_page(self, step: int) -> int:
+        """The page (1-based) that shows step ``step`` (1-based)."""
+        return self.first_step_page + (step - 1) // self.steps_per_page
+
+
+def _rows_per_page(paper: tuple[float, float]) -> int:
+    """Table rows that fit below the title and the column heads."""
+    usable = paper[1] - 2 * MARGIN - _HEADER - _FOOTER - 2 * _ROW
+    return max(int(usable // _ROW), 1)
+
+
+def page_plan(job: BookletJob, paper: str = "a4") -> PagePlan:
+    """The page counts of the booklet of ``job`` on ``paper``."""
+    size = _paper(paper)
+    rows = _rows_per_page(size)
+    per_page = GRID[0] * GRID[1]
+    return PagePlan(
+        cover=1,
+        parts_table=max(math.ceil(len(job.parts) / rows), 1),
+        sheet_maps=len(job.sheets),
+        steps=math.ceil(len(job.steps) / per_page),
+        assembly_list=max(math.ceil(len(job.steps) / rows), 1),
+        steps_per_page=per_page,
+    )
+
+
+def _paper(paper: str) -> tuple[float, float]:
+    try:
+        return PAPERS[paper.lower()]
+    except KeyError:
+        raise InvalidInputError(
+            f"--paper {paper}: unknown paper size; use one of {', '.join(PAPERS)}"
+        ) from None
+
+
+def step_caption(job: BookletJob, step: Step) -> str:
+    """The one line under a step's drawing (also used by the assembly list's tests)."""
+    return (
+        f"Step {step.number} of {len(job.steps)}: beam {step.beam} joins {step.start} to "
+        f"{step.end} - 2 cable ties"
+    )
+
+
+def _step_note(job: BookletJob, step: Step) -> str:
+    beam = job.parts[step.beam]
+    note = f'Engraved "{beam.label}"; the thick edge faces out.'
+    if job.beams[step.beam].get("twisted"):
+        note = f'Engraved "{beam.label}"; twisted: the thick edge faces out at {step.start}.'
+    disks = [
+        f"{job.joints[j]['disk']} at {j}"
+        for j in step.new_joints
+        if job.joints[j].get("disk")
+    ]
+    if disks:
+        note += " New disk " + ", ".join(disks) + "."
+    return note
+
+
+# --- the fixed viewpoint ----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _View:
+    """Orthographic projection: model mm -> (right, up) mm on paper, and depth."""
+
+    right: np.ndarray
+    up: np.ndarray
+    towards_eye: np.ndarray
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        return np.column_stack([points @ self.right, points @ self.up])
+
+    def depth(self, points: np.ndarray) -> float:
+        """Mean distance towards the viewer: larger is nearer."""
+        return float(np.mean(points @ self.towards_eye))
+
+
+def _horizontal_basis(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    helper = (
+        np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    )
+    a = np.cross(up, helper)
+    a /= np.linalg.norm(a)
+    return a, np.cross(up, a)
+
+
+def _view_from(up: np.ndarray, azimuth: float) -> _View:
+    a, b = _horizontal_basis(up)
+    horizontal = math.cos(azimuth) * a + math.sin(azimuth) * b
+    el = math.radians(ELEVATION_DEG)
+    eye = math.cos(el) * horizontal + math.sin(el) * up
+    right = np.cross(up, eye)
+    right /= np.linalg.norm(right)
+    return _View(right, np.cross(eye, right), eye)
+
+
+def choose_view(polygons: Sequence[np.ndarray], up: np.ndarray) -> _View:
+    """The fixed viewpoint: the azimuth whose outline of the structure is largest."""
+    up = np.asarray(up, float)
+    up = up / np.linalg.norm(up)
+    points = np.vstack(polygons)
+    best, best_area = None, -1.0
+    for k in range(AZIMUTHS):
+        view = _view_from(up, 2 * math.pi * k / AZIMUTHS)
+        area = shapely.MultiPoint(view.project(points)).convex_hull.area
+        if area > best_area * (1 + 1e-9):
+            best, best_area = view, area
+    assert best is not None
+    return best
+
+
+# --- drawing ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Frame:
+    """Maps projected mm into a box on the page, keeping the aspect ratio."""
+
+    scale: float
+    dx: float
+    dy: float
+
+    @classmethod
+    def fit(
+        cls, low: np.ndarray, high: np.ndarray, box: tuple[float, float, float, float]
+    ):
+        x0, y0, w, h = box
+        span = np.maximum(high - low, 1e-9)
+        scale = min(w / span[0], h / span[1])
+        dx = x0 + 0.5 * (w - scale * span[0]) - scale * low[0]
+        dy = y0 + 0.5 * (h - scale * span[1]) - scale * low[1]
+        return cls(float(scale), float(dx), float(dy))
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        return points * self.scale + np.array([self.dx, self.dy])
+
+
+def _polygon(c: Canvas, points: np.ndarray, *, fill: bool, stroke: bool = True) -> None:
+    path = c.beginPath()
+    path.moveTo(*points[0])
+    for p in points[1:]:
+        path.lineTo(*p)
+    path.close()
+    c.drawPath(path, fill=int(fill), stroke=int(stroke))
+
+
+def _polyline(c: Canvas, points: np.ndarray) -> None:
+    path = c.beginPath()
+    path.moveTo(*points[0])
+    for p in points[1:]:
+        path.lineTo(*p)
+    c.drawPath(path, fill=0, stroke=1)
+
+
+def _outer_edge(outline: np.ndarray) -> tuple[int, int]:
+    """Indices of the outline edge farthest towards +y (the v^+ side: outwards)."""
+    n = len(outline)
+    mids = 0.5 * (outline + np.roll(outline, -1, axis=0))
+    k = int(np.argmax(mids[:, 1]))
+    return k, (k + 1) % n
+
+
+def _rgb(color: Color) -> str:
+    return f"{color.red:.3f} {color.green:.3f} {color.blue:.3f}"
+
+
+def _path(points: np.ndarray) -> str:
+    """PDF path operators through ``points`` (points on the page), not closed."""
+    xy = [f"{x:.2f} {y:.2f}" for x, y in points.tolist()]
+    return f"{xy[0]} m " + " ".join(f"{p} l" for p in xy[1:])
+
+
+class _Structure:
+    """The beams of a job in the fixed view, for every step drawing."""
+
+    def __init__(self, job: BookletJob):
+        self.job = job
+        self.ids = [s.beam for s in job.steps]
+        polygons = job.beam_polygons
+        self.view = choose_view(list(polygons.values()), job.up)
+        self.flat = {b: self.view.project(polygons[b]) for b in self.ids}
+        depth = {b: self.view.depth(polygons[b]) for b in self.ids}
+        self.back_to_front = sorted(self.ids, key=lambda b: (depth[b], b))
+        points = np.vstack(list(self.flat.values()))
+        self.low, self.high = points.min(axis=0), points.max(axis=0)
+        self.shade = {}
+        for b in self.ids:
+            p = polygons[b]
+            normal = np.cross(p[1] - p[0], p[-1] - p[0])
+            normal /= max(float(np.linalg.norm(normal)), 1e-12)
+            facing = abs(float(normal @ self.view.towards_eye))
+            self.shade[b] = Color(*(3 * [0.58 + 0.3 * facing]))
+        self.number = {b: n for n, b in enumerate(self.ids, 1)}
+        self.middle = np.array([polygons[b].mean(axis=0) for b in self.ids])
+        self.thumbnail_done = False
+        self.joint_xy = {
+            j: self.view.project(np.asarray(d["centre_mm"], float)[None])[0]
+            for j, d in job.joints.items()
+        }
+
+    def draw(self, c: Canvas, box, placed: int, highlight: bool = True) -> _Frame:
+        """Steps 1..placed built; step ``placed`` highlighted; later beams faint.
+
+        A structure of more than :data:`FULL_VIEW_MAX` beams is drawn around the new
+        beam only (its :data:`CONTEXT_BEAMS` nearest beams, same viewpoint), with the
+        whole structure in a thumbnail that marks where the new beam goes.
+        """
+        current = self.ids[placed - 1] if highlight and placed else None
+        shown = self.ids
+        zoomed = current is not None and len(self.ids) > FULL_VIEW_MAX
+        if zoomed:
+            shown = self._near(current)
+        points = np.vstack([self.flat[b] for b in shown])
+        frame = _Frame.fit(points.min(axis=0), points.max(axis=0), box)
+        keep = set(shown)
+        ops = ["q 1 j"]
+        for b in self.back_to_front:
+            if b == current or b not in keep:
+                continue
+            if self.number[b] <= placed:
+                style = f"{_rgb(self.shade[b])} rg {_rgb(_PLACED_EDGE)} RG 0.35 w"
+            else:
+                style = f"{_rgb(_LATER_FILL)} rg {_rgb(_LATER_EDGE)} RG 0.25 w"
+            ops.append(f"{style} {_path(frame(self.flat[b]))} h B")
+        if current is not None:
+            pts = frame(self.flat[current])
+            ops.append(
+                f"{_rgb(_NEW_FILL)} rg {_rgb(_NEW_EDGE)} RG 0.8 w {_path(pts)} h B"
+            )
+            i, k = _outer_edge(self.job.parts[current].outline)
+            ops.append(f"1 J 2.6 w {_path(pts[[i, k]])} S")
+        ops.append("Q")
+        c.addLiteral("\n".join(ops))
+        if zoomed:
+            self._thumbnail(c, box, current)
+        return frame
+
+    def _near(self, beam: str) -> list[str]:
+        """The beam and its nearest neighbours (by mid-point), :data:`CONTEXT_BEAMS`."""
+        d = np.linalg.norm(self.middle - self.middle[self.number[beam] - 1], axis=1)
+        nearest = np.argsort(d, kind="stable")[:CONTEXT_BEAMS]
+        return [self.ids[n] for n in sorted(nearest.tolist())]
+
+    def _thumbnail(self, c: Canvas, box, beam: str) -> None:
+        """The whole structure, small, in the box's top-right corner, the beam marked."""
+        x0, y0, w, h = box
+        size = 0.28 * min(w, h)
+        corner = (x0 + w - size, y0 + h - size, size, size)
+        if not self.thumbnail_done:
+            c.beginForm("fabkit-whole", 0, 0, 100, 100)
+            whole = _Frame.fit(self.low, self.high, (0, 0, 100, 100))
+            ops = ["q 1 j 0.85 g 0.55 G 0.2 w"]
+            ops += [f"{_path(whole(self.flat[b]))} h B" for b in self.back_to_front]
+            c.addLiteral("\n".join([*ops, "Q"]))
+            c.endForm()
+            self.thumbnail_done = True
+        c.saveState()
+        c.setFillColor(white)
+        c.setStrokeColor(HexColor("#999999"))
+        c.setLineWidth(0.3)
+        c.rect(*corner, fill=1, stroke=1)
+        c.translate(corner[0], corner[1])
+        c.scale(size / 100, size / 100)
+        c.doForm("fabkit-whole")
+        whole = _Frame.fit(self.low, self.high, (0, 0, 100, 100))
+        at = whole(self.flat[beam]).mean(axis=0)
+        c.setFillColor(_NEW_FILL)
+        c.setStrokeColor(_NEW_EDGE)
+        c.circle(float(at[0]), float(at[1]), 4.0, fill=1, stroke=1)
+        c.restoreState()
+
+    def joint_tags(self, c: Canvas, frame: _Frame, step: Step) -> None:
+        """The ids of the new beam's joints, in white boxes, pushed off the beam."""
+        mid = frame(self.flat[step.beam]).mean(axis=0)
+        c.setFont("Helvetica-Bold", 7)
+        for j in (step.start, step.end):
+            at = frame(self.joint_xy[j][None])[0]
+            away = at - mid
+            away = away / max(float(np.linalg.norm(away)), 1e-9)
+            x, y = at + 9.0 * away
+            w = c.stringWidth(j, "Helvetica-Bold", 7) + 3.0
+            c.setFillColor(white)
+            c.setStrokeColor(_NEW_EDGE)
+            c.setLineWidth(0.5)
+            c.roundRect(x - w / 2, y - 4.0, w, 9.5, 1.5, fill=1, stroke=1)
+            c.setFillColor(_INK)
+            c.drawCentredString(x, y - 1.5, j)
+
+
+class _Writer:
+    """One booklet: pages in order, with a footer that numbers them."""
+
+    def __init__(self, path: Path, job: BookletJob, paper: str, progress=None):
+        self.job = job
+        self.size = _paper(paper)
+        self.plan = page_plan(job, paper)
+        self.c = Canvas(str(path), pagesize=self.size, invariant=1, pageCompression=1)
+        self.c.setTitle(f"Assembly booklet: {job.model}")
+        self.c.setAuthor("fabkit")
+        self.c.setCreator("fabkit")
+        self.c.setSubject(f"{len(job.steps)} steps, {len(job.parts)} parts")
+        self.page = 0
+        self.current = self.size
+        self.progress = progress
+        self.structure = _Structure(job)
+
+    # page furniture
+    def _start(self, title: str, landscape: bool = False) -> None:
+        self.page += 1
+        w, h = self.current = self.size[::-1] if landscape else self.size
+        c = self.c
+        c.setPageSize(self.current)
+        c.setFillColor(_INK)
+        c.setFont("Helvetica-Bold", 13)
+        c.drawString(MARGIN, h - MARGIN - 13, title)
+        c.setStrokeColor(_INK)
+        c.setLineWidth(0.5)
+        c.line(MARGIN, h - MARGIN - _HEADER + 8, w - MARGIN, h - MARGIN - _HEADER + 8)
+        c.setFont("Helvetica", 7.5)
+        c.drawString(MARGIN, MARGIN, f"fabkit assembly booklet - {self.job.model}")
+        c.drawRightString(w - MARGIN, MARGIN, f"page {self.page} of {self.plan.total}")
+
+    def _end(self) -> None:
+        self.c.showPage()
+        if self.progress:
+            self.progress(self.page, self.plan.total)
+
+    @property
+    def _content(self) -> tuple[float, float, float, float]:
+        """x, y, width, height of the area between title and footer."""
+        w, h = self.current
+        return (
+            MARGIN,
+            MARGIN + _FOOTER,
+            w - 2 * MARGIN,
+            h - 2 * MARGIN - _HEADER - _FOOTER,
+        )
+
+    # sections
+    def cover(self) -> None:
+        job, c = self.job, self.c
+        self._start(f"Assembly booklet: {job.model}")
+        x, y, w, h = self._content
+        points = np.vstack(list(job.beam_polygons.values()))
+        up = job.up / np.linalg.norm(job.up)
+        right = self.structure.view.right  # horizontal: the view keeps verticals
+        size = (
+            np.ptp(points @ right),
+            np.ptp(points @ np.cross(up, right)),
+            np.ptp(points @ up),
+        )
+        table = self._bill_of_materials(size)
+        table_h = _ROW * (len(table) + 2)
+        self.structure.draw(
+            c, (x, y + table_h + 10, w, h - table_h - 10), len(job.steps), False
+        )
+        c.setFillColor(_INK)
+        c.setFont("Helvetica-Bold", 9)
+        top = y + table_h
+        c.drawString(x, top, "Bill of materials")
+        c.setFont("Helvetica", 8.5)
+        for n, (name, value) in enumerate(table, 1):
+            c.drawString(x, top - n * _ROW, name)
+            c.drawString(x + 170, top - n * _ROW, value)
+        self._end()
+
+    def _bill_of_materials(self, size) -> list[tuple[str, str]]:
+        job = self.job
+        m = job.material
+        beams = [p for p in job.parts.values() if p.kind == "beam"]
+        disks = [p for p in job.parts.values() if p.kind != "beam"]
+        cut = sum(p.cut_length for p in job.parts.values())
+        engrave = sum(p.engraving_length for p in job.parts.values())
+        w, h = (float(v) for v in _field(m, "sheet_mm", "parts.json: material"))
+        return [
+            (
+                "Finished size (width x depth x height)",
+                f"{size[0]:.0f} x {size[1]:.0f} x {size[2]:.0f} mm",
+            ),
+            (
+                "Material",
+                f"{m.get('name', '?')}, {m.get('thickness_mm', '?')} mm thick",
+            ),
+            ("Sheets", f"{len(job.sheets)} of {w:g} x {h:g} mm"),
+            ("Beams", str(len(beams))),
+            ("Joints", str(len(job.joints))),
+            ("Support disks", str(len(disks))),
+            ("Cable ties", str(2 * len(job.steps))),
+            ("Cut length (outlines and holes)", f"{cut / 1000:.2f} m"),
+            ("Engraving length", f"{engrave / 1000:.2f} m"),
+            ("Assembly steps", str(len(job.steps))),
+        ]
+
+    def _table_pages(
+        self, title: str, heads: Sequence[str], widths: Sequence[float], rows: list
+    ) -> None:
+        per_page = _rows_per_page(self.size)
+        chunks = [rows[k : k + per_page] for k in range(0, len(rows), per_page)] or [[]]
+        for n, chunk in enumerate(chunks, 1):
+            self._start(f"{title} ({n} of {len(chunks)})" if len(chunks) > 1 else title)
+            x, y, _, h = self._content
+            top = y + h - _ROW
+            c = self.c
+            xs = np.concatenate([[x], x + np.cumsum(widths)[:-1]])
+            c.setFont("Helvetica-Bold", 8)
+            c.setFillColor(_INK)
+            for cx, head in zip(xs, heads, strict=True):
+                c.drawString(cx, top, head)
+            c.setLineWidth(0.4)
+            c.line(x, top - 3, x + sum(widths), top - 3)
+            c.setFont("Helvetica", 8)
+            for r, row in enumerate(chunk, 1):
+                if r % 2 == 0:
+                    c.setFillColor(HexColor("#f0f0f0"))
+                    c.rect(x, top - r * _ROW - 2.5, sum(widths), _ROW, fill=1, stroke=0)
+                    c.setFillColor(_INK)
+                for cx, cell in zip(xs, row, strict=True):
+                    c.drawString(cx, top - r * _ROW, cell)
+            self._end()
+
+    def parts_table(self) -> None:
+        job = self.job
+        disk_joint = job.disk_joint
+        rows = []
+        for s in job.steps:
+            p = job.parts[s.beam]
+            a, b = job.beams[s.beam]["joints"]
+            rows.append(
+                [
+                    p.id,
+                    p.label,
+                    f"{a} - {b}",
+                    f"{p.length:.1f}",
+                    f"{p.height:.1f}",
+                    str(p.sheet),
+                    str(s.number),
+                ]
+            )
+        for p in job.parts.values():
+            if p.kind != "beam":
+                rows.append(
+                    [
+                        p.id,
+                        p.label,
+                        disk_joint.get(p.id, "-"),
+                        f"{p.length:.1f}",
+                        f"{p.height:.1f}",
+                        str(p.sheet),
+                        str(job.step_of.get(p.id, "-")),
+                    ]
+                )
+        self._table_pages(
+            "Parts",
+            ["Part", "Engraved", "Joints", "Length mm", "Height mm", "Sheet", "Step"],
+            [45, 120, 75, 65, 65, 45, 45],
+            rows,
+        )
+
+    def sheet_maps(self) -> None:
+        job, c = self.job, self.c
+        for doc in job.sheets:
+            k = int(doc["number"])
+            on = [job.parts[p] for p in doc["parts"]]
+            m = job.material
+            sw, sh = (float(v) for v in m["sheet_mm"])
+            util = 100 * float(doc.get("utilisation", 0.0))
+            self._start(
+                f"Sheet {k} of {len(job.sheets)}: {len(on)} parts, {util:.0f} % used",
+                landscape=sw > sh,
+            )
+            x, y, w, h = self._content
+            listing = " ".join(p.id for p in sorted(on, key=_natural))
+            lines = _wrap(c, listing, "Helvetica", 7.5, w)
+            text_h = _ROW * (len(lines) + 1)
+            frame = _Frame.fit(
+                np.zeros(2), np.array([sw, sh]), (x, y + text_h, w, h - text_h)
+            )
+            corners = frame(np.array([[0, 0], [sw, 0], [sw, sh], [0, sh]], float))
+            c.setStrokeColor(_INK)
+            c.setFillColor(HexColor("#fbf6ec"))
+            c.setLineWidth(0.6)
+            _polygon(c, corners, fill=True)
+            margin = float(m.get("margin_mm", 0.0))
+            if margin > 0:
+                inner = frame(
+                    np.array(
+                        [
+                            [margin, margin],
+                            [sw - margin, margin],
+                            [sw - margin, sh - margin],
+                            [margin, sh - margin],
+                        ]
+                    )
+                )
+                c.setDash(2, 2)
+                c.setLineWidth(0.3)
+                _polygon(c, inner, fill=False)
+                c.setDash()
+            for p in on:
+                outline = frame(p.on_sheet(p.outline))
+                c.setFillColor(HexColor("#e4d3b0" if p.kind == "beam" else "#d8c8a8"))
+                c.setStrokeColor(_INK)
+                c.setLineWidth(0.4)
+                _polygon(c, outline, fill=True)
+                c.setStrokeColor(_HOLE)
+                c.setLineWidth(0.3)
+                for hx, hy, d in p.holes:
+                    cx, cy = frame(p.on_sheet(np.array([[hx, hy]])))[0]
+                    c.circle(cx, cy, max(0.5 * d * frame.scale, 0.4), fill=0, stroke=1)
+                centre = shapely.Polygon(outline).representative_point()
+                size = _id_font(c, p.id, outline)
+                c.setFillColor(_INK)
+                c.setFont("Helvetica-Bold", size)
+                c.drawCentredString(centre.x, centre.y - 0.35 * size, p.id)
+            c.setFillColor(_INK)
+            c.setFont("Helvetica-Bold", 8)
+            c.drawString(x, y + text_h - _ROW, f"On sheet {k} ({sw:g} x {sh:g} mm):")
+            c.setFont("Helvetica", 7.5)
+            for n, line in enumerate(lines, 2):
+                c.drawString(x, y + text_h - n * _ROW, line)
+            self._end()
+
+    def steps(self) -> None:
+        job, c = self.job, self.c
+        cols, rows = GRID
+        per_page = cols * rows
+        pages = [
+            job.steps[k : k + per_page] for k in range(0, len(job.steps), per_page)
+        ]
+        for chunk in pages:
+            self._start(
+                f"Steps {chunk[0].number}-{chunk[-1].number} of {len(job.steps)}"
+            )
+            x0, y0, w, h = self._content
+            cw, ch = w / cols, h / rows
+            for k, step in enumerate(chunk):
+                col, row = k % cols, k // cols
+                bx, by = x0 + col * cw, y0 + (rows - 1 - row) * ch
+                c.setStrokeColor(HexColor("#bbbbbb"))
+                c.setLineWidth(0.3)
+                c.rect(bx + 2, by + 2, cw - 4, ch - 4, fill=0, stroke=1)
+                box = (bx + 8, by + 34, cw - 16, ch - 44)
+                frame = self.structure.draw(c, box, step.number)
+                self.structure.joint_tags(c, frame, step)
+                c.setFillColor(_INK)
+                c.setFont("Helvetica-Bold", 7.6)
+                c.drawString(bx + 8, by + 20, step_caption(job, step))
+                c.setFont("Helvetica", 6.8)
+                c.drawString(bx + 8, by + 10, _step_note(job, step))
+            self._end()
+
+    def assembly_list(self) -> None:
+        job = self.job
+        rows = []
+        for s in job.steps:
+            new = [
+                f"{j} ({job.joints[j]['disk']})" if job.joints[j].get("disk") else j
+                for j in s.new_joints
+            ]
+            rows.append(
+                [
+                    str(s.number),
+                    s.beam,
+                    s.start,
+                    s.end,
+                    "2",
+                    str(job.parts[s.beam].sheet),
+                    ", ".join(new),
+                ]
+            )
+        self._table_pages(
+            "Assembly list",
+            ["Step", "Beam", "From", "To", "Ties", "Sheet", "New joints (disk)"],
+            [40, 50, 50, 50, 40, 45, 180],
+            rows,
+        )
+
+    def finish(self) -> None:
+        if self.page != self.plan.total:
+            raise AssertionError(
+                f"booklet: wrote {self.page} pages, planned {self.plan.total}"
+            )
+        self.c.save()
+
+
+def _natural(part: PartDoc) -> tuple:
+    """B2 before B10; beams before disks."""
+    head = part.id.rstrip("0123456789")
+    tail = part.id[len(head) :]
+    return (head, int(tail) if tail else -1, part.id)
+
+
+def _wrap(c: Canvas, text: str, font: str, size: float, width: float) -> list[str]:
+    lines, line = [], ""
+    for word in text.split():
+        trial = f"{line} {word}".strip()
+        if line and c.stringWidth(trial, font, size) > width:
+            lines.append(line)
+            line = word
+        else:
+            line = trial
+    return [*lines, line] if line else lines
+
+
+def _id_font(c: Canvas, text: str, outline: np.ndarray) -> float:
+    """The largest size up to 7 pt at which ``text`` fits across the part."""
+    w, h = np.ptp(outline, axis=0)
+    size = 7.0
+    while size > 3.0 and (
+        c.stringWidth(text, "Helvetica-Bold", size) > 0.9 * w or size > 0.8 * h
+    ):
+        size -= 0.5
+    return size
+
+
+def write_booklet(
+    path: Path,
+    job: BookletJob,
+    paper: str = "a4",
+    progress: Callable[[int, int], None] | None = None,
+) -> PagePlan:
+    """Write the booklet of ``job`` to ``path``; return its page plan.
+
+    ``progress(pages done, pages in all)`` is called after every page.
+    """
+    writer = _Writer(Path(path), job, paper, progress)
+    writer.cover()
+    writer.parts_table()
+    writer.sheet_maps()
+    writer.steps()
+    writer.assembly_list()
+    writer.finish()
+    return writer.plan

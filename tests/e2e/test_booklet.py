@@ -1,0 +1,294 @@
+"""The assembly booklet of a real job: every id where the steps say, pages that render."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import shutil
+import subprocess
+
+import numpy as np
+import pypdf
+import pytest
+import shapely
+
+from fabkit.cli import main
+
+STEP_LINE = re.compile(
+    r"Step (\d+) of (\d+): beam (B\d+) joins (J\d+) to (J\d+) - 2 cable ties"
+)
+
+
+@pytest.fixture(scope="module")
+def job(tmp_path_factory):
+    out = tmp_path_factory.mktemp("booklet")
+    argv = ["design", "--sites", "40", "--size", "800", "--no-picture", "-o", str(out)]
+    assert main(argv) == 0
+    assert main(["parts", str(out), "--no-picture"]) == 0
+    assert main(["booklet", str(out)]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def doc(job):
+    return json.loads((job / "parts.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def pages(job):
+    reader = pypdf.PdfReader(job / "assembly.pdf")
+    return [page.extract_text() for page in reader.pages]
+
+
+def titled(pages, prefix):
+    return [n for n, text in enumerate(pages) if text.startswith(prefix)]
+
+
+def words(text):
+    return set(re.findall(r"\b[BJD]\d+\b", text))
+
+
+def test_steps_are_the_assembly_order_with_every_id_on_its_page(doc, pages):
+    steps = doc["steps"]
+    seen = []
+    for n, text in enumerate(pages):
+        for m in STEP_LINE.finditer(text):
+            seen.append((n, int(m[1]), int(m[2]), m[3], m[4], m[5]))
+    assert [s[1] for s in seen] == list(range(1, len(steps) + 1))
+    assert all(s[2] == len(steps) for s in seen)
+    assert [(s[3], s[4], s[5]) for s in seen] == [
+        (s["beam"], s["from"], s["to"]) for s in steps
+    ]
+    # breadth-first: each step starts from a joint that is already built
+    built = {steps[0]["from"]}
+    for s in steps:
+        assert s["from"] in built
+        built.add(s["to"])
+    # the joint tags drawn at both ends of each step's beam are on that step's page
+    for page, _, _, beam, a, b in seen:
+        assert {beam, a, b} <= words(pages[page])
+    # six steps per page, in order, with nothing else on those pages
+    step_pages = sorted({s[0] for s in seen})
+    assert step_pages == list(range(step_pages[0], step_pages[-1] + 1))
+    per_page = [sum(1 for s in seen if s[0] == p) for p in step_pages]
+    assert all(k == per_page[0] for k in per_page[:-1])
+    assert per_page[-1] <= per_page[0]
+
+
+def test_every_part_and_joint_id_is_in_the_parts_table(doc, pages):
+    table = titled(pages, "Parts")
+    found = set().union(*(words(pages[n]) for n in table))
+    assert {p["id"] for p in doc["parts"]} <= found
+    assert {j["id"] for j in doc["joints"]} <= found
+    for p in doc["parts"]:  # the engraved text is printed as it is engraved
+        if p["kind"] == "beam":
+            assert any(p["label"] in pages[n] for n in table), p["id"]
+
+
+def test_each_sheet_map_names_the_parts_on_its_sheet(doc, pages):
+    maps = titled(pages, "Sheet ")
+    assert len(maps) == len(doc["sheets"])
+    for n, sheet in zip(maps, doc["sheets"], strict=True):
+        assert pages[n].startswith(f"Sheet {sheet['number']} of {len(doc['sheets'])}")
+        assert set(sheet["parts"]) <= words(pages[n])
+
+
+def table_pages_hold(pages, prefix, count_rows):
+    """Pages of a table; every page but the last holds the same number of rows."""
+    numbers = titled(pages, prefix)
+    rows = [count_rows(pages[n]) for n in numbers]
+    assert all(r == rows[0] for r in rows[:-1])
+    assert 0 < rows[-1] <= rows[0]
+    return numbers, rows[0], sum(rows)
+
+
+def test_page_count_is_cover_tables_sheet_maps_and_steps(doc, pages):
+    n_parts, n_steps = len(doc["parts"]), len(doc["steps"])
+    parts_pages, per_page, total = table_pages_hold(
+        pages, "Parts", lambda t: len(re.findall(r"^[BD]\d+ ", t, re.M))
+    )
+    assert total == n_parts
+    assert len(parts_pages) == math.ceil(n_parts / per_page)
+    list_pages, per_page_l, total_l = table_pages_hold(
+        pages,
+        "Assembly list",
+        lambda t: len(re.findall(r"^\d+ B\d+ J\d+ J\d+ ", t, re.M)),
+    )
+    assert total_l == n_steps
+    assert len(list_pages) == math.ceil(n_steps / per_page_l)
+    step_pages = titled(pages, "Steps ")
+    assert len(step_pages) == math.ceil(n_steps / 6)
+    assert pages[0].startswith("Assembly booklet")
+    expected = (
+        1 + len(parts_pages) + len(doc["sheets"]) + len(step_pages) + len(list_pages)
+    )
+    assert len(pages) == expected
+    # in that order, numbered
+    order = [0, *parts_pages, *titled(pages, "Sheet "), *step_pages, *list_pages]
+    assert order == list(range(len(pages)))
+    for n, text in enumerate(pages, 1):
+        assert f"page {n} of {len(pages)}" in text
+
+
+def test_cover_bill_of_materials_matches_the_parts(doc, pages):
+    cover = pages[0]
+    summary = doc["summary"]
+
+    def value(name):
+        m = re.search(rf"^{re.escape(name)}\s*(.+)$", cover, re.M)
+        assert m, name
+        return m[1].strip()
+
+    assert value("Beams") == str(summary["beams"])
+    assert value("Joints") == str(summary["joints"])
+    assert value("Support disks") == str(summary["disks"])
+    assert value("Cable ties") == str(2 * summary["beams"])
+    width, height = doc["material"]["sheet_mm"]
+    assert value("Sheets") == f"{summary['sheets']} of {width:g} x {height:g} mm"
+    cut = sum(
+        shapely.Polygon(p["outline_mm"]).exterior.length
+        + sum(math.pi * d for _, _, d in p["holes_mm"])
+        for p in doc["parts"]
+    )
+    assert value("Cut length (outlines and holes)") == f"{cut / 1000:.2f} m"
+    # the finished size: the extent of the beams in space, largest side within 1 mm
+    corners = np.vstack(
+        [
+            (
+                np.c_[
+                    p["outline_mm"],
+                    np.zeros(len(p["outline_mm"])),
+                    np.ones(len(p["outline_mm"])),
+                ]
+                @ np.array(p["to_3d"]).T
+            )[:, :3]
+            for p in doc["parts"]
+            if p["kind"] == "beam"
+        ]
+    )
+    sides = [
+        float(v)
+        for v in re.findall(r"\d+", value("Finished size (width x depth x height)"))
+    ]
+    up = np.array(doc["up"])
+    assert abs(sides[2] - np.ptp(corners @ up)) <= 1.0
+    assert max(sides) <= np.linalg.norm(np.ptp(corners, axis=0)) + 1.0
+
+
+def test_same_input_gives_the_same_bytes_and_letter_is_letter(job, tmp_path):
+    first = (job / "assembly.pdf").read_bytes()
+    assert main(["booklet", str(job)]) == 0
+    assert (job / "assembly.pdf").read_bytes() == first
+    copy = tmp_path / "letter"
+    shutil.copytree(job, copy)
+    assert main(["booklet", str(copy), "--paper", "letter"]) == 0
+    reader = pypdf.PdfReader(copy / "assembly.pdf")
+    sizes = {tuple(round(float(v)) for v in p.mediabox[2:]) for p in reader.pages}
+    assert sizes <= {(612, 792), (792, 612)}
+    assert (612, 792) in sizes
+    a4 = pypdf.PdfReader(job / "assembly.pdf")
+    assert {tuple(round(float(v)) for v in p.mediabox[2:]) for p in a4.pages} <= {
+        (595, 842),
+        (842, 595),
+    }
+
+
+def test_every_page_renders(job, tmp_path):
+    tool = shutil.which("pdftoppm")
+    if tool is None:
+        if os.environ.get("FABKIT_REQUIRE_SHARED"):
+            pytest.fail(
+                "pdftoppm (Debian's poppler-utils) is missing; .ci/run installs it"
+            )
+        pytest.skip("pdftoppm (poppler-utils) is not installed")
+    n_pages = len(pypdf.PdfReader(job / "assembly.pdf").pages)
+    run = subprocess.run(
+        [tool, "-r", "12", "-gray", str(job / "assembly.pdf"), str(tmp_path / "p")],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert run.returncode == 0, run.stderr
+    assert "Error" not in run.stderr
+    images = sorted(tmp_path.glob("p-*.pgm"))
+    assert len(images) == n_pages
+    for image in images:  # every page has ink on it
+        data = image.read_bytes()
+        pixels = np.frombuffer(data.split(b"\n", 3)[3], np.uint8)
+        assert pixels.min() < 128, image.name
+
+
+def test_missing_or_broken_parts_file_is_one_clear_line(tmp_path, capsys):
+    assert main(["booklet", str(tmp_path)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "parts.json: not found; run `fabkit parts" in err
+    assert "\n" not in err
+    (tmp_path / "parts.json").write_text('{"format": "fabkit-parts", "version": 1}')
+    (tmp_path / "design.json").write_text('{"format": "fabkit-design", "version": 1}')
+    (tmp_path / "assembly.pdf").write_bytes(b"old")
+    assert main(["booklet", str(tmp_path)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "field 'parts' is missing" in err
+    assert "\n" not in err
+    assert not (tmp_path / "assembly.pdf").exists()  # no stale booklet is left
+
+
+def test_a_new_parts_run_drops_the_old_booklet(job, tmp_path):
+    copy = tmp_path / "again"
+    shutil.copytree(job, copy)
+    assert (copy / "assembly.pdf").exists()
+    assert main(["parts", str(copy), "--no-picture", "--nesting", "paper"]) == 0
+    assert not (copy / "assembly.pdf").exists()
+
+
+def ppm_pixels(path):
+    """(h, w, 3) uint8 of a binary PPM written by pdftoppm."""
+    data = path.read_bytes()
+    _, size, _, pixels = data.split(b"\n", 3)
+    w, h = (int(v) for v in size.split())
+    return np.frombuffer(pixels, np.uint8)[: w * h * 3].reshape(h, w, 3)
+
+
+def test_large_structures_are_drawn_around_the_new_beam(job, tmp_path, monkeypatch):
+    import fabkit.export.booklet as booklet
+
+    tool = shutil.which("pdftoppm")
+    if tool is None:
+        pytest.skip("pdftoppm (poppler-utils) is not installed")
+    copy = tmp_path / "zoom"
+    shutil.copytree(job, copy)
+    monkeypatch.setattr(booklet, "FULL_VIEW_MAX", 20)
+    monkeypatch.setattr(booklet, "CONTEXT_BEAMS", 30)
+    assert main(["booklet", str(copy)]) == 0
+    reader = pypdf.PdfReader(copy / "assembly.pdf")
+    texts = [p.extract_text() for p in reader.pages]
+    steps = titled(texts, "Steps ")
+    found = [int(m[1]) for n in steps for m in STEP_LINE.finditer(texts[n])]
+    doc = json.loads((copy / "parts.json").read_text())
+    assert found == list(range(1, len(doc["steps"]) + 1))
+    # every step page, zoomed or not, shows the highlighted (orange) new beam
+    for variant, folder in (("whole", job), ("zoomed", copy)):
+        for n in (steps[0], steps[len(steps) // 2], steps[-1]):
+            stem = tmp_path / f"{variant}-{n}"
+            pdf = folder / "assembly.pdf"
+            args = [tool, "-r", "30", "-f", str(n + 1), "-l", str(n + 1)]
+            subprocess.run([*args, "-singlefile", str(pdf), str(stem)], check=True)
+            rgb = ppm_pixels(stem.with_suffix(".ppm")).astype(int)
+            orange = (
+                (abs(rgb[..., 0] - 0xF0) < 40)
+                & (abs(rgb[..., 1] - 0x8C) < 40)
+                & (rgb[..., 2] < 60)
+            )
+            assert orange.sum() >= 6, (variant, n)
+
+
+def test_earlier_stages_drop_what_was_made_from_their_old_output(job, tmp_path):
+    copy = tmp_path / "rerun"
+    shutil.copytree(job, copy)
+    assert main(["beams", str(copy), "--no-picture"]) == 0
+    for name in ("parts.json", "sheets", "assembly.pdf"):
+        assert not (copy / name).exists(), name
+    assert (copy / "beams.obj").exists()
+    assert main(["booklet", str(copy)]) == 1  # nothing stale to make a booklet from

@@ -1,0 +1,119 @@
+"""The booklet's pieces: viewpoint, job file checks, text wrapping."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from reportlab.pdfgen.canvas import Canvas
+
+from fabkit.errors import InvalidInputError
+from fabkit.export.booklet import _outer_edge, _view_from, _wrap, choose_view, load_job
+
+unit_vectors = st.tuples(*[st.floats(-1, 1)] * 3).filter(
+    lambda v: 0.2 < math.hypot(*v) <= 1.0
+)
+
+
+@settings(max_examples=60, deadline=None)
+@given(unit_vectors, st.floats(0, 2 * math.pi))
+def test_view_is_a_right_handed_orthonormal_frame_above_the_horizon(up, azimuth):
+    up = np.array(up) / np.linalg.norm(up)
+    v = _view_from(up, azimuth)
+    frame = np.array([v.right, v.up, v.towards_eye])
+    assert np.allclose(frame @ frame.T, np.eye(3), atol=1e-12)
+    assert np.allclose(np.cross(v.right, v.up), v.towards_eye, atol=1e-12)
+    assert abs(v.right @ up) < 1e-12  # verticals stay vertical on paper
+    assert math.degrees(math.asin(v.towards_eye @ up)) == pytest.approx(25.0)
+
+
+def test_view_shows_the_broad_side_of_a_long_thin_structure():
+    # a wall 1000 mm long (x), 60 mm deep (y), 300 mm high (z)
+    corners = np.array(
+        [[x, y, z] for x in (0, 1000) for y in (0, 60) for z in (0, 300)], float
+    )
+    view = choose_view([corners], np.array([0.0, 0.0, 1.0]))
+    assert abs(view.right[0]) > 0.95  # looking at the wall, not along it
+    best = shapely.MultiPoint(view.project(corners)).convex_hull.area
+    for a in np.linspace(0, 2 * math.pi, 720, endpoint=False):
+        other = _view_from(np.array([0.0, 0.0, 1.0]), a)
+        area = shapely.MultiPoint(other.project(corners)).convex_hull.area
+        assert area <= best * 1.01
+
+
+def test_outer_edge_is_the_top_edge_of_the_part():
+    outline = np.array([[0.0, -20.0], [100.0, -20.0], [90.0, 20.0], [10.0, 20.0]])
+    assert _outer_edge(outline) == (2, 3)
+    assert _outer_edge(outline[::-1].copy()) == (0, 1)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.text("ABJ0123456789", min_size=1, max_size=9), max_size=60))
+def test_wrapped_lines_fit_and_keep_every_word_in_order(ids):
+    c = Canvas("/dev/null")
+    lines = _wrap(c, " ".join(ids), "Helvetica", 7.5, 120.0)
+    assert " ".join(lines).split() == ids
+    for line in lines:
+        assert c.stringWidth(line, "Helvetica", 7.5) <= 120.0 or len(line.split()) == 1
+
+
+def minimal_parts():
+    outline = [[0.0, -20.0], [80.0, -20.0], [80.0, 20.0], [0.0, 20.0]]
+    return {
+        "format": "fabkit-parts",
+        "version": 1,
+        "material": {"name": "m", "sheet_mm": [600, 400], "thickness_mm": 6},
+        "up": [0, 0, 1],
+        "parts": [
+            {
+                "id": "B1",
+                "kind": "beam",
+                "label": "J1 B1 J2",
+                "outline_mm": outline,
+                "holes_mm": [],
+                "engraving_mm": [],
+                "to_3d": np.eye(4).tolist(),
+                "sheet": 1,
+                "placement": {"angle_deg": 0, "x_mm": 10, "y_mm": 30},
+            }
+        ],
+        "beams": [{"id": "B1", "joints": ["J1", "J2"], "twisted": False}],
+        "joints": [
+            {"id": "J1", "centre_mm": [0, 0, 0], "disk": None},
+            {"id": "J2", "centre_mm": [80, 0, 0], "disk": None},
+        ],
+        "steps": [{"step": 1, "beam": "B1", "from": "J1", "to": "J2"}],
+        "sheets": [{"number": 1, "parts": ["B1"], "utilisation": 0.1}],
+        "summary": {},
+    }
+
+
+def test_a_minimal_job_loads():
+    job = load_job(minimal_parts(), {"source": {"file": "x.obj"}})
+    assert job.model == "x.obj"
+    assert job.steps[0].new_joints == ("J1", "J2")
+    assert job.parts["B1"].length == 80.0
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda d: d.update(format="other"), "not a fabkit parts file"),
+        (lambda d: d.pop("steps"), "field 'steps' is missing"),
+        (lambda d: d["steps"][0].update(beam="B9"), "step 1 names B9"),
+        (lambda d: d["steps"][0].update(to="J7"), "step 1 names J7"),
+        (lambda d: d["steps"][0].update(step=3), "not numbered 1, 2, 3"),
+        (lambda d: d["parts"][0].update(to_3d=[1, 2]), "malformed"),
+        (lambda d: d["parts"][0].pop("placement"), "field 'placement' is missing"),
+    ],
+)
+def test_a_broken_job_file_is_named(change, message):
+    doc = minimal_parts()
+    change(doc)
+    with pytest.raises(InvalidInputError, match=message) as info:
+        load_job(doc, {}, "DIR/parts.json")
+    assert str(info.value).startswith("DIR/parts.json")
