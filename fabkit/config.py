@@ -27,6 +27,7 @@ __all__ = [
     "Section",
     "bundled_dir",
     "find_profile",
+    "line_of",
     "list_profiles",
     "load_profile",
 ]
@@ -68,7 +69,7 @@ def non_negative(value: float) -> str | None:
     return None if value >= 0 else "a number >= 0"
 
 
-def _line_of(text: str, section: str, key: str | None) -> int | None:
+def line_of(text: str, section: str, key: str | None) -> int | None:
     """The 1-based line where ``key`` of ``section`` (or the section header) is set."""
     lines = text.splitlines()
     start = 0
@@ -142,7 +143,7 @@ def load_profile(path: Path, schema: Mapping[str, Section]) -> dict[str, dict]:
         raise ProfileError(f"{path}: not valid TOML: {err}") from err
 
     def fail(section: str, key: str | None, message: str) -> ProfileError:
-        line = _line_of(text, section, key)
+        line = line_of(text, section, key)
         where = f"{path}:{line}" if line else f"{path}"
         name = f"[{section}] " if section else ""
         return ProfileError(f"{where}: {name}{message}")
