@@ -52,8 +52,8 @@ from typing import Any
 from fabkit.config import (
     Key,
     Section,
-    line_of,  # the line finder of load_profile, so both report lines alike
     find_profile,
+    line_of,  # the line finder of load_profile, so both report lines alike
     list_profiles,
     load_profile,
     non_negative,
