@@ -10,13 +10,14 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import math
 import os
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 from fabkit import __version__
-from fabkit.errors import FabkitError
+from fabkit.errors import FabkitError, InvalidInputError
 
 __all__ = ["main"]
 
@@ -437,6 +438,202 @@ def _cmd_booklet(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _add_simulate(sub: argparse._SubParsersAction) -> None:
+    from fabkit.gcode.machine import DEFAULT_MACHINE, list_machines
+
+    p = sub.add_parser(
+        "simulate",
+        help="dry-run a G-code program on a machine profile",
+        description=(
+            "Check FILE.nc the way GRBL 1.1 would (every line it rejects is an error "
+            "with its line and GRBL's error number), time it with GRBL's motion model, "
+            "check every move against the machine's travel, and warn about cuts with "
+            "the spindle off, rapids below the stock surface, the laser on during G0 "
+            "and feeds above the machine's rates. Exit status 1 when there are errors."
+        ),
+    )
+    p.add_argument("program", type=Path, metavar="FILE.nc", help="the G-code program")
+    p.add_argument(
+        "--machine",
+        default=DEFAULT_MACHINE,
+        metavar="NAME|FILE.toml",
+        help=f"machine profile: {', '.join(list_machines())} or a .toml file "
+        f"(default: {DEFAULT_MACHINE})",
+    )
+    p.add_argument(
+        "--laser-mode",
+        choices=("on", "off"),
+        default=None,
+        help="the controller's $32 (default: the profile's)",
+    )
+    p.add_argument(
+        "--work-origin",
+        type=_triple,
+        default=None,
+        metavar="X,Y,Z",
+        help="machine position of G54's zero, mm (default: the profile's)",
+    )
+    p.add_argument("--preview", type=Path, metavar="PNG", help="write a picture")
+    p.add_argument(
+        "--verify-against",
+        type=Path,
+        metavar="SHEET.dxf",
+        help="compare the pieces the program cuts free with the parts of a cut plan",
+    )
+    p.add_argument(
+        "--tool-diameter",
+        type=_positive_float,
+        metavar="MM",
+        help="router bit diameter, or the laser's kerf, for --verify-against",
+    )
+    p.add_argument(
+        "--thickness",
+        type=_positive_float,
+        metavar="MM",
+        help="stock thickness (routers: moves at or below -MM cut through)",
+    )
+    p.add_argument(
+        "--tolerance",
+        type=_positive_float,
+        default=0.05,
+        metavar="MM",
+        help="largest deviation --verify-against accepts (default: 0.05 mm)",
+    )
+    p.add_argument(
+        "--json", action="store_true", help="print the result as JSON on stdout"
+    )
+    p.set_defaults(func=_cmd_simulate)
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number > 0")
+    return value
+
+
+def _triple(text: str) -> tuple[float, float, float]:
+    parts = text.split(",")
+    try:
+        values = tuple(float(v) for v in parts)
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected X,Y,Z in mm, e.g. -795,-795,-80"
+        )
+    return values  # type: ignore[return-value]
+
+
+def _duration(seconds: float) -> str:
+    minutes, s = divmod(round(seconds), 60)
+    hours, minutes = divmod(minutes, 60)
+    return (
+        f"{hours} h {minutes:02d} min {s:02d} s"
+        if hours
+        else f"{minutes} min {s:02d} s"
+    )
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    import json
+
+    from fabkit.pipeline import simulate_program
+
+    laser = None if args.laser_mode is None else args.laser_mode == "on"
+    sim = simulate_program(
+        args.program,
+        machine=args.machine,
+        laser_mode=laser,
+        work_origin=args.work_origin,
+        preview=args.preview,
+    )
+    check = None
+    if args.verify_against is not None:
+        if args.tool_diameter is None:
+            raise InvalidInputError(
+                "--verify-against needs --tool-diameter (the bit, or the laser's kerf)"
+            )
+        from fabkit.pipeline import verify_program
+
+        check = verify_program(
+            sim,
+            args.verify_against,
+            tool_diameter_mm=args.tool_diameter,
+            thickness_mm=args.thickness,
+        )
+    verified = check is None or (
+        not check.problems
+        and check.worst_mm is not None
+        and check.worst_mm <= args.tolerance
+    )
+    if args.json:
+        doc = {"program": str(args.program), **sim.to_json()}
+        if check is not None:
+            doc["verification"] = {
+                "against": str(args.verify_against),
+                "worst_mm": check.worst_mm,
+                "worst_part": check.worst_part_id,
+                "parts": {c.part_id: c.worst_mm for c in check.parts},
+                "problems": list(check.problems),
+                "ok": verified,
+            }
+        print(json.dumps(doc, indent=1))
+        return EXIT_OK if sim.ok and verified else EXIT_ERROR
+    print(
+        f"{args.program}: {sim.lines} lines, {sim.motions} motions on {sim.machine}"
+        f" ({'laser' if sim.laser_mode else 'spindle'} mode)"
+    )
+    print(f"  estimated time {_duration(sim.time_s)} (GRBL 1.1 planner model)")
+    print(
+        f"  cut {sim.cut_mm / 1000:.2f} m, all feed moves {sim.feed_mm / 1000:.2f} m, "
+        f"rapids {sim.rapid_mm / 1000:.2f} m"
+    )
+    if sim.work_extents is not None:
+        lo, hi = sim.work_extents
+        print(
+            "  extents (work): "
+            + ", ".join(f"{a} {lo[k]:.2f} .. {hi[k]:.2f}" for k, a in enumerate("XYZ"))
+            + " mm"
+        )
+    for w in sim.warnings:
+        print(f"  warning: {w}")
+    if args.preview:
+        print(f"  wrote {args.preview}")
+    if check is not None:
+        freed = sum(c.freed for c in check.parts)
+        print(
+            f"  cut verification against {args.verify_against}: {freed} of "
+            f"{len(check.parts)} parts freed; worst deviation "
+            + (
+                "-"
+                if check.worst_mm is None
+                else f"{check.worst_mm:.4f} mm ({check.worst_part_id})"
+            )
+        )
+        for c in check.parts:
+            worst = "not freed" if c.worst_mm is None else f"{c.worst_mm:.4f} mm"
+            print(f"    {c.part_id:<8} {worst}")
+        for line in check.problems:
+            print(f"  problem: {line}")
+    if sim.errors:
+        for e in sim.errors:
+            print(f"fabkit: error: {args.program}: {e}", file=sys.stderr)
+        return EXIT_ERROR
+    if not verified:
+        print(
+            f"fabkit: error: {args.program}: the cut differs from "
+            f"{args.verify_against} by more than {args.tolerance} mm or misses parts",
+            file=sys.stderr,
+        )
+        return EXIT_ERROR
+    print("  no errors")
+    return EXIT_OK
+
+
 def _add_design(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "design",
@@ -480,6 +677,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_design(sub)
     _add_parts(sub)
     _add_booklet(sub)
+    _add_simulate(sub)
     return parser
 
 

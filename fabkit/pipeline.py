@@ -682,6 +682,128 @@ def booklet(
     )
 
 
+def simulate_program(
+    program: Path,
+    *,
+    machine: str | Path = "generic-router-800",
+    laser_mode: bool | None = None,
+    work_origin: tuple[float, float, float] | None = None,
+    preview: Path | None = None,
+):
+    """Dry-run a G-code file on a machine profile (``fabkit simulate``).
+
+    Returns the :class:`~fabkit.gcode.simulate.Simulation`; writes ``preview`` (PNG)
+    when asked, also when the program has errors (the picture helps find them).
+    """
+    from fabkit.gcode.machine import load_machine
+    from fabkit.gcode.simulate import simulate
+
+    program = Path(program)
+    try:
+        text = program.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise InvalidInputError(
+            f"{program}: not a text file (byte {exc.start} is not UTF-8); G-code is "
+            "plain ASCII text"
+        ) from None
+    except OSError as exc:
+        raise InvalidInputError(f"{program}: cannot be read ({exc.strerror})") from None
+    m = load_machine(machine)
+    sim = simulate(text, m, laser_mode=laser_mode, work_offset=work_origin)
+    if preview is not None:
+        from fabkit.gcode.preview import render_preview
+
+        shift = np.asarray(sim.work_offset, float)
+        low, high = (np.asarray(b, float) for b in m.machine_bounds)
+        render_preview(preview, sim, (low - shift, high - shift), title=program.name)
+    return sim
+
+
+def designed_parts_of_dxf(path: Path) -> dict[str, tuple]:
+    """Part id -> (outline (n, 2), holes as (x, y, diameter)) of a cut-plan DXF.
+
+    The id of a part is the IDS text that lies inside its outline; holes are the HOLES
+    circles inside it. Sheet coordinates, mm.
+    """
+    import shapely
+
+    from fabkit.export.sheets import read_dxf_parts
+
+    found = read_dxf_parts(path)
+    outlines = [shapely.Polygon(o) for o in found["outlines"]]
+    tree = shapely.STRtree(outlines)
+    designed: dict[str, tuple] = {}
+    owner: dict[int, str] = {}
+    for text, x, y in found["ids"]:
+        hits = [int(k) for k in tree.query(shapely.Point(x, y), predicate="within")]
+        if len(hits) != 1:
+            raise InvalidInputError(
+                f"{path}: part id {text} at ({x:.2f}, {y:.2f}) lies in {len(hits)} "
+                "outlines; expected exactly one (is this a fabkit cut plan?)"
+            )
+        owner[hits[0]] = str(text)
+        designed[str(text)] = (found["outlines"][hits[0]], [])
+    for cx, cy, r in found["circles"]:
+        hits = [int(k) for k in tree.query(shapely.Point(cx, cy), predicate="within")]
+        if hits and hits[0] in owner:
+            designed[owner[hits[0]]][1].append((cx, cy, 2.0 * r))
+    return designed
+
+
+def verify_program(
+    sim,
+    dxf: Path,
+    *,
+    tool_diameter_mm: float,
+    thickness_mm: float | None,
+):
+    """What the simulated program cuts free, against the parts of a cut-plan DXF.
+
+    ``sim`` is a :class:`~fabkit.gcode.simulate.Simulation`; its motions are moved
+    from machine to work (sheet) coordinates first. Routers cut through where the
+    tool is at or below ``-thickness_mm`` (work Z 0 is the stock top); lasers cut
+    through wherever they fire.
+    """
+    import dataclasses
+
+    import shapely
+
+    from fabkit.gcode.verify import compare, freed_pieces, swept_region
+
+    if not sim.laser_mode and thickness_mm is None:
+        raise InvalidInputError(
+            "--verify-against: a router program needs --thickness (mm) to know which "
+            "moves cut through the stock"
+        )
+    sx, sy, sz = sim.work_offset
+
+    def shifted(p):
+        return None if p is None else (p[0] - sx, p[1] - sy, p[2] - sz)
+
+    motions = [
+        dataclasses.replace(
+            m, start=shifted(m.start), end=shifted(m.end), centre=shifted(m.centre)
+        )
+        for m in sim.motion_list
+    ]
+    designed = designed_parts_of_dxf(dxf)
+    region = swept_region(
+        motions,
+        tool_diameter_mm,
+        -(thickness_mm or 0.0) + 1e-6,
+        laser=sim.laser_mode or None,
+    )
+    from fabkit.export.sheets import read_dxf_parts
+
+    border = read_dxf_parts(dxf)["sheet"]
+    if border:
+        stock = shapely.Polygon(max(border, key=lambda b: shapely.Polygon(b).area))
+    else:
+        every = np.vstack([o for o, _ in designed.values()])
+        stock = shapely.box(*every.min(axis=0) - 50, *every.max(axis=0) + 50)
+    return compare(freed_pieces(region, stock), designed)
+
+
 def part_outlines_for_benchmark(
     mesh: Path,
     *,

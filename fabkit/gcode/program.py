@@ -86,8 +86,9 @@ class Motion:
     dwell_s: float = 0.0
     sync_before: bool = False
     """GRBL empties its planner before this motion (the machine stops first): after a
-    G4, G10, G28.1/G30.1, G92/G92.1, G43.1/G49, M0/M1, a coolant change, or a spindle
-    change when not in laser mode."""
+    G4, G10, G28.1/G30.1, G92/G92.1, a change of G54-G59 or of the tool length offset,
+    M0, a coolant change, a probe, or an M3/M4/M5 change (in laser mode too; there an
+    S change alone syncs only in a block without motion)."""
 
 
 @dataclass(frozen=True, slots=True)

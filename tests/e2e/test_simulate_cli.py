@@ -1,0 +1,118 @@
+"""fabkit simulate on real cut plans: time, warnings, preview, and cut verification."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import shapely
+
+from fabkit.cli import main
+from fabkit.pipeline import designed_parts_of_dxf
+
+TOOL = 3.0  # mm
+THICKNESS = 6.0  # plywood-6mm
+
+
+@pytest.fixture(scope="module")
+def sheet(tmp_path_factory):
+    out = tmp_path_factory.mktemp("simulate")
+    argv = ["design", "--sites", "30", "--size", "600", "--no-picture", "-o", str(out)]
+    assert main(argv) == 0
+    assert main(["parts", str(out), "--no-picture"]) == 0
+    return out / "sheets" / "sheet-01.dxf"
+
+
+def program(dxf, *, offset=TOOL / 2, skip=(), depth=THICKNESS + 1.0):
+    """A reference router program cutting every part of ``dxf`` (holes first)."""
+    lines = ["G21 G90 G17 G94", "G0 Z5", "M3 S18000", "G4 P3"]
+    for pid, (outline, holes) in sorted(designed_parts_of_dxf(dxf).items()):
+        if pid in skip:
+            continue
+        for hx, hy, d in holes:
+            r = d / 2 - offset
+            lines += [
+                f"G0 X{hx + r:.4f} Y{hy:.4f}",
+                f"G1 Z{-depth:.3f} F300",
+                f"G2 X{hx + r:.4f} Y{hy:.4f} I{-r:.4f} J0 F800",
+                "G0 Z5",
+            ]
+        ring = shapely.Polygon(outline).buffer(offset, quad_segs=32).exterior
+        xy = np.asarray(ring.coords) if offset > 0 else np.asarray(outline)
+        lines += [f"(part {pid})", f"G0 X{xy[0, 0]:.4f} Y{xy[0, 1]:.4f}"]
+        lines.append(f"G1 Z{-depth:.3f} F300")
+        lines += [f"G1 X{x:.4f} Y{y:.4f} F1500" for x, y in [*xy[1:], xy[0]]]
+        lines.append("G0 Z5")
+    lines += ["M5", "G0 X0 Y0", "M30"]
+    return "\n".join(lines) + "\n"
+
+
+def verify(tmp_path, dxf, text, capsys, *extra):
+    nc = tmp_path / "sheet-01.nc"
+    nc.write_text(text)
+    argv = ["simulate", str(nc), "--verify-against", str(dxf), "--json"]
+    argv += ["--tool-diameter", str(TOOL), "--thickness", str(THICKNESS), *extra]
+    status = main(argv)
+    return status, json.loads(capsys.readouterr().out)
+
+
+def test_a_compensated_program_frees_every_part_as_designed(sheet, tmp_path, capsys):
+    status, doc = verify(tmp_path, sheet, program(sheet), capsys)
+    check = doc["verification"]
+    assert status == 0
+    assert doc["ok"]
+    assert check["ok"]
+    assert set(check["parts"]) == set(designed_parts_of_dxf(sheet))
+    assert check["worst_mm"] < 0.01
+    assert doc["time_s"] > 0
+    assert doc["cut_mm"] > 0
+
+
+def test_without_tool_compensation_every_part_is_a_tool_radius_small(
+    sheet, tmp_path, capsys
+):
+    text = program(sheet, offset=0.0)
+    status, doc = verify(tmp_path, sheet, text, capsys)
+    assert status == 1
+    assert not doc["verification"]["ok"]
+    worst = [w for w in doc["verification"]["parts"].values() if w is not None]
+    assert worst
+    assert min(worst) >= TOOL / 2 - 0.01
+
+
+def test_a_part_left_out_is_named(sheet, tmp_path, capsys):
+    first = sorted(designed_parts_of_dxf(sheet))[0]
+    status, doc = verify(tmp_path, sheet, program(sheet, skip={first}), capsys)
+    assert status == 1
+    assert f"{first}: not freed" in doc["verification"]["problems"]
+
+
+def test_too_shallow_frees_nothing(sheet, tmp_path, capsys):
+    status, doc = verify(tmp_path, sheet, program(sheet, depth=THICKNESS - 0.5), capsys)
+    assert status == 1
+    assert all(w is None for w in doc["verification"]["parts"].values())
+
+
+def test_text_report_and_preview(sheet, tmp_path, capsys):
+    nc = tmp_path / "p.nc"
+    nc.write_text(program(sheet))
+    png = tmp_path / "p.png"
+    assert main(["simulate", str(nc), "--preview", str(png)]) == 0
+    out = capsys.readouterr().out
+    assert "estimated time" in out
+    assert "no errors" in out
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_errors_are_one_line_with_the_line_number(tmp_path, capsys):
+    nc = tmp_path / "bad.nc"
+    nc.write_text("G21 G90\nG0 X10\nG1 X20\n")
+    assert main(["simulate", str(nc)]) == 1
+    err = capsys.readouterr().err
+    assert "bad.nc: line 3:" in err
+    assert "22" in err
+    assert main(["simulate", str(tmp_path / "missing.nc")]) == 1
+    assert "missing.nc: cannot be read" in capsys.readouterr().err
+    assert main(["simulate", str(nc), "--machine", "no-such-machine"]) == 1
+    assert "generic-router-800" in capsys.readouterr().err
