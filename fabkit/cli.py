@@ -438,6 +438,62 @@ def _cmd_booklet(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _add_gcode(sub: argparse._SubParsersAction) -> None:
+    from fabkit.config import list_profiles
+    from fabkit.gcode.machine import DEFAULT_MACHINE, list_machines
+
+    p = sub.add_parser(
+        "gcode",
+        help="G-code per sheet for a GRBL router or laser, dry-run and verified",
+        description=(
+            "From DIR/parts.json: one GRBL program per sheet (labels engraved, holes, "
+            "then outlines; tool-radius or kerf compensation, depth passes, ramps and "
+            "holding tabs on routers; M4 dynamic power and passes on lasers). Every "
+            "program is dry-run on the machine and its cut checked against the sheet's "
+            "cut plan before DIR/sheets/sheet-NN.nc is written."
+        ),
+    )
+    p.add_argument("design", type=Path, metavar="DIR", help="folder of `fabkit parts`")
+    p.add_argument(
+        "--machine",
+        default=DEFAULT_MACHINE,
+        metavar="NAME|FILE.toml",
+        help=f"{', '.join(list_machines())} or a .toml file (default: {DEFAULT_MACHINE})",
+    )
+    p.add_argument(
+        "--material",
+        default=None,
+        metavar="NAME|FILE.toml",
+        help=f"{', '.join(list_profiles('profiles'))} or a .toml file (default: the "
+        "material parts.json was nested for)",
+    )
+    p.set_defaults(func=_cmd_gcode)
+
+
+def _cmd_gcode(args: argparse.Namespace) -> int:
+    from fabkit.pipeline import gcode
+
+    with _progress("sheets") as progress:
+        results = gcode(
+            args.design, machine=args.machine, material=args.material, progress=progress
+        )
+    total = sum(r.time_s for r in results)
+    print(f"{len(results)} programs for {args.machine}; estimated {_duration(total)}")
+    for r in results:
+        worst = "-" if r.worst_mm is None else f"{r.worst_mm:.3f} mm"
+        saved = 100 * (1 - r.travel_mm / r.plain_travel_mm) if r.plain_travel_mm else 0
+        print(
+            f"  {r.path.name}: {r.lines} lines, {_duration(r.time_s)}, cut "
+            f"{r.cut_mm / 1000:.2f} m, rapids {r.rapid_mm / 1000:.2f} m (travel "
+            f"{saved:.0f} % shorter than in part order), worst deviation {worst}"
+        )
+        for w in r.warnings:
+            print(f"    warning: {w}")
+    if results:
+        print(f"  wrote {results[0].path.parent}/sheet-NN.nc")
+    return EXIT_OK
+
+
 def _add_simulate(sub: argparse._SubParsersAction) -> None:
     from fabkit.gcode.machine import DEFAULT_MACHINE, list_machines
 
@@ -677,6 +733,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_design(sub)
     _add_parts(sub)
     _add_booklet(sub)
+    _add_gcode(sub)
     _add_simulate(sub)
     return parser
 

@@ -719,6 +719,176 @@ def simulate_program(
     return sim
 
 
+@dataclass(frozen=True, kw_only=True)
+class SheetProgram:
+    """One sheet's program as ``fabkit gcode`` wrote and checked it."""
+
+    path: Path
+    lines: int
+    time_s: float
+    cut_mm: float
+    rapid_mm: float
+    travel_mm: float
+    plain_travel_mm: float
+    worst_mm: float | None
+    warnings: tuple[str, ...]
+
+
+def sheet_parts_of(doc: dict) -> dict[int, list]:
+    """Sheet number (1-based) -> its parts, in sheet coordinates.
+
+    ``doc`` is a parsed ``parts.json``; the parts are
+    :class:`~fabkit.fab.cam.SheetPart` s.
+    """
+    from fabkit.fab.cam import SheetPart
+
+    by_sheet: dict[int, list] = {}
+    for p in doc["parts"]:
+        a = np.radians(p["placement"]["angle_deg"])
+        rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        shift = np.array([p["placement"]["x_mm"], p["placement"]["y_mm"]])
+
+        def put(points, rot=rot, shift=shift):
+            return np.asarray(points, float).reshape(-1, 2) @ rot.T + shift
+
+        holes = tuple((*put([[hx, hy]])[0], d) for hx, hy, d in p["holes_mm"])
+        part = SheetPart(
+            p["id"],
+            put(p["outline_mm"]),
+            tuple((float(x), float(y), float(d)) for x, y, d in holes),
+            tuple(put(st) for st in p["engraving_mm"]),
+        )
+        by_sheet.setdefault(int(p["sheet"]), []).append(part)
+    return by_sheet
+
+
+def gcode(
+    out_dir: Path,
+    *,
+    machine: str | Path = "generic-router-800",
+    material: str | Path | None = None,
+    progress: Progress | None = None,
+) -> list[SheetProgram]:
+    """G-code per sheet from ``parts.json``, each dry-run and verified.
+
+    Writes ``DIR/sheets/sheet-NN.nc``. Every program must pass the simulator for the
+    machine with no error, and the pieces it cuts free must match the sheet's cut plan
+    within ``CAM_TOLERANCE_MM``; otherwise nothing is written (old programs are
+    removed first).
+    """
+    import json
+    import shutil
+    import tempfile
+
+    from fabkit.errors import SolverError
+    from fabkit.fab.cam import laser_program, router_program
+    from fabkit.fab.material import load_material
+    from fabkit.gcode.machine import load_machine
+    from fabkit.gcode.simulate import simulate
+
+    out_dir = Path(out_dir)
+    parts_path = out_dir / "parts.json"
+    sheets_dir = out_dir / "sheets"
+    for old in sheets_dir.glob("sheet-*.nc") if sheets_dir.is_dir() else ():
+        old.unlink()
+    if not parts_path.is_file():
+        raise InvalidInputError(
+            f"{parts_path}: not found; run `fabkit parts {out_dir}` first"
+        )
+    doc = json.loads(parts_path.read_text(encoding="utf-8"))
+    made_for = doc["material"]
+    mat = load_material(material or made_for["name"])
+    if abs(mat.thickness - made_for["thickness_mm"]) > 1e-9 or [
+        mat.sheet_width,
+        mat.sheet_height,
+    ] != list(made_for["sheet_mm"]):
+        raise InvalidInputError(
+            f"--material {mat.name}: {parts_path} was nested for {made_for['name']} "
+            f"({made_for['thickness_mm']:g} mm, sheets {made_for['sheet_mm'][0]:g} x "
+            f"{made_for['sheet_mm'][1]:g} mm); run `fabkit parts {out_dir} --material "
+            f"{mat.name}` first"
+        )
+    m = load_machine(machine)
+    if m.is_laser != (mat.process == "laser"):
+        raise InvalidInputError(
+            f"--material {mat.name} is a {mat.process} profile but {m.name} is a "
+            f"{m.kind}; choose a {'laser' if m.is_laser else 'router'} material"
+        )
+    low, high = (np.asarray(b, float) for b in m.work_bounds)
+    if (
+        low[0] > 1e-9
+        or low[1] > 1e-9
+        or high[0] < mat.sheet_width
+        or high[1] < mat.sheet_height
+    ):
+        raise InvalidInputError(
+            f"--machine {m.name}: a {mat.sheet_width:g} x {mat.sheet_height:g} mm sheet "
+            f"does not fit its work area X {low[0]:g} .. {high[0]:g}, Y {low[1]:g} .. "
+            f"{high[1]:g} mm (from its G54 origin); use a smaller sheet or another machine"
+        )
+    by_sheet = sheet_parts_of(doc)
+    n_sheets = len(doc["sheets"])
+    make = laser_program if m.is_laser else router_program
+    tmp = Path(tempfile.mkdtemp(prefix=".gcode-", dir=out_dir))
+    results = []
+    try:
+        for k in range(1, n_sheets + 1):
+            program = make(by_sheet.get(k, []), mat, m, sheet=k, sheets=n_sheets)
+            name = f"sheet-{k:02d}.nc"
+            (tmp / name).write_text(program.text, encoding="ascii")
+            sim = simulate(program.text, m)
+            if sim.errors:
+                raise SolverError(
+                    f"{name}: the generated program fails the dry run on {m.name}: "
+                    f"{sim.errors[0]}; this is a bug - please report it with parts.json"
+                )
+            worst = None
+            dxf = sheets_dir / f"sheet-{k:02d}.dxf"
+            if dxf.is_file():
+                check = verify_program(
+                    sim,
+                    dxf,
+                    tool_diameter_mm=program.tool_diameter_mm,
+                    thickness_mm=-program.through_z_mm if not m.is_laser else None,
+                )
+                if (
+                    check.problems
+                    or check.worst_mm is None
+                    or check.worst_mm > CAM_TOLERANCE_MM
+                ):
+                    raise SolverError(
+                        f"{name}: the simulated cut differs from {dxf.name} "
+                        f"(worst {check.worst_mm} mm; {'; '.join(check.problems[:3])}); "
+                        "this is a bug - please report it with parts.json"
+                    )
+                worst = check.worst_mm
+            results.append(
+                SheetProgram(
+                    path=sheets_dir / name,
+                    lines=program.lines,
+                    time_s=sim.time_s,
+                    cut_mm=sim.cut_mm,
+                    rapid_mm=sim.rapid_mm,
+                    travel_mm=program.travel_mm,
+                    plain_travel_mm=program.plain_travel_mm,
+                    worst_mm=worst,
+                    warnings=tuple(str(w) for w in sim.warnings),
+                )
+            )
+            if progress:
+                progress(k, n_sheets)
+        sheets_dir.mkdir(exist_ok=True)
+        for r in results:
+            (tmp / r.path.name).replace(r.path)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return results
+
+
+CAM_TOLERANCE_MM = 0.02
+"""Largest deviation of a cut part from its design that ``fabkit gcode`` accepts."""
+
+
 def designed_parts_of_dxf(path: Path) -> dict[str, tuple]:
     """Part id -> (outline (n, 2), holes as (x, y, diameter)) of a cut-plan DXF.
 
@@ -762,7 +932,7 @@ def verify_program(
     ``sim`` is a :class:`~fabkit.gcode.simulate.Simulation`; its motions are moved
     from machine to work (sheet) coordinates first. Routers cut through where the
     tool is at or below ``-thickness_mm`` (work Z 0 is the stock top); lasers cut
-    through wherever they fire.
+    through where they fire at the program's highest power (lower powers engrave).
     """
     import dataclasses
 
@@ -786,6 +956,10 @@ def verify_program(
         )
         for m in sim.motion_list
     ]
+    if sim.laser_mode:
+        # a laser cuts through at the program's cutting power; lower powers engrave
+        top = max((m.power for m in motions if m.spindle in (3, 4)), default=0.0)
+        motions = [m for m in motions if m.power >= 0.99 * top]
     designed = designed_parts_of_dxf(dxf)
     region = swept_region(
         motions,

@@ -25,28 +25,110 @@ A profile is a TOML file with a schema version and units in the key names::
     disk_margin_mm = 5.0               # support disk beyond its outermost holes
     stock_radii_mm = [8, 10, 12, 15, 20, 25, 30, 40]
 
-:func:`load_material` checks it and returns a frozen :class:`Material`.
+    [router]                           # process = "router" only: the CAM stage's
+    tool_diameter_mm = 6.0             # cutting parameters (see profiles/README.md)
+    spindle_rpm = 18000.0
+    ...
+
+    [laser]                            # process = "laser" only, instead of [router]
+    cut_power_pct = 100.0
+    ...
+
+:func:`load_material` checks it and returns a frozen :class:`Material`, whose
+``router`` (:class:`RouterCut`) or ``laser`` (:class:`LaserCut`) holds the cutting
+parameters for the CAM stage that writes the G-code.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import tomllib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 from fabkit.config import (
     Key,
     Section,
     find_profile,
+    line_of,
     load_profile,
     non_negative,
     positive,
 )
 from fabkit.errors import ProfileError
 
-__all__ = ["DEFAULT_MATERIAL", "SCHEMA_VERSION", "Material", "load_material"]
+__all__ = [
+    "DEFAULT_MATERIAL",
+    "LASER_KEYS",
+    "MIN_CLEARANCE_MM",
+    "ROUTER_KEYS",
+    "SCHEMA_VERSION",
+    "LaserCut",
+    "Material",
+    "RouterCut",
+    "load_material",
+]
 
 SCHEMA_VERSION = 1
 DEFAULT_MATERIAL = "plywood-6mm"
+
+MIN_CLEARANCE_MM = {"router": 1.0, "laser": 0.5}
+"""Least material between a cut and the next part, beyond the tool diameter or kerf.
+
+``[parts] spacing_mm`` must be at least ``tool_diameter_mm`` (router) or ``kerf_mm``
+(laser) plus this: tool deflection and runout on a router, the heat-affected zone on a
+laser.
+"""
+
+
+def _between(
+    lo: float, hi: float, *, lo_open: bool = False
+) -> Callable[[Any], str | None]:
+    """A check: ``lo <= value <= hi`` (``lo < value`` with ``lo_open``)."""
+
+    def check(value: float) -> str | None:
+        ok = (value > lo if lo_open else value >= lo) and value <= hi
+        if ok:
+            return None
+        return f"a number {'>' if lo_open else '>='} {lo:g} and <= {hi:g}"
+
+    return check
+
+
+def _at_least_one(value: int) -> str | None:
+    return None if value >= 1 else "a whole number >= 1"
+
+
+ROUTER_KEYS: Mapping[str, Key] = {
+    "tool_diameter_mm": Key(float, check=positive),
+    "spindle_rpm": Key(float, check=positive),
+    "feed_mm_min": Key(float, check=positive),
+    "plunge_mm_min": Key(float, check=positive),
+    "step_down_mm": Key(float, check=positive),
+    "breakthrough_mm": Key(float, check=_between(0.0, 2.0)),
+    "safe_z_mm": Key(float, check=positive),
+    "retract_z_mm": Key(float, check=positive),
+    "ramp_angle_deg": Key(float, check=_between(0.0, 45.0)),
+    "tab_count": Key(int, check=non_negative),
+    "tab_width_mm": Key(float, check=positive),
+    "tab_height_mm": Key(float, check=positive),
+    "climb": Key(bool),
+    "engrave_depth_mm": Key(float, check=positive),
+    "engrave_feed_mm_min": Key(float, check=positive),
+    "engrave_plunge_mm_min": Key(float, check=positive),
+    "spin_up_s": Key(float, check=non_negative),
+}
+
+LASER_KEYS: Mapping[str, Key] = {
+    "cut_power_pct": Key(float, check=_between(0.0, 100.0, lo_open=True)),
+    "cut_speed_mm_min": Key(float, check=positive),
+    "cut_passes": Key(int, check=_at_least_one),
+    "engrave_power_pct": Key(float, check=_between(0.0, 100.0, lo_open=True)),
+    "engrave_speed_mm_min": Key(float, check=positive),
+    "kerf_mm": Key(float, check=_between(0.0, 1.0, lo_open=True)),
+    "air_assist": Key(bool),
+}
 
 SCHEMA = {
     "": Section(
@@ -79,7 +161,60 @@ SCHEMA = {
             "stock_radii_mm": Key("floats", check=positive, required=False, default=()),
         }
     ),
+    "router": Section(
+        ROUTER_KEYS, required=False, doc='cutting parameters for process = "router"'
+    ),
+    "laser": Section(
+        LASER_KEYS, required=False, doc='cutting parameters for process = "laser"'
+    ),
 }
+"""Every section a material profile may have; [router] or [laser] as its process says."""
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class RouterCut:
+    """How a router cuts a material: the ``[router]`` section of its profile.
+
+    Z is 0 on the top face of the sheet and positive above it. An outline is cut in
+    passes of at most ``step_down_mm`` to ``thickness_mm + breakthrough_mm`` deep,
+    leaving ``tab_count`` tabs ``tab_width_mm`` long and ``tab_height_mm`` high on it.
+    """
+
+    tool_diameter_mm: float  # end mill diameter; parts are cut on its centre line + r
+    spindle_rpm: float
+    feed_mm_min: float  # XY feed while cutting
+    plunge_mm_min: float  # Z feed into the material (and along a ramp's Z)
+    step_down_mm: float  # deepest cut per pass; 0 < step_down_mm <= thickness
+    breakthrough_mm: (
+        float  # last pass goes this far below the sheet, into the spoilboard
+    )
+    safe_z_mm: float  # height of rapids between parts, above every clamp
+    retract_z_mm: float  # height of moves between passes and nearby features
+    ramp_angle_deg: float  # descent angle of a ramped entry; 0 is a straight plunge
+    tab_count: int  # tabs per outline, spaced evenly; 0 for none
+    tab_width_mm: float  # length of a tab along the part's edge
+    tab_height_mm: float  # material left at the bottom under a tab; < thickness
+    climb: bool  # climb milling (else conventional)
+    engrave_depth_mm: float  # depth of label strokes; < thickness
+    engrave_feed_mm_min: float
+    engrave_plunge_mm_min: float
+    spin_up_s: float  # dwell after M3 before the first plunge
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class LaserCut:
+    """How a laser cuts a material: the ``[laser]`` section of its profile.
+
+    Power is a percentage of the machine's full power (its ``[laser] s_max``).
+    """
+
+    cut_power_pct: float  # 0 < power <= 100
+    cut_speed_mm_min: float
+    cut_passes: int  # passes over each outline, >= 1
+    engrave_power_pct: float  # label strokes, one pass
+    engrave_speed_mm_min: float
+    kerf_mm: float  # width of the cut; parts are cut on their outline + kerf / 2
+    air_assist: bool  # air assist on while cutting
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -102,6 +237,10 @@ class Material:
     label_clearance: float
     disk_margin: float
     stock_radii: tuple[float, ...]
+    router: RouterCut | None = None
+    """Cutting parameters when ``process == "router"``, else None."""
+    laser: LaserCut | None = None
+    """Cutting parameters when ``process == "laser"``, else None."""
 
 
 def load_material(name: str | Path) -> Material:
@@ -113,25 +252,74 @@ def load_material(name: str | Path) -> Material:
         One line naming the file, the line, the key, the value and what is expected.
     """
     path = find_profile(str(name), "profiles")
-    v = load_profile(path, SCHEMA)
+    # Check every key there is first, then that the process has its own section and
+    # not the other one, then (again, strictly) that the section has all its keys.
+    v = load_profile(path, _lenient(SCHEMA))
+    text = path.read_text(encoding="utf-8")
+    present = {k for k, table in tomllib.loads(text).items() if isinstance(table, dict)}
+
+    def fail(section: str, key: str | None, message: str) -> ProfileError:
+        line = line_of(text, section, key)
+        where = f"{path}:{line}" if line else f"{path}"
+        return ProfileError(f"{where}: {f'[{section}] ' if section else ''}{message}")
+
     top, parts, sheet = v[""], v["parts"], v["sheet"]
     if top["schema"] != SCHEMA_VERSION:
         raise ProfileError(
             f"{path}: schema = {top['schema']}: this fabkit reads schema "
             f"{SCHEMA_VERSION} material profiles"
         )
+    process = top["process"]
+    other = "laser" if process == "router" else "router"
+    if other in present:
+        raise fail(
+            other,
+            None,
+            f"not for process = {process!r}: expected a [{process}] section "
+            f"instead of [{other}]",
+        )
+    if process not in present:
+        raise fail(
+            "",
+            "process",
+            f"process = {process!r}: expected a [{process}] section with its "
+            "cutting parameters (see profiles/README.md)",
+        )
+    v = load_profile(path, _strict(SCHEMA, process, other))
+    top, parts, sheet = v[""], v["parts"], v["sheet"]
     if parts["label_min_cap_height_mm"] > parts["label_cap_height_mm"]:
-        raise ProfileError(
-            f"{path}: [parts] label_min_cap_height_mm = "
-            f"{parts['label_min_cap_height_mm']:g}: expected at most "
-            f"label_cap_height_mm ({parts['label_cap_height_mm']:g})"
+        raise fail(
+            "parts",
+            "label_min_cap_height_mm",
+            f"label_min_cap_height_mm = {parts['label_min_cap_height_mm']:g}: "
+            f"expected at most label_cap_height_mm ({parts['label_cap_height_mm']:g})",
         )
     usable = min(sheet["width_mm"], sheet["height_mm"]) - 2 * sheet["margin_mm"]
     if usable <= 0:
-        raise ProfileError(
-            f"{path}: [sheet] margin_mm = {sheet['margin_mm']:g}: leaves no usable "
-            f"area on a {sheet['width_mm']:g} x {sheet['height_mm']:g} mm sheet"
+        raise fail(
+            "sheet",
+            "margin_mm",
+            f"margin_mm = {sheet['margin_mm']:g}: leaves no usable "
+            f"area on a {sheet['width_mm']:g} x {sheet['height_mm']:g} mm sheet",
         )
+    thickness = v["material"]["thickness_mm"]
+    cut = v[process]
+    if process == "router":
+        _check_router(cut, thickness, fail)
+        width, width_key = cut["tool_diameter_mm"], "tool_diameter_mm"
+    else:
+        width, width_key = cut["kerf_mm"], "kerf_mm"
+    clearance = MIN_CLEARANCE_MM[process]
+    if parts["spacing_mm"] < width + clearance - 1e-9:
+        raise fail(
+            "parts",
+            "spacing_mm",
+            f"spacing_mm = {parts['spacing_mm']:g}: expected at least [{process}] "
+            f"{width_key} ({width:g}) + {clearance:g} mm clearance "
+            f"= {width + clearance:g} mm",
+        )
+    router = RouterCut(**cut) if process == "router" else None
+    laser = LaserCut(**cut) if process == "laser" else None
     return Material(
         name=top["name"],
         description=top["description"],
@@ -149,4 +337,55 @@ def load_material(name: str | Path) -> Material:
         label_clearance=parts["label_clearance_mm"],
         disk_margin=parts["disk_margin_mm"],
         stock_radii=tuple(sorted(parts["stock_radii_mm"])),
+        router=router,
+        laser=laser,
     )
+
+
+def _check_router(
+    cut: Mapping[str, Any],
+    thickness: float,
+    fail: Callable[[str, str | None, str], ProfileError],
+) -> None:
+    """The [router] checks that involve two keys, or the sheet thickness."""
+    t = f"[material] thickness_mm ({thickness:g})"
+    if cut["step_down_mm"] > thickness:
+        raise fail(
+            "router",
+            "step_down_mm",
+            f"step_down_mm = {cut['step_down_mm']:g}: expected a number > 0 "
+            f"and at most {t}",
+        )
+    for key in ("tab_height_mm", "engrave_depth_mm"):
+        if cut[key] >= thickness:
+            raise fail(
+                "router",
+                key,
+                f"{key} = {cut[key]:g}: expected a number > 0 and less than {t}",
+            )
+    if cut["safe_z_mm"] <= cut["retract_z_mm"]:
+        raise fail(
+            "router",
+            "safe_z_mm",
+            f"safe_z_mm = {cut['safe_z_mm']:g}: expected more than "
+            f"retract_z_mm ({cut['retract_z_mm']:g})",
+        )
+
+
+def _lenient(schema: Mapping[str, Section]) -> dict[str, Section]:
+    """``schema`` with every key of [router] and [laser] optional (default None)."""
+    out = dict(schema)
+    for name in ("router", "laser"):
+        sec = schema[name]
+        keys = {k: replace(spec, required=False) for k, spec in sec.keys.items()}
+        out[name] = replace(sec, keys=keys)
+    return out
+
+
+def _strict(
+    schema: Mapping[str, Section], process: str, other: str
+) -> dict[str, Section]:
+    """``schema`` for one process: its section required, the other one dropped."""
+    out = {name: sec for name, sec in schema.items() if name != other}
+    out[process] = replace(schema[process], required=True)
+    return out

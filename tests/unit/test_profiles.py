@@ -2,11 +2,20 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from fabkit.config import find_profile, list_profiles
 from fabkit.errors import ProfileError
-from fabkit.fab.material import load_material
+from fabkit.fab.material import (
+    LASER_KEYS,
+    MIN_CLEARANCE_MM,
+    ROUTER_KEYS,
+    LaserCut,
+    RouterCut,
+    load_material,
+)
 
 GOOD = """\
 schema = 1
@@ -29,7 +38,44 @@ label_cap_height_mm = 6
 label_min_cap_height_mm = 3
 label_clearance_mm = 1.5
 stock_radii_mm = [10, 8, 20]
+
+[router]
+tool_diameter_mm = 3.175
+spindle_rpm = 18000
+feed_mm_min = 1500
+plunge_mm_min = 300
+step_down_mm = 2
+breakthrough_mm = 0.3
+safe_z_mm = 10
+retract_z_mm = 2
+ramp_angle_deg = 5
+tab_count = 4
+tab_width_mm = 6
+tab_height_mm = 1.5
+climb = false
+engrave_depth_mm = 0.5
+engrave_feed_mm_min = 1000
+engrave_plunge_mm_min = 300
+spin_up_s = 3
 """
+
+LASER = """\
+[laser]
+cut_power_pct = 100
+cut_speed_mm_min = 300
+cut_passes = 2
+engrave_power_pct = 30
+engrave_speed_mm_min = 3000
+kerf_mm = 0.2
+air_assist = true
+"""
+
+GOOD_LASER = (
+    GOOD.replace('process = "router"', 'process = "laser"')
+    .replace("thickness_mm = 6", "thickness_mm = 3")
+    .split("[router]")[0]
+    + LASER
+)
 
 
 def test_the_bundled_materials_load():
@@ -45,6 +91,51 @@ def test_the_bundled_materials_load():
     assert load_material("acrylic-3mm").process == "laser"
 
 
+@pytest.mark.parametrize("name", list_profiles("profiles"))
+def test_every_bundled_material_has_its_cutting_section(name):
+    m = load_material(name)
+    if m.process == "router":
+        assert isinstance(m.router, RouterCut)
+        assert m.laser is None
+        r = m.router
+        assert m.spacing >= r.tool_diameter_mm + MIN_CLEARANCE_MM["router"]
+        assert 0 < r.step_down_mm <= m.thickness
+        assert 0 <= r.breakthrough_mm <= 2
+        assert 0 < r.tab_height_mm < m.thickness
+        assert r.safe_z_mm > r.retract_z_mm > 0
+        assert isinstance(r.tab_count, int)
+        assert isinstance(r.climb, bool)
+    else:
+        assert isinstance(m.laser, LaserCut)
+        assert m.router is None
+        c = m.laser
+        assert m.spacing >= c.kerf_mm + MIN_CLEARANCE_MM["laser"]
+        assert 0 < c.cut_power_pct <= 100
+        assert 0 < c.engrave_power_pct <= 100
+        assert isinstance(c.cut_passes, int)
+        assert c.cut_passes >= 1
+        assert 0 < c.kerf_mm <= 1
+        assert isinstance(c.air_assist, bool)
+
+
+@pytest.mark.parametrize("name", list_profiles("profiles"))
+def test_the_bundled_tools_can_cut_the_parts_they_make(name):
+    m = load_material(name)
+    width = m.router.tool_diameter_mm if m.router else m.laser.kerf_mm
+    assert width < m.tie_hole_diameter  # the cable-tie holes can be cut
+    assert m.spacing >= width  # neighbouring parts survive the cut between them
+    if m.router:
+        passes = math.ceil(
+            (m.thickness + m.router.breakthrough_mm) / m.router.step_down_mm
+        )
+        assert passes <= 8
+
+
+def test_the_dataclasses_match_the_schema():
+    assert set(RouterCut.__dataclass_fields__) == set(ROUTER_KEYS)
+    assert set(LaserCut.__dataclass_fields__) == set(LASER_KEYS)
+
+
 def test_a_profile_by_path(tmp_path):
     path = tmp_path / "mine.toml"
     path.write_text(GOOD)
@@ -52,6 +143,266 @@ def test_a_profile_by_path(tmp_path):
     assert m.name == "test"
     assert m.stock_radii == (8.0, 10.0, 20.0)
     assert m.disk_margin == 5.0  # the default of an optional key
+    assert m.router.tool_diameter_mm == 3.175
+    assert m.router.tab_count == 4
+    assert m.router.climb is False
+    assert m.laser is None
+
+
+def test_a_laser_profile_by_path(tmp_path):
+    path = tmp_path / "laser.toml"
+    path.write_text(GOOD_LASER)
+    m = load_material(path)
+    assert m.router is None
+    assert m.laser == LaserCut(
+        cut_power_pct=100.0,
+        cut_speed_mm_min=300.0,
+        cut_passes=2,
+        engrave_power_pct=30.0,
+        engrave_speed_mm_min=3000.0,
+        kerf_mm=0.2,
+        air_assist=True,
+    )
+
+
+def _line_of(text, fragment):
+    """The 1-based line of ``fragment`` in ``text``."""
+    return text[: text.index(fragment)].count("\n") + 1
+
+
+# A range or consistency error in the cutting sections: (profile, old, new, key, message).
+# The error must name the file and the line where ``key`` is set, in one line.
+CUTTING_MISTAKES = [
+    (
+        "router",
+        "feed_mm_min = 1500",
+        "feed_mm_min = 0",
+        "feed_mm_min",
+        r"expected a number > 0",
+    ),
+    ("router", "plunge_mm_min = 300", "plunge_mm_min = -5", "plunge_mm_min", r"> 0"),
+    (
+        "router",
+        "spindle_rpm = 18000",
+        'spindle_rpm = "fast"',
+        "spindle_rpm",
+        "expected a number",
+    ),
+    (
+        "router",
+        "tool_diameter_mm = 3.175",
+        "tool_diameter_mm = 0",
+        "tool_diameter_mm",
+        "> 0",
+    ),
+    ("router", "step_down_mm = 2", "step_down_mm = 0", "step_down_mm", "> 0"),
+    (
+        "router",
+        "step_down_mm = 2",
+        "step_down_mm = 6.5",
+        "step_down_mm",
+        r"step_down_mm = 6.5: expected a number > 0 "
+        r"and at most \[material\] thickness_mm \(6\)",
+    ),
+    (
+        "router",
+        "breakthrough_mm = 0.3",
+        "breakthrough_mm = 2.5",
+        "breakthrough_mm",
+        r">= 0 and <= 2",
+    ),
+    (
+        "router",
+        "breakthrough_mm = 0.3",
+        "breakthrough_mm = -0.1",
+        "breakthrough_mm",
+        r">= 0 and <= 2",
+    ),
+    (
+        "router",
+        "tab_height_mm = 1.5",
+        "tab_height_mm = 6",
+        "tab_height_mm",
+        r"less than \[material\] thickness_mm",
+    ),
+    ("router", "tab_height_mm = 1.5", "tab_height_mm = 0", "tab_height_mm", "> 0"),
+    (
+        "router",
+        "tab_count = 4",
+        "tab_count = 2.5",
+        "tab_count",
+        "expected a whole number",
+    ),
+    ("router", "tab_count = 4", "tab_count = -1", "tab_count", ">= 0"),
+    (
+        "router",
+        "engrave_depth_mm = 0.5",
+        "engrave_depth_mm = 7",
+        "engrave_depth_mm",
+        "less than",
+    ),
+    (
+        "router",
+        "safe_z_mm = 10",
+        "safe_z_mm = 2",
+        "safe_z_mm",
+        r"expected more than retract_z_mm \(2\)",
+    ),
+    ("router", "retract_z_mm = 2", "retract_z_mm = 0", "retract_z_mm", "> 0"),
+    (
+        "router",
+        "ramp_angle_deg = 5",
+        "ramp_angle_deg = 60",
+        "ramp_angle_deg",
+        r">= 0 and <= 45",
+    ),
+    ("router", "climb = false", "climb = 0", "climb", "expected true or false"),
+    ("router", "spin_up_s = 3", "spin_up_s = -1", "spin_up_s", ">= 0"),
+    (
+        "router",
+        "engrave_feed_mm_min = 1000",
+        "engrave_feed_mm_min = 0",
+        "engrave_feed_mm_min",
+        "> 0",
+    ),
+    (
+        "router",
+        "feed_mm_min = 1500",
+        "feed_mm_mn = 1500",
+        "feed_mm_mn",
+        "did you mean 'feed_mm_min'",
+    ),
+    (
+        "router",
+        "tool_diameter_mm = 3.175",
+        "tool_diameter_mm = 7.5",
+        "spacing_mm",
+        r"\[parts\] spacing_mm = 8: expected at least \[router\] tool_diameter_mm \(7.5\) "
+        r"\+ 1 mm clearance = 8.5 mm",
+    ),
+    (
+        "laser",
+        "cut_power_pct = 100",
+        "cut_power_pct = 120",
+        "cut_power_pct",
+        r"> 0 and <= 100",
+    ),
+    (
+        "laser",
+        "cut_power_pct = 100",
+        "cut_power_pct = 0",
+        "cut_power_pct",
+        r"> 0 and <= 100",
+    ),
+    (
+        "laser",
+        "engrave_power_pct = 30",
+        "engrave_power_pct = -3",
+        "engrave_power_pct",
+        r"<= 100",
+    ),
+    ("laser", "cut_passes = 2", "cut_passes = 0", "cut_passes", "a whole number >= 1"),
+    (
+        "laser",
+        "cut_passes = 2",
+        "cut_passes = 1.5",
+        "cut_passes",
+        "expected a whole number",
+    ),
+    ("laser", "kerf_mm = 0.2", "kerf_mm = 0", "kerf_mm", r"> 0 and <= 1"),
+    ("laser", "kerf_mm = 0.2", "kerf_mm = 1.5", "kerf_mm", r"> 0 and <= 1"),
+    (
+        "laser",
+        "cut_speed_mm_min = 300",
+        "cut_speed_mm_min = 0",
+        "cut_speed_mm_min",
+        "> 0",
+    ),
+    ("laser", "air_assist = true", 'air_assist = "yes"', "air_assist", "true or false"),
+    (
+        "laser",
+        "spacing_mm = 8",
+        "spacing_mm = 0.6",
+        "spacing_mm",
+        r"expected at least \[laser\] kerf_mm \(0.2\) \+ 0.5 mm clearance = 0.7 mm",
+    ),
+]
+
+
+@pytest.mark.parametrize(("profile", "old", "new", "key", "message"), CUTTING_MISTAKES)
+def test_cutting_mistakes_are_one_line_naming_file_line_and_key(
+    tmp_path, profile, old, new, key, message
+):
+    good = GOOD if profile == "router" else GOOD_LASER
+    assert old in good
+    text = good.replace(old, new)
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ProfileError, match=message) as err:
+        load_material(path)
+    shown = str(err.value)
+    assert "\n" not in shown
+    line = _line_of(text, f"\n{key} =") + 1
+    assert shown.startswith(f"{path}:{line}: ")
+    assert key in shown
+
+
+def test_a_router_profile_with_a_laser_section_is_refused(tmp_path):
+    text = GOOD + "\n" + LASER
+    path = tmp_path / "both.toml"
+    path.write_text(text)
+    with pytest.raises(ProfileError) as err:
+        load_material(path)
+    line = _line_of(text, "[laser]")
+    assert str(err.value) == (
+        f"{path}:{line}: [laser] not for process = 'router': expected a [router] "
+        "section instead of [laser]"
+    )
+
+
+def test_a_laser_profile_with_a_router_section_is_refused(tmp_path):
+    router = GOOD[GOOD.index("[router]") :]
+    text = GOOD_LASER + "\n" + router
+    path = tmp_path / "both.toml"
+    path.write_text(text)
+    with pytest.raises(
+        ProfileError, match=r"\[router\] not for process = 'laser'"
+    ) as e:
+        load_material(path)
+    assert str(e.value).startswith(f"{path}:{_line_of(text, '[router]')}: ")
+
+
+def test_a_laser_section_in_a_router_profile_without_a_router_section(tmp_path):
+    text = GOOD.split("[router]")[0] + LASER
+    path = tmp_path / "swapped.toml"
+    path.write_text(text)
+    with pytest.raises(ProfileError, match=r"\[laser\] not for process = 'router'"):
+        load_material(path)
+
+
+@pytest.mark.parametrize(("good", "process"), [(GOOD, "router"), (GOOD_LASER, "laser")])
+def test_the_cutting_section_is_required(tmp_path, good, process):
+    text = good.split(f"[{process}]")[0]
+    path = tmp_path / "bare.toml"
+    path.write_text(text)
+    with pytest.raises(ProfileError) as err:
+        load_material(path)
+    assert str(err.value) == (
+        f"{path}:{_line_of(text, 'process =')}: process = {process!r}: expected a "
+        f"[{process}] section with its cutting parameters (see profiles/README.md)"
+    )
+
+
+@pytest.mark.parametrize("key", list(ROUTER_KEYS))
+def test_every_router_key_is_required(tmp_path, key):
+    lines = [ln for ln in GOOD.splitlines() if not ln.startswith(f"{key} =")]
+    text = "\n".join(lines) + "\n"
+    path = tmp_path / "short.toml"
+    path.write_text(text)
+    with pytest.raises(ProfileError, match=rf"\[router\] missing key '{key}'") as err:
+        load_material(path)
+    assert str(err.value).startswith(f"{path}:{_line_of(text, '[router]')}: ")
+    assert "\n" not in str(err.value)
 
 
 @pytest.mark.parametrize(

@@ -1,0 +1,507 @@
+"""CAM: one GRBL program per sheet, for a router or a laser cutter.
+
+GRBL has no cutter compensation (G41/G42 answer error 20) and no canned cycles, so the
+tool paths carry their own offsets (:mod:`fabkit.fab.offset`): outlines are cut with
+the tool centre outside the part, holes with it inside, so that what is left is the
+designed shape. Work coordinates: X, Y on the sheet (mm, origin at its lower-left
+corner), Z 0 on the stock's top face; the operator sets G54 there.
+
+Router program, in this order (the usual order of workshop CAM tools):
+
+1. preamble: ``G21 G90 G17 G94``, the tool up to the safe height, spindle on, a dwell
+   for the spindle to reach speed;
+2. labels, engraved as single strokes, shallow;
+3. holes, as helices (G2/G3) down to the through depth, then one flat circle;
+4. outlines, in depth passes no deeper than the step-down down to the thickness plus
+   the breakthrough, each pass entered on a ramp along the path; on the passes below
+   the tab height the tool lifts over the holding tabs so that parts stay in the sheet;
+5. epilogue: safe height, ``M5``, park at X0 Y0, ``M30``.
+
+Laser program: ``M4`` (dynamic power, GRBL's laser mode), S within [0, S max], no Z
+moves, kerf compensation, engraving at its own power and speed, holes and outlines cut
+``cut_passes`` times, air assist (M8/M9) where the profile asks, and every travel a
+G0, during which GRBL keeps the laser off.
+
+Within each phase the features are visited in the order :func:`fabkit.fab.order.
+visit_order` finds (nearest neighbour, then 2-opt and Or-opt); rapids happen only at
+the safe height. Coordinates are written with 3 decimals (GRBL works in 0.001 mm),
+feeds and powers as integers, every line far below GRBL's 80 characters, and no
+segment shorter than the machine can stream at its feed (about feed x 5 ms) except
+where the geometry needs it. Part and sheet ids are in comments.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from fabkit.errors import InvalidInputError
+from fabkit.fab.offset import circle_path_radius, oriented, tool_path
+from fabkit.fab.order import visit_order
+
+__all__ = ["CamProgram", "SheetPart", "laser_program", "router_program"]
+
+PATH_TOLERANCE_MM = 0.005
+"""How far beyond the tool radius an offset path may stray (chords of the corners)."""
+
+STREAM_S = 0.005
+"""GRBL streams a segment in about this long; shorter segments starve its planner."""
+
+
+@dataclass(frozen=True)
+class SheetPart:
+    """One part on a sheet: outline, holes (x, y, diameter) and label strokes, mm."""
+
+    id: str
+    outline: np.ndarray
+    holes: tuple[tuple[float, float, float], ...] = ()
+    strokes: tuple[np.ndarray, ...] = ()
+
+
+@dataclass(frozen=True)
+class CamProgram:
+    """A sheet's program and what it took to make it."""
+
+    text: str
+    sheet: int
+    through_z_mm: float
+    """Work Z at or below which a move cuts through (routers: tab lifts included)."""
+    tool_diameter_mm: float
+    """The bit, or the laser's kerf."""
+    travel_mm: float
+    plain_travel_mm: float
+    """Rapid travel in the optimised order, and in the plain part order."""
+
+    @property
+    def lines(self) -> int:
+        """Lines in the program."""
+        return self.text.count("\n")
+
+
+class _Writer:
+    def __init__(self) -> None:
+        self.lines: list[str] = []
+
+    def __call__(self, line: str) -> None:
+        self.lines.append(line)
+
+    def comment(self, text: str) -> None:
+        clean = "".join(ch for ch in text if ch not in "()\n\r")[:60]
+        self.lines.append(f"({clean})")
+
+    @property
+    def text(self) -> str:
+        return "\n".join(self.lines) + "\n"
+
+
+def _xy(p) -> str:
+    return f"X{p[0]:.3f} Y{p[1]:.3f}"
+
+
+def _thinned(points: np.ndarray, min_len: float) -> np.ndarray:
+    """Drop interior points closer than ``min_len`` to the last kept one."""
+    if len(points) <= 2 or min_len <= 0:
+        return points
+    kept = [points[0]]
+    for p in points[1:-1]:
+        if np.hypot(*(p - kept[-1])) >= min_len:
+            kept.append(p)
+    kept.append(points[-1])
+    return np.asarray(kept)
+
+
+def _walk(path: np.ndarray, s0: float, s1: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points of the closed ``path`` from arc length ``s0`` to ``s1``, and where.
+
+    Arc lengths grow past the perimeter over further laps.
+    """
+    ring = np.vstack([path, path[:1]])
+    seg = np.linalg.norm(np.diff(ring, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    total = cum[-1]
+
+    def at(s):
+        s = s % total
+        k = min(int(np.searchsorted(cum, s, side="right")) - 1, len(seg) - 1)
+        t = (s - cum[k]) / seg[k] if seg[k] > 0 else 0.0
+        return ring[k] + t * (ring[k + 1] - ring[k])
+
+    pts, where = [at(s0)], [s0]
+    laps = math.floor(s0 / total)
+    s = s0
+    while True:
+        base = laps * total
+        nxt = [base + c for c in cum[1:] if base + c > s + 1e-9]
+        if not nxt:
+            laps += 1
+            continue
+        s_next = nxt[0]
+        if s_next >= s1 - 1e-9:
+            break
+        pts.append(at(s_next))
+        where.append(s_next)
+        s = s_next
+    pts.append(at(s1))
+    where.append(s1)
+    return np.asarray(pts), np.asarray(where)
+
+
+def _strokes(parts: Sequence[SheetPart], min_len: float) -> list:
+    """(part id, stroke) of every label stroke, thinned to ``min_len`` segments."""
+    out = [
+        (p.id, _thinned(np.asarray(s, float), min_len))
+        for p in parts
+        for s in p.strokes
+    ]
+    return [(pid, s) for pid, s in out if len(s) >= 2]
+
+
+def _pass_depths(through: float, step_down: float) -> list[float]:
+    n = max(1, math.ceil(through / step_down - 1e-9))
+    return [through * (k + 1) / n for k in range(n)]
+
+
+def _order(entries, exits, start, optimise=True):
+    """Visiting order of features (by entry and exit point), with travel in mm.
+
+    Returns the order, its travel, and the travel of the plain order.
+    """
+    tour = visit_order(
+        np.asarray(entries, float),
+        np.asarray(exits, float),
+        start=start,
+        time_budget_s=0.5 if optimise else 0.0,
+    )
+    if not optimise:
+        return list(range(len(entries))), tour.plain_travel_mm, tour.plain_travel_mm
+    return list(tour.order), tour.travel_mm, tour.plain_travel_mm
+
+
+def router_program(
+    parts: Sequence[SheetPart],
+    material,
+    machine,
+    *,
+    sheet: int,
+    sheets: int,
+    optimise: bool = True,
+) -> CamProgram:
+    """The router program of one sheet (see the module docstring).
+
+    Raises
+    ------
+    InvalidInputError
+        A hole smaller than the tool (naming the part), or a material without a
+        [router] section.
+    """
+    cut = material.router
+    if cut is None:
+        raise InvalidInputError(
+            f"material {material.name}: no [router] section; it is a "
+            f"{material.process} profile, choose a router material for {machine.name}"
+        )
+    r = 0.5 * cut.tool_diameter_mm
+    t = material.thickness
+    through = t + cut.breakthrough_mm
+    z_tab = -(t - cut.tab_height_mm)
+    min_seg = cut.feed_mm_min / 60.0 * STREAM_S
+    w = _Writer()
+    w.comment(f"fabkit sheet {sheet} of {sheets}: {len(parts)} parts, {material.name}")
+    w.comment(f"router {machine.name}, tool {cut.tool_diameter_mm:g} mm")
+    w.comment(f"{'climb' if cut.climb else 'conventional'} milling, Z0 = stock top")
+    w("G21 G90 G17 G94")
+    w(f"G0 Z{cut.safe_z_mm:.3f}")
+    w(f"M3 S{round(_spindle_s(machine, cut.spindle_rpm))}")
+    if cut.spin_up_s > 0:
+        w(f"G4 P{cut.spin_up_s:g}")
+    here = np.zeros(2)
+    travel = plain = 0.0
+
+    # 1. engraving
+    strokes = _strokes(parts, min_seg)
+    if strokes:
+        w.comment("engrave labels")
+        order, tr, pl = _order(
+            [s[0] for _, s in strokes], [s[-1] for _, s in strokes], here, optimise
+        )
+        travel, plain = travel + tr, plain + pl
+        last = None
+        for k in order:
+            pid, s = strokes[k]
+            if pid != last:
+                w.comment(f"label {pid}")
+                last = pid
+            w(f"G0 {_xy(s[0])}")
+            w(f"G0 Z{cut.retract_z_mm:.3f}")
+            w(f"G1 Z{-cut.engrave_depth_mm:.3f} F{round(cut.engrave_plunge_mm_min)}")
+            w(f"G1 {_xy(s[1])} F{round(cut.engrave_feed_mm_min)}")
+            for p in s[2:]:
+                w(_xy(p))
+            w(f"G0 Z{cut.safe_z_mm:.3f}")
+            here = s[-1]
+
+    # 2. holes: helices, then a flat circle at the through depth
+    holes = []
+    for p in parts:
+        for hx, hy, d in p.holes:
+            try:
+                rc = circle_path_radius(d, cut.tool_diameter_mm)
+            except InvalidInputError as exc:
+                raise InvalidInputError(f"part {p.id}: {exc}") from None
+            holes.append((p.id, hx, hy, rc))
+    if holes:
+        w.comment("holes")
+        starts = [(hx + rc, hy) for _, hx, hy, rc in holes]
+        order, tr, pl = _order(starts, starts, here, optimise)
+        travel, plain = travel + tr, plain + pl
+        arc = "G3" if cut.climb else "G2"  # inside a hole climb runs counter-clockwise
+        for k in order:
+            pid, hx, hy, rc = holes[k]
+            w.comment(f"hole of {pid}")
+            sx, sy = hx + rc, hy
+            w(f"G0 X{sx:.3f} Y{sy:.3f}")
+            w(f"G0 Z{cut.retract_z_mm:.3f}")
+            w(f"G1 Z0.000 F{round(cut.plunge_mm_min)}")
+            if rc < 1e-3:  # the hole is the tool: drill it
+                w(f"G1 Z{-through:.3f}")
+            else:
+                pitch = cut.step_down_mm
+                if cut.ramp_angle_deg > 0:
+                    pitch = min(
+                        pitch,
+                        2 * math.pi * rc * math.tan(math.radians(cut.ramp_angle_deg)),
+                    )
+                z = 0.0
+                while z > -through + 1e-9:
+                    z = max(z - pitch, -through)
+                    helix_feed = round(cut.feed_mm_min)
+                    w(f"{arc} X{sx:.3f} Y{sy:.3f} Z{z:.3f} I{-rc:.3f} J0 F{helix_feed}")
+                w(f"{arc} X{sx:.3f} Y{sy:.3f} I{-rc:.3f} J0 F{round(cut.feed_mm_min)}")
+            w(f"G0 Z{cut.safe_z_mm:.3f}")
+            here = np.array([sx, sy])
+
+    # 3. outlines: depth passes, ramped entries, tabs on the deep passes
+    paths = []
+    for p in parts:
+        for ring in tool_path(
+            p.outline,
+            r,
+            outside=True,
+            tolerance_mm=PATH_TOLERANCE_MM,
+            min_segment_mm=min_seg,
+        ):
+            paths.append((p.id, oriented(ring, cut.climb, True)))
+    if paths:
+        w.comment("outlines")
+        order, tr, pl = _order(
+            [q[0] for _, q in paths], [q[0] for _, q in paths], here, optimise
+        )
+        travel, plain = travel + tr, plain + pl
+        depths = _pass_depths(through, cut.step_down_mm)
+        for k in order:
+            pid, path = paths[k]
+            w.comment(f"outline of {pid}")
+            _outline(w, path, depths, cut, z_tab, r)
+            here = path[0]
+
+    w(f"G0 Z{cut.safe_z_mm:.3f}")
+    w("M5")
+    w("G0 X0.000 Y0.000")
+    w("M30")
+    return CamProgram(
+        w.text,
+        sheet,
+        z_tab if cut.tab_count else -through,
+        cut.tool_diameter_mm,
+        travel,
+        plain,
+    )
+
+
+def _tab_intervals(total: float, count: int, width: float) -> list[tuple[float, float]]:
+    """Arc-length intervals of the path where the tool lifts over a tab."""
+    if count <= 0 or width >= total / max(count, 1):
+        return []
+    step = total / count
+    return [
+        ((k + 0.5) * step - width / 2, (k + 0.5) * step + width / 2)
+        for k in range(count)
+    ]
+
+
+def _outline(w: _Writer, path: np.ndarray, depths, cut, z_tab: float, r: float) -> None:
+    ring = np.vstack([path, path[:1]])
+    total = float(np.linalg.norm(np.diff(ring, axis=0), axis=1).sum())
+    tabs = _tab_intervals(total, cut.tab_count, cut.tab_width_mm + 2 * r)
+    w(f"G0 {_xy(path[0])}")
+    w(f"G0 Z{cut.retract_z_mm:.3f}")
+    w(f"G1 Z0.000 F{round(cut.plunge_mm_min)}")
+    z_prev = 0.0
+    feed = round(cut.feed_mm_min)
+    s = 0.0  # where along the path the tool is (arc length, grows over the laps)
+    for depth in depths:
+        z = -depth
+        ramp = 0.0
+        if cut.ramp_angle_deg > 0:
+            ramp = min((z_prev - z) / math.tan(math.radians(cut.ramp_angle_deg)), total)
+        if ramp > 1e-6:
+            pts, at = _walk(path, s, s + ramp)
+            zs = z_prev + (z - z_prev) * (at - s) / ramp
+            for p, zz in zip(pts[1:], zs[1:], strict=True):
+                w(f"G1 {_xy(p)} Z{zz:.3f} F{feed}")
+            s += ramp
+        else:
+            w(f"G1 Z{z:.3f} F{round(cut.plunge_mm_min)}")
+        lifted = z < z_tab - 1e-9 and tabs
+        pts, at = _walk(path, s, s + total)
+        if not lifted:
+            for p in pts[1:]:
+                w(f"G1 {_xy(p)} F{feed}")
+        else:
+            _with_tabs(
+                w, path, s, total, tabs, z, z_tab, feed, round(cut.plunge_mm_min)
+            )
+        s += total
+        z_prev = z
+    w(f"G0 Z{cut.safe_z_mm:.3f}")
+
+
+def _with_tabs(w, path, s, total, tabs, z, z_tab, feed, plunge) -> None:
+    """One lap from arc length ``s`` at depth ``z``, lifting to ``z_tab`` over tabs."""
+    cuts = sorted(
+        {
+            s,
+            s + total,
+            *(s + ((a - s) % total) for a, _ in tabs),
+            *(s + ((b - s) % total) for _, b in tabs),
+        }
+    )
+    for a, b in itertools.pairwise(cuts):
+        mid = ((a + b) / 2) % total
+        over = any(lo <= mid <= hi or lo <= mid + total <= hi for lo, hi in tabs)
+        if over:
+            w(f"G1 Z{z_tab:.3f} F{plunge}")
+        pts, _ = _walk(path, a, b)
+        for p in pts[1:]:
+            w(f"G1 {_xy(p)} F{feed}")
+        if over:
+            w(f"G1 Z{z:.3f} F{plunge}")
+
+
+def _spindle_s(machine, rpm: float) -> float:
+    spindle = getattr(machine, "spindle", None)
+    if spindle is not None and hasattr(spindle, "s_for_rpm"):
+        return spindle.s_for_rpm(rpm)
+    return rpm
+
+
+def laser_program(
+    parts: Sequence[SheetPart],
+    material,
+    machine,
+    *,
+    sheet: int,
+    sheets: int,
+    optimise: bool = True,
+) -> CamProgram:
+    """The laser program of one sheet (see the module docstring)."""
+    cut = material.laser
+    if cut is None:
+        raise InvalidInputError(
+            f"material {material.name}: no [laser] section; it is a "
+            f"{material.process} profile, choose a laser material for {machine.name}"
+        )
+    s_max = float(machine.s_max)
+    s_cut = round(s_max * cut.cut_power_pct / 100.0)
+    s_engrave = round(s_max * cut.engrave_power_pct / 100.0)
+    k = 0.5 * cut.kerf_mm
+    w = _Writer()
+    w.comment(f"fabkit sheet {sheet} of {sheets}: {len(parts)} parts, {material.name}")
+    w.comment(f"laser {machine.name}: kerf {cut.kerf_mm:g} mm, {cut.cut_passes} passes")
+    w("G21 G90 G17 G94")
+    w("M4 S0")
+    if cut.air_assist:
+        w("M8")
+    here = np.zeros(2)
+    travel = plain = 0.0
+    min_cut = cut.cut_speed_mm_min / 60.0 * STREAM_S
+    min_eng = cut.engrave_speed_mm_min / 60.0 * STREAM_S
+
+    strokes = _strokes(parts, min_eng)
+    if strokes:
+        w.comment("engrave labels")
+        order, tr, pl = _order(
+            [s[0] for _, s in strokes], [s[-1] for _, s in strokes], here, optimise
+        )
+        travel, plain = travel + tr, plain + pl
+        for n in order:
+            pid, s = strokes[n]
+            w(f"G0 {_xy(s[0])}")
+            w(f"G1 {_xy(s[1])} S{s_engrave} F{round(cut.engrave_speed_mm_min)}")
+            for p in s[2:]:
+                w(_xy(p))
+            here = s[-1]
+
+    features = []
+    for p in parts:
+        for hx, hy, d in p.holes:
+            if d <= cut.kerf_mm:
+                raise InvalidInputError(
+                    f"part {p.id}: hole of {d:g} mm is not wider than the kerf "
+                    f"({cut.kerf_mm:g} mm)"
+                )
+            features.append((p.id, "hole", (hx, hy, 0.5 * d - k)))
+    n_holes = len(features)
+    for p in parts:
+        for ring in tool_path(
+            p.outline,
+            k,
+            outside=True,
+            tolerance_mm=PATH_TOLERANCE_MM,
+            min_segment_mm=min_cut,
+        ):
+            features.append((p.id, "outline", ring))
+    for phase, chosen in (
+        ("holes", features[:n_holes]),
+        ("outlines", features[n_holes:]),
+    ):
+        if not chosen:
+            continue
+        w.comment(phase)
+        starts = [
+            (f[2][0] + f[2][2], f[2][1]) if f[1] == "hole" else f[2][0] for f in chosen
+        ]
+        order, tr, pl = _order(starts, starts, here, optimise)
+        travel, plain = travel + tr, plain + pl
+        for n in order:
+            pid, kind, geom = chosen[n]
+            w.comment(f"{kind} of {pid}")
+            if kind == "hole":
+                hx, hy, rc = geom
+                w(f"G0 X{hx + rc:.3f} Y{hy:.3f}")
+                for _ in range(cut.cut_passes):
+                    speed = round(cut.cut_speed_mm_min)
+                    w(f"G2 X{hx + rc:.3f} Y{hy:.3f} I{-rc:.3f} J0 S{s_cut} F{speed}")
+                here = np.array([hx + rc, hy])
+            else:
+                ring = geom
+                w(f"G0 {_xy(ring[0])}")
+                first = True
+                for _ in range(cut.cut_passes):
+                    for p in [*ring[1:], ring[0]]:
+                        if first:
+                            w(f"G1 {_xy(p)} S{s_cut} F{round(cut.cut_speed_mm_min)}")
+                            first = False
+                        else:
+                            w(_xy(p))
+                here = ring[0]
+    w("M5")
+    if cut.air_assist:
+        w("M9")
+    w("G0 X0.000 Y0.000")
+    w("M2")
+    return CamProgram(w.text, sheet, 0.0, cut.kerf_mm, travel, plain)

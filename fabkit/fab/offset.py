@@ -1,0 +1,471 @@
+"""Tool-radius (kerf) compensation: where the centre of the tool must run.
+
+GRBL has no cutter compensation (no G41/G42), so the CAM stage offsets the tool path
+itself; this module holds the geometry of that offset:
+
+- :func:`tool_path` gives the closed tool-centre path(s) that cut along a polygon ring,
+  outside it (a part's outline) or inside it (a hole, a pocket edge).
+- :func:`circle_path_radius` gives the radius of the tool-centre circle for a round
+  hole cut as one G2/G3 arc (exact, no polygon involved).
+- :func:`oriented` sets the direction of a path for climb or conventional milling.
+
+The guarantee of :func:`tool_path`: every point of every segment of every path (not
+only the vertices) is at a distance d from the ring with ``r <= d <= r + tolerance_mm``
+(up to rounding, far below 1e-6 mm), where r is the tool radius. The path never gouges
+the part and runs at most ``tolerance_mm`` wide of the exact offset.
+
+Why not ``shapely.buffer(r)``: GEOS approximates each round join by chords whose corners
+lie on the circle of radius r, so the chord midpoints are closer than r to the corner and
+the part is gouged, by up to ``r * (1 - cos(3 pi / (8 quad_segs)))``: GEOS rounds the
+number of join segments to the nearest integer, so one segment may span 1.5 times the
+nominal angle ``pi / (2 quad_segs)``, and a turn under half of it gets a single chord
+(measured with GEOS 3.14). Buffering by ``r / cos(3 pi / (8 quad_segs))`` would fix the
+gouge but moves every straight run out by the same amount and depends on that rounding
+rule; this module builds the offset from its own pieces instead (:func:`tool_path`,
+Notes), with straight runs at exactly r and arcs as coarse as the tolerance allows.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+
+import numpy as np
+import shapely
+from shapely.geometry import LinearRing, LineString, Polygon
+
+from fabkit.errors import InvalidInputError
+from fabkit.fab.part import signed_area
+
+__all__ = ["circle_path_radius", "oriented", "tool_path"]
+
+log = logging.getLogger(__name__)
+
+_COLLINEAR_MM = 1e-10
+"""A vertex this close to the chord of its neighbours is dropped (it only moves the path
+by this much)."""
+_LOWER_SLACK_MM = 1e-9
+"""Rounding allowance of the lower bound when vertices are merged (the promise is 1e-6)."""
+_MAX_STEP_RAD = math.pi / 3
+"""Largest angle one arc segment spans, whatever the tolerance."""
+_MIN_TOLERANCE_MM = 1e-6
+
+
+def tool_path(
+    ring: np.ndarray,
+    radius_mm: float,
+    *,
+    outside: bool,
+    tolerance_mm: float = 0.01,
+    min_segment_mm: float = 0.0,
+) -> list[np.ndarray]:
+    """The closed tool-centre path(s) for cutting along ``ring`` with a round tool.
+
+    Parameters
+    ----------
+    ring : (n, 2) array_like of float
+        A simple polygon ring, mm, in either orientation; the first point may be
+        repeated at the end.
+    radius_mm : float
+        Tool radius r (half the tool diameter, or half the kerf of a laser), mm, > 0.
+    outside : bool
+        True to cut outside the region the ring encloses (a part's outline), False to
+        cut inside it (a hole, the edge of a pocket).
+    tolerance_mm : float, optional
+        How much farther than r from the ring the tool centre may run, mm (>= 1e-6).
+    min_segment_mm : float, optional
+        Merge path vertices so that segments are at least this long wherever that keeps
+        the distance guarantee, mm. GRBL needs about feed x 5 ms per segment, so
+        0.125 mm at 1500 mm/min. Short segments remain where the geometry needs them:
+        on the arcs round sharp corners the segment length is set by r and
+        ``tolerance_mm``; raise ``tolerance_mm`` to lengthen them. With
+        ``min_segment_mm > 0`` the straight runs sit ``tolerance_mm / 4`` beyond r so
+        that chords across finely sampled curves have room.
+
+    Returns
+    -------
+    list of (m, 2) float64 arrays
+        Closed paths, mm, counter-clockwise, first point not repeated. Outside: one
+        path, enclosing the ring. Inside: one path per part of the region that the
+        tool can reach (a waist narrower than the tool splits it), each enclosed by the
+        ring. Use :func:`oriented` for the cutting direction.
+
+    Raises
+    ------
+    InvalidInputError
+        If the ring is not a simple polygon of at least three points, a value is out of
+        range, or (inside) the ring is smaller than the tool.
+
+    Notes
+    -----
+    The tool centre may not come closer than r to the ring, so it must stay out of
+    ``N(r)``, the set of points within r of the ring. The path is built as the boundary
+    of a union B of polygons: for every edge a rectangle reaching r0 to either side, for
+    every vertex a polygon circumscribed about the circle of radius r0 (its sides touch
+    that circle, its corners are at most ``r + 0.8 tolerance`` away, and the directions
+    of the adjacent edges' normals are among the touching points, so the rectangles
+    continue straight into it); r0 = r, or ``r + tolerance / 4`` with
+    ``min_segment_mm > 0``. Then ``N(r) <= B <= N(r + tolerance)`` as sets, and a point
+    on the boundary of the union of B and P (outside; P is the region the ring
+    encloses) or of ``P - B`` (inside) lies in the interior of neither, so its distance
+    to the ring is at least r and at most ``r + tolerance``. That holds along whole
+    segments, since they are pieces of the polygons' sides. An arc step spans at most
+    ``2 acos(r0 / (r + 0.8 tolerance))``.
+
+    A vertex is merged away only after checking the new segment exactly: its distance
+    to the ring (``shapely.distance``, exact for segments) is at least r, and it lies
+    inside a second union of polygons that is itself inside ``N(r + tolerance)``.
+
+    Outside, material enclosed by the ring's own folds (an inlet narrower than the tool
+    whose mouth closes) is not reached; inside, corners sharper than the tool and waists
+    narrower than it leave material, as any round tool does.
+
+    Examples
+    --------
+    >>> square = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
+    >>> [path] = tool_path(square, 1.0, outside=False)
+    >>> np.round(np.sort(path, axis=0)[[0, -1]], 6).tolist()
+    [[1.0, 1.0], [9.0, 9.0]]
+    >>> [path] = tool_path(square, 1.0, outside=True)
+    >>> d = shapely.distance(shapely.points(path), LinearRing(square))
+    >>> bool(d.min() >= 1.0 - 1e-9 and d.max() <= 1.01)
+    True
+    """
+    points = _as_ring(ring)
+    r = _positive("radius_mm", radius_mm)
+    tol = _positive("tolerance_mm", tolerance_mm)
+    if tol < _MIN_TOLERANCE_MM:
+        raise InvalidInputError(
+            f"tool_path: tolerance_mm = {tol:g}: must be >= {_MIN_TOLERANCE_MM:g} mm"
+        )
+    min_seg = float(min_segment_mm)
+    if not math.isfinite(min_seg) or min_seg < 0:
+        raise InvalidInputError(
+            f"tool_path: min_segment_mm = {min_segment_mm!r}: must be a number >= 0"
+        )
+    base = r + (0.25 * tol if min_seg > 0 else 0.0)
+    reach = r + 0.8 * tol
+    polygon = Polygon(points)
+    band = shapely.union_all(_band_pieces(points, base, reach))
+    if outside:
+        region = shapely.union(polygon, band)
+        biggest = max(shapely.get_parts(region), key=lambda p: p.area)
+        rings = [np.asarray(biggest.exterior.coords)]
+        if len(biggest.interiors):
+            log.debug(
+                "tool_path: %d pockets outside the ring are closed to the tool",
+                len(biggest.interiors),
+            )
+    else:
+        region = shapely.difference(polygon, band)
+        rings = [
+            np.asarray(ring_.coords)
+            for part in shapely.get_parts(region)
+            if part.area > 0
+            for ring_ in (part.exterior, *part.interiors)
+        ]
+        if not rings:
+            raise InvalidInputError(_too_small_message(polygon, r, reach))
+    ring_line = LinearRing(points)
+    upper = None
+    if min_seg > 0:
+        upper = shapely.union_all(_band_pieces(points, r + 0.9 * tol, r + tol))
+        shapely.prepare(upper)
+    paths = []
+    for coords in rings:
+        path = _simplify(coords[:-1], ring_line, r, None, 0.0)
+        if upper is not None:
+            merged = _simplify(path, ring_line, r, upper, min_seg)
+            if _still_fits(merged, polygon, outside):
+                path = merged
+            else:
+                log.warning("tool_path: merging short segments failed; kept them all")
+        if len(path) >= 3:
+            paths.append(path if signed_area(path) > 0 else path[::-1].copy())
+    if not paths:
+        raise InvalidInputError(_too_small_message(polygon, r, reach))
+    log.debug(
+        "tool_path: r = %g mm, %s, %d path(s), %d vertices",
+        r,
+        "outside" if outside else "inside",
+        len(paths),
+        sum(len(p) for p in paths),
+    )
+    return paths
+
+
+def circle_path_radius(hole_diameter_mm: float, tool_diameter_mm: float) -> float:
+    """Radius of the tool-centre circle that cuts a round hole, mm (exact).
+
+    Parameters
+    ----------
+    hole_diameter_mm : float
+        Diameter of the finished hole, mm, > 0.
+    tool_diameter_mm : float
+        Diameter of the tool (or the kerf), mm, > 0.
+
+    Returns
+    -------
+    float
+        ``(hole - tool) / 2``; 0 when they are equal (a plunge cuts the hole).
+
+    Raises
+    ------
+    InvalidInputError
+        If a diameter is not a number > 0 or the hole is smaller than the tool.
+
+    Examples
+    --------
+    >>> circle_path_radius(8.0, 3.175)
+    2.4125
+    """
+    hole = _positive("hole_diameter_mm", hole_diameter_mm)
+    tool = _positive("tool_diameter_mm", tool_diameter_mm)
+    if hole < tool:
+        raise InvalidInputError(
+            f"circle_path_radius: the hole (diameter {hole:g} mm) is smaller than the "
+            f"tool (diameter {tool:g} mm); use a tool of at most {hole:g} mm"
+        )
+    return 0.5 * (hole - tool)
+
+
+def oriented(path: np.ndarray, climb: bool, outside: bool) -> np.ndarray:
+    """The closed path run in the direction of climb or conventional milling.
+
+    For a router bit spinning clockwise seen from above (M3), the cutting edge at the
+    wall moves against the tool's travel, which is climb milling, when the finished
+    wall is on the right of the travel:
+
+    ============  ==================  ==========================
+    contour       climb               conventional
+    ============  ==================  ==========================
+    outside       clockwise           counter-clockwise
+    inside        counter-clockwise   clockwise
+    ============  ==================  ==========================
+
+    A laser has no preferred direction.
+
+    Parameters
+    ----------
+    path : (m, 2) array_like of float
+        Closed path, mm, first point not repeated.
+    climb : bool
+        True for climb milling, False for conventional.
+    outside : bool
+        True if the path runs outside the part (an outline), False inside (a hole).
+
+    Returns
+    -------
+    (m, 2) float64
+        A new array, the same points starting at the same point, reversed if needed.
+
+    Examples
+    --------
+    >>> square = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    >>> oriented(square, climb=True, outside=True)[:2].tolist()
+    [[0.0, 0.0], [0.0, 1.0]]
+    """
+    points = np.array(path, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 2 or len(points) < 3:
+        raise InvalidInputError(
+            f"oriented: path must be (m, 2) with m >= 3, got shape {points.shape}"
+        )
+    want_clockwise = climb == outside
+    if (signed_area(points) < 0) == want_clockwise:
+        return points
+    return np.roll(points[::-1], 1, axis=0)
+
+
+# -- construction ------------------------------------------------------------------------
+
+
+def _band_pieces(points: np.ndarray, inner: float, outer: float) -> list[Polygon]:
+    """Polygons whose union B has ``N(inner) <= B <= N(outer)`` (as sets) about the ring.
+
+    One rectangle per edge (half-width ``inner``) and one polygon per vertex,
+    circumscribed about the circle of radius ``inner`` with corners at most ``outer``
+    from the vertex; it touches the circle at the adjacent edges' normal directions.
+    """
+    edges = np.roll(points, -1, axis=0) - points
+    lengths = np.hypot(edges[:, 0], edges[:, 1])
+    normals = np.column_stack([edges[:, 1], -edges[:, 0]]) / lengths[:, None]
+    offset = inner * normals
+    nxt = np.roll(points, -1, axis=0)
+    rectangles = np.stack(
+        [points + offset, nxt + offset, nxt - offset, points - offset], axis=1
+    )
+    pieces = list(shapely.polygons(rectangles))
+    max_step = min(2.0 * math.acos(inner / outer), _MAX_STEP_RAD)
+    normal_angle = np.arctan2(normals[:, 1], normals[:, 0])
+    for k, centre in enumerate(points):
+        a, b = normal_angle[k - 1], normal_angle[k]
+        touch = np.mod([a, b, a + np.pi, b + np.pi], 2 * np.pi)
+        pieces.append(Polygon(centre + _circumscribed(touch, inner, max_step)))
+    return pieces
+
+
+def _circumscribed(touch_rad: np.ndarray, radius: float, max_step: float) -> np.ndarray:
+    """Corners of a polygon about the circle (centre 0) touching it at ``touch_rad``.
+
+    The gaps between the given directions are split evenly into steps of at most
+    ``max_step``; a side touching at t and t + s has its corner at angle t + s/2 and
+    distance ``radius / cos(s / 2)``.
+    """
+    angles = np.sort(np.mod(touch_rad, 2 * np.pi))
+    gaps = np.diff(np.append(angles, angles[0] + 2 * np.pi))
+    keep = gaps > 1e-12
+    angles, gaps = angles[keep], gaps[keep]
+    if len(angles) == 0:  # all the same direction
+        angles, gaps = angles[:1], np.array([2 * np.pi])
+    touches = []
+    for start, gap in zip(angles, gaps, strict=True):
+        n_steps = max(1, math.ceil(gap / max_step))
+        touches.append(start + gap * np.arange(n_steps) / n_steps)
+    t = np.concatenate(touches)
+    step = np.diff(np.append(t, t[0] + 2 * np.pi))
+    middle = t + 0.5 * step
+    distance = radius / np.cos(0.5 * step)
+    return distance[:, None] * np.column_stack([np.cos(middle), np.sin(middle)])
+
+
+def _simplify(
+    path: np.ndarray,
+    ring_line: LinearRing,
+    radius: float,
+    upper: shapely.Geometry | None,
+    min_segment: float,
+) -> np.ndarray:
+    """Drop vertices that are collinear or end a segment shorter than ``min_segment``.
+
+    A collinear vertex (within ``_COLLINEAR_MM`` of the chord of its neighbours) goes
+    if the chord is at least ``radius`` from the ring. A segment b-c shorter than
+    ``min_segment`` (a before b, d after c) joins the shorter of its neighbours: c goes
+    if b-d is valid, or b if a-c is; failing both it shrinks to its midpoint m if a-m
+    and m-d are valid. Growing the shortest chord first leaves slack for the remainder
+    at the end of a closed curve. Then every vertex whose chord is valid goes (fewer
+    blocks to stream; no segment gets shorter). A segment is valid if it is at least
+    ``radius`` from the ring and covered by ``upper`` (a region within r + tolerance of
+    the ring).
+    """
+    pts = np.array(path, dtype=np.float64)
+    step = np.roll(pts, -1, axis=0) - pts
+    pts = pts[np.hypot(step[:, 0], step[:, 1]) > 0]
+    n = len(pts)
+    prev = np.roll(np.arange(n), 1)
+    nxt = np.roll(np.arange(n), -1)
+    alive = np.ones(n, dtype=bool)
+    n_alive = n
+
+    def valid(p: np.ndarray, q: np.ndarray, check_upper: bool = True) -> bool:
+        chord = LineString([p, q])
+        if shapely.distance(chord, ring_line) < radius - _LOWER_SLACK_MM:
+            return False
+        return not check_upper or (upper is not None and upper.covers(chord))
+
+    def remove(b: int) -> None:
+        nonlocal n_alive
+        alive[b] = False
+        n_alive -= 1
+        a, c = prev[b], nxt[b]
+        nxt[a], prev[c] = c, a
+        queue.extend((a, c))
+
+    queue = deque(range(n))
+    while queue and n_alive > 3:
+        b = queue.popleft()
+        if not alive[b]:
+            continue
+        a, c = prev[b], nxt[b]
+        d = nxt[c]
+        pa, pb, pc, pd = pts[a], pts[b], pts[c], pts[d]
+        if _point_segment_distance(pb, pa, pc) <= _COLLINEAR_MM:
+            if valid(pa, pc, check_upper=False):
+                remove(b)
+            continue
+        if np.hypot(*(pc - pb)) >= min_segment or n_alive <= 4:
+            continue
+        # the short segment b-c: lengthen it by the shorter of its neighbours
+        options = sorted(
+            [(np.hypot(*(pd - pb)), c, pb, pd), (np.hypot(*(pc - pa)), b, pa, pc)],
+            key=lambda option: option[0],
+        )
+        for _, vertex, p, q in options:
+            if valid(p, q):
+                remove(vertex)
+                break
+        else:
+            middle = 0.5 * (pb + pc)
+            if valid(pa, middle) and valid(middle, pd):
+                pts[b] = middle
+                remove(c)
+                queue.append(b)
+    if min_segment > 0:  # then drop what is not needed: no segment gets shorter
+        queue = deque(np.flatnonzero(alive))
+        while queue and n_alive > 3:
+            b = queue.popleft()
+            if alive[b] and valid(pts[prev[b]], pts[nxt[b]]):
+                remove(b)
+    start = int(np.flatnonzero(alive)[0])
+    order = [start]
+    while (k := nxt[order[-1]]) != start:
+        order.append(k)
+    return pts[order]
+
+
+def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    ab = b - a
+    denom = float(ab @ ab)
+    t = 0.0 if denom == 0 else min(1.0, max(0.0, float((p - a) @ ab) / denom))
+    return float(np.hypot(*(p - a - t * ab)))
+
+
+def _still_fits(path: np.ndarray, polygon: Polygon, outside: bool) -> bool:
+    """Whether a merged path is still a simple ring on the right side of the polygon."""
+    if len(path) < 3 or not LinearRing(path).is_simple:
+        return False
+    inside_of_path = Polygon(path)
+    if outside:
+        return bool(inside_of_path.contains(polygon))
+    return bool(polygon.contains(inside_of_path))
+
+
+# -- input checks ------------------------------------------------------------------------
+
+
+def _as_ring(ring: np.ndarray) -> np.ndarray:
+    points = np.array(ring, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 2:
+        raise InvalidInputError(f"tool_path: ring must be (n, 2), got {points.shape}")
+    if not np.isfinite(points).all():
+        raise InvalidInputError("tool_path: ring has non-finite coordinates")
+    step = np.roll(points, -1, axis=0) - points
+    points = points[np.hypot(step[:, 0], step[:, 1]) > 0]  # repeated points
+    if len(points) < 3:
+        raise InvalidInputError(
+            f"tool_path: ring has {len(points)} distinct points; expected >= 3"
+        )
+    polygon = Polygon(points)
+    if not polygon.is_valid or polygon.area <= 0:
+        raise InvalidInputError(
+            "tool_path: ring is not a simple polygon "
+            f"({shapely.is_valid_reason(polygon)}, area {polygon.area:g} mm^2)"
+        )
+    return points
+
+
+def _positive(name: str, value: float) -> float:
+    number = float(value)
+    if not math.isfinite(number) or number <= 0:
+        raise InvalidInputError(f"{name} = {value!r}: must be a number > 0 (mm)")
+    return number
+
+
+def _too_small_message(polygon: Polygon, radius: float, reach: float) -> str:
+    widest = shapely.maximum_inscribed_circle(polygon, 1e-4 * math.sqrt(polygon.area))
+    return (
+        f"tool_path: the ring (inside cut, area {polygon.area:.4g} mm^2) is smaller "
+        f"than the tool (diameter {2 * radius:g} mm): the widest circle in it has "
+        f"diameter {2 * widest.length:.4g} mm, and no tool-centre path fits "
+        f"(a path needs a circle of diameter up to {2 * reach:.4g} mm)"
+    )

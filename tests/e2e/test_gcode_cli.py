@@ -1,0 +1,162 @@
+"""fabkit gcode: every program passes the dry run and cuts the designed parts."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+import shapely
+
+from fabkit.cli import main
+from fabkit.fab.material import load_material
+from fabkit.gcode.interpreter import interpret
+from fabkit.gcode.machine import load_machine
+from fabkit.gcode.parser import parse_program
+from fabkit.gcode.simulate import simulate
+from fabkit.pipeline import designed_parts_of_dxf, verify_program
+
+JOBS = {
+    "router": ("plywood-6mm", "generic-router-800"),
+    "laser": ("plywood-3mm", "diode-laser-400"),
+}
+
+
+@pytest.fixture(scope="module", params=sorted(JOBS))
+def job(request, tmp_path_factory):
+    material, machine = JOBS[request.param]
+    out = tmp_path_factory.mktemp(f"gcode-{request.param}")
+    argv = ["design", "--sites", "24", "--size", "400", "--no-picture", "-o", str(out)]
+    assert main(argv) == 0
+    assert main(["parts", str(out), "--material", material, "--no-picture"]) == 0
+    assert main(["gcode", str(out), "--machine", machine]) == 0
+    return out, load_material(material), load_machine(machine)
+
+
+def programs(out):
+    doc = json.loads((out / "parts.json").read_text())
+    return doc, [out / "sheets" / f"sheet-{s['number']:02d}.nc" for s in doc["sheets"]]
+
+
+def test_every_sheet_passes_the_dry_run_inside_the_travel(job):
+    out, material, machine = job
+    _, files = programs(out)
+    assert files
+    assert all(f.is_file() for f in files)
+    low, high = (np.asarray(b) for b in machine.machine_bounds)
+    for f in files:
+        text = f.read_text()
+        sim = simulate(text, machine)
+        assert sim.ok, [str(e) for e in sim.errors]
+        lo, hi = sim.machine_extents
+        assert (lo >= low - 1e-9).all()
+        assert (hi <= high + 1e-9).all()
+        lines = text.splitlines()
+        assert max(len(line) for line in lines) < 80
+        assert not re.search(r"G4[12]\b|G8[1-9]\b|M6\b", text)
+        if machine.is_laser:
+            assert not re.search(r"\bZ-?\d", text)  # no Z moves
+            assert "M4" in text
+            s_values = [float(v) for v in re.findall(r"S(\d+(?:\.\d+)?)", text)]
+            assert max(s_values) <= machine.s_max
+        else:
+            # rapids only at the safe height (or straight up or down to it)
+            z = None
+            for block in parse_program(text)[0]:
+                zw = block.word("Z")
+                if block.g and 0 in block.g and block.word("X") is not None:
+                    assert z is not None
+                    assert z >= material.router.safe_z_mm - 1e-9
+                if zw is not None:
+                    z = zw
+
+
+def test_the_cut_matches_every_designed_part_and_hole(job):
+    out, material, machine = job
+    _doc, files = programs(out)
+    for f in files:
+        sim = simulate(f.read_text(), machine)
+        dxf = f.with_suffix(".dxf")
+        if machine.is_laser:
+            check = verify_program(
+                sim, dxf, tool_diameter_mm=material.laser.kerf_mm, thickness_mm=None
+            )
+        else:
+            cut = material.router
+            tab_level = material.thickness - cut.tab_height_mm
+            check = verify_program(
+                sim, dxf, tool_diameter_mm=cut.tool_diameter_mm, thickness_mm=tab_level
+            )
+        assert not check.problems, check.problems
+        assert check.worst_mm is not None
+        assert check.worst_mm <= 0.02
+        assert {c.part_id for c in check.parts} == set(designed_parts_of_dxf(dxf))
+
+
+def test_router_tabs_hold_the_parts_in_the_sheet(job):
+    out, material, machine = job
+    if machine.is_laser or not material.router.tab_count:
+        pytest.skip("tabs are for routers")
+    _, files = programs(out)
+    sim = simulate(files[0].read_text(), machine)
+    check = verify_program(
+        sim,
+        files[0].with_suffix(".dxf"),
+        tool_diameter_mm=material.router.tool_diameter_mm,
+        thickness_mm=material.thickness,
+    )
+    assert check.not_freed  # through the full thickness only between the tabs
+
+
+def test_every_label_stroke_is_engraved_inside_its_part(job):
+    out, material, machine = job
+    doc, files = programs(out)
+    for f in files:
+        number = int(f.stem.split("-")[1])
+        outlines = [
+            shapely.Polygon(o)
+            for o, _ in designed_parts_of_dxf(f.with_suffix(".dxf")).values()
+        ]
+        union = shapely.union_all(outlines)
+        program = interpret(
+            parse_program(f.read_text())[0], laser_mode=machine.is_laser
+        )
+        engraved = []
+        for m in program.motions:
+            if m.kind != "linear":
+                continue
+            if machine.is_laser:
+                is_engraving = (
+                    0 < m.power < machine.s_max * material.laser.cut_power_pct / 100
+                )
+            else:
+                is_engraving = (
+                    abs(m.end[2] + material.router.engrave_depth_mm) < 1e-6
+                    and abs(m.start[2] - m.end[2]) < 1e-9
+                )
+            if is_engraving:
+                engraved.append(shapely.LineString([m.start[:2], m.end[:2]]))
+        labelled = [
+            p for p in doc["parts"] if p["sheet"] == number and p["engraving_mm"]
+        ]
+        assert engraved or not labelled
+        for line in engraved:
+            assert union.buffer(1e-6).contains(line)
+
+
+def test_travel_is_optimised_and_reported(job, capsys):
+    out, _material, machine = job
+    assert main(["gcode", str(out), "--machine", machine.name]) == 0
+    text = capsys.readouterr().out
+    assert re.search(r"sheet-01\.nc: \d+ lines", text)
+    assert "shorter than in part order" in text
+
+
+def test_wrong_machine_or_material_is_one_clear_line(job, capsys):
+    out, _material, machine = job
+    other = "diode-laser-400" if not machine.is_laser else "generic-router-800"
+    assert main(["gcode", str(out), "--machine", other]) == 1
+    err = capsys.readouterr().err
+    assert "profile but" in err
+    assert "\n" not in err.strip()
