@@ -278,7 +278,7 @@ def router_program(
                 z = 0.0
                 while z > -through + 1e-9:
                     z = max(z - pitch, -through)
-                    helix_feed = round(cut.feed_mm_min)
+                    helix_feed = round(cut.plunge_mm_min)  # entering: the plunge feed
                     w(f"{arc} X{sx:.3f} Y{sy:.3f} Z{z:.3f} I{-rc:.3f} J0 F{helix_feed}")
                 w(f"{arc} X{sx:.3f} Y{sy:.3f} I{-rc:.3f} J0 F{round(cut.feed_mm_min)}")
             w(f"G0 Z{cut.safe_z_mm:.3f}")
@@ -352,7 +352,7 @@ def _outline(w: _Writer, path: np.ndarray, depths, cut, z_tab: float, r: float) 
             pts, at = _walk(path, s, s + ramp)
             zs = z_prev + (z - z_prev) * (at - s) / ramp
             for p, zz in zip(pts[1:], zs[1:], strict=True):
-                w(f"G1 {_xy(p)} Z{zz:.3f} F{feed}")
+                w(f"G1 {_xy(p)} Z{zz:.3f} F{round(cut.plunge_mm_min)}")  # ramp entry
             s += ramp
         else:
             w(f"G1 Z{z:.3f} F{round(cut.plunge_mm_min)}")

@@ -119,7 +119,9 @@ def tool_path(
 
     Outside, material enclosed by the ring's own folds (an inlet narrower than the tool
     whose mouth closes) is not reached; inside, corners sharper than the tool and waists
-    narrower than it leave material, as any round tool does.
+    narrower than it leave material, as any round tool does. A slot exactly as wide as
+    the tool (to rounding) may give a path that runs into it and back, touching itself
+    there; such a path is left as it is (no merging), the distances still hold.
 
     Examples
     --------
@@ -175,7 +177,9 @@ def tool_path(
     paths = []
     for coords in rings:
         path = _simplify(coords[:-1], ring_line, r, None, 0.0)
-        if upper is not None:
+        if upper is not None and not LinearRing(path).is_simple:
+            log.debug("tool_path: the path touches itself; short segments kept")
+        elif upper is not None:
             merged = _simplify(path, ring_line, r, upper, min_seg)
             if _still_fits(merged, polygon, outside):
                 path = merged
@@ -343,8 +347,8 @@ def _simplify(
     ``min_segment`` (a before b, d after c) joins the shorter of its neighbours: c goes
     if b-d is valid, or b if a-c is; failing both it shrinks to its midpoint m if a-m
     and m-d are valid. Growing the shortest chord first leaves slack for the remainder
-    at the end of a closed curve. Then every vertex whose chord is valid goes (fewer
-    blocks to stream; no segment gets shorter). A segment is valid if it is at least
+    at the end of a closed curve. Then every vertex goes whose chord is valid and at
+    least ``min_segment`` long (fewer blocks to stream). A segment is valid if it is at least
     ``radius`` from the ring and covered by ``upper`` (a region within r + tolerance of
     the ring).
     """
@@ -404,7 +408,10 @@ def _simplify(
         queue = deque(np.flatnonzero(alive))
         while queue and n_alive > 3:
             b = queue.popleft()
-            if alive[b] and valid(pts[prev[b]], pts[nxt[b]]):
+            if not alive[b]:
+                continue
+            pa, pc = pts[prev[b]], pts[nxt[b]]
+            if np.hypot(*(pc - pa)) >= min_segment and valid(pa, pc):
                 remove(b)
     start = int(np.flatnonzero(alive)[0])
     order = [start]

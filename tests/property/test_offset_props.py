@@ -143,6 +143,19 @@ def distance_range(
     return min(exact_min, float(dist.min())), float(dist.max())
 
 
+def enclosed(path: np.ndarray) -> shapely.Geometry:
+    """The region the path encloses; the path must not cross itself.
+
+    It is a simple ring, except where a slot is exactly as wide as the tool (to
+    rounding): there it may run in and back, touching itself but adding no area.
+    """
+    if LinearRing(path).is_simple:
+        return Polygon(path)
+    region = shapely.make_valid(Polygon(path))
+    assert abs(abs(signed_area(path)) - region.area) <= 1e-9 * max(1.0, region.area)
+    return region
+
+
 def check_paths(paths, ring, r, tol, outside, boundary=None) -> None:
     boundary = LinearRing(ring) if boundary is None else boundary
     region = Polygon(ring)
@@ -151,11 +164,10 @@ def check_paths(paths, ring, r, tol, outside, boundary=None) -> None:
         assert path.shape == (len(path), 2)
         assert len(path) >= 3
         assert not np.array_equal(path[0], path[-1])
-        assert LinearRing(path).is_simple
+        inner = enclosed(path)
         lo, hi = distance_range(path, boundary, spacing)
         assert lo >= r - LOWER_SLACK_MM, f"gouge: {r - lo:.3g} mm"
         assert hi <= r + tol, f"too far: {hi - r:.4g} mm > tolerance {tol}"
-        inner = Polygon(path)
         if outside:
             assert inner.contains(region)
         else:
@@ -165,7 +177,7 @@ def check_paths(paths, ring, r, tol, outside, boundary=None) -> None:
     else:
         for i, p in enumerate(paths):
             for q in paths[i + 1 :]:
-                assert not Polygon(p).intersects(Polygon(q))
+                assert not enclosed(p).intersects(enclosed(q))
 
 
 def is_collapsed(path: np.ndarray) -> bool:
@@ -229,7 +241,7 @@ def test_part_with_holes_keeps_distance_to_every_edge(shape, r, tol):
         for path in hole_paths:
             lo, _ = distance_range(path, part.boundary, r)
             assert lo >= r - LOWER_SLACK_MM
-            assert not Polygon(path).intersects(part)  # cuts only the hole
+            assert not enclosed(path).intersects(part)  # cuts only the hole
 
 
 @at_most(100)

@@ -258,3 +258,26 @@ def test_climb_on_an_outline_moves_the_cutting_edge_against_the_travel():
     edge_velocity = np.array([to_wall[1], -to_wall[0]])  # (-z) x to_wall
     assert travel[0] < 0
     assert edge_velocity @ travel < 0
+
+
+@pytest.mark.parametrize("slot_mm", [1.0, 2.0 - 1e-12, 2.0, 2.0 + 1e-12, 3.0])
+@pytest.mark.parametrize("min_segment_mm", [0.0, 0.125])
+def test_a_slot_about_as_wide_as_the_tool_keeps_the_distances(slot_mm, min_segment_mm):
+    # a U: two prongs 10 mm long with a slot between them, tool diameter 2 mm
+    u = np.array(
+        [[0, 0], [6 + slot_mm, 0], [6 + slot_mm, 13], [3 + slot_mm, 13],
+         [3 + slot_mm, 3], [3, 3], [3, 13], [0, 13]],
+        dtype=float,
+    )  # fmt: skip
+    r, tol = 1.0, 0.01
+    [path] = tool_path(
+        u, r, outside=True, tolerance_mm=tol, min_segment_mm=min_segment_mm
+    )
+    d = distances(path, u)
+    assert d.min() >= r - 1e-9
+    assert d.max() <= r + tol
+    assert segment_minimum(path, u) >= r - 1e-9
+    x, y = path.T
+    in_slot = (x > 3) & (x < 3 + slot_mm) & (y > 3.5) & (y < 12)
+    if abs(slot_mm - 2.0) > 1e-6:  # at exactly 2r it may or may not go in and back
+        assert in_slot.any() == (slot_mm > 2.0)

@@ -1,0 +1,103 @@
+"""The router and laser programs of one small sheet, read back by the interpreter."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from fabkit.errors import InvalidInputError
+from fabkit.fab.cam import SheetPart, laser_program, router_program
+from fabkit.fab.material import load_material
+from fabkit.fab.part import signed_area
+from fabkit.gcode.interpreter import interpret
+from fabkit.gcode.machine import load_machine
+from fabkit.gcode.parser import parse_program
+
+ROUTER = load_machine("generic-router-800")
+LASER = load_machine("diode-laser-400")
+SQUARE = np.array([[50.0, 50.0], [150.0, 50.0], [150.0, 110.0], [50.0, 110.0]])
+PART = SheetPart(
+    "B1", SQUARE, ((80.0, 80.0, 5.0),), (np.array([[60, 60], [90, 60.0]]),)
+)
+
+
+def motions(program, laser=False):
+    return interpret(parse_program(program.text)[0], laser_mode=laser).motions
+
+
+@pytest.mark.parametrize("climb", [False, True])
+def test_router_passes_tabs_ramps_and_direction(climb):
+    material = load_material("plywood-6mm")
+    cut = dataclasses.replace(material.router, climb=climb)
+    material = dataclasses.replace(material, router=cut)
+    program = router_program([PART], material, ROUTER, sheet=1, sheets=1)
+    ms = motions(program)
+    through = material.thickness + cut.breakthrough_mm
+    z_tab = -(material.thickness - cut.tab_height_mm)
+    deepest = min(min(m.start[2], m.end[2]) for m in ms)
+    assert deepest == pytest.approx(-through)
+    # outline passes: the XY-moving cuts at constant Z outside the hole and label
+    outline = [
+        m
+        for m in ms
+        if m.kind == "linear"
+        and m.start[2] == m.end[2]
+        and m.end[2] < -cut.engrave_depth_mm - 1e-9
+        and not (55 < m.end[0] < 145 and 55 < m.end[1] < 105)
+    ]
+    levels = sorted({round(m.end[2], 6) for m in outline} - {round(z_tab, 6)})
+    steps = np.diff([0.0, *sorted(-z for z in levels)])
+    assert (steps <= cut.step_down_mm + 1e-9).all()
+    assert len(levels) == int(np.ceil(through / cut.step_down_mm - 1e-9))
+    # tabs: on every pass below the tab height, tab_count lifts to the tab height
+    lifts = [m for m in ms if m.kind == "linear" and m.end[2] == pytest.approx(z_tab)]
+    deep_passes = sum(1 for z in levels if z < z_tab - 1e-9)
+    assert len([m for m in lifts if m.start[2] < z_tab]) == cut.tab_count * deep_passes
+    # ramped entries at the plunge feed: moves that go down while moving sideways
+    ramps = [
+        m
+        for m in ms
+        if m.kind == "linear"
+        and m.end[2] < m.start[2] - 1e-9
+        and np.hypot(m.end[0] - m.start[0], m.end[1] - m.start[1]) > 1e-9
+    ]
+    assert ramps
+    assert all(m.feed_mm_min == pytest.approx(cut.plunge_mm_min) for m in ramps)
+    # direction: conventional runs an outline counter-clockwise, climb clockwise
+    first_pass = [m for m in outline if m.end[2] == pytest.approx(levels[-1])]
+    loop = np.array([m.end[:2] for m in first_pass])
+    assert (signed_area(loop) > 0) == (not climb)
+    # holes: a circle inside, cut the other way round
+    arcs = [m for m in ms if m.kind == "arc"]
+    assert arcs
+    assert all(m.clockwise == (not climb) for m in arcs)
+    r_path = np.hypot(arcs[-1].end[0] - 80.0, arcs[-1].end[1] - 80.0)
+    assert r_path == pytest.approx(2.5 - cut.tool_diameter_mm / 2, abs=1e-3)
+
+
+def test_a_hole_smaller_than_the_tool_names_its_part():
+    material = load_material("plywood-6mm")
+    tiny = SheetPart("B7", SQUARE, ((80.0, 80.0, 2.0),))
+    with pytest.raises(InvalidInputError, match="part B7"):
+        router_program([tiny], material, ROUTER, sheet=1, sheets=1)
+
+
+def test_laser_program_powers_and_no_z():
+    material = load_material("plywood-3mm")
+    cut = material.laser
+    program = laser_program([PART], material, LASER, sheet=1, sheets=1)
+    assert " Z" not in program.text
+    ms = motions(program, laser=True)
+    assert all(m.laser for m in ms)
+    firing = [m for m in ms if m.kind != "rapid" and m.power > 0]
+    powers = sorted({m.power for m in firing})
+    assert powers == [
+        round(LASER.s_max * cut.engrave_power_pct / 100),
+        round(LASER.s_max * cut.cut_power_pct / 100),
+    ]
+    # every outline and hole is cut cut_passes times
+    holes = [m for m in ms if m.kind == "arc"]
+    assert len(holes) == cut.cut_passes
+    assert ("M8" in program.text) == cut.air_assist
