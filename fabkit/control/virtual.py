@@ -1,0 +1,824 @@
+r"""A virtual GRBL 1.1 controller on a pseudo terminal, for tests and rehearsal.
+
+:class:`VirtualGrbl` opens a pty pair and answers on the master side the way a GRBL 1.1
+board answers on its USB serial port, so any sender (pyserial, ``fabkit stream
+--port /dev/pts/N``) can talk to it. What it models, from GRBL's documentation
+(``doc/markdown/interface.md``, ``commands.md``, ``settings.md``):
+
+- The serial receive buffer of :data:`RX_BUFFER_BYTES`: bytes that arrive while it is
+  full are dropped (counted in :attr:`VirtualGrbl.overflows`, logged as a warning:
+  the sender broke the character-counting rule). GRBL moves bytes from that buffer
+  into its line buffer whenever it is not waiting, so the buffer only fills while a
+  line waits for planner room or for the planner to empty.
+- Real-time bytes ``?`` ``!`` ``~`` and 0x18 are taken out of the stream at once and
+  never occupy the buffer (nor do the 1.1 extended real-time bytes 0x80-0xFF, which
+  are ignored).
+- A line ends at ``\n`` or ``\r`` (``\r\n`` is two lines, the empty one acked).
+  Every G-code line is checked with :func:`fabkit.gcode.parser.parse_line` and
+  :class:`fabkit.gcode.interpreter.Interpreter`; a rejected line gets ``error:N`` and
+  changes nothing.
+- The planner holds :data:`PLANNER_BLOCKS` blocks; a motion line is acked when all
+  of its blocks are in the planner, so acks come when GRBL's would. Blocks take
+  their planned time (:func:`fabkit.gcode.planner.plan`, per line) divided by the
+  speed multiplier. Lines GRBL synchronises on (G4, G10, G28.1/G30.1, G92, G43.1/G49,
+  a change of work coordinate system, coolant or spindle state, M0/M2/M30, ``$n=``
+  writes) wait for the planner to empty first; G4 is acked after its dwell.
+- States Idle, Run, Hold:1 / Hold:0, Alarm, Check; soft limits (ALARM:2 for a target
+  outside the travel $130-$132), ``$$ $# $G $I $N $C $X $H $n=value``.
+
+Nothing here imports :mod:`fabkit.control`'s other modules: the replies are formatted
+locally. Used by ``tests/e2e`` and by rehearsals of a job without a machine.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import fcntl
+import logging
+import math
+import os
+import select
+import struct
+import termios
+import threading
+import time
+import tty
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, fields
+
+from fabkit.errors import GCodeError, InvalidInputError
+from fabkit.gcode import codes
+from fabkit.gcode.interpreter import Interpreter
+from fabkit.gcode.machine import Machine
+from fabkit.gcode.parser import parse_line
+from fabkit.gcode.planner import plan
+from fabkit.gcode.program import Kinematics, Motion
+
+__all__ = [
+    "BANNER",
+    "PLANNER_BLOCKS",
+    "RX_BUFFER_BYTES",
+    "Faults",
+    "VirtualGrbl",
+]
+
+log = logging.getLogger(__name__)
+
+RX_BUFFER_BYTES = 128  # grbl/config.h RX_BUFFER_SIZE (default build)
+PLANNER_BLOCKS = 15  # grbl/planner.h BLOCK_BUFFER_SIZE 16, one kept free
+BANNER = "\r\nGrbl 1.1h ['$' for help]\r\n"
+VERSION = "1.1h.fabkit"
+UNLOCK_HINT = "[MSG:'$H'|'$X' to unlock]"
+
+RT_STATUS, RT_HOLD, RT_RESUME, RT_RESET = 0x3F, 0x21, 0x7E, 0x18  # ? ! ~ ctrl-x
+HOLD_DECEL_S = 0.05
+"""Time (before the speed multiplier) a feed hold takes to stop: Hold:1, then Hold:0."""
+POLL_S = 0.02
+"""The worker thread looks at the clock at least this often."""
+SOFT_LIMIT_TOL_MM = 1e-6
+
+ALARM_SOFT_LIMIT = 2
+ALARM_RESET_IN_MOTION = 3
+ERROR_BAD_SYSTEM_COMMAND = 3
+ERROR_NOT_IDLE = 8
+# settings GRBL keeps as integers (the rest are reported with three decimals)
+_INTEGER_SETTINGS = frozenset({0, 2, 3, 4, 5, 6, 10, 13, 20, 21, 22, 23, 32})
+_SYNC_G = frozenset({40, 100, 281, 301, 920, 921, 431, 490})
+_FLOW_M = frozenset({0, 2, 30})
+
+
+@dataclass(frozen=True, kw_only=True)
+class Faults:
+    """Misbehaviour to inject, by 1-based number of the received line (None: never).
+
+    Attributes
+    ----------
+    alarm_at_line : int or None
+        When this line arrives, raise ``ALARM:{alarm_code}`` instead of running it
+        (buffers flushed, machine locked until ``$X`` or ``$H``).
+    alarm_code : int
+        The alarm number for ``alarm_at_line`` (1, hard limit, by default).
+    disconnect_after : int or None
+        Answer this many lines; when the next one arrives, close the pty master
+        without answering it (the port reports an error).
+    drop_reply_at : int or None
+        Run this line but send no reply to it.
+    garble_reply_at : int or None
+        Run this line but corrupt its reply (first character replaced by ``#``).
+    """
+
+    alarm_at_line: int | None = None
+    alarm_code: int = 1
+    disconnect_after: int | None = None
+    drop_reply_at: int | None = None
+    garble_reply_at: int | None = None
+
+
+@dataclass(eq=False)
+class _Segment:
+    """One planner block: where it goes, how long it takes (s, already scaled)."""
+
+    start: tuple[float, float, float]
+    end: tuple[float, float, float]
+    duration_s: float
+    feed_mm_min: float
+    job: _Job
+    elapsed_s: float = 0.0
+
+
+@dataclass(eq=False)
+class _Job:
+    """A received line on its way through the planner."""
+
+    text: str
+    number: int
+    motions: list[Motion]
+    segments: collections.deque = field(default_factory=collections.deque)
+    sync_before: bool = False
+    sync_after: bool = False
+    queued: int = 0
+    done: int = 0
+    apply: Callable[[], None] | None = None
+    """A callable run when the line takes effect (after its sync), e.g. a setting."""
+
+
+def _speed_multiplier(speed: str | float) -> float:
+    if speed == "instant":
+        return math.inf
+    if speed == "realtime":
+        return 1.0
+    if isinstance(speed, str | bool):
+        raise InvalidInputError(
+            f"VirtualGrbl speed = {speed!r}: expected 'instant', 'realtime' or a "
+            "number > 0 (a multiplier of real time)"
+        )
+    value = float(speed)
+    if not value > 0:
+        raise InvalidInputError(
+            f"VirtualGrbl speed = {speed!r}: expected a multiplier > 0"
+        )
+    return value
+
+
+def _g_name(code: int) -> str:
+    return f"G{code // 10}" if code % 10 == 0 else f"G{code // 10}.{code % 10}"
+
+
+def _xyz(values) -> str:
+    return ",".join(f"{v:.3f}" for v in values).replace("-0.000", "0.000")
+
+
+def _setting_text(number: int, value: float) -> str:
+    if number in _INTEGER_SETTINGS:
+        return f"${number}={int(value)}"
+    return f"${number}={value:.3f}"
+
+
+class VirtualGrbl:
+    """A GRBL 1.1 controller simulated on a pseudo terminal.
+
+    Parameters
+    ----------
+    machine : Machine
+        The machine profile: its ``grbl_settings()`` are the initial ``$$``, its
+        travel the soft limits, its G54 origin the initial work offset.
+    speed : {"instant", "realtime"} or float, optional
+        How fast blocks execute: at once, in their planned time, or that many
+        times faster than real time (0.1 is ten times slower).
+    baud : int or None, optional
+        Limit the bytes taken from the port to ``baud / 10`` per second, like a
+        UART; None reads as fast as the pty delivers.
+    faults : Faults or mapping, optional
+        Misbehaviour to inject (see :class:`Faults`).
+
+    Attributes
+    ----------
+    port : str
+        The slave device (``/dev/pts/N``) to open with pyserial.
+    received : list of str
+        Every line received, as received (without its terminator).
+    executed : list of (str, list of Motion)
+        Every line whose motions finished executing, in order.
+    overflows : int
+        How many times bytes arrived while the receive buffer was full.
+    dropped_bytes : int
+        How many bytes were dropped because of that.
+
+    Examples
+    --------
+    >>> from fabkit.gcode.machine import load_machine
+    >>> with VirtualGrbl(load_machine("desktop-router-300")) as grbl:
+    ...     grbl.port.startswith("/dev/")
+    True
+    """
+
+    def __init__(
+        self,
+        machine: Machine,
+        *,
+        speed: str | float = "instant",
+        baud: int | None = None,
+        faults: Faults | Mapping[str, int] | None = None,
+    ) -> None:
+        self.machine = machine
+        self.multiplier = _speed_multiplier(speed)
+        if baud is not None and not (isinstance(baud, int) and baud > 0):
+            raise InvalidInputError(f"VirtualGrbl baud = {baud!r}: expected an int > 0")
+        self.baud = baud
+        if faults is None:
+            faults = Faults()
+        elif not isinstance(faults, Faults):
+            known = {f.name for f in fields(Faults)}
+            if unknown := sorted(set(faults) - known):
+                raise InvalidInputError(
+                    f"VirtualGrbl faults: {unknown} are not known; expected some of "
+                    f"{sorted(known)}"
+                )
+            faults = Faults(**faults)
+        self.faults = faults
+        self.settings: dict[int, float] = dict(machine.grbl_settings())
+        self.received: list[str] = []
+        self.executed: list[tuple[str, list[Motion]]] = []
+        self.overflows = 0
+        self.dropped_bytes = 0
+        self.failure: BaseException | None = None
+
+        self._master, self._slave = os.openpty()
+        tty.setraw(self._slave)
+        fcntl.ioctl(self._master, termios.TIOCPKT, struct.pack("i", 1))
+        os.set_blocking(self._master, False)
+        self.port = os.ttyname(self._slave)
+        self._closed = False
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+        self._rx = bytearray()  # GRBL's serial receive buffer
+        self._line = bytearray()  # GRBL's line buffer
+        self._overflowing = False
+        self._pending: _Job | None = None
+        self._queue: collections.deque[_Segment] = collections.deque()
+        self._pos = (0.0, 0.0, 0.0)  # machine position at the end of the last block
+        self._alarm = False
+        self._check = False
+        self._hold = False
+        self._hold_done_at = 0.0
+        self._fresh = True  # no line since the banner: a port flush means "connect"
+        self._tick = time.monotonic()
+        self._credit = 0.0
+        self._credit_tick = time.monotonic()
+        self._wcs = {540: tuple(machine.work_origin_mm)}
+        self._g28 = (0.0, 0.0, 0.0)
+        self._g30 = (0.0, 0.0, 0.0)
+        self._new_interpreter()
+
+    # ----------------------------------------------------------- lifecycle
+
+    def start(self) -> VirtualGrbl:
+        """Start answering on the port (writes the banner); returns ``self``."""
+        if self._thread is not None:
+            return self
+        self._write(BANNER)
+        self._thread = threading.Thread(
+            target=self._run, name=f"virtual-grbl {self.port}", daemon=True
+        )
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 2.0) -> None:
+        """Stop the worker thread and close the pty (idempotent)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            if self._thread.is_alive():
+                log.warning(
+                    "virtual GRBL on %s did not stop in %g s", self.port, timeout
+                )
+        self._close_master()
+        if self._slave >= 0:
+            with contextlib.suppress(OSError):
+                os.close(self._slave)
+            self._slave = -1
+
+    def __enter__(self) -> VirtualGrbl:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    @property
+    def state(self) -> str:
+        """The state as ``?`` reports it: Idle, Run, Hold:0, Hold:1, Alarm, Check."""
+        return self._state(time.monotonic())
+
+    @property
+    def position_mm(self) -> tuple[float, float, float]:
+        """The machine position now, mm (MPos)."""
+        return self._position()
+
+    # ------------------------------------------------------------- the loop
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set() and not self._closed:
+                if self.baud is not None and self._refill() < 1.0:
+                    # a UART delivers a byte every 10 bit times: wait for the next
+                    self._stop.wait(min(10.0 / self.baud, POLL_S))
+                    ready = False
+                else:
+                    timeout = self._wait_s()
+                    ready = bool(select.select([self._master], [], [], timeout)[0])
+                self._advance(time.monotonic())
+                if ready and not self._closed:
+                    self._read()
+                self._process()
+        except Exception as err:  # the thread must say why it died
+            self.failure = err
+            log.exception("virtual GRBL on %s stopped", self.port)
+
+    def _refill(self) -> float:
+        """Add the bytes the baud rate allows since the last call; the allowance."""
+        now = time.monotonic()
+        assert self.baud is not None
+        self._credit = min(
+            self._credit + (now - self._credit_tick) * self.baud / 10.0,
+            float(RX_BUFFER_BYTES),
+        )
+        self._credit_tick = now
+        return self._credit
+
+    def _wait_s(self) -> float:
+        wait = POLL_S
+        if self._queue and not self._hold:
+            head = self._queue[0]
+            wait = min(wait, max(head.duration_s - head.elapsed_s, 0.0))
+        return wait
+
+    def _read(self) -> None:
+        size = 4096
+        if self.baud is not None:
+            size = int(self._credit)
+            if size < 1:
+                return
+        try:
+            data = os.read(self._master, size + 1)
+        except BlockingIOError:
+            return
+        except OSError:
+            return  # no client on the slave side
+        if not data:
+            return
+        if data[0] != termios.TIOCPKT_DATA:
+            if data[0] & termios.TIOCPKT_FLUSHREAD and self._fresh:
+                # the client flushed its input on opening the port; a real board
+                # resets when the port opens (DTR), so it sees the banner anyway
+                self._write(BANNER)
+            return
+        payload = data[1:]
+        if self.baud is not None:
+            self._credit -= len(payload)
+        for byte in payload:
+            self._byte(byte)
+            self._process()
+
+    def _byte(self, byte: int) -> None:
+        if byte == RT_STATUS:
+            self._write(self._status() + "\r\n")
+        elif byte == RT_HOLD:
+            self._feed_hold()
+        elif byte == RT_RESUME:
+            self._resume()
+        elif byte == RT_RESET:
+            self._soft_reset()
+        elif byte >= 0x80:
+            log.debug("virtual GRBL: extended real-time byte 0x%02x ignored", byte)
+        elif len(self._rx) >= RX_BUFFER_BYTES:
+            self.dropped_bytes += 1
+            if not self._overflowing:
+                self._overflowing = True
+                self.overflows += 1
+                log.warning(
+                    "virtual GRBL on %s: serial receive buffer full (%d bytes); "
+                    "bytes dropped: the sender sent more than GRBL can hold",
+                    self.port,
+                    RX_BUFFER_BYTES,
+                )
+        else:
+            self._overflowing = False
+            self._rx.append(byte)
+
+    def _process(self) -> None:
+        """Move bytes from the receive buffer into lines, as GRBL's main loop does."""
+        while not self._closed:
+            if self._pending is not None:
+                if not self._feed_planner(self._pending):
+                    return
+                self._pending = None
+            if not self._rx:
+                return
+            byte = self._rx.pop(0)
+            if byte in (0x0A, 0x0D):
+                text = self._line.decode("ascii", "replace")
+                self._line.clear()
+                self._line_in(text)
+            else:
+                self._line.append(byte)
+
+    # ------------------------------------------------------------ execution
+
+    def _advance(self, now: float) -> None:
+        dt = max(now - self._tick, 0.0)
+        self._tick = now
+        if self._hold:
+            return
+        while self._queue:
+            head = self._queue[0]
+            left = head.duration_s - head.elapsed_s
+            if dt < left:
+                head.elapsed_s += dt
+                return
+            dt -= max(left, 0.0)
+            self._queue.popleft()
+            self._pos = head.end
+            job = head.job
+            job.done += 1
+            if job.done == job.queued and not job.segments and job.motions:
+                self.executed.append((job.text, job.motions))
+
+    def _position(self) -> tuple[float, float, float]:
+        try:
+            head = self._queue[0]
+        except IndexError:  # also read from other threads (position_mm)
+            return self._pos
+        f = head.elapsed_s / head.duration_s if head.duration_s > 0 else 0.0
+        f = min(max(f, 0.0), 1.0)
+        return tuple(a + (b - a) * f for a, b in zip(head.start, head.end, strict=True))
+
+    def _feed_planner(self, job: _Job) -> bool:
+        """Put ``job``'s blocks into the planner; True once it is acked."""
+        if job.sync_before:
+            if self._queue:
+                return False
+            job.sync_before = False
+            if job.apply is not None:
+                job.apply()
+        while job.segments and len(self._queue) < PLANNER_BLOCKS:
+            self._queue.append(job.segments.popleft())
+            job.queued += 1
+            self._advance(time.monotonic())
+        if job.segments:
+            return False
+        if job.sync_after and self._queue:
+            return False
+        self._reply(job.number, "ok")
+        return True
+
+    def _segments(self, job: _Job) -> None:
+        motions = job.motions
+        result = plan(motions, self._kinematics())
+        seg = result.segments
+        scale = 0.0 if math.isinf(self.multiplier) else 1.0 / self.multiplier
+        by_motion: dict[int, list[int]] = collections.defaultdict(list)
+        for k, index in enumerate(seg.motion_indices.tolist()):
+            by_motion[index].append(k)
+        for i, motion in enumerate(motions):
+            ks = by_motion.get(i)
+            if not ks:
+                job.segments.append(
+                    _Segment(
+                        motion.end,
+                        motion.end,
+                        float(result.durations_s[i]) * scale,
+                        0.0,
+                        job,
+                    )
+                )
+                continue
+            for k in ks:
+                job.segments.append(
+                    _Segment(
+                        tuple(seg.starts_mm[k].tolist()),
+                        tuple(seg.ends_mm[k].tolist()),
+                        float(seg.durations_s[k]) * scale,
+                        float(seg.nominal_mm_s[k]) * 60.0,
+                        job,
+                    )
+                )
+
+    # --------------------------------------------------------------- lines
+
+    def _line_in(self, text: str) -> None:
+        self.received.append(text)
+        self._fresh = False
+        number = len(self.received)
+        faults = self.faults
+        if faults.disconnect_after is not None and number > faults.disconnect_after:
+            log.info("virtual GRBL on %s: disconnecting (fault)", self.port)
+            self._close_master()
+        elif faults.alarm_at_line == number:
+            self._raise_alarm(faults.alarm_code)
+        else:
+            job = self._handle(text, number)
+            if job is not None and not self._feed_planner(job):
+                self._pending = job
+
+    def _handle(self, text: str, number: int) -> _Job | None:
+        """Run one line; a job that still has to reach the planner, or None."""
+        squeezed = "".join(text.split()).upper()
+        if squeezed.startswith("$"):
+            return self._system(squeezed, text, number)
+        try:
+            block = parse_line(text, number)
+        except GCodeError as err:
+            self._reply(number, f"error:{err.code}")
+            return None
+        if not (block.g or block.m or block.words):
+            return _Job(text, number, [])  # empty or comment: ok, for syncing
+        if self._alarm:
+            self._reply(number, f"error:{codes.SYSTEM_GC_LOCK}")
+            return None
+        it = self._interpreter
+        before = it.modal
+        try:
+            motions = it.execute(block)
+        except GCodeError as err:
+            self._reply(number, f"error:{err.code}")
+            return None
+        low, high = self._bounds()
+        for motion in motions:
+            if any(
+                not (lo - SOFT_LIMIT_TOL_MM <= v <= hi + SOFT_LIMIT_TOL_MM)
+                for lo, v, hi in zip(low, motion.end, high, strict=True)
+            ):
+                log.warning(
+                    "virtual GRBL: line %d %r goes to %s, outside the travel: ALARM:2",
+                    number,
+                    text,
+                    motion.end,
+                )
+                self._raise_alarm(ALARM_SOFT_LIMIT)
+                return None
+        if self._check:
+            return _Job(text, number, [])
+        after = it.modal
+        sync = (
+            bool(_SYNC_G.intersection(block.g))
+            or bool(_FLOW_M.intersection(block.m))
+            or before.spindle != after.spindle
+            or before.coolant != after.coolant
+            or before.coord_system != after.coord_system
+            or (
+                not self._laser
+                and after.spindle != 5
+                and before.spindle_speed != after.spindle_speed
+            )
+            or any(m.sync_before for m in motions)
+        )
+        job = _Job(
+            text,
+            number,
+            motions,
+            sync_before=sync,
+            sync_after=40 in block.g,
+        )
+        if motions:
+            self._segments(job)
+        return job
+
+    def _system(self, cmd: str, text: str, number: int) -> _Job | None:
+        """A ``$`` line (already without spaces, upper case)."""
+        reply = self._reply
+        idle_or_alarm = self._alarm or self._state(time.monotonic()) == "Idle"
+        if cmd == "$":
+            self._write(
+                "[HLP:$$ $# $G $I $N $x=val $Nx=line $J=line $SLP $C $X $H ~ ! ? "
+                "ctrl-x]\r\n"
+            )
+        elif cmd == "$$":
+            for key in sorted(self.settings):
+                self._write(_setting_text(key, self.settings[key]) + "\r\n")
+        elif cmd == "$I":
+            self._write(
+                f"[VER:{VERSION}:]\r\n[OPT:V,{PLANNER_BLOCKS},{RX_BUFFER_BYTES}]\r\n"
+            )
+        elif cmd == "$N":
+            self._write("$N0=\r\n$N1=\r\n")
+        elif cmd == "$G":
+            self._write(self._gc_report() + "\r\n")
+        elif cmd == "$#":
+            self._write(self._offsets_report())
+        elif cmd == "$X":
+            if self._alarm:
+                self._alarm = False
+                self._write("[MSG:Caution: Unlocked]\r\n")
+        elif cmd == "$H":
+            if not idle_or_alarm or self._check:
+                reply(number, f"error:{ERROR_NOT_IDLE}")
+                return None
+            self._alarm = False
+            self._pos = (0.0, 0.0, 0.0)
+            self._new_interpreter()
+        elif cmd == "$C":
+            if self._check:
+                self._write("[MSG:Disabled]\r\n")
+                reply(number, "ok")
+                self._soft_reset()
+                return None
+            if self._alarm or self._state(time.monotonic()) != "Idle":
+                reply(number, f"error:{ERROR_NOT_IDLE}")
+                return None
+            self._check = True
+            self._write("[MSG:Enabled]\r\n")
+        elif "=" in cmd and cmd[1:].split("=", 1)[0].isdigit():
+            key_text, value_text = cmd[1:].split("=", 1)
+            try:
+                value = float(value_text)
+            except ValueError:
+                reply(number, f"error:{codes.BAD_NUMBER_FORMAT}")
+                return None
+            if not math.isfinite(value) or value < 0:
+                reply(number, f"error:{codes.NEGATIVE_VALUE}")
+                return None
+            if self._hold:
+                reply(number, f"error:{ERROR_NOT_IDLE}")
+                return None
+            key = int(key_text)
+
+            def store(key: int = key, value: float = value) -> None:
+                self.settings[key] = value
+                if key == 32:
+                    self._laser = value != 0
+
+            return _Job(text, number, [], sync_before=True, apply=store)
+        else:
+            reply(number, f"error:{ERROR_BAD_SYSTEM_COMMAND}")
+            return None
+        reply(number, "ok")
+        return None
+
+    # ------------------------------------------------------ states, reports
+
+    def _state(self, now: float) -> str:
+        if self._alarm:
+            return "Alarm"
+        if self._check:
+            return "Check"
+        if self._hold:
+            return "Hold:0" if now >= self._hold_done_at else "Hold:1"
+        return "Run" if self._queue else "Idle"
+
+    def _status(self) -> str:
+        now = time.monotonic()
+        self._advance(now)
+        feed = self._queue[0].feed_mm_min if self._queue and not self._hold else 0.0
+        speed = self._interpreter.modal.spindle_speed
+        blocks = PLANNER_BLOCKS - len(self._queue)
+        free = RX_BUFFER_BYTES - len(self._rx)
+        return (
+            f"<{self._state(now)}|MPos:{_xyz(self._position())}|Bf:{blocks},{free}"
+            f"|FS:{feed:.0f},{speed:.0f}>"
+        )
+
+    def _gc_report(self) -> str:
+        m = self._interpreter.modal
+        words = [
+            _g_name(m.motion),
+            _g_name(m.coord_system),
+            _g_name(m.plane),
+            _g_name(m.units),
+            _g_name(m.distance),
+            _g_name(m.feed_mode),
+            f"M{m.spindle}",
+            f"M{m.coolant}",
+            f"T{m.tool}",
+            f"F{m.feed_rate:g}",
+            f"S{m.spindle_speed:g}",
+        ]
+        return "[GC:" + " ".join(words) + "]"
+
+    def _offsets_report(self) -> str:
+        st = self._interpreter.state
+        lines = [
+            f"[{_g_name(code)}:{_xyz(offset)}]"
+            for code, offset in sorted(st.work_offsets.items())
+        ]
+        lines += [
+            f"[G28:{_xyz(st.g28_position)}]",
+            f"[G30:{_xyz(st.g30_position)}]",
+            f"[G92:{_xyz(st.g92_offset)}]",
+            f"[TLO:{st.tool_length_offset:.3f}]",
+            "[PRB:0.000,0.000,0.000:0]",
+        ]
+        return "".join(line + "\r\n" for line in lines)
+
+    def _reply(self, number: int, reply: str) -> None:
+        if self.faults.drop_reply_at == number:
+            log.info("virtual GRBL: reply %r to line %d dropped (fault)", reply, number)
+            return
+        if self.faults.garble_reply_at == number:
+            log.info("virtual GRBL: reply %r to line %d garbled (fault)", reply, number)
+            reply = "#" + reply[1:]
+        self._write(reply + "\r\n")
+
+    # ------------------------------------------------ holds, resets, alarms
+
+    def _feed_hold(self) -> None:
+        if self._alarm or self._check or self._hold:
+            return
+        self._advance(time.monotonic())
+        self._hold = True
+        moving = bool(self._queue)
+        decel = 0.0 if math.isinf(self.multiplier) else HOLD_DECEL_S / self.multiplier
+        self._hold_done_at = time.monotonic() + (decel if moving else 0.0)
+
+    def _resume(self) -> None:
+        if self._hold and time.monotonic() >= self._hold_done_at:
+            self._hold = False
+            self._tick = time.monotonic()
+
+    def _flush(self) -> None:
+        """Empty every buffer; the machine stays where it is now."""
+        self._advance(time.monotonic())
+        self._pos = self._position()
+        self._queue.clear()
+        self._pending = None
+        self._rx.clear()
+        self._line.clear()
+        self._hold = False
+        self._new_interpreter()
+
+    def _soft_reset(self) -> None:
+        moving = bool(self._queue) and not (
+            self._hold and time.monotonic() >= self._hold_done_at
+        )
+        self._flush()
+        self._check = False
+        if moving:
+            self._alarm = True
+            self._write(f"ALARM:{ALARM_RESET_IN_MOTION}\r\n")
+        self._fresh = True
+        self._write(BANNER)
+        if self._alarm:
+            self._write(UNLOCK_HINT + "\r\n")
+
+    def _raise_alarm(self, code: int) -> None:
+        self._flush()
+        self._check = False
+        self._alarm = True
+        self._write(f"ALARM:{code}\r\n")
+
+    # -------------------------------------------------------------- helpers
+
+    def _new_interpreter(self) -> None:
+        """A parser in its power-up state at the current position (offsets kept)."""
+        old = getattr(self, "_interpreter", None)
+        if old is not None:
+            st = old.state
+            self._wcs = dict(st.work_offsets)
+            self._g28, self._g30 = st.g28_position, st.g30_position
+        self._laser = self.settings.get(32, 0.0) != 0
+        self._interpreter = Interpreter(
+            laser_mode=self._laser,
+            work_offsets=self._wcs,
+            machine_position=self._pos,
+            g28_position=self._g28,
+            g30_position=self._g30,
+        )
+
+    def _kinematics(self) -> Kinematics:
+        s = self.settings
+        return Kinematics(
+            max_rate_mm_min=(s[110], s[111], s[112]),
+            acceleration_mm_s2=(s[120], s[121], s[122]),
+            junction_deviation_mm=s.get(11, 0.01),
+            arc_tolerance_mm=s.get(12, 0.002) or 0.002,
+            planner_blocks=PLANNER_BLOCKS,
+        )
+
+    def _bounds(self):
+        travel = (self.settings[130], self.settings[131], self.settings[132])
+        if self.machine.machine_zero == "min":
+            return (0.0, 0.0, 0.0), travel
+        return tuple(-t for t in travel), (0.0, 0.0, 0.0)
+
+    def _write(self, text: str) -> None:
+        if self._closed:
+            return
+        data = text.encode("ascii")
+        try:
+            while data:
+                data = data[os.write(self._master, data) :]
+        except BlockingIOError:
+            log.warning(
+                "virtual GRBL on %s: nobody reads the port; reply %r lost",
+                self.port,
+                text,
+            )
+        except OSError as err:
+            log.debug("virtual GRBL on %s: write failed: %s", self.port, err)
+
+    def _close_master(self) -> None:
+        if not self._closed:
+            self._closed = True
+            with contextlib.suppress(OSError):
+                os.close(self._master)

@@ -1,0 +1,275 @@
+"""The virtual GRBL over a real pty with pyserial: replies, timing, faults.
+
+No test sleeps for a fixed time: each waits for a reply, with a deadline.
+"""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+import serial
+
+from fabkit.control.virtual import BANNER, RX_BUFFER_BYTES, VirtualGrbl
+from fabkit.gcode.interpreter import interpret
+from fabkit.gcode.machine import load_machine
+from fabkit.gcode.parser import parse_program
+
+DEADLINE_S = 5.0
+FINAL = ("ok", "error:", "ALARM:")
+BANNER_LINE = BANNER.strip()
+
+
+@pytest.fixture(scope="module")
+def machine():
+    return load_machine("generic-router-800")
+
+
+@pytest.fixture
+def connect(machine):
+    """Start a virtual GRBL and open its port: ``connect(**kwargs) -> (grbl, port)``."""
+    opened = []
+
+    def make(**kwargs):
+        grbl = VirtualGrbl(machine, **kwargs).start()
+        port = serial.Serial(grbl.port, 115200, timeout=0.05)
+        opened.append((grbl, port))
+        assert wait_for(port, lambda line: line == BANNER_LINE)
+        return grbl, port
+
+    yield make
+    for grbl, port in opened:
+        port.close()
+        grbl.stop()
+        assert grbl.failure is None
+
+
+def read_line(port, deadline: float) -> str | None:
+    """One reply line (without CR LF), or None when the deadline passes."""
+    buffer = b""
+    while time.monotonic() < deadline:
+        buffer += port.readline()
+        if buffer.endswith(b"\n"):
+            return buffer.decode("ascii").strip()
+    return None
+
+
+def wait_for(port, accept, timeout: float = DEADLINE_S) -> list[str]:
+    """Every line up to the first that ``accept`` takes; [] on time-out."""
+    deadline = time.monotonic() + timeout
+    lines: list[str] = []
+    while (line := read_line(port, deadline)) is not None:
+        if line:
+            lines.append(line)
+            if accept(line):
+                return lines
+    return []
+
+
+def command(port, text: str) -> list[str]:
+    """Send one line and read the replies up to its ok / error / alarm."""
+    port.write(text.encode("ascii") + b"\n")
+    lines = wait_for(port, lambda line: line.startswith(FINAL))
+    assert lines, f"no reply to {text!r}"
+    return lines
+
+
+def status(port) -> str:
+    port.write(b"?")
+    lines = wait_for(port, lambda line: line.startswith("<"))
+    assert lines, "no status report"
+    return lines[-1]
+
+
+def wait_state(port, prefix: str, timeout: float = DEADLINE_S) -> str:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if (report := status(port)).startswith("<" + prefix):
+            return report
+    pytest.fail(f"state never became {prefix}")
+
+
+PROGRAM = """G21 G90 G94
+G0 X10 Y10
+G1 Z-1 F300
+G1 X20 Y10
+(a comment line)
+G2 X30 Y20 I10 J0
+G1 X10 Y20
+G0 Z5"""
+
+
+def test_banner_on_connect(connect):
+    grbl, port = connect()
+    assert grbl.state == "Idle"
+    assert status(port).startswith("<Idle|MPos:0.000,0.000,0.000|")
+
+
+def test_program_gets_one_ok_per_line_and_runs_in_order(connect):
+    grbl, port = connect()
+    lines = PROGRAM.splitlines()
+    for line in lines:
+        assert command(port, line) == ["ok"]
+    wait_state(port, "Idle")
+    blocks, _ = parse_program(PROGRAM)
+    origin = grbl.machine.work_origin_mm
+    motions = interpret(blocks, work_offsets={540: origin}).motions
+    motion_lines = [lines[m.line - 1] for m in motions]
+    assert [text for text, _ in grbl.executed] == list(dict.fromkeys(motion_lines))
+    done = [m for _, ms in grbl.executed for m in ms]
+    assert done == motions  # line numbers too: every line was sent, in order
+    assert grbl.received == lines
+
+
+def test_g1_without_feed_is_error_22_and_runs_nothing(connect):
+    grbl, port = connect()
+    assert command(port, "G1 X10") == ["error:22"]
+    assert command(port, "G1 X10 F100") == ["ok"]
+    wait_state(port, "Idle")
+    assert [text for text, _ in grbl.executed] == ["G1 X10 F100"]
+
+
+def test_empty_lines_and_crlf_are_acked(connect):
+    _, port = connect()
+    port.write(b"G21\r\n")
+    assert wait_for(port, lambda line: line == "ok")
+    assert wait_for(port, lambda line: line == "ok")
+
+
+def test_status_is_run_while_moving_then_idle(connect):
+    grbl, port = connect(speed=4.0)
+    assert command(port, "G91 G1 X-20 F600") == ["ok"]  # 2 s of motion, 0.5 s here
+    report = status(port)
+    assert report.startswith("<Run|"), report
+    assert "|FS:600," in report
+    wait_state(port, "Idle")
+    assert len(grbl.executed) == 1
+
+
+def test_feed_hold_stops_and_resume_completes(connect):
+    grbl, port = connect(speed=4.0)
+    assert command(port, "G91 G1 X-20 F600") == ["ok"]
+    port.write(b"!")
+    held = wait_state(port, "Hold:0")
+    assert status(port) == held  # nothing moves while held
+    assert grbl.executed == []
+    port.write(b"~")
+    wait_state(port, "Idle")
+    assert [text for text, _ in grbl.executed] == ["G91 G1 X-20 F600"]
+
+
+def test_soft_reset_sends_the_banner_again(connect):
+    _, port = connect()
+    assert command(port, "G91") == ["ok"]
+    port.write(b"\x18")
+    assert wait_for(port, lambda line: line == BANNER_LINE)
+    assert command(port, "$G")[0].split()[4] == "G90"  # the parser state is reset
+
+
+def test_overfilling_the_receive_buffer_drops_bytes(connect):
+    grbl, port = connect(speed="realtime")
+    burst = b"G91 G1 F60\n" + b"X-1\n" * 90  # 1 s per move: the planner fills
+    assert len(burst) > 2 * RX_BUFFER_BYTES
+    port.write(burst)
+    acks = 0
+    while acks < 16:  # G91 and the 15 moves that fit in the planner
+        assert wait_for(port, lambda line: line == "ok")
+        acks += 1
+    deadline = time.monotonic() + DEADLINE_S
+    while grbl.overflows == 0 and time.monotonic() < deadline:
+        status(port)
+    assert grbl.overflows > 0
+    assert grbl.dropped_bytes > 0
+    report = status(port)
+    assert "|Bf:0,0|" in report, report  # planner and receive buffer both full
+    port.write(b"\x18")  # reset: moving, so ALARM:3, then the banner
+    assert wait_for(port, lambda line: line == BANNER_LINE)
+    assert len(grbl.received) < 90
+
+
+def test_soft_limit_alarm_locks_until_unlock(connect):
+    grbl, port = connect()
+    assert command(port, "G53 G0 X10") == ["ALARM:2"]  # machine space is -800 .. 0
+    assert status(port).startswith("<Alarm|MPos:0.000,0.000,0.000|")
+    assert command(port, "G0 X1") == ["error:9"]
+    assert command(port, "$X") == ["[MSG:Caution: Unlocked]", "ok"]
+    assert command(port, "G0 X1") == ["ok"]
+    assert [text for text, _ in grbl.executed] == ["G0 X1"]
+
+
+def test_settings_report_is_the_machines(connect, machine):
+    _, port = connect()
+    lines = command(port, "$$")
+    assert lines[-1] == "ok"
+    reported = {
+        int(key[1:]): float(value)
+        for key, value in (line.split("=") for line in lines[:-1])
+    }
+    assert reported == pytest.approx(machine.grbl_settings())
+    assert command(port, "$110=1000") == ["ok"]
+    assert "$110=1000.000" in command(port, "$$")
+
+
+def test_build_info_and_check_mode(connect):
+    grbl, port = connect()
+    assert command(port, "$I") == ["[VER:1.1h.fabkit:]", "[OPT:V,15,128]", "ok"]
+    assert command(port, "$C") == ["[MSG:Enabled]", "ok"]
+    assert command(port, "G0 X5") == ["ok"]
+    assert command(port, "G1 X6") == ["error:22"]
+    assert status(port).startswith("<Check|")
+    assert command(port, "$C") == ["[MSG:Disabled]", "ok"]
+    assert wait_for(port, lambda line: line == BANNER_LINE)
+    assert grbl.executed == []
+
+
+def test_alarm_at_line_fault(connect):
+    _, port = connect(faults={"alarm_at_line": 3})
+    assert command(port, "G21") == ["ok"]
+    assert command(port, "G0 X1") == ["ok"]
+    assert command(port, "G0 X2") == ["ALARM:1"]
+    assert command(port, "G0 X3") == ["error:9"]
+
+
+def test_reply_faults(connect):
+    _, port = connect(faults={"drop_reply_at": 1, "garble_reply_at": 2})
+    port.write(b"G21\nG0 X1\n")
+    assert wait_for(port, lambda line: line.startswith((*FINAL, "#"))) == ["#k"]
+
+
+def test_disconnect_after_fault(connect):
+    _, port = connect(faults={"disconnect_after": 2})
+    assert command(port, "G21") == ["ok"]
+    assert command(port, "G0 X1") == ["ok"]
+    port.write(b"G0 X2\n")  # the third line is never answered: the port is gone
+    with pytest.raises(serial.SerialException):
+        read_line(port, time.monotonic() + DEADLINE_S)
+
+
+def test_character_counting_never_overflows(connect):
+    grbl, port = connect(speed=20.0)
+    program = ["G91 G1 F600"] + [f"X-{1 + i % 3} Y-{i % 2}" for i in range(40)]
+    in_flight: list[int] = []
+    acked = 0
+    for line in program:
+        data = line.encode("ascii") + b"\n"
+        while sum(in_flight) + len(data) > RX_BUFFER_BYTES - 1:
+            assert wait_for(port, lambda reply: reply == "ok")
+            in_flight.pop(0)
+            acked += 1
+        port.write(data)
+        in_flight.append(len(data))
+    while in_flight:
+        assert wait_for(port, lambda reply: reply == "ok")
+        in_flight.pop(0)
+        acked += 1
+    wait_state(port, "Idle")
+    assert acked == len(program)
+    assert grbl.overflows == 0
+    assert [text for text, _ in grbl.executed] == program[1:]
+
+
+def test_baud_limited_port_still_answers_every_line(connect):
+    grbl, port = connect(baud=9600)
+    for line in PROGRAM.splitlines():
+        assert command(port, line) == ["ok"]
+    assert grbl.received == PROGRAM.splitlines()
