@@ -494,6 +494,141 @@ def _cmd_gcode(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _add_send(sub: argparse._SubParsersAction) -> None:
+    from fabkit.gcode.machine import DEFAULT_MACHINE
+
+    p = sub.add_parser(
+        "send",
+        help="stream a G-code program to a GRBL controller",
+        description=(
+            "Pre-flight FILE.nc (the dry run on the machine profile, the controller's "
+            "settings and state) before any motion line is sent, ask for confirmation, "
+            "then stream it by character counting, showing progress. On error:N the "
+            "machine is held and the line is named; on an alarm or a lost connection "
+            "the last acknowledged line is named. Writes a JSON job log beside FILE.nc."
+        ),
+    )
+    p.add_argument("program", type=Path, metavar="FILE.nc")
+    p.add_argument("--port", required=True, help="device path or pyserial URL")
+    p.add_argument("--baud", type=int, default=115200, help="(default: 115200)")
+    p.add_argument(
+        "--machine",
+        default=DEFAULT_MACHINE,
+        metavar="NAME|FILE.toml",
+        help=f"machine profile (default: {DEFAULT_MACHINE})",
+    )
+    p.add_argument("--yes", action="store_true", help="do not ask before motion")
+    p.set_defaults(func=_cmd_send)
+
+
+def _cmd_send(args: argparse.Namespace) -> int:
+    import json
+    import time as _time
+
+    from fabkit.control.stream import GrblClient, preflight, stream
+    from fabkit.gcode.machine import load_machine
+
+    try:
+        text = args.program.read_text(encoding="ascii")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InvalidInputError(
+            f"{args.program}: cannot be read as G-code ({exc})"
+        ) from None
+    machine = load_machine(args.machine)
+    log_path = args.program.with_suffix(".log.jsonl")
+    with GrblClient(args.port, args.baud) as client, log_path.open("w") as log_file:
+
+        def log(event: dict) -> None:
+            log_file.write(json.dumps(event) + "\n")
+
+        problems = preflight(client, machine, text)
+        log({"t": _time.time(), "event": "preflight", "problems": problems})
+        if problems:
+            for line in problems:
+                print(f"fabkit: refused: {args.program}: {line}", file=sys.stderr)
+            return EXIT_REFUSED
+        if not args.yes:
+            answer = input(
+                f"Send {args.program} to {args.port} ({machine.name})? [y/N] "
+            )
+            if answer.strip().lower() not in ("y", "yes"):
+                print("not sent")
+                return EXIT_REFUSED
+        with _progress("lines") as progress:
+            result = stream(
+                client,
+                text,
+                rx_buffer=machine.rx_buffer_bytes,
+                log=log,
+                on_progress=progress,
+            )
+    if result.error is not None:
+        print(
+            f"fabkit: error: {args.program}: {result.error}; machine held (feed hold); "
+            f"lines still in the controller: {len(result.in_controller)}",
+            file=sys.stderr,
+        )
+        return EXIT_ERROR
+    if result.alarm is not None:
+        print(
+            f"fabkit: error: {args.program}: ALARM:{result.alarm.code} "
+            f"({result.alarm.meaning}); last acknowledged line "
+            f"{result.last_acked_line}",
+            file=sys.stderr,
+        )
+        return EXIT_ERROR
+    print(
+        f"{args.program}: {result.lines_acked} of {result.lines_total} blocks "
+        f"acknowledged in {result.elapsed_s:.1f} s; job log {log_path}"
+    )
+    return EXIT_OK
+
+
+def _add_virtual(sub: argparse._SubParsersAction) -> None:
+    from fabkit.gcode.machine import DEFAULT_MACHINE
+
+    p = sub.add_parser(
+        "virtual-grbl",
+        help="run a virtual GRBL 1.1 on a pseudo terminal",
+        description=(
+            "A virtual GRBL 1.1 controller on a pseudo terminal, for rehearsals and "
+            "tests: connect fabkit send (or any sender) to the device path it prints. "
+            "Ctrl-C stops it."
+        ),
+    )
+    p.add_argument("--machine", default=DEFAULT_MACHINE, metavar="NAME|FILE.toml")
+    p.add_argument(
+        "--speed",
+        default="realtime",
+        help="realtime, instant, or a multiplier such as 10 (default: realtime)",
+    )
+    p.add_argument("--baud", type=int, default=None, help="throttle to this baud rate")
+    p.set_defaults(func=_cmd_virtual)
+
+
+def _cmd_virtual(args: argparse.Namespace) -> int:
+    import threading
+
+    from fabkit.control.virtual import VirtualGrbl
+    from fabkit.gcode.machine import load_machine
+
+    speed = args.speed
+    if speed not in ("realtime", "instant"):
+        try:
+            speed = float(speed.rstrip("x"))
+        except ValueError:
+            raise InvalidInputError(
+                f"--speed {args.speed}: expected realtime, instant or a number"
+            ) from None
+    with VirtualGrbl(load_machine(args.machine), speed=speed, baud=args.baud) as vg:
+        print(
+            f"virtual GRBL 1.1 ({args.machine}) on {vg.port}; Ctrl-C stops it",
+            flush=True,
+        )
+        threading.Event().wait()
+    return EXIT_OK
+
+
 def _add_simulate(sub: argparse._SubParsersAction) -> None:
     from fabkit.gcode.machine import DEFAULT_MACHINE, list_machines
 
@@ -735,6 +870,8 @@ def _parser() -> argparse.ArgumentParser:
     _add_booklet(sub)
     _add_gcode(sub)
     _add_simulate(sub)
+    _add_send(sub)
+    _add_virtual(sub)
     return parser
 
 

@@ -47,9 +47,11 @@ _COLLINEAR_MM = 1e-10
 by this much)."""
 _LOWER_SLACK_MM = 1e-9
 """Rounding allowance of the lower bound when vertices are merged (the promise is 1e-6)."""
-_MAX_STEP_RAD = math.pi / 3
+_MAX_STEP_RAD = math.pi / 2
 """Largest angle one arc segment spans, whatever the tolerance."""
 _MIN_TOLERANCE_MM = 1e-6
+_OVERLAP_MM = 1e-6
+"""How far the edge rectangles run past the vertices (far above rounding errors)."""
 
 
 def tool_path(
@@ -101,17 +103,16 @@ def tool_path(
     -----
     The tool centre may not come closer than r to the ring, so it must stay out of
     ``N(r)``, the set of points within r of the ring. The path is built as the boundary
-    of a union B of polygons: for every edge a rectangle reaching r0 to either side, for
-    every vertex a polygon circumscribed about the circle of radius r0 (its sides touch
-    that circle, its corners are at most ``r + 0.8 tolerance`` away, and the directions
-    of the adjacent edges' normals are among the touching points, so the rectangles
-    continue straight into it); r0 = r, or ``r + tolerance / 4`` with
-    ``min_segment_mm > 0``. Then ``N(r) <= B <= N(r + tolerance)`` as sets, and a point
-    on the boundary of the union of B and P (outside; P is the region the ring
+    of a union B of polygons: for every edge a rectangle reaching ``r0`` to either side
+    (r0 = r, or ``r + tolerance / 4`` with ``min_segment_mm > 0``), for every vertex a
+    fan over the wedge between its edges' normals (where the vertex is the nearest ring
+    point) whose sides touch the circle of radius r and whose corners are at most
+    ``r + 0.8 tolerance`` away. Then ``N(r) <= B <= N(r + tolerance)`` as sets, and a
+    point on the boundary of the union of B and P (outside; P is the region the ring
     encloses) or of ``P - B`` (inside) lies in the interior of neither, so its distance
     to the ring is at least r and at most ``r + tolerance``. That holds along whole
     segments, since they are pieces of the polygons' sides. An arc step spans at most
-    ``2 acos(r0 / (r + 0.8 tolerance))``.
+    ``2 acos(r / (r + 0.8 tolerance))``; straight runs are exact offsets of the edges.
 
     A vertex is merged away only after checking the new segment exactly: its distance
     to the ring (``shapely.distance``, exact for segments) is at least r, and it lies
@@ -149,7 +150,7 @@ def tool_path(
     base = r + (0.25 * tol if min_seg > 0 else 0.0)
     reach = r + 0.8 * tol
     polygon = Polygon(points)
-    band = shapely.union_all(_band_pieces(points, base, reach))
+    band = shapely.union_all(_band_pieces(points, base, r, reach))
     if outside:
         region = shapely.union(polygon, band)
         biggest = max(shapely.get_parts(region), key=lambda p: p.area)
@@ -172,7 +173,8 @@ def tool_path(
     ring_line = LinearRing(points)
     upper = None
     if min_seg > 0:
-        upper = shapely.union_all(_band_pieces(points, r + 0.9 * tol, r + tol))
+        near = r + 0.9 * tol
+        upper = shapely.union_all(_band_pieces(points, near, near, r + tol))
         shapely.prepare(upper)
     paths = []
     for coords in rings:
@@ -284,53 +286,66 @@ def oriented(path: np.ndarray, climb: bool, outside: bool) -> np.ndarray:
 # -- construction ------------------------------------------------------------------------
 
 
-def _band_pieces(points: np.ndarray, inner: float, outer: float) -> list[Polygon]:
+def _band_pieces(
+    points: np.ndarray, half_width: float, inner: float, outer: float
+) -> list[Polygon]:
     """Polygons whose union B has ``N(inner) <= B <= N(outer)`` (as sets) about the ring.
 
-    One rectangle per edge (half-width ``inner``) and one polygon per vertex,
-    circumscribed about the circle of radius ``inner`` with corners at most ``outer``
-    from the vertex; it touches the circle at the adjacent edges' normal directions.
+    One rectangle per edge (``inner <= half_width < outer`` to either side) and one fan
+    per vertex. A point whose nearest ring point is inside an edge is in that edge's
+    rectangle; one whose nearest point is a vertex lies in the vertex's wedge, between
+    the normals of its two edges (the turn angle wide). The fan covers that wedge out to
+    ``inner``: its sides touch the circle of radius ``inner`` and its corners are at
+    most ``outer`` from the vertex.
     """
     edges = np.roll(points, -1, axis=0) - points
     lengths = np.hypot(edges[:, 0], edges[:, 1])
-    normals = np.column_stack([edges[:, 1], -edges[:, 0]]) / lengths[:, None]
-    offset = inner * normals
-    nxt = np.roll(points, -1, axis=0)
+    directions = edges / lengths[:, None]
+    normals = np.column_stack([directions[:, 1], -directions[:, 0]])  # right-hand
+    # each rectangle runs on a little past its ends, so that neighbours overlap instead
+    # of meeting on a line through the vertex, where rounding could leave a hairline
+    # crack reaching the ring; its corners stay within ``outer`` of the vertex
+    overlap = min(_OVERLAP_MM, 0.5 * math.sqrt(outer**2 - half_width**2))
+    offset = half_width * normals
+    start = points - overlap * directions
+    end = np.roll(points, -1, axis=0) + overlap * directions
     rectangles = np.stack(
-        [points + offset, nxt + offset, nxt - offset, points - offset], axis=1
+        [start + offset, end + offset, end - offset, start - offset], axis=1
     )
     pieces = list(shapely.polygons(rectangles))
     max_step = min(2.0 * math.acos(inner / outer), _MAX_STEP_RAD)
-    normal_angle = np.arctan2(normals[:, 1], normals[:, 0])
-    for k, centre in enumerate(points):
-        a, b = normal_angle[k - 1], normal_angle[k]
-        touch = np.mod([a, b, a + np.pi, b + np.pi], 2 * np.pi)
-        pieces.append(Polygon(centre + _circumscribed(touch, inner, max_step)))
+    d_in, d_out = np.roll(directions, 1, axis=0), directions
+    turn = np.arctan2(
+        d_in[:, 0] * d_out[:, 1] - d_in[:, 1] * d_out[:, 0],
+        np.sum(d_in * d_out, axis=1),
+    )
+    n_in = np.roll(normals, 1, axis=0)
+    first_rad = np.arctan2(n_in[:, 1], n_in[:, 0]) + np.where(turn > 0, 0.0, np.pi)
+    for centre, first, sweep in zip(points, first_rad, turn, strict=True):
+        if abs(sweep) > 1e-12:
+            fan = _fan(first, sweep, inner, max_step)
+            pieces.append(Polygon(np.vstack([centre, centre + fan])))
     return pieces
 
 
-def _circumscribed(touch_rad: np.ndarray, radius: float, max_step: float) -> np.ndarray:
-    """Corners of a polygon about the circle (centre 0) touching it at ``touch_rad``.
+def _fan(
+    first_rad: float, sweep_rad: float, radius: float, max_step: float
+) -> np.ndarray:
+    """Points, about centre 0, of a fan that covers a circular sector of ``radius``.
 
-    The gaps between the given directions are split evenly into steps of at most
-    ``max_step``; a side touching at t and t + s has its corner at angle t + s/2 and
-    distance ``radius / cos(s / 2)``.
+    The sector starts at angle ``first_rad`` and turns through ``sweep_rad`` (signed).
+    The fan runs from the sector's first edge point, by sides that touch the circle at
+    equal steps of at most ``max_step``, to its last edge point; a side touching at t
+    and t + s has its corner at angle t + s/2, at ``radius / cos(s / 2)``.
     """
-    angles = np.sort(np.mod(touch_rad, 2 * np.pi))
-    gaps = np.diff(np.append(angles, angles[0] + 2 * np.pi))
-    keep = gaps > 1e-12
-    angles, gaps = angles[keep], gaps[keep]
-    if len(angles) == 0:  # all the same direction
-        angles, gaps = angles[:1], np.array([2 * np.pi])
-    touches = []
-    for start, gap in zip(angles, gaps, strict=True):
-        n_steps = max(1, math.ceil(gap / max_step))
-        touches.append(start + gap * np.arange(n_steps) / n_steps)
-    t = np.concatenate(touches)
-    step = np.diff(np.append(t, t[0] + 2 * np.pi))
-    middle = t + 0.5 * step
-    distance = radius / np.cos(0.5 * step)
-    return distance[:, None] * np.column_stack([np.cos(middle), np.sin(middle)])
+    n_steps = max(1, math.ceil(abs(sweep_rad) / max_step))
+    touch = first_rad + sweep_rad * np.arange(n_steps + 1) / n_steps
+    half = 0.5 * sweep_rad / n_steps
+    corner = touch[:-1] + half
+    angles = np.concatenate([touch[:1], corner, touch[-1:]])
+    distance = np.full(len(angles), radius)
+    distance[1:-1] = radius / math.cos(half)
+    return distance[:, None] * np.column_stack([np.cos(angles), np.sin(angles)])
 
 
 def _simplify(
@@ -362,8 +377,12 @@ def _simplify(
     n_alive = n
 
     def valid(p: np.ndarray, q: np.ndarray, check_upper: bool = True) -> bool:
+        if np.array_equal(p, q):
+            return False
         chord = LineString([p, q])
-        if shapely.distance(chord, ring_line) < radius - _LOWER_SLACK_MM:
+        with np.errstate(all="ignore"):  # GEOS may raise spurious FP flags
+            distance = shapely.distance(chord, ring_line)
+        if not distance >= radius - _LOWER_SLACK_MM:  # NaN is not valid either
             return False
         return not check_upper or (upper is not None and upper.covers(chord))
 
@@ -469,7 +488,10 @@ def _positive(name: str, value: float) -> float:
 
 
 def _too_small_message(polygon: Polygon, radius: float, reach: float) -> str:
-    widest = shapely.maximum_inscribed_circle(polygon, 1e-4 * math.sqrt(polygon.area))
+    with np.errstate(all="ignore"):  # GEOS's search sets spurious flags on slivers
+        widest = shapely.maximum_inscribed_circle(
+            polygon, 1e-4 * math.sqrt(polygon.area)
+        )
     return (
         f"tool_path: the ring (inside cut, area {polygon.area:.4g} mm^2) is smaller "
         f"than the tool (diameter {2 * radius:g} mm): the widest circle in it has "

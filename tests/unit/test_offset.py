@@ -196,9 +196,9 @@ def test_min_segment_merges_the_short_segments_of_a_finely_sampled_curve():
         [merged] = tool_path(
             circle, r, outside=outside, tolerance_mm=tol, min_segment_mm=0.125
         )
-        assert segment_lengths(fine).min() < 0.06
+        assert segment_lengths(fine).max() < 0.125  # every one too short
         assert segment_lengths(merged).min() >= 0.125
-        assert len(merged) < len(fine) / 4
+        assert len(merged) <= len(fine) / 3
         for path in (fine, merged):
             d = distances(path, circle)
             assert d.min() >= r - 1e-9
