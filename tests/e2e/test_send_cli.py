@@ -34,8 +34,9 @@ def test_a_job_is_sent_once_in_order_and_logged(grbl, tmp_path, capsys):
     nc.write_text(text)
     assert main(["send", str(nc), "--port", grbl.port, "--yes"]) == 0
     sent = [b for b in (clean_block(line) for line in text.splitlines()) if b]
-    program_lines = [r for r in grbl.received if not r.startswith("$")]  # not pre-flight
-    assert program_lines == sent  # every block once, in order
+    # every program block once, in order (the $ lines are the pre-flight's)
+    program_lines = [r for r in grbl.received if not r.startswith("$")]
+    assert program_lines == sent
     # and every block that moves the machine was executed, in order
     interpreter = Interpreter()
     moving = [b for b in sent if interpreter.execute(parse_line(b))]
