@@ -889,17 +889,20 @@ CAM_TOLERANCE_MM = 0.02
 """Largest deviation of a cut part from its design that ``fabkit gcode`` accepts."""
 
 
-def designed_parts_of_dxf(path: Path) -> dict[str, tuple]:
+def designed_parts_of_dxf(path: Path, found: dict | None = None) -> dict[str, tuple]:
     """Part id -> (outline (n, 2), holes as (x, y, diameter)) of a cut-plan DXF.
 
     The id of a part is the IDS text that lies inside its outline; holes are the HOLES
-    circles inside it. Sheet coordinates, mm.
+    circles inside it. Sheet coordinates, mm. ``found`` is what
+    :func:`~fabkit.export.sheets.read_dxf_parts` read from ``path``, when the caller
+    has it already.
     """
     import shapely
 
     from fabkit.export.sheets import read_dxf_parts
 
-    found = read_dxf_parts(path)
+    if found is None:
+        found = read_dxf_parts(path)
     outlines = [shapely.Polygon(o) for o in found["outlines"]]
     tree = shapely.STRtree(outlines)
     designed: dict[str, tuple] = {}
@@ -960,16 +963,17 @@ def verify_program(
         # a laser cuts through at the program's cutting power; lower powers engrave
         top = max((m.power for m in motions if m.spindle in (3, 4)), default=0.0)
         motions = [m for m in motions if m.power >= 0.99 * top]
-    designed = designed_parts_of_dxf(dxf)
+    from fabkit.export.sheets import read_dxf_parts
+
+    found = read_dxf_parts(dxf)
+    designed = designed_parts_of_dxf(dxf, found)
     region = swept_region(
         motions,
         tool_diameter_mm,
         -(thickness_mm or 0.0) + 1e-6,
         laser=sim.laser_mode or None,
     )
-    from fabkit.export.sheets import read_dxf_parts
-
-    border = read_dxf_parts(dxf)["sheet"]
+    border = found["sheet"]
     if border:
         stock = shapely.Polygon(max(border, key=lambda b: shapely.Polygon(b).area))
     else:

@@ -47,13 +47,28 @@ import tty
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields
 
+from fabkit.control.protocol import (
+    MachineState,
+    Offsets,
+    Options,
+    ParserState,
+    Setting,
+    Status,
+    Version,
+    format_offsets,
+    format_options,
+    format_parser_state,
+    format_setting,
+    format_status,
+    format_version,
+)
 from fabkit.errors import GCodeError, InvalidInputError
 from fabkit.gcode import codes
 from fabkit.gcode.interpreter import Interpreter
 from fabkit.gcode.machine import Machine
 from fabkit.gcode.parser import parse_line
 from fabkit.gcode.planner import plan
-from fabkit.gcode.program import Kinematics, Motion
+from fabkit.gcode.program import Kinematics, Motion, g_name
 
 __all__ = [
     "BANNER",
@@ -83,7 +98,6 @@ ALARM_RESET_IN_MOTION = 3
 ERROR_BAD_SYSTEM_COMMAND = 3
 ERROR_NOT_IDLE = 8
 # settings GRBL keeps as integers (the rest are reported with three decimals)
-_INTEGER_SETTINGS = frozenset({0, 2, 3, 4, 5, 6, 10, 13, 20, 21, 22, 23, 32})
 _SYNC_G = frozenset({40, 100, 281, 301, 920, 921, 431, 490})
 _FLOW_M = frozenset({0, 2, 30})
 
@@ -159,20 +173,6 @@ def _speed_multiplier(speed: str | float) -> float:
             f"VirtualGrbl speed = {speed!r}: expected a multiplier > 0"
         )
     return value
-
-
-def _g_name(code: int) -> str:
-    return f"G{code // 10}" if code % 10 == 0 else f"G{code // 10}.{code % 10}"
-
-
-def _xyz(values) -> str:
-    return ",".join(f"{v:.3f}" for v in values).replace("-0.000", "0.000")
-
-
-def _setting_text(number: int, value: float) -> str:
-    if number in _INTEGER_SETTINGS:
-        return f"${number}={int(value)}"
-    return f"${number}={value:.3f}"
 
 
 class VirtualGrbl:
@@ -596,10 +596,13 @@ class VirtualGrbl:
             )
         elif cmd == "$$":
             for key in sorted(self.settings):
-                self._write(_setting_text(key, self.settings[key]) + "\r\n")
+                self._write(format_setting(Setting(key, self.settings[key])) + "\r\n")
         elif cmd == "$I":
             self._write(
-                f"[VER:{VERSION}:]\r\n[OPT:V,{PLANNER_BLOCKS},{RX_BUFFER_BYTES}]\r\n"
+                format_version(Version(VERSION))
+                + "\r\n"
+                + format_options(Options("V", PLANNER_BLOCKS, RX_BUFFER_BYTES))
+                + "\r\n"
             )
         elif cmd == "$N":
             self._write("$N0=\r\n$N1=\r\n")
@@ -674,42 +677,50 @@ class VirtualGrbl:
         speed = self._interpreter.modal.spindle_speed
         blocks = PLANNER_BLOCKS - len(self._queue)
         free = RX_BUFFER_BYTES - len(self._rx)
-        return (
-            f"<{self._state(now)}|MPos:{_xyz(self._position())}|Bf:{blocks},{free}"
-            f"|FS:{feed:.0f},{speed:.0f}>"
+        state, _, sub = self._state(now).partition(":")
+        return format_status(
+            Status(
+                state=MachineState(state),
+                sub_state=int(sub) if sub else None,
+                mpos=self._position(),
+                feed=round(feed),
+                spindle=round(speed),
+                buffer_blocks=blocks,
+                buffer_bytes=free,
+            )
         )
 
     def _gc_report(self) -> str:
         m = self._interpreter.modal
         words = [
-            _g_name(m.motion),
-            _g_name(m.coord_system),
-            _g_name(m.plane),
-            _g_name(m.units),
-            _g_name(m.distance),
-            _g_name(m.feed_mode),
+            g_name(m.motion),
+            g_name(m.coord_system),
+            g_name(m.plane),
+            g_name(m.units),
+            g_name(m.distance),
+            g_name(m.feed_mode),
             f"M{m.spindle}",
             f"M{m.coolant}",
             f"T{m.tool}",
             f"F{m.feed_rate:g}",
             f"S{m.spindle_speed:g}",
         ]
-        return "[GC:" + " ".join(words) + "]"
+        return format_parser_state(ParserState(tuple(words)))
 
     def _offsets_report(self) -> str:
         st = self._interpreter.state
-        lines = [
-            f"[{_g_name(code)}:{_xyz(offset)}]"
+        found = [
+            Offsets(g_name(code), tuple(offset))
             for code, offset in sorted(st.work_offsets.items())
         ]
-        lines += [
-            f"[G28:{_xyz(st.g28_position)}]",
-            f"[G30:{_xyz(st.g30_position)}]",
-            f"[G92:{_xyz(st.g92_offset)}]",
-            f"[TLO:{st.tool_length_offset:.3f}]",
-            "[PRB:0.000,0.000,0.000:0]",
+        found += [
+            Offsets("G28", tuple(st.g28_position)),
+            Offsets("G30", tuple(st.g30_position)),
+            Offsets("G92", tuple(st.g92_offset)),
+            Offsets("TLO", (st.tool_length_offset,)),
+            Offsets("PRB", (0.0, 0.0, 0.0), is_probe_ok=False),
         ]
-        return "".join(line + "\r\n" for line in lines)
+        return "".join(format_offsets(o) + "\r\n" for o in found)
 
     def _reply(self, number: int, reply: str) -> None:
         if self.faults.drop_reply_at == number:

@@ -204,6 +204,11 @@ def router_program(
             f"material {material.name}: no [router] section; it is a "
             f"{material.process} profile, choose a router material for {machine.name}"
         )
+    if machine.spindle is None:
+        raise InvalidInputError(
+            f"machine {machine.name}: no [spindle] section; it is a {machine.kind}, "
+            "not a router"
+        )
     r = 0.5 * cut.tool_diameter_mm
     t = material.thickness
     through = t + cut.breakthrough_mm
@@ -215,7 +220,7 @@ def router_program(
     w.comment(f"{'climb' if cut.climb else 'conventional'} milling, Z0 = stock top")
     w("G21 G90 G17 G94")
     w(f"G0 Z{cut.safe_z_mm:.3f}")
-    w(f"M3 S{round(_spindle_s(machine, cut.spindle_rpm))}")
+    w(f"M3 S{round(machine.spindle.s_for_rpm(cut.spindle_rpm))}")
     if cut.spin_up_s > 0:
         w(f"G4 P{cut.spin_up_s:g}")
     here = np.zeros(2)
@@ -390,13 +395,6 @@ def _with_tabs(w, path, s, total, tabs, z, z_tab, feed, plunge) -> None:
             w(f"G1 {_xy(p)} F{feed}")
         if over:
             w(f"G1 Z{z:.3f} F{plunge}")
-
-
-def _spindle_s(machine, rpm: float) -> float:
-    spindle = getattr(machine, "spindle", None)
-    if spindle is not None and hasattr(spindle, "s_for_rpm"):
-        return spindle.s_for_rpm(rpm)
-    return rpm
 
 
 def laser_program(

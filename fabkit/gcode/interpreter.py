@@ -60,7 +60,7 @@ from fabkit.gcode.parser import (
     MAX_LINE_NUMBER,
     MAX_TOOL_NUMBER,
 )
-from fabkit.gcode.program import ARC, DWELL, LINEAR, PROBE, RAPID, Block, Motion
+from fabkit.gcode.program import ARC, DWELL, LINEAR, PROBE, RAPID, Block, Motion, g_name
 
 __all__ = [
     "MM_PER_INCH",
@@ -207,10 +207,6 @@ def _fail(line: int, code: int, what: str) -> GCodeError:
     return GCodeError(f"line {line}: {what} (GRBL error {code})", line, code)
 
 
-def _g_name(code: int) -> str:
-    return f"G{code // 10}" if code % 10 == 0 else f"G{code // 10}.{code % 10}"
-
-
 def _decode(g: tuple[int, ...], m: tuple[int, ...], line: int) -> tuple:
     """What a block's G- and M-codes set, checked as the parser checks them."""
     motion = plane = distance = feed_mode = units = coord = tlo = None
@@ -230,7 +226,7 @@ def _decode(g: tuple[int, ...], m: tuple[int, ...], line: int) -> tuple:
                 raise _fail(
                     line,
                     codes.AXIS_COMMAND_CONFLICT,
-                    f"two commands that use the axis words ({_g_name(code)} and "
+                    f"two commands that use the axis words ({g_name(code)} and "
                     "another); put them on separate lines",
                 )
             kind = axes
@@ -238,7 +234,7 @@ def _decode(g: tuple[int, ...], m: tuple[int, ...], line: int) -> tuple:
             raise _fail(
                 line,
                 codes.MODAL_GROUP_VIOLATION,
-                f"{_g_name(seen[group])} and {_g_name(code)} are both in the {group} "
+                f"{g_name(seen[group])} and {g_name(code)} are both in the {group} "
                 "group; give one of them per line",
             )
         seen[group] = code
@@ -667,7 +663,7 @@ class Interpreter:
                 raise _fail(
                     line,
                     codes.G53_INVALID_MOTION_MODE,
-                    f"G53 needs G0 or G1, and {_g_name(motion)} is the motion mode; "
+                    f"G53 needs G0 or G1, and {g_name(motion)} is the motion mode; "
                     "add G0 or G1 to the line",
                 )
         arc = None
@@ -684,7 +680,7 @@ class Interpreter:
                 raise _fail(
                     line,
                     codes.UNDEFINED_FEED_RATE,
-                    f"{_g_name(motion)} needs a feed rate; give F (mm/min, or "
+                    f"{g_name(motion)} needs a feed rate; give F (mm/min, or "
                     "inch/min in G20)"
                     + (" again after G93" if self._feed_mode == 930 else ""),
                 )
@@ -696,13 +692,13 @@ class Interpreter:
                 raise _fail(
                     line,
                     codes.NO_AXIS_WORDS,
-                    f"{_g_name(motion)} needs axis words for where to probe",
+                    f"{g_name(motion)} needs axis words for where to probe",
                 )
             elif motion != 10 and target == self._pos:
                 raise _fail(
                     line,
                     codes.INVALID_TARGET,
-                    f"{_g_name(motion)} target is where the machine already is; "
+                    f"{g_name(motion)} target is where the machine already is; "
                     "give a target away from it",
                 )
         if unused:

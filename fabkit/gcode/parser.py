@@ -33,7 +33,7 @@ import re
 
 from fabkit.errors import GCodeError
 from fabkit.gcode import codes
-from fabkit.gcode.program import Block
+from fabkit.gcode.program import Block, g_name
 
 __all__ = [
     "AXIS_COMMAND_CODES",
@@ -118,10 +118,6 @@ _UNSUPPORTED_M = {
     6: "M6 (tool change) is not in GRBL 1.1; stop with M0 and change the tool by hand",
     7: "M7 (mist coolant) is a compile-time option that GRBL 1.1 leaves off; use M8",
 }
-
-
-def _g_name(code: int) -> str:
-    return f"G{code // 10}" if code % 10 == 0 else f"G{code // 10}.{code % 10}"
 
 
 def _read_number(num: str) -> float:
@@ -524,7 +520,7 @@ def _clash(g: tuple[int, ...], code: int) -> str:
     group = G_GROUPS[code]
     other = next(c for c in g if G_GROUPS[c] == group)
     return (
-        f"{_g_name(other)} and {_g_name(code)} are both in the {group} group; "
+        f"{g_name(other)} and {g_name(code)} are both in the {group} group; "
         "give one of them per line"
     )
 

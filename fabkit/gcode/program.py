@@ -15,7 +15,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["ARC", "DWELL", "LINEAR", "PROBE", "RAPID", "Block", "Kinematics", "Motion"]
+__all__ = [
+    "ARC",
+    "DWELL",
+    "LINEAR",
+    "PROBE",
+    "RAPID",
+    "Block",
+    "Kinematics",
+    "Motion",
+    "g_name",
+]
 
 RAPID = "rapid"
 """G0, and the moves of G28/G30 and G53 G0."""
@@ -27,6 +37,11 @@ DWELL = "dwell"
 """G4: ``dwell_s`` is set, start == end."""
 PROBE = "probe"
 """G38.2-G38.5, simulated as a move to the target without contact."""
+
+
+def g_name(code: int) -> str:
+    """The G-code written out from its number times ten: 10 -> "G1", 382 -> "G38.2"."""
+    return f"G{code // 10}" if code % 10 == 0 else f"G{code // 10}.{code % 10}"
 
 
 @dataclass(frozen=True, slots=True)

@@ -17,7 +17,7 @@ from decimal import Decimal
 from fabkit.errors import GCodeError
 from fabkit.gcode import codes
 from fabkit.gcode.parser import MAX_LINE_CHARS, MAX_NUMBER_DIGITS
-from fabkit.gcode.program import Block
+from fabkit.gcode.program import Block, g_name
 
 __all__ = ["format_block", "format_number"]
 
@@ -68,10 +68,6 @@ def format_number(value: float) -> str:
     return f"{sign}{whole}.{frac}" if frac else f"{sign}{whole}"
 
 
-def _g_name(code: int) -> str:
-    return f"G{code // 10}" if code % 10 == 0 else f"G{code // 10}.{code % 10}"
-
-
 def format_block(block: Block) -> str:
     """Write ``block`` as one canonical line of G-code.
 
@@ -103,7 +99,7 @@ def format_block(block: Block) -> str:
     'G38.2 Z-5 F50'
     """
     parts = [] if block.n is None else [f"N{block.n}"]
-    parts.extend(_g_name(code) for code in block.g)
+    parts.extend(g_name(code) for code in block.g)
     parts.extend(f"M{code}" for code in block.m)
     parts.extend(f"{letter}{format_number(value)}" for letter, value in block.words)
     length = sum(map(len, parts))
