@@ -502,10 +502,12 @@ def _add_send(sub: argparse._SubParsersAction) -> None:
         help="stream a G-code program to a GRBL controller",
         description=(
             "Pre-flight FILE.nc (the dry run on the machine profile, the controller's "
-            "settings and state) before any motion line is sent, ask for confirmation, "
-            "then stream it by character counting, showing progress. On error:N the "
-            "machine is held and the line is named; on an alarm or a lost connection "
-            "the last acknowledged line is named. Writes a JSON job log beside FILE.nc."
+            "settings and state, and with --check the controller's own check mode) "
+            "before any motion line is sent, ask for confirmation, then stream it by "
+            "character counting, showing progress. Ctrl-C holds the machine and asks "
+            "whether to resume or abort. On error:N the machine is held and the line "
+            "is named; on an alarm or a lost connection the last acknowledged line is "
+            "named, with the line to resume from. Writes a JSON job log beside FILE.nc."
         ),
     )
     p.add_argument("program", type=Path, metavar="FILE.nc")
@@ -517,16 +519,124 @@ def _add_send(sub: argparse._SubParsersAction) -> None:
         metavar="NAME|FILE.toml",
         help=f"machine profile (default: {DEFAULT_MACHINE})",
     )
+    p.add_argument(
+        "--check",
+        action="store_true",
+        help="also run the program through the controller's check mode ($C) first",
+    )
+    p.add_argument(
+        "--resume-from",
+        type=_positive_int,
+        metavar="N",
+        help="continue the program from line N, after a preamble that restores its "
+        "modes, spindle and position",
+    )
+    p.add_argument(
+        "--timeout",
+        type=_positive_float,
+        default=5.0,
+        metavar="S",
+        help="seconds of silence that count as a lost connection (default: 5)",
+    )
     p.add_argument("--yes", action="store_true", help="do not ask before motion")
     p.set_defaults(func=_cmd_send)
 
 
+class _StreamDisplay:
+    """Live progress of a stream on stderr: a bar on a terminal, else a line per 10 %."""
+
+    def __init__(self) -> None:
+        self._bar = None
+        self._shown = -1
+        self._tty = sys.stderr.isatty()
+
+    @staticmethod
+    def describe(p) -> str:
+        text = f"{_duration(p.elapsed_s)} elapsed"
+        if p.remaining_s is not None:
+            text += f", {_duration(p.remaining_s)} left"
+        s = p.status
+        if s is not None:
+            text += f", {s.state.value}" + (
+                f":{s.sub_state}" if s.sub_state is not None else ""
+            )
+            pos = s.wpos or s.mpos
+            if pos is not None:
+                kind = "W" if s.wpos else "M"
+                text += f" {kind}Pos " + ",".join(f"{v:.2f}" for v in pos)
+            if s.feed is not None:
+                text += f" F{s.feed:g}"
+            if s.spindle is not None:
+                text += f" S{s.spindle:g}"
+        return text
+
+    def __call__(self, p) -> None:
+        if self._tty:
+            if self._bar is None:
+                from tqdm import tqdm
+
+                self._bar = tqdm(
+                    total=p.total, desc="send", unit="line", file=sys.stderr
+                )
+            self._bar.n = p.acked
+            self._bar.set_postfix_str(self.describe(p), refresh=False)
+            self._bar.refresh()
+            return
+        step = int(p.fraction * 10)
+        if step > self._shown:
+            self._shown = step
+            print(
+                f"send: {p.fraction:6.1%} ({p.acked}/{p.total} lines), "
+                + self.describe(p),
+                file=sys.stderr,
+                flush=True,
+            )
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+
+
+def _ask_hold(display: _StreamDisplay):
+    """The on_hold callback: ask the operator to resume or abort (abort on EOF, ^C)."""
+    import signal
+
+    from fabkit.control.stream import ABORT, RESUME
+
+    def ask(p) -> str:
+        previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+        try:
+            print(
+                f"\nfabkit: machine held after line {p.line} ({display.describe(p)})",
+                file=sys.stderr,
+            )
+            while True:
+                print("[r]esume or [a]bort? ", end="", file=sys.stderr, flush=True)
+                answer = sys.stdin.readline()
+                if not answer:
+                    return ABORT  # no operator to answer: the safe choice
+                answer = answer.strip().lower()
+                if answer in ("r", "resume"):
+                    return RESUME
+                if answer in ("a", "abort"):
+                    return ABORT
+        except KeyboardInterrupt:
+            return ABORT
+        finally:
+            signal.signal(signal.SIGINT, previous)
+
+    return ask
+
+
 def _cmd_send(args: argparse.Namespace) -> int:
     import json
+    import signal
     import time as _time
 
-    from fabkit.control.stream import GrblClient, preflight, stream
+    from fabkit.control.stream import GrblClient, Streamer, preflight
     from fabkit.gcode.machine import load_machine
+    from fabkit.gcode.resume import line_at, resume_plan
+    from fabkit.gcode.simulate import simulate
 
     try:
         text = args.program.read_text(encoding="ascii")
@@ -535,18 +645,49 @@ def _cmd_send(args: argparse.Namespace) -> int:
             f"{args.program}: cannot be read as G-code ({exc})"
         ) from None
     machine = load_machine(args.machine)
+    simulation = simulate(text, machine)
+    resume = None
+    if args.resume_from is not None:
+        if simulation.errors:
+            first = simulation.errors[0]
+            raise InvalidInputError(
+                f"{args.program}: line {first.line}: {first.message}; a program must "
+                "pass the dry run before it is resumed"
+            )
+        resume = resume_plan(text, args.resume_from, machine)
     log_path = args.program.with_suffix(".log.jsonl")
-    with GrblClient(args.port, args.baud) as client, log_path.open("w") as log_file:
+    with (
+        GrblClient(args.port, args.baud, timeout_s=args.timeout) as client,
+        log_path.open("w") as log_file,
+    ):
 
         def log(event: dict) -> None:
             log_file.write(json.dumps(event) + "\n")
+            log_file.flush()  # the log of a job that dies must hold its last event
 
-        problems = preflight(client, machine, text)
+        problems = preflight(
+            client, machine, text, check=args.check, simulation=simulation
+        )
         log({"t": _time.time(), "event": "preflight", "problems": problems})
         if problems:
             for line in problems:
                 print(f"fabkit: refused: {args.program}: {line}", file=sys.stderr)
             return EXIT_REFUSED
+        if args.check:
+            print(f"{args.program}: the controller's check mode found no error")
+        if resume is not None:
+            log(
+                {
+                    "t": _time.time(),
+                    "event": "resume-from",
+                    "line": resume.line,
+                    "preamble": list(resume.preamble),
+                }
+            )
+            print(
+                f"resuming {args.program} at line {resume.line} after: "
+                + "; ".join(resume.preamble)
+            )
         if not args.yes:
             answer = input(
                 f"Send {args.program} to {args.port} ({machine.name})? [y/N] "
@@ -554,14 +695,43 @@ def _cmd_send(args: argparse.Namespace) -> int:
             if answer.strip().lower() not in ("y", "yes"):
                 print("not sent")
                 return EXIT_REFUSED
-        with _progress("lines") as progress:
-            result = stream(
-                client,
-                text,
-                rx_buffer=machine.rx_buffer_bytes,
-                log=log,
-                on_progress=progress,
+        display = _StreamDisplay()
+        streamer = Streamer(
+            client,
+            text,
+            rx_buffer=machine.rx_buffer_bytes,
+            log=log,
+            on_progress=display,
+            on_hold=_ask_hold(display),
+            simulation=simulation,
+            resume=resume,
+        )
+        previous = signal.signal(signal.SIGINT, lambda *_: streamer.request_hold())
+        try:
+            result = streamer.run()
+        finally:
+            signal.signal(signal.SIGINT, previous)
+            display.close()
+    stopped_at = None
+    if result.last_acked_line is not None and result.status is not None:
+        s = result.status
+        position = s.wpos
+        if position is None and s.mpos is not None:
+            offset = s.wco or machine.work_origin_mm
+            position = tuple(m - o for m, o in zip(s.mpos, offset, strict=False))
+        if position is not None:
+            stopped_at = line_at(
+                simulation.motion_list,
+                position,
+                work_offset_mm=simulation.work_offset,
+                last_line=result.last_acked_line,
             )
+    hint = (
+        f"; the tool stopped on line {stopped_at}: continue with --resume-from "
+        f"{stopped_at}"
+        if stopped_at is not None
+        else ""
+    )
     if result.error is not None:
         print(
             f"fabkit: error: {args.program}: {result.error}; machine held (feed hold); "
@@ -573,10 +743,18 @@ def _cmd_send(args: argparse.Namespace) -> int:
         print(
             f"fabkit: error: {args.program}: ALARM:{result.alarm.code} "
             f"({result.alarm.meaning}); last acknowledged line "
-            f"{result.last_acked_line}",
+            f"{result.last_acked_line}{hint}",
             file=sys.stderr,
         )
         return EXIT_ERROR
+    if result.aborted:
+        print(
+            f"fabkit: aborted: {args.program}: the controller was reset and the "
+            f"spindle switched off; last acknowledged line {result.last_acked_line}, "
+            f"{len(result.in_controller)} lines discarded{hint}",
+            file=sys.stderr,
+        )
+        return EXIT_INTERRUPTED
     print(
         f"{args.program}: {result.lines_acked} of {result.lines_total} blocks "
         f"acknowledged in {result.elapsed_s:.1f} s; job log {log_path}"

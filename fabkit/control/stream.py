@@ -3,10 +3,13 @@
 :class:`GrblClient` opens a port (any :func:`serial.serial_for_url` string), waits for
 the start-up banner and runs send-response commands (``$$``, ``$I``, ``$G``, ``$X``)
 and status queries. :func:`preflight` lists what would make a job go wrong before
-anything moves. :func:`stream` sends a program by character counting: it keeps the
-controller's serial receive buffer full without overrunning it, and stops on the
-first ``error:N`` or ``ALARM:N``. The command-line ``stream`` stage consumes this
-module; the lines themselves are read with :mod:`fabkit.control.protocol`.
+anything moves, :func:`check_program` runs a program through the controller's check
+mode. :class:`Streamer` sends a program by character counting: it keeps the
+controller's serial receive buffer full without overrunning it, polls the status,
+holds, resumes or aborts on request, and stops on the first ``error:N`` or
+``ALARM:N``; a job can start part-way with a :class:`~fabkit.gcode.resume.Resume`
+preamble. ``fabkit send`` consumes this module; the lines themselves are read with
+:mod:`fabkit.control.protocol`.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from dataclasses import dataclass
 
 from fabkit.control.protocol import (
     HOLD,
+    RESET,
     RX_BUFFER_BYTES,
     STATUS,
     Alarm,
@@ -32,14 +36,22 @@ from fabkit.control.protocol import (
     clean_block,
     parse_response,
 )
+from fabkit.control.protocol import RESUME as CYCLE_START
 from fabkit.errors import ConnectionLostError, MachineError
 from fabkit.gcode.machine import Machine
-from fabkit.gcode.simulate import simulate
+from fabkit.gcode.resume import Resume
+from fabkit.gcode.simulate import Simulation, simulate
 
 __all__ = [
+    "ABORT",
+    "RESUME",
+    "STATUS_PERIOD_S",
     "GrblClient",
     "LineError",
+    "Progress",
     "StreamResult",
+    "Streamer",
+    "check_program",
     "preflight",
     "stream",
 ]
@@ -167,10 +179,10 @@ class GrblClient:
                     log.debug("%s <- %s", self.port, text)
                     return response
                 continue
-            if time.monotonic() >= deadline:
-                return None
             try:
                 waiting = self._serial.in_waiting
+                if not waiting and time.monotonic() >= deadline:
+                    return None
                 chunk = self._serial.read(max(waiting, 1))
             except self._serial_errors as err:
                 raise ConnectionLostError(f"{self.port}: read failed: {err}") from err
@@ -261,13 +273,22 @@ class GrblClient:
 # --------------------------------------------------------------- preflight
 
 
-def preflight(client: GrblClient, machine: Machine, text: str) -> list[str]:
+def preflight(
+    client: GrblClient,
+    machine: Machine,
+    text: str,
+    *,
+    check: bool = False,
+    simulation: Simulation | None = None,
+) -> list[str]:
     """What would make ``text`` go wrong on the controller behind ``client``.
 
     Checks the program with :func:`~fabkit.gcode.simulate.simulate` for
     ``machine``, the controller's settings against ``machine.grbl_settings()``
     (``$32`` laser mode, ``$110``-``$112`` max rates, ``$130``-``$132`` travel
-    smaller than the profile's), and that the controller is Idle.
+    smaller than the profile's), and that the controller is Idle; with ``check``,
+    and when all that passed, runs the program through the controller's own check
+    mode (:func:`check_program`) and reports every line it refuses.
 
     Parameters
     ----------
@@ -277,18 +298,24 @@ def preflight(client: GrblClient, machine: Machine, text: str) -> list[str]:
         The profile the program was made for.
     text : str
         The whole program.
+    check : bool, optional
+        Also run the controller's check mode (``$C``).
+    simulation : Simulation, optional
+        ``simulate(text, machine)`` if the caller has it already.
 
     Returns
     -------
     list of str
         One sentence per problem; empty when the job may start.
     """
+    if simulation is None:
+        simulation = simulate(text, machine)
     problems = [
         f"program line {f.line}: "
         + (f"error:{f.code}: " if f.code is not None else "")
         + f.message
         + (f" (and {f.more} more lines)" if f.more else "")
-        for f in simulate(text, machine).errors
+        for f in simulation.errors
     ]
     expected = machine.grbl_settings()
     actual = client.settings()
@@ -331,35 +358,83 @@ def preflight(client: GrblClient, machine: Machine, text: str) -> list[str]:
         problems.append(
             f"controller is in state {state.value}; expected Idle before a job"
         )
+    if check and not problems:
+        result = check_program(client, text, rx_buffer=machine.rx_buffer_bytes)
+        problems += [f"controller check ($C): {e}" for e in result.errors]
+        if result.alarm is not None:
+            problems.append(
+                f"controller check ($C): ALARM:{result.alarm.code} "
+                f"({result.alarm.meaning}) after line {result.last_acked_line}; "
+                "unlock with $X and check the position"
+            )
     return problems
 
 
 # ------------------------------------------------------------------ stream
 
+STATUS_PERIOD_S = 0.2
+"""Status polling period while streaming (GRBL's docs suggest at most 5 Hz)."""
+RESUME, ABORT = "resume", "abort"
+"""What an ``on_hold`` callback answers."""
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class LineError:
-    """The program line the controller refused.
+    """A line the controller refused.
 
     Attributes
     ----------
-    line : int
-        1-based line number in the program.
+    line : int or None
+        1-based line number in the program; None for a line of a resume preamble.
     text : str
-        The line as written in the program.
+        The line as written (or as sent, for a preamble line).
     code : int
         GRBL's error number.
     meaning : str
         What the number means.
     """
 
-    line: int
+    line: int | None
     text: str
     code: int
     meaning: str
 
     def __str__(self) -> str:
-        return f"line {self.line}: {self.text.strip()!r}: error:{self.code}: {self.meaning}"
+        where = f"line {self.line}" if self.line is not None else "resume preamble"
+        return f"{where}: {self.text.strip()!r}: error:{self.code}: {self.meaning}"
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Progress:
+    """Where a stream is, for a live display.
+
+    Attributes
+    ----------
+    acked, total : int
+        Blocks acknowledged, and blocks to send (preamble included).
+    line : int or None
+        Program line of the last acknowledged block.
+    elapsed_s : float
+        Wall time since streaming began, s.
+    remaining_s : float or None
+        Estimated time left, s: the simulator's time for the blocks not yet
+        acknowledged, scaled by how actual time has compared with the estimate so
+        far; None without an estimate.
+    status : Status or None
+        The latest status report (state, position, feed, spindle or laser power).
+    """
+
+    acked: int
+    total: int
+    line: int | None
+    elapsed_s: float
+    remaining_s: float | None
+    status: Status | None
+
+    @property
+    def fraction(self) -> float:
+        """Share of the blocks acknowledged, 0..1."""
+        return self.acked / self.total if self.total else 1.0
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -369,7 +444,8 @@ class StreamResult:
     Attributes
     ----------
     lines_total : int
-        Blocks the program holds (comment-only and blank lines excluded).
+        Blocks to send (comment-only and blank lines excluded; a resume preamble
+        included).
     lines_sent, lines_acked : int
         Blocks written to the port, and blocks the controller acknowledged
         (``ok`` or ``error:N``).
@@ -377,10 +453,18 @@ class StreamResult:
         Program line number of the last acknowledged block.
     error : LineError or None
         The line the controller refused; streaming stopped there (feed hold sent).
+    errors : tuple of LineError
+        Every refused line: the ``error`` above, or all of them in a check pass.
     alarm : Alarm or None
         The alarm that stopped the job.
+    aborted : bool
+        The operator aborted during a hold: the controller was reset (its buffers
+        emptied) and the spindle or laser switched off.
     in_controller : tuple of int
-        Program line numbers sent but not acknowledged when streaming stopped.
+        Program lines sent but not acknowledged when streaming stopped (after an
+        abort: the lines the reset discarded).
+    status : Status or None
+        The last status report.
     elapsed_s : float
         Wall time of the stream, s.
     """
@@ -390,22 +474,34 @@ class StreamResult:
     lines_acked: int
     last_acked_line: int | None
     error: LineError | None = None
+    errors: tuple[LineError, ...] = ()
     alarm: Alarm | None = None
+    aborted: bool = False
     in_controller: tuple[int, ...] = ()
+    status: Status | None = None
     elapsed_s: float = 0.0
 
     @property
     def ok(self) -> bool:
         """Whether every block was sent and acknowledged without error or alarm."""
         return (
-            self.error is None
+            not self.errors
             and self.alarm is None
+            and not self.aborted
             and self.lines_acked == self.lines_total
         )
 
 
 class _StoppedError(Exception):
-    """The controller ended the job (internal; never escapes :func:`stream`)."""
+    """The controller or the operator ended the job (never escapes :class:`Streamer`)."""
+
+
+@dataclass(frozen=True, slots=True)
+class _Block:
+    number: int | None  # program line; None for a resume preamble line
+    text: str
+    block: str
+    size: int  # bytes on the wire, newline included
 
 
 def _fits(in_flight_bytes: int, size: int, rx_buffer: int) -> bool:
@@ -413,23 +509,35 @@ def _fits(in_flight_bytes: int, size: int, rx_buffer: int) -> bool:
     return in_flight_bytes + size <= rx_buffer - 1
 
 
-def stream(
-    client: GrblClient,
-    text: str,
-    *,
-    rx_buffer: int = RX_BUFFER_BYTES,
-    log: Callable[[dict], None] | None = None,
-    on_progress: Callable[[int, int], None] | None = None,
-) -> StreamResult:
-    """Send a program to the controller by character counting.
+def _estimates(simulation: Simulation | None) -> dict[int, float]:
+    """Simulated time of each program line's motions, s, by line number."""
+    if simulation is None or simulation.plan is None:
+        return {}
+    out: dict[int, float] = collections.defaultdict(float)
+    for motion, seconds in zip(
+        simulation.motion_list, simulation.plan.durations_s.tolist(), strict=True
+    ):
+        out[motion.line] += seconds
+    return dict(out)
+
+
+class Streamer:
+    """Sends a program to the controller by character counting.
 
     Every block (comments and spaces removed, plus a newline) is sent as soon as it
-    fits into the controller's receive buffer next to the blocks already in
-    flight; each ``ok`` or ``error:N`` acknowledges the oldest block in flight.
-    ``$`` lines are sent alone (send-response): GRBL stops reading while it
-    writes its EEPROM. Push messages (``[MSG:]``, status reports) acknowledge
-    nothing. Run :func:`preflight` first: blocks already in the controller
-    still execute after an error.
+    fits into the controller's receive buffer next to the blocks already in flight;
+    each ``ok`` or ``error:N`` acknowledges the oldest block in flight. ``$`` lines are
+    sent alone (send-response): GRBL stops reading while it writes its EEPROM. Push
+    messages (``ALARM:N`` included) acknowledge nothing. The status is polled with
+    ``?`` every :data:`STATUS_PERIOD_S`. Run :func:`preflight` first: blocks already in
+    the controller still execute after an error.
+
+    A hold is asked for with :meth:`request_hold` (safe from a signal handler or
+    another thread): the streamer sends a feed hold, stops sending, waits for the
+    controller to report the hold complete (``Hold:0``), then asks ``on_hold``.
+    :data:`RESUME` sends cycle start and carries on; :data:`ABORT` soft-resets the
+    controller (its buffers are emptied, nothing more moves), waits for it to come
+    back, and switches the spindle or laser and the coolant off.
 
     Parameters
     ----------
@@ -440,162 +548,439 @@ def stream(
     rx_buffer : int, optional
         The controller's serial receive buffer, bytes (``Machine.rx_buffer_bytes``).
     log : callable, optional
-        Receives one dict per event (``event`` is ``sent``, ``ack``, ``error`` or
-        ``alarm``; ``t`` is a Unix time, s), for the JSON job log.
+        Receives one dict per event, for the JSON job log: ``event`` is ``sent``,
+        ``ack``, ``error``, ``alarm``, ``status``, ``message``, ``hold``, ``resume``,
+        ``abort`` or ``reset``; ``t`` is a Unix time, s.
     on_progress : callable, optional
-        Called as ``on_progress(acked, total)`` after each acknowledgement.
-
-    Returns
-    -------
-    StreamResult
-        Counts, and the error or alarm that stopped the job.
+        Called with a :class:`Progress` after each acknowledgement and status report.
+    on_hold : callable, optional
+        Called with a :class:`Progress` once a requested hold is complete; returns
+        :data:`RESUME` or :data:`ABORT`. Without it a hold aborts.
+    simulation : Simulation, optional
+        The program's dry run (:func:`~fabkit.gcode.simulate.simulate`), for the
+        remaining-time estimate.
+    resume : Resume, optional
+        Start from ``resume.line`` after ``resume.preamble``
+        (:func:`~fabkit.gcode.resume.resume_plan`).
+    stop_on_error : bool, optional
+        Hold and stop at the first ``error:N`` (a job); False goes on and collects
+        every error (a check-mode pass, where nothing moves).
 
     Raises
     ------
     MachineError
-        If a block is too long or holds a real-time character (before anything
-        is sent).
-    ConnectionLostError
-        If the port fails, or the controller is silent for ``client.timeout_s``;
-        the message names the last acknowledged line.
+        If a block is too long for the receive buffer (before anything is sent).
     """
-    emit = log if log is not None else (lambda event: None)
-    blocks = [
-        (number, line, block)
-        for number, line in enumerate(text.splitlines(), start=1)
-        if (block := clean_block(line, line_number=number))
-    ]
-    total = len(blocks)
-    line_text = {number: line for number, line, _ in blocks}
-    in_flight: collections.deque[tuple[int, str, int]] = collections.deque()
-    counts = {"sent": 0, "acked": 0, "bytes": 0}
-    last_acked: list[int | None] = [None]
-    stopped: dict[str, object] = {}
-    start = time.monotonic()
-    poll_s = min(1.0, client.timeout_s / 4)
 
-    def lost(reason: str) -> ConnectionLostError:
-        if last_acked[0] is None:
-            where = "no line was acknowledged"
-        else:
-            n = last_acked[0]
-            where = f"last acknowledged line {n}: {line_text[n].strip()!r}"
-        return ConnectionLostError(
-            f"{client.port}: {reason} after {counts['sent']} of {total} blocks sent; "
-            f"{where}"
+    def __init__(
+        self,
+        client: GrblClient,
+        text: str,
+        *,
+        rx_buffer: int = RX_BUFFER_BYTES,
+        log: Callable[[dict], None] | None = None,
+        on_progress: Callable[[Progress], None] | None = None,
+        on_hold: Callable[[Progress], str] | None = None,
+        simulation: Simulation | None = None,
+        resume: Resume | None = None,
+        stop_on_error: bool = True,
+    ) -> None:
+        self.client = client
+        self.rx_buffer = rx_buffer
+        self._emit = log if log is not None else (lambda event: None)
+        self._on_progress = on_progress
+        self._on_hold = on_hold
+        self._stop_on_error = stop_on_error
+        self._hold_requested = False
+        first = resume.line if resume is not None else 1
+        blocks: list[_Block] = []
+        if resume is not None:
+            for line in resume.preamble:
+                blocks += self._block(None, line)
+        for number, line in enumerate(text.splitlines(), start=1):
+            if number >= first:
+                sent = resume.text_of(number, line) if resume is not None else line
+                blocks += self._block(number, sent, line)
+        self._blocks = blocks
+        estimates = _estimates(simulation)
+        self._estimate = [estimates.get(b.number, 0.0) for b in blocks]
+        self._estimate_total = sum(self._estimate) if estimates else None
+        self._estimate_done = 0.0
+        self._in_flight: collections.deque[tuple[int, _Block]] = collections.deque()
+        self._bytes = 0
+        self._sent = 0
+        self._acked = 0
+        self._last_line: int | None = None
+        self._errors: list[LineError] = []
+        self._alarm: Alarm | None = None
+        self._aborted = False
+        self._discarded: tuple[int, ...] = ()
+        self._status: Status | None = None
+        self._statuses = 0  # status reports received
+        self._polls = 0  # status reports asked for
+        self._expect_banner = False
+        self._start = time.monotonic()
+        self._heard_at = self._start
+        self._acked_at = self._start
+        self._next_poll = self._start
+
+    def _block(self, number: int | None, sent: str, written: str | None = None):
+        block = clean_block(sent, line_number=number)
+        if not block:
+            return []
+        size = len(block) + 1
+        if not _fits(0, size, self.rx_buffer):
+            where = f"line {number}" if number is not None else "resume preamble"
+            raise MachineError(
+                f"{where}: block of {size} bytes does not fit the controller's "
+                f"receive buffer of {self.rx_buffer} bytes"
+            )
+        return [_Block(number, written if written is not None else sent, block, size)]
+
+    @property
+    def total(self) -> int:
+        """Blocks this stream sends."""
+        return len(self._blocks)
+
+    def request_hold(self) -> None:
+        """Ask for a feed hold at the next opportunity (signal- and thread-safe)."""
+        self._hold_requested = True
+
+    # ---------------------------------------------------------------- run
+
+    def run(self) -> StreamResult:
+        """Stream the program.
+
+        Returns
+        -------
+        StreamResult
+            Counts, and the error, alarm or abort that stopped the job.
+
+        Raises
+        ------
+        ConnectionLostError
+            If the port fails, the controller resets unasked, is silent for
+            ``client.timeout_s``, or sits Idle while a reply never comes; the
+            message names the last acknowledged line.
+        """
+        self._start = self._heard_at = self._acked_at = time.monotonic()
+        try:
+            for index, block in enumerate(self._blocks):
+                if self._hold_requested:
+                    self._hold()
+                self._poll_if_due()
+                if block.block.startswith("$"):
+                    self._drain()
+                    self._send(index, block)
+                    self._drain()
+                    continue
+                while not _fits(self._bytes, block.size, self.rx_buffer):
+                    self._step()
+                self._send(index, block)
+            self._drain()
+        except _StoppedError:
+            pass
+        error = self._errors[0] if self._errors and self._stop_on_error else None
+        return StreamResult(
+            lines_total=self.total,
+            lines_sent=self._sent,
+            lines_acked=self._acked,
+            last_acked_line=self._last_line,
+            error=error,
+            errors=tuple(self._errors),
+            alarm=self._alarm,
+            aborted=self._aborted,
+            in_controller=self._discarded
+            or tuple(b.number for _, b in self._in_flight if b.number is not None),
+            status=self._status,
+            elapsed_s=time.monotonic() - self._start,
         )
 
-    def wait_one() -> None:
-        """Handle replies until one acknowledges the oldest block in flight."""
-        silent_since = time.monotonic()
-        while True:
-            now = time.monotonic()
-            if now - silent_since >= client.timeout_s:
-                raise lost(f"no reply for {client.timeout_s:g} s")
-            try:
-                response = client.read_response(
-                    min(now + poll_s, silent_since + client.timeout_s)
-                )
-                if response is None:
-                    client.write(STATUS)  # a long move acks nothing; ask for life
-                    continue
-            except ConnectionLostError as err:
-                raise lost(f"connection lost ({err})") from err
-            silent_since = time.monotonic()
-            if isinstance(response, Ok | Error):
-                number, line, size = in_flight.popleft()
-                counts["bytes"] -= size
-                counts["acked"] += 1
-                last_acked[0] = number
-                if isinstance(response, Error):
-                    client.write(HOLD)
-                    error = LineError(
-                        line=number,
-                        text=line,
-                        code=response.code,
-                        meaning=response.meaning,
-                    )
-                    emit(
-                        {
-                            "event": "error",
-                            "t": time.time(),
-                            "line": number,
-                            "code": response.code,
-                            "meaning": response.meaning,
-                        }
-                    )
-                    stopped["error"] = error
-                    raise _StoppedError
-                emit({"event": "ack", "t": time.time(), "line": number})
-                if on_progress is not None:
-                    on_progress(counts["acked"], total)
-                return
-            if isinstance(response, Alarm):
-                emit(
-                    {
-                        "event": "alarm",
-                        "t": time.time(),
-                        "code": response.code,
-                        "meaning": response.meaning,
-                        "last_acked_line": last_acked[0],
-                    }
-                )
-                stopped["alarm"] = response
-                raise _StoppedError
-            if isinstance(response, Banner):
-                raise lost("the controller reset (banner received)")
-            # status reports, [MSG:...] and the like acknowledge nothing
+    # ------------------------------------------------------------ the loop
 
-    def send(number: int, block: str) -> None:
-        data = block.encode("ascii") + b"\n"
+    def _lost(self, reason: str) -> ConnectionLostError:
+        n = self._last_line
+        if n is None:
+            where = "no program line was acknowledged"
+        else:
+            text = next(b.text for b in self._blocks if b.number == n)
+            where = f"last acknowledged line {n}: {text.strip()!r}"
+        return ConnectionLostError(
+            f"{self.client.port}: {reason} after {self._sent} of {self.total} blocks "
+            f"sent; {where}"
+        )
+
+    def _write(self, data: bytes) -> None:
         try:
-            client.write(data)
+            self.client.write(data)
         except ConnectionLostError as err:
-            raise lost(f"connection lost ({err})") from err
-        in_flight.append((number, line_text[number], len(data)))
-        counts["bytes"] += len(data)
-        counts["sent"] += 1
-        emit(
+            raise self._lost(f"connection lost ({err})") from err
+
+    def _poll_if_due(self) -> None:
+        now = time.monotonic()
+        if now >= self._next_poll:
+            self._write(STATUS)
+            self._polls += 1
+            self._next_poll = now + STATUS_PERIOD_S
+
+    def _send(self, index: int, block: _Block) -> None:
+        self._write(block.block.encode("ascii") + b"\n")
+        self._in_flight.append((index, block))
+        self._bytes += block.size
+        self._sent += 1
+        self._emit(
             {
                 "event": "sent",
                 "t": time.time(),
-                "line": number,
-                "block": block,
-                "bytes_in_flight": counts["bytes"],
+                "line": block.number,
+                "block": block.block,
+                "bytes_in_flight": self._bytes,
             }
         )
 
-    try:
-        for number, _, block in blocks:
-            size = len(block) + 1
-            if not _fits(0, size, rx_buffer):
-                raise MachineError(
-                    f"line {number}: block of {size} bytes does not fit the "
-                    f"controller's receive buffer of {rx_buffer} bytes"
+    def _drain(self) -> None:
+        while self._in_flight:
+            self._step()
+
+    def _step(self) -> None:
+        """Wait for one reply (or the next poll) and handle it."""
+        if self._hold_requested:
+            self._hold()
+        self._poll_if_due()
+        timeout = self.client.timeout_s
+        try:
+            response = self.client.read_response(
+                min(self._next_poll, self._heard_at + timeout)
+            )
+        except ConnectionLostError as err:
+            raise self._lost(f"connection lost ({err})") from err
+        now = time.monotonic()
+        if response is None:
+            if now - self._heard_at >= timeout:
+                raise self._lost(f"no reply for {timeout:g} s")
+            return
+        self._heard_at = now
+        self._handle(response)
+        status = self._status
+        if (
+            self._in_flight
+            and now - self._acked_at >= timeout
+            and status is not None
+            and status.state is MachineState.IDLE
+        ):
+            raise self._lost(
+                f"the controller is Idle but {len(self._in_flight)} blocks have had "
+                f"no reply for {timeout:g} s (a reply was lost)"
+            )
+
+    def _progress(self) -> Progress:
+        elapsed = time.monotonic() - self._start
+        remaining = None
+        if self._estimate_total is not None:
+            left = max(self._estimate_total - self._estimate_done, 0.0)
+            ratio = 1.0
+            if self._estimate_done > 0.05 * self._estimate_total:
+                ratio = min(max(elapsed / self._estimate_done, 0.2), 5.0)
+            remaining = left * ratio
+        return Progress(
+            acked=self._acked,
+            total=self.total,
+            line=self._last_line,
+            elapsed_s=elapsed,
+            remaining_s=remaining,
+            status=self._status,
+        )
+
+    def _handle(self, response: Response) -> None:
+        if isinstance(response, Ok | Error):
+            self._ack(response)
+        elif isinstance(response, Status):
+            self._statuses += 1
+            self._status = response
+            self._emit(
+                {
+                    "event": "status",
+                    "t": time.time(),
+                    "state": response.state.value,
+                    "sub_state": response.sub_state,
+                    "mpos": response.mpos,
+                    "wpos": response.wpos,
+                    "feed": response.feed,
+                    "spindle": response.spindle,
+                }
+            )
+            if self._on_progress is not None:
+                self._on_progress(self._progress())
+        elif isinstance(response, Alarm):
+            self._alarm = response
+            self._emit(
+                {
+                    "event": "alarm",
+                    "t": time.time(),
+                    "code": response.code,
+                    "meaning": response.meaning,
+                    "last_acked_line": self._last_line,
+                }
+            )
+            raise _StoppedError
+        elif isinstance(response, Banner):
+            if not self._expect_banner:
+                raise self._lost("the controller reset (banner received)")
+            self._expect_banner = False
+            self._emit({"event": "reset", "t": time.time()})
+        else:  # [MSG:...] and the like acknowledge nothing
+            self._emit({"event": "message", "t": time.time(), "text": str(response)})
+
+    def _ack(self, response: Ok | Error) -> None:
+        if not self._in_flight:
+            raise self._lost(f"a reply ({response}) with no block in flight")
+        index, block = self._in_flight.popleft()
+        self._bytes -= block.size
+        self._acked += 1
+        self._acked_at = time.monotonic()
+        self._estimate_done += self._estimate[index]
+        if block.number is not None:
+            self._last_line = block.number
+        if isinstance(response, Error):
+            error = LineError(
+                line=block.number,
+                text=block.text,
+                code=response.code,
+                meaning=response.meaning,
+            )
+            self._errors.append(error)
+            self._emit(
+                {
+                    "event": "error",
+                    "t": time.time(),
+                    "line": block.number,
+                    "code": response.code,
+                    "meaning": response.meaning,
+                }
+            )
+            if self._stop_on_error:
+                self._write(HOLD)
+                raise _StoppedError
+        else:
+            self._emit({"event": "ack", "t": time.time(), "line": block.number})
+        if self._on_progress is not None:
+            self._on_progress(self._progress())
+
+    # --------------------------------------------------------- hold, abort
+
+    def _await(self, done: Callable[[], bool], what: str) -> None:
+        """Handle replies (polling the status) until ``done()``; at most timeout_s."""
+        deadline = time.monotonic() + self.client.timeout_s
+        while not done():
+            if time.monotonic() >= deadline:
+                raise self._lost(
+                    f"the controller did not {what} within {self.client.timeout_s:g} s"
                 )
-            if block.startswith("$"):
-                while in_flight:
-                    wait_one()
-                send(number, block)
-                while in_flight:
-                    wait_one()
-                continue
-            while not _fits(counts["bytes"], size, rx_buffer):
-                wait_one()
-            send(number, block)
-        while in_flight:
-            wait_one()
-    except _StoppedError:
-        pass
-    error = stopped.get("error")
-    alarm = stopped.get("alarm")
-    return StreamResult(
-        lines_total=total,
-        lines_sent=counts["sent"],
-        lines_acked=counts["acked"],
-        last_acked_line=last_acked[0],
-        error=error if isinstance(error, LineError) else None,
-        alarm=alarm if isinstance(alarm, Alarm) else None,
-        in_controller=tuple(number for number, _, _ in in_flight),
-        elapsed_s=time.monotonic() - start,
+            self._step()
+
+    def _hold(self) -> None:
+        self._hold_requested = False
+        self._write(HOLD)
+        after = self._polls  # the reports asked for before the hold do not count
+        self._next_poll = time.monotonic()
+        self._emit(
+            {"event": "hold", "t": time.time(), "last_acked_line": self._last_line}
+        )
+
+        def held() -> bool:
+            s = self._status
+            return (
+                self._statuses > after
+                and s is not None
+                and s.state is MachineState.HOLD
+                and s.sub_state == 0
+            )
+
+        self._await(held, "complete the feed hold (Hold:0)")
+        choice = self._on_hold(self._progress()) if self._on_hold else ABORT
+        if choice == RESUME:
+            self._write(CYCLE_START)
+            self._emit({"event": "resume", "t": time.time()})
+            return
+        if choice != ABORT:
+            raise ValueError(
+                f"on_hold returned {choice!r}; expected {RESUME!r} or {ABORT!r}"
+            )
+        self._abort()
+
+    def _abort(self) -> None:
+        self._emit(
+            {"event": "abort", "t": time.time(), "last_acked_line": self._last_line}
+        )
+        self._expect_banner = True
+        self._write(RESET)
+        self._await(lambda: not self._expect_banner, "come back after a soft reset")
+        self._discarded = tuple(
+            b.number for _, b in self._in_flight if b.number is not None
+        )
+        self._in_flight.clear()
+        self._bytes = 0
+        self._aborted = True
+        # a reset stops the spindle and coolant already; say so to the controller's
+        # parser too, so that a later cycle start cannot bring them back
+        self._send(-1, _Block(None, "M5 M9", "M5M9", 5))
+        self._drain()
+        raise _StoppedError
+
+
+def stream(client: GrblClient, text: str, **options) -> StreamResult:
+    """Stream ``text`` with a :class:`Streamer` (same keyword options).
+
+    Returns
+    -------
+    StreamResult
+    """
+    return Streamer(client, text, **options).run()
+
+
+def check_program(
+    client: GrblClient, text: str, *, rx_buffer: int = RX_BUFFER_BYTES
+) -> StreamResult:
+    """Run ``text`` through the controller's check mode (``$C``): nothing moves.
+
+    Enters check mode, streams every G-code block (``$`` lines are left out: GRBL
+    refuses settings in check mode), collects every ``error:N`` by line, and leaves
+    check mode again (GRBL soft-resets on leaving, which is waited for).
+
+    Returns
+    -------
+    StreamResult
+        ``errors`` lists every refused line; ``alarm`` is set if the controller
+        alarmed (a soft limit): it is then left in Alarm.
+
+    Raises
+    ------
+    MachineError
+        If the controller refuses check mode (it is not Idle).
+    """
+    final = client.command("$C")[-1]
+    if isinstance(final, Error | Alarm):
+        raise MachineError(
+            f"{client.port}: the controller refused check mode ($C): {final}"
+        )
+    lines = [
+        "" if line.lstrip().startswith("$") else line for line in text.splitlines()
+    ]
+    streamer = Streamer(
+        client, "\n".join(lines), rx_buffer=rx_buffer, stop_on_error=False
     )
+    result = streamer.run()
+    if result.alarm is None:  # an alarm has ended check mode already
+        final = client.command("$C")[-1]
+        if isinstance(final, Error | Alarm):
+            raise MachineError(
+                f"{client.port}: the controller did not leave check mode: {final}"
+            )
+        deadline = time.monotonic() + client.timeout_s
+        while not isinstance(client.read_response(deadline), Banner):
+            if time.monotonic() >= deadline:
+                raise ConnectionLostError(
+                    f"{client.port}: no banner after leaving check mode within "
+                    f"{client.timeout_s:g} s"
+                )
+    return result

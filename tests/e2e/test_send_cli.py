@@ -71,3 +71,174 @@ def test_an_alarm_mid_job_names_the_last_acknowledged_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "ALARM:" in err
     assert "last acknowledged line" in err
+
+
+# ------------------------------------------------- Ctrl-C: hold, then choose
+
+
+class _Reader:
+    """Collects a child's stderr in a thread; ``wait_for(text)`` with a deadline."""
+
+    def __init__(self, stream) -> None:
+        import threading
+
+        self.text = ""
+        self._lock = threading.Condition()
+        self._thread = threading.Thread(target=self._read, args=(stream,), daemon=True)
+        self._thread.start()
+
+    def _read(self, stream) -> None:
+        while (
+            chunk := stream.read1(4096) if hasattr(stream, "read1") else stream.read(1)
+        ):
+            with self._lock:
+                self.text += chunk.decode("utf-8", "replace")
+                self._lock.notify_all()
+
+    def join(self) -> None:
+        self._thread.join(10)
+
+    def wait_for(self, predicate, timeout: float = 20.0) -> None:
+        with self._lock:
+            assert self._lock.wait_for(lambda: predicate(self.text), timeout), self.text
+
+
+def long_program(n: int) -> str:
+    lines = ["G21 G90 G94", "G0 Z5", "M3 S12000", "G1 Z-1 F600", "G1 X10 Y10 F6000"]
+    for i in range(1, n + 1):
+        row, k = divmod(i, 40)
+        x = 10 + 5 * (k if row % 2 == 0 else 40 - k)
+        lines.append(f"X{x:.1f} Y{10 + 5 * row:.1f}")
+    return "\n".join([*lines, "G0 Z5", "M5", "M30"]) + "\n"
+
+
+def _interrupted_send(tmp_path, answer: str):
+    import signal
+    import subprocess
+    import sys
+
+    vg = VirtualGrbl(MACHINE, speed=20).start()
+    nc = tmp_path / "job.nc"
+    nc.write_text(long_program(160))
+    child = subprocess.Popen(
+        [sys.executable, "-m", "fabkit", "send", str(nc), "--port", vg.port, "--yes"],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        err = _Reader(child.stderr)
+        err.wait_for(lambda t: "send:  10." in t or "send:  2" in t)
+        child.send_signal(signal.SIGINT)
+        err.wait_for(lambda t: "[a]bort? " in t)
+        held_state = vg.state
+        executed_at_hold = len(vg.executed)
+        child.stdin.write(answer.encode() + b"\n")
+        child.stdin.flush()
+        child.stdin.close()
+        out = child.stdout.read()  # until the child exits
+        child.wait(timeout=30)
+        err.join()
+    finally:
+        if child.poll() is None:
+            child.kill()
+        vg.stop()
+    return (
+        vg,
+        nc,
+        child.returncode,
+        out.decode(),
+        err.text,
+        held_state,
+        executed_at_hold,
+    )
+
+
+def test_ctrl_c_holds_and_resume_finishes_the_job(tmp_path):
+    vg, nc, code, out, err, held, _ = _interrupted_send(tmp_path, "r")
+    assert held == "Hold:0", err
+    assert code == 0, err
+    assert "machine held after line" in err
+    sent = [b for b in (clean_block(line) for line in nc.read_text().splitlines()) if b]
+    assert [r for r in vg.received if not r.startswith("$")] == sent
+    interpreter = Interpreter()
+    moving = [b for b in sent if interpreter.execute(parse_line(b))]
+    assert [line for line, _ in vg.executed] == moving
+    events = [json.loads(x)["event"] for x in nc.with_suffix(".log.jsonl").open()]
+    assert events.index("hold") < events.index("resume")
+    assert "blocks acknowledged" in out
+
+
+def test_ctrl_c_then_abort_resets_and_names_the_line_to_resume_from(tmp_path):
+    vg, nc, code, _out, err, held, executed_at_hold = _interrupted_send(tmp_path, "a")
+    assert held == "Hold:0", err
+    assert code == 130, err
+    assert "aborted" in err
+    assert "spindle switched off" in err
+    assert len(vg.executed) == executed_at_hold  # nothing moved after the hold
+    assert "--resume-from" in err
+    line = int(err.rsplit("--resume-from", 1)[1].split()[0])
+    # the line named is the one whose move the tool stopped on
+    import numpy as np
+
+    from fabkit.gcode.simulate import simulate
+
+    motions = [
+        m for m in simulate(nc.read_text(), MACHINE).motion_list if m.line == line
+    ]
+    assert motions
+    p = np.array(vg.position_mm)
+    a, b = np.array(motions[0].start), np.array(motions[-1].end)
+    t = np.clip(np.dot(p - a, b - a) / max(np.dot(b - a, b - a), 1e-12), 0, 1)
+    assert np.linalg.norm(a + t * (b - a) - p) < 0.01
+
+
+def test_check_runs_the_program_in_check_mode_before_sending_it(grbl, tmp_path, capsys):
+    nc = tmp_path / "job.nc"
+    text = program(100)
+    nc.write_text(text)
+    assert main(["send", str(nc), "--port", grbl.port, "--yes", "--check"]) == 0
+    assert "check mode found no error" in capsys.readouterr().out
+    sent = [b for b in (clean_block(line) for line in text.splitlines()) if b]
+    assert grbl.received.count("$C") == 2  # entered, and left again
+    program_lines = [r for r in grbl.received if not r.startswith("$")]
+    assert program_lines == sent + sent  # the check pass, then the job
+    interpreter = Interpreter()
+    moving = [b for b in sent if interpreter.execute(parse_line(b))]
+    assert [line for line, _ in grbl.executed] == moving  # moved once
+
+
+def test_resume_from_sends_the_preamble_then_the_rest(grbl, tmp_path, capsys):
+    nc = tmp_path / "job.nc"
+    text = long_program(100)
+    nc.write_text(text)
+    start = 60
+    assert (
+        main(
+            ["send", str(nc), "--port", grbl.port, "--yes", "--resume-from", str(start)]
+        )
+        == 0
+    )
+    out = capsys.readouterr().out
+    assert f"resuming {nc} at line {start}" in out
+    rest = [clean_block(line) for line in text.splitlines()[start - 1 :]]
+    rest[0] = "G1" + rest[0]  # its modal G1 written out: the preamble ends in G1
+    received = [r for r in grbl.received if not r.startswith("$")]
+    assert received[-len(rest) :] == rest
+    preamble = received[: -len(rest)]
+    assert preamble[0].startswith("G21G90G94")
+    assert "M3S12000" in preamble
+    assert any(p.startswith("G4P") for p in preamble)  # the spindle spins up first
+
+
+def test_resume_from_past_the_end_is_one_line(grbl, tmp_path, capsys):
+    nc = tmp_path / "job.nc"
+    nc.write_text(program(10))
+    assert (
+        main(["send", str(nc), "--port", grbl.port, "--yes", "--resume-from", "999"])
+        == 1
+    )
+    err = capsys.readouterr().err
+    assert "resume from line 999" in err
+    assert len(err.strip().splitlines()) == 1
+    assert grbl.executed == []

@@ -5,6 +5,7 @@ No test sleeps for a fixed time: each waits for replies, with a deadline.
 
 from __future__ import annotations
 
+import itertools
 import time
 
 import pytest
@@ -25,11 +26,11 @@ def machine():
 
 @pytest.fixture
 def connect(machine):
-    """Start a virtual GRBL and connect: ``connect(**kwargs) -> (grbl, client)``."""
+    """Start a virtual GRBL and connect: ``connect(speed, **kwargs) -> (grbl, client)``."""
     opened = []
 
-    def make(**kwargs):
-        grbl = VirtualGrbl(machine, speed="instant", **kwargs).start()
+    def make(speed="instant", **kwargs):
+        grbl = VirtualGrbl(machine, speed=speed, **kwargs).start()
         client = GrblClient(grbl.port, timeout_s=DEADLINE_S)
         opened.append((grbl, client))
         return grbl, client
@@ -75,7 +76,7 @@ def test_long_job_executes_every_block_once_in_order(connect):
         client,
         program(moves),
         log=events.append,
-        on_progress=lambda done, total: progress.append((done, total)),
+        on_progress=lambda p: progress.append((p.acked, p.total)),
     )
     assert result.ok, result
     assert result.error is None
@@ -189,3 +190,242 @@ def test_preflight_reports_settings_that_differ(connect, machine):
     assert any(p.startswith("$130") for p in problems), problems
     assert any(p.startswith("$111") for p in problems), problems
     assert not any(p.startswith("$131") for p in problems), problems
+
+
+# ---------------------------------------------------------------- hold, abort
+
+
+def long_moves(n: int) -> list[str]:
+    """``n`` moves of 5 mm at 100 mm/s, back and forth in rows of 40."""
+    lines = ["G1 X10 Y10 F6000"]
+    for i in range(1, n + 1):
+        row, k = divmod(i, 40)
+        x = 10 + 5 * (k if row % 2 == 0 else 40 - k)
+        lines.append(f"X{x:.1f} Y{10 + 5 * row:.1f}")
+    return lines
+
+
+def held_job(connect, choice: str, *, hold_at: int = 40):
+    """Stream 150 long moves at 20x real time; ask for a hold after ``hold_at`` acks."""
+    from fabkit.control.stream import Streamer
+
+    grbl, client = connect(speed=20)
+    moves = long_moves(150)
+    seen = {}
+    events = []
+
+    def on_progress(p):
+        if p.acked == hold_at and "asked" not in seen:
+            seen["asked"] = True
+            streamer.request_hold()
+
+    def on_hold(p):
+        seen["state"] = grbl.state
+        seen["position"] = grbl.position_mm
+        seen["executed"] = len(grbl.executed)
+        seen["progress"] = p
+        return choice
+
+    streamer = Streamer(
+        client,
+        program(moves),
+        log=events.append,
+        on_progress=on_progress,
+        on_hold=on_hold,
+    )
+    result = streamer.run()
+    return grbl, client, moves, result, seen, events
+
+
+def test_hold_then_resume_runs_every_block_once_in_order(connect):
+    grbl, client, moves, result, seen, events = held_job(connect, "resume")
+    assert result.ok, result
+    # the hold was complete and the machine stopped part-way through the job
+    assert seen["state"] == "Hold:0"
+    assert 0 < seen["executed"] < len(moves)
+    kinds = [e["event"] for e in events]
+    hold, resume = kinds.index("hold"), kinds.index("resume")
+    assert hold < resume
+    held = [
+        e
+        for e in events[hold:resume]
+        if e["event"] == "status" and e["state"] == "Hold" and e["sub_state"] == 0
+    ]
+    assert held, "no Hold:0 report before the resume"
+    assert all(e["mpos"] == held[0]["mpos"] for e in held)  # nothing moved in hold
+    wait_idle(client)
+    executed = [text for text, _ in grbl.executed]
+    assert executed == [clean_block("G0 Z5")] + [clean_block(m) for m in moves]
+
+
+def test_hold_then_abort_resets_discards_the_rest_and_stops_the_spindle(connect):
+    grbl, client, moves, result, seen, events = held_job(connect, "abort")
+    assert result.aborted
+    assert not result.ok
+    assert result.alarm is None  # a reset in a completed hold is no alarm
+    assert [e["event"] for e in events].count("reset") == 1
+    status = client.status()
+    assert status.state is MachineState.IDLE
+    # nothing ran after the hold; what ran is the program's start, once, in order
+    executed = [text for text, _ in grbl.executed]
+    expected = [clean_block("G0 Z5")] + [clean_block(m) for m in moves]
+    assert executed == expected[: len(executed)]
+    assert len(executed) == seen["executed"] < len(expected)
+    assert grbl.position_mm == seen["position"]
+    words = client.command("$G")[0].words
+    assert "M5" in words
+    assert "M9" in words
+    assert result.last_acked_line is not None
+
+
+def test_status_is_polled_about_five_times_a_second(connect):
+    _grbl, client = connect(speed=20)
+    events = []
+    result = stream(client, program(long_moves(100)), log=events.append)
+    assert result.ok
+    times = [e["t"] for e in events if e["event"] == "status"]
+    assert result.elapsed_s > 0.5
+    assert len(times) >= 0.5 * result.elapsed_s / 0.2
+    gaps = [b - a for a, b in itertools.pairwise(times)]
+    assert max(gaps) < 1.0
+
+
+def test_progress_estimates_the_remaining_time(connect, machine):
+    from fabkit.gcode.simulate import simulate
+
+    _grbl, client = connect(speed=20)
+    text = program(long_moves(100))
+    sim = simulate(text, machine)
+    samples = []
+    result = stream(client, text, simulation=sim, on_progress=samples.append)
+    assert result.ok
+    assert samples[0].remaining_s is not None
+    # at the start the estimate is the simulator's time; it falls to nothing
+    assert samples[0].remaining_s == pytest.approx(sim.time_s, rel=0.1)
+    assert samples[-1].remaining_s == pytest.approx(0.0, abs=1e-6)
+    assert any(
+        s.status is not None and s.status.state is MachineState.RUN for s in samples
+    )
+
+
+def test_a_lost_reply_is_caught_when_the_controller_goes_idle(connect):
+    _grbl, client = connect(faults=Faults(drop_reply_at=50))
+    client.timeout_s = 1.0
+    with pytest.raises(ConnectionLostError, match="reply was lost"):
+        stream(client, program(segments(200)))
+
+
+# ------------------------------------------------------------------ check mode
+
+
+def test_check_mode_reports_every_error_and_leaves_cleanly(connect):
+    from fabkit.control.stream import check_program
+
+    grbl, client = connect()
+    moves = segments(100)
+    bad = {20: "G41 G1 X20 Y20", 50: "G1 X10 Q5", 80: "G2 X30"}
+    for k, line in bad.items():
+        moves[k] = line
+    text = program(moves)
+    result = check_program(client, text)
+    lines = [e.line for e in result.errors]
+    assert lines == [len(HEADER) + k + 1 for k in sorted(bad)]
+    assert [e.code for e in result.errors] == [
+        20,
+        20,
+        35,
+    ]  # G41; Q unsupported; arc without I/J/R
+    assert all(e.meaning for e in result.errors)
+    assert result.lines_acked == result.lines_total  # every line answered
+    assert grbl.executed == []  # check mode moves nothing
+    assert client.status().state is MachineState.IDLE  # and it was left
+
+
+def test_preflight_with_check_reports_controller_errors(connect, machine):
+    _grbl, client = connect()
+    good = program(segments(30))
+    assert preflight(client, machine, good, check=True) == []
+    assert client.status().state is MachineState.IDLE
+
+
+# ------------------------------------------------------------- resume from N
+
+
+RESUME_JOB = [
+    "G21 G90 G17 G94",
+    "G0 Z5",
+    "M3 S12000",
+    "G0 X20 Y20",
+    "G1 Z-2 F300",
+    "G1 X60 F1500",
+    "Y40",
+    "G2 X80 Y60 I20 J0",
+    "X100 Y40 I0 J-20",  # modal G2
+    "G1 X120",
+    "G91",
+    "X5 Y5",  # incremental
+    "X5",
+    "G90 G0 Z5",
+    "M5",
+    "M30",
+]
+
+
+@pytest.mark.parametrize("start", [7, 9, 12, 13])
+def test_resume_from_a_line_continues_as_the_whole_job_would(connect, machine, start):
+    from fabkit.gcode.resume import resume_plan
+
+    text = "\n".join(RESUME_JOB) + "\n"
+    whole, whole_client = connect()
+    assert stream(whole_client, text).ok
+    wait_idle(whole_client)
+    resumed, client = connect()
+    resume = resume_plan(text, start, machine)
+    result = stream(client, text, resume=resume)
+    assert result.ok, result
+    assert result.lines_total == len(resume.preamble) + len(RESUME_JOB) - start + 1
+    wait_idle(client)
+
+    def motions(executed, skip):
+        return [
+            (
+                m.kind,
+                tuple(round(v, 6) for v in m.end),
+                m.feed_mm_min,
+                m.spindle,
+                m.power,
+            )
+            for _, ms in executed[skip:]
+            for m in ms
+        ]
+
+    # the lines from `start` on ran as in the whole job: same moves, feeds, spindle
+    tail = _moving_lines_from(start)
+    assert 0 < tail < len(resumed.executed)  # the preamble moved first
+    whole_from = len(whole.executed) - tail
+    resumed_from = len(resumed.executed) - tail
+    assert motions(resumed.executed, resumed_from) == motions(
+        whole.executed, whole_from
+    )
+    # and the first of them started where it did in the whole job
+    first_whole = whole.executed[whole_from][1][0]
+    first_resumed = resumed.executed[resumed_from][1][0]
+    assert first_resumed.start == pytest.approx(first_whole.start)
+    # the preamble went up to the job's safe height before crossing over
+    preamble_moves = [m for _, ms in resumed.executed[:resumed_from] for m in ms]
+    crossing = next(m for m in preamble_moves if m.end[:2] != m.start[:2])
+    assert crossing.start[2] == pytest.approx(crossing.end[2])
+    assert crossing.end[2] == pytest.approx(max(m.end[2] for m in preamble_moves))
+
+
+def _moving_lines_from(start: int) -> int:
+    """How many lines of RESUME_JOB from ``start`` on move the machine."""
+    from fabkit.gcode.interpreter import Interpreter
+    from fabkit.gcode.parser import parse_line
+
+    it = Interpreter()
+    return sum(
+        1
+        for k, line in enumerate(RESUME_JOB, start=1)
+        if it.execute(parse_line(line)) and k >= start
+    )

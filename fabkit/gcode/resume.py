@@ -1,0 +1,296 @@
+r"""Resuming a program part-way: the blocks that put the machine where line N expects it.
+
+A job that stopped (a broken bit, an alarm, a lost connection, an abort) is continued
+from a line chosen by the operator. Line N assumes what the lines before it set up: the
+units and distance mode, the work coordinate system, the plane, the spindle or laser
+and its S, the coolant, the feed rate, the motion mode, and where the tool is. The
+preamble restores all of it, in the order a machinist would:
+
+1. modes in mm and absolute (``G21 G90 G94``), the plane and the work coordinate system
+   line N expects;
+2. up to the program's own safe height (the highest Z it ever reaches);
+3. across to above the point line N starts from;
+4. spindle (with the profile's spin-up dwell) or laser and its S, and coolant;
+5. down into the material at the feed the program last plunged with;
+6. back to the program's own units, distance mode, feed mode and feed rate.
+
+The first block from line N that moves by a modal motion mode (an ``X.. Y..`` block
+after a ``G2`` line, say) is sent with its motion word written out, since the preamble
+has left the controller in ``G1``. G92 and tool-length offsets are not restored: a
+program that sets one before line N is refused.
+
+Examples
+--------
+>>> from fabkit.gcode.machine import load_machine
+>>> program = "G21 G90\nG0 Z5\nM3 S12000\nG0 X10 Y10\nG1 Z-2 F300\nG1 X50 F1200\nX90\n"
+>>> r = resume_plan(program, 7, load_machine("generic-router-800"))
+>>> r.line, r.position_mm
+(7, (50.0, 10.0, -2.0))
+>>> print("\n".join(r.preamble))
+G21 G90 G94 G17 G54
+G0 Z5.000
+G0 X50.000 Y10.000
+M3 S12000
+G4 P5
+G1 Z-2.000 F300
+F1200
+>>> r.replaced
+{7: 'G1 X90'}
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fabkit.errors import GCodeError, InvalidInputError
+from fabkit.gcode.interpreter import Interpreter
+from fabkit.gcode.machine import Machine
+from fabkit.gcode.parser import parse_line
+from fabkit.gcode.program import Block, Motion, g_name
+
+__all__ = ["Resume", "line_at", "resume_plan"]
+
+_MOTION_G = frozenset({0, 10, 20, 30, 382, 383, 384, 385, 800})
+"""Group 1: the motion modes (times ten)."""
+_AXIS_CONSUMERS = frozenset({100, 280, 300, 920, 281, 301})
+"""Non-modal G-codes whose axis words are not a move in the motion mode."""
+_TOL_MM = 1e-6
+_MM_PER_INCH = 25.4
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Resume:
+    """How to continue a program from a line.
+
+    Attributes
+    ----------
+    line : int
+        The program line streaming continues from (the first block at or after the
+        line asked for).
+    preamble : tuple of str
+        Blocks to send before it.
+    replaced : mapping of int to str
+        Program lines to send in another form (an implicit motion mode written out).
+    position_mm : (3,) float
+        The work position line ``line`` starts from, mm.
+    safe_z_mm : float
+        The height the preamble travels at (work Z), mm.
+    """
+
+    line: int
+    preamble: tuple[str, ...]
+    replaced: Mapping[int, str] = field(default_factory=dict)
+    position_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    safe_z_mm: float = 0.0
+
+    def text_of(self, number: int, line: str) -> str:
+        """Program line ``number`` as it is to be sent (``line`` as written)."""
+        return self.replaced.get(number, line)
+
+
+def _block(text: str, number: int) -> Block:
+    try:
+        return parse_line(text, number)
+    except GCodeError as err:
+        raise InvalidInputError(
+            f"line {number}: {err}; the program must pass the dry run before a resume"
+        ) from None
+
+
+def _is_empty(block: Block) -> bool:
+    return not (block.g or block.m or block.words)
+
+
+def resume_plan(
+    text: str, line: int, machine: Machine, *, laser_mode: bool | None = None
+) -> Resume:
+    """The preamble and the line to continue ``text`` from line ``line``.
+
+    Parameters
+    ----------
+    text : str
+        The whole program.
+    line : int
+        1-based line to resume from; comment and blank lines move it to the next block.
+    machine : Machine
+        The profile (its work origin, spindle spin-up and laser mode).
+    laser_mode : bool, optional
+        The controller's $32; by default the profile's.
+
+    Returns
+    -------
+    Resume
+
+    Raises
+    ------
+    InvalidInputError
+        If ``line`` is outside the program, no block follows it, a line before it
+        fails to run, or a G92 or tool-length offset is in effect there.
+    """
+    lines = text.splitlines()
+    if not 1 <= line <= len(lines):
+        raise InvalidInputError(
+            f"resume from line {line}: the program has lines 1 to {len(lines)}"
+        )
+    blocks = [_block(t, n) for n, t in enumerate(lines, start=1)]
+    start = next((b.line for b in blocks[line - 1 :] if not _is_empty(b)), None)
+    if start is None:
+        raise InvalidInputError(
+            f"resume from line {line}: no block follows it (only comments or blank "
+            "lines); nothing is left to run"
+        )
+    laser = machine.is_laser if laser_mode is None else bool(laser_mode)
+    it = Interpreter(
+        laser_mode=laser, work_offsets={540: tuple(machine.work_origin_mm)}
+    )
+    highest = -float("inf")
+    plunge_mm_min = 0.0
+    moved_z = False
+    state = it.state
+    for block in blocks:
+        if block.line == start:
+            state = it.state
+        try:
+            motions = it.execute(block)
+        except GCodeError as err:
+            if block.line < start:
+                raise InvalidInputError(
+                    f"line {block.line}: {err}; the program must pass the dry run "
+                    "before a resume"
+                ) from None
+            break  # a later error is the dry run's business, not the preamble's
+        for m in motions:
+            highest = max(highest, m.end[2])  # where the program goes, not the start
+            moved_z |= abs(m.end[2] - m.start[2]) > _TOL_MM
+            if (
+                block.line < start
+                and m.kind == "linear"
+                and m.end[2] < m.start[2] - _TOL_MM
+            ):
+                plunge_mm_min = m.feed_mm_min
+    if any(abs(v) > _TOL_MM for v in state.g92_offset) or (
+        abs(state.tool_length_offset) > _TOL_MM
+    ):
+        raise InvalidInputError(
+            f"resume from line {start}: a G92 or tool-length offset is in effect "
+            "there, and a resume does not restore it; resume from a line before the "
+            "offset is set"
+        )
+    modal = state.modal
+    offset = tuple(
+        mp - wp
+        for mp, wp in zip(state.machine_position, state.work_position, strict=True)
+    )
+    x, y, z = state.work_position
+    safe_z = max(highest - offset[2], z) if moved_z else z
+    preamble = [f"G21 G90 G94 {g_name(modal.plane)} {g_name(modal.coord_system)}"]
+    if safe_z > z + _TOL_MM or moved_z:
+        preamble.append(f"G0 Z{safe_z:.3f}")
+    preamble.append(f"G0 X{x:.3f} Y{y:.3f}")
+    if modal.spindle in (3, 4):
+        preamble.append(f"M{modal.spindle} S{modal.spindle_speed:g}")
+        if not laser and machine.spindle is not None and machine.spindle.spin_up_s > 0:
+            preamble.append(f"G4 P{machine.spindle.spin_up_s:g}")
+    if modal.coolant in (7, 8):
+        preamble.append(f"M{modal.coolant}")
+    if safe_z > z + _TOL_MM:
+        feed = plunge_mm_min or (modal.feed_rate if modal.feed_mode == 940 else 0.0)
+        preamble.append(f"G1 Z{z:.3f} F{feed:g}" if feed > 0 else f"G0 Z{z:.3f}")
+    restore = []
+    if modal.units == 200:
+        restore.append("G20")
+    if modal.distance == 910:
+        restore.append("G91")
+    if modal.feed_mode == 930:
+        restore.append("G93")
+    elif modal.feed_rate > 0:
+        scale = _MM_PER_INCH if modal.units == 200 else 1.0
+        restore.append(f"F{modal.feed_rate / scale:g}")
+    if modal.spindle not in (3, 4) and modal.spindle_speed > 0:
+        restore.append(f"S{modal.spindle_speed:g}")  # for a later M3 without S
+    if restore:
+        preamble.append(" ".join(restore))
+    return Resume(
+        line=start,
+        preamble=tuple(preamble),
+        replaced=_explicit_motion(blocks[start - 1 :], modal.motion),
+        position_mm=(x, y, z),
+        safe_z_mm=safe_z,
+    )
+
+
+def _explicit_motion(blocks: list[Block], motion: int) -> dict[int, str]:
+    """The first block that moves in the modal ``motion``, with its G word written."""
+    if motion == 800:
+        return {}
+    for block in blocks:
+        if _MOTION_G.intersection(block.g):
+            return {}
+        moves = any(k in "XYZ" for k, _ in block.words)
+        if moves and not _AXIS_CONSUMERS.intersection(block.g):
+            return {block.line: f"{g_name(motion)} {block.text.strip()}"}
+    return {}
+
+
+def line_at(
+    motions: Sequence[Motion],
+    position_mm: Sequence[float],
+    *,
+    work_offset_mm: Sequence[float] = (0.0, 0.0, 0.0),
+    last_line: int | None = None,
+    window: int = 64,
+) -> int | None:
+    """The program line whose move passes nearest to where the tool stopped.
+
+    For the hint after a stopped job: the controller holds up to a planner's worth
+    of acknowledged lines that have not run yet, so the last acknowledged line is
+    not where the tool is. The search looks at the ``window`` motions up to
+    ``last_line`` (straight chords, arcs by their end points) for the one nearest to
+    ``position_mm``.
+
+    Parameters
+    ----------
+    motions : sequence of Motion
+        The program's motions (``Simulation.motion_list``), machine coordinates.
+    position_mm : (3,) float
+        Where the tool is, work coordinates, mm.
+    work_offset_mm : (3,) float, optional
+        Machine position of the work zero the motions were simulated with.
+    last_line : int, optional
+        Only motions of lines up to this one.
+    window : int, optional
+        How many motions back to look.
+
+    Returns
+    -------
+    int or None
+        The line, or None without motions.
+
+    Examples
+    --------
+    >>> from fabkit.gcode.program import Motion
+    >>> ms = [Motion(line=n, kind="linear", start=(x, 0.0, 0.0), end=(x + 10, 0.0, 0.0),
+    ...              feed_mm_min=600) for n, x in ((3, 0.0), (4, 10.0), (5, 20.0))]
+    >>> line_at(ms, (14.0, 0.2, 0.0))
+    4
+    """
+    chosen = [m for m in motions if last_line is None or m.line <= last_line]
+    chosen = chosen[-window:]
+    if not chosen:
+        return None
+    p = np.asarray(position_mm, float) + np.asarray(work_offset_mm, float)
+    a = np.array([m.start for m in chosen], float)
+    b = np.array([m.end for m in chosen], float)
+    d = b - a
+    length_sq = np.einsum("ij,ij->i", d, d)
+    t = np.where(
+        length_sq > 0, np.einsum("ij,ij->i", p - a, d) / np.maximum(length_sq, 1e-30), 0
+    )
+    nearest = a + np.clip(t, 0.0, 1.0)[:, None] * d
+    distance = np.linalg.norm(nearest - p, axis=1)
+    # the latest of equally near moves: the tool passes a point again later
+    k = len(chosen) - 1 - int(np.argmin(distance[::-1]))
+    return chosen[k].line

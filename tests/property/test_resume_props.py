@@ -1,0 +1,120 @@
+"""Resuming a program part-way ends in the same place, with the same moves."""
+
+from __future__ import annotations
+
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+
+from fabkit.errors import GCodeError, InvalidInputError
+from fabkit.gcode.interpreter import Interpreter
+from fabkit.gcode.machine import load_machine
+from fabkit.gcode.parser import parse_line
+from fabkit.gcode.resume import resume_plan
+
+MACHINE = load_machine("generic-router-800")
+
+coord = st.integers(min_value=5, max_value=300).map(float)
+feed = st.sampled_from([300.0, 600.0, 1500.0])
+
+
+@st.composite
+def programs(draw) -> list[str]:
+    """Router programs mixing modes: units, distance, spindle, modal motions, arcs."""
+    lines = ["G21 G90 G17 G94", "G0 Z5", f"M3 S{draw(st.sampled_from([8000, 12000]))}"]
+    absolute, arc = True, False
+    for _ in range(draw(st.integers(min_value=3, max_value=25))):
+        kind = draw(
+            st.sampled_from(["g0", "g1", "modal", "arc", "plunge", "mode", "s"])
+        )
+        x, y = draw(coord), draw(coord)
+        if kind == "g0":
+            lines += ["G90 G0 Z5", f"G0 X{x:g} Y{y:g}"]
+            absolute = True
+        elif kind == "g1":
+            lines.append(f"G90 G1 X{x:g} Y{y:g} F{draw(feed):g}")
+            absolute = True
+        elif kind == "modal" and absolute:
+            lines.append(f"X{x:g} Y{y:g}" + (" R400" if arc else ""))
+            continue
+        elif kind == "modal":
+            step = f"X{draw(st.integers(-5, 5))} Y{draw(st.integers(-5, 5))}"
+            lines.append(step + (" R400" if arc else ""))
+            continue
+        elif kind == "arc":
+            lines.append(f"G90 G2 X{x:g} Y{y:g} R400 F{draw(feed):g}")
+            absolute, arc = True, True
+            continue
+        elif kind == "plunge":
+            lines.append(f"G90 G1 Z{-draw(st.integers(1, 6)):d} F{draw(feed) / 3:g}")
+            absolute = True
+        elif kind == "mode":
+            lines.append("G91")
+            absolute = False
+            continue
+        else:
+            lines.append(f"S{draw(st.sampled_from([6000, 10000, 14000]))}")
+            continue
+        arc = False
+    lines += ["G90 G0 Z5", "M5", "M30"]
+    return lines
+
+
+def run(lines: list[str]) -> tuple[Interpreter, list]:
+    it = Interpreter(work_offsets={540: MACHINE.work_origin_mm})
+    executed = []
+    for number, line in enumerate(lines, start=1):
+        executed.append((number, it.execute(parse_line(line, number))))
+    return it, executed
+
+
+def moves(motions) -> list[tuple]:
+    return [
+        (m.kind, tuple(round(v, 6) for v in m.end), m.feed_mm_min, m.spindle, m.power)
+        for m in motions
+    ]
+
+
+@settings(max_examples=60, deadline=None)
+@given(lines=programs(), data=st.data())
+def test_resumed_program_moves_as_the_whole_one(lines, data):
+    start = data.draw(st.integers(min_value=2, max_value=len(lines)))
+    text = "\n".join(lines) + "\n"
+    try:
+        whole, whole_moves = run(lines)
+    except GCodeError:  # an arc that ends where it starts, say
+        assume(False)
+    resume = resume_plan(text, start, MACHINE)
+    # the resumed job: the preamble from wherever the machine is, then the rest
+    it = Interpreter(
+        work_offsets={540: MACHINE.work_origin_mm}, machine_position=(0.0, -10.0, 0.0)
+    )
+    for line in resume.preamble:
+        it.execute(parse_line(line))
+    resumed = []
+    for number in range(resume.line, len(lines) + 1):
+        sent = resume.text_of(number, lines[number - 1])
+        resumed += it.execute(parse_line(sent, number))
+    expected = [m for n, ms in whole_moves if n >= resume.line for m in ms]
+    assert moves(resumed) == moves(expected)
+    assert it.work_position == pytest.approx(whole.work_position)
+    assert it.modal == whole.modal
+
+
+def test_a_g92_offset_before_the_line_is_refused():
+    text = "G21 G90\nG0 X10\nG92 X0\nG1 X5 F100\nX10\n"
+    with pytest.raises(InvalidInputError, match="G92"):
+        resume_plan(text, 5, MACHINE)
+
+
+def test_comment_lines_move_the_start_to_the_next_block():
+    text = "G21 G90\nG0 X10\n(next part)\n\nG1 X20 F300\n"
+    assert resume_plan(text, 3, MACHINE).line == 5
+
+
+def test_inch_and_incremental_modes_are_restored_last():
+    text = "G20 G90\nG0 X0 Y0 Z0\nG91 G1 X1 F10\nX1\n"
+    r = resume_plan(text, 4, MACHINE)
+    assert r.preamble[0].startswith("G21 G90")  # the preamble moves in mm, absolute
+    assert r.preamble[-1] == "G20 G91 F10"
+    assert r.position_mm == pytest.approx((25.4, 0.0, 0.0))
