@@ -505,9 +505,10 @@ def _add_send(sub: argparse._SubParsersAction) -> None:
             "settings and state, and with --check the controller's own check mode) "
             "before any motion line is sent, ask for confirmation, then stream it by "
             "character counting, showing progress. Ctrl-C holds the machine and asks "
-            "whether to resume or abort. On error:N the machine is held and the line "
-            "is named; on an alarm or a lost connection the last acknowledged line is "
-            "named, with the line to resume from. Writes a JSON job log beside FILE.nc."
+            "whether to resume or abort. On error:N the machine is held and reset, "
+            "the spindle switched off and the line named; on an alarm or a lost "
+            "connection the last acknowledged line is named. Each stop names the line "
+            "to resume from (--resume-from). Writes a JSON job log beside FILE.nc."
         ),
     )
     p.add_argument("program", type=Path, metavar="FILE.nc")
@@ -734,8 +735,9 @@ def _cmd_send(args: argparse.Namespace) -> int:
     )
     if result.error is not None:
         print(
-            f"fabkit: error: {args.program}: {result.error}; machine held (feed hold); "
-            f"lines still in the controller: {len(result.in_controller)}",
+            f"fabkit: error: {args.program}: {result.error}; the machine was held "
+            f"and reset, {len(result.in_controller)} lines sent after it discarded"
+            f"{', spindle and coolant off' if result.switched_off else ''}{hint}",
             file=sys.stderr,
         )
         return EXIT_ERROR
@@ -749,8 +751,9 @@ def _cmd_send(args: argparse.Namespace) -> int:
         return EXIT_ERROR
     if result.aborted:
         print(
-            f"fabkit: aborted: {args.program}: the controller was reset and the "
-            f"spindle switched off; last acknowledged line {result.last_acked_line}, "
+            f"fabkit: aborted: {args.program}: the controller was reset"
+            f"{' and the spindle switched off' if result.switched_off else ''}; last "
+            f"acknowledged line {result.last_acked_line}, "
             f"{len(result.in_controller)} lines discarded{hint}",
             file=sys.stderr,
         )

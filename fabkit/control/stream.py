@@ -452,17 +452,22 @@ class StreamResult:
     last_acked_line : int or None
         Program line number of the last acknowledged block.
     error : LineError or None
-        The line the controller refused; streaming stopped there (feed hold sent).
+        The line the controller refused; streaming stopped there (the machine was
+        held, then reset).
     errors : tuple of LineError
         Every refused line: the ``error`` above, or all of them in a check pass.
     alarm : Alarm or None
         The alarm that stopped the job.
     aborted : bool
-        The operator aborted during a hold: the controller was reset (its buffers
-        emptied) and the spindle or laser switched off.
+        The operator aborted during a hold.
+    reset : bool
+        After an abort or an error the controller was held, then soft-reset: its
+        buffers were emptied, so nothing it held runs on.
+    switched_off : bool
+        After that reset, ``M5 M9`` (spindle or laser off, coolant off) was accepted.
     in_controller : tuple of int
-        Program lines sent but not acknowledged when streaming stopped (after an
-        abort: the lines the reset discarded).
+        Program lines sent but not acknowledged when streaming stopped (after a
+        reset: the lines it discarded).
     status : Status or None
         The last status report.
     elapsed_s : float
@@ -477,6 +482,8 @@ class StreamResult:
     errors: tuple[LineError, ...] = ()
     alarm: Alarm | None = None
     aborted: bool = False
+    reset: bool = False
+    switched_off: bool = False
     in_controller: tuple[int, ...] = ()
     status: Status | None = None
     elapsed_s: float = 0.0
@@ -529,15 +536,17 @@ class Streamer:
     each ``ok`` or ``error:N`` acknowledges the oldest block in flight. ``$`` lines are
     sent alone (send-response): GRBL stops reading while it writes its EEPROM. Push
     messages (``ALARM:N`` included) acknowledge nothing. The status is polled with
-    ``?`` every :data:`STATUS_PERIOD_S`. Run :func:`preflight` first: blocks already in
-    the controller still execute after an error.
+    ``?`` every :data:`STATUS_PERIOD_S`. Run :func:`preflight` first.
+
+    On ``error:N`` the streamer stops sending, holds the machine, waits for the hold
+    to complete and soft-resets the controller, so that the blocks it still held do
+    not run on, then switches the spindle or laser and the coolant off (``M5 M9``).
 
     A hold is asked for with :meth:`request_hold` (safe from a signal handler or
     another thread): the streamer sends a feed hold, stops sending, waits for the
     controller to report the hold complete (``Hold:0``), then asks ``on_hold``.
-    :data:`RESUME` sends cycle start and carries on; :data:`ABORT` soft-resets the
-    controller (its buffers are emptied, nothing more moves), waits for it to come
-    back, and switches the spindle or laser and the coolant off.
+    :data:`RESUME` sends cycle start and carries on; :data:`ABORT` stops as after an
+    error: reset, then spindle or laser and coolant off.
 
     Parameters
     ----------
@@ -614,6 +623,9 @@ class Streamer:
         self._errors: list[LineError] = []
         self._alarm: Alarm | None = None
         self._aborted = False
+        self._stopping = False
+        self._was_reset = False
+        self._switched_off = False
         self._discarded: tuple[int, ...] = ()
         self._status: Status | None = None
         self._statuses = 0  # status reports received
@@ -690,6 +702,8 @@ class Streamer:
             errors=tuple(self._errors),
             alarm=self._alarm,
             aborted=self._aborted,
+            reset=self._was_reset,
+            switched_off=self._switched_off,
             in_controller=self._discarded
             or tuple(b.number for _, b in self._in_flight if b.number is not None),
             status=self._status,
@@ -766,10 +780,11 @@ class Streamer:
             self._in_flight
             and now - self._acked_at >= timeout
             and status is not None
-            and status.state is MachineState.IDLE
+            and status.state in (MachineState.IDLE, MachineState.CHECK)
         ):
             raise self._lost(
-                f"the controller is Idle but {len(self._in_flight)} blocks have had "
+                f"the controller is {status.state.value} but {len(self._in_flight)} "
+                "blocks have had "
                 f"no reply for {timeout:g} s (a reply was lost)"
             )
 
@@ -838,7 +853,7 @@ class Streamer:
         self._bytes -= block.size
         self._acked += 1
         self._acked_at = time.monotonic()
-        self._estimate_done += self._estimate[index]
+        self._estimate_done += self._estimate[index] if index >= 0 else 0.0
         if block.number is not None:
             self._last_line = block.number
         if isinstance(response, Error):
@@ -858,8 +873,8 @@ class Streamer:
                     "meaning": response.meaning,
                 }
             )
-            if self._stop_on_error:
-                self._write(HOLD)
+            if self._stop_on_error and not self._stopping:
+                self._stop_after_error()
                 raise _StoppedError
         else:
             self._emit({"event": "ack", "t": time.time(), "line": block.number})
@@ -878,8 +893,8 @@ class Streamer:
                 )
             self._step()
 
-    def _hold(self) -> None:
-        self._hold_requested = False
+    def _hold_complete(self) -> None:
+        """Send a feed hold and wait until the controller reports it complete."""
         self._write(HOLD)
         after = self._polls  # the reports asked for before the hold do not count
         self._next_poll = time.monotonic()
@@ -897,6 +912,10 @@ class Streamer:
             )
 
         self._await(held, "complete the feed hold (Hold:0)")
+
+    def _hold(self) -> None:
+        self._hold_requested = False
+        self._hold_complete()
         choice = self._on_hold(self._progress()) if self._on_hold else ABORT
         if choice == RESUME:
             self._write(CYCLE_START)
@@ -906,12 +925,21 @@ class Streamer:
             raise ValueError(
                 f"on_hold returned {choice!r}; expected {RESUME!r} or {ABORT!r}"
             )
-        self._abort()
-
-    def _abort(self) -> None:
+        self._aborted = True
         self._emit(
             {"event": "abort", "t": time.time(), "last_acked_line": self._last_line}
         )
+        self._reset()
+        raise _StoppedError
+
+    def _stop_after_error(self) -> None:
+        """Hold, then reset: nothing buffered runs on, spindle and laser go off."""
+        self._stopping = True
+        self._hold_complete()
+        self._reset()
+
+    def _reset(self) -> None:
+        """Soft-reset the held controller, forget what it held, switch the tool off."""
         self._expect_banner = True
         self._write(RESET)
         self._await(lambda: not self._expect_banner, "come back after a soft reset")
@@ -920,12 +948,22 @@ class Streamer:
         )
         self._in_flight.clear()
         self._bytes = 0
-        self._aborted = True
+        self._was_reset = True
         # a reset stops the spindle and coolant already; say so to the controller's
         # parser too, so that a later cycle start cannot bring them back
-        self._send(-1, _Block(None, "M5 M9", "M5M9", 5))
-        self._drain()
-        raise _StoppedError
+        self._write(b"M5M9\n")
+        deadline = time.monotonic() + self.client.timeout_s
+        while True:
+            response = self.client.read_response(deadline)
+            if response is None:
+                raise self._lost("no reply to M5 M9 after the reset")
+            if isinstance(response, Ok | Error):
+                self._switched_off = isinstance(response, Ok)
+                self._emit(
+                    {"event": "switch-off", "t": time.time(), "reply": str(response)}
+                )
+                return
+            self._handle(response)
 
 
 def stream(client: GrblClient, text: str, **options) -> StreamResult:

@@ -25,6 +25,9 @@ board answers on its USB serial port, so any sender (pyserial, ``fabkit stream
   writes) wait for the planner to empty first; G4 is acked after its dwell.
 - States Idle, Run, Hold:1 / Hold:0, Alarm, Check; soft limits (ALARM:2 for a target
   outside the travel $130-$132), ``$$ $# $G $I $N $C $X $H $n=value``.
+- Status reports carry MPos, Bf and FS always, WCO every tenth report and whenever
+  the work offset changes, and Ov (always 100 %: overrides are not modelled) with
+  the A field of accessories on the report after.
 
 Nothing here imports :mod:`fabkit.control`'s other modules: the replies are formatted
 locally. Used by ``tests/e2e`` and by rehearsals of a job without a machine.
@@ -92,6 +95,8 @@ HOLD_DECEL_S = 0.05
 POLL_S = 0.02
 """The worker thread looks at the clock at least this often."""
 SOFT_LIMIT_TOL_MM = 1e-6
+REPORT_WCO_EVERY = 10
+"""A status report carries WCO every this many reports (GRBL: 10 busy, 30 idle)."""
 
 ALARM_SOFT_LIMIT = 2
 ALARM_RESET_IN_MOTION = 3
@@ -270,6 +275,8 @@ class VirtualGrbl:
         self._wcs = {540: tuple(machine.work_origin_mm)}
         self._g28 = (0.0, 0.0, 0.0)
         self._g30 = (0.0, 0.0, 0.0)
+        self._reports = 0
+        self._reported_wco: tuple[float, ...] | None = None
         self._new_interpreter()
 
     # ----------------------------------------------------------- lifecycle
@@ -678,6 +685,27 @@ class VirtualGrbl:
         blocks = PLANNER_BLOCKS - len(self._queue)
         free = RX_BUFFER_BYTES - len(self._rx)
         state, _, sub = self._state(now).partition(":")
+        # GRBL adds WCO (and, between those, Ov) to every few reports, and at once
+        # when the work offset changes; senders keep the last one they saw
+        st = self._interpreter.state
+        wco = tuple(
+            m - w for m, w in zip(st.machine_position, st.work_position, strict=True)
+        )
+        self._reports += 1
+        send_wco = wco != self._reported_wco or self._reports % REPORT_WCO_EVERY == 0
+        if send_wco:
+            self._reported_wco = wco
+        send_ov = not send_wco and self._reports % REPORT_WCO_EVERY == 1
+        accessories = "".join(
+            letter
+            for letter, on in (
+                ("S", self._interpreter.modal.spindle == 3),
+                ("C", self._interpreter.modal.spindle == 4),
+                ("F", self._interpreter.modal.coolant == 8),
+                ("M", self._interpreter.modal.coolant == 7),
+            )
+            if on
+        )
         return format_status(
             Status(
                 state=MachineState(state),
@@ -687,6 +715,9 @@ class VirtualGrbl:
                 spindle=round(speed),
                 buffer_blocks=blocks,
                 buffer_bytes=free,
+                wco=wco if send_wco else None,
+                overrides=(100, 100, 100) if send_ov else None,
+                accessories=(accessories or None) if send_ov else None,
             )
         )
 

@@ -127,6 +127,14 @@ def test_error_stops_the_stream_at_that_line(connect):
     assert all(n > error_line for n in result.in_controller)
     assert result.lines_acked == sum(e["event"] in ("ack", "error") for e in events)
     assert [e["line"] for e in events if e["event"] == "error"] == [error_line]
+    # held, then reset: nothing sent after the error runs, spindle and coolant off
+    assert result.reset
+    assert result.switched_off
+    assert [e["event"] for e in events].count("reset") == 1
+    assert client.status().state is MachineState.IDLE
+    words = client.command("$G")[0].words
+    assert "M5" in words
+    assert "M9" in words
 
 
 def test_alarm_mid_job_is_reported_and_acks_are_not_miscounted(connect):

@@ -10,6 +10,7 @@ import time
 import pytest
 import serial
 
+from fabkit.control.protocol import MachineState, parse_response
 from fabkit.control.virtual import BANNER, RX_BUFFER_BYTES, VirtualGrbl
 from fabkit.gcode.interpreter import interpret
 from fabkit.gcode.machine import load_machine
@@ -151,7 +152,10 @@ def test_feed_hold_stops_and_resume_completes(connect):
     assert command(port, "G91 G1 X-20 F600") == ["ok"]
     port.write(b"!")
     held = wait_state(port, "Hold:0")
-    assert status(port) == held  # nothing moves while held
+    again = parse_response(status(port))
+    assert again.state is MachineState.HOLD  # nothing moves while held
+    assert again.sub_state == 0
+    assert again.mpos == parse_response(held).mpos
     assert grbl.executed == []
     port.write(b"~")
     wait_state(port, "Idle")
@@ -273,3 +277,16 @@ def test_baud_limited_port_still_answers_every_line(connect):
     for line in PROGRAM.splitlines():
         assert command(port, line) == ["ok"]
     assert grbl.received == PROGRAM.splitlines()
+
+
+def test_status_reports_carry_the_work_offset_now_and_then(connect, machine):
+    _grbl, port = connect()
+    first = parse_response(status(port))
+    origin = tuple(machine.work_origin_mm)
+    assert first.wco == pytest.approx(origin)  # a sender learns the offset at once
+    reports = [parse_response(status(port)) for _ in range(20)]
+    with_wco = [k for k, r in enumerate(reports) if r.wco is not None]
+    assert 1 <= len(with_wco) <= 3  # every tenth, not every report
+    assert any(r.overrides == (100, 100, 100) for r in reports)
+    assert command(port, "G10 L20 P1 X0 Y0 Z0") == ["ok"]  # zero here: a new offset
+    assert parse_response(status(port)).wco is not None
