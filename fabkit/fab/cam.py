@@ -117,20 +117,42 @@ def _thinned(points: np.ndarray, min_len: float) -> np.ndarray:
 def _walk(path: np.ndarray, s0: float, s1: float) -> tuple[np.ndarray, np.ndarray]:
     """Points of the closed ``path`` from arc length ``s0`` to ``s1``, and where.
 
-    Arc lengths grow past the perimeter over further laps.
+    Arc lengths grow past the perimeter over further laps. The points are the one at
+    ``s0``, every vertex strictly between (more than 1e-9 mm from the last point
+    taken and from ``s1``), and the one at ``s1``.
     """
     ring = np.vstack([path, path[:1]])
     seg = np.linalg.norm(np.diff(ring, axis=0), axis=1)
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     total = cum[-1]
+    if not seg.min() > 4e-9:  # vertices this close are not taken one by one below
+        return _walk_stepwise(ring, seg, cum, s0, s1)
+    # the vertices' arc lengths over the laps from s0's up to s1's: lap l has
+    # l * total + cum[1:], increasing by more than 1e-9 from one to the next
+    first_lap, last_lap = math.floor(s0 / total), math.floor(s1 / total) + 1
+    laps = np.arange(first_lap, last_lap + 1, dtype=np.float64) * total
+    between = (laps[:, None] + cum[None, 1:]).ravel()
+    between = between[(between > s0 + 1e-9) & (between < s1 - 1e-9)]
+    where = np.concatenate([[s0], between, [s1]])
+    return _at(ring, seg, cum, where), where
 
-    def at(s):
-        s = s % total
-        k = min(int(np.searchsorted(cum, s, side="right")) - 1, len(seg) - 1)
-        t = (s - cum[k]) / seg[k] if seg[k] > 0 else 0.0
-        return ring[k] + t * (ring[k + 1] - ring[k])
 
-    pts, where = [at(s0)], [s0]
+def _at(
+    ring: np.ndarray, seg: np.ndarray, cum: np.ndarray, s: np.ndarray
+) -> np.ndarray:
+    """Points (k, 2) of the closed ring at arc lengths ``s`` (k,), over any lap."""
+    s = np.remainder(s, cum[-1])
+    k = np.minimum(np.searchsorted(cum, s, side="right") - 1, len(seg) - 1)
+    t = np.where(seg[k] > 0, (s - cum[k]) / np.where(seg[k] > 0, seg[k], 1.0), 0.0)
+    return ring[k] + t[:, None] * (ring[k + 1] - ring[k])
+
+
+def _walk_stepwise(
+    ring: np.ndarray, seg: np.ndarray, cum: np.ndarray, s0: float, s1: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_walk` one vertex at a time, for paths with (near) repeated vertices."""
+    total = cum[-1]
+    where = [s0]
     laps = math.floor(s0 / total)
     s = s0
     while True:
@@ -142,12 +164,11 @@ def _walk(path: np.ndarray, s0: float, s1: float) -> tuple[np.ndarray, np.ndarra
         s_next = nxt[0]
         if s_next >= s1 - 1e-9:
             break
-        pts.append(at(s_next))
         where.append(s_next)
         s = s_next
-    pts.append(at(s1))
     where.append(s1)
-    return np.asarray(pts), np.asarray(where)
+    at = np.asarray(where, dtype=np.float64)
+    return _at(ring, seg, cum, at), at
 
 
 def _strokes(parts: Sequence[SheetPart], min_len: float) -> list:

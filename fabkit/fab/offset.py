@@ -27,13 +27,15 @@ Notes), with straight runs at exactly r and arcs as coarse as the tolerance allo
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 from collections import deque
+from collections.abc import Sequence
 
 import numpy as np
 import shapely
-from shapely.geometry import LinearRing, LineString, Polygon
+from shapely.geometry import LinearRing, Polygon
 
 from fabkit.errors import InvalidInputError
 from fabkit.fab.part import signed_area
@@ -321,10 +323,17 @@ def _band_pieces(
     )
     n_in = np.roll(normals, 1, axis=0)
     first_rad = np.arctan2(n_in[:, 1], n_in[:, 0]) + np.where(turn > 0, 0.0, np.pi)
-    for centre, first, sweep in zip(points, first_rad, turn, strict=True):
-        if abs(sweep) > 1e-12:
-            fan = _fan(first, sweep, inner, max_step)
-            pieces.append(Polygon(np.vstack([centre, centre + fan])))
+    fans = [
+        np.vstack([centre, centre + _fan(first, sweep, inner, max_step)])
+        for centre, first, sweep in zip(points, first_rad, turn, strict=True)
+        if abs(sweep) > 1e-12
+    ]
+    if fans:  # one call builds them all (a ring per fan, closed by shapely)
+        sizes = [len(f) for f in fans]
+        rings = shapely.linearrings(
+            np.concatenate(fans), indices=np.repeat(np.arange(len(fans)), sizes)
+        )
+        pieces += list(shapely.polygons(rings))
     return pieces
 
 
@@ -366,25 +375,24 @@ def _simplify(
     least ``min_segment`` long (fewer blocks to stream). A segment is valid if it is at least
     ``radius`` from the ring and covered by ``upper`` (a region within r + tolerance of
     the ring).
+
+    The vertices are visited one at a time, as described; only the exact checks of
+    the chords are made in batches (:class:`_Chords`), ahead of the visits that ask
+    for them.
     """
     pts = np.array(path, dtype=np.float64)
     step = np.roll(pts, -1, axis=0) - pts
     pts = pts[np.hypot(step[:, 0], step[:, 1]) > 0]
     n = len(pts)
-    prev = np.roll(np.arange(n), 1)
-    nxt = np.roll(np.arange(n), -1)
-    alive = np.ones(n, dtype=bool)
+    if min_segment <= 0 and not _any_collinear(pts):
+        return pts  # no vertex is collinear and no segment too short: nothing to do
+    xy = pts.tolist()  # the visits below work on Python floats, one vertex at a time
+    prev = list(range(-1, n - 1))
+    prev[0] = n - 1
+    nxt = [*range(1, n), 0]
+    alive = [True] * n
     n_alive = n
-
-    def valid(p: np.ndarray, q: np.ndarray, check_upper: bool = True) -> bool:
-        if np.array_equal(p, q):
-            return False
-        chord = LineString([p, q])
-        with np.errstate(all="ignore"):  # GEOS may raise spurious FP flags
-            distance = shapely.distance(chord, ring_line)
-        if not distance >= radius - _LOWER_SLACK_MM:  # NaN is not valid either
-            return False
-        return not check_upper or (upper is not None and upper.covers(chord))
+    chords = _Chords(ring_line, radius, upper)
 
     def remove(b: int) -> None:
         nonlocal n_alive
@@ -394,6 +402,13 @@ def _simplify(
         nxt[a], prev[c] = c, a
         queue.extend((a, c))
 
+    if min_segment > 0:  # the checks the visits of the short segments will ask for
+        wanted = []
+        for b in range(n):
+            c = nxt[b]
+            if math.dist(xy[b], xy[c]) < min_segment:
+                wanted += [(xy[b], xy[nxt[c]]), (xy[prev[b]], xy[c])]
+        chords.check_ahead(wanted)
     queue = deque(range(n))
     while queue and n_alive > 3:
         b = queue.popleft()
@@ -401,49 +416,128 @@ def _simplify(
             continue
         a, c = prev[b], nxt[b]
         d = nxt[c]
-        pa, pb, pc, pd = pts[a], pts[b], pts[c], pts[d]
+        pa, pb, pc, pd = xy[a], xy[b], xy[c], xy[d]
         if _point_segment_distance(pb, pa, pc) <= _COLLINEAR_MM:
-            if valid(pa, pc, check_upper=False):
+            if chords.valid(pa, pc, check_upper=False):
                 remove(b)
             continue
-        if np.hypot(*(pc - pb)) >= min_segment or n_alive <= 4:
+        if math.dist(pc, pb) >= min_segment or n_alive <= 4:
             continue
         # the short segment b-c: lengthen it by the shorter of its neighbours
         options = sorted(
-            [(np.hypot(*(pd - pb)), c, pb, pd), (np.hypot(*(pc - pa)), b, pa, pc)],
+            [(math.dist(pd, pb), c, pb, pd), (math.dist(pc, pa), b, pa, pc)],
             key=lambda option: option[0],
         )
         for _, vertex, p, q in options:
-            if valid(p, q):
+            if chords.valid(p, q):
                 remove(vertex)
                 break
         else:
-            middle = 0.5 * (pb + pc)
-            if valid(pa, middle) and valid(middle, pd):
-                pts[b] = middle
+            middle = [0.5 * (pb[0] + pc[0]), 0.5 * (pb[1] + pc[1])]
+            if chords.valid(pa, middle) and chords.valid(middle, pd):
+                xy[b] = middle
                 remove(c)
                 queue.append(b)
     if min_segment > 0:  # then drop what is not needed: no segment gets shorter
-        queue = deque(np.flatnonzero(alive))
+        queue = deque(b for b in range(n) if alive[b])
+        chords.check_ahead(
+            [
+                (xy[prev[b]], xy[nxt[b]])
+                for b in queue
+                if math.dist(xy[prev[b]], xy[nxt[b]]) >= min_segment
+            ]
+        )
         while queue and n_alive > 3:
             b = queue.popleft()
             if not alive[b]:
                 continue
-            pa, pc = pts[prev[b]], pts[nxt[b]]
-            if np.hypot(*(pc - pa)) >= min_segment and valid(pa, pc):
+            pa, pc = xy[prev[b]], xy[nxt[b]]
+            if math.dist(pc, pa) >= min_segment and chords.valid(pa, pc):
                 remove(b)
-    start = int(np.flatnonzero(alive)[0])
+    start = alive.index(True)
     order = [start]
     while (k := nxt[order[-1]]) != start:
         order.append(k)
-    return pts[order]
+    return np.array([xy[k] for k in order], dtype=np.float64)
 
 
-def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+class _Chords:
+    """The exact validity checks of chords for :func:`_simplify`, with a memory.
+
+    A chord p-q is valid if p != q, its distance to the ring (``shapely.distance``,
+    exact for segments) is at least ``radius`` (less ``_LOWER_SLACK_MM``), and, unless
+    asked not to check it, ``upper`` covers it (False without ``upper``). The answer
+    depends on p and q only, so it is kept: :meth:`check_ahead` answers many chords
+    in a few vectorised calls, and :meth:`valid` looks them up (or asks GEOS).
+    """
+
+    def __init__(
+        self, ring_line: LinearRing, radius: float, upper: shapely.Geometry | None
+    ) -> None:
+        self.ring_line = ring_line
+        self.radius = radius
+        self.upper = upper
+        self.far: dict[tuple[float, ...], bool] = {}  # at least r from the ring
+        self.covered: dict[tuple[float, ...], bool] = {}  # covered by upper
+
+    def check_ahead(self, pairs: list[tuple[list[float], list[float]]]) -> None:
+        """Answer the chords ``pairs`` (of p and q, each [x, y]) in batches."""
+        keys = list(dict.fromkeys((*p, *q) for p, q in pairs if p != q))
+        keys = [k for k in keys if k not in self.far]
+        if not keys:
+            return
+        lines = shapely.linestrings(np.array(keys, dtype=np.float64).reshape(-1, 2, 2))
+        with np.errstate(all="ignore"):  # GEOS may raise spurious FP flags
+            distance = shapely.distance(lines, self.ring_line)
+        far = distance >= self.radius - _LOWER_SLACK_MM  # NaN is not far
+        self.far.update(zip(keys, far.tolist(), strict=True))
+        if self.upper is not None and far.any():
+            covered = shapely.covers(self.upper, lines[far])
+            self.covered.update(
+                zip(itertools.compress(keys, far), covered.tolist(), strict=True)
+            )
+
+    def valid(self, p: list[float], q: list[float], check_upper: bool = True) -> bool:
+        """Whether the chord p-q is valid (see the class docstring)."""
+        if p == q:
+            return False
+        key = (*p, *q)
+        far = self.far.get(key)
+        if far is None:  # not asked ahead: check this one chord
+            line = shapely.linestrings([p, q])
+            with np.errstate(all="ignore"):  # GEOS may raise spurious FP flags
+                distance = shapely.distance(line, self.ring_line)
+            far = self.far[key] = bool(distance >= self.radius - _LOWER_SLACK_MM)
+            if far and self.upper is not None:
+                self.covered[key] = bool(self.upper.covers(line))
+        if not far:
+            return False
+        return not check_upper or (self.upper is not None and self.covered[key])
+
+
+def _any_collinear(pts: np.ndarray) -> bool:
+    """Whether a vertex of the closed path (n, 2) may be collinear.
+
+    That is, within ``_COLLINEAR_MM`` of the chord of its neighbours: a vectorised
+    :func:`_point_segment_distance`, with slack for its rounding.
+    """
+    a, b = np.roll(pts, 1, axis=0), np.roll(pts, -1, axis=0)
     ab = b - a
-    denom = float(ab @ ab)
-    t = 0.0 if denom == 0 else min(1.0, max(0.0, float((p - a) @ ab) / denom))
-    return float(np.hypot(*(p - a - t * ab)))
+    denom = np.einsum("ij,ij->i", ab, ab)
+    t = np.einsum("ij,ij->i", pts - a, ab) / np.where(denom > 0, denom, 1.0)
+    foot = a + np.clip(t, 0.0, 1.0)[:, None] * ab
+    distance = np.hypot(*(pts - foot).T)
+    return bool((distance <= 2.0 * _COLLINEAR_MM).any())
+
+
+def _point_segment_distance(
+    p: Sequence[float], a: Sequence[float], b: Sequence[float]
+) -> float:
+    abx, aby = b[0] - a[0], b[1] - a[1]
+    apx, apy = p[0] - a[0], p[1] - a[1]
+    denom = abx * abx + aby * aby
+    t = 0.0 if denom == 0 else min(1.0, max(0.0, (apx * abx + apy * aby) / denom))
+    return math.hypot(apx - t * abx, apy - t * aby)
 
 
 def _still_fits(path: np.ndarray, polygon: Polygon, outside: bool) -> bool:

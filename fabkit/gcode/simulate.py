@@ -17,13 +17,19 @@ Warnings
 
 Warnings of one kind are reported once, with the first line and how many more lines
 have the same problem, so a program with a systematic mistake stays readable.
+
+Lengths, extents and the travel and surface checks follow the path the machine
+takes, arcs as the chords the planner cuts them into. They are computed with array
+operations over all motions and planned segments at once, not motion by motion.
 """
 
 from __future__ import annotations
 
-import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
+from itertools import chain
+from operator import attrgetter
 
 import numpy as np
 
@@ -117,12 +123,20 @@ class _Collector:
         self.first: dict[str, Finding] = {}
         self.count: dict[str, int] = {}
 
-    def add(self, kind: str, line: int, message: str, code: int | None = None) -> None:
+    def add(
+        self,
+        kind: str,
+        line: int,
+        message: str,
+        code: int | None = None,
+        times: int = 1,
+    ) -> None:
+        """Record ``times`` lines with problem ``kind``, the first of them at ``line``."""
         if kind not in self.first:
             self.first[kind] = Finding(line, message, code)
-            self.count[kind] = 0
+            self.count[kind] = times - 1
         else:
-            self.count[kind] += 1
+            self.count[kind] += times
 
     def findings(self) -> tuple[Finding, ...]:
         out = [
@@ -132,13 +146,106 @@ class _Collector:
         return tuple(sorted(out, key=lambda f: f.line))
 
 
-def _is_cutting(m: Motion, work_z_low: float) -> bool:
-    """A feed move that removes material: laser on, or spindle on below the surface."""
-    if m.kind not in (LINEAR, ARC):
-        return False
-    if m.laser:
-        return m.spindle in (3, 4) and m.power > 0
-    return m.spindle in (3, 4) and work_z_low < -SURFACE_TOL_MM
+@dataclass(frozen=True, eq=False, kw_only=True)
+class _MotionTable:
+    """The motions as arrays, one row per motion (``n`` rows).
+
+    ``kinds`` holds the kind strings (:data:`~fabkit.gcode.program.RAPID`, ...);
+    ``starts`` and ``ends`` are each motion's own (n, 3) float machine mm.
+    """
+
+    lines: np.ndarray
+    kinds: np.ndarray
+    spindles: np.ndarray
+    powers: np.ndarray
+    feeds_mm_min: np.ndarray
+    lasers: np.ndarray
+    starts: np.ndarray
+    ends: np.ndarray
+
+    @classmethod
+    def of(cls, motions: Sequence[Motion]) -> _MotionTable:
+        """The table of ``motions``."""
+        n = len(motions)
+
+        def column(name, dtype):
+            return np.fromiter(map(attrgetter(name), motions), dtype, n)
+
+        def points(name):
+            values = chain.from_iterable(map(attrgetter(name), motions))
+            return np.fromiter(values, np.float64, 3 * n).reshape(n, 3)
+
+        return cls(
+            lines=column("line", np.int64),
+            kinds=np.array([m.kind for m in motions], dtype=str),
+            spindles=column("spindle", np.int64),
+            powers=column("power", np.float64),
+            feeds_mm_min=column("feed_mm_min", np.float64),
+            lasers=column("laser", np.bool_),
+            starts=points("start"),
+            ends=points("end"),
+        )
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class _Paths:
+    """The polyline of every motion, flattened (``n`` motions, ``p`` points).
+
+    Motion ``k`` runs from ``starts[k]`` through ``points[offsets[k]:offsets[k + 1]]``
+    (at least one point): the ends of its planned segments (the chords of an arc), or
+    its own end when the planner dropped it for moving no steps; a dwell's one point
+    is its start. A piece is the straight line from a point's predecessor
+    (:attr:`previous`) to the point.
+    """
+
+    starts: np.ndarray
+    """(n, 3) float64, machine mm."""
+    points: np.ndarray
+    """(p, 3) float64, machine mm."""
+    offsets: np.ndarray
+    """(n + 1,) int64: where each motion's points begin in ``points``."""
+
+    @cached_property
+    def owners(self) -> np.ndarray:
+        """(p,) int64: the motion each point belongs to."""
+        return np.repeat(np.arange(self.offsets.size - 1), np.diff(self.offsets))
+
+    @cached_property
+    def previous(self) -> np.ndarray:
+        """(p, 3) float64, machine mm: the point before each point on its motion."""
+        before = np.zeros_like(self.points)
+        before[1:] = self.points[:-1]
+        before[self.offsets[:-1]] = self.starts
+        return before
+
+
+def _paths(table: _MotionTable, timing: Plan | None) -> _Paths:
+    """The :class:`_Paths` of the motions of ``table`` as ``timing`` planned them."""
+    n = table.kinds.size
+    if timing is None:
+        index = np.zeros(0, np.int64)
+        seg_starts = seg_ends = np.zeros((0, 3))
+    else:
+        order = np.argsort(timing.segments.motion_indices, kind="stable")
+        index = timing.segments.motion_indices[order]
+        seg_starts = timing.segments.starts_mm[order]
+        seg_ends = timing.segments.ends_mm[order]
+    seg_counts = np.bincount(index, minlength=n)
+    planned = seg_counts > 0
+    counts = np.where(planned, seg_counts, 1)
+    offsets = np.zeros(n + 1, np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    seg_first = np.cumsum(seg_counts) - seg_counts  # first segment of each motion
+    points = np.zeros((offsets[-1], 3))
+    points[np.arange(index.size) + (offsets[:-1] - seg_first)[index]] = seg_ends
+    is_dwell = table.kinds == DWELL
+    lone = np.flatnonzero(~planned)
+    points[offsets[lone]] = np.where(
+        is_dwell[lone, None], table.starts[lone], table.ends[lone]
+    )
+    starts = table.starts.copy()
+    starts[planned] = seg_starts[seg_first[planned]]
+    return _Paths(starts=starts, points=points, offsets=offsets)
 
 
 def simulate(
@@ -168,6 +275,7 @@ def simulate(
     laser = machine.is_laser if laser_mode is None else bool(laser_mode)
     origin = tuple(machine.work_origin_mm if work_offset is None else work_offset)
     errors = _Collector()
+    warnings = _Collector()
     blocks, parse_errors = parse_program(text, strict=False)
     listed: list[Finding] = []
     for err in parse_errors:
@@ -182,84 +290,18 @@ def simulate(
             Finding(err.line_number or 0, _bare(err), getattr(err, "code", None))
         )
     motions = tuple(program.motions)
-    warnings = _Collector()
     timing = plan(motions, machine.kinematics) if motions else None
 
-    low, high = (np.asarray(b, float) for b in machine.machine_bounds)
-    points_m = _motion_points(motions, timing)
     machine_box = work_box = None
     cut = feed = rapid = 0.0
-    s_max = machine.s_max
-    for k, m in enumerate(motions):
-        pts = points_m[k]
-        wz = pts[:, 2] - origin[2]
-        length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
-        if m.kind == RAPID:
-            rapid += length
-        elif m.kind in (LINEAR, ARC, PROBE):
-            feed += length
-            if _is_cutting(m, float(wz.min())):
-                cut += length if m.laser else _length_below_surface(pts, wz)
-        path = pts[1:] if len(pts) > 1 else pts  # its start is the last end
-        outside = (path < low - 1e-6) | (path > high + 1e-6)
-        if outside.any():
-            i, axis = np.argwhere(outside)[0]
-            side = "low" if path[i, axis] < low[axis] else "high"
-            errors.add(
-                f"travel-{axis}-{side}",
-                m.line,
-                f"{'XYZ'[axis]} = {path[i, axis]:.3f} mm (machine) is outside the "
-                f"travel {low[axis]:.3f} .. {high[axis]:.3f} mm of {machine.name}; "
-                "move the work origin or shrink the job",
-            )
-        # a rapid straight up out of a cut is normal; one that ends below the surface
-        # or moves sideways while below it runs the tool through the stock
-        sideways = np.hypot(*np.subtract(m.end, m.start)[:2]) > 1e-9
-        if m.kind == RAPID and (
-            wz[-1] < -SURFACE_TOL_MM or (sideways and wz.min() < -SURFACE_TOL_MM)
-        ):
-            warnings.add(
-                "rapid-below",
-                m.line,
-                f"rapid (G0) below the stock surface (work Z {wz.min():.3f} mm): "
-                "rapids should stay above Z 0",
-            )
-        below = wz.min() < -SURFACE_TOL_MM
-        if m.kind in (LINEAR, ARC) and not m.laser and m.spindle == 0 and below:
-            warnings.add(
-                "cut-spindle-off",
-                m.line,
-                f"feed move below the stock surface (work Z {wz.min():.3f} mm) "
-                "with the spindle off: add M3 S... before cutting",
-            )
-        fires = m.spindle in (3, 4) and m.power > 0
-        if m.kind == RAPID and machine.is_laser and not m.laser and fires:
-            warnings.add(
-                "laser-g0",
-                m.line,
-                "the laser is on during G0 because the controller is not in laser "
-                "mode ($32=0): set $32=1 or turn the laser off (M5) before rapids",
-            )
-        if m.kind in (LINEAR, ARC, PROBE) and math.isfinite(m.feed_mm_min):
-            limit = _axis_limited_rate(m, machine)
-            if m.feed_mm_min > limit * (1 + 1e-9):
-                warnings.add(
-                    "feed-above-max",
-                    m.line,
-                    f"F{m.feed_mm_min:g} mm/min is above what the moving axes allow "
-                    f"({limit:.0f} mm/min); GRBL will run at {limit:.0f}",
-                )
-        if m.spindle and s_max and m.power > s_max * (1 + 1e-9):
-            warnings.add(
-                "power-above-max",
-                m.line,
-                f"S{m.power:g} is above S max {s_max:g} ($30); the controller clamps it",
-            )
     if motions:
+        table = _MotionTable.of(motions)
+        paths = _paths(table, timing)
+        cut, feed, rapid = _lengths(table, paths, origin[2])
+        _check(table, paths, machine, origin[2], errors, warnings)
         # the job's own extents: every point of every motion, but not where the
         # machine was before the first one (home, usually)
-        first = points_m[0][1:] if len(points_m[0]) > 1 else points_m[0]
-        every = np.vstack([first, *(points_m[k] for k in range(1, len(motions)))])
+        every = np.vstack([paths.points, paths.starts[1:]])
         machine_box = (every.min(axis=0), every.max(axis=0))
         shift = np.asarray(origin, float)
         work_box = (machine_box[0] - shift, machine_box[1] - shift)
@@ -290,15 +332,161 @@ def simulate(
     )
 
 
-def _length_below_surface(points: np.ndarray, work_z: np.ndarray) -> float:
-    """Length of the polyline ``points`` where work Z < 0 (segments clipped at 0)."""
-    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    z0, z1 = work_z[:-1], work_z[1:]
+def _lengths(
+    table: _MotionTable, paths: _Paths, origin_z: float
+) -> tuple[float, float, float]:
+    """Cut, feed and rapid length (mm) of all motions.
+
+    A feed move cuts when :func:`_cutting` says so: a laser move over its whole
+    length, a router move where work Z < 0 (pieces crossing Z 0 are clipped there).
+    """
+    lengths = np.linalg.norm(paths.points - paths.previous, axis=1)  # of each piece
+    per_motion = np.bincount(paths.owners, lengths, minlength=table.kinds.size)
+    is_rapid = table.kinds == RAPID
+    is_feed = np.isin(table.kinds, (LINEAR, ARC, PROBE))
+    z1 = paths.points[:, 2] - origin_z
+    z0 = paths.previous[:, 2] - origin_z
     lo, hi = np.minimum(z0, z1), np.maximum(z0, z1)
     span = hi - lo
     with np.errstate(divide="ignore", invalid="ignore"):
         part = np.where(span > 0, np.clip(-lo / span, 0.0, 1.0), (lo < 0).astype(float))
-    return float((seg * part).sum())
+    below = np.bincount(paths.owners, lengths * part, minlength=table.kinds.size)
+    cutting = _cutting(table, _lowest_work_z(paths, origin_z))
+    cut = (
+        per_motion[cutting & table.lasers].sum() + below[cutting & ~table.lasers].sum()
+    )
+    return (
+        float(cut),
+        float(per_motion[is_feed].sum()),
+        float(per_motion[is_rapid].sum()),
+    )
+
+
+def _lowest_work_z(paths: _Paths, origin_z: float) -> np.ndarray:
+    """(n,) float64, mm: the lowest work Z of each motion (its start included)."""
+    lowest = np.minimum.reduceat(paths.points[:, 2], paths.offsets[:-1])
+    return np.minimum(lowest, paths.starts[:, 2]) - origin_z
+
+
+def _cutting(table: _MotionTable, lowest_work_z: np.ndarray) -> np.ndarray:
+    """(n,) bool: feed moves that remove material.
+
+    The laser on, or the spindle on below the surface.
+    """
+    spinning = np.isin(table.spindles, (3, 4))
+    fires = table.lasers & (table.powers > 0)
+    below = ~table.lasers & (lowest_work_z < -SURFACE_TOL_MM)
+    return np.isin(table.kinds, (LINEAR, ARC)) & spinning & (fires | below)
+
+
+def _check(
+    table: _MotionTable,
+    paths: _Paths,
+    machine: Machine,
+    origin_z: float,
+    errors: _Collector,
+    warnings: _Collector,
+) -> None:
+    """Add the travel errors and the warnings of all motions to the collectors.
+
+    Each kind of problem is found for every motion at once; the kinds are then added
+    in the order a motion-by-motion pass would meet them (by first motion, then in
+    the order below: the sort is stable), so findings on one line keep that order.
+    """
+    kinds = table.kinds
+    lowest = _lowest_work_z(paths, origin_z)
+    below = lowest < -SURFACE_TOL_MM
+    is_rapid = kinds == RAPID
+    is_feed = np.isin(kinds, (LINEAR, ARC, PROBE))
+    # (first motion, collector, kind, message maker, motions with the problem)
+    found: list[tuple[int, _Collector, str, Callable[[int], str], int]] = []
+
+    def note(into, kind, mask, message):
+        if (hits := np.flatnonzero(mask)).size:
+            found.append((int(hits[0]), into, kind, message, hits.size))
+
+    low, high = (np.asarray(b, float) for b in machine.machine_bounds)
+    outside = (paths.points < low - 1e-6) | (paths.points > high + 1e-6)
+    rows = np.flatnonzero(outside.any(axis=1))
+    # the first point of each motion outside the travel, and its first axis outside
+    culprits, first = np.unique(paths.owners[rows], return_index=True)
+    rows = rows[first]
+    axis_at = np.zeros(kinds.size, np.int64)
+    value_at = np.zeros(kinds.size)
+    axis_at[culprits] = outside[rows].argmax(axis=1)
+    value_at[culprits] = paths.points[rows, axis_at[culprits]]
+    side_at = np.full(kinds.size, -1)  # per motion: -1 inside, 2 axis + (0 low, 1 high)
+    side_at[culprits] = 2 * axis_at[culprits] + (value_at >= low[axis_at])[culprits]
+
+    def travel(k):
+        axis = axis_at[k]
+        return (
+            f"{'XYZ'[axis]} = {value_at[k]:.3f} mm (machine) is outside the "
+            f"travel {low[axis]:.3f} .. {high[axis]:.3f} mm of {machine.name}; "
+            "move the work origin or shrink the job"
+        )
+
+    for axis in range(3):
+        for high_side, side in enumerate(("low", "high")):
+            mask = side_at == 2 * axis + high_side
+            note(errors, f"travel-{axis}-{side}", mask, travel)
+    # a rapid straight up out of a cut is normal; one that ends below the surface
+    # or moves sideways while below it runs the tool through the stock
+    last_z = paths.points[paths.offsets[1:] - 1, 2] - origin_z
+    moved = table.ends - table.starts
+    sideways = np.hypot(moved[:, 0], moved[:, 1]) > 1e-9
+    note(
+        warnings,
+        "rapid-below",
+        is_rapid & ((last_z < -SURFACE_TOL_MM) | (sideways & below)),
+        lambda k: (
+            f"rapid (G0) below the stock surface (work Z {lowest[k]:.3f} mm): "
+            "rapids should stay above Z 0"
+        ),
+    )
+    note(
+        warnings,
+        "cut-spindle-off",
+        np.isin(kinds, (LINEAR, ARC)) & ~table.lasers & (table.spindles == 0) & below,
+        lambda k: (
+            f"feed move below the stock surface (work Z {lowest[k]:.3f} mm) "
+            "with the spindle off: add M3 S... before cutting"
+        ),
+    )
+    fires = np.isin(table.spindles, (3, 4)) & (table.powers > 0)
+    note(
+        warnings,
+        "laser-g0",
+        is_rapid & machine.is_laser & ~table.lasers & fires,
+        lambda _: (
+            "the laser is on during G0 because the controller is not in laser "
+            "mode ($32=0): set $32=1 or turn the laser off (M5) before rapids"
+        ),
+    )
+    limits = _axis_limited_rates(moved, machine)
+    feeds = table.feeds_mm_min
+    note(
+        warnings,
+        "feed-above-max",
+        is_feed & np.isfinite(feeds) & (feeds > limits * (1 + 1e-9)),
+        lambda k: (
+            f"F{feeds[k]:g} mm/min is above what the moving axes allow "
+            f"({limits[k]:.0f} mm/min); GRBL will run at {limits[k]:.0f}"
+        ),
+    )
+    s_max = machine.s_max
+    if s_max:
+        note(
+            warnings,
+            "power-above-max",
+            (table.spindles != 0) & (table.powers > s_max * (1 + 1e-9)),
+            lambda k: (
+                f"S{table.powers[k]:g} is above S max {s_max:g} ($30); "
+                "the controller clamps it"
+            ),
+        )
+    for k, into, kind, message, times in sorted(found, key=lambda f: f[0]):
+        into.add(kind, int(table.lines[k]), message(k), times=times)
 
 
 def _bare(err: Exception) -> str:
@@ -309,38 +497,32 @@ def _bare(err: Exception) -> str:
     return text
 
 
-def _axis_limited_rate(m: Motion, machine: Machine) -> float:
-    d = np.subtract(m.end, m.start)
-    n = float(np.linalg.norm(d))
-    if n == 0:
-        return math.inf
-    u = np.abs(d) / n
+def _axis_limited_rates(moves: np.ndarray, machine: Machine) -> np.ndarray:
+    """(n,) float64, mm/min: the fastest feed each move (n, 3) mm allows its axes.
+
+    The smallest axis rate divided by the axis's share of the direction, over the
+    moving axes; ``inf`` for a move that does not move.
+    """
+    norms = np.linalg.norm(moves, axis=1)
     rates = np.asarray(machine.kinematics.max_rate_mm_min, float)
-    with np.errstate(divide="ignore"):
-        return float(np.min(np.where(u > 1e-12, rates / u, np.inf)))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        shares = np.abs(moves) / norms[:, None]
+        return np.min(np.where(shares > 1e-12, rates / shares, np.inf), axis=1)
 
 
 def _motion_points(motions, timing: Plan | None) -> Mapping[int, np.ndarray]:
     """Motion index -> (k, 3) machine points along it (arcs as planned segments)."""
+    if not motions:
+        return {}
+    table = _MotionTable.of(motions)
+    paths = _paths(table, timing)
     out: dict[int, np.ndarray] = {}
-    if timing is not None:
-        index = np.asarray(timing.segments.motion_indices)
-        starts = np.asarray(timing.segments.starts_mm)
-        ends = np.asarray(timing.segments.ends_mm)
-        order = np.argsort(index, kind="stable")
-        index, starts, ends = index[order], starts[order], ends[order]
-        cuts = np.flatnonzero(np.diff(index)) + 1
-        for group_s, group_e, ids in zip(
-            np.split(starts, cuts),
-            np.split(ends, cuts),
-            np.split(index, cuts),
-            strict=True,
-        ):
-            if len(ids):
-                out[int(ids[0])] = np.vstack([group_s[:1], group_e])
-    for k, m in enumerate(motions):
-        if k not in out:
-            out[k] = np.array([m.start, m.end], float)
-        if m.kind == DWELL:
-            out[k] = np.array([m.start], float)
+    for k, kind in enumerate(table.kinds):
+        start = paths.starts[k : k + 1]
+        if kind == DWELL:
+            out[k] = start
+        else:
+            out[k] = np.vstack(
+                [start, paths.points[paths.offsets[k] : paths.offsets[k + 1]]]
+            )
     return out

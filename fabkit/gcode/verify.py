@@ -192,6 +192,41 @@ def _pieces_of(xy: np.ndarray) -> list[BaseGeometry]:
     return [shapely.linestrings(xy[i : j + 1]) for i, j in itertools.pairwise(cuts)]
 
 
+def _linear_pieces(
+    ends: np.ndarray, is_laser: np.ndarray, level: float
+) -> list[BaseGeometry | None]:
+    """What :func:`_below` and :func:`_pieces_of` make of linear motions, vectorised.
+
+    ``ends`` is (m, 6), start then end (x, y, z) of each motion, mm; ``is_laser``
+    (m,) bool. Per motion: the part of its segment at or below z = ``level`` (all
+    of it for a laser) as a linestring, a point if it does not move in XY, or None
+    if no part of it cuts.
+    """
+    start, end = ends[:, :3], ends[:, 3:]
+    z0, z1 = start[:, 2], end[:, 2]
+    in0 = is_laser | (z0 <= level)
+    in1 = is_laser | (z1 <= level)
+    crossing = in0 != in1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(crossing, (level - z0) / (z1 - z0), 0.0)
+    # the crossing point, as _below computes it
+    cross = start[:, :2] + t[:, None] * (end[:, :2] - start[:, :2])
+    a = np.where(in0[:, None], start[:, :2], cross)
+    b = np.where(in1[:, None], end[:, :2], cross)
+    moved = np.abs(b - a).max(axis=1) > _SAME_POINT_MM
+    cuts = in0 | in1
+    pieces: list[BaseGeometry | None] = [None] * len(ends)
+    lines = np.flatnonzero(cuts & moved)
+    for i, g in zip(
+        lines, shapely.linestrings(np.stack([a[lines], b[lines]], axis=1)), strict=True
+    ):
+        pieces[i] = g
+    dots = np.flatnonzero(cuts & ~moved)
+    for i, g in zip(dots, shapely.points(a[dots]), strict=True):
+        pieces[i] = g
+    return pieces
+
+
 def _robust(operation, *geometries):
     """``operation(*geometries)``, snapped to a fine grid if GEOS finds it degenerate."""
     try:
@@ -292,7 +327,12 @@ def swept_region(
     level = float(through_z_mm) + _Z_SLACK_MM
     arc_error = 0.5 * tolerance
 
-    paths: list[BaseGeometry] = []
+    # each cutting motion's place in ``paths``: arcs get their pieces here, linear
+    # motions (most of a program) a slot filled in one vectorised step below
+    paths: list[BaseGeometry | None] = []
+    slots: list[int] = []
+    ends: list[tuple[float, ...]] = []
+    lasers: list[bool] = []
     for motion in motions:
         is_laser = motion.laser if laser is None else laser
         if not (
@@ -302,17 +342,26 @@ def swept_region(
         ):
             continue
         if motion.kind == LINEAR:
-            points: Sequence[Sequence[float]] = (motion.start, motion.end)
-        elif (
+            slots.append(len(paths))
+            paths.append(None)
+            ends.append((*motion.start[:3], *motion.end[:3]))
+            lasers.append(is_laser)
+            continue
+        if (
             not is_laser
             and motion.plane[2] == 2
             and min(motion.start[2], motion.end[2]) > level
         ):
             continue  # a G17 arc or helix entirely above the level
-        else:
-            points = _arc_points(motion, arc_error).tolist()
+        points = _arc_points(motion, arc_error).tolist()
         for run in [points] if is_laser else _below(points, level):
             paths += _pieces_of(np.asarray(run, dtype=np.float64)[:, :2])
+    if slots:
+        for slot, piece in zip(
+            slots, _linear_pieces(np.array(ends), np.array(lasers), level), strict=True
+        ):
+            paths[slot] = piece
+    paths = [g for g in paths if g is not None]
     if not paths:
         return Polygon()
     # repeated passes over one path (common on lasers) are swept once

@@ -8,12 +8,20 @@ import numpy as np
 import pytest
 
 from fabkit.errors import InvalidInputError
-from fabkit.fab.cam import SheetPart, laser_program, router_program
+from fabkit.fab.cam import (
+    PATH_TOLERANCE_MM,
+    SheetPart,
+    _walk,
+    _walk_stepwise,
+    laser_program,
+    router_program,
+)
 from fabkit.fab.material import load_material
 from fabkit.fab.part import signed_area
 from fabkit.gcode.interpreter import interpret
 from fabkit.gcode.machine import load_machine
 from fabkit.gcode.parser import parse_program
+from fabkit.gcode.verify import compare, freed_pieces, swept_region
 
 ROUTER = load_machine("generic-router-800")
 LASER = load_machine("diode-laser-400")
@@ -101,3 +109,55 @@ def test_laser_program_powers_and_no_z():
     holes = [m for m in ms if m.kind == "arc"]
     assert len(holes) == cut.cut_passes
     assert ("M8" in program.text) == cut.air_assist
+
+
+def _cut_report(parts, design):
+    """Router program of ``parts``, simulated cut, compared with ``design``."""
+    program = router_program(
+        parts, load_material("plywood-6mm"), ROUTER, sheet=1, sheets=1
+    )
+    region = swept_region(
+        motions(program), program.tool_diameter_mm, program.through_z_mm + 1e-6
+    )
+    return compare(freed_pieces(region, (0.0, 0.0, 300.0, 200.0)), design)
+
+
+def test_the_cut_matches_the_design_and_a_wrong_program_is_caught():
+    # a finely sampled arc (segment merging), an acute corner and a round hole
+    angle = np.linspace(0.0, np.pi, 90)
+    arc = np.column_stack([100 + 40 * np.cos(angle), 80 + 40 * np.sin(angle)])
+    outline = np.vstack([[[60.0, 80.0], [100.0, 20.0], [140.0, 80.0]], arc[1:-1]])
+    outline = outline[np.argsort(np.arctan2(*(outline - [100, 70]).T[::-1]))]
+    hole = (100.0, 85.0, 8.0)
+    design = {"B2": (outline, [hole])}
+    good = _cut_report([SheetPart("B2", outline, (hole,))], design)
+    assert good.problems == ()
+    assert good.worst_mm <= PATH_TOLERANCE_MM + 0.011  # path + sweep tolerance
+    # the same part moved by 0.05 mm, or with a hole 0.1 mm too big: both fail
+    moved = SheetPart("B2", outline + np.array([0.05, 0.0]), ((100.05, 85.0, 8.0),))
+    assert not _cut_report([moved], design).within(0.02)
+    wide = SheetPart("B2", outline, ((100.0, 85.0, 8.1),))
+    report = _cut_report([wide], design)
+    assert not report.within(0.02)
+    assert report.worst_mm == pytest.approx(0.05, abs=0.01)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_walk_takes_every_vertex_between_its_ends(seed):
+    rng = np.random.default_rng(seed)
+    path = rng.uniform(0, 50, (int(rng.integers(3, 30)), 2))
+    total = float(
+        np.linalg.norm(np.diff(np.vstack([path, path[:1]]), axis=0), axis=1).sum()
+    )
+    for _ in range(20):
+        s0 = float(rng.uniform(0, 3 * total))
+        s1 = s0 + float(rng.uniform(1e-6, 2 * total))
+        pts, where = _walk(path, s0, s1)
+        ring = np.vstack([path, path[:1]])
+        seg = np.linalg.norm(np.diff(ring, axis=0), axis=1)
+        cum = np.concatenate([[0.0], np.cumsum(seg)])
+        ref_pts, ref_where = _walk_stepwise(ring, seg, cum, s0, s1)
+        np.testing.assert_array_equal(where, ref_where)
+        np.testing.assert_array_equal(pts, ref_pts)
+        assert (where[0], where[-1]) == (s0, s1)
+        assert (np.diff(where) > 0).all()

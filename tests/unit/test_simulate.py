@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import itertools
 import math
+import re
 
 import numpy as np
 import pytest
+from hypothesis import assume, given
+from hypothesis import strategies as st
 
 from fabkit.gcode.machine import load_machine
-from fabkit.gcode.simulate import simulate
+from fabkit.gcode.program import ARC, DWELL, LINEAR, RAPID
+from fabkit.gcode.simulate import MAX_LISTED, simulate
 
 ROUTER = load_machine("generic-router-800")
 LASER = load_machine("diode-laser-400")
@@ -107,3 +112,182 @@ def test_json_summary_has_the_figures():
     assert doc["motions"] == 4
     assert doc["work_extents_mm"]["min"][2] == pytest.approx(-1.0)
     assert doc["time_s"] > 0
+
+
+# ----------------------------------------- vectorised checks against a plain loop
+
+_TRAVEL = re.compile(r"([XYZ]) = (-?[\d.]+) mm \(machine\) is outside the travel")
+_WARNING_KINDS = {
+    "rapid (G0) below": "rapid-below",
+    "feed move below": "cut-spindle-off",
+    "the laser is on during G0": "laser-g0",
+    "mm/min is above what the moving axes allow": "feed-above-max",
+    "is above S max": "power-above-max",
+}
+
+
+def _value(low, high):
+    return st.floats(low, high, allow_nan=False).map(lambda v: f"{v:.3f}")
+
+
+def _word(letter, low, high):
+    return st.one_of(st.just(""), _value(low, high).map(letter.__add__))
+
+
+def _axes(z_low, z_high):
+    words = (_word("X", -30, 830), _word("Y", -30, 830), _word("Z", z_low, z_high))
+    return st.tuples(*words).map(" ".join)
+
+
+_LINES = st.one_of(
+    st.builds("G0 {}".format, _axes(-4, 30)),
+    st.builds("G1 {} F{}".format, _axes(-4, 30), _value(50, 20000)),
+    st.builds("G1 {}".format, _axes(-4, 30)),
+    # arcs relative to where the tool is, so that they are valid: full circles
+    # (flat or helical) and arcs of radius 20 mm to a point at most 12 mm away
+    st.builds(
+        "G91 G{} X0 I{} J{} {}\nG90".format,
+        st.sampled_from("23"),
+        _value(-8, 8),
+        _value(-8, 8),
+        _word("Z", -4, 4),
+    ),
+    st.builds(
+        "G91 G{} X{} Y{} R20\nG90".format,
+        st.sampled_from("23"),
+        _value(-8, 8),
+        _value(-8, 8),
+    ),
+    st.builds("M{} S{}".format, st.sampled_from("345"), _value(0, 30000)),
+    st.builds("S{}".format, _value(0, 30000)),
+    st.just("G4 P0.2"),
+    st.builds("G38.3 Z{} F100".format, _value(-10, 5)),
+)
+_PROGRAMS = st.builds(
+    "G21 G90 G17 G94\n{}{}\n".format,
+    st.sampled_from(
+        ["", "G0 X10 Y10 Z5\nM3 S1000\nG1 F600\n", "M4 S500\n", "M5 S800\n"]
+    ),
+    st.lists(_LINES, max_size=16).map("\n".join),
+)
+
+
+def _reference(sim, machine):
+    """Lengths and findings of ``sim`` recomputed motion by motion, in plain Python.
+
+    Returns (cut, feed, rapid) in mm and {kind: (first line, further lines)}.
+    """
+    seg = sim.plan.segments
+    low, high = machine.machine_bounds
+    z0 = sim.work_offset[2]
+    cut = feed = rapid = 0.0
+    found = {}
+
+    def note(kind, line):
+        first, more = found.get(kind, (line, -1))
+        found[kind] = (first, more + 1)
+
+    for k, m in enumerate(sim.motion_list):
+        mine = [i for i in range(len(seg)) if seg.motion_indices[i] == k]
+        if m.kind == DWELL:
+            points = [tuple(m.start)]
+        elif mine:
+            points = [tuple(seg.starts_mm[mine[0]])] + [
+                tuple(seg.ends_mm[i]) for i in mine
+            ]
+        else:
+            points = [tuple(m.start), tuple(m.end)]
+        pieces = list(itertools.pairwise(points))
+        length = sum(math.dist(a, b) for a, b in pieces)
+        below_length = 0.0
+        for a, b in pieces:
+            za, zb = a[2] - z0, b[2] - z0
+            if za < 0 and zb < 0:
+                below_length += math.dist(a, b)
+            elif (za < 0) != (zb < 0):
+                below_length += math.dist(a, b) * -min(za, zb) / abs(za - zb)
+        lowest = min(p[2] for p in points) - z0
+        is_below = lowest < -1e-6
+        spinning = m.spindle in (3, 4)
+        if m.kind == RAPID:
+            rapid += length
+        else:
+            feed += length
+        if m.kind in (LINEAR, ARC) and spinning:
+            if m.laser and m.power > 0:
+                cut += length
+            elif not m.laser and is_below:
+                cut += below_length
+        for p in points[1:] or points:
+            out = [
+                (axis, "low" if p[axis] < low[axis] else "high")
+                for axis in range(3)
+                if not low[axis] - 1e-6 <= p[axis] <= high[axis] + 1e-6
+            ]
+            if out:
+                note("travel-{}-{}".format(*out[0]), m.line)
+                break
+        if m.kind == RAPID:
+            sideways = math.hypot(m.end[0] - m.start[0], m.end[1] - m.start[1]) > 1e-9
+            if points[-1][2] - z0 < -1e-6 or (sideways and is_below):
+                note("rapid-below", m.line)
+        if m.kind in (LINEAR, ARC) and not m.laser and m.spindle == 0 and is_below:
+            note("cut-spindle-off", m.line)
+        if (
+            m.kind == RAPID
+            and machine.is_laser
+            and not m.laser
+            and spinning
+            and m.power > 0
+        ):
+            note("laser-g0", m.line)
+        distance = math.dist(m.start, m.end)
+        if m.kind != RAPID and m.kind != DWELL and distance > 0:
+            rates = machine.kinematics.max_rate_mm_min
+            limit = min(
+                rates[axis] * distance / abs(m.end[axis] - m.start[axis])
+                for axis in range(3)
+                if abs(m.end[axis] - m.start[axis]) > 1e-12 * distance
+            )
+            if m.feed_mm_min > limit * (1 + 1e-9):
+                note("feed-above-max", m.line)
+        if m.spindle and machine.s_max and m.power > machine.s_max * (1 + 1e-9):
+            note("power-above-max", m.line)
+    return (cut, feed, rapid), found
+
+
+def _kind_of(finding, machine):
+    if match := _TRAVEL.match(finding.message):
+        axis = "XYZ".index(match[1])
+        side = "low" if float(match[2]) < machine.machine_bounds[0][axis] else "high"
+        return f"travel-{axis}-{side}"
+    return next(
+        (kind for text, kind in _WARNING_KINDS.items() if text in finding.message),
+        None,
+    )
+
+
+@given(
+    text=_PROGRAMS,
+    machine=st.sampled_from([ROUTER, LASER]),
+    laser_mode=st.sampled_from([None, False, True]),
+)
+def test_lengths_and_findings_match_a_motion_by_motion_reference(
+    text, machine, laser_mode
+):
+    sim = simulate(text, machine, laser_mode=laser_mode)
+    assume(sim.motions and len(sim.errors) < MAX_LISTED)
+    lengths, expected = _reference(sim, machine)
+    assert (sim.cut_mm, sim.feed_mm, sim.rapid_mm) == pytest.approx(
+        lengths, rel=1e-9, abs=1e-9
+    )
+    got = {}
+    for finding in (*sim.errors, *sim.warnings):
+        if (kind := _kind_of(finding, machine)) is not None:
+            got[kind] = (finding.line, finding.more)
+    assert got == expected
+    # in line order; on one line, in the order a motion-by-motion pass meets them
+    in_order = sorted(expected, key=lambda kind: expected[kind][0])
+    assert list(got) == [k for k in in_order if k.startswith("travel")] + [
+        k for k in in_order if not k.startswith("travel")
+    ]

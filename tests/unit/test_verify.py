@@ -583,3 +583,25 @@ def test_sheet_program_of_20000_motions_is_fast_and_right():
     assert report.extra_pieces == ()
     assert report.worst_mm <= TOL
     assert elapsed < 30.0  # seconds, not minutes; about 1-2 s on a laptop
+
+
+def test_linear_motions_are_cut_as_below_and_pieces_of_say():
+    # the vectorised path for linear motions gives exactly what the per-motion
+    # helpers give: clipped at the through level, points for vertical moves
+    from fabkit.gcode.verify import _below, _linear_pieces, _pieces_of
+
+    rng = np.random.default_rng(7)
+    level = -6.0
+    ends = rng.uniform(-2, 2, (400, 6))
+    ends[:, [2, 5]] = rng.choice([-7.0, -6.0, -5.0, -6.5, -5.5], (400, 2))
+    ends[::7, 3:5] = ends[::7, 0:2]  # plunges and lifts: no XY motion
+    is_laser = rng.random(400) < 0.2
+    got = _linear_pieces(ends, is_laser, level)
+    for row, laser, piece in zip(ends, is_laser, got, strict=True):
+        points = [tuple(row[:3]), tuple(row[3:])]
+        runs = [points] if laser else _below(points, level)
+        want = [g for run in runs for g in _pieces_of(np.asarray(run)[:, :2])]
+        assert (piece is None) == (not want)
+        if want:
+            [expected] = want
+            assert shapely.equals_exact(piece, expected, 0.0)
