@@ -23,17 +23,19 @@ never leaves a partial file under the final name.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import secrets
 import xml.etree.ElementTree as ET
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import cached_property
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
 import shapely
-from shapely.geometry import LineString, Point, Polygon
+from shapely.geometry import Polygon
 from shapely.ops import polylabel
 
 from fabkit.errors import InvalidInputError
@@ -71,6 +73,17 @@ _TITLE_IN = 0.45
 """Height of the title band above the sheet in the PNG, inches."""
 _ID_GAP_MM = 1.0
 """Least room the preview leaves between an id and the engraving."""
+_SPOT_TOLERANCE_MM = 0.1
+"""How near the preview's id spot is to the point farthest from everything taken."""
+_HOLE_QUAD_SEGS = 4
+"""Segments per quarter circle of the polygons that stand for holes in the preview."""
+_PNG_ID_POINTS = 9.0
+"""Size of the ids in the preview, points (bold)."""
+_PNG_CIRCLE_SEGMENTS = 32
+"""Sides of the polygons the preview draws holes as (a few pixels across at 150 dpi)."""
+_PNG_COMPRESS_LEVEL = 3
+"""zlib level of the preview: the same pixels in a file about 10 % larger than at
+Pillow's default 6, written in two thirds of the time."""
 _SVG_LINE_MM = 0.2
 _SVG_NAMESPACE = "http://www.w3.org/2000/svg"
 _INKSCAPE_NAMESPACE = "http://www.inkscape.org/namespaces/inkscape"
@@ -97,28 +110,42 @@ class _Sheet:
         """A point in every part as far as possible from its edge, holes and engraving.
 
         The preview writes the id there, where it hides nothing; the centroid, where
-        the DXF and SVG put it, is usually under the engraved label.
+        the DXF and SVG put it, is usually under the engraved label. Each stroke is
+        kept out by its bounding box grown by ``_ID_GAP_MM`` and each hole by a
+        polygon around its circle: both hold what they stand for, so the spot is
+        more than ``_ID_GAP_MM`` from every stroke and outside every hole, and they
+        take a fraction of the time of buffering the strokes and merging the buffers.
         """
+        n_parts = len(self.outlines)
+        outlines = np.array([Polygon(o) for o in self.outlines], dtype=object)
+        low = np.array([s.min(axis=0) for s in self.strokes]).reshape(-1, 2)
+        high = np.array([s.max(axis=0) for s in self.strokes]).reshape(-1, 2)
+        low, high = low - _ID_GAP_MM, high + _ID_GAP_MM
+        boxes = shapely.box(low[:, 0], low[:, 1], high[:, 0], high[:, 1])
+        circles = np.array(self.circles, dtype=np.float64).reshape(-1, 3)
+        holes = shapely.buffer(
+            shapely.points(circles[:, :2]),
+            circles[:, 2] / math.cos(math.pi / (4 * _HOLE_QUAD_SEGS)),
+            quad_segs=_HOLE_QUAD_SEGS,
+        )
+        taken = np.concatenate([boxes, holes])
+        owner = np.array([*self.stroke_owner, *self.circle_owner], dtype=np.int64)
+        order = np.argsort(owner, kind="stable")
+        start = np.searchsorted(owner[order], np.arange(n_parts + 1))
+        free = shapely.difference(
+            outlines,
+            [shapely.union_all(taken[order[i:j]]) for i, j in pairwise(start)],
+        )
+        pieces, piece_owner = shapely.get_parts(free, return_index=True)
+        area = shapely.area(pieces)
         spots = []
-        for index, outline in enumerate(self.outlines):
-            taken = [
-                Point(x, y).buffer(r)
-                for (x, y, r), owner in zip(
-                    self.circles, self.circle_owner, strict=True
-                )
-                if owner == index
-            ]
-            taken += [
-                LineString(s).buffer(_ID_GAP_MM)
-                for s, owner in zip(self.strokes, self.stroke_owner, strict=True)
-                if owner == index
-            ]
-            free = Polygon(outline).difference(shapely.union_all(taken))
-            pieces = [g for g in getattr(free, "geoms", [free]) if g.area > 0]
-            if pieces:
-                spot = polylabel(max(pieces, key=lambda g: g.area), tolerance=0.1)
+        for index, outline in enumerate(outlines):
+            mine = np.flatnonzero((piece_owner == index) & (area > 0))
+            if len(mine):
+                biggest = pieces[mine[np.argmax(area[mine])]]
+                spot = polylabel(biggest, tolerance=_SPOT_TOLERANCE_MM)
             else:
-                spot = Polygon(outline).centroid
+                spot = outline.centroid
             spots.append((float(spot.x), float(spot.y)))
         return tuple(spots)
 
@@ -275,21 +302,24 @@ def write_sheet_dxf(
             layer.dxf.plot = 0
     msp = doc.modelspace()
 
-    msp.add_lwpolyline(
-        _rectangle(0.0, 0.0, sheet.width, sheet.height),
-        close=True,
-        dxfattribs={"layer": "SHEET"},
-    )
+    def polyline(points: np.ndarray, *, close: bool, layer: str) -> None:
+        # add_lwpolyline() appends the points one at a time, which took a third of
+        # the writer's time on a full sheet; the same entity, given all at once as
+        # (x, y, start width, end width, bulge) rows, the last three 0
+        entity = msp.add_lwpolyline((), close=close, dxfattribs={"layer": layer})
+        vertices = np.zeros((len(points), 5), dtype=np.float64)
+        vertices[:, :2] = points
+        entity.lwpoints.set(vertices)
+
+    polyline(_rectangle(0.0, 0.0, sheet.width, sheet.height), close=True, layer="SHEET")
     if sheet.usable is not None:
-        msp.add_lwpolyline(
-            _rectangle(*sheet.usable), close=True, dxfattribs={"layer": "SHEET"}
-        )
+        polyline(_rectangle(*sheet.usable), close=True, layer="SHEET")
     for outline in sheet.outlines:
-        msp.add_lwpolyline(outline, close=True, dxfattribs={"layer": "OUTLINE"})
+        polyline(outline, close=True, layer="OUTLINE")
     for x, y, r in sheet.circles:
         msp.add_circle((x, y), r, dxfattribs={"layer": "HOLES"})
     for stroke in sheet.strokes:
-        msp.add_lwpolyline(stroke, close=False, dxfattribs={"layer": "ENGRAVE"})
+        polyline(stroke, close=False, layer="ENGRAVE")
     for text, x, y, height in sheet.ids:
         msp.add_text(text, height=height, dxfattribs={"layer": "IDS"}).set_placement(
             (x, y), align=TextEntityAlignment.MIDDLE_CENTER
@@ -414,6 +444,14 @@ def write_sheet_svg(
     )
 
 
+def _circle_polygons(circles: tuple[tuple[float, float, float], ...]) -> np.ndarray:
+    """(n, _PNG_CIRCLE_SEGMENTS, 2) polygons of circles (x, y, r), for the preview."""
+    angle = np.linspace(0.0, 2.0 * np.pi, _PNG_CIRCLE_SEGMENTS, endpoint=False)
+    unit = np.column_stack([np.cos(angle), np.sin(angle)])
+    c = np.array(circles, dtype=np.float64).reshape(-1, 3)
+    return c[:, None, :2] + c[:, None, 2:] * unit
+
+
 def render_sheet_png(
     path: str | os.PathLike[str],
     layout: Layout,
@@ -453,9 +491,12 @@ def render_sheet_png(
     sheet = _collect(layout, sheet_index, parts, where)
 
     from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.collections import LineCollection, PatchCollection, PolyCollection
+    from matplotlib.collections import LineCollection, PathCollection, PolyCollection
     from matplotlib.figure import Figure
-    from matplotlib.patches import Circle, Rectangle
+    from matplotlib.font_manager import FontProperties
+    from matplotlib.patches import Rectangle
+    from matplotlib.textpath import TextPath
+    from matplotlib.transforms import Affine2D
 
     width_in = 10.0
     plot_height_in = width_in * sheet.height / sheet.width
@@ -505,8 +546,9 @@ def render_sheet_png(
         )
     )
     ax.add_collection(
-        PatchCollection(
-            [Circle((x, y), r) for x, y, r in sheet.circles],
+        PolyCollection(
+            _circle_polygons(sheet.circles),
+            closed=True,
             facecolors="white",
             edgecolors=_RGB["HOLES"],
             linewidths=0.7,
@@ -517,18 +559,27 @@ def render_sheet_png(
             list(sheet.strokes), colors=_RGB["ENGRAVE"], linewidths=0.8, zorder=3
         )
     )
-    for (text, _, _, _), (x, y) in zip(sheet.ids, sheet.free_spots, strict=True):
-        ax.text(
-            x,
-            y,
-            text,
-            ha="center",
-            va="center",
-            fontsize=9,
-            fontweight="bold",
-            color=_RGB["IDS"],
+    # the ids as glyph outlines in one collection: 500 text artists, each laid out
+    # and rasterised on its own, took a fifth of the preview's time
+    font = FontProperties(size=_PNG_ID_POINTS, weight="bold")
+    ids = []
+    for text, _, _, _ in sheet.ids:
+        glyphs = TextPath((0.0, 0.0), text, prop=font)  # points
+        # centred on the box of its control points (get_extents() solves the curves)
+        middle = 0.5 * (glyphs.vertices.min(axis=0) + glyphs.vertices.max(axis=0))
+        ids.append(glyphs.transformed(Affine2D().translate(*-middle)))
+    ax.add_collection(
+        PathCollection(
+            ids,
+            offsets=np.array(sheet.free_spots, dtype=np.float64).reshape(-1, 2),
+            offset_transform=ax.transData,
+            transform=Affine2D().scale(dpi / 72.0),  # points to pixels
+            facecolors=_RGB["IDS"],
+            edgecolors="none",
             zorder=4,
-        )
+        ),
+        autolim=False,
+    )
 
     usable = layout.sheet.usable_area
     share = 100.0 * sheet.part_area / usable if usable > 0 else 0.0
@@ -540,7 +591,14 @@ def render_sheet_png(
         fontsize=12,
     )
     return _write_atomically(
-        path, lambda p: fig.savefig(p, format="png", dpi=dpi, facecolor="white")
+        path,
+        lambda p: fig.savefig(
+            p,
+            format="png",
+            dpi=dpi,
+            facecolor="white",
+            pil_kwargs={"compress_level": _PNG_COMPRESS_LEVEL},
+        ),
     )
 
 

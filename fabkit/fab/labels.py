@@ -17,11 +17,11 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from functools import cache
+from functools import cache, lru_cache
 
 import numpy as np
 import shapely
-from shapely.geometry import LineString, Point, Polygon, box
+from shapely.geometry import Point, Polygon
 from shapely.geometry.base import BaseGeometry
 
 from fabkit.errors import InvalidInputError
@@ -145,8 +145,18 @@ def text_strokes(text: str, cap_height: float) -> list[np.ndarray]:
     where = "text_strokes"
     cap_height = _check_positive(cap_height, "cap_height", where)
     _check_text(text, where)
+    scale = cap_height / _font().cap_units
+    return [units * scale for units in _text_units(text)]
+
+
+@lru_cache(maxsize=4096)
+def _text_units(text: str) -> tuple[np.ndarray, ...]:
+    """The strokes of ``text`` in font units, leftmost ink at x = 0 (read-only).
+
+    :func:`text_strokes` scales these; a part's label is rendered at up to a dozen cap
+    heights, so the glyphs are laid out once per text.
+    """
     font = _font()
-    scale = cap_height / font.cap_units
     placed: list[np.ndarray] = []
     x_units = 0.0
     for char in text:
@@ -155,10 +165,13 @@ def text_strokes(text: str, cap_height: float) -> list[np.ndarray]:
         placed.extend(s + shift for s in glyph.strokes)
         x_units += glyph.advance
     if not placed:
-        return []
+        return ()
     left = min(float(s[:, 0].min()) for s in placed)
     origin = np.array([left, 0.0])
-    return [(s - origin) * scale for s in placed]
+    units = tuple(s - origin for s in placed)
+    for array in units:
+        array.flags.writeable = False
+    return units
 
 
 def text_size(text: str, cap_height: float) -> tuple[float, float, float]:
@@ -187,14 +200,33 @@ def text_size(text: str, cap_height: float) -> tuple[float, float, float]:
     >>> [round(v, 3) for v in text_size("Hg", 21.0)]
     [33.0, 21.0, 7.0]
     """
-    strokes = text_strokes(text, cap_height)
-    if not strokes:
+    where = "text_size"
+    cap_height = _check_positive(cap_height, "cap_height", where)
+    _check_text(text, where)
+    return _size(text, cap_height / _font().cap_units)
+
+
+def _size(text: str, scale: float) -> tuple[float, float, float]:
+    """:func:`text_size` of checked text; ``scale`` is mm per font unit (> 0).
+
+    Scaling by a positive number keeps the order of floats, so the extent of the
+    scaled strokes is the scaled extent of the strokes in font units.
+    """
+    right, top, bottom = _units_extent(text)
+    return right * scale, top * scale, max(0.0, -(bottom * scale))
+
+
+@lru_cache(maxsize=4096)
+def _units_extent(text: str) -> tuple[float, float, float]:
+    """(max x, max y, min y) of the strokes of ``text`` in font units; 0s if none."""
+    units = _text_units(text)
+    if not units:
         return 0.0, 0.0, 0.0
-    points = np.vstack(strokes)
+    points = np.vstack(units)
     return (
         float(points[:, 0].max()),
         float(points[:, 1].max()),
-        max(0.0, -float(points[:, 1].min())),
+        float(points[:, 1].min()),
     )
 
 
@@ -204,10 +236,11 @@ def _keepout_region(
     where: str,
 ) -> BaseGeometry:
     """The union of the keepouts grown by ``distance`` (circles exactly, see _CHORD)."""
-    grown = []
+    shapes, grow = [], []  # a circle is its centre grown by its radius and distance
     for index, keepout in enumerate(keepouts):
         if isinstance(keepout, BaseGeometry):
-            grown.append(keepout.buffer(distance * _CHORD, quad_segs=_QUAD_SEGS))
+            shapes.append(keepout)
+            grow.append(distance * _CHORD)
             continue
         try:
             x, y, r = (float(v) for v in keepout)
@@ -216,31 +249,65 @@ def _keepout_region(
                 f"{where}: keepouts[{index}] = {keepout!r}; expected a shapely "
                 "geometry or an (x, y, r) circle in mm"
             ) from err
-        grown.append(Point(x, y).buffer((r + distance) * _CHORD, quad_segs=_QUAD_SEGS))
-    return shapely.union_all(grown) if grown else Polygon()
+        shapes.append(Point(x, y))
+        grow.append((r + distance) * _CHORD)
+    if not shapes:
+        return Polygon()
+    return shapely.union_all(shapely.buffer(shapes, grow, quad_segs=_QUAD_SEGS))
+
+
+def _boundary_edges(region: BaseGeometry) -> np.ndarray:
+    """Every edge of every ring of the polygons in ``region``: (e, 4) x0, y0, x1, y1."""
+    parts = shapely.get_parts(region)
+    rings = shapely.get_rings(parts[shapely.get_type_id(parts) == 3])
+    coords, ring = shapely.get_coordinates(rings, return_index=True)
+    same = ring[:-1] == ring[1:]  # rings are closed: each edge joins two rows
+    return np.hstack([coords[:-1][same], coords[1:][same]])
 
 
 def _free_intervals(
-    allowed: BaseGeometry, y_low: float, y_high: float
-) -> list[tuple[float, float]]:
-    """The x-intervals over which the whole band y_low <= y <= y_high is allowed."""
-    x_min, _, x_max, _ = allowed.bounds
-    band = box(x_min - 1.0, y_low, x_max + 1.0, y_high)
-    blocked = band.difference(allowed)
-    spans = sorted(
-        (g.bounds[0], g.bounds[2])
-        for g in getattr(blocked, "geoms", [blocked])
-        if not g.is_empty
-    )
-    free = []
-    start = x_min - 1.0
-    for low, high in spans:
-        if low > start:
-            free.append((start, low))
-        start = max(start, high)
-    if start < x_max + 1.0:
-        free.append((start, x_max + 1.0))
-    return free
+    edges: np.ndarray, y_low: np.ndarray, y_high: np.ndarray
+) -> list[np.ndarray]:
+    """The x-intervals over which each whole band y_low <= y <= y_high is inside.
+
+    ``edges`` are the region's boundary edges (:func:`_boundary_edges`); band k is
+    ``y_low[k] <= y <= y_high[k]``. A column of a band is blocked where an edge
+    crosses or touches the band, so the blocked x are the union of the edges' x-spans
+    within the band; between two blocked spans the band is either wholly inside the
+    region or wholly outside, which the even-odd rule at the gap's middle tells.
+    Returns one (n_k, 2) array of (low, high) per band, sorted by x.
+    """
+    x0, y0, x1, y1 = (edges[:, i] for i in range(4))
+    low, high = y_low[:, None], y_high[:, None]  # (bands, 1) against (edges,)
+    e_low, e_high = np.minimum(y0, y1), np.maximum(y0, y1)
+    meets = (e_low <= high) & (e_high >= low)
+    dy = y1 - y0
+    flat = dy == 0
+    slope = (x1 - x0) / np.where(flat, 1.0, dy)
+    x_left, x_right = np.minimum(x0, x1), np.maximum(x0, x1)
+
+    def x_at(y: np.ndarray, flat_x: np.ndarray) -> np.ndarray:
+        return np.where(flat, flat_x, np.clip(x0 + (y - y0) * slope, x_left, x_right))
+
+    xa = x_at(np.maximum(low, e_low), x_left)
+    xb = x_at(np.minimum(high, e_high), x_right)
+    span_low = np.where(meets, np.minimum(xa, xb), np.inf)
+    span_high = np.where(meets, np.maximum(xa, xb), -np.inf)
+    order = np.argsort(span_low, axis=1, kind="stable")
+    span_low = np.take_along_axis(span_low, order, axis=1)
+    reach = np.maximum.accumulate(np.take_along_axis(span_high, order, axis=1), axis=1)
+    # gaps between the blocked spans; left of the first and right of the last is outside
+    gap_start, gap_end = reach[:, :-1], span_low[:, 1:]
+    band, k = np.nonzero((gap_end > gap_start) & np.isfinite(gap_end))
+    starts, ends = gap_start[band, k], gap_end[band, k]
+    middle_x = 0.5 * (starts + ends)[:, None]
+    middle_y = 0.5 * (y_low + y_high)[band, None]
+    crosses = (y0 <= middle_y) != (y1 <= middle_y)
+    left_of = x0 + (middle_y - y0) * slope < middle_x
+    inside = (crosses & left_of).sum(axis=1) % 2 == 1
+    free = np.column_stack([starts, ends])[inside]
+    band = band[inside]
+    return [free[band == i] for i in range(len(y_low))]
 
 
 def _cap_heights(cap_height: float, min_cap_height: float) -> list[float]:
@@ -253,32 +320,39 @@ def _cap_heights(cap_height: float, min_cap_height: float) -> list[float]:
 
 
 def _fit(
-    allowed: BaseGeometry, size: tuple[float, float, float], centre_x: float
+    edges: np.ndarray,
+    bounds: tuple[float, float, float, float],
+    size: tuple[float, float, float],
+    centre_x: float,
 ) -> tuple[float, float] | None:
-    """Offset (dx, dy) that puts text of ``size`` inside ``allowed``, or None.
+    """Offset (dx, dy) that puts text of ``size`` inside a region, or None.
 
-    Rows are tried from the middle of the region outwards; in a row, the free interval
-    whose centre is nearest ``centre_x`` wins and the text is centred in it.
+    The region is given by its boundary ``edges`` (:func:`_boundary_edges`) and its
+    ``bounds``. Rows are tried from the middle of the region outwards; in a row, the
+    free interval whose centre is nearest ``centre_x`` wins and the text is centred
+    in it.
     """
     width, height, descender = size
-    _, y_min, _, y_max = allowed.bounds
+    x_min, y_min, x_max, y_max = bounds
     slack = (y_max - y_min) - (height + descender) - 2 * _EPSILON_MM
-    if slack < 0:
+    if slack < 0 or width + 2 * _EPSILON_MM > x_max - x_min:
         return None
     bottom = y_min + _EPSILON_MM  # lowest y of the text's box
-    rows = sorted(
-        (bottom + slack * i / (_ROWS - 1) for i in range(_ROWS)),
-        key=lambda b: abs(b - (bottom + slack / 2)),
+    rows = np.array(
+        sorted(
+            (bottom + slack * i / (_ROWS - 1) for i in range(_ROWS)),
+            key=lambda b: abs(b - (bottom + slack / 2)),
+        )
     )
-    for row in rows:
-        fits = [
-            (low, high)
-            for low, high in _free_intervals(allowed, row, row + height + descender)
-            if high - low >= width + 2 * _EPSILON_MM
-        ]
-        if fits:
-            low, high = min(fits, key=lambda f: abs((f[0] + f[1]) / 2 - centre_x))
-            return (low + high - width) / 2, row + descender
+    for row, free in zip(
+        rows,
+        _free_intervals(edges, rows, rows + height + descender),
+        strict=True,
+    ):
+        fits = free[free[:, 1] - free[:, 0] >= width + 2 * _EPSILON_MM]
+        if len(fits):
+            low, high = fits[np.argmin(np.abs(fits.sum(axis=1) / 2 - centre_x))]
+            return (float(low) + float(high) - width) / 2, float(row) + descender
     return None
 
 
@@ -336,7 +410,7 @@ def place_label(
     >>> strokes, used = place_label("B12", beam, [(10, 10, 3)], 8, 3, 2)
     >>> used
     8.0
-    >>> bool(LineString(np.vstack(strokes)).bounds[0] > 15)
+    >>> bool(np.vstack(strokes)[:, 0].min() > 15)  # clear of the hole at x = 10
     True
     """
     where = "place_label"
@@ -368,15 +442,23 @@ def place_label(
     )
     if allowed.is_empty:
         return None
+    shapely.prepare(allowed)  # for the final check of the strokes
+    edges, bounds = _boundary_edges(allowed), allowed.bounds
     centre_x = (polygon.bounds[0] + polygon.bounds[2]) / 2
+    units = _text_units(text)
     for size_mm in _cap_heights(cap_height, min_cap_height):
-        strokes = text_strokes(text, size_mm)
-        if not strokes:
+        if not units:
             return [], size_mm
-        offset = _fit(allowed, text_size(text, size_mm), centre_x)
+        scale = size_mm / _font().cap_units  # what text_strokes(text, size_mm) uses
+        offset = _fit(edges, bounds, _size(text, scale), centre_x)
         if offset is None:
             continue
-        placed = [s + np.array(offset) for s in strokes]
-        if all(LineString(s).within(allowed) for s in placed):
+        shift = np.array(offset)
+        placed = [u * scale + shift for u in units]
+        n_points = [len(stroke) for stroke in placed]
+        lines = shapely.linestrings(
+            np.vstack(placed), indices=np.repeat(np.arange(len(placed)), n_points)
+        )
+        if shapely.within(lines, allowed).all():
             return placed, size_mm
     return None

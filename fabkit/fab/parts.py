@@ -333,6 +333,7 @@ def part_checks(
       from the trimmed beam (the 2D-to-3D transform or the outline is wrong);
     - ``unlabelled``: parts without engraving.
     """
+    import shapely
     from shapely.geometry import LineString, Point, Polygon
 
     out: dict[str, list[str]] = {
@@ -349,18 +350,25 @@ def part_checks(
             out["not_simple"].append(p.id)
             continue
         inner = poly.buffer(-clearance + slack)
-        circles = [Point(h.x, h.y).buffer(0.5 * h.diameter, 64) for h in p.holes]
-        if any(not c.within(poly.buffer(slack)) for c in circles):
+        circles = shapely.buffer(
+            [Point(h.x, h.y) for h in p.holes],
+            [0.5 * h.diameter for h in p.holes],
+            quad_segs=64,
+        )
+        if not shapely.within(circles, poly.buffer(slack)).all():
             out["holes_outside"].append(p.id)
         if not p.engraving:
             out["unlabelled"].append(p.id)
-        for stroke in p.engraving:
-            line = LineString(stroke) if len(stroke) > 1 else Point(stroke[0])
-            if not line.within(inner) or any(
-                line.distance(c) < clearance - slack for c in circles
-            ):
-                out["labels_outside"].append(p.id)
-                break
+        lines = np.array(
+            [LineString(st) if len(st) > 1 else Point(st[0]) for st in p.engraving],
+            dtype=object,
+        )
+        shapely.prepare(inner)
+        if len(lines) and (
+            not shapely.within(lines, inner).all()
+            or (shapely.distance(lines[:, None], circles) < clearance - slack).any()
+        ):
+            out["labels_outside"].append(p.id)
         if p.kind == "beam":
             beam = info[p.id]
             corners = s.trimmed[beam.edge]

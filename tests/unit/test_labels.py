@@ -193,3 +193,43 @@ def test_placed_label_lies_inside_and_clear(part, text, clearance):
     strokes, cap = placed
     assert 2.0 <= cap <= 12.0
     assert_placed_clear(strokes, outline, holes, clearance)
+
+
+def shapely_free_intervals(allowed, y_low, y_high):
+    """Reference for labels._free_intervals: the band minus the region, by shapely."""
+    x_min, _, x_max, _ = allowed.bounds
+    band = shapely.box(x_min - 1.0, y_low, x_max + 1.0, y_high)
+    blocked = sorted(
+        (g.bounds[0], g.bounds[2]) for g in shapely.get_parts(band.difference(allowed))
+    )
+    free, start = [], x_min - 1.0
+    for low, high in blocked:
+        if low > start:
+            free.append((start, low))
+        start = max(start, high)
+    return free  # the band's right end is outside the region, so blocked too
+
+
+@given(
+    part=trapezoid_with_holes(),
+    clearance=st.floats(0.0, 3.0),
+    bands=st.lists(st.tuples(st.floats(0.0, 1.0), st.floats(1e-3, 1.0)), max_size=12),
+)
+def test_free_intervals_match_the_shapely_difference(part, clearance, bands):
+    # bands as place_label makes them: of some height, strictly inside the region's
+    # bounds (on a band of no height, shapely's difference has nothing to say)
+    outline, holes = part
+    allowed = Polygon(outline).buffer(-clearance)
+    for x, y, r in holes:
+        allowed = allowed.difference(Point(x, y).buffer(r + clearance))
+    if allowed.is_empty:
+        return
+    _, y_min, _, y_max = allowed.bounds
+    inside = (y_max - y_min) * (1.0 - 2e-6)
+    low = np.array([y_min + 1e-6 * (y_max - y_min) + a * inside for a, _ in bands])
+    high = np.minimum(low + np.array([h for _, h in bands]) * inside, y_max - 1e-9)
+    free = labels._free_intervals(labels._boundary_edges(allowed), low, high)
+    for got, y0, y1 in zip(free, low, high, strict=True):
+        want = shapely_free_intervals(allowed, y0, y1)
+        assert got.shape == (len(want), 2)
+        assert np.allclose(got, np.reshape(want, (-1, 2)), rtol=0, atol=1e-9)
