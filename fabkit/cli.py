@@ -18,6 +18,7 @@ from pathlib import Path
 
 from fabkit import __version__
 from fabkit.errors import FabkitError, InvalidInputError
+from fabkit.job import duration as _duration
 
 __all__ = ["main"]
 
@@ -205,7 +206,7 @@ def _add_beams(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd_beams)
 
 
-def _beams_options(p: argparse.ArgumentParser) -> None:
+def _beams_options(p: argparse.ArgumentParser, *, thickness: bool = True) -> None:
     p.add_argument(
         "--height",
         type=_number,
@@ -255,13 +256,27 @@ def _beams_options(p: argparse.ArgumentParser) -> None:
         default="polygon",
         help="where the start normals come from (default polygon, Eq. 9)",
     )
-    p.add_argument(
-        "--thickness",
-        type=_number,
-        default=6.0,
-        metavar="MM",
-        help="sheet thickness of the slabs in beams.glb, mm (default 6)",
-    )
+    if thickness:  # `fabkit run` takes it from the material
+        p.add_argument(
+            "--thickness",
+            type=_number,
+            default=6.0,
+            metavar="MM",
+            help="sheet thickness of the slabs in beams.glb, mm (default 6)",
+        )
+
+
+def _beams_kwargs(args: argparse.Namespace) -> dict:
+    """The options of :func:`fabkit.pipeline.beams` from the command line."""
+    return {
+        "height_mm": args.height,
+        "height_tol_mm": args.height_tol,
+        "heights_mm": args.heights,
+        "min_length_mm": args.min_length,
+        "min_joint_angle_deg": args.min_joint_angle,
+        "parallel": args.parallel,
+        "normals": args.normals,
+    }
 
 
 def _cmd_beams(args: argparse.Namespace) -> int:
@@ -270,13 +285,7 @@ def _cmd_beams(args: argparse.Namespace) -> int:
     with _progress("beam iterations") as progress:
         r = beams(
             args.design,
-            height_mm=args.height,
-            height_tol_mm=args.height_tol,
-            heights_mm=args.heights,
-            min_length_mm=args.min_length,
-            min_joint_angle_deg=args.min_joint_angle,
-            parallel=args.parallel,
-            normals=args.normals,
+            **_beams_kwargs(args),
             thickness_mm=args.thickness,
             progress=progress,
             picture=not args.no_picture,
@@ -336,14 +345,15 @@ def _add_parts(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd_parts)
 
 
-def _parts_options(p, materials, default, methods, policies) -> None:
-    p.add_argument(
-        "--material",
-        default=default,
-        metavar="NAME",
-        help=f"material profile: {', '.join(materials)} or a path to a .toml file "
-        f"(default {default})",
-    )
+def _parts_options(p, materials, default, methods, policies, *, job=False) -> None:
+    if not job:  # `fabkit run` has its own --material and --up
+        p.add_argument(
+            "--material",
+            default=default,
+            metavar="NAME",
+            help=f"material profile: {', '.join(materials)} or a path to a .toml file "
+            f"(default {default})",
+        )
     p.add_argument(
         "--radius-policy",
         choices=policies,
@@ -358,13 +368,14 @@ def _parts_options(p, materials, default, methods, policies) -> None:
         help="default: true shapes, pairs of beams; paper: the paper's guillotine "
         "heuristic on boxes; maxrects: MaxRects on boxes",
     )
-    p.add_argument(
-        "--up",
-        default="+Z",
-        metavar="AXIS",
-        help="build upwards along this axis of the model (default +Z, the up axis "
-        "given to fabkit tessellate)",
-    )
+    if not job:
+        p.add_argument(
+            "--up",
+            default="+Z",
+            metavar="AXIS",
+            help="build upwards along this axis of the model (default +Z, the up axis "
+            "given to fabkit tessellate)",
+        )
     p.add_argument(
         "--nesting-time",
         type=_number,
@@ -438,9 +449,30 @@ def _cmd_booklet(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _add_gcode(sub: argparse._SubParsersAction) -> None:
-    from fabkit.config import list_profiles
+def _machine_option(p: argparse.ArgumentParser) -> None:
     from fabkit.gcode.machine import DEFAULT_MACHINE, list_machines
+
+    p.add_argument(
+        "--machine",
+        default=DEFAULT_MACHINE,
+        metavar="NAME|FILE.toml",
+        help=f"{', '.join(list_machines())} or a .toml file (default: {DEFAULT_MACHINE})",
+    )
+
+
+def _material_option(p: argparse.ArgumentParser, default: str) -> None:
+    from fabkit.config import list_profiles
+
+    p.add_argument(
+        "--material",
+        default=None,
+        metavar="NAME|FILE.toml",
+        help=f"{', '.join(list_profiles('profiles'))} or a .toml file (default: "
+        f"{default})",
+    )
+
+
+def _add_gcode(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "gcode",
@@ -454,19 +486,8 @@ def _add_gcode(sub: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("design", type=Path, metavar="DIR", help="folder of `fabkit parts`")
-    p.add_argument(
-        "--machine",
-        default=DEFAULT_MACHINE,
-        metavar="NAME|FILE.toml",
-        help=f"{', '.join(list_machines())} or a .toml file (default: {DEFAULT_MACHINE})",
-    )
-    p.add_argument(
-        "--material",
-        default=None,
-        metavar="NAME|FILE.toml",
-        help=f"{', '.join(list_profiles('profiles'))} or a .toml file (default: the "
-        "material parts.json was nested for)",
-    )
+    _machine_option(p)
+    _material_option(p, "the material parts.json was nested for")
     p.set_defaults(func=_cmd_gcode)
 
 
@@ -491,6 +512,130 @@ def _cmd_gcode(args: argparse.Namespace) -> int:
             print(f"    warning: {w}")
     if results:
         print(f"  wrote {results[0].path.parent}/sheet-NN.nc")
+    return EXIT_OK
+
+
+def _add_run(sub: argparse._SubParsersAction) -> None:
+    from fabkit.export.booklet import PAPERS
+    from fabkit.fab.nest import METHODS
+    from fabkit.geometry.joints import RADIUS_POLICIES
+    from fabkit.job import DEFAULT_MATERIALS, STAGES
+
+    p = sub.add_parser(
+        "run",
+        help="the whole job: mesh to checked G-code per sheet and the booklet",
+        description=(
+            "Run every stage into one folder: tessellate, beams, parts (joints, ids, "
+            "nesting, cut plans), gcode (every sheet's program dry-run on the machine "
+            "and its cut verified against the sheet's cut plan) and booklet; then "
+            "write JOB/report.md. --from STAGE reuses what the earlier stages left in "
+            "JOB. A job without report.md did not finish."
+        ),
+    )
+    _tessellate_options(p)
+    p.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        default=None,
+        metavar="JOB",
+        help="job folder (default: out/<model name>)",
+    )
+    _machine_option(p)
+    _material_option(
+        p, ", ".join(f"{v} on a {k}" for k, v in DEFAULT_MATERIALS.items())
+    )
+    p.add_argument(
+        "--from",
+        dest="from_stage",
+        choices=STAGES,
+        default=STAGES[0],
+        help="first stage to run; the earlier ones are reused from JOB",
+    )
+    _beams_options(p, thickness=False)
+    _parts_options(p, [], None, METHODS, RADIUS_POLICIES, job=True)
+    p.add_argument("--paper", choices=sorted(PAPERS), default="a4")
+    p.add_argument("--no-pictures", action="store_true", help="skip every PNG")
+    p.set_defaults(func=_cmd_run)
+
+
+_STAGE_UNITS = {
+    "tessellate": "Lloyd iterations",
+    "beams": "beam iterations",
+    "parts": "sheets",
+    "gcode": "sheets",
+    "booklet": "pages",
+}
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    import shlex
+
+    from fabkit.job import run_job
+
+    job = args.output
+    if job is None:
+        job = Path("out") / (args.mesh.stem if args.mesh is not None else "spot")
+
+    def progress_for(stage: str):
+        return _progress(f"{stage}: {_STAGE_UNITS[stage]}")
+
+    def on_stage(stage: str, seconds: float) -> None:
+        print(f"  {stage:<10} done in {seconds:.1f} s", flush=True)
+
+    print(f"fabkit run: {job} ({args.machine})", flush=True)
+    r = run_job(
+        args.mesh,
+        job,
+        machine=args.machine,
+        material=args.material,
+        from_stage=args.from_stage,
+        tessellate={
+            "sites": args.sites,
+            "isotropy": args.isotropy,
+            "seed": args.seed,
+            "size_mm": args.size,
+            "up": args.up,
+        },
+        beams=_beams_kwargs(args),
+        parts={
+            "radius_policy": args.radius_policy,
+            "nesting": args.nesting,
+            "disks": not args.no_disks,
+            "time_budget_s": args.nesting_time,
+        },
+        paper=args.paper,
+        pictures=not args.no_pictures,
+        progress_for=progress_for,
+        on_stage=on_stage,
+        command=shlex.join(["fabkit", *sys.argv[1:]]) if sys.argv[1:] else "",
+    )
+    s = r.summary
+    t, mat, g = s["totals"], s["material"], s["geometry"]
+    w, h = mat["sheet_mm"]
+    print(
+        f"{t['parts']} parts ({t['beams']} beams, {t['disks']} support disks) on "
+        f"{t['sheets']} sheets of {mat['name']} ({w:g} x {h:g} mm), material use "
+        f"{100 * t['utilisation']:.1f} %; planarity max {g['planarity_max_mm']:.1e} mm"
+    )
+    for sh in s["sheets"]:
+        print(
+            f"  sheet {sh['number']}: {sh['parts']} parts, "
+            f"{100 * sh['utilisation']:.0f} %, {_duration(sh['time_s'])} on "
+            f"{s['machine']} -> {job / sh['program']}"
+        )
+    print(
+        f"  machine time {_duration(t['time_s'])} in all; worst cut deviation "
+        f"{t['worst_deviation_mm']:.3f} mm; booklet {t['booklet_pages']} pages"
+        if t["worst_deviation_mm"] is not None
+        else f"  machine time {_duration(t['time_s'])} in all"
+    )
+    for warning in s["warnings"]:
+        print(f"  warning: {warning}")
+    print(
+        f"  wrote {job}/: design.json, polymesh.obj, beams.obj, beams.glb, parts.json, "
+        f"sheets/ (.dxf .svg .png .nc per sheet), assembly.pdf, report.md"
+    )
     return EXIT_OK
 
 
@@ -900,16 +1045,6 @@ def _triple(text: str) -> tuple[float, float, float]:
     return values  # type: ignore[return-value]
 
 
-def _duration(seconds: float) -> str:
-    minutes, s = divmod(round(seconds), 60)
-    hours, minutes = divmod(minutes, 60)
-    return (
-        f"{hours} h {minutes:02d} min {s:02d} s"
-        if hours
-        else f"{minutes} min {s:02d} s"
-    )
-
-
 def _cmd_simulate(args: argparse.Namespace) -> int:
     import json
 
@@ -1050,6 +1185,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_parts(sub)
     _add_booklet(sub)
     _add_gcode(sub)
+    _add_run(sub)
     _add_simulate(sub)
     _add_send(sub)
     _add_virtual(sub)

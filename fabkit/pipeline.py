@@ -762,35 +762,150 @@ def sheet_parts_of(doc: dict) -> dict[int, list]:
     return by_sheet
 
 
+def _workers(tasks: int, jobs: int | None) -> int:
+    """How many processes to use for ``tasks`` independent tasks."""
+    import os
+
+    if jobs is None:
+        try:
+            jobs = len(os.sched_getaffinity(0))
+        except AttributeError:  # not on Linux
+            jobs = os.cpu_count() or 1
+    return max(1, min(int(jobs), tasks))
+
+
+def check_machine_material(m, mat) -> None:
+    """Refuse a machine and a material that cannot make a job together.
+
+    Raises
+    ------
+    InvalidInputError
+        If a laser material meets a router (or the other way round), or the
+        material's sheet does not fit the machine's work area.
+    """
+    if m.is_laser != (mat.process == "laser"):
+        raise InvalidInputError(
+            f"--material {mat.name} is a {mat.process} profile but {m.name} is a "
+            f"{m.kind}; choose a {'laser' if m.is_laser else 'router'} material"
+        )
+    low, high = (np.asarray(b, float) for b in m.work_bounds)
+    if (
+        low[0] > 1e-9
+        or low[1] > 1e-9
+        or high[0] < mat.sheet_width
+        or high[1] < mat.sheet_height
+    ):
+        raise InvalidInputError(
+            f"--machine {m.name}: a {mat.sheet_width:g} x {mat.sheet_height:g} mm sheet "
+            f"does not fit its work area X {low[0]:g} .. {high[0]:g}, Y {low[1]:g} .. "
+            f"{high[1]:g} mm (from its G54 origin); use a smaller sheet or another machine"
+        )
+
+
+def _sheet_program(
+    k: int,
+    n_sheets: int,
+    sheet_parts: list,
+    mat,
+    m,
+    sheets_dir: Path,
+    tmp: Path,
+    picture: bool,
+) -> SheetProgram:
+    """Make, dry-run and verify sheet ``k``'s program; write it (and its preview) to ``tmp``.
+
+    Runs in a worker process: everything it needs comes in as arguments.
+    """
+    from fabkit.errors import SolverError
+    from fabkit.fab.cam import laser_program, router_program
+    from fabkit.gcode.simulate import simulate
+
+    make = laser_program if m.is_laser else router_program
+    program = make(sheet_parts, mat, m, sheet=k, sheets=n_sheets)
+    name = f"sheet-{k:02d}.nc"
+    (tmp / name).write_text(program.text, encoding="ascii")
+    sim = simulate(program.text, m)
+    if sim.errors:
+        raise SolverError(
+            f"{name}: the generated program fails the dry run on {m.name}: "
+            f"{sim.errors[0]}; this is a bug - please report it with parts.json"
+        )
+    worst = None
+    dxf = sheets_dir / f"sheet-{k:02d}.dxf"
+    if dxf.is_file():
+        check = verify_program(
+            sim,
+            dxf,
+            tool_diameter_mm=program.tool_diameter_mm,
+            thickness_mm=-program.through_z_mm if not m.is_laser else None,
+        )
+        if (
+            check.problems
+            or check.worst_mm is None
+            or check.worst_mm > CAM_TOLERANCE_MM
+        ):
+            raise SolverError(
+                f"{name}: the simulated cut differs from {dxf.name} "
+                f"(worst {check.worst_mm} mm; {'; '.join(check.problems[:3])}); "
+                "this is a bug - please report it with parts.json"
+            )
+        worst = check.worst_mm
+    if picture:
+        from fabkit.gcode.preview import render_preview
+
+        render_preview(
+            tmp / f"sheet-{k:02d}-toolpath.png",
+            sim,
+            (np.zeros(3), np.array([mat.sheet_width, mat.sheet_height, 0.0])),
+            title=f"{name}: {m.name}, {mat.name}",
+        )
+    return SheetProgram(
+        path=sheets_dir / name,
+        lines=program.lines,
+        time_s=sim.time_s,
+        cut_mm=sim.cut_mm,
+        rapid_mm=sim.rapid_mm,
+        travel_mm=program.travel_mm,
+        plain_travel_mm=program.plain_travel_mm,
+        worst_mm=worst,
+        warnings=tuple(str(w) for w in sim.warnings),
+    )
+
+
 def gcode(
     out_dir: Path,
     *,
     machine: str | Path = "generic-router-800",
     material: str | Path | None = None,
+    picture: bool = True,
+    jobs: int | None = None,
     progress: Progress | None = None,
 ) -> list[SheetProgram]:
     """G-code per sheet from ``parts.json``, each dry-run and verified.
 
-    Writes ``DIR/sheets/sheet-NN.nc``. Every program must pass the simulator for the
-    machine with no error, and the pieces it cuts free must match the sheet's cut plan
-    within ``CAM_TOLERANCE_MM``; otherwise nothing is written (old programs are
-    removed first).
+    Writes ``DIR/sheets/sheet-NN.nc``, a toolpath picture ``sheet-NN-toolpath.png``
+    of each (unless ``picture`` is False) and ``DIR/sheets/programs.json`` with each
+    program's figures. Every program must pass the simulator for the machine with no
+    error, and the pieces it cuts free must match the sheet's cut plan within
+    ``CAM_TOLERANCE_MM``; otherwise nothing is written (old programs are removed
+    first). Sheets are made in ``jobs`` processes (default: one per core).
     """
     import json
     import shutil
     import tempfile
+    from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    from fabkit.errors import SolverError
-    from fabkit.fab.cam import laser_program, router_program
+    from fabkit.export.design import write_atomic
     from fabkit.fab.material import load_material
     from fabkit.gcode.machine import load_machine
-    from fabkit.gcode.simulate import simulate
 
     out_dir = Path(out_dir)
     parts_path = out_dir / "parts.json"
     sheets_dir = out_dir / "sheets"
-    for old in sheets_dir.glob("sheet-*.nc") if sheets_dir.is_dir() else ():
-        old.unlink()
+    if sheets_dir.is_dir():
+        for old in [*sheets_dir.glob("sheet-*.nc"), *sheets_dir.glob("*-toolpath.png")]:
+            old.unlink()
+        (sheets_dir / "programs.json").unlink(missing_ok=True)
     if not parts_path.is_file():
         raise InvalidInputError(
             f"{parts_path}: not found; run `fabkit parts {out_dir}` first"
@@ -809,80 +924,66 @@ def gcode(
             f"{mat.name}` first"
         )
     m = load_machine(machine)
-    if m.is_laser != (mat.process == "laser"):
-        raise InvalidInputError(
-            f"--material {mat.name} is a {mat.process} profile but {m.name} is a "
-            f"{m.kind}; choose a {'laser' if m.is_laser else 'router'} material"
-        )
-    low, high = (np.asarray(b, float) for b in m.work_bounds)
-    if (
-        low[0] > 1e-9
-        or low[1] > 1e-9
-        or high[0] < mat.sheet_width
-        or high[1] < mat.sheet_height
-    ):
-        raise InvalidInputError(
-            f"--machine {m.name}: a {mat.sheet_width:g} x {mat.sheet_height:g} mm sheet "
-            f"does not fit its work area X {low[0]:g} .. {high[0]:g}, Y {low[1]:g} .. "
-            f"{high[1]:g} mm (from its G54 origin); use a smaller sheet or another machine"
-        )
+    check_machine_material(m, mat)
     by_sheet = sheet_parts_of(doc)
     n_sheets = len(doc["sheets"])
-    make = laser_program if m.is_laser else router_program
     tmp = Path(tempfile.mkdtemp(prefix=".gcode-", dir=out_dir))
-    results = []
+    tasks = [
+        (k, n_sheets, by_sheet.get(k, []), mat, m, sheets_dir, tmp, picture)
+        for k in range(1, n_sheets + 1)
+    ]
+    results: dict[int, SheetProgram] = {}
     try:
-        for k in range(1, n_sheets + 1):
-            program = make(by_sheet.get(k, []), mat, m, sheet=k, sheets=n_sheets)
-            name = f"sheet-{k:02d}.nc"
-            (tmp / name).write_text(program.text, encoding="ascii")
-            sim = simulate(program.text, m)
-            if sim.errors:
-                raise SolverError(
-                    f"{name}: the generated program fails the dry run on {m.name}: "
-                    f"{sim.errors[0]}; this is a bug - please report it with parts.json"
-                )
-            worst = None
-            dxf = sheets_dir / f"sheet-{k:02d}.dxf"
-            if dxf.is_file():
-                check = verify_program(
-                    sim,
-                    dxf,
-                    tool_diameter_mm=program.tool_diameter_mm,
-                    thickness_mm=-program.through_z_mm if not m.is_laser else None,
-                )
-                if (
-                    check.problems
-                    or check.worst_mm is None
-                    or check.worst_mm > CAM_TOLERANCE_MM
-                ):
-                    raise SolverError(
-                        f"{name}: the simulated cut differs from {dxf.name} "
-                        f"(worst {check.worst_mm} mm; {'; '.join(check.problems[:3])}); "
-                        "this is a bug - please report it with parts.json"
-                    )
-                worst = check.worst_mm
-            results.append(
-                SheetProgram(
-                    path=sheets_dir / name,
-                    lines=program.lines,
-                    time_s=sim.time_s,
-                    cut_mm=sim.cut_mm,
-                    rapid_mm=sim.rapid_mm,
-                    travel_mm=program.travel_mm,
-                    plain_travel_mm=program.plain_travel_mm,
-                    worst_mm=worst,
-                    warnings=tuple(str(w) for w in sim.warnings),
-                )
-            )
-            if progress:
-                progress(k, n_sheets)
+        workers = _workers(len(tasks), jobs)
+        if workers == 1:
+            for task in tasks:
+                results[task[0]] = _sheet_program(*task)
+                if progress:
+                    progress(len(results), n_sheets)
+        else:
+            with ProcessPoolExecutor(workers) as pool:
+                futures = {pool.submit(_sheet_program, *t): t[0] for t in tasks}
+                for future in as_completed(futures):
+                    results[futures[future]] = future.result()
+                    if progress:
+                        progress(len(results), n_sheets)
         sheets_dir.mkdir(exist_ok=True)
-        for r in results:
+        ordered = [results[k] for k in sorted(results)]
+        for r in ordered:
             (tmp / r.path.name).replace(r.path)
+            preview = tmp / f"{r.path.stem}-toolpath.png"
+            if preview.is_file():
+                preview.replace(sheets_dir / preview.name)
+        write_atomic(
+            sheets_dir / "programs.json",
+            json.dumps(
+                {
+                    "format": "fabkit-programs",
+                    "version": 1,
+                    "machine": m.name,
+                    "material": mat.name,
+                    "sheets": [
+                        {
+                            "file": r.path.name,
+                            "lines": r.lines,
+                            "time_s": round(r.time_s, 3),
+                            "cut_mm": round(r.cut_mm, 3),
+                            "rapid_mm": round(r.rapid_mm, 3),
+                            "travel_mm": round(r.travel_mm, 3),
+                            "plain_travel_mm": round(r.plain_travel_mm, 3),
+                            "worst_deviation_mm": r.worst_mm,
+                            "warnings": list(r.warnings),
+                        }
+                        for r in ordered
+                    ],
+                },
+                indent=1,
+            ).encode("utf-8")
+            + b"\n",
+        )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    return results
+    return ordered
 
 
 CAM_TOLERANCE_MM = 0.02
@@ -937,9 +1038,8 @@ def verify_program(
     tool is at or below ``-thickness_mm`` (work Z 0 is the stock top); lasers cut
     through where they fire at the program's highest power (lower powers engrave).
     """
-    import dataclasses
-
     import shapely
+    import shapely.affinity
 
     from fabkit.gcode.verify import compare, freed_pieces, swept_region
 
@@ -949,16 +1049,7 @@ def verify_program(
             "moves cut through the stock"
         )
     sx, sy, sz = sim.work_offset
-
-    def shifted(p):
-        return None if p is None else (p[0] - sx, p[1] - sy, p[2] - sz)
-
-    motions = [
-        dataclasses.replace(
-            m, start=shifted(m.start), end=shifted(m.end), centre=shifted(m.centre)
-        )
-        for m in sim.motion_list
-    ]
+    motions = sim.motion_list  # machine coordinates: the region is moved afterwards
     if sim.laser_mode:
         # a laser cuts through at the program's cutting power; lower powers engrave
         top = max((m.power for m in motions if m.spindle in (3, 4)), default=0.0)
@@ -967,11 +1058,15 @@ def verify_program(
 
     found = read_dxf_parts(dxf)
     designed = designed_parts_of_dxf(dxf, found)
-    region = swept_region(
-        motions,
-        tool_diameter_mm,
-        -(thickness_mm or 0.0) + 1e-6,
-        laser=sim.laser_mode or None,
+    region = shapely.affinity.translate(
+        swept_region(
+            motions,
+            tool_diameter_mm,
+            sz - (thickness_mm or 0.0) + 1e-6,
+            laser=sim.laser_mode or None,
+        ),
+        -sx,
+        -sy,
     )
     border = found["sheet"]
     if border:

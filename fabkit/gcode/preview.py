@@ -20,6 +20,8 @@ from fabkit.gcode.simulate import Simulation, _motion_points
 __all__ = ["render_preview"]
 
 ENGRAVE_RGB = "#1f77b4"
+CUT_SHADES = 12
+"""Cuts are drawn in this many shades of red, light = shallow (or low power)."""
 
 
 def render_preview(
@@ -33,8 +35,9 @@ def render_preview(
     title: str = "",
 ) -> None:
     """Write a PNG of the simulated program ``sim`` (see the module docstring)."""
+    from matplotlib import colormaps
     from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.collections import LineCollection
+    from matplotlib.cm import ScalarMappable
     from matplotlib.colors import Normalize
     from matplotlib.figure import Figure
     from matplotlib.lines import Line2D
@@ -43,38 +46,42 @@ def render_preview(
     motions = sim.motion_list
     shift = np.asarray(sim.work_offset, float)
     points = _motion_points(motions, sim.plan)
-    rapid, air, engrave, cut, value = [], [], [], [], []
     top_power = max((m.power for m in motions if m.laser and m.spindle), default=0.0)
-    for k, m in enumerate(motions):
-        pts = points[k] - shift
-        if len(pts) < 2:
-            continue
-        segs = np.stack([pts[:-1, :2], pts[1:, :2]], axis=1)
-        if m.kind == RAPID:
-            rapid.append(segs)
-            continue
-        if m.kind not in (LINEAR, ARC):
-            air.append(segs)
-            continue
-        if m.laser:
-            on = m.spindle in (3, 4) and m.power > 0
-            if not on:
-                air.append(segs)
-            elif top_power and m.power < engrave_power * top_power:
-                engrave.append(segs)
-            else:
-                cut.append(segs)
-                value += [m.power] * len(segs)
-            continue
-        depth = -np.minimum(pts[:-1, 2], pts[1:, 2])
-        for seg, d in zip(segs, depth, strict=True):
-            if d <= 1e-6 or m.spindle == 0:
-                air.append(seg[None])
-            elif d <= engrave_depth_mm:
-                engrave.append(seg[None])
-            else:
-                cut.append(seg[None])
-                value.append(float(d))
+    # every segment of every motion, with its motion's index, in one array
+    starts, ends, owner = [], [], []
+    for k in range(len(motions)):
+        pts = points[k]
+        if len(pts) >= 2:
+            starts.append(pts[:-1])
+            ends.append(pts[1:])
+            owner.append(np.full(len(pts) - 1, k))
+    a = np.concatenate(starts) - shift if starts else np.zeros((0, 3))
+    b = np.concatenate(ends) - shift if ends else np.zeros((0, 3))
+    k = np.concatenate(owner) if owner else np.zeros(0, int)
+    kind = np.array([m.kind for m in motions], dtype=object)[k]
+    laser = np.array([m.laser for m in motions], bool)[k]
+    spindle = np.array([m.spindle for m in motions], int)[k]
+    power = np.array([m.power for m in motions], float)[k]
+    feeding = (kind == LINEAR) | (kind == ARC)
+    is_rapid = kind == RAPID
+    depth = -np.minimum(a[:, 2], b[:, 2])
+    on = np.isin(spindle, (3, 4))
+    laser_cut = feeding & laser & on & (power > 0)
+    laser_engrave = laser_cut & (top_power > 0) & (power < engrave_power * top_power)
+    router_cut = feeding & ~laser & (spindle != 0) & (depth > 1e-6)
+    router_engrave = router_cut & (depth <= engrave_depth_mm)
+    engrave = laser_engrave | router_engrave
+    cut = (laser_cut | router_cut) & ~engrave
+    air = ~is_rapid & ~engrave & ~cut
+    value = np.where(laser, power, depth)
+
+    def polyline(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The segments in ``mask`` as x and y with NaN between them: one artist."""
+        n = int(mask.sum())
+        xy = np.full((n, 3, 2), np.nan)
+        xy[:, 0] = a[mask, :2]
+        xy[:, 1] = b[mask, :2]
+        return xy[:, :, 0].ravel(), xy[:, :, 1].ravel()
 
     w, h = size_px
     fig = Figure(figsize=(w / 100, h / 100), dpi=100)
@@ -93,25 +100,26 @@ def render_preview(
                 linewidth=1.0,
             )
         )
-    for group, style in (
-        (rapid, {"colors": "#aaaaaa", "linewidths": 0.5, "linestyles": (0, (3, 3))}),
-        (air, {"colors": "#cccccc", "linewidths": 0.5}),
-        (engrave, {"colors": ENGRAVE_RGB, "linewidths": 0.6}),
+    for mask, style in (
+        (is_rapid, {"color": "#aaaaaa", "linewidth": 0.5, "linestyle": (0, (3, 3))}),
+        (air, {"color": "#cccccc", "linewidth": 0.5}),
+        (engrave, {"color": ENGRAVE_RGB, "linewidth": 0.6}),
     ):
-        if group:
-            ax.add_collection(LineCollection(np.concatenate(group), **style))
+        if mask.any():
+            ax.add_line(Line2D(*polyline(mask), **style))
     label = "laser power (S)" if any(m.laser for m in motions) else "depth (mm)"
-    if cut:
-        values = np.asarray(value)
-        coll = LineCollection(
-            np.concatenate(cut),
-            array=values,
-            cmap="Reds",
-            norm=Normalize(0.0, float(values.max())),
-            linewidths=0.9,
-        )
-        ax.add_collection(coll)
-        bar = fig.colorbar(coll, cax=fig.add_axes((0.89, 0.2, 0.02, 0.6)))
+    if cut.any():
+        # cuts in CUT_SHADES shades of their depth (or power): one line per shade
+        norm = Normalize(0.0, float(value[cut].max()))
+        cmap = colormaps["Reds"]
+        shade = np.minimum((norm(value) * CUT_SHADES).astype(int), CUT_SHADES - 1)
+        for level in range(CUT_SHADES):
+            mask = cut & (shade == level)
+            if mask.any():
+                colour = cmap((level + 1) / CUT_SHADES)
+                ax.add_line(Line2D(*polyline(mask), color=colour, linewidth=0.9))
+        mappable = ScalarMappable(norm=norm, cmap=cmap)
+        bar = fig.colorbar(mappable, cax=fig.add_axes((0.89, 0.2, 0.02, 0.6)))
         bar.set_label(label)
     ax.autoscale_view()
     ax.set_xlabel("X (mm, work)")

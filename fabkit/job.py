@@ -1,0 +1,480 @@
+"""One job from a mesh to machine-ready sheets: every stage in order, and its report.
+
+:func:`run_job` runs the stages of :mod:`fabkit.pipeline` in order (tessellate,
+beams, parts, gcode - which dry-runs every program and verifies its cut against the
+sheet's cut plan - and booklet) into one folder, then writes ``report.md`` with the
+figures that matter. Starting at a later stage (``from_stage``) reuses what the earlier
+ones left in the folder, after checking it is there and fits. Each stage writes its
+own outputs atomically and removes what later stages made from its old ones; the
+report is removed first and written last, so a job without ``report.md`` is not
+finished.
+
+The machine and the material are checked against each other before any stage runs.
+Without a material the machine's kind picks one (:data:`DEFAULT_MATERIALS`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import time
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from fabkit import __version__, pipeline
+from fabkit.errors import InvalidInputError
+
+__all__ = [
+    "DEFAULT_MATERIALS",
+    "STAGES",
+    "JobReport",
+    "duration",
+    "job_summary",
+    "run_job",
+    "write_report",
+]
+
+STAGES = ("tessellate", "beams", "parts", "gcode", "booklet")
+"""The stages in the order they run; ``from_stage`` is one of these."""
+DEFAULT_MATERIALS = {"router": "plywood-6mm", "laser": "plywood-3mm"}
+"""The material used for a machine of each kind when none is given."""
+
+ProgressFor = Callable[[str], contextlib.AbstractContextManager]
+"""``progress_for(stage)``: a context giving that stage's progress callback or None."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class JobReport:
+    """What :func:`run_job` did.
+
+    Attributes
+    ----------
+    job : Path
+        The job folder.
+    ran : tuple of str
+        The stages that ran (the others were reused).
+    seconds : dict of str to float
+        Wall time of each stage that ran, s.
+    tessellation, beams, parts : stage reports or None
+        The reports of the stages that ran.
+    programs : list of SheetProgram
+        The sheets' programs, dry-run and verified.
+    booklet : BookletReport
+    report : Path
+        ``report.md``.
+    summary : dict
+        The figures of the report (see :func:`write_report`).
+    """
+
+    job: Path
+    ran: tuple[str, ...]
+    seconds: dict[str, float]
+    tessellation: Any = None
+    beams: Any = None
+    parts: Any = None
+    programs: list = field(default_factory=list)
+    booklet: Any = None
+    report: Path | None = None
+    summary: dict = field(default_factory=dict)
+
+
+@contextlib.contextmanager
+def _no_progress(_stage: str) -> Iterator[None]:
+    yield None
+
+
+def _need(path: Path, what: str, stage: str) -> None:
+    if not path.exists():
+        raise InvalidInputError(
+            f"{path}: not found, so {what} cannot be reused; run with --from {stage} "
+            "or earlier"
+        )
+
+
+def _check_reuse(job: Path, start: str, material_name: str) -> None:
+    """The outputs of the stages before ``start`` are there and fit this job."""
+    before = STAGES[: STAGES.index(start)]
+    if "tessellate" in before:
+        _need(job / "design.json", "the tessellation", "tessellate")
+    if "beams" in before:
+        design = json.loads((job / "design.json").read_text(encoding="utf-8"))
+        if "beams" not in design:
+            raise InvalidInputError(
+                f"{job / 'design.json'}: has no beams section, so the beams cannot be "
+                "reused; run with --from beams or earlier"
+            )
+    if "parts" in before:
+        _need(job / "parts.json", "the parts", "parts")
+        made_for = json.loads((job / "parts.json").read_text(encoding="utf-8"))
+        if made_for["material"]["name"] != material_name:
+            raise InvalidInputError(
+                f"{job / 'parts.json'} was nested for {made_for['material']['name']}, "
+                f"not {material_name}; run with --from parts to nest for it"
+            )
+    if "gcode" in before:
+        _need(job / "sheets" / "programs.json", "the G-code", "gcode")
+
+
+def run_job(
+    mesh: Path | None,
+    job: Path,
+    *,
+    machine: str | Path = "generic-router-800",
+    material: str | Path | None = None,
+    from_stage: str = "tessellate",
+    tessellate: Mapping[str, Any] | None = None,
+    beams: Mapping[str, Any] | None = None,
+    parts: Mapping[str, Any] | None = None,
+    paper: str = "a4",
+    pictures: bool = True,
+    progress_for: ProgressFor | None = None,
+    on_stage: Callable[[str, float], None] | None = None,
+    command: str = "",
+) -> JobReport:
+    """Run the stages from ``from_stage`` on into ``job``, then write ``report.md``.
+
+    Parameters
+    ----------
+    mesh : Path or None
+        The surface (None: the bundled model); used by the tessellate stage only.
+    job : Path
+        The job folder (created if missing).
+    machine : str or Path, optional
+        Machine profile name or file.
+    material : str or Path, optional
+        Material profile name or file; by default :data:`DEFAULT_MATERIALS` for the
+        machine's kind.
+    from_stage : str, optional
+        The first stage to run, one of :data:`STAGES`; earlier ones are reused.
+    tessellate, beams, parts : mapping, optional
+        Keyword options of :func:`fabkit.pipeline.tessellate`, ``beams`` and
+        ``parts`` (the material's thickness is the beams' slab thickness).
+    paper : str, optional
+        The booklet's paper size.
+    pictures : bool, optional
+        Draw the PNG pictures of every stage.
+    progress_for : callable, optional
+        ``progress_for(stage)`` gives a context manager yielding that stage's progress
+        callback (or None).
+    on_stage : callable, optional
+        Called as ``on_stage(stage, seconds)`` after each stage.
+    command : str, optional
+        The command line, for the report.
+
+    Returns
+    -------
+    JobReport
+
+    Raises
+    ------
+    InvalidInputError
+        If ``from_stage`` is unknown, the machine and material do not fit each other,
+        or a reused stage's output is missing or was made for another material.
+    """
+    from fabkit.fab.material import load_material
+    from fabkit.gcode.machine import load_machine
+
+    if from_stage not in STAGES:
+        raise InvalidInputError(
+            f"--from {from_stage}: expected one of {', '.join(STAGES)}"
+        )
+    m = load_machine(machine)
+    mat = load_material(material or DEFAULT_MATERIALS[m.kind])
+    pipeline.check_machine_material(m, mat)
+    job = Path(job)
+    if job.exists() and not job.is_dir():
+        raise InvalidInputError(f"-o {job}: exists and is not a folder")
+    _check_reuse(job, from_stage, mat.name)
+    progress_for = progress_for or _no_progress
+    (job / "report.md").unlink(missing_ok=True)
+    todo = STAGES[STAGES.index(from_stage) :]
+    seconds: dict[str, float] = {}
+    reports: dict[str, Any] = {}
+
+    def stage(name: str, work: Callable[[Any], Any]) -> None:
+        if name not in todo:
+            return
+        start = time.perf_counter()
+        with progress_for(name) as progress:
+            reports[name] = work(progress)
+        seconds[name] = time.perf_counter() - start
+        if on_stage is not None:
+            on_stage(name, seconds[name])
+
+    stage(
+        "tessellate",
+        lambda p: pipeline.tessellate(
+            mesh, job, progress=p, picture=pictures, **dict(tessellate or {})
+        ),
+    )
+    stage(
+        "beams",
+        lambda p: pipeline.beams(
+            job,
+            thickness_mm=mat.thickness,
+            progress=p,
+            picture=pictures,
+            **dict(beams or {}),
+        ),
+    )
+    stage(
+        "parts",
+        lambda p: pipeline.parts(
+            job,
+            material=str(material or mat.name),
+            progress=p,
+            picture=pictures,
+            **dict(parts or {}),
+        ),
+    )
+    stage(
+        "gcode",
+        lambda p: pipeline.gcode(
+            job,
+            machine=machine,
+            material=str(material or mat.name),
+            picture=pictures,
+            progress=p,
+        ),
+    )
+    stage("booklet", lambda p: pipeline.booklet(job, paper=paper, progress=p))
+    booklet = reports["booklet"]
+    summary = job_summary(job, booklet_pages=booklet.pages)
+    report = write_report(job, summary, seconds=seconds, command=command)
+    programs = reports.get("gcode") or []
+    return JobReport(
+        job=job,
+        ran=tuple(todo),
+        seconds=seconds,
+        tessellation=reports.get("tessellate"),
+        beams=reports.get("beams"),
+        parts=reports.get("parts"),
+        programs=programs,
+        booklet=booklet,
+        report=report,
+        summary=summary,
+    )
+
+
+# ------------------------------------------------------------------- report
+
+
+def _read(path: Path) -> dict:
+    return json.loads(path.read_text(encoding="utf-8"))
+
+
+def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
+    """The figures of a finished job, read back from its files.
+
+    Returns
+    -------
+    dict
+        ``model``, ``geometry``, ``material``, ``machine``, ``sheets`` (one dict per
+        sheet), ``totals``, ``warnings`` and ``files``; every length in mm, time in s.
+    """
+    job = Path(job)
+    design = _read(job / "design.json")
+    beams_report = _read(job / design["beams"]["report_file"])
+    parts_doc = _read(job / "parts.json")
+    programs = _read(job / "sheets" / "programs.json")
+    s = parts_doc["summary"]
+    mat = parts_doc["material"]
+    by_file = {p["file"]: p for p in programs["sheets"]}
+    sheets = []
+    for sheet in parts_doc["sheets"]:
+        n = sheet["number"]
+        program = by_file[f"sheet-{n:02d}.nc"]
+        sheets.append(
+            {
+                "number": n,
+                "parts": len(sheet["parts"]),
+                "utilisation": sheet["utilisation"],
+                "program": f"sheets/{program['file']}",
+                "lines": program["lines"],
+                "time_s": program["time_s"],
+                "cut_mm": program["cut_mm"],
+                "rapid_mm": program["rapid_mm"],
+                "worst_deviation_mm": program["worst_deviation_mm"],
+                "warnings": program["warnings"],
+            }
+        )
+    warnings = [f"sheet {sh['number']}: {w}" for sh in sheets for w in sh["warnings"]]
+    for name, ids in beams_report["unmet"].items():
+        if ids:
+            warnings.append(
+                f"{len(ids)} beams do not meet the {name} constraint "
+                "(beams-report.json lists them)"
+            )
+    if s["sheets"] > s["lower_bound_with_spacing"] + 1:
+        warnings.append(
+            f"{s['sheets']} sheets where the area allows {s['lower_bound_with_spacing']} "
+            "(counting the spacing): the parts nest poorly; try --nesting-time"
+        )
+    source = design["source"]
+    poly = design["polymesh"]
+    files = sorted(
+        str(p.relative_to(job))
+        for p in job.rglob("*")
+        if p.is_file() and not p.name.startswith(".")
+    )
+    return {
+        "model": {
+            "file": source["file"],
+            "bundled": source.get("bundled", False),
+            "size_mm": source["size_mm"],
+            "faces": poly["checks"]["faces"],
+            "valence_3": poly["checks"]["valence_3"],
+            "closed": poly["checks"]["closed"],
+            "cells_asked": design["tessellation"]["n_sites"],
+        },
+        "geometry": {
+            "beams": beams_report["beams"],
+            "joints": s["joints"],
+            "planarity_max_mm": beams_report["planarity_mm"]["max"],
+            "planarity_max_rel_height": beams_report["planarity_rel_height"]["max"],
+            "height_min_mm": beams_report["height_mm"]["min"],
+            "height_max_mm": beams_report["height_mm"]["max"],
+            "height_target_mm": beams_report["height_mm"]["target"],
+            "height_tolerance_mm": beams_report["height_mm"]["tolerance"],
+            "shortest_offset_edge_mm": beams_report["shortest_offset_edge_mm"],
+            "surface_distance_max_mm": beams_report["surface_distance_mm"]["max"],
+            "surface_distance_rms_mm": beams_report["surface_distance_mm"]["rms"],
+            "surface_distance_max_rel_diagonal": beams_report["surface_distance_mm"][
+                "max_rel_diagonal"
+            ],
+            "joint_angle_max_deg": beams_report["joint_angle_deg"]["max"],
+            "joint_radius_mm": s["radius_mm"],
+        },
+        "material": {
+            "name": mat["name"],
+            "process": mat["process"],
+            "thickness_mm": mat["thickness_mm"],
+            "sheet_mm": mat["sheet_mm"],
+        },
+        "machine": programs["machine"],
+        "sheets": sheets,
+        "totals": {
+            "sheets": s["sheets"],
+            "lower_bound": s["lower_bound"],
+            "lower_bound_with_spacing": s["lower_bound_with_spacing"],
+            "utilisation": s["utilisation"],
+            "parts": len(parts_doc["parts"]),
+            "beams": s["beams"],
+            "disks": s["disks"],
+            "cable_ties": s["cable_ties"],
+            "time_s": sum(sh["time_s"] for sh in sheets),
+            "cut_mm": sum(sh["cut_mm"] for sh in sheets),
+            "worst_deviation_mm": max(
+                (
+                    sh["worst_deviation_mm"]
+                    for sh in sheets
+                    if sh["worst_deviation_mm"] is not None
+                ),
+                default=None,
+            ),
+            "booklet_pages": booklet_pages,
+            "steps": len(parts_doc["steps"]),
+        },
+        "warnings": warnings,
+        "files": files,
+    }
+
+
+def duration(seconds: float) -> str:
+    """A machine time as ``2 h 05 min 09 s`` or ``4 min 05 s``."""
+    minutes, s = divmod(round(seconds), 60)
+    hours, minutes = divmod(minutes, 60)
+    return (
+        f"{hours} h {minutes:02d} min {s:02d} s"
+        if hours
+        else f"{minutes} min {s:02d} s"
+    )
+
+
+def write_report(
+    job: Path, summary: dict, *, seconds: Mapping[str, float], command: str = ""
+) -> Path:
+    """Write ``job/report.md`` from :func:`job_summary`'s figures; returns its path."""
+    from fabkit.export.design import write_atomic
+
+    g, t, mat, model = (
+        summary["geometry"],
+        summary["totals"],
+        summary["material"],
+        summary["model"],
+    )
+    w, h = mat["sheet_mm"]
+    lines = [
+        f"# fabkit job: {model['file']}",
+        "",
+        f"Made by fabkit {__version__}"
+        + (f" with `{command}`" if command else "")
+        + f" on {time.strftime('%Y-%m-%d %H:%M')}.",
+        "",
+        "| | |",
+        "|---|---|",
+        f"| model | {model['file']}{' (bundled)' if model['bundled'] else ''}, "
+        f"scaled to {model['size_mm']:g} mm |",
+        f"| polygon mesh | {model['faces']} faces (asked for {model['cells_asked']}), "
+        f"every vertex valence 3: {'yes' if model['valence_3'] else 'NO'}, closed: "
+        f"{'yes' if model['closed'] else 'NO'} |",
+        f"| structure | {g['beams']} beams, {g['joints']} joints, {t['disks']} support "
+        f"disks, {t['cable_ties']} cable ties, {t['steps']} assembly steps |",
+        f"| material | {mat['name']} ({mat['process']}, {mat['thickness_mm']:g} mm), "
+        f"{t['sheets']} sheets of {w:g} x {h:g} mm |",
+        f"| material use | {100 * t['utilisation']:.1f} % of the sheets; lower bound "
+        f"{t['lower_bound']} sheets (area), {t['lower_bound_with_spacing']} counting "
+        "the spacing |",
+        f"| machine | {summary['machine']}, {duration(t['time_s'])} estimated in all, "
+        f"{t['cut_mm'] / 1000:.1f} m of cuts |",
+        f"| cut check | every program passes the dry run; worst deviation of a cut part "
+        f"from its design {_mm(t['worst_deviation_mm'])} |",
+        f"| booklet | assembly.pdf, {t['booklet_pages']} pages |",
+        "",
+        "## Geometry",
+        "",
+        f"- Planarity of the beam quads: max {g['planarity_max_mm']:.1e} mm "
+        f"({g['planarity_max_rel_height']:.1e} of the beam height).",
+        f"- Beam heights {g['height_min_mm']:.2f} .. {g['height_max_mm']:.2f} mm (target "
+        f"{g['height_target_mm']:g} +- {g['height_tolerance_mm']:g} mm); shortest offset "
+        f"edge {g['shortest_offset_edge_mm']:.1f} mm.",
+        f"- Approximation: the beams' mid-surface is at most "
+        f"{g['surface_distance_max_mm']:.2f} mm from the input surface "
+        f"({100 * g['surface_distance_max_rel_diagonal']:.2f} % of its bounding-box "
+        f"diagonal), {g['surface_distance_rms_mm']:.2f} mm rms.",
+        f"- Joint cylinder radii {g['joint_radius_mm'][0]:.1f} .. "
+        f"{g['joint_radius_mm'][1]:.1f} mm; widest angle between two beams at a joint "
+        f"{g['joint_angle_max_deg']:.0f} deg.",
+        "",
+        "## Sheets",
+        "",
+        "| sheet | parts | material use | machine time | lines | cuts | worst deviation "
+        "| files |",
+        "|---:|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    for sh in summary["sheets"]:
+        n = sh["number"]
+        lines.append(
+            f"| {n} | {sh['parts']} | {100 * sh['utilisation']:.0f} % | "
+            f"{duration(sh['time_s'])} | {sh['lines']} | {sh['cut_mm'] / 1000:.1f} m | "
+            f"{_mm(sh['worst_deviation_mm'])} | sheets/sheet-{n:02d}.nc, .dxf, .svg, "
+            ".png |"
+        )
+    lines += ["", "## Warnings", ""]
+    lines += [f"- {x}" for x in summary["warnings"]] or ["None."]
+    lines += ["", "## Stage times", ""]
+    lines += [f"- {name}: {sec:.1f} s" for name, sec in seconds.items()] or [
+        "- (every stage reused)"
+    ]
+    lines += ["", "## Files", ""]
+    lines += [f"- `{f}`" for f in summary["files"] if f != "report.md"]
+    lines.append("")
+    path = Path(job) / "report.md"
+    write_atomic(path, "\n".join(lines).encode("utf-8"))
+    return path
+
+
+def _mm(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3f} mm"

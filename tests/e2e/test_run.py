@@ -1,0 +1,216 @@
+"""`fabkit run` on the bundled model with the default profiles, every output checked.
+
+The job runs once for the module (about half a minute); each test checks one output
+independently of the code that wrote it, and the last streams sheet 1 to the virtual
+GRBL over a pseudo terminal.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+import shapely
+
+from fabkit.cli import main
+from fabkit.control.protocol import clean_block
+from fabkit.control.virtual import VirtualGrbl
+from fabkit.export.sheets import read_dxf_parts
+from fabkit.fab.material import load_material
+from fabkit.gcode.interpreter import Interpreter
+from fabkit.gcode.machine import load_machine
+from fabkit.gcode.parser import parse_line
+from fabkit.geometry.beams import quad_planarity_mm
+from fabkit.geometry.polymesh import PolyMesh, polymesh_problems
+from fabkit.pipeline import CAM_TOLERANCE_MM, simulate_program, verify_program
+
+MACHINE = "generic-router-800"
+MATERIAL = "plywood-6mm"  # the default material for a router
+
+
+def _obj(path):
+    vertices, faces = [], []
+    for line in path.read_text().splitlines():
+        if line.startswith("v "):
+            vertices.append([float(v) for v in line.split()[1:4]])
+        elif line.startswith("f "):
+            faces.append([int(i.split("/")[0]) - 1 for i in line.split()[1:]])
+    return np.array(vertices), faces
+
+
+@pytest.fixture(scope="module")
+def job(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "spot"
+    assert main(["run", "-o", str(out)]) == 0
+    return out
+
+
+def test_every_file_of_the_job_is_there(job):
+    for name in (
+        "design.json",
+        "polymesh.obj",
+        "tessellation.png",
+        "beams.obj",
+        "beams.glb",
+        "beams.png",
+        "parts.json",
+        "assembly.pdf",
+        "report.md",
+        "sheets/programs.json",
+    ):
+        assert (job / name).is_file(), name
+    sheets = json.loads((job / "parts.json").read_text())["sheets"]
+    assert sheets
+    for k in range(1, len(sheets) + 1):
+        for ext in (".dxf", ".svg", ".png", ".nc", "-toolpath.png"):
+            assert (job / "sheets" / f"sheet-{k:02d}{ext}").is_file()
+    for png in job.rglob("*.png"):
+        assert png.read_bytes().startswith(b"\x89PNG\r\n\x1a\n"), png
+    assert not list(job.rglob(".*"))  # no temporary file left behind
+
+
+def test_polymesh_is_a_closed_valence_3_mesh_of_the_asked_size(job):
+    vertices, faces = _obj(job / "polymesh.obj")
+    mesh = PolyMesh.from_faces(vertices, faces)
+    assert polymesh_problems(mesh, n_faces=100, euler=2) == []
+
+
+def test_beams_are_planar_quads(job):
+    vertices, faces = _obj(job / "beams.obj")
+    assert all(len(f) == 4 for f in faces)
+    quads = vertices[np.array(faces)]
+    assert quad_planarity_mm(quads).max() < 1e-6
+    design = json.loads((job / "design.json").read_text())
+    assert len(faces) == len(design["beams"]["edges"])
+    assert design["beams"]["thickness_mm"] == load_material(MATERIAL).thickness
+
+
+def test_cut_plans_read_back_without_overlaps_inside_the_sheet(job):
+    mat = load_material(MATERIAL)
+    doc = json.loads((job / "parts.json").read_text())
+    seen = set()
+    for sheet in doc["sheets"]:
+        found = read_dxf_parts(job / "sheets" / f"sheet-{sheet['number']:02d}.dxf")
+        outlines = [shapely.Polygon(o) for o in found["outlines"]]
+        assert len(outlines) == len(sheet["parts"])
+        assert all(o.is_valid for o in outlines)
+        usable = shapely.box(
+            mat.sheet_margin - 1e-6,
+            mat.sheet_margin - 1e-6,
+            mat.sheet_width - mat.sheet_margin + 1e-6,
+            mat.sheet_height - mat.sheet_margin + 1e-6,
+        )
+        assert all(usable.contains(o) for o in outlines)
+        tree = shapely.STRtree(outlines)
+        for i, j in zip(*tree.query(outlines, predicate="intersects"), strict=True):
+            if i < j:
+                assert outlines[i].intersection(outlines[j]).area < 1e-6
+        ids = {text for text, _, _ in found["ids"]}
+        assert ids == set(sheet["parts"])
+        seen |= ids
+    assert seen == {p["id"] for p in doc["parts"]}
+
+
+def test_every_program_passes_the_dry_run_and_cuts_its_plan(job):
+    mat = load_material(MATERIAL)
+    cut = mat.router
+    tool = cut.tool_diameter_mm
+    # parts count as cut free where only the holding tabs hold them (snapped by hand)
+    through = mat.thickness - cut.tab_height_mm if cut.tab_count else mat.thickness
+    programs = sorted((job / "sheets").glob("sheet-*.nc"))
+    assert len(programs) == len(json.loads((job / "parts.json").read_text())["sheets"])
+    for nc in programs:
+        sim = simulate_program(nc, machine=MACHINE)
+        assert sim.errors == (), (nc.name, sim.errors[:3])
+        check = verify_program(
+            sim,
+            nc.with_suffix(".dxf"),
+            tool_diameter_mm=tool,
+            thickness_mm=through,
+        )
+        assert not check.problems, (nc.name, check.problems[:3])
+        assert check.worst_mm <= CAM_TOLERANCE_MM
+
+
+def test_booklet_holds_every_id(job):
+    import pypdf
+
+    text = "\n".join(
+        page.extract_text() for page in pypdf.PdfReader(job / "assembly.pdf").pages
+    )
+    doc = json.loads((job / "parts.json").read_text())
+    words = set(re.findall(r"[A-Z]\d+", text))
+    for part in doc["parts"]:
+        assert part["id"] in words, part["id"]
+    for k in range(1, len(doc["joints"]) + 1):
+        assert f"J{k}" in words
+
+
+def test_report_has_the_figures_of_the_files(job):
+    report = (job / "report.md").read_text()
+    doc = json.loads((job / "parts.json").read_text())
+    programs = json.loads((job / "sheets" / "programs.json").read_text())
+    n = len(doc["sheets"])
+    assert f"{n} sheets of 600 x 400 mm" in report
+    assert f"{len(doc['beams'])} beams" in report
+    assert "Planarity" in report
+    assert "Approximation" in report
+    rows = [line for line in report.splitlines() if re.match(r"\| \d+ \|", line)]
+    assert len(rows) == n
+    for row, sheet in zip(rows, programs["sheets"], strict=True):
+        assert f"| {sheet['lines']} |" in row
+
+
+def test_rerun_from_gcode_reuses_the_earlier_stages(job, capsys):
+    design = (job / "design.json").stat().st_mtime_ns
+    parts = (job / "parts.json").stat().st_mtime_ns
+    before = (job / "sheets" / "sheet-01.nc").read_text()
+    assert main(["run", "-o", str(job), "--from", "gcode", "--no-pictures"]) == 0
+    out = capsys.readouterr().out
+    assert "tessellate" not in out.split("\n", 1)[1].split("parts on")[0]
+    assert (job / "design.json").stat().st_mtime_ns == design
+    assert (job / "parts.json").stat().st_mtime_ns == parts
+    assert (job / "sheets" / "sheet-01.nc").read_text() == before  # same input
+    assert (job / "report.md").is_file()
+
+
+def test_from_a_stage_with_another_material_says_which_stage_to_rerun(job, capsys):
+    code = main(["run", "-o", str(job), "--from", "gcode", "--material", "plywood-4mm"])
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "--from parts" in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_a_failed_stage_leaves_no_report(job, monkeypatch, tmp_path, capsys):
+    import shutil
+
+    from fabkit import pipeline
+    from fabkit.errors import SolverError
+
+    copy = tmp_path / "copy"
+    shutil.copytree(job, copy)
+
+    def broken(*args, **kwargs):
+        raise SolverError("booklet failed on purpose")
+
+    monkeypatch.setattr(pipeline, "booklet", broken)
+    assert main(["run", "-o", str(copy), "--from", "booklet"]) == 1
+    assert "failed on purpose" in capsys.readouterr().err
+    assert not (copy / "report.md").exists()
+
+
+def test_sheet_1_streams_to_the_virtual_grbl_once_in_order(job, capsys):
+    nc = job / "sheets" / "sheet-01.nc"
+    text = nc.read_text()
+    with VirtualGrbl(load_machine(MACHINE), speed="instant") as grbl:
+        assert main(["send", str(nc), "--port", grbl.port, "--yes"]) == 0
+        sent = [b for b in (clean_block(line) for line in text.splitlines()) if b]
+        assert [r for r in grbl.received if not r.startswith("$")] == sent
+        interpreter = Interpreter()
+        moving = [b for b in sent if interpreter.execute(parse_line(b))]
+        assert [line for line, _ in grbl.executed] == moving
+        assert grbl.overflows == 0
+    assert "blocks acknowledged" in capsys.readouterr().out
