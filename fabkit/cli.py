@@ -706,10 +706,11 @@ class _StreamDisplay:
             text += f", {s.state.value}" + (
                 f":{s.sub_state}" if s.sub_state is not None else ""
             )
-            pos = s.wpos or s.mpos
-            if pos is not None:
-                kind = "W" if s.wpos else "M"
-                text += f" {kind}Pos " + ",".join(f"{v:.2f}" for v in pos)
+            if p.work_position is not None:
+                x, y, z = p.work_position[:3]
+                text += f" X{x:.2f} Y{y:.2f} Z{z:.2f}"
+            elif s.mpos is not None:
+                text += " MPos " + ",".join(f"{v:.2f}" for v in s.mpos)
             if s.feed is not None:
                 text += f" F{s.feed:g}"
             if s.spindle is not None:

@@ -422,6 +422,9 @@ class Progress:
         far; None without an estimate.
     status : Status or None
         The latest status report (state, position, feed, spindle or laser power).
+    work_position : tuple of float or None
+        The tool in work coordinates: the report's WPos, or its MPos less the last
+        WCO the controller sent; None before either is known.
     """
 
     acked: int
@@ -430,6 +433,7 @@ class Progress:
     elapsed_s: float
     remaining_s: float | None
     status: Status | None
+    work_position: tuple[float, ...] | None = None
 
     @property
     def fraction(self) -> float:
@@ -628,6 +632,7 @@ class Streamer:
         self._switched_off = False
         self._discarded: tuple[int, ...] = ()
         self._status: Status | None = None
+        self._wco: tuple[float, ...] | None = None
         self._statuses = 0  # status reports received
         self._polls = 0  # status reports asked for
         self._expect_banner = False
@@ -797,13 +802,20 @@ class Streamer:
             if self._estimate_done > 0.05 * self._estimate_total:
                 ratio = min(max(elapsed / self._estimate_done, 0.2), 5.0)
             remaining = left * ratio
+        s = self._status
+        work = None
+        if s is not None and s.wpos is not None:
+            work = s.wpos
+        elif s is not None and s.mpos is not None and self._wco is not None:
+            work = tuple(m - o for m, o in zip(s.mpos, self._wco, strict=False))
         return Progress(
             acked=self._acked,
             total=self.total,
             line=self._last_line,
             elapsed_s=elapsed,
             remaining_s=remaining,
-            status=self._status,
+            status=s,
+            work_position=work,
         )
 
     def _handle(self, response: Response) -> None:
@@ -812,6 +824,8 @@ class Streamer:
         elif isinstance(response, Status):
             self._statuses += 1
             self._status = response
+            if response.wco is not None:
+                self._wco = response.wco
             self._emit(
                 {
                     "event": "status",
