@@ -3,12 +3,14 @@
 Random instances on a 1000 x 1000 mm sheet with 100, 500 and 2,000 features of three
 kinds: points (drill holes), reversible strokes 5-40 mm long (engraving) and loops of
 8-64 vertices, 3-30 mm across (holes cut as outlines). Each row gives the travel of
-the plain order 0..n-1, of nearest neighbour and of ``visit_order`` (default 0.5 s
-budget), and the wall time of ``visit_order``; the median over the seeds. A peer
+the plain order 0..n-1, of nearest neighbour and of ``visit_order`` (at ``--effort``,
+default 1, its default), and the wall time of ``visit_order``; the median over the
+seeds. The tours depend only on the instance and the effort; the times on the machine.
+A peer
 solver is run on the points when one is importable (python-tsp, OR-tools, elkai);
 none is a dependency of fabkit.
 
-    python benchmarks/order.py [--seeds 3] [--budget 0.5]
+    python benchmarks/order.py [--seeds 3] [--effort 1]
 """
 
 from __future__ import annotations
@@ -107,7 +109,9 @@ def peer_travel(name, pts):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--budget", type=float, default=0.5, help="time_budget_s")
+    parser.add_argument(
+        "--effort", type=float, default=1.0, help="visit_order effort (inf: converge)"
+    )
     args = parser.parse_args()
     print("fabkit travel-order benchmark")
     print(
@@ -115,7 +119,7 @@ def main() -> None:
     )
     print(
         f"sheet {SHEET_MM:.0f} x {SHEET_MM:.0f} mm, start (0, 0), no return; "
-        f"time_budget_s={args.budget}; median of {args.seeds} seeds"
+        f"effort={args.effort:g}; median of {args.seeds} seeds"
     )
     present = [p for p in PEERS if importlib.util.find_spec(p) is not None]
     print(
@@ -140,7 +144,7 @@ def main() -> None:
                 inst = make(np.random.default_rng(1000 * n + seed), n)
                 entries = inst.pop("entries")
                 t0 = time.perf_counter()
-                tour = visit_order(entries, time_budget_s=args.budget, **inst)
+                tour = visit_order(entries, effort=args.effort, **inst)
                 secs.append(time.perf_counter() - t0)
                 plain.append(tour.plain_travel_mm)
                 nn.append(tour.nn_travel_mm)
@@ -160,7 +164,7 @@ def main() -> None:
     for name in present:
         for n in SIZES:
             pts = points(np.random.default_rng(1000 * n), n)["entries"]
-            tour = visit_order(pts, time_budget_s=args.budget)
+            tour = visit_order(pts, effort=args.effort)
             try:
                 travel, secs = peer_travel(name, pts)
             except Exception as err:  # a peer's own failure is reported, not fatal

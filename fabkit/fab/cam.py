@@ -195,7 +195,7 @@ def _order(entries, exits, start, optimise=True):
         np.asarray(entries, float),
         np.asarray(exits, float),
         start=start,
-        time_budget_s=0.5 if optimise else 0.0,
+        effort=1.0 if optimise else 0.0,
     )
     if not optimise:
         return list(range(len(entries))), tour.plain_travel_mm, tour.plain_travel_mm

@@ -24,14 +24,16 @@ numpy (partners from k-d tree neighbour lists), then tries them best first, each
 re-scored exactly on the tour as it is by then and made only if it still gains and
 keeps the precedence pairs, so the travel never grows. After each round every loop
 is re-entered at the vertex that minimises the legs into and out of it. The search
-ends when a round changes nothing or the time budget is spent.
+ends when a round changes nothing or its work allowance is spent. The allowance is
+counted in move evaluations, never in seconds, so the tour (and the G-code cut in its
+order) depends only on the input, ``effort`` and ``seed``, not on the machine or its
+load.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -54,6 +56,22 @@ _MAX_RUN = 3
 
 _REL_EPS = 1e-12
 """A move must gain more than this fraction of the current travel to be taken."""
+
+_EVALS_PER_EFFORT = 2_000_000
+"""Move evaluations the local search may spend at ``effort=1``.
+
+Calibrated (benchmarks/order.py, 2 cores, about 0.25-0.35 us per evaluation) to the
+0.5 s of local search that the earlier wall-clock budget allowed: 2,000 random
+features get as short a tour as they did then, and the phases of real sheets (up to
+about 900 features) converge using at most an eighth of it.
+"""
+
+_EXACT_EVALS = 16
+"""What one exact re-score of a move on the current tour counts, in evaluations.
+
+A round's vectorised scoring counts one per candidate move plus one per position; the
+exact re-score is plain Python and costs about as much time as 16 of those.
+"""
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)
@@ -132,7 +150,7 @@ def visit_order(
     closed: Sequence[ArrayLike | None] | None = None,
     reversible: bool | ArrayLike = False,
     before: Sequence[tuple[int, int]] = (),
-    time_budget_s: float = 0.5,
+    effort: float = 1.0,
     seed: int = 0,
 ) -> Tour:
     """Order the features of one phase so that the rapid travel between them is short.
@@ -157,10 +175,14 @@ def visit_order(
     before : sequence of (a, b) int pairs
         Feature ``a`` must be visited before feature ``b`` (e.g. a part's holes before
         its outline, when they share a phase).
-    time_budget_s : float
-        Wall-clock seconds the local search may take after nearest neighbour (which
-        always runs to the end). The search stops earlier when no move improves the
-        tour; within the budget the result depends only on the input and ``seed``.
+    effort : float
+        How much local search follows nearest neighbour (which always runs to the
+        end), as a multiple of a fixed count of move evaluations: 1 is about half a
+        second of search on a current PC, in which sheets of a few hundred features
+        converge. 0: nearest neighbour (or the given order, when shorter) only;
+        ``math.inf``: no limit. At any effort the search stops early once no move
+        improves the tour. The work is counted, never timed, so the result depends
+        only on the input, ``effort`` and ``seed``, not on the machine or its load.
     seed : int
         Breaks ties between moves of equal gain.
 
@@ -174,7 +196,8 @@ def visit_order(
     ------
     InvalidInputError
         Wrong shapes, non-finite coordinates, a loop without vertices, a precedence
-        index out of range, or precedence pairs that form a cycle.
+        index out of range, precedence pairs that form a cycle, or an ``effort`` that
+        is negative or NaN.
 
     Examples
     --------
@@ -187,6 +210,11 @@ def visit_order(
     [2]
     """
     feats = _validate(entries, exits, closed, reversible, before)
+    effort = float(effort)
+    if not effort >= 0.0:  # also catches NaN
+        raise InvalidInputError(
+            f"visit_order: effort = {effort}: must be a number >= 0 (0: no local search)"
+        )
     start_pt = np.asarray(start, np.float64).reshape(-1)
     if start_pt.shape != (2,) or not np.all(np.isfinite(start_pt)):
         raise InvalidInputError(
@@ -213,8 +241,8 @@ def visit_order(
     state = nn
     if plain_mm < nn_mm and _keeps_before(feats, plain[0]):
         state = plain
-    deadline = time.perf_counter() + max(float(time_budget_s), 0.0)
-    state, rounds = _improve(feats, start_pt, state, deadline, seed)
+    allowance = effort * _EVALS_PER_EFFORT
+    state, rounds, spent = _improve(feats, start_pt, state, allowance, seed)
     feat, rev, vert = state
     E, X = _points(feats, feat, rev, vert)
     travel = _travel(start_pt, E, X)
@@ -222,11 +250,14 @@ def visit_order(
         assert _keeps_before(feats, feat), "local search broke a precedence pair"
         assert np.array_equal(np.sort(feat), np.arange(n)), "order is no permutation"
     log.debug(
-        "visit_order: %d features, plain %.1f mm, nn %.1f mm, %d rounds -> %.1f mm",
+        "visit_order: %d features, plain %.1f mm, nn %.1f mm, "
+        "%d rounds, %.0f of %.0f evaluations -> %.1f mm",
         n,
         plain_mm,
         nn_mm,
         rounds,
+        spent,
+        allowance,
         travel,
     )
     entry_vertex = np.where(vert >= 0, vert - feats.vertex_start[feat], -1)
@@ -489,28 +520,40 @@ def _nearest_neighbour(feats: _Features, start: np.ndarray):
 # --- local search --------------------------------------------------------------------
 
 
-def _improve(feats: _Features, start: np.ndarray, state, deadline: float, seed: int):
-    """Rounds of 2-opt and Or-opt moves, then loop re-entry, until nothing gains."""
+def _improve(feats: _Features, start: np.ndarray, state, allowance: float, seed: int):
+    """Rounds of 2-opt and Or-opt moves, then loop re-entry, until nothing gains.
+
+    Each round is charged one evaluation per position and per candidate move it
+    scores, and ``_EXACT_EVALS`` per move it re-scores exactly; no round starts, and
+    no move is re-scored, once ``allowance`` evaluations are spent. Returns the tour,
+    the number of rounds and the evaluations spent.
+    """
     rng = np.random.default_rng(seed)
     feat, rev, vert = (a.copy() for a in state)
     n = feat.size
     rounds = 0
+    spent = 0.0
     if n < 2:
-        return (feat, rev, vert), rounds
+        return (feat, rev, vert), rounds, spent
     dirty = None  # positions whose legs changed last round; None: all
-    while time.perf_counter() < deadline:
+    while spent < allowance:
         rounds += 1
         E, X = _points(feats, feat, rev, vert)
         eps = _REL_EPS * max(_travel(start, E, X), 1.0)
         moves = _candidate_moves(feats, start, feat, E, X, dirty)
+        spent += n + sum(m[0].size for m in moves)
         tour = _MutableTour(feats, start, feat.copy(), rev.copy(), vert.copy(), E, X)
-        taken = tour.apply_candidates(moves, eps, rng, deadline)
+        taken, tried = tour.apply_candidates(
+            moves, eps, rng, (allowance - spent) / _EXACT_EVALS
+        )
+        spent += tried * _EXACT_EVALS
         changed = _rechoose_loops(feats, start, tour.feat, tour.rev, tour.vert, eps)
         log.debug(
-            "visit_order: round %d, %d moves, %s rows",
+            "visit_order: round %d, %d moves, %s rows, %.0f evaluations spent",
             rounds,
             taken,
             "all" if dirty is None else int(dirty.sum()),
+            spent,
         )
         if not taken and not changed:
             if dirty is None:
@@ -519,7 +562,7 @@ def _improve(feats: _Features, start: np.ndarray, state, deadline: float, seed: 
             continue
         dirty = _changed_positions(feat, rev, vert, tour.feat, tour.rev, tour.vert)
         feat, rev, vert = tour.feat, tour.rev, tour.vert
-    return (feat, rev, vert), rounds
+    return (feat, rev, vert), rounds, spent
 
 
 def _changed_positions(feat0, rev0, vert0, feat, rev, vert) -> np.ndarray:
@@ -814,33 +857,39 @@ class _MutableTour:
             self._rearrange(i, idx, flip)
         return True
 
-    def apply_candidates(self, moves, eps: float, rng, deadline: float) -> int:
-        """Try the candidates best first (ties in random order); count the moves made."""
+    def apply_candidates(
+        self, moves, eps: float, rng, max_tries: float
+    ) -> tuple[int, int]:
+        """Try the candidates best first (ties in random order), at most ``max_tries``.
+
+        Returns the number of moves made and the number re-scored.
+        """
         gains = np.concatenate([m[0] for m in moves])
         cols = [
             np.concatenate([np.broadcast_to(m[c], m[0].shape) for m in moves])
             for c in (1, 2, 3, 4)
         ]
         keep = gains > eps
-        if not keep.any():
-            return 0
+        if not keep.any() or max_tries < 1:
+            return 0, 0
         kind, a, b, h = (c[keep].astype(np.int64) for c in cols)
         order = np.lexsort((rng.random(kind.size), -gains[keep]))
         feat = self.feat.copy()  # name the moves by the features they start from
         fa = feat[a]
         fb = feat[np.minimum(b, self.n - 1)]
         fh = np.where(h < self.n, feat[np.minimum(h, self.n - 1)], -1)
-        taken = 0
-        for count, k in enumerate(order.tolist()):
-            if count % 256 == 255 and time.perf_counter() > deadline:
+        taken = tried = 0
+        for k in order.tolist():
+            if tried >= max_tries:
                 break
+            tried += 1
             if kind[k] == 0:
                 taken += self.try_two_opt(int(fa[k]), int(fb[k]), eps)
             else:
                 taken += self.try_or_opt(
                     int(fa[k]), int(b[k]), int(fh[k]), bool(kind[k] == 2), eps
                 )
-        return taken
+        return taken, tried
 
 
 def _rechoose_loops(feats: _Features, start, feat, rev, vert, eps) -> bool:

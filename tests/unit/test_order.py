@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import time
 
 import numpy as np
 import pytest
@@ -52,7 +53,7 @@ def test_grid_reaches_the_serpentine_length(nx, ny, seed):
     xs, ys = np.meshgrid(np.arange(nx) * 10.0, np.arange(ny) * 15.0)
     points = np.c_[xs.ravel(), ys.ravel()]
     points = points[np.random.default_rng(seed).permutation(len(points))]
-    tour = visit_order(points, start=(0.0, 0.0), time_budget_s=2.0)
+    tour = visit_order(points, start=(0.0, 0.0), effort=4.0)
     assert tour.travel_mm == pytest.approx(10.0 * (nx * ny - 1) + 5.0 * (ny - 1))
 
 
@@ -61,7 +62,7 @@ def test_square_grid_is_close_to_the_serpentine():
     xs, ys = np.meshgrid(np.arange(10) * 10.0, np.arange(10) * 10.0)
     points = np.c_[xs.ravel(), ys.ravel()]
     points = points[np.random.default_rng(3).permutation(100)]
-    tour = visit_order(points, time_budget_s=2.0)
+    tour = visit_order(points, effort=4.0)
     assert 990.0 - 1e-9 <= tour.travel_mm <= 990.0 * 1.03
     assert tour.travel_mm < tour.nn_travel_mm
 
@@ -143,7 +144,7 @@ def test_precedence_holes_before_outline():
 
 def test_given_order_is_kept_when_it_is_best():
     entries = np.array([[0.0, 0.0], [0.0, 10.0]])
-    tour = visit_order(entries, time_budget_s=0.0)
+    tour = visit_order(entries, effort=0.0)
     assert tour.order.tolist() == [0, 1]
     assert tour.travel_mm == tour.plain_travel_mm == pytest.approx(10.0)
 
@@ -178,12 +179,54 @@ def test_tour_is_read_only():
         ({"entries": [[0.0, 0.0], [1.0, 0.0]], "before": [(0, 2)]}, "outside"),
         ({"entries": [[0.0, 0.0], [1.0, 0.0]], "before": [(0, 1), (1, 0)]}, "cycle"),
         ({"entries": None}, "no loops"),
+        ({"entries": [[0.0, 0.0]], "effort": -1.0}, "effort = -1.0"),
+        ({"entries": [[0.0, 0.0]], "effort": math.nan}, "effort = nan"),
     ],
 )
 def test_invalid_input(kwargs, match):
     entries = kwargs.pop("entries")
     with pytest.raises(InvalidInputError, match=match):
         visit_order(entries, **kwargs)
+
+
+def strokes_instance(n, seed):
+    rng = np.random.default_rng(seed)
+    entries = rng.uniform(0, 1000, (n, 2))
+    return entries, entries + rng.normal(0, 10, (n, 2))
+
+
+def same_tour(a, b):
+    return (
+        np.array_equal(a.order, b.order)
+        and np.array_equal(a.reversed, b.reversed)
+        and np.array_equal(a.entry_vertex, b.entry_vertex)
+        and a.travel_mm == b.travel_mm
+    )
+
+
+def test_tour_does_not_depend_on_the_clock(monkeypatch):
+    # 600 strokes take several rounds of local search; a wall-clock deadline would
+    # stop the search at once if every reading of the clock jumped by an hour
+    entries, exits = strokes_instance(600, 5)
+    reference = visit_order(entries, exits, reversible=True)
+    assert reference.travel_mm < 0.9 * reference.nn_travel_mm
+    clock = itertools.count()
+    monkeypatch.setattr(time, "perf_counter", lambda: 3600.0 * next(clock))
+    jumping = visit_order(entries, exits, reversible=True)
+    assert same_tour(jumping, reference)
+
+
+def test_effort_is_counted_work():
+    entries, exits = strokes_instance(600, 6)
+    nn_only = visit_order(entries, exits, reversible=True, effort=0.0)
+    little = visit_order(entries, exits, reversible=True, effort=0.05)
+    full = visit_order(entries, exits, reversible=True, effort=math.inf)
+    # the same effort gives the same tour; more effort never a longer one here
+    assert same_tour(little, visit_order(entries, exits, reversible=True, effort=0.05))
+    assert full.travel_mm <= little.travel_mm < nn_only.travel_mm
+    assert nn_only.travel_mm == pytest.approx(nn_only.nn_travel_mm)
+    # effort=1 (the default) runs 600 strokes to the local optimum
+    assert same_tour(visit_order(entries, exits, reversible=True), full)
 
 
 def test_small_instances_reach_the_optimum_often():
@@ -271,7 +314,7 @@ def test_tour_properties(instance):
         closed=closed,
         reversible=reversible,
         before=before,
-        time_budget_s=0.0,
+        effort=0.0,
     )
     assert nn_only.nn_travel_mm == pytest.approx(tour.nn_travel_mm)
     assert tour.travel_mm <= nn_only.travel_mm + slack
@@ -293,5 +336,5 @@ def test_two_thousand_features_improve_on_nearest_neighbour():
     rng = np.random.default_rng(0)
     entries = rng.uniform(0, 1000, (2000, 2))
     exits = entries + rng.normal(0, 10, (2000, 2))
-    tour = visit_order(entries, exits, reversible=True, time_budget_s=5.0)
+    tour = visit_order(entries, exits, reversible=True, effort=10.0)
     assert tour.travel_mm < 0.9 * tour.nn_travel_mm
