@@ -31,7 +31,7 @@ MODELS = ("bunny.obj", "teddy.obj", "fertility.obj")
 MODEL_OPTIONS = {"sites": 100, "size_mm": 1000.0, "material": "plywood-6mm"}
 SHEET = SheetSpec(600.0, 400.0, 10.0)
 SPACING_MM = 6.0
-LONG_BUDGET_S = 15.0  # `fabkit parts --nesting-time 15`
+LONG_EFFORT = 8.0  # `nest(..., effort=8)`: eight times the default work
 
 
 def model_outlines(mesh_path: Path) -> tuple[dict[str, np.ndarray], str]:
@@ -153,7 +153,7 @@ def run_models(meshes: Path, quick: bool) -> None:
     print(
         f"{'model':<14} {'parts':>5} {'source':<18} {'bound':>5} {'+gap':>4} "
         f"{'paper':>11} {'rectpack best':>13} {'default':>11} {'default s':>9} "
-        f"{f'{LONG_BUDGET_S:g} s budget':>16}"
+        f"{f'effort {LONG_EFFORT:g}':>16}"
     )
     notes, sources = [], set()
     for name in MODELS:
@@ -167,7 +167,7 @@ def run_models(meshes: Path, quick: bool) -> None:
         t = time.perf_counter()
         default = nest(outlines, SHEET, SPACING_MM)
         seconds = time.perf_counter() - t
-        longer = nest(outlines, SHEET, SPACING_MM, time_budget_s=LONG_BUDGET_S)
+        longer = nest(outlines, SHEET, SPACING_MM, effort=LONG_EFFORT)
         area = sum(polygon_area(np.asarray(p, float)) for p in outlines.values())
         rp_util = area / (rp_bins * SHEET.usable_area)
 
@@ -280,9 +280,7 @@ def run_berkey_wang(path: Path | None, quick: bool) -> None:
             "fixed": lambda i=items, b=(width, height): rectpack_bins(
                 i, b, rectpack.MaxRectsBssf, BIN_ALGOS["BFF"], SORTS["area"], False
             ),
-            "default": lambda o=outlines, s=sheet: (
-                nest(o, s, 0.0, time_budget_s=1.0).n_sheets
-            ),
+            "default": lambda o=outlines, s=sheet: nest(o, s, 0.0, effort=0.5).n_sheets,
         }
         for key, run in runs.items():
             t = time.perf_counter()

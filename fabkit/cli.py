@@ -377,11 +377,13 @@ def _parts_options(p, materials, default, methods, policies, *, job=False) -> No
             "given to fabkit tessellate)",
         )
     p.add_argument(
-        "--nesting-time",
+        "--nesting-effort",
         type=_number,
-        default=2.0,
-        metavar="S",
-        help="seconds the default nester may spend trying orders (default 2)",
+        default=1.0,
+        metavar="E",
+        help="how hard the default nester tries: 1 = 70 candidate layouts and the gap "
+        "filler's usual allowance (about 4 s for 500 parts); 2 tries twice as many. "
+        "The same input and effort always give the same layout (default 1)",
     )
     p.add_argument("--no-disks", action="store_true", help="no support disks")
 
@@ -397,7 +399,7 @@ def _cmd_parts(args: argparse.Namespace) -> int:
             nesting=args.nesting,
             up=args.up,
             disks=not args.no_disks,
-            time_budget_s=args.nesting_time,
+            nesting_effort=args.nesting_effort,
             picture=not args.no_picture,
             progress=progress,
         )
@@ -602,7 +604,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             "radius_policy": args.radius_policy,
             "nesting": args.nesting,
             "disks": not args.no_disks,
-            "time_budget_s": args.nesting_time,
+            "nesting_effort": args.nesting_effort,
         },
         paper=args.paper,
         pictures=not args.no_pictures,

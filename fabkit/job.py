@@ -310,7 +310,8 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
     if s["sheets"] > s["lower_bound_with_spacing"] + 1:
         warnings.append(
             f"{s['sheets']} sheets where the area allows {s['lower_bound_with_spacing']} "
-            "(counting the spacing): the parts nest poorly; try --nesting-time"
+            "(counting the spacing): the parts nest poorly; a higher "
+            "--nesting-effort may save a sheet"
         )
     source = design["source"]
     poly = design["polymesh"]

@@ -414,7 +414,7 @@ def parts(
     nesting: str = "default",
     up: str | None = None,
     disks: bool = True,
-    time_budget_s: float = 2.0,
+    nesting_effort: float = 1.0,
     picture: bool = True,
     progress: Progress | None = None,
 ) -> PartsReport:
@@ -474,9 +474,7 @@ def parts(
         )
     sheet = SheetSpec(mat.sheet_width, mat.sheet_height, mat.sheet_margin)
     outlines = {p.id: p.outline for p in part_list}
-    layout = nest(
-        outlines, sheet, mat.spacing, method=nesting, time_budget_s=time_budget_s
-    )
+    layout = nest(outlines, sheet, mat.spacing, method=nesting, effort=nesting_effort)
     by_id = {p.id: p for p in part_list}
     place = {pl.part: pl for pl in layout.placements}
 

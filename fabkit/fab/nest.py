@@ -21,20 +21,29 @@ frame, mm) and a :class:`~fabkit.fab.layout.SheetSpec`, and returns a
     then the boxes of every merge level are packed with several MaxRects heuristics
     and orderings, and the paper's and plain MaxRects' layouts are candidates too. The
     layout with the fewest sheets wins, then the one with the least part area on its
-    last sheet.
+    last sheet. When that last sheet is under 30 % full, a gap filler then tries to
+    move its parts into the gaps of the other sheets, true shape
+    (:func:`_empty_last_sheets`).
 
 Boxes include the spacing: a part whose bounding box is w x h occupies a box of
 (w + spacing) x (h + spacing) in a packing area of (usable width + spacing) x (usable
 height + spacing), so boxes that do not overlap keep their parts ``spacing`` apart
 and inside the margin. Box sizes are rounded up to 0.01 mm, the packing area down.
 
+How much ``default`` tries is counted, never timed: ``effort`` scales the number of
+packing candidates (:data:`CANDIDATES`) and the gap filler's allowance of work units
+(:data:`FILL_WORK`), so the same input, ``effort`` and ``seed`` give the same layout
+on any machine and under any load.
+
 Every layout :func:`nest` returns has passed :func:`check_layout`.
 """
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
+import numbers
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
@@ -75,7 +84,7 @@ _MERGE_ROUNDS = 2
 """Rounds of greedy pairing ``default`` tries (pairs, then pairs of pairs)."""
 
 _RANDOM_ORDERS = 16
-"""Randomised orderings ``default`` tries after its fixed candidates (time allowing)."""
+"""Randomised orderings ``default`` tries after its fixed candidates (effort allowing)."""
 
 _RECT_CONFIGS = (
     (rectpack.MaxRectsBssf, rectpack.PackingBin.BFF, rectpack.SORT_AREA),
@@ -90,7 +99,8 @@ _RECT_CONFIGS = (
     (rectpack.MaxRectsBl, rectpack.PackingBin.BBF, rectpack.SORT_SSIDE),
 )
 """(pack algorithm, bin algorithm, sort) that ``default`` runs on every merge level;
-then randomised orders, then rectpack's Global bin selection (slow) while time is left."""
+then randomised orders, then rectpack's Global bin selection (slow), as far as
+:data:`CANDIDATES` times ``effort`` reaches."""
 
 
 # --- public helpers -----------------------------------------------------------------
@@ -777,7 +787,9 @@ def _candidates(levels: list[list[_Item]], bin_size: tuple[int, int], seed: int)
 
     The paper's heuristic and plain MaxRects on the single boxes first (these always
     run), then every fixed configuration on every merged level, then randomised
-    orders, then Global.
+    orders, then Global, then the rest of :data:`_FULL_GRID`: at most 485 in all
+    (five levels), so ``effort`` 7 tries every one. ``nest`` takes the first
+    ``round(effort * CANDIDATES)``, so more effort only adds candidates.
     """
 
     def fixed(pack_algo, bin_algo, sort_algo):
@@ -814,7 +826,7 @@ def _candidates(levels: list[list[_Item]], bin_size: tuple[int, int], seed: int)
         )
     for config in _RECT_CONFIGS[1:]:
         yield 0, fixed(*config)
-    # while time is left: every other MaxRects configuration, on every level
+    # as far as the effort reaches: every other MaxRects configuration, every level
     tried = set(_RECT_CONFIGS)
     for level in range(len(levels)):
         for config in _FULL_GRID:
@@ -846,7 +858,7 @@ _FULL_GRID = tuple(
     )
 )
 """Every MaxRects heuristic x bin selection x sort: the last candidates ``default``
-tries, so that on small inputs it is never worse than the best of them."""
+tries, so that with ``effort`` >= 7 it is never worse than the best of them."""
 
 
 def nest(
@@ -854,7 +866,8 @@ def nest(
     sheet: SheetSpec,
     spacing: float,
     method: str = "default",
-    time_budget_s: float = 2.0,
+    *,
+    effort: float = 1.0,
     seed: int = 0,
 ) -> Layout:
     """Place every part once on as few sheets as possible.
@@ -871,11 +884,15 @@ def nest(
         needs between cuts).
     method : {"default", "paper", "maxrects"}
         See the module docstring.
-    time_budget_s : float
-        ``default`` stops trying further candidates after this long (the paper's and
-        plain MaxRects' layouts are always tried), and the gap filler that may empty
-        a sparse last sheet gets as long again (at least ``FILL_BUDGET_S``). The
-        result depends only on ``seed`` as long as the budget is not reached.
+    effort : float
+        How hard ``default`` tries, > 0: it packs ``round(effort * CANDIDATES)``
+        candidates (at least the paper's and plain MaxRects' layouts, which come
+        first), and the gap filler that may empty a sparse last sheet gets
+        ``effort * FILL_WORK`` work units. Both are counted, not timed: the layout
+        depends only on the input, ``effort`` and ``seed``, never on the machine or
+        its load. The time grows about linearly with ``effort``; 1 takes about 4 s
+        on the 490 parts of the bundled model (2 cores), longer when the gap filler
+        has to work. Ignored by ``paper`` and ``maxrects``.
     seed : int
         Seed of the randomised orderings ``default`` tries.
 
@@ -889,7 +906,8 @@ def nest(
     NestingError
         A part fits on no sheet in any 90° turn; ``part_ids`` names them all.
     InvalidInputError
-        Bad outline arrays, negative spacing or an unknown method.
+        Bad outline arrays, negative spacing, an unknown method or an effort that
+        is not a number > 0.
 
     Examples
     --------
@@ -902,8 +920,17 @@ def nest(
         raise InvalidInputError(f"nest: method {method!r} is not one of {METHODS}")
     if not (spacing >= 0 and math.isfinite(spacing)):
         raise InvalidInputError(f"nest: spacing = {spacing} mm: must be a number >= 0")
+    if not (
+        isinstance(effort, numbers.Real)
+        and not isinstance(effort, bool)
+        and math.isfinite(effort)
+        and effort > 0
+    ):
+        raise InvalidInputError(
+            f"nest: effort = {effort!r}: must be a finite number > 0 (1 is the default)"
+        )
     parts = _checked_outlines(outlines)
-    start = time.perf_counter()
+    start = time.perf_counter()  # for the log line only: no decision depends on it
     bin_size = (
         _units_down(sheet.width - 2 * sheet.margin + spacing),
         _units_down(sheet.height - 2 * sheet.margin + spacing),
@@ -945,15 +972,14 @@ def nest(
         )
         best = (singles, single_sizes, packing)
     else:
-        best = _best_default(singles, bin_size, spacing, seed, start, time_budget_s)
+        n_candidates = max(2, round(effort * CANDIDATES))
+        best = _best_default(singles, bin_size, spacing, seed, n_candidates)
     items, sizes, packing = best
     if packing is None:  # every part fits a sheet, so the packers never drop one
         raise AssertionError("nest: the packer left parts out")
     layout = _layout(items, sizes, packing, sheet, spacing, method, pre_turn)
     if method == "default":
-        layout = _empty_last_sheets(
-            layout, parts, start + time_budget_s + max(time_budget_s, FILL_BUDGET_S)
-        )
+        layout = _empty_last_sheets(layout, parts, effort * FILL_WORK)
     problems = check_layout(layout, parts)
     if problems:
         raise AssertionError("nest produced an invalid layout: " + "; ".join(problems))
@@ -967,15 +993,45 @@ def nest(
     return layout
 
 
-FILL_BUDGET_S = 2.0
-"""Least extra time ``default`` may spend moving the last sheet's parts into gaps (only
-when the last sheet is under 30 % full); it gets ``time_budget_s`` when that is more."""
+CANDIDATES = 70
+"""Packing candidates ``default`` tries at ``effort`` 1 (see :func:`_candidates`)."""
+FILL_WORK = 450_000
+"""Work units the gap filler gets at ``effort`` 1 to move the last sheet's parts into
+gaps (only when the last sheet is under 30 % full). One unit is one containment test
+of a part in a free region; building a sheet's free region costs
+:data:`FREE_REGION_WORK`."""
+FREE_REGION_WORK = 1000
+"""Work units of building one sheet's free region in :func:`_find_spot`."""
+SPARSE = 0.3
+"""The gap filler tries to empty a last sheet only while its parts cover less than this
+fraction of the usable area."""
 FILL_ATTEMPTS = 2
 """Orders the gap filler tries, each starting with the part the last one failed on."""
 
 
+class _Work:
+    """A counted allowance of gap-filler work units, spent as the search goes."""
+
+    def __init__(self, units: float) -> None:
+        self.left = units
+        self.spent = 0
+
+    def spend(self, units: int) -> bool:
+        """Take ``units`` from the allowance; False, using it up, if it is short."""
+        if units > self.left:
+            self.left = 0
+            return False
+        self.left -= units
+        self.spent += units
+        return True
+
+    @property
+    def exhausted(self) -> bool:
+        return self.left <= 0
+
+
 def _empty_last_sheets(
-    layout: Layout, outlines: Mapping[str, np.ndarray], deadline: float
+    layout: Layout, outlines: Mapping[str, np.ndarray], work_units: float
 ) -> Layout:
     """Move the parts of the last sheet into the gaps of the others, true shape.
 
@@ -985,7 +1041,9 @@ def _empty_last_sheets(
     by 0, 90, 180 or 270 degrees, with one of its corners on a corner of the free
     region, entirely inside it. If every part of the last sheet finds a place, the
     sheet goes and the next last sheet is tried; otherwise the layout is kept as it was
-    from that sheet on. Stops at ``deadline`` (``time.perf_counter()``).
+    from that sheet on. The search may spend ``work_units`` (see :data:`FILL_WORK`);
+    when they run out, the sheet being emptied stays, so the result depends on the
+    count alone, never on the time taken.
     """
     sheet, spacing = layout.sheet, layout.spacing
     usable = shapely.box(
@@ -996,14 +1054,17 @@ def _empty_last_sheets(
     )
     placements = list(layout.placements)
     n_sheets = layout.n_sheets
+    work = _Work(work_units)
     last_area = sum(
         polygon_area(outlines[p.part]) for p in placements if p.sheet == n_sheets - 1
     )
-    if n_sheets > 1 and last_area < 0.3 * sheet.usable_area:
+    if n_sheets > 1 and last_area < SPARSE * sheet.usable_area:
         # worth a try: gather each earlier sheet's free space in one corner first
         placements = _compacted(placements, outlines, sheet, spacing, n_sheets - 1)
-    while n_sheets > 1 and time.perf_counter() < deadline:
+    while n_sheets > 1 and not work.exhausted:
         last = [p for p in placements if p.sheet == n_sheets - 1]
+        if sum(polygon_area(outlines[p.part]) for p in last) >= SPARSE * usable.area:
+            break  # too full to go into gaps: not worth the work
         members: dict[int, list] = {k: [] for k in range(n_sheets - 1)}
         for pl in placements:
             if pl.sheet < n_sheets - 1:
@@ -1015,32 +1076,36 @@ def _empty_last_sheets(
         for _attempt in range(FILL_ATTEMPTS):  # the part that failed goes first next
             members = {k: list(v) for k, v in start.items()}
             for n, pl in enumerate(last):
-                if not _place_or_eject(
-                    pl, members, outlines, usable, spacing, deadline
-                ):
+                if not _place_or_eject(pl, members, outlines, usable, spacing, work):
                     last.insert(0, last.pop(n))
                     break
             else:
                 placed_all = True
                 break
-            if time.perf_counter() > deadline:
+            if work.exhausted:
                 break
         if not placed_all:
             break
         placements = [pl for k in members for pl, _ in members[k]]
         n_sheets -= 1
-        log.info("nest: the last sheet's %d parts moved into gaps", len(last))
+        log.info(
+            "nest: the last sheet's %d parts moved into gaps (%d work units so far)",
+            len(last),
+            work.spent,
+        )
+    log.debug("nest: the gap filler spent %d work units", work.spent)
     if n_sheets == layout.n_sheets:
         return layout
     return Layout(sheet, spacing, tuple(placements), n_sheets, layout.method)
 
 
-def _place_or_eject(pl, members, outlines, usable, spacing, deadline) -> bool:
+def _place_or_eject(pl, members, outlines, usable, spacing, work) -> bool:
     """Put part ``pl`` into a gap of some sheet in ``members``; True if it found one.
 
     Where it fits nowhere as things are, one smaller part of a sheet may make room:
     it is taken out, ``pl`` goes in its place, and the smaller part is put into a gap
-    elsewhere (an ejection chain of length one). ``members`` is updated in place.
+    elsewhere (an ejection chain of length one). ``members`` is updated in place;
+    the search spends ``work`` (a :class:`_Work`) and gives up when it runs out.
     """
     outline = outlines[pl.part]
     sheets = sorted(members)
@@ -1054,7 +1119,7 @@ def _place_or_eject(pl, members, outlines, usable, spacing, deadline) -> bool:
         usable,
         spacing,
         len(sheets),
-        deadline,
+        work,
     )
     if spot is not None:
         k = sheets[spot[0]]
@@ -1070,9 +1135,9 @@ def _place_or_eject(pl, members, outlines, usable, spacing, deadline) -> bool:
         ]
         smaller.sort(key=lambda n: polygon_area(outlines[members[k][n][0].part]))
         for n in smaller[:EJECT_TRIES]:
-            if time.perf_counter() > deadline:
+            if work.exhausted:
                 return False
-            here = _find_spot(outline, {0: polys(k, n)}, usable, spacing, 1, deadline)
+            here = _find_spot(outline, {0: polys(k, n)}, usable, spacing, 1, work)
             if here is None:
                 continue
             new = Placement(pl.part, k, here[1], here[2], here[3])
@@ -1083,7 +1148,7 @@ def _place_or_eject(pl, members, outlines, usable, spacing, deadline) -> bool:
                 for m, kk in enumerate(sheets)
             }
             there = _find_spot(
-                outlines[q.part], trial, usable, spacing, len(sheets), deadline
+                outlines[q.part], trial, usable, spacing, len(sheets), work
             )
             if there is None:
                 continue
@@ -1157,8 +1222,12 @@ def _slide(poly, others, axis, room, spacing) -> float:
     return good
 
 
-def _find_spot(outline, shapes, usable, spacing, n_sheets, deadline):
-    """(sheet, angle, x, y) where ``outline`` fits clear of ``shapes``, or None."""
+def _find_spot(outline, shapes, usable, spacing, n_sheets, work):
+    """(sheet, angle, x, y) where ``outline`` fits clear of ``shapes``, or None.
+
+    Spends ``work`` (a :class:`_Work`): :data:`FREE_REGION_WORK` per free region and
+    1 per containment test; None as soon as it runs out.
+    """
     from shapely.prepared import prep
 
     area = polygon_area(outline)
@@ -1167,6 +1236,8 @@ def _find_spot(outline, shapes, usable, spacing, n_sheets, deadline):
         taken = sum(g.area for g in placed)
         if usable.area - taken < area:
             continue
+        if not work.spend(FREE_REGION_WORK):
+            return None
         blocked = shapely.unary_union(placed).buffer(
             spacing + 1e-6, join_style="mitre", mitre_limit=10.0
         )
@@ -1184,7 +1255,7 @@ def _find_spot(outline, shapes, usable, spacing, n_sheets, deadline):
             turned = _rotate(outline, angle)
             for corner in turned:
                 for spot in corners:
-                    if time.perf_counter() > deadline:
+                    if not work.spend(1):
                         return None
                     shift = spot - corner
                     if inside.contains(shapely.Polygon(turned + shift)):
@@ -1192,8 +1263,8 @@ def _find_spot(outline, shapes, usable, spacing, n_sheets, deadline):
     return None
 
 
-def _best_default(singles, bin_size, spacing, seed, start, time_budget_s):
-    """The best (items, sizes, packing) over the merge levels and packers."""
+def _best_default(singles, bin_size, spacing, seed, n_candidates):
+    """The best (items, sizes, packing) of the first ``n_candidates`` candidates."""
     bw, bh = bin_size
 
     def fits(w: float, h: float) -> bool:
@@ -1206,8 +1277,6 @@ def _best_default(singles, bin_size, spacing, seed, start, time_budget_s):
         levels.append(_strips(singles, spacing, length))
     merged = singles
     for _ in range(_MERGE_ROUNDS):
-        if time.perf_counter() - start > 0.5 * time_budget_s:
-            break
         merged = _merge_round(merged, spacing, fits)
         if len(merged) == len(levels[-1]):
             break
@@ -1218,9 +1287,8 @@ def _best_default(singles, bin_size, spacing, seed, start, time_budget_s):
     ]
     areas = [np.array([i.area for i in it]) for it in levels]
     best, best_score = None, None
-    for count, (level, packer) in enumerate(_candidates(levels, bin_size, seed)):
-        if count > 1 and time.perf_counter() - start > time_budget_s:
-            break
+    candidates = _candidates(levels, bin_size, seed)
+    for count, (level, packer) in enumerate(itertools.islice(candidates, n_candidates)):
         packing = packer(sizes[level])
         if packing is None:
             continue

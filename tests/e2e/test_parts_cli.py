@@ -150,7 +150,7 @@ def test_errors_are_one_line_and_leave_no_stale_results(job, tmp_path, capsys):
 def test_up_axis_with_a_minus_sign_and_other_policies(job, capsys):
     # `--up -Z` must not be taken for an option; building downwards starts at the top
     argv = ["parts", str(job), "--up", "-Z", "--no-picture", "--no-disks"]
-    assert main([*argv, "--nesting-time", "0.5"]) == 0
+    assert main([*argv, "--nesting-effort", "0.5"]) == 0
     doc = json.loads((job / "parts.json").read_text())
     assert doc["up"] == [0.0, 0.0, -1.0]
     top = max(j["centre_mm"][2] for j in doc["joints"])

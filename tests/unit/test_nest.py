@@ -76,7 +76,7 @@ def test_default_beats_the_box_methods(parts, layouts):
 def test_default_saves_sheets_on_beams():
     parts = beams_and_disks(150, 50, seed=1)
     paper = nest(parts, SHEET, 6.0, method="paper")
-    default = nest(parts, SHEET, 6.0, time_budget_s=1.0)
+    default = nest(parts, SHEET, 6.0, effort=0.5)
     assert check_layout(default, parts) == []
     assert default.n_sheets < paper.n_sheets
     assert utilisation(default, parts) > utilisation(paper, parts)
@@ -167,9 +167,33 @@ def test_exact_count_with_many_equal_parts():
 
 
 def test_deterministic_for_a_seed(parts):
-    first = nest(parts, SHEET, 6.0, seed=3, time_budget_s=30.0)
-    again = nest(parts, SHEET, 6.0, seed=3, time_budget_s=30.0)
+    first = nest(parts, SHEET, 6.0, seed=3, effort=2.0)
+    again = nest(parts, SHEET, 6.0, seed=3, effort=2.0)
     assert first.placements == again.placements
+
+
+def test_the_clock_decides_nothing(monkeypatch):
+    # the packers leave a third sheet under 30 % full: the gap filler empties it
+    parts = beams_and_disks(36, 6, seed=1)
+    sheet = SheetSpec(500.0, 300.0, 10.0)
+    calm = nest(parts, sheet, 6.0)
+    assert calm.n_sheets == 2
+    hour = iter(range(0, 10**9, 3600))
+    monkeypatch.setattr("time.perf_counter", lambda: float(next(hour)))
+    rushed = nest(parts, sheet, 6.0)
+    assert next(hour) > 3600  # the clock was read, and jumped
+    assert rushed.placements == calm.placements
+    assert rushed.n_sheets == calm.n_sheets
+
+
+def test_more_effort_never_gives_more_sheets():
+    parts = beams_and_disks(24, 6, seed=4)
+    sheet = SheetSpec(420.0, 297.0, 8.0)
+    base = nest(parts, sheet, 6.0, effort=1.0).n_sheets
+    for effort in (1.5, 3.0, 8.0):
+        layout = nest(parts, sheet, 6.0, effort=effort)
+        assert check_layout(layout, parts) == []
+        assert layout.n_sheets <= base
 
 
 def test_empty_input_uses_no_sheet():
@@ -187,6 +211,11 @@ def test_bad_arguments():
         nest(parts, SHEET, -1.0)
     with pytest.raises(InvalidInputError, match="B2"):
         nest({"B2": np.zeros((2, 2))}, SHEET, 6.0)
+    for effort in (0, -1.0, float("nan"), float("inf"), "2", True, None):
+        with pytest.raises(InvalidInputError, match="effort"):
+            nest(parts, SHEET, 6.0, effort=effort)
+    with pytest.raises(TypeError):
+        nest(parts, SHEET, 6.0, "default", 2.0)  # effort is keyword-only
 
 
 def test_lower_bound_and_utilisation():
@@ -248,7 +277,7 @@ def part_sets(draw):
 def test_random_sets_nest_validly(parts, spacing, seed):
     sheet = SheetSpec(420.0, 297.0, 8.0)
     paper = nest(parts, sheet, spacing, method="paper")
-    default = nest(parts, sheet, spacing, time_budget_s=0.5, seed=seed)
+    default = nest(parts, sheet, spacing, effort=0.25, seed=seed)
     for layout in (paper, default):
         assert check_layout(layout, parts) == []
         assert len(layout.placements) == len(parts)
@@ -288,7 +317,7 @@ def test_the_last_sheets_parts_move_into_gaps_of_earlier_sheets():
         "default",
     )
     assert check_layout(layout, parts) == []
-    packed = _empty_last_sheets(layout, parts, deadline=float("inf"))
+    packed = _empty_last_sheets(layout, parts, work_units=float("inf"))
     assert packed.n_sheets == 1
     assert check_layout(packed, parts) == []
     # a part that fits no gap keeps the last sheet as it was
@@ -300,7 +329,7 @@ def test_the_last_sheets_parts_move_into_gaps_of_earlier_sheets():
         2,
         "default",
     )
-    assert _empty_last_sheets(two, huge, deadline=float("inf")).n_sheets == 2
+    assert _empty_last_sheets(two, huge, work_units=float("inf")).n_sheets == 2
 
 
 @settings(max_examples=10, deadline=None)
@@ -324,7 +353,7 @@ def test_a_smaller_part_makes_room_for_a_larger_one():
     import shapely
 
     from fabkit.fab.layout import Layout, Placement
-    from fabkit.fab.nest import _find_spot, _place_or_eject
+    from fabkit.fab.nest import _find_spot, _place_or_eject, _Work
 
     def rect(w, h):
         return np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]])
@@ -335,9 +364,9 @@ def test_a_smaller_part_makes_room_for_a_larger_one():
     members = {0: [(pl, shapely.Polygon(pl.apply(parts[pl.part]))) for pl in fixed]}
     # as it is, "tall" fits nowhere: "small" sits in the middle of the free strip
     shapes = {0: [g for _, g in members[0]]}
-    assert _find_spot(parts["tall"], shapes, usable, 1.0, 1, float("inf")) is None
+    assert _find_spot(parts["tall"], shapes, usable, 1.0, 1, _Work(1e9)) is None
     tall = Placement("tall", 1, 0.0, 0.0, 0.0)
-    assert _place_or_eject(tall, members, parts, usable, 1.0, float("inf"))
+    assert _place_or_eject(tall, members, parts, usable, 1.0, _Work(1e9))
     placed = [pl for pl, _ in members[0]]
     assert sorted(pl.part for pl in placed) == ["big", "small", "tall"]
     sheet = SheetSpec(100.0, 100.0, 0.0)
@@ -383,6 +412,6 @@ def test_default_never_needs_more_bins_than_any_maxrects_configuration(boxes):
         packer.add_bin(40, 40, count=float("inf"))
         packer.pack()
         best = min(best, len(packer))
-    layout = nest(parts, SheetSpec(40.0, 40.0, 0.0), 0.0, time_budget_s=5.0)
+    layout = nest(parts, SheetSpec(40.0, 40.0, 0.0), 0.0, effort=7.0)
     assert check_layout(layout, parts) == []
     assert layout.n_sheets <= best
