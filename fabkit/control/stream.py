@@ -317,6 +317,16 @@ def preflight(
         + (f" (and {f.more} more lines)" if f.more else "")
         for f in simulation.errors
     ]
+    state = client.status().state
+    if state is MachineState.ALARM:
+        # after a limit alarm GRBL answers nothing but status reports until a reset,
+        # so the settings are read on the next try, once it is unlocked
+        problems.append(
+            "controller is in Alarm: if it reported ALARM:1 or ALARM:2 (a limit), "
+            "reset it first (Ctrl-X); then home it with $H (or unlock it with $X once "
+            "you know where the tool is), and check the position"
+        )
+        return problems
     expected = machine.grbl_settings()
     actual = client.settings()
 
@@ -348,13 +358,7 @@ def preflight(
                 f"${number} {name} max rate = {rate:g} mm/min on the controller; "
                 f"the profile (and the simulated time) uses {want:g} mm/min"
             )
-    state = client.status().state
-    if state is MachineState.ALARM:
-        problems.append(
-            "controller is in Alarm: home it with $H (or unlock it with $X once "
-            "you know where the tool is), then check the position"
-        )
-    elif state is not MachineState.IDLE:
+    if state is not MachineState.IDLE:
         problems.append(
             f"controller is in state {state.value}; expected Idle before a job"
         )

@@ -24,7 +24,9 @@ board answers on its USB serial port, so any sender (pyserial, ``fabkit stream
   a change of work coordinate system, coolant or spindle state, M0/M2/M30, ``$n=``
   writes) wait for the planner to empty first; G4 is acked after its dwell.
 - States Idle, Run, Hold:1 / Hold:0, Alarm, Check; soft limits (ALARM:2 for a target
-  outside the travel $130-$132), ``$$ $# $G $I $N $C $X $H $n=value``.
+  outside the travel $130-$132), ``$$ $# $G $I $N $C $X $H $n=value``. After ALARM:1
+  or ALARM:2 (a critical event) it says ``[MSG:Reset to continue]`` and answers only
+  ``?`` until a soft reset; then it stays in Alarm until ``$X`` or ``$H``.
 - Status reports carry MPos, Bf and FS always, WCO every tenth report and whenever
   the work offset changes, and Ov (always 100 %: overrides are not modelled) with
   the A field of accessories on the report after.
@@ -88,6 +90,9 @@ PLANNER_BLOCKS = 15  # grbl/planner.h BLOCK_BUFFER_SIZE 16, one kept free
 BANNER = "\r\nGrbl 1.1h ['$' for help]\r\n"
 VERSION = "1.1h.fabkit"
 UNLOCK_HINT = "[MSG:'$H'|'$X' to unlock]"
+CRITICAL_MESSAGE = "[MSG:Reset to continue]"
+CRITICAL_ALARMS = frozenset({1, 2})
+"""Hard and soft limit: GRBL then answers only status reports until a soft reset."""
 
 RT_STATUS, RT_HOLD, RT_RESUME, RT_RESET = 0x3F, 0x21, 0x7E, 0x18  # ? ! ~ ctrl-x
 HOLD_DECEL_S = 0.05
@@ -265,6 +270,7 @@ class VirtualGrbl:
         self._queue: collections.deque[_Segment] = collections.deque()
         self._pos = (0.0, 0.0, 0.0)  # machine position at the end of the last block
         self._alarm = False
+        self._critical = False
         self._check = False
         self._hold = False
         self._hold_done_at = 0.0
@@ -391,6 +397,8 @@ class VirtualGrbl:
     def _byte(self, byte: int) -> None:
         if byte == RT_STATUS:
             self._write(self._status() + "\r\n")
+        elif byte in (RT_HOLD, RT_RESUME) and self._critical:
+            log.debug("virtual GRBL: 0x%02x ignored until a reset", byte)
         elif byte == RT_HOLD:
             self._feed_hold()
         elif byte == RT_RESUME:
@@ -416,7 +424,7 @@ class VirtualGrbl:
 
     def _process(self) -> None:
         """Move bytes from the receive buffer into lines, as GRBL's main loop does."""
-        while not self._closed:
+        while not self._closed and not self._critical:
             if self._pending is not None:
                 if not self._feed_planner(self._pending):
                     return
@@ -795,6 +803,7 @@ class VirtualGrbl:
         )
         self._flush()
         self._check = False
+        self._critical = False
         if moving:
             self._alarm = True
             self._write(f"ALARM:{ALARM_RESET_IN_MOTION}\r\n")
@@ -808,6 +817,10 @@ class VirtualGrbl:
         self._check = False
         self._alarm = True
         self._write(f"ALARM:{code}\r\n")
+        if code in CRITICAL_ALARMS:
+            # GRBL's critical event: nothing but status reports and a reset until reset
+            self._critical = True
+            self._write(CRITICAL_MESSAGE + "\r\n")
 
     # -------------------------------------------------------------- helpers
 

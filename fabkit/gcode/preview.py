@@ -4,7 +4,8 @@ Rapids are thin dashed grey lines; feed moves above the stock surface thin grey;
 are coloured by depth (routers: light = shallow, dark = deep) or by laser power
 (lasers: light = low, dark = full S max); engraving (cuts no deeper than
 ``engrave_depth_mm``, or laser moves below ``engrave_power`` of the highest power used)
-is drawn in its own colour. The machine's travel, in work coordinates, is the frame.
+is drawn in its own colour. The frame given (the machine's travel or the sheet, in work
+coordinates) bounds the picture; without one, the picture shows every move.
 """
 
 from __future__ import annotations
@@ -121,7 +122,14 @@ def render_preview(
         mappable = ScalarMappable(norm=norm, cmap=cmap)
         bar = fig.colorbar(mappable, cax=fig.add_axes((0.89, 0.2, 0.02, 0.6)))
         bar.set_label(label)
-    ax.autoscale_view()
+    if work_bounds is not None:
+        # the frame is the picture: a rapid from the machine's home stays out of it
+        lo, hi = (np.asarray(v, float) for v in work_bounds)
+        pad = 0.03 * float(max(hi[0] - lo[0], hi[1] - lo[1]))
+        ax.set_xlim(lo[0] - pad, hi[0] + pad)
+        ax.set_ylim(lo[1] - pad, hi[1] + pad)
+    else:
+        ax.autoscale_view()
     ax.set_xlabel("X (mm, work)")
     ax.set_ylabel("Y (mm, work)")
     ax.legend(

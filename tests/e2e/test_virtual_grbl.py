@@ -191,11 +191,17 @@ def test_overfilling_the_receive_buffer_drops_bytes(connect):
     assert len(grbl.received) < 90
 
 
-def test_soft_limit_alarm_locks_until_unlock(connect):
+def test_soft_limit_alarm_locks_until_reset_then_unlock(connect):
     grbl, port = connect()
     assert command(port, "G53 G0 X10") == ["ALARM:2"]  # machine space is -800 .. 0
+    assert wait_for(port, lambda line: line == "[MSG:Reset to continue]")
     assert status(port).startswith("<Alarm|MPos:0.000,0.000,0.000|")
-    assert command(port, "G0 X1") == ["error:9"]
+    # a critical event: lines get no answer at all until a soft reset
+    port.write(b"G0 X1\n")
+    assert wait_for(port, lambda line: line.startswith(FINAL), timeout=0.5) == []
+    port.write(b"\x18")
+    assert wait_for(port, lambda line: line == "[MSG:'$H'|'$X' to unlock]")
+    assert command(port, "G0 X1") == ["error:9"]  # still locked after the reset
     assert command(port, "$X") == ["[MSG:Caution: Unlocked]", "ok"]
     assert command(port, "G0 X1") == ["ok"]
     assert [text for text, _ in grbl.executed] == ["G0 X1"]
@@ -231,6 +237,8 @@ def test_alarm_at_line_fault(connect):
     assert command(port, "G21") == ["ok"]
     assert command(port, "G0 X1") == ["ok"]
     assert command(port, "G0 X2") == ["ALARM:1"]
+    port.write(b"\x18")  # a hard limit needs a reset before anything else
+    assert wait_for(port, lambda line: line == "[MSG:'$H'|'$X' to unlock]")
     assert command(port, "G0 X3") == ["error:9"]
 
 
