@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import dataclasses
 import fcntl
 import logging
 import math
@@ -73,7 +74,7 @@ from fabkit.gcode.interpreter import Interpreter
 from fabkit.gcode.machine import Machine
 from fabkit.gcode.parser import parse_line
 from fabkit.gcode.planner import plan
-from fabkit.gcode.program import Kinematics, Motion, g_name
+from fabkit.gcode.program import ARC, LINEAR, Kinematics, Motion, g_name
 
 __all__ = [
     "BANNER",
@@ -141,14 +142,30 @@ class Faults:
 
 @dataclass(eq=False)
 class _Segment:
-    """One planner block: where it goes, how long it takes (s, already scaled)."""
+    """One planner block: where it goes, how long it takes (s, already scaled).
+
+    ``motion`` is the block as a motion of its own (an arc's chord as a straight
+    feed move), for planning it again when later blocks arrive.
+    """
 
     start: tuple[float, float, float]
     end: tuple[float, float, float]
     duration_s: float
     feed_mm_min: float
     job: _Job
+    motion: Motion
     elapsed_s: float = 0.0
+
+
+def _straight(motion: Motion, start, end) -> Motion:
+    """``motion``'s planned block from ``start`` to ``end`` as a motion of its own."""
+    if motion.kind == ARC:
+        return dataclasses.replace(
+            motion, kind=LINEAR, start=start, end=end, centre=None, turns=0
+        )
+    if motion.start == start and motion.end == end:
+        return motion
+    return dataclasses.replace(motion, start=start, end=end)
 
 
 @dataclass(eq=False)
@@ -489,34 +506,53 @@ class VirtualGrbl:
         return True
 
     def _segments(self, job: _Job) -> None:
-        motions = job.motions
-        result = plan(motions, self._kinematics())
-        seg = result.segments
+        """Plan ``job``'s motions after the blocks already queued, as GRBL's planner does.
+
+        GRBL plans across lines: a block's entry speed depends on the blocks before
+        it, and every block already in the planner is re-planned when one arrives.
+        The queued blocks and the new motions are planned together; the queued blocks
+        other than the one executing get their new times, the new ones are appended.
+        (The executing block keeps its time; the plan starts it from rest, so the
+        blocks just behind it are planned a little slower than GRBL would run them.)
+        """
         scale = 0.0 if math.isinf(self.multiplier) else 1.0 / self.multiplier
+        queued = list(self._queue) if scale else []  # "instant": no time to share
+        n = len(queued)
+        result = plan([q.motion for q in queued] + job.motions, self._kinematics())
+        seg = result.segments
         by_motion: dict[int, list[int]] = collections.defaultdict(list)
         for k, index in enumerate(seg.motion_indices.tolist()):
             by_motion[index].append(k)
-        for i, motion in enumerate(motions):
+        durations = seg.durations_s.tolist()
+        for i in range(1, n):
             ks = by_motion.get(i)
-            if not ks:
+            seconds = sum(durations[k] for k in ks) if ks else result.durations_s[i]
+            queued[i].duration_s = float(seconds) * scale
+        for i, motion in enumerate(job.motions):
+            ks = by_motion.get(n + i)
+            if not ks:  # a dwell, or a move of no length
                 job.segments.append(
                     _Segment(
                         motion.end,
                         motion.end,
-                        float(result.durations_s[i]) * scale,
+                        float(result.durations_s[n + i]) * scale,
                         0.0,
                         job,
+                        motion,
                     )
                 )
                 continue
             for k in ks:
+                start = tuple(seg.starts_mm[k].tolist())
+                end = tuple(seg.ends_mm[k].tolist())
                 job.segments.append(
                     _Segment(
-                        tuple(seg.starts_mm[k].tolist()),
-                        tuple(seg.ends_mm[k].tolist()),
-                        float(seg.durations_s[k]) * scale,
+                        start,
+                        end,
+                        durations[k] * scale,
                         float(seg.nominal_mm_s[k]) * 60.0,
                         job,
+                        _straight(motion, start, end),
                     )
                 )
 
