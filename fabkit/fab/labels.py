@@ -437,6 +437,8 @@ def place_label(
         )
 
     distance = float(clearance) + 0.5 * float(line_width)
+    if distance < 1e-12:  # GEOS buffers a polygon by -5e-324 to nothing
+        distance = 0.0
     allowed = polygon.buffer(-distance * _CHORD, quad_segs=_QUAD_SEGS).difference(
         _keepout_region(keepouts, distance, where)
     )

@@ -9,7 +9,13 @@ from shapely.geometry import LineString, Point, Polygon
 
 from fabkit.errors import InvalidInputError
 from fabkit.fab import labels
-from fabkit.fab.labels import place_label, text_size, text_strokes
+from fabkit.fab.labels import (
+    _CHORD,
+    _EPSILON_MM,
+    place_label,
+    text_size,
+    text_strokes,
+)
 
 LABEL_TEXT = st.text(alphabet="ABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 -", max_size=12)
 CAP_MM = st.floats(min_value=0.5, max_value=50.0, allow_nan=False)
@@ -166,11 +172,19 @@ def trapezoid_with_holes(draw):
 
 
 def box_fits_somewhere(outline, holes, clearance, size):
-    """Brute force: does a box of ``size`` fit in the allowed region on a fine grid?"""
+    """Brute force: does a box of ``size`` fit in the allowed region on a fine grid?
+
+    The region is the one place_label works in: its buffers are enlarged by _CHORD so
+    that their chords keep the whole clearance, and the box keeps _EPSILON_MM off the
+    edge; with the exact clearance a box may fit that place_label rightly refuses.
+    """
     width, height, descender = size
-    allowed = Polygon(outline).buffer(-clearance, quad_segs=64)
+    grow = _CHORD * (1.0 + 1e-9)
+    allowed = Polygon(outline).buffer(-clearance * grow - _EPSILON_MM, quad_segs=64)
     for x, y, r in holes:
-        allowed = allowed.difference(Point(x, y).buffer(r + clearance, quad_segs=64))
+        allowed = allowed.difference(
+            Point(x, y).buffer((r + clearance) * grow + _EPSILON_MM, quad_segs=64)
+        )
     if allowed.is_empty:
         return False
     x0, y0, x1, y1 = allowed.bounds
