@@ -462,6 +462,17 @@ def _machine_option(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _jobs_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--jobs",
+        "-j",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="processes making the sheets' programs (default: one per core)",
+    )
+
+
 def _material_option(p: argparse.ArgumentParser, default: str) -> None:
     from fabkit.config import list_profiles
 
@@ -490,6 +501,7 @@ def _add_gcode(sub: argparse._SubParsersAction) -> None:
     p.add_argument("design", type=Path, metavar="DIR", help="folder of `fabkit parts`")
     _machine_option(p)
     _material_option(p, "the material parts.json was nested for")
+    _jobs_option(p)
     p.set_defaults(func=_cmd_gcode)
 
 
@@ -498,7 +510,11 @@ def _cmd_gcode(args: argparse.Namespace) -> int:
 
     with _progress("sheets") as progress:
         results = gcode(
-            args.design, machine=args.machine, material=args.material, progress=progress
+            args.design,
+            machine=args.machine,
+            material=args.material,
+            jobs=args.jobs,
+            progress=progress,
         )
     total = sum(r.time_s for r in results)
     print(f"{len(results)} programs for {args.machine}; estimated {_duration(total)}")
@@ -558,6 +574,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     _parts_options(p, [], None, METHODS, RADIUS_POLICIES, job=True)
     p.add_argument("--paper", choices=sorted(PAPERS), default="a4")
     p.add_argument("--no-pictures", action="store_true", help="skip every PNG")
+    _jobs_option(p)
     p.set_defaults(func=_cmd_run)
 
 
@@ -608,6 +625,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         },
         paper=args.paper,
         pictures=not args.no_pictures,
+        jobs=args.jobs,
         progress_for=progress_for,
         on_stage=on_stage,
         command=shlex.join(["fabkit", *sys.argv[1:]]) if sys.argv[1:] else "",

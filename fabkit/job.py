@@ -129,6 +129,7 @@ def run_job(
     parts: Mapping[str, Any] | None = None,
     paper: str = "a4",
     pictures: bool = True,
+    jobs: int | None = None,
     progress_for: ProgressFor | None = None,
     on_stage: Callable[[str, float], None] | None = None,
     command: str = "",
@@ -155,6 +156,8 @@ def run_job(
         The booklet's paper size.
     pictures : bool, optional
         Draw the PNG pictures of every stage.
+    jobs : int, optional
+        Processes for the gcode stage (default: one per core).
     progress_for : callable, optional
         ``progress_for(stage)`` gives a context manager yielding that stage's progress
         callback (or None).
@@ -236,6 +239,7 @@ def run_job(
             machine=machine,
             material=str(material or mat.name),
             picture=pictures,
+            jobs=jobs,
             progress=p,
         ),
     )

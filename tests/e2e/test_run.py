@@ -166,13 +166,15 @@ def test_report_has_the_figures_of_the_files(job):
 def test_rerun_from_gcode_reuses_the_earlier_stages(job, capsys):
     design = (job / "design.json").stat().st_mtime_ns
     parts = (job / "parts.json").stat().st_mtime_ns
-    before = (job / "sheets" / "sheet-01.nc").read_text()
-    assert main(["run", "-o", str(job), "--from", "gcode", "--no-pictures"]) == 0
+    before = {nc.name: nc.read_bytes() for nc in (job / "sheets").glob("*.nc")}
+    argv = ["run", "-o", str(job), "--from", "gcode", "--no-pictures", "--jobs", "1"]
+    assert main(argv) == 0
     out = capsys.readouterr().out
     assert "tessellate" not in out.split("\n", 1)[1].split("parts on")[0]
     assert (job / "design.json").stat().st_mtime_ns == design
     assert (job / "parts.json").stat().st_mtime_ns == parts
-    assert (job / "sheets" / "sheet-01.nc").read_text() == before  # same input
+    # the same input gives the same programs, in one process as in several
+    assert {nc.name: nc.read_bytes() for nc in (job / "sheets").glob("*.nc")} == before
     assert (job / "report.md").is_file()
 
 
