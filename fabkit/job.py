@@ -99,7 +99,9 @@ def _check_reuse(job: Path, start: str, material_name: str) -> None:
     if "tessellate" in before:
         _need(job / "design.json", "the tessellation", "tessellate")
     if "beams" in before:
-        design = json.loads((job / "design.json").read_text(encoding="utf-8"))
+        from fabkit.export.design import read_design
+
+        design = read_design(job / "design.json")
         if "beams" not in design:
             raise InvalidInputError(
                 f"{job / 'design.json'}: has no beams section, so the beams cannot be "
@@ -107,7 +109,7 @@ def _check_reuse(job: Path, start: str, material_name: str) -> None:
             )
     if "parts" in before:
         _need(job / "parts.json", "the parts", "parts")
-        made_for = json.loads((job / "parts.json").read_text(encoding="utf-8"))
+        made_for = _read(job / "parts.json", "parts")
         if made_for["material"]["name"] != material_name:
             raise InvalidInputError(
                 f"{job / 'parts.json'} was nested for {made_for['material']['name']}, "
@@ -265,8 +267,20 @@ def run_job(
 # ------------------------------------------------------------------- report
 
 
-def _read(path: Path) -> dict:
-    return json.loads(path.read_text(encoding="utf-8"))
+def _read(path: Path, stage: str = "tessellate") -> dict:
+    """A JSON file a stage wrote; a broken one says which stage to run again."""
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise InvalidInputError(
+            f"{path}: cannot be read as JSON ({err}); run with --from {stage} or "
+            "earlier to make it again"
+        ) from None
+    if not isinstance(doc, dict):
+        raise InvalidInputError(
+            f"{path}: not what fabkit writes; run with --from {stage} or earlier"
+        )
+    return doc
 
 
 def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
@@ -280,9 +294,9 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
     """
     job = Path(job)
     design = _read(job / "design.json")
-    beams_report = _read(job / design["beams"]["report_file"])
-    parts_doc = _read(job / "parts.json")
-    programs = _read(job / "sheets" / "programs.json")
+    beams_report = _read(job / design["beams"]["report_file"], "beams")
+    parts_doc = _read(job / "parts.json", "parts")
+    programs = _read(job / "sheets" / "programs.json", "gcode")
     s = parts_doc["summary"]
     mat = parts_doc["material"]
     by_file = {p["file"]: p for p in programs["sheets"]}

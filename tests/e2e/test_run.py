@@ -216,3 +216,21 @@ def test_sheet_1_streams_to_the_virtual_grbl_once_in_order(job, capsys):
         assert [line for line, _ in grbl.executed] == moving
         assert grbl.overflows == 0
     assert "blocks acknowledged" in capsys.readouterr().out
+
+
+def test_a_broken_reused_file_is_one_line_naming_the_stage(job, tmp_path, capsys):
+    import shutil
+
+    copy = tmp_path / "broken"
+    shutil.copytree(job, copy)
+    (copy / "parts.json").write_text("{ not json")
+    assert main(["run", "-o", str(copy), "--from", "gcode"]) == 1
+    err = capsys.readouterr().err
+    assert "parts.json" in err
+    assert "--from parts" in err
+    assert len(err.strip().splitlines()) == 1
+    (copy / "design.json").write_text("[]")
+    assert main(["run", "-o", str(copy), "--from", "parts"]) == 1
+    err = capsys.readouterr().err
+    assert "design.json" in err
+    assert len(err.strip().splitlines()) == 1
