@@ -13,6 +13,7 @@ import logging
 import math
 import os
 import sys
+import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
@@ -713,6 +714,7 @@ class _StreamDisplay:
 
     def __init__(self) -> None:
         self._bar = None
+        self._drawn = 0.0
         self._shown = -1
         self._tty = sys.stderr.isatty()
 
@@ -745,9 +747,13 @@ class _StreamDisplay:
                 self._bar = tqdm(
                     total=p.total, desc="send", unit="line", file=sys.stderr
                 )
-            self._bar.n = p.acked
-            self._bar.set_postfix_str(self.describe(p), refresh=False)
-            self._bar.refresh()
+            # called on every answer (hundreds a second): redraw ten times a second
+            now = time.monotonic()
+            if now - self._drawn >= 0.1 or p.acked == p.total:
+                self._drawn = now
+                self._bar.n = p.acked
+                self._bar.set_postfix_str(self.describe(p), refresh=False)
+                self._bar.refresh()
             return
         step = int(p.fraction * 10)
         if step > self._shown:
@@ -881,11 +887,12 @@ def _cmd_send(args: argparse.Namespace) -> int:
             display.close()
     stopped_at = None
     if result.last_acked_line is not None and result.status is not None:
-        s = result.status
-        position = s.wpos
-        if position is None and s.mpos is not None:
-            offset = s.wco or machine.work_origin_mm
-            position = tuple(m - o for m, o in zip(s.mpos, offset, strict=False))
+        position = result.work_position
+        if position is None and result.status.mpos is not None:  # no WCO reported
+            origin = machine.work_origin_mm
+            position = tuple(
+                m - o for m, o in zip(result.status.mpos, origin, strict=False)
+            )
         if position is not None:
             stopped_at = line_at(
                 simulation.motion_list,

@@ -109,17 +109,14 @@ class GrblClient:
             self._serial = serial.serial_for_url(port, baud, timeout=READ_SLICE_S)
         except (ValueError, *self._serial_errors) as err:
             raise MachineError(f"{port}: cannot open the port: {err}") from err
-        deadline = time.monotonic() + self.timeout_s
-        while self.banner is None:
-            response = self.read_response(deadline)
-            if response is None:
-                self.close()
-                raise ConnectionLostError(
-                    f"{port}: no GRBL banner within {self.timeout_s:g} s; expected "
-                    "a line like \"Grbl 1.1h ['$' for help]\" (wrong port or baud?)"
-                )
-            if isinstance(response, Banner):
-                self.banner = response
+        try:
+            self.banner = self.wait_for(Banner, "GRBL banner")[-1]
+        except ConnectionLostError:
+            self.close()
+            raise ConnectionLostError(
+                f"{port}: no GRBL banner within {self.timeout_s:g} s; expected "
+                "a line like \"Grbl 1.1h ['$' for help]\" (wrong port or baud?)"
+            ) from None
 
     # ------------------------------------------------------------ low level
 
@@ -188,6 +185,26 @@ class GrblClient:
                 raise ConnectionLostError(f"{self.port}: read failed: {err}") from err
             self._buffer += chunk
 
+    def wait_for(self, kinds: type | tuple[type, ...], what: str) -> list[Response]:
+        """Read replies up to the first of ``kinds``; every reply read, that one last.
+
+        Raises
+        ------
+        ConnectionLostError
+            If none arrives within ``timeout_s``.
+        """
+        replies: list[Response] = []
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            response = self.read_response(deadline)
+            if response is None:
+                raise ConnectionLostError(
+                    f"{self.port}: no {what} within {self.timeout_s:g} s"
+                )
+            replies.append(response)
+            if isinstance(response, kinds):
+                return replies
+
     # ------------------------------------------------------------ commands
 
     def command(self, line: str) -> list[Response]:
@@ -213,17 +230,7 @@ class GrblClient:
         """
         block = clean_block(line)
         self.write(block.encode("ascii") + b"\n")
-        replies: list[Response] = []
-        deadline = time.monotonic() + self.timeout_s
-        while True:
-            response = self.read_response(deadline)
-            if response is None:
-                raise ConnectionLostError(
-                    f"{self.port}: no reply to {block!r} within {self.timeout_s:g} s"
-                )
-            replies.append(response)
-            if isinstance(response, Ok | Error | Alarm):
-                return replies
+        return self.wait_for((Ok, Error, Alarm), f"reply to {block!r}")
 
     def status(self) -> Status:
         """Ask for a status report (``?``) and return it.
@@ -239,16 +246,10 @@ class GrblClient:
             If no report arrives within ``timeout_s``.
         """
         self.write(STATUS)
-        deadline = time.monotonic() + self.timeout_s
-        while True:
-            response = self.read_response(deadline)
-            if response is None:
-                raise ConnectionLostError(
-                    f"{self.port}: no status report within {self.timeout_s:g} s"
-                )
-            if isinstance(response, Status):
-                return response
+        *others, report = self.wait_for(Status, "status report")
+        for response in others:
             log.info("%s: while waiting for status: %r", self.port, response)
+        return report
 
     def settings(self) -> dict[int, float]:
         """The controller's settings (``$$``).
@@ -478,6 +479,8 @@ class StreamResult:
         reset: the lines it discarded).
     status : Status or None
         The last status report.
+    work_position : tuple of float or None
+        Where the tool was then, work coordinates (see :class:`Progress`).
     elapsed_s : float
         Wall time of the stream, s.
     """
@@ -494,6 +497,7 @@ class StreamResult:
     switched_off: bool = False
     in_controller: tuple[int, ...] = ()
     status: Status | None = None
+    work_position: tuple[float, ...] | None = None
     elapsed_s: float = 0.0
 
     @property
@@ -716,6 +720,7 @@ class Streamer:
             in_controller=self._discarded
             or tuple(b.number for _, b in self._in_flight if b.number is not None),
             status=self._status,
+            work_position=self._work_position(),
             elapsed_s=time.monotonic() - self._start,
         )
 
@@ -806,21 +811,24 @@ class Streamer:
             if self._estimate_done > 0.05 * self._estimate_total:
                 ratio = min(max(elapsed / self._estimate_done, 0.2), 5.0)
             remaining = left * ratio
-        s = self._status
-        work = None
-        if s is not None and s.wpos is not None:
-            work = s.wpos
-        elif s is not None and s.mpos is not None and self._wco is not None:
-            work = tuple(m - o for m, o in zip(s.mpos, self._wco, strict=False))
         return Progress(
             acked=self._acked,
             total=self.total,
             line=self._last_line,
             elapsed_s=elapsed,
             remaining_s=remaining,
-            status=s,
-            work_position=work,
+            status=self._status,
+            work_position=self._work_position(),
         )
+
+    def _work_position(self) -> tuple[float, ...] | None:
+        """The tool in work coordinates, from the last report and the last WCO."""
+        s = self._status
+        if s is not None and s.wpos is not None:
+            return s.wpos
+        if s is not None and s.mpos is not None and self._wco is not None:
+            return tuple(m - o for m, o in zip(s.mpos, self._wco, strict=False))
+        return None
 
     def _handle(self, response: Response) -> None:
         if isinstance(response, Ok | Error):
@@ -969,19 +977,14 @@ class Streamer:
         self._was_reset = True
         # a reset stops the spindle and coolant already; say so to the controller's
         # parser too, so that a later cycle start cannot bring them back
-        self._write(b"M5M9\n")
-        deadline = time.monotonic() + self.client.timeout_s
-        while True:
-            response = self.client.read_response(deadline)
-            if response is None:
-                raise self._lost("no reply to M5 M9 after the reset")
-            if isinstance(response, Ok | Error):
-                self._switched_off = isinstance(response, Ok)
-                self._emit(
-                    {"event": "switch-off", "t": time.time(), "reply": str(response)}
-                )
-                return
-            self._handle(response)
+        try:
+            *others, final = self.client.command("M5 M9")
+        except ConnectionLostError as err:
+            raise self._lost(f"no reply to M5 M9 after the reset ({err})") from err
+        for response in [*others, final] if isinstance(final, Alarm) else others:
+            self._handle(response)  # status reports, messages; an alarm stops
+        self._switched_off = isinstance(final, Ok)
+        self._emit({"event": "switch-off", "t": time.time(), "reply": str(final)})
 
 
 def stream(client: GrblClient, text: str, **options) -> StreamResult:
@@ -1032,11 +1035,5 @@ def check_program(
             raise MachineError(
                 f"{client.port}: the controller did not leave check mode: {final}"
             )
-        deadline = time.monotonic() + client.timeout_s
-        while not isinstance(client.read_response(deadline), Banner):
-            if time.monotonic() >= deadline:
-                raise ConnectionLostError(
-                    f"{client.port}: no banner after leaving check mode within "
-                    f"{client.timeout_s:g} s"
-                )
+        client.wait_for(Banner, "banner after leaving check mode")
     return result

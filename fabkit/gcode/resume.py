@@ -91,13 +91,17 @@ class Resume:
         return self.replaced.get(number, line)
 
 
+def _not_run(number: int, err: GCodeError) -> InvalidInputError:
+    return InvalidInputError(
+        f"line {number}: {err}; the program must pass the dry run before a resume"
+    )
+
+
 def _block(text: str, number: int) -> Block:
     try:
         return parse_line(text, number)
     except GCodeError as err:
-        raise InvalidInputError(
-            f"line {number}: {err}; the program must pass the dry run before a resume"
-        ) from None
+        raise _not_run(number, err) from None
 
 
 def _is_empty(block: Block) -> bool:
@@ -157,10 +161,7 @@ def resume_plan(
             motions = it.execute(block)
         except GCodeError as err:
             if block.line < start:
-                raise InvalidInputError(
-                    f"line {block.line}: {err}; the program must pass the dry run "
-                    "before a resume"
-                ) from None
+                raise _not_run(block.line, err) from None
             break  # a later error is the dry run's business, not the preamble's
         for m in motions:
             highest = max(highest, m.end[2])  # where the program goes, not the start
