@@ -118,9 +118,11 @@ def _tessellate_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--seed",
         type=int,
-        default=0,
+        default=None,
         metavar="S",
-        help="seed of the initial sites; same seed, same result (default 0)",
+        help="seed of the initial sites; same seed, same result (default 0; fabkit "
+        "run without --seed tries seeds 1 and 2 when a design's beams cannot all be "
+        "cut)",
     )
     p.add_argument(
         "--size",
@@ -147,7 +149,7 @@ def _cmd_tessellate(args: argparse.Namespace) -> int:
             args.output,
             sites=args.sites,
             isotropy=args.isotropy,
-            seed=args.seed,
+            seed=0 if args.seed is None else args.seed,
             size_mm=args.size,
             up=args.up,
             progress=progress,
@@ -234,9 +236,10 @@ def _beams_options(p: argparse.ArgumentParser, *, thickness: bool = True) -> Non
     p.add_argument(
         "--min-length",
         type=_number,
-        default=30.0,
+        default=None,
         metavar="MM",
-        help="shortest offset edge, mm (default 30)",
+        help="shortest offset edge, mm (default: the beam height, --height; shorter "
+        "beams leave too little between their joint cylinders for the tie holes)",
     )
     p.add_argument(
         "--min-joint-angle",
@@ -386,6 +389,14 @@ def _parts_options(p, materials, default, methods, policies, *, job=False) -> No
         "filler's usual allowance (about 4 s for 500 parts); 2 tries twice as many. "
         "The same input and effort always give the same layout (default 1)",
     )
+    p.add_argument(
+        "--keep-grain",
+        action="store_true",
+        default=None,
+        help="nest every part with its length along the sheet's width (turned by 0 or "
+        "180 degrees only), as the face grain runs on most sheets; default: the "
+        "material profile's keep_grain",
+    )
     p.add_argument("--no-disks", action="store_true", help="no support disks")
 
 
@@ -401,6 +412,7 @@ def _cmd_parts(args: argparse.Namespace) -> int:
             up=args.up,
             disks=not args.no_disks,
             nesting_effort=args.nesting_effort,
+            keep_grain=args.keep_grain,
             picture=not args.no_picture,
             progress=progress,
         )
@@ -623,6 +635,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             "nesting": args.nesting,
             "disks": not args.no_disks,
             "nesting_effort": args.nesting_effort,
+            "keep_grain": args.keep_grain,
         },
         paper=args.paper,
         pictures=not args.no_pictures,

@@ -31,6 +31,15 @@ class TopologyError(InvalidInputError):
     """A mesh has the wrong topology: open, non-manifold, several parts, or invalid cells."""
 
 
+class DesignError(InvalidInputError):
+    """A beam design cannot be made into parts.
+
+    A beam that its joint cylinders leave nothing of, or with no room for its tie
+    holes. Another tessellation (``--seed``), longer beams or fewer sites may give a
+    design that can.
+    """
+
+
 class ProfileError(FabkitError, ValueError):
     """A machine or material profile is missing, malformed or out of range."""
 

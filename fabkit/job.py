@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -24,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from fabkit import __version__, pipeline
-from fabkit.errors import InvalidInputError
+from fabkit.errors import DesignError, InvalidInputError
 
 __all__ = [
     "DEFAULT_MATERIALS",
@@ -37,7 +38,13 @@ __all__ = [
 ]
 
 STAGES = ("tessellate", "beams", "parts", "gcode", "booklet")
+
+DESIGN_SEEDS = 3
+"""Tessellation seeds ``run_job`` tries, from the first, when a design's beams cannot
+all be made into parts (:class:`~fabkit.errors.DesignError`) and no seed was given."""
 """The stages in the order they run; ``from_stage`` is one of these."""
+log = logging.getLogger(__name__)
+
 DEFAULT_MATERIALS = {"router": "plywood-6mm", "laser": "plywood-3mm"}
 """The material used for a machine of each kind when none is given."""
 
@@ -202,38 +209,69 @@ def run_job(
         if name not in todo:
             return
         start = time.perf_counter()
-        with progress_for(name) as progress:
-            reports[name] = work(progress)
-        seconds[name] = time.perf_counter() - start
+        try:
+            with progress_for(name) as progress:
+                reports[name] = work(progress)
+        finally:  # a design tried again counts its failed attempts too
+            seconds[name] = seconds.get(name, 0.0) + time.perf_counter() - start
         if on_stage is not None:
-            on_stage(name, seconds[name])
+            on_stage(name, time.perf_counter() - start)
 
-    stage(
-        "tessellate",
-        lambda p: pipeline.tessellate(
-            mesh, job, progress=p, picture=pictures, **dict(tessellate or {})
-        ),
-    )
-    stage(
-        "beams",
-        lambda p: pipeline.beams(
-            job,
-            thickness_mm=mat.thickness,
-            progress=p,
-            picture=pictures,
-            **dict(beams or {}),
-        ),
-    )
-    stage(
-        "parts",
-        lambda p: pipeline.parts(
-            job,
-            material=str(material or mat.name),
-            progress=p,
-            picture=pictures,
-            **dict(parts or {}),
-        ),
-    )
+    # A design whose beams cannot all be made into parts is tessellated again from
+    # the next seed, unless the seed was given (or the tessellation is reused).
+    tess = dict(tessellate or {})
+    fixed_seed = tess.get("seed") is not None or from_stage != "tessellate"
+    first_seed = int(tess.pop("seed", None) or 0)
+    notes: list[str] = []
+    for attempt in range(1 if fixed_seed else DESIGN_SEEDS):
+        seed = first_seed + attempt
+        try:
+            stage(
+                "tessellate",
+                lambda p, seed=seed: pipeline.tessellate(
+                    mesh, job, progress=p, picture=pictures, seed=seed, **tess
+                ),
+            )
+            stage(
+                "beams",
+                lambda p: pipeline.beams(
+                    job,
+                    thickness_mm=mat.thickness,
+                    progress=p,
+                    picture=pictures,
+                    **dict(beams or {}),
+                ),
+            )
+            stage(
+                "parts",
+                lambda p: pipeline.parts(
+                    job,
+                    material=str(material or mat.name),
+                    progress=p,
+                    picture=pictures,
+                    **dict(parts or {}),
+                ),
+            )
+            break
+        except DesignError as err:
+            if fixed_seed:
+                raise DesignError(
+                    f"{err}; or tessellate with another --seed"
+                    if "tessellate" in todo
+                    else f"{err}; or run again with --from tessellate and another "
+                    "--seed"
+                ) from None
+            if attempt == DESIGN_SEEDS - 1:
+                raise DesignError(
+                    f"{err} (the tessellations of seeds {first_seed}-{seed} all gave "
+                    "such a beam)"
+                ) from None
+            note = (
+                f"the design of seed {seed} could not be made into parts ({err}); "
+                f"tessellated again with seed {seed + 1}"
+            )
+            log.warning(note)
+            notes.append(note)
     stage(
         "gcode",
         lambda p: pipeline.gcode(
@@ -248,6 +286,7 @@ def run_job(
     stage("booklet", lambda p: pipeline.booklet(job, paper=paper, progress=p))
     booklet = reports["booklet"]
     summary = job_summary(job, booklet_pages=booklet.pages)
+    summary["warnings"] = notes + summary["warnings"]
     report = write_report(job, summary, seconds=seconds, command=command)
     programs = reports.get("gcode") or []
     return JobReport(

@@ -217,7 +217,7 @@ def beams(
     height_mm: float = 40.0,
     height_tol_mm: float = 2.0,
     heights_mm: tuple[float, ...] = (),
-    min_length_mm: float = 30.0,
+    min_length_mm: float | None = None,
     min_joint_angle_deg: float = 40.0,
     parallel: bool = False,
     normals: str = "polygon",
@@ -252,7 +252,7 @@ def beams(
         height_mm=height_mm,
         height_tol_mm=height_tol_mm,
         heights_mm=tuple(heights_mm),
-        min_length_mm=min_length_mm,
+        min_length_mm=height_mm if min_length_mm is None else min_length_mm,
         min_joint_angle_deg=min_joint_angle_deg,
         parallel=parallel,
         normals=normals,
@@ -316,7 +316,7 @@ def beams(
                     "height_mm": height_mm,
                     "height_tol_mm": height_tol_mm,
                     "heights_mm": list(heights_mm),
-                    "min_length_mm": min_length_mm,
+                    "min_length_mm": options.min_length_mm,
                     "min_joint_angle_deg": min_joint_angle_deg,
                     "parallel": parallel,
                     "normals": normals,
@@ -415,10 +415,14 @@ def parts(
     up: str | None = None,
     disks: bool = True,
     nesting_effort: float = 1.0,
+    keep_grain: bool | None = None,
     picture: bool = True,
     progress: Progress | None = None,
 ) -> PartsReport:
     """Joints, assembly ids, flat parts, nesting and cut plans from ``design.json``.
+
+    ``keep_grain`` (default: the material profile's ``keep_grain``) nests every part
+    with its x axis along the sheet's x axis, turned by 0° or 180° only.
 
     Writes ``parts.json`` and ``sheets/sheet-NN.dxf``, ``.svg`` and ``.png``. The old
     ``parts.json`` and ``sheets/`` are removed first and the new ones appear only when
@@ -474,7 +478,15 @@ def parts(
         )
     sheet = SheetSpec(mat.sheet_width, mat.sheet_height, mat.sheet_margin)
     outlines = {p.id: p.outline for p in part_list}
-    layout = nest(outlines, sheet, mat.spacing, method=nesting, effort=nesting_effort)
+    grain = mat.keep_grain if keep_grain is None else keep_grain
+    layout = nest(
+        outlines,
+        sheet,
+        mat.spacing,
+        method=nesting,
+        effort=nesting_effort,
+        grain=grain,
+    )
     by_id = {p.id: p for p in part_list}
     place = {pl.part: pl for pl in layout.placements}
 
@@ -585,6 +597,7 @@ def parts(
         "up": rounded(up_vec),
         "radius_policy": radius_policy,
         "nesting": nesting,
+        "keep_grain": grain,
         "joints": joints_doc,
         "beams": beams_doc,
         "steps": steps,

@@ -62,6 +62,9 @@ class Layout:
     placements: tuple[Placement, ...]
     n_sheets: int
     method: str
+    grain: bool = False
+    """True when every part keeps its x axis along the sheet's x axis (turned by 0°
+    or 180° only), as ``nest(..., grain=True)`` places them."""
 
     def on_sheet(self, index: int) -> tuple[Placement, ...]:
         """The placements on sheet ``index`` (0-based)."""

@@ -24,6 +24,7 @@ A profile is a TOML file with a schema version and units in the key names::
     label_clearance_mm = 2.0
     disk_margin_mm = 5.0               # support disk beyond its outermost holes
     stock_radii_mm = [8, 10, 12, 15, 20, 25, 30, 40]
+    keep_grain = false                 # true: beams run along the sheet's width only
 
     [router]                           # process = "router" only: the CAM stage's
     tool_diameter_mm = 6.0             # cutting parameters (see profiles/README.md)
@@ -159,6 +160,7 @@ SCHEMA = {
                 float, check=non_negative, required=False, default=5.0
             ),
             "stock_radii_mm": Key("floats", check=positive, required=False, default=()),
+            "keep_grain": Key(bool, required=False, default=False),
         }
     ),
     "router": Section(
@@ -237,6 +239,9 @@ class Material:
     label_clearance: float
     disk_margin: float
     stock_radii: tuple[float, ...]
+    keep_grain: bool = False
+    """Parts keep their x axis (a beam's length) along the sheet's x axis: turned by
+    0° or 180° only when nested."""
     router: RouterCut | None = None
     """Cutting parameters when ``process == "router"``, else None."""
     laser: LaserCut | None = None
@@ -337,6 +342,7 @@ def load_material(name: str | Path) -> Material:
         label_clearance=parts["label_clearance_mm"],
         disk_margin=parts["disk_margin_mm"],
         stock_radii=tuple(sorted(parts["stock_radii_mm"])),
+        keep_grain=parts["keep_grain"],
         router=router,
         laser=laser,
     )

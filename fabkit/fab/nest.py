@@ -40,6 +40,7 @@ Every layout :func:`nest` returns has passed :func:`check_layout`.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import logging
 import math
@@ -181,7 +182,8 @@ def check_layout(layout: Layout, outlines: Mapping[str, np.ndarray]) -> list[str
     Checks that every part of ``outlines`` is placed exactly once and nothing else is,
     on a sheet in ``[0, n_sheets)``; that every placed outline lies inside the usable
     area ``[margin, width - margin] x [margin, height - margin]``; and that any two
-    outlines on one sheet are at least ``layout.spacing`` apart and do not overlap.
+    outlines on one sheet are at least ``layout.spacing`` apart and do not overlap;
+    and, for a ``layout.grain`` layout, that every part is turned by 0° or 180°.
     Distances and bounds are compared within 1e-6 mm.
 
     Parameters
@@ -229,6 +231,12 @@ def check_layout(layout: Layout, outlines: Mapping[str, np.ndarray]) -> list[str
                 f"{sheet.margin:g}..{sheet.height - sheet.margin:g} mm"
             )
         by_sheet.setdefault(p.sheet, []).append((p.part, shapely.Polygon(points)))
+        across = abs((p.angle_deg + 90.0) % 180.0 - 90.0)
+        if layout.grain and across > 1e-6:
+            problems.append(
+                f"part {p.part} on sheet {p.sheet} is turned by {p.angle_deg:g} "
+                "degrees, across the grain (only 0 or 180 keep it)"
+            )
     for index, placed in sorted(by_sheet.items()):
         problems += _clearance_problems(index, placed, layout.spacing)
     return problems
@@ -611,15 +619,17 @@ def _units_down(mm: float) -> int:
     return math.floor(mm * _UNITS_PER_MM + 1e-6)
 
 
-def _pack_paper(sizes: np.ndarray, bin_size: tuple[int, int]) -> _Packing | None:
+def _pack_paper(
+    sizes: np.ndarray, bin_size: tuple[int, int], turns: bool = True
+) -> _Packing | None:
     """The paper's FIFO guillotine heuristic (§6.2, Fig. 10) on integer boxes.
 
     A FIFO queue of free rectangles starts with the whole sheet. The largest unplaced
     box that fits the rectangle taken from the queue goes to its corner (turned by 90°
-    only if it fits only that way); the rest of the rectangle is split in two, keeping
-    the largest rectangle that can be built (config b of Fig. 10 if the strip beside
-    the box is larger than the strip above it, else config c), and both pieces are
-    queued. An empty queue starts a new sheet.
+    only if it fits only that way, and only if ``turns``); the rest of the rectangle is
+    split in two, keeping the largest rectangle that can be built (config b of Fig. 10
+    if the strip beside the box is larger than the strip above it, else config c), and
+    both pieces are queued. An empty queue starts a new sheet.
     """
     n = len(sizes)
     w, h = sizes[:, 0], sizes[:, 1]
@@ -636,7 +646,7 @@ def _pack_paper(sizes: np.ndarray, bin_size: tuple[int, int]) -> _Packing | None
         while queue:
             rx, ry, rw, rh = queue.popleft()
             straight = free & (ws <= rw) & (hs <= rh)
-            sideways = free & (hs <= rw) & (ws <= rh)
+            sideways = free & (hs <= rw) & (ws <= rh) & turns
             fits = straight | sideways
             if not fits.any():
                 continue
@@ -666,8 +676,11 @@ def _pack_rectpack(
     bin_algo: int,
     sort_algo: Callable,
     order: np.ndarray | None = None,
+    turns: bool = True,
 ) -> _Packing | None:
     """Pack integer boxes with rectpack (offline, unlimited sheets).
+
+    Boxes are turned by 90° where that helps, if ``turns``.
 
     None if it dropped any box: rectpack silently leaves out rectangles that fit
     nowhere.
@@ -677,7 +690,7 @@ def _pack_rectpack(
         bin_algo=bin_algo,
         pack_algo=pack_algo,
         sort_algo=rectpack.SORT_NONE if order is not None else sort_algo,
-        rotation=True,
+        rotation=turns,
     )
     packer.add_bin(bin_size[0], bin_size[1], count=float("inf"))
     for k in order if order is not None else range(len(sizes)):
@@ -718,21 +731,26 @@ def _checked_outlines(outlines: Mapping[str, np.ndarray]) -> dict[str, np.ndarra
     return checked
 
 
-def _fits(item: _Item, bin_size, sizes_of) -> bool:
-    return len(_misfits([item], bin_size, sizes_of([item]))) == 0
+def _fits(item: _Item, bin_size, sizes_of, turns: bool = True) -> bool:
+    return len(_misfits([item], bin_size, sizes_of([item]), turns)) == 0
 
 
-def _misfits(items: Sequence[_Item], bin_size, sizes) -> np.ndarray:
-    """Indices of the items that fit no sheet in any 90° turn."""
+def _misfits(items: Sequence[_Item], bin_size, sizes, turns: bool = True) -> np.ndarray:
+    """Indices of the items that fit no sheet as they are or (if ``turns``) by 90°."""
     bw, bh = bin_size
     w, h = sizes[:, 0], sizes[:, 1]
-    return np.nonzero(~(((w <= bw) & (h <= bh)) | ((h <= bw) & (w <= bh))))[0]
+    fit = (w <= bw) & (h <= bh)
+    if turns:
+        fit |= (h <= bw) & (w <= bh)
+    return np.nonzero(~fit)[0]
 
 
-def _check_fit(items: Sequence[_Item], sheet: SheetSpec, bin_size, sizes) -> None:
-    """Raise NestingError naming every part that fits no sheet in any 90° turn."""
+def _check_fit(
+    items: Sequence[_Item], sheet: SheetSpec, bin_size, sizes, turns: bool = True
+) -> None:
+    """Raise NestingError naming every part that fits no sheet in any turn allowed."""
     bad = np.zeros(len(items), bool)
-    bad[_misfits(items, bin_size, sizes)] = True
+    bad[_misfits(items, bin_size, sizes, turns)] = True
     if not bad.any():
         return
     usable_w, usable_h = sheet.width - 2 * sheet.margin, sheet.height - 2 * sheet.margin
@@ -742,10 +760,14 @@ def _check_fit(items: Sequence[_Item], sheet: SheetSpec, bin_size, sizes) -> Non
         for k in np.nonzero(bad)[0][:5]
     )
     more = f" and {len(ids) - 5} more" if len(ids) > 5 else ""
+    how = "in any turn tried" if turns else "along the grain (x along the sheet's x)"
+    fix = (
+        "" if turns else "; a larger sheet or a material without keep_grain takes them"
+    )
     raise NestingError(
-        f"{len(ids)} part(s) fit no sheet in any turn tried: {sizes_mm}{more}; the usable "
+        f"{len(ids)} part(s) fit no sheet {how}: {sizes_mm}{more}; the usable "
         f"sheet area is {usable_w:g} x {usable_h:g} mm ({sheet.width:g} x "
-        f"{sheet.height:g} mm sheet, margin {sheet.margin:g} mm)",
+        f"{sheet.height:g} mm sheet, margin {sheet.margin:g} mm){fix}",
         ids,
     )
 
@@ -782,26 +804,32 @@ def _layout(
     return Layout(sheet, spacing, tuple(placements), packing.n_sheets, method)
 
 
-def _candidates(levels: list[list[_Item]], bin_size: tuple[int, int], seed: int):
+def _candidates(
+    levels: list[list[_Item]], bin_size: tuple[int, int], seed: int, turns: bool
+):
     """(level, packer) in the order ``default`` tries them.
 
     The paper's heuristic and plain MaxRects on the single boxes first (these always
     run), then every fixed configuration on every merged level, then randomised
     orders, then Global, then the rest of :data:`_FULL_GRID`: at most 485 in all
     (five levels), so ``effort`` 7 tries every one. ``nest`` takes the first
-    ``round(effort * CANDIDATES)``, so more effort only adds candidates.
+    ``round(effort * CANDIDATES)``, so more effort only adds candidates. Boxes are
+    turned by 90° only if ``turns``.
     """
 
     def fixed(pack_algo, bin_algo, sort_algo):
         return lambda sizes: _pack_rectpack(
-            sizes, bin_size, pack_algo, bin_algo, sort_algo
+            sizes, bin_size, pack_algo, bin_algo, sort_algo, turns=turns
         )
 
-    yield 0, lambda sizes: _pack_paper(sizes, bin_size)
+    def paper(sizes):
+        return _pack_paper(sizes, bin_size, turns)
+
+    yield 0, paper
     yield 0, fixed(*_RECT_CONFIGS[0])
     merged = range(1, len(levels))
     for level in merged:
-        yield level, lambda sizes: _pack_paper(sizes, bin_size)
+        yield level, paper
         for config in _RECT_CONFIGS:
             yield level, fixed(*config)
     rng = np.random.default_rng(seed)
@@ -813,7 +841,7 @@ def _candidates(levels: list[list[_Item]], bin_size: tuple[int, int], seed: int)
         def packer(sizes, noise=noise, pack_algo=pack_algo):
             order = np.argsort(-(sizes[:, 0] * sizes[:, 1]) * noise, kind="stable")
             return _pack_rectpack(
-                sizes, bin_size, pack_algo, rectpack.PackingBin.BFF, None, order
+                sizes, bin_size, pack_algo, rectpack.PackingBin.BFF, None, order, turns
             )
 
         yield level, packer
@@ -869,6 +897,7 @@ def nest(
     *,
     effort: float = 1.0,
     seed: int = 0,
+    grain: bool = False,
 ) -> Layout:
     """Place every part once on as few sheets as possible.
 
@@ -895,6 +924,12 @@ def nest(
         has to work. Ignored by ``paper`` and ``maxrects``.
     seed : int
         Seed of the randomised orderings ``default`` tries.
+    grain : bool
+        Keep every part's x axis along the sheet's x axis: parts are turned by 0° or
+        180° only (a beam's x axis is its length, so its length runs along the face
+        grain of a sheet whose grain runs along its width). Without it, parts are
+        turned by any multiple of 90°, and ``default`` first turns each one to its
+        flattest box.
 
     Returns
     -------
@@ -904,7 +939,7 @@ def nest(
     Raises
     ------
     NestingError
-        A part fits on no sheet in any 90° turn; ``part_ids`` names them all.
+        A part fits on no sheet in any turn allowed; ``part_ids`` names them all.
     InvalidInputError
         Bad outline arrays, negative spacing, an unknown method or an effort that
         is not a number > 0.
@@ -944,9 +979,10 @@ def nest(
         return _units_up(dims + spacing)
 
     # default: every part first turned to its lowest box, unless only the part as
-    # given fits a sheet
+    # given fits a sheet (or the grain forbids the turn)
+    turns = not grain
     pre_turn = dict.fromkeys(parts, 0.0)
-    if method == "default":
+    if method == "default" and turns:
         for n, (pid, outline) in enumerate(parts.items()):
             angle = _flattest_turn(outline)
             flat = _single(pid, _turned(outline, angle))
@@ -957,10 +993,10 @@ def nest(
                 pre_turn[pid] = angle
                 singles[n] = flat
     single_sizes = sizes_of(singles)
-    _check_fit(singles, sheet, bin_size, single_sizes)
+    _check_fit(singles, sheet, bin_size, single_sizes, turns)
 
     if method == "paper":
-        packing = _pack_paper(single_sizes, bin_size)
+        packing = _pack_paper(single_sizes, bin_size, turns)
         best = (singles, single_sizes, packing)
     elif method == "maxrects":
         packing = _pack_rectpack(
@@ -969,15 +1005,17 @@ def nest(
             rectpack.MaxRectsBssf,
             rectpack.PackingBin.BFF,
             rectpack.SORT_AREA,
+            turns=turns,
         )
         best = (singles, single_sizes, packing)
     else:
         n_candidates = max(2, round(effort * CANDIDATES))
-        best = _best_default(singles, bin_size, spacing, seed, n_candidates)
+        best = _best_default(singles, bin_size, spacing, seed, n_candidates, turns)
     items, sizes, packing = best
     if packing is None:  # every part fits a sheet, so the packers never drop one
         raise AssertionError("nest: the packer left parts out")
     layout = _layout(items, sizes, packing, sheet, spacing, method, pre_turn)
+    layout = dataclasses.replace(layout, grain=grain)
     if method == "default":
         layout = _empty_last_sheets(layout, parts, effort * FILL_WORK)
     problems = check_layout(layout, parts)
@@ -1038,12 +1076,12 @@ def _empty_last_sheets(
     For every part of the last sheet, largest first, each earlier sheet's free region
     (the usable area minus every placed part grown by the spacing, with mitred corners,
     which only adds to what is kept clear) is searched for a position: the part, turned
-    by 0, 90, 180 or 270 degrees, with one of its corners on a corner of the free
-    region, entirely inside it. If every part of the last sheet finds a place, the
-    sheet goes and the next last sheet is tried; otherwise the layout is kept as it was
-    from that sheet on. The search may spend ``work_units`` (see :data:`FILL_WORK`);
-    when they run out, the sheet being emptied stays, so the result depends on the
-    count alone, never on the time taken.
+    by 0, 90, 180 or 270 degrees (0 or 180 on a ``grain`` layout), with one of its
+    corners on a corner of the free region, entirely inside it. If every part of the
+    last sheet finds a place, the sheet goes and the next last sheet is tried;
+    otherwise the layout is kept as it was from that sheet on. The search may spend
+    ``work_units`` (see :data:`FILL_WORK`); when they run out, the sheet being emptied
+    stays, so the result depends on the count alone, never on the time taken.
     """
     sheet, spacing = layout.sheet, layout.spacing
     usable = shapely.box(
@@ -1055,6 +1093,7 @@ def _empty_last_sheets(
     placements = list(layout.placements)
     n_sheets = layout.n_sheets
     work = _Work(work_units)
+    angles = (0, 180) if layout.grain else (0, 90, 180, 270)
     last_area = sum(
         polygon_area(outlines[p.part]) for p in placements if p.sheet == n_sheets - 1
     )
@@ -1076,7 +1115,9 @@ def _empty_last_sheets(
         for _attempt in range(FILL_ATTEMPTS):  # the part that failed goes first next
             members = {k: list(v) for k, v in start.items()}
             for n, pl in enumerate(last):
-                if not _place_or_eject(pl, members, outlines, usable, spacing, work):
+                if not _place_or_eject(
+                    pl, members, outlines, usable, spacing, work, angles
+                ):
                     last.insert(0, last.pop(n))
                     break
             else:
@@ -1096,10 +1137,12 @@ def _empty_last_sheets(
     log.debug("nest: the gap filler spent %d work units", work.spent)
     if n_sheets == layout.n_sheets:
         return layout
-    return Layout(sheet, spacing, tuple(placements), n_sheets, layout.method)
+    return dataclasses.replace(layout, placements=tuple(placements), n_sheets=n_sheets)
 
 
-def _place_or_eject(pl, members, outlines, usable, spacing, work) -> bool:
+def _place_or_eject(
+    pl, members, outlines, usable, spacing, work, angles=(0, 90, 180, 270)
+) -> bool:
     """Put part ``pl`` into a gap of some sheet in ``members``; True if it found one.
 
     Where it fits nowhere as things are, one smaller part of a sheet may make room:
@@ -1120,6 +1163,7 @@ def _place_or_eject(pl, members, outlines, usable, spacing, work) -> bool:
         spacing,
         len(sheets),
         work,
+        angles,
     )
     if spot is not None:
         k = sheets[spot[0]]
@@ -1137,7 +1181,9 @@ def _place_or_eject(pl, members, outlines, usable, spacing, work) -> bool:
         for n in smaller[:EJECT_TRIES]:
             if work.exhausted:
                 return False
-            here = _find_spot(outline, {0: polys(k, n)}, usable, spacing, 1, work)
+            here = _find_spot(
+                outline, {0: polys(k, n)}, usable, spacing, 1, work, angles
+            )
             if here is None:
                 continue
             new = Placement(pl.part, k, here[1], here[2], here[3])
@@ -1148,7 +1194,7 @@ def _place_or_eject(pl, members, outlines, usable, spacing, work) -> bool:
                 for m, kk in enumerate(sheets)
             }
             there = _find_spot(
-                outlines[q.part], trial, usable, spacing, len(sheets), work
+                outlines[q.part], trial, usable, spacing, len(sheets), work, angles
             )
             if there is None:
                 continue
@@ -1222,14 +1268,20 @@ def _slide(poly, others, axis, room, spacing) -> float:
     return good
 
 
-def _find_spot(outline, shapes, usable, spacing, n_sheets, work):
+def _find_spot(
+    outline, shapes, usable, spacing, n_sheets, work, angles=(0, 90, 180, 270)
+):
     """(sheet, angle, x, y) where ``outline`` fits clear of ``shapes``, or None.
 
-    Spends ``work`` (a :class:`_Work`): :data:`FREE_REGION_WORK` per free region and
-    1 per containment test; None as soon as it runs out.
-    """
-    from shapely.prepared import prep
+    The part is turned by one of ``angles``.
 
+    Spends ``work`` (a :class:`_Work`): :data:`FREE_REGION_WORK` per free region and
+    1 per containment test; None as soon as it runs out. The candidates are every
+    corner of the part put on every corner of the free region, in that order, and the
+    first that fits wins; only the pieces of the free region that can hold the part
+    (by area and by box) are tried. The tests run in vectorised batches, but the work
+    counted and the spot found are those of trying one candidate after the other.
+    """
     area = polygon_area(outline)
     for k in range(n_sheets):
         placed = shapes[k]
@@ -1244,32 +1296,50 @@ def _find_spot(outline, shapes, usable, spacing, n_sheets, work):
         free = usable.difference(blocked)
         if free.is_empty:
             continue
-        inside = prep(free)
-        corners = [
-            np.asarray(ring.coords)[:-1]
-            for geom in getattr(free, "geoms", [free])
-            for ring in (geom.exterior, *geom.interiors)
-        ]
-        corners = np.concatenate(corners) if corners else np.zeros((0, 2))
-        for angle in (0, 90, 180, 270):
+        shapely.prepare(free)
+        pieces = [g for g in getattr(free, "geoms", [free]) if g.area >= area]
+        for angle in angles:
             turned = _rotate(outline, angle)
-            for corner in turned:
-                for spot in corners:
-                    if not work.spend(1):
-                        return None
-                    shift = spot - corner
-                    if inside.contains(shapely.Polygon(turned + shift)):
-                        return k, float(angle), float(shift[0]), float(shift[1])
+            size = np.ptp(turned, axis=0) - 1e-9
+            rings = [
+                np.asarray(ring.coords)[:-1]
+                for g in pieces
+                if g.bounds[2] - g.bounds[0] >= size[0]
+                and g.bounds[3] - g.bounds[1] >= size[1]
+                for ring in (g.exterior, *g.interiors)
+            ]
+            if not rings:
+                continue
+            corners = np.concatenate(rings)
+            shifts = (corners[None, :, :] - turned[:, None, :]).reshape(-1, 2)
+            for start in range(0, len(shifts), _SPOT_BATCH):
+                batch = shifts[start : start + _SPOT_BATCH]
+                allowed = len(batch) if work.left >= len(batch) else int(work.left)
+                tried = batch[:allowed]
+                candidates = shapely.polygons(turned[None, :, :] + tried[:, None, :])
+                hits = np.flatnonzero(shapely.contains(free, candidates))
+                if hits.size:
+                    work.spend(int(hits[0]) + 1)
+                    x, y = tried[int(hits[0])]
+                    return k, float(angle), float(x), float(y)
+                work.spend(allowed)
+                if allowed < len(batch):  # the next test is one unit short
+                    work.spend(1)
+                    return None
     return None
 
 
-def _best_default(singles, bin_size, spacing, seed, n_candidates):
+_SPOT_BATCH = 512
+"""Candidate spots :func:`_find_spot` tests with one vectorised shapely call."""
+
+
+def _best_default(singles, bin_size, spacing, seed, n_candidates, turns):
     """The best (items, sizes, packing) of the first ``n_candidates`` candidates."""
     bw, bh = bin_size
 
     def fits(w: float, h: float) -> bool:
         a, b = _units_up(np.array([w, h]) + spacing)
-        return bool((a <= bw and b <= bh) or (b <= bw and a <= bh))
+        return bool((a <= bw and b <= bh) or (turns and b <= bw and a <= bh))
 
     usable = (bw / _UNITS_PER_MM - spacing, bh / _UNITS_PER_MM - spacing)
     levels = [singles]
@@ -1287,7 +1357,7 @@ def _best_default(singles, bin_size, spacing, seed, n_candidates):
     ]
     areas = [np.array([i.area for i in it]) for it in levels]
     best, best_score = None, None
-    candidates = _candidates(levels, bin_size, seed)
+    candidates = _candidates(levels, bin_size, seed, turns)
     for count, (level, packer) in enumerate(itertools.islice(candidates, n_candidates)):
         packing = packer(sizes[level])
         if packing is None:

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fabkit.errors import InvalidInputError
+from fabkit.errors import DesignError, InvalidInputError
 from fabkit.fab.labels import place_label
 from fabkit.fab.material import Material
 from fabkit.fab.part import Hole, Part, signed_area
@@ -56,8 +56,9 @@ def make_parts(
     Raises
     ------
     InvalidInputError
-        When a beam is too short for its two tie holes, or a part is too small for its
-        label at the profile's smallest cap height; the message names the part.
+        When a part is too small for its label at the profile's smallest cap height;
+        :class:`DesignError` (a kind of InvalidInputError) when a beam has no room for
+        its two tie holes or its trimmed ends cross. The message names the part.
     """
     jid, bid = order.joint_id, order.beam_id
     parts: list[Part] = []
@@ -108,7 +109,7 @@ def _beam_part(s: Structure, e: int, jid: dict, name: str, m: Material):
             twisted = twisted != (k == 1)
             break
     else:
-        raise InvalidInputError(
+        raise DesignError(
             f"{name} ({jid[i]}-{jid[j]}): its two trimmed ends cross (the joint "
             "cylinders at its ends overlap within the beam), so it cannot be cut; use a "
             "larger --min-length in fabkit beams or fewer --sites"
@@ -117,7 +118,7 @@ def _beam_part(s: Structure, e: int, jid: dict, name: str, m: Material):
     length = np.linalg.norm(mid_j - mid_i)
     ends = _tie_holes(outline, mid_i, mid_j, m)
     if ends is None:
-        raise InvalidInputError(
+        raise DesignError(
             f"{name} ({jid[i]}-{jid[j]}) is {length:.1f} mm long between its joint "
             f"cylinders: no room for two {m.tie_hole_diameter:g} mm tie holes; use a "
             "larger --min-length in fabkit beams, fewer --sites or smaller holes"

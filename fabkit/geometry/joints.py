@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fabkit.errors import InvalidInputError
+from fabkit.errors import DesignError, InvalidInputError
 
 __all__ = [
     "RADIUS_POLICIES",
@@ -143,8 +143,8 @@ def structure(
     Raises
     ------
     InvalidInputError
-        When a stock radius is too small for a joint, or the cylinders at a beam's two
-        ends leave nothing of the beam.
+        When a stock radius is too small for a joint; :class:`DesignError` (a kind of
+        InvalidInputError) when the cylinders at a beam's two ends leave nothing of it.
     """
     v_minus = np.asarray(v_minus, float)
     v_plus = np.asarray(v_plus, float)
@@ -201,7 +201,7 @@ def structure(
     if len(gone):
         e = int(gone[0])
         v = int(i[e]) if radius[i[e]] >= radius[j[e]] else int(j[e])
-        raise InvalidInputError(
+        raise DesignError(
             f"{bn[e]} ({jn[int(i[e])]}-{jn[int(j[e])]}): the joint cylinders at its "
             f"ends (r = {radius[i[e]]:.3g} and {radius[j[e]]:.3g} mm) leave nothing of "
             f"it ({len(gone)} beams in all); seen along its normal edge, two beams at "

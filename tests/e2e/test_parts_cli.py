@@ -165,3 +165,28 @@ def test_up_axis_with_a_minus_sign_and_other_policies(job, capsys):
     )
     out = capsys.readouterr().out
     assert "lower bound" in out
+
+
+def test_keep_grain_lays_every_part_along_the_sheet(job, capsys):
+    argv = [
+        "parts",
+        str(job),
+        "--keep-grain",
+        "--no-picture",
+        "--nesting-effort",
+        "0.5",
+    ]
+    assert main(argv) == 0
+    doc = json.loads((job / "parts.json").read_text())
+    assert doc["keep_grain"] is True
+    angles = [p["placement"]["angle_deg"] for p in doc["parts"]]
+    assert angles
+    assert all(abs((a + 90.0) % 180.0 - 90.0) < 1e-9 for a in angles)
+    # the default lays beams on their flattest side, which turns some of them
+    argv.remove("--keep-grain")
+    assert main(argv) == 0
+    doc = json.loads((job / "parts.json").read_text())
+    assert doc["keep_grain"] is False
+    angles = [p["placement"]["angle_deg"] for p in doc["parts"]]
+    assert any(abs((a + 90.0) % 180.0 - 90.0) > 1e-6 for a in angles)
+    capsys.readouterr()

@@ -234,3 +234,72 @@ def test_a_broken_reused_file_is_one_line_naming_the_stage(job, tmp_path, capsys
     err = capsys.readouterr().err
     assert "design.json" in err
     assert len(err.strip().splitlines()) == 1
+
+
+def _seeds_tried(monkeypatch):
+    from fabkit import pipeline
+
+    seeds = []
+    real = pipeline.tessellate
+
+    def spy(*args, **kwargs):
+        seeds.append(kwargs["seed"])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "tessellate", spy)
+    return seeds
+
+
+def test_a_design_that_cannot_be_cut_is_tessellated_again(
+    monkeypatch, tmp_path, capsys
+):
+    from fabkit import pipeline
+    from fabkit.errors import DesignError
+
+    seeds = _seeds_tried(monkeypatch)
+    real_parts = pipeline.parts
+    calls = []
+
+    def parts_failing_once(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise DesignError("B7 (J3-J5): no room for two tie holes (on purpose)")
+        return real_parts(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "parts", parts_failing_once)
+    out = tmp_path / "retry"
+    assert main(["run", "-o", str(out), "--sites", "30", "--no-pictures"]) == 0
+    assert seeds == [0, 1]
+    design = json.loads((out / "design.json").read_text())
+    assert design["tessellation"]["seed"] == 1  # the design that was cut
+    captured = capsys.readouterr()
+    assert "seed 0 could not be made into parts" in captured.out  # summary warning
+    report = (out / "report.md").read_text()
+    assert "tessellated again with seed 1" in report
+
+
+def test_a_design_that_never_can_be_cut_names_the_seeds_tried(
+    monkeypatch, tmp_path, capsys
+):
+    from fabkit import pipeline
+    from fabkit.errors import DesignError
+
+    seeds = _seeds_tried(monkeypatch)
+
+    def never(*args, **kwargs):
+        raise DesignError("B7 (J3-J5): no room for two tie holes (on purpose)")
+
+    monkeypatch.setattr(pipeline, "parts", never)
+    out = tmp_path / "never"
+    argv = ["run", "-o", str(out), "--sites", "30", "--no-pictures"]
+    assert main(argv) == 1
+    assert seeds == [0, 1, 2]
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].endswith("(the tessellations of seeds 0-2 all gave such a beam)")
+    assert not (out / "report.md").exists()
+    assert not (out / "parts.json").exists()
+    # a seed given on the command line is kept: one try, and the hint names --seed
+    seeds.clear()
+    assert main([*argv, "--seed", "5"]) == 1
+    assert seeds == [5]
+    assert "or tessellate with another --seed" in capsys.readouterr().err

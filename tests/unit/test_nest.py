@@ -415,3 +415,79 @@ def test_default_never_needs_more_bins_than_any_maxrects_configuration(boxes):
     layout = nest(parts, SheetSpec(40.0, 40.0, 0.0), 0.0, effort=7.0)
     assert check_layout(layout, parts) == []
     assert layout.n_sheets <= best
+
+
+# --- keep_grain: parts turned by 0° or 180° only -------------------------------------
+
+
+def _across(layout):
+    """Placements whose x axis does not run along the sheet's x axis."""
+    return [p for p in layout.placements if abs((p.angle_deg + 90) % 180 - 90) > 1e-9]
+
+
+@pytest.mark.parametrize("method", ["paper", "maxrects", "default"])
+def test_grain_keeps_every_part_along_the_sheet(parts, method):
+    layout = nest(parts, SHEET, 6.0, method=method, grain=True)
+    assert layout.grain
+    assert check_layout(layout, parts) == []
+    assert _across(layout) == []
+    # without the grain the same parts are turned freely (the default lays beams flat)
+    free = nest(parts, SHEET, 6.0, method=method)
+    assert not free.grain
+    if method != "paper":
+        assert _across(free)
+
+
+def test_a_part_that_fits_only_across_the_grain_is_named():
+    sheet = SheetSpec(320.0, 600.0, 10.0)  # usable 300 x 580: B1 fits turned only
+    parts = {"B1": trapezoid(500.0, 100.0), "B2": trapezoid(80.0, 40.0)}
+    assert nest(parts, sheet, 6.0).n_sheets == 1
+    for method in ("paper", "maxrects", "default"):
+        with pytest.raises(NestingError) as err:
+            nest(parts, sheet, 6.0, method=method, grain=True)
+        assert err.value.part_ids == ("B1",)
+        assert "along the grain" in str(err.value)
+        assert "\n" not in str(err.value)
+
+
+def test_check_layout_finds_a_part_across_the_grain():
+    parts = {"B1": trapezoid(100.0, 40.0)}
+    turned = Placement("B1", 0, 90.0, 100.0, 20.0)
+    free = Layout(SHEET, 6.0, (turned,), 1, "default")
+    assert check_layout(free, parts) == []
+    grain = Layout(SHEET, 6.0, (turned,), 1, "default", grain=True)
+    assert check_layout(grain, parts) == [
+        "part B1 on sheet 0 is turned by 90 degrees, across the grain "
+        "(only 0 or 180 keep it)"
+    ]
+    flipped = Placement("B1", 0, 180.0, 200.0, 60.0)
+    assert check_layout(Layout(SHEET, 6.0, (flipped,), 1, "x", grain=True), parts) == []
+
+
+def test_a_gap_that_takes_a_part_only_turned_is_left_with_the_grain():
+    # four 150 x 20 bars leave a 48 x 100 strip beside them and a 12 mm strip above:
+    # the 90 x 30 plate fits there turned by 90°, but along the grain only on a
+    # second sheet
+    sheet = SheetSpec(220.0, 120.0, 10.0)  # usable 200 x 100
+    parts = {f"L{k}": trapezoid(150.0, 20.0) for k in range(4)}
+    parts["S"] = trapezoid(90.0, 30.0)
+    free = nest(parts, sheet, 2.0)
+    assert free.n_sheets == 1
+    assert {p.part: p.angle_deg for p in free.placements}["S"] in (90.0, 270.0)
+    kept = nest(parts, sheet, 2.0, grain=True)
+    assert check_layout(kept, parts) == []
+    assert _across(kept) == []
+    assert kept.n_sheets == 2
+
+
+@settings(max_examples=20, deadline=None)
+@given(parts=part_sets(), spacing=st.floats(0.0, 8.0), seed=st.integers(0, 3))
+def test_random_sets_nest_validly_along_the_grain(parts, spacing, seed):
+    sheet = SheetSpec(1200.0, 900.0, 8.0)  # every random part fits unturned
+    paper = nest(parts, sheet, spacing, method="paper", grain=True)
+    default = nest(parts, sheet, spacing, effort=0.25, seed=seed, grain=True)
+    for layout in (paper, default):
+        assert check_layout(layout, parts) == []
+        assert _across(layout) == []
+        assert len(layout.placements) == len(parts)
+    assert default.n_sheets <= paper.n_sheets

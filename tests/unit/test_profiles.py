@@ -147,6 +147,11 @@ def test_a_profile_by_path(tmp_path):
     assert m.router.tab_count == 4
     assert m.router.climb is False
     assert m.laser is None
+    assert m.keep_grain is False  # optional, off unless the profile says so
+    path.write_text(
+        GOOD.replace("spacing_mm = 8\n", "spacing_mm = 8\nkeep_grain = true\n")
+    )
+    assert load_material(path).keep_grain is True
 
 
 def test_a_laser_profile_by_path(tmp_path):
@@ -447,6 +452,11 @@ def test_every_router_key_is_required(tmp_path, key):
             "expected at most label_cap_height_mm",
         ),
         ("width_mm = 600", "width_mm = 600 mm", "not valid TOML"),
+        (
+            "spacing_mm = 8\n",
+            'spacing_mm = 8\nkeep_grain = "yes"\n',
+            r"\[parts\] keep_grain = 'yes'",
+        ),
     ],
 )
 def test_mistakes_are_one_clear_line(tmp_path, old, new, message):
