@@ -1218,21 +1218,35 @@ def _compacted(placements, outlines, sheet, spacing, n_sheets, passes=2):
 
     Each part moves by the largest shift (bisection to 0.05 mm) at which it stays
     inside the margin and ``spacing`` clear of every other part on its sheet, so the
-    free space gathers at the top and the right, where whole parts fit.
+    free space gathers at the top and the right, where whole parts fit. Only the parts
+    whose boxes come within ``spacing`` of the box swept by the move are tested: the
+    others cannot be reached.
     """
     out = list(placements)
+    reach = spacing + 1e-6
     for k in range(n_sheets):
         index = [n for n, pl in enumerate(out) if pl.sheet == k]
         polys = [shapely.Polygon(out[n].apply(outlines[out[n].part])) for n in index]
+        boxes = np.array([p.bounds for p in polys]).reshape(-1, 4)
         for _ in range(passes):
             for axis in (0, 1):
                 for a in np.argsort([p.bounds[axis] for p in polys]):
-                    others = [polys[b] for b in range(len(polys)) if b != a]
                     room = polys[a].bounds[axis] - sheet.margin
+                    swept = boxes[a].copy()
+                    swept[axis] -= room
+                    near = (
+                        (boxes[:, 2] >= swept[0] - reach)
+                        & (boxes[:, 0] <= swept[2] + reach)
+                        & (boxes[:, 3] >= swept[1] - reach)
+                        & (boxes[:, 1] <= swept[3] + reach)
+                    )
+                    near[a] = False
+                    others = [polys[b] for b in np.flatnonzero(near)]
                     step = _slide(polys[a], others, axis, room, spacing)
                     if step > 0:
                         shift = (-step, 0.0) if axis == 0 else (0.0, -step)
                         polys[a] = shapely.affinity.translate(polys[a], *shift)
+                        boxes[a] = polys[a].bounds
                         pl = out[index[a]]
                         out[index[a]] = Placement(
                             pl.part,
