@@ -811,8 +811,9 @@ def _candidates(
 
     The paper's heuristic and plain MaxRects on the single boxes first (these always
     run), then every fixed configuration on every merged level, then randomised
-    orders, then Global, then the rest of :data:`_FULL_GRID`: at most 485 in all
-    (five levels), so ``effort`` 7 tries every one. ``nest`` takes the first
+    orders, then Global, then the rest of :data:`_FULL_GRID`, then Global selection
+    with each MaxRects heuristic on the single boxes: at most 489 in all (five
+    levels), so ``effort`` 7 tries every one. ``nest`` takes the first
     ``round(effort * CANDIDATES)``, so more effort only adds candidates. Boxes are
     turned by 90° only if ``turns``.
     """
@@ -860,16 +861,21 @@ def _candidates(
         for config in _FULL_GRID:
             if level > 0 or config not in tried:
                 yield level, fixed(*config)
+    # and rectpack's Global selection (one sheet at a time) on the single parts
+    for pack_algo in _PACK_ALGOS:
+        yield 0, fixed(pack_algo, rectpack.PackingBin.Global, rectpack.SORT_AREA)
 
+
+_PACK_ALGOS = (
+    rectpack.MaxRectsBssf,
+    rectpack.MaxRectsBaf,
+    rectpack.MaxRectsBlsf,
+    rectpack.MaxRectsBl,
+)
 
 _FULL_GRID = tuple(
     (pack, select, sort)
-    for pack in (
-        rectpack.MaxRectsBssf,
-        rectpack.MaxRectsBaf,
-        rectpack.MaxRectsBlsf,
-        rectpack.MaxRectsBl,
-    )
+    for pack in _PACK_ALGOS
     for select in (
         rectpack.PackingBin.BNF,
         rectpack.PackingBin.BFF,
