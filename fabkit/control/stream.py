@@ -15,6 +15,7 @@ preamble. ``fabkit send`` consumes this module; the lines themselves are read wi
 from __future__ import annotations
 
 import collections
+import itertools
 import logging
 import time
 from collections.abc import Callable
@@ -548,7 +549,8 @@ class Streamer:
     each ``ok`` or ``error:N`` acknowledges the oldest block in flight. ``$`` lines are
     sent alone (send-response): GRBL stops reading while it writes its EEPROM. Push
     messages (``ALARM:N`` included) acknowledge nothing. The status is polled with
-    ``?`` every :data:`STATUS_PERIOD_S`. Run :func:`preflight` first.
+    ``?`` every :data:`STATUS_PERIOD_S`. Run :func:`preflight` first. The stream ends
+    when the controller, every line answered, reports Idle: the machine has stopped.
 
     On ``error:N`` the streamer stops sending, holds the machine, waits for the hold
     to complete and soft-resets the controller, so that the blocks it still held do
@@ -627,6 +629,10 @@ class Streamer:
         self._estimate = [estimates.get(b.number, 0.0) for b in blocks]
         self._estimate_total = sum(self._estimate) if estimates else None
         self._estimate_done = 0.0
+        # the estimates of the last motion blocks answered, newest last: those still in
+        # the controller's planner are not done yet (see _progress)
+        self._answered_moves: collections.deque[float] = collections.deque(maxlen=64)
+        self._planner_blocks = 0  # the most free planner blocks seen (Bf): its size
         self._in_flight: collections.deque[tuple[int, _Block]] = collections.deque()
         self._bytes = 0
         self._sent = 0
@@ -703,6 +709,7 @@ class Streamer:
                     self._step()
                 self._send(index, block)
             self._drain()
+            self._run_out()
         except _StoppedError:
             pass
         error = self._errors[0] if self._errors and self._stop_on_error else None
@@ -770,6 +777,23 @@ class Streamer:
         while self._in_flight:
             self._step()
 
+    def _run_out(self) -> None:
+        """After the last answer, poll until the controller has run every block.
+
+        GRBL answers a line when it enters the planner, so the last ~15 moves still
+        run when the program is all answered: the job is done at the first status
+        report read after that which says Idle (or Check, where nothing moves). A
+        hold asked for meanwhile is served as during the stream.
+        """
+        seen = self._statuses
+        done = (MachineState.IDLE, MachineState.CHECK)
+        while not (
+            self._statuses > seen
+            and self._status is not None
+            and self._status.state in done
+        ):
+            self._step()
+
     def _step(self) -> None:
         """Wait for one reply (or the next poll) and handle it."""
         if self._hold_requested:
@@ -806,10 +830,11 @@ class Streamer:
         elapsed = time.monotonic() - self._start
         remaining = None
         if self._estimate_total is not None:
-            left = max(self._estimate_total - self._estimate_done, 0.0)
+            done = self._estimate_done - self._queued_estimate()
+            left = max(self._estimate_total - done, 0.0)
             ratio = 1.0
-            if self._estimate_done > 0.05 * self._estimate_total:
-                ratio = min(max(elapsed / self._estimate_done, 0.2), 5.0)
+            if done > 0.05 * self._estimate_total:
+                ratio = min(max(elapsed / done, 0.2), 5.0)
             remaining = left * ratio
         return Progress(
             acked=self._acked,
@@ -820,6 +845,23 @@ class Streamer:
             status=self._status,
             work_position=self._work_position(),
         )
+
+    def _queued_estimate(self) -> float:
+        """The estimated time of the answered blocks still in the planner, s.
+
+        GRBL answers a line when it enters the planner, so the last answered moves
+        still run; the status report's free planner blocks (``Bf``, against the most
+        seen, which is the planner's size) say how many. One answered move is counted
+        per queued block, so where an arc fills several blocks this counts more than
+        is queued. 0 without ``Bf`` or when the machine is idle.
+        """
+        s = self._status
+        if s is None or s.buffer_blocks is None or s.state is MachineState.IDLE:
+            return 0.0
+        queued = max(self._planner_blocks - s.buffer_blocks, 0)
+        if queued == 0:
+            return 0.0
+        return float(sum(itertools.islice(reversed(self._answered_moves), queued)))
 
     def _work_position(self) -> tuple[float, ...] | None:
         """The tool in work coordinates, from the last report and the last WCO."""
@@ -838,6 +880,8 @@ class Streamer:
             self._status = response
             if response.wco is not None:
                 self._wco = response.wco
+            if response.buffer_blocks is not None:
+                self._planner_blocks = max(self._planner_blocks, response.buffer_blocks)
             self._emit(
                 {
                     "event": "status",
@@ -879,7 +923,10 @@ class Streamer:
         self._bytes -= block.size
         self._acked += 1
         self._acked_at = time.monotonic()
-        self._estimate_done += self._estimate[index] if index >= 0 else 0.0
+        estimate = self._estimate[index] if index >= 0 else 0.0
+        self._estimate_done += estimate
+        if estimate > 0:
+            self._answered_moves.append(estimate)
         if block.number is not None:
             self._last_line = block.number
         if isinstance(response, Error):

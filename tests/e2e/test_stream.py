@@ -311,8 +311,27 @@ def test_progress_estimates_the_remaining_time(connect, machine):
     # at the start the estimate is the simulator's time; it falls to nothing
     assert samples[0].remaining_s == pytest.approx(sim.time_s, rel=0.1)
     assert samples[-1].remaining_s == pytest.approx(0.0, abs=1e-6)
+    # the stream ends when the machine has stopped, not when the last line is answered
+    assert result.status.state is MachineState.IDLE
+    assert samples[-1].status.state is MachineState.IDLE
     assert any(
         s.status is not None and s.status.state is MachineState.RUN for s in samples
+    )
+    # every line answered while the planner still runs the last moves: time is left
+    # (GRBL answers a line when it enters the planner, not when it has run)
+    draining = [
+        s
+        for s in samples
+        if s.acked == s.total
+        and s.status is not None
+        and s.status.state is MachineState.RUN
+        and s.status.buffer_blocks is not None
+        and s.status.buffer_blocks < 15
+    ]
+    assert draining
+    assert all(s.remaining_s > 0 for s in draining)
+    assert [s.remaining_s for s in draining] == sorted(
+        (s.remaining_s for s in draining), reverse=True
     )
 
 
