@@ -236,10 +236,10 @@ def _beams_options(p: argparse.ArgumentParser, *, thickness: bool = True) -> Non
     p.add_argument(
         "--min-length",
         type=_number,
-        default=None,
+        default=35.0,
         metavar="MM",
-        help="shortest offset edge, mm (default: the beam height, --height; shorter "
-        "beams leave too little between their joint cylinders for the tie holes)",
+        help="shortest offset edge, mm (default 35; shorter beams may leave too "
+        "little between their joint cylinders for the two tie holes)",
     )
     p.add_argument(
         "--min-joint-angle",

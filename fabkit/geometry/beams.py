@@ -75,10 +75,9 @@ class BeamOptions:
     heights_mm: tuple[float, ...] = ()
     """Stock heights {h_l*}: when given, each beam gets the one nearest to its mean
     height, and both its ends must be within ``height_tol_mm`` of it."""
-    min_length_mm: float = 40.0
+    min_length_mm: float = 35.0
     """l_min: every offset edge advances at least this far along its beam (keeps quads
-    simple and leaves room for the joint cylinders and tie holes at both ends); the
-    CLI's default is the beam height, 40 mm like ``height_mm``'s default."""
+    simple and leaves room for the joint cylinders and tie holes at both ends)."""
     parallel: bool = False
     """Make both offset edges of a beam parallel to its mid-edge (Eq. 21)."""
     direction: bool = False
