@@ -18,7 +18,7 @@ import collections
 import itertools
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from fabkit.control.protocol import (
@@ -30,6 +30,7 @@ from fabkit.control.protocol import (
     Banner,
     Error,
     MachineState,
+    Offsets,
     Ok,
     Response,
     Setting,
@@ -39,6 +40,7 @@ from fabkit.control.protocol import (
 )
 from fabkit.control.protocol import RESUME as CYCLE_START
 from fabkit.errors import ConnectionLostError, MachineError
+from fabkit.gcode.interpreter import COORDINATE_SYSTEMS
 from fabkit.gcode.machine import Machine
 from fabkit.gcode.resume import Resume
 from fabkit.gcode.simulate import Simulation, simulate
@@ -84,7 +86,8 @@ class GrblClient:
     MachineError
         If the port cannot be opened.
     ConnectionLostError
-        If no GRBL banner arrives within ``timeout_s``.
+        If no GRBL banner arrives within :data:`BANNER_WAIT_S`, and no answer to a
+        status query within ``timeout_s`` after that.
     """
 
     def __init__(
@@ -111,13 +114,24 @@ class GrblClient:
         except (ValueError, *self._serial_errors) as err:
             raise MachineError(f"{port}: cannot open the port: {err}") from err
         try:
-            self.banner = self.wait_for(Banner, "GRBL banner")[-1]
+            self.banner = self.wait_for(
+                Banner, "GRBL banner", within=min(BANNER_WAIT_S, self.timeout_s)
+            )[-1]
         except ConnectionLostError:
-            self.close()
-            raise ConnectionLostError(
-                f"{port}: no GRBL banner within {self.timeout_s:g} s; expected "
-                "a line like \"Grbl 1.1h ['$' for help]\" (wrong port or baud?)"
-            ) from None
+            # a board that does not reset when the port opens (no DTR reset, or a
+            # controller still running since the last connection) sends no banner:
+            # a status query, which changes nothing, shows whether GRBL is there
+            try:
+                self.write(STATUS)
+                self.wait_for(Status, "status report")
+            except ConnectionLostError:
+                self.close()
+                raise ConnectionLostError(
+                    f"{port}: no GRBL banner and no status report within "
+                    f"{self.timeout_s:g} s; expected a line like \"Grbl 1.1h ['$' "
+                    'for help]" (wrong port or baud?)'
+                ) from None
+            log.info("%s: no banner (the board did not reset); it answers '?'", port)
 
     # ------------------------------------------------------------ low level
 
@@ -186,22 +200,27 @@ class GrblClient:
                 raise ConnectionLostError(f"{self.port}: read failed: {err}") from err
             self._buffer += chunk
 
-    def wait_for(self, kinds: type | tuple[type, ...], what: str) -> list[Response]:
+    def wait_for(
+        self,
+        kinds: type | tuple[type, ...],
+        what: str,
+        *,
+        within: float | None = None,
+    ) -> list[Response]:
         """Read replies up to the first of ``kinds``; every reply read, that one last.
 
         Raises
         ------
         ConnectionLostError
-            If none arrives within ``timeout_s``.
+            If none arrives within ``within`` seconds (default ``timeout_s``).
         """
         replies: list[Response] = []
-        deadline = time.monotonic() + self.timeout_s
+        wait = self.timeout_s if within is None else within
+        deadline = time.monotonic() + wait
         while True:
             response = self.read_response(deadline)
             if response is None:
-                raise ConnectionLostError(
-                    f"{self.port}: no {what} within {self.timeout_s:g} s"
-                )
+                raise ConnectionLostError(f"{self.port}: no {what} within {wait:g} s")
             replies.append(response)
             if isinstance(response, kinds):
                 return replies
@@ -271,6 +290,25 @@ class GrblClient:
             raise final.to_exception()
         return {r.number: r.value for r in replies if isinstance(r, Setting)}
 
+    def offsets(self) -> dict[str, Offsets]:
+        """The controller's stored offsets (``$#``): G54-G59, G28, G30, G92, TLO, PRB.
+
+        Returns
+        -------
+        dict of str to Offsets
+            By name (``"G54"``, ``"TLO"``, ...), in the controller's report units.
+
+        Raises
+        ------
+        MachineError
+            If the controller refuses ``$#``.
+        """
+        replies = self.command("$#")
+        final = replies[-1]
+        if isinstance(final, Error | Alarm):
+            raise final.to_exception()
+        return {r.name: r for r in replies if isinstance(r, Offsets)}
+
 
 # --------------------------------------------------------------- preflight
 
@@ -312,13 +350,7 @@ def preflight(
     """
     if simulation is None:
         simulation = simulate(text, machine)
-    problems = [
-        f"program line {f.line}: "
-        + (f"error:{f.code}: " if f.code is not None else "")
-        + f.message
-        + (f" (and {f.more} more lines)" if f.more else "")
-        for f in simulation.errors
-    ]
+    problems = _dry_run_problems(simulation)
     state = client.status().state
     if state is MachineState.ALARM:
         # after a limit alarm GRBL answers nothing but status reports until a reset,
@@ -364,6 +396,15 @@ def preflight(
         problems.append(
             f"controller is in state {state.value}; expected Idle before a job"
         )
+    inch = bool(actual.get(13, 0))
+    offset_problems, again, where = _offset_check(client.offsets(), machine, text, inch)
+    if again is not None:  # the dry run from the controller's offsets counts instead
+        problems = [
+            p for p in problems if not p.startswith("program line")
+        ] + _dry_run_problems(
+            again, f"from the controller's work offsets ($#: {where}): "
+        )
+    problems += offset_problems
     if check and not problems:
         result = check_program(client, text, rx_buffer=machine.rx_buffer_bytes)
         problems += [f"controller check ($C): {e}" for e in result.errors]
@@ -376,8 +417,91 @@ def preflight(
     return problems
 
 
+def _dry_run_problems(simulation: Simulation, prefix: str = "") -> list[str]:
+    return [
+        f"{prefix}program line {f.line}: "
+        + (f"error:{f.code}: " if f.code is not None else "")
+        + f.message
+        + (f" (and {f.more} more lines)" if f.more else "")
+        for f in simulation.errors
+    ]
+
+
+def _offset_check(
+    offsets: dict[str, Offsets], machine: Machine, text: str, inch: bool
+) -> tuple[list[str], Simulation | None, str]:
+    """The controller's own work offsets (``$#``) against the dry run's.
+
+    The profile's ``work_origin_mm`` is where G54's zero is expected; the operator
+    usually sets it on the stock, so the controller's G54-G59 are what the job will
+    use. When they differ from what the dry run assumed, or the program uses
+    G55-G59, the program is simulated again from them; that simulation, and a line
+    naming the offsets, are returned. A G92 or tool length offset left on the
+    controller is a problem: fabkit's programs do not expect one.
+
+    Returns
+    -------
+    problems : list of str
+    again : Simulation or None
+        The dry run from the controller's offsets, when it was needed.
+    where : str
+        The controller's G54, and the profile's when it differs.
+    """
+    scale = 25.4 if inch else 1.0
+
+    def xyz(name: str) -> tuple[float, ...] | None:
+        found = offsets.get(name)
+        return None if found is None else tuple(v * scale for v in found.xyz)
+
+    problems = []
+    g92, tlo = xyz("G92"), xyz("TLO")
+    if g92 is not None and any(abs(v) > OFFSET_TOLERANCE_MM for v in g92):
+        problems.append(
+            "the controller has a G92 offset of "
+            + " ".join(f"{a}{v:g}" for a, v in zip("XYZ", g92, strict=False))
+            + " mm: clear it with G92.1 (the program's coordinates would be shifted)"
+        )
+    if tlo is not None and any(abs(v) > OFFSET_TOLERANCE_MM for v in tlo):
+        problems.append(
+            f"the controller has a tool length offset of {tlo[0]:g} mm: clear it "
+            "with G49 (the program's Z would be shifted)"
+        )
+    systems = {}
+    for n, code in enumerate(COORDINATE_SYSTEMS):
+        found = xyz(f"G{54 + n}")
+        if found is not None and len(found) >= 3:
+            systems[code] = found[:3]
+    profile = tuple(machine.work_origin_mm)
+    g54 = systems.get(540, profile)
+    differs = any(
+        abs(a - b) > OFFSET_TOLERANCE_MM for a, b in zip(g54, profile, strict=False)
+    )
+    used = [n for n in range(55, 60) if f"G{n}" in text.upper()]
+    if not (differs or used):
+        return problems, None, ""
+
+    def at(name: str, xyz: Sequence[float]) -> str:
+        return f"{name} at " + " ".join(
+            f"{a}{v:g}" for a, v in zip("XYZ", xyz, strict=False)
+        )
+
+    where = at("G54", g54) + " (machine)"
+    if differs:
+        where += ", not the profile's " + at("G54", profile)[7:]
+    for n in used:
+        where += ", " + at(f"G{n}", systems.get(n * 10, (0.0, 0.0, 0.0)))
+    return problems, simulate(text, machine, work_offsets=systems), where
+
+
+OFFSET_TOLERANCE_MM = 0.001
+"""Offsets closer than this to the expected ones count as the same."""
+
+
 # ------------------------------------------------------------------ stream
 
+BANNER_WAIT_S = 2.0
+"""How long :class:`GrblClient` waits for the banner before it asks for a status
+report instead (a board that does not reset when the port opens sends none)."""
 STATUS_PERIOD_S = 0.2
 """Status polling period while streaming (GRBL's docs suggest at most 5 Hz)."""
 RESUME, ABORT = "resume", "abort"

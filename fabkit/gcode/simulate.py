@@ -254,6 +254,7 @@ def simulate(
     *,
     laser_mode: bool | None = None,
     work_offset: tuple[float, float, float] | None = None,
+    work_offsets: Mapping[int, Sequence[float]] | None = None,
 ) -> Simulation:
     """Dry-run ``text`` (a whole program) on ``machine``.
 
@@ -267,6 +268,11 @@ def simulate(
         The controller's $32; by default the profile's.
     work_offset : (3,) float, optional
         Machine position of G54's zero; by default the profile's work origin.
+    work_offsets : mapping of int to (3,) float, optional
+        G54..G59 (keys 540..590) -> machine position of that system's zero, as a
+        controller reports them (``$#``); its G54, when given, overrides
+        ``work_offset``. Systems not given have their zero at machine zero, as on a
+        controller where they were never set.
 
     Returns
     -------
@@ -274,6 +280,11 @@ def simulate(
     """
     laser = machine.is_laser if laser_mode is None else bool(laser_mode)
     origin = tuple(machine.work_origin_mm if work_offset is None else work_offset)
+    systems = {540: origin}
+    systems.update(
+        {int(k): tuple(map(float, v)) for k, v in (work_offsets or {}).items()}
+    )
+    origin = systems[540]
     errors = _Collector()
     warnings = _Collector()
     blocks, parse_errors = parse_program(text, strict=False)
@@ -282,9 +293,7 @@ def simulate(
         listed.append(
             Finding(err.line_number or 0, _bare(err), getattr(err, "code", None))
         )
-    program = interpret(
-        blocks, strict=False, laser_mode=laser, work_offsets={540: origin}
-    )
+    program = interpret(blocks, strict=False, laser_mode=laser, work_offsets=systems)
     for err in program.errors:
         listed.append(
             Finding(err.line_number or 0, _bare(err), getattr(err, "code", None))

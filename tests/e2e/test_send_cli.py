@@ -63,6 +63,24 @@ def test_a_program_that_fails_the_dry_run_is_refused_before_any_motion(
     assert grbl.executed == []
 
 
+def test_a_work_zero_that_puts_the_job_outside_the_travel_is_refused(
+    grbl, tmp_path, capsys
+):
+    from fabkit.control.stream import GrblClient
+
+    # the operator zeroed G54 20 mm from the far corner; then fabkit send connects
+    # again (no banner this time: the controller did not reset)
+    with GrblClient(grbl.port) as client:
+        client.command("G10 L2 P1 X-20 Y-20 Z-50")
+    nc = tmp_path / "job.nc"
+    nc.write_text(program(100))
+    assert main(["send", str(nc), "--port", grbl.port, "--yes"]) == 3
+    err = capsys.readouterr().err
+    assert "from the controller's work offsets ($#: G54 at X-20 Y-20 Z-50" in err
+    assert "outside the travel" in err
+    assert grbl.executed == []  # nothing moved
+
+
 def test_an_alarm_mid_job_names_the_last_acknowledged_line(tmp_path, capsys):
     with VirtualGrbl(MACHINE, speed="instant", faults=Faults(alarm_at_line=40)) as vg:
         nc = tmp_path / "job.nc"

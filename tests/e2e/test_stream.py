@@ -172,6 +172,22 @@ def test_no_banner_names_the_port():
         GrblClient("loop://", timeout_s=0.3)
 
 
+def test_a_second_connection_without_a_banner_still_connects(connect, machine):
+    # a board that does not reset on open (here: the virtual GRBL, still running
+    # after the first client left) sends no banner; a status query finds it
+    grbl, first = connect()
+    assert first.banner is not None
+    assert isinstance(first.command("G21")[-1], Ok)  # a job ran: no fresh banner
+    first.close()
+    second = GrblClient(grbl.port, timeout_s=DEADLINE_S)
+    try:
+        assert second.banner is None
+        assert second.status().state is MachineState.IDLE
+        assert preflight(second, machine, program(segments(5))) == []
+    finally:
+        second.close()
+
+
 def test_preflight_passes_a_good_job(connect, machine):
     _grbl, client = connect()
     assert preflight(client, machine, program(segments(50))) == []
@@ -198,6 +214,46 @@ def test_preflight_reports_settings_that_differ(connect, machine):
     assert any(p.startswith("$130") for p in problems), problems
     assert any(p.startswith("$111") for p in problems), problems
     assert not any(p.startswith("$131") for p in problems), problems
+
+
+def test_preflight_dry_runs_from_the_controllers_own_work_offsets(connect, machine):
+    _grbl, client = connect()
+    text = program(segments(50))  # X 10..34.5, Y 10..10.5 in work coordinates
+    # G54 set on the stock somewhere else on the bed: the job still fits
+    assert isinstance(client.command("G10 L2 P1 X-400 Y-400 Z-60")[-1], Ok)
+    assert preflight(client, machine, text) == []
+    # G54 20 mm from the far corner: X would reach +14.5, past the travel's 0
+    assert isinstance(client.command("G10 L2 P1 X-20 Y-20 Z-50")[-1], Ok)
+    problems = preflight(client, machine, text)
+    assert problems, "a job outside the travel from the real G54 was let through"
+    assert all("G54 at X-20 Y-20 Z-50 (machine)" in p for p in problems), problems
+    assert all("not the profile's X-795 Y-795 Z-80" in p for p in problems), problems
+    assert any("outside the travel" in p for p in problems), problems
+
+
+def test_preflight_refuses_a_g92_or_tool_length_offset(connect, machine):
+    _grbl, client = connect()
+    text = program(segments(5))
+    assert isinstance(client.command("G92 X0 Y0")[-1], Ok)
+    problems = preflight(client, machine, text)
+    assert any("G92 offset" in p and "G92.1" in p for p in problems), problems
+    assert isinstance(client.command("G92.1")[-1], Ok)
+    assert isinstance(client.command("G43.1 Z-2.5")[-1], Ok)
+    problems = preflight(client, machine, text)
+    assert problems == [
+        "the controller has a tool length offset of -2.5 mm: clear it with G49 "
+        "(the program's Z would be shifted)"
+    ]
+
+
+def test_preflight_uses_the_controllers_g55(connect, machine):
+    _grbl, client = connect()
+    text = "G21 G90 G94\nG55\nG0 Z5\n" + "\n".join(segments(5)) + "\n"
+    # never set, G55's zero is machine zero: the job would leave the travel
+    problems = preflight(client, machine, text)
+    assert any("outside the travel" in p for p in problems), problems
+    assert isinstance(client.command("G10 L2 P2 X-300 Y-300 Z-60")[-1], Ok)
+    assert preflight(client, machine, text) == []
 
 
 # ---------------------------------------------------------------- hold, abort
