@@ -823,13 +823,9 @@ def _cmd_send(args: argparse.Namespace) -> int:
     from fabkit.gcode.machine import load_machine
     from fabkit.gcode.resume import line_at, resume_plan
     from fabkit.gcode.simulate import simulate
+    from fabkit.gcode.source import read_program
 
-    try:
-        text = args.program.read_text(encoding="ascii")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InvalidInputError(
-            f"{args.program}: cannot be read as G-code ({exc})"
-        ) from None
+    text = read_program(args.program)
     machine = load_machine(args.machine)
     simulation = simulate(text, machine)
     resume = None

@@ -708,17 +708,10 @@ def simulate_program(
     """
     from fabkit.gcode.machine import load_machine
     from fabkit.gcode.simulate import simulate
+    from fabkit.gcode.source import read_program
 
     program = Path(program)
-    try:
-        text = program.read_text(encoding="utf-8")
-    except UnicodeDecodeError as exc:
-        raise InvalidInputError(
-            f"{program}: not a text file (byte {exc.start} is not UTF-8); G-code is "
-            "plain ASCII text"
-        ) from None
-    except OSError as exc:
-        raise InvalidInputError(f"{program}: cannot be read ({exc.strerror})") from None
+    text = read_program(program)
     m = load_machine(machine)
     sim = simulate(text, m, laser_mode=laser_mode, work_offset=work_origin)
     if preview is not None:

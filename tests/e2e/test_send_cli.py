@@ -81,6 +81,16 @@ def test_a_work_zero_that_puts_the_job_outside_the_travel_is_refused(
     assert grbl.executed == []  # nothing moved
 
 
+def test_a_program_with_utf8_comments_and_a_bom_is_sent(grbl, tmp_path, capsys):
+    nc = tmp_path / "job.nc"
+    text = program(20).replace("(test job)", "(Fräser Ø3 mm, Tiefe 1 mm)")
+    nc.write_bytes(b"\xef\xbb\xbf" + text.encode("utf-8"))
+    assert main(["send", str(nc), "--port", grbl.port, "--yes"]) == 0
+    sent = [b for b in (clean_block(line) for line in text.splitlines()) if b]
+    assert [r for r in grbl.received if not r.startswith("$")] == sent
+    assert "blocks acknowledged" in capsys.readouterr().out
+
+
 def test_an_alarm_mid_job_names_the_last_acknowledged_line(tmp_path, capsys):
     with VirtualGrbl(MACHINE, speed="instant", faults=Faults(alarm_at_line=40)) as vg:
         nc = tmp_path / "job.nc"

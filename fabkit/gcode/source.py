@@ -1,0 +1,71 @@
+"""Reading a G-code file: one reader for ``fabkit simulate`` and ``fabkit send``.
+
+G-code is ASCII. Files from other tools sometimes carry a UTF-8 byte order mark, or
+UTF-8 (or Latin-1) letters in comments (``(Fräser 3 mm)``); both are kept readable:
+the mark is dropped and comments never reach the controller (the streamer strips them), while a
+non-ASCII character outside a comment is a parse error that names its line. What
+cannot be G-code at all (UTF-16, binary data, an empty file) is a
+one-line :class:`~fabkit.errors.InvalidInputError` naming the file and, where it
+helps, the line.
+"""
+
+from __future__ import annotations
+
+import codecs
+from pathlib import Path
+
+from fabkit.errors import InvalidInputError
+
+__all__ = ["read_program"]
+
+
+def read_program(path: Path | str) -> str:
+    r"""The text of the G-code file ``path``.
+
+    Raises
+    ------
+    InvalidInputError
+        If the file cannot be read, is empty, is UTF-16 or holds control characters.
+
+    Examples
+    --------
+    >>> import tempfile, os
+    >>> with tempfile.NamedTemporaryFile("wb", suffix=".nc", delete=False) as f:
+    ...     _ = f.write(codecs.BOM_UTF8 + "G0 X1 (Fräser)\r\n".encode())
+    >>> read_program(f.name)
+    'G0 X1 (Fräser)\r\n'
+    >>> os.unlink(f.name)
+    """
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise InvalidInputError(f"{path}: cannot be read ({exc.strerror})") from None
+    if data.startswith((codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE)) or (
+        len(data) > 1 and data.count(0) > len(data) // 4
+    ):
+        raise InvalidInputError(
+            f"{path}: UTF-16 text (or binary data), not G-code: save it as plain "
+            "ASCII (or UTF-8) text"
+        )
+    if data.startswith(codecs.BOM_UTF8):
+        data = data[len(codecs.BOM_UTF8) :]
+    control = next(
+        (k for k, byte in enumerate(data) if byte < 32 and byte not in b"\t\n\r\f\v"),
+        None,
+    )
+    if control is not None:
+        line = data.count(b"\n", 0, control) + 1
+        raise InvalidInputError(
+            f"{path}: line {line}: byte 0x{data[control]:02x} is a control character: "
+            "a binary file, not G-code (which is plain text)"
+        )
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        # another 8-bit encoding (Latin-1, Windows-1252), usually in a comment;
+        # outside one, the parser names the line
+        text = data.decode("latin-1")
+    if not text.strip():
+        raise InvalidInputError(f"{path}: empty: no G-code lines in it")
+    return text
