@@ -9,7 +9,8 @@ brackets, see :mod:`fabkit.gcode.codes`):
   ``Block.message``. Spaces, control characters and ``/`` (block delete, which GRBL
   ignores) are dropped, lower-case letters are upper-cased, and at most 79 characters
   may remain (GRBL's 80-byte line buffer holds the terminator too) [11].
-- A line starting with ``$`` is a system command, not a program line [3].
+- A line starting with ``$`` is a system command (``$H``, ``$X``, ``$J=``...): GRBL
+  would run it, fabkit refuses it in a program (no GRBL error code).
 - Words are a letter and a number: an optional sign, digits and at most one point
   (``X-.5``, ``X+1.``); no exponent, so ``X1e3`` is ``X1`` followed by the
   unsupported word ``E3`` [20]. A non-letter where a word should start [1], a letter
@@ -412,11 +413,14 @@ def _parse_words(s: str, text: str, line: int, message: str | None) -> Block | N
             f"GRBL's {MAX_LINE_CHARS}; split it into shorter lines",
         )
     if s[0] == "$":
-        raise _fail(
+        # GRBL itself would run it ($H homes, $X unlocks, $J= jogs); fabkit keeps
+        # them out of programs, where they would run blind in the middle of a job
+        raise GCodeError(
+            f"line {line}: '{s[:12]}' is a GRBL system command: fabkit does not run "
+            "system commands from a program; give it at the controller before the "
+            "job and remove the line",
             line,
-            codes.INVALID_STATEMENT,
-            f"'{s[:12]}' is a GRBL system command, not a program line; "
-            "send it to the controller outside the program",
+            None,
         )
     g: tuple[int, ...] = ()
     m: tuple[int, ...] = ()

@@ -160,6 +160,8 @@ class _MotionTable:
     powers: np.ndarray
     feeds_mm_min: np.ndarray
     lasers: np.ndarray
+    floods: np.ndarray
+    dwells_s: np.ndarray
     starts: np.ndarray
     ends: np.ndarray
 
@@ -182,6 +184,8 @@ class _MotionTable:
             powers=column("power", np.float64),
             feeds_mm_min=column("feed_mm_min", np.float64),
             lasers=column("laser", np.bool_),
+            floods=column("flood", np.bool_),
+            dwells_s=column("dwell_s", np.float64),
             starts=points("start"),
             ends=points("end"),
         )
@@ -388,6 +392,11 @@ def _cutting(table: _MotionTable, lowest_work_z: np.ndarray) -> np.ndarray:
     return np.isin(table.kinds, (LINEAR, ARC)) & spinning & (fires | below)
 
 
+LONG_DWELL_S = 60.0
+"""A dwell longer than this is named: P in milliseconds (Mach3 style) is a common
+mistake, and GRBL reads seconds."""
+
+
 def _check(
     table: _MotionTable,
     paths: _Paths,
@@ -481,6 +490,26 @@ def _check(
         lambda k: (
             f"F{feeds[k]:g} mm/min is above what the moving axes allow "
             f"({limits[k]:.0f} mm/min); GRBL will run at {limits[k]:.0f}"
+        ),
+    )
+    if machine.is_laser and machine.laser.air_assist == "M8":
+        note(
+            warnings,
+            "laser-no-air",
+            np.isin(kinds, (LINEAR, ARC)) & fires & ~table.floods,
+            lambda _: (
+                f"the laser cuts without air assist: {machine.name} switches it "
+                "with M8; add M8 before the first cut (flare-ups, smoke on the lens)"
+            ),
+        )
+    dwells = table.dwells_s
+    note(
+        warnings,
+        "long-dwell",
+        (kinds == DWELL) & (dwells > LONG_DWELL_S),
+        lambda k: (
+            f"G4 P{dwells[k]:g} waits {dwells[k] / 60:.1f} min: GRBL reads P in "
+            f"seconds; for {dwells[k]:g} milliseconds write P{dwells[k] / 1000:g}"
         ),
     )
     s_max = machine.s_max

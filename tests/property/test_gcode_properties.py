@@ -50,7 +50,12 @@ def test_parser_only_raises_gcode_errors_on_any_text(text):
 @given(st.lists(GCODE_LIKE, max_size=12).map("\n".join))
 def test_parser_and_interpreter_only_raise_gcode_errors(text):
     blocks, errors = parse_program(text, strict=False)
-    assert all(isinstance(e, GCodeError) and e.code for e in errors)
+    # every error carries GRBL's code, but for the system commands fabkit refuses
+    # (GRBL itself would run them)
+    assert all(
+        isinstance(e, GCodeError) and (e.code or "system command" in str(e))
+        for e in errors
+    )
     program = interpret(blocks, strict=False)
     assert all(isinstance(e, GCodeError) and e.code for e in program.errors)
     for err in errors + program.errors:

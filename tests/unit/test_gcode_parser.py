@@ -48,8 +48,6 @@ BAD = [
     ("G1 XY1", 2, 1),
     ("%", 1, 1),  # GRBL has no program-start marker
     ("G0 X1 )", 1, 1),
-    ("$H", 3, 1),
-    ("G21\n  $$", 3, 2),
     (LONG, 11, 1),
     ("G21\n" + LONG + " (a comment does not help)", 11, 2),
     ("G17 G18", 21, 1),
@@ -146,6 +144,17 @@ def test_grbl_rejects(program, code, line):
     assert text.endswith(f"(GRBL error {code})")
     assert "\n" not in text
     assert code in codes.ERROR_CODES
+
+
+@pytest.mark.parametrize("text", ["$H", "G21\n  $X", "$J=G91 X10 F1000", "$$"])
+def test_system_commands_are_refused_in_a_program_without_a_grbl_code(text):
+    _blocks, errors = parse_program(text + "\n", strict=False)
+    assert len(errors) == 1
+    err = errors[0]
+    assert err.code is None  # GRBL would run it: no GRBL error to quote
+    assert err.line_number == text.count("\n") + 1
+    assert "system command" in str(err)
+    assert "(GRBL error" not in str(err)
 
 
 def test_bad_table_is_big_enough():

@@ -89,6 +89,29 @@ def test_each_warning(body, machine, kw, first_word):
     assert first_word in kinds(sim), [str(w) for w in sim.warnings]
 
 
+CO2 = load_machine("co2-laser-600")  # air assist on M8
+
+
+def test_a_co2_cut_without_air_assist_is_named_once_the_air_is_on_it_is_not():
+    body = "M4 S500\nG1 X10 F1000\nG1 Y10\nM5\n"
+    sim = run(body, CO2)
+    assert sim.ok
+    (w,) = sim.warnings
+    assert (w.line, w.more) == (3, 1)
+    assert "without air assist" in w.message
+    assert "M8" in w.message
+    assert not run("M8\n" + body + "M9\n", CO2).warnings
+    assert not run(body, LASER).warnings  # the diode's pump has its own switch
+
+
+def test_a_dwell_of_more_than_a_minute_names_the_seconds_rule():
+    (w,) = run("G4 P5000\n").warnings
+    assert w.line == 4
+    assert "83.3 min" in w.message
+    assert "P5" in w.message
+    assert not run("G4 P5\nG4 P60\n").warnings
+
+
 def test_a_straight_retract_and_a_laser_g0_in_laser_mode_are_fine():
     assert not run("G0 X10\nG1 Z-2 F200\nG0 Z5\n").warnings
     sim = run("M4 S500\nG0 X10\nG1 X20 F1000\nM5\n", LASER)
