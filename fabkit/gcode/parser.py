@@ -246,6 +246,15 @@ _M_INFO = {s: _m_info(s) for code in M_GROUPS for s in _spellings(code * 10)}
 _MEMO_LIMIT = 4096
 
 
+_HINTS = {
+    "%": "; '%' marks a program's start and end on other controllers: remove "
+    "those lines for GRBL",
+    "*": "; '*' starts a line checksum, which GRBL does not take: remove it and "
+    "the number after it",
+}
+"""What to do about a character that other controllers' programs carry."""
+
+
 def _fail(line: int, code: int, what: str) -> GCodeError:
     return GCodeError(f"line {line}: {what} (GRBL error {code})", line, code)
 
@@ -434,7 +443,7 @@ def _parse_words(s: str, text: str, line: int, message: str | None) -> Block | N
                 line,
                 codes.EXPECTED_COMMAND_LETTER,
                 f"{bad!r} where a word letter should be; words are a letter and "
-                "a number, e.g. X10",
+                "a number, e.g. X10" + _HINTS.get(bad[0], ""),
             )
         if not num:
             raise _fail(

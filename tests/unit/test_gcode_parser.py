@@ -157,6 +157,16 @@ def test_system_commands_are_refused_in_a_program_without_a_grbl_code(text):
     assert "(GRBL error" not in str(err)
 
 
+@pytest.mark.parametrize(
+    ("text", "hint"),
+    [("%", "remove those lines"), ("G1 X10 F100*57", "checksum, which GRBL does not")],
+)
+def test_marks_of_other_controllers_get_a_hint(text, hint):
+    _blocks, (err,) = parse_program(text + "\n", strict=False)
+    assert err.code == 1
+    assert hint in str(err)
+
+
 def test_bad_table_is_big_enough():
     assert len(BAD) >= 40
 
