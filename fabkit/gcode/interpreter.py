@@ -133,6 +133,10 @@ class Program:
     motions: list[Motion]
     errors: list[GCodeError]
     state: InterpreterState
+    work_zeros: tuple[tuple[int, tuple[float, float, float]], ...] = ()
+    """Where the work zero was (machine mm: the active G54-G59 zero plus G92, plus the
+    tool length offset on Z), as (index of the first motion from it, zero), one entry
+    at index 0 and one for each change (a program's own G10 L20, G92, G55 ...)."""
 
 
 def _motion_factory():
@@ -1125,18 +1129,28 @@ def interpret(
     run = interpreter._run
     motions: list[Motion] = []
     errors: list[GCodeError] = []
+    zeros = [(0, interpreter._off)]
     # No reference cycles are made; see parse_program for why the collector waits.
     collecting = gc.isenabled()
     gc.disable()
     try:
         for block in blocks:
+            before = len(motions)
             try:
                 run(block, motions)
             except GCodeError as err:
                 if strict:
                     raise
                 errors.append(err)
+            # a block's own offset change comes before its motion (GRBL's order)
+            if interpreter._off is not zeros[-1][1]:
+                zeros.append((before, interpreter._off))
     finally:
         if collecting:
             gc.enable()
-    return Program(motions=motions, errors=errors, state=interpreter.state)
+    return Program(
+        motions=motions,
+        errors=errors,
+        state=interpreter.state,
+        work_zeros=tuple(zeros),
+    )

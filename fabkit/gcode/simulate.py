@@ -309,9 +309,15 @@ def simulate(
     cut = feed = rapid = 0.0
     if motions:
         table = _MotionTable.of(motions)
+        # the work Z zero of each motion: where the stock surface is, as the program
+        # itself may move it (G10 L20, G92, another coordinate system)
+        z_zero = np.zeros(len(motions))
+        bounds = [start for start, _ in program.work_zeros[1:]] + [len(motions)]
+        for (start, zero), end in zip(program.work_zeros, bounds, strict=True):
+            z_zero[start:end] = zero[2]
         paths = _paths(table, timing)
-        cut, feed, rapid = _lengths(table, paths, origin[2])
-        _check(table, paths, machine, origin[2], errors, warnings)
+        cut, feed, rapid = _lengths(table, paths, z_zero)
+        _check(table, paths, machine, z_zero, errors, warnings)
         # the job's own extents: every point of every motion, but not where the
         # machine was before the first one (home, usually)
         every = np.vstack([paths.points, paths.starts[1:]])
@@ -346,7 +352,7 @@ def simulate(
 
 
 def _lengths(
-    table: _MotionTable, paths: _Paths, origin_z: float
+    table: _MotionTable, paths: _Paths, z_zero: np.ndarray
 ) -> tuple[float, float, float]:
     """Cut, feed and rapid length (mm) of all motions.
 
@@ -357,14 +363,14 @@ def _lengths(
     per_motion = np.bincount(paths.owners, lengths, minlength=table.kinds.size)
     is_rapid = table.kinds == RAPID
     is_feed = np.isin(table.kinds, (LINEAR, ARC, PROBE))
-    z1 = paths.points[:, 2] - origin_z
-    z0 = paths.previous[:, 2] - origin_z
+    z1 = paths.points[:, 2] - z_zero[paths.owners]
+    z0 = paths.previous[:, 2] - z_zero[paths.owners]
     lo, hi = np.minimum(z0, z1), np.maximum(z0, z1)
     span = hi - lo
     with np.errstate(divide="ignore", invalid="ignore"):
         part = np.where(span > 0, np.clip(-lo / span, 0.0, 1.0), (lo < 0).astype(float))
     below = np.bincount(paths.owners, lengths * part, minlength=table.kinds.size)
-    cutting = _cutting(table, _lowest_work_z(paths, origin_z))
+    cutting = _cutting(table, _lowest_work_z(paths, z_zero))
     cut = (
         per_motion[cutting & table.lasers].sum() + below[cutting & ~table.lasers].sum()
     )
@@ -375,10 +381,13 @@ def _lengths(
     )
 
 
-def _lowest_work_z(paths: _Paths, origin_z: float) -> np.ndarray:
-    """(n,) float64, mm: the lowest work Z of each motion (its start included)."""
+def _lowest_work_z(paths: _Paths, z_zero: np.ndarray) -> np.ndarray:
+    """(n,) float64, mm: the lowest work Z of each motion (its start included).
+
+    Measured from each motion's own work Z zero ``z_zero`` (n,).
+    """
     lowest = np.minimum.reduceat(paths.points[:, 2], paths.offsets[:-1])
-    return np.minimum(lowest, paths.starts[:, 2]) - origin_z
+    return np.minimum(lowest, paths.starts[:, 2]) - z_zero
 
 
 def _cutting(table: _MotionTable, lowest_work_z: np.ndarray) -> np.ndarray:
@@ -401,7 +410,7 @@ def _check(
     table: _MotionTable,
     paths: _Paths,
     machine: Machine,
-    origin_z: float,
+    z_zero: np.ndarray,
     errors: _Collector,
     warnings: _Collector,
 ) -> None:
@@ -412,7 +421,7 @@ def _check(
     the order below: the sort is stable), so findings on one line keep that order.
     """
     kinds = table.kinds
-    lowest = _lowest_work_z(paths, origin_z)
+    lowest = _lowest_work_z(paths, z_zero)
     below = lowest < -SURFACE_TOL_MM
     is_rapid = kinds == RAPID
     is_feed = np.isin(kinds, (LINEAR, ARC, PROBE))
@@ -450,7 +459,7 @@ def _check(
             note(errors, f"travel-{axis}-{side}", mask, travel)
     # a rapid straight up out of a cut is normal; one that ends below the surface
     # or moves sideways while below it runs the tool through the stock
-    last_z = paths.points[paths.offsets[1:] - 1, 2] - origin_z
+    last_z = paths.points[paths.offsets[1:] - 1, 2] - z_zero
     moved = table.ends - table.starts
     sideways = np.hypot(moved[:, 0], moved[:, 1]) > 1e-9
     note(
@@ -502,6 +511,15 @@ def _check(
                 "with M8; add M8 before the first cut (flare-ups, smoke on the lens)"
             ),
         )
+    note(
+        warnings,
+        "probe",
+        kinds == PROBE,
+        lambda _: (
+            "probe move: the dry run takes it to its end without a touch, so the "
+            "positions after it (and a zero set there with G10 L20) are assumed"
+        ),
+    )
     dwells = table.dwells_s
     note(
         warnings,

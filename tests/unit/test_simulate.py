@@ -104,6 +104,29 @@ def test_a_co2_cut_without_air_assist_is_named_once_the_air_is_on_it_is_not():
     assert not run(body, LASER).warnings  # the diode's pump has its own switch
 
 
+def test_the_stock_surface_follows_the_programs_own_zero():
+    # the program sets its own zero 30 mm above G54's, then cuts 2 mm deep with
+    # the spindle off (M5): from G54's zero that looks 28 mm above the stock
+    for zero in ("G10 L20 P1 Z0", "G92 Z0"):
+        body = f"G0 Z30\n{zero}\nG0 Z5\nM5\nG1 Z-2 F100\nG1 X10\nG0 Z5\n"
+        sim = run(body)
+        assert sim.ok
+        (w,) = sim.warnings
+        assert w.line == 8
+        assert "spindle off" in w.message
+        assert "work Z -2.000 mm" in w.message
+        assert sim.cut_mm == 0.0  # nothing is cut with the spindle off
+        sim = run(body.replace("M5\n", ""))
+        assert not sim.warnings
+        assert sim.cut_mm == pytest.approx(2.0 + 785.0)  # down 2, then X 795 -> 10
+
+
+def test_a_probe_move_is_named_as_assumed():
+    (w,) = run("G38.2 Z-30 F100\nG0 Z5\n").warnings
+    assert w.line == 4
+    assert "without a touch" in w.message
+
+
 def test_a_dwell_of_more_than_a_minute_names_the_seconds_rule():
     (w,) = run("G4 P5000\n").warnings
     assert w.line == 4
