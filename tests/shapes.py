@@ -183,3 +183,15 @@ def beam_height_error(
     return np.maximum(level[:, None] - tol - heights, 0) + np.maximum(
         heights - level[:, None] - tol, 0
     )
+
+
+def read_obj(path) -> tuple[np.ndarray, list[list[int]]]:
+    """(vertices (n, 3), faces as 0-based index lists) of an OBJ file, read here
+    independently of fabkit's writer (``v`` and ``f`` lines; ``f 1/2/3`` forms too)."""
+    vertices, faces = [], []
+    for line in path.read_text().splitlines():
+        if line.startswith("v "):
+            vertices.append([float(v) for v in line.split()[1:4]])
+        elif line.startswith("f "):
+            faces.append([int(i.split("/")[0]) - 1 for i in line.split()[1:]])
+    return np.array(vertices), faces

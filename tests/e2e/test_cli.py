@@ -14,16 +14,7 @@ import trimesh
 from fabkit.cli import main
 from fabkit.export.design import DESIGN_FORMAT, DESIGN_VERSION, read_design
 from fabkit.geometry.polymesh import PolyMesh, polymesh_problems
-
-
-def _read_obj(path):
-    vertices, faces = [], []
-    for line in path.read_text().splitlines():
-        if line.startswith("v "):
-            vertices.append([float(x) for x in line.split()[1:]])
-        elif line.startswith("f "):
-            faces.append([int(x) - 1 for x in line.split()[1:]])
-    return np.array(vertices), faces
+from tests.shapes import read_obj
 
 
 def test_help_and_version(capsys):
@@ -45,7 +36,7 @@ def test_tessellate_bundled_model_writes_all_artifacts(tmp_path, capsys):
     assert "60 faces, 116 vertices, 174 edges" in summary
     assert "valence 3 at every vertex: yes" in summary
     assert "V - E + F = 2" in summary
-    vertices, faces = _read_obj(out / "polymesh.obj")
+    vertices, faces = read_obj(out / "polymesh.obj")
     mesh = PolyMesh.from_faces(vertices, faces)
     assert polymesh_problems(mesh, n_faces=60, euler=2) == []
     # outward orientation: the signed volume of the fan of every face is positive

@@ -25,19 +25,10 @@ from fabkit.gcode.parser import parse_line
 from fabkit.geometry.beams import quad_planarity_mm
 from fabkit.geometry.polymesh import PolyMesh, polymesh_problems
 from fabkit.pipeline import CAM_TOLERANCE_MM, simulate_program, verify_program
+from tests.shapes import read_obj
 
 MACHINE = "generic-router-800"
 MATERIAL = "plywood-6mm"  # the default material for a router
-
-
-def _obj(path):
-    vertices, faces = [], []
-    for line in path.read_text().splitlines():
-        if line.startswith("v "):
-            vertices.append([float(v) for v in line.split()[1:4]])
-        elif line.startswith("f "):
-            faces.append([int(i.split("/")[0]) - 1 for i in line.split()[1:]])
-    return np.array(vertices), faces
 
 
 @pytest.fixture(scope="module")
@@ -72,13 +63,13 @@ def test_every_file_of_the_job_is_there(job):
 
 
 def test_polymesh_is_a_closed_valence_3_mesh_of_the_asked_size(job):
-    vertices, faces = _obj(job / "polymesh.obj")
+    vertices, faces = read_obj(job / "polymesh.obj")
     mesh = PolyMesh.from_faces(vertices, faces)
     assert polymesh_problems(mesh, n_faces=100, euler=2) == []
 
 
 def test_beams_are_planar_quads(job):
-    vertices, faces = _obj(job / "beams.obj")
+    vertices, faces = read_obj(job / "beams.obj")
     assert all(len(f) == 4 for f in faces)
     quads = vertices[np.array(faces)]
     assert quad_planarity_mm(quads).max() < 1e-6
