@@ -1027,6 +1027,16 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
         metavar="X,Y,Z",
         help="machine position of G54's zero, mm (default: the profile's)",
     )
+    p.add_argument(
+        "--wcs",
+        type=_wcs,
+        action="append",
+        default=[],
+        metavar="G55=X,Y,Z",
+        help="machine position of another coordinate system's zero (G55-G59), as "
+        "the controller's $# reports it; repeat for each (default: machine zero, as "
+        "on a controller where it was never set)",
+    )
     p.add_argument("--preview", type=Path, metavar="PNG", help="write a picture")
     p.add_argument(
         "--verify-against",
@@ -1082,6 +1092,17 @@ def _triple(text: str) -> tuple[float, float, float]:
     return values  # type: ignore[return-value]
 
 
+def _wcs(text: str) -> tuple[int, tuple[float, float, float]]:
+    name, _, xyz = text.partition("=")
+    name = name.strip().upper()
+    if name not in ("G55", "G56", "G57", "G58", "G59"):
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected G55..G59=X,Y,Z in mm, e.g. G55=-400,-400,-60 (G54 "
+            "is --work-origin)"
+        )
+    return int(name[1:]) * 10, _triple(xyz)
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
     import json
 
@@ -1093,6 +1114,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         machine=args.machine,
         laser_mode=laser,
         work_origin=args.work_origin,
+        work_offsets=dict(args.wcs),
         preview=args.preview,
     )
     check = None

@@ -699,9 +699,12 @@ def simulate_program(
     machine: str | Path = "generic-router-800",
     laser_mode: bool | None = None,
     work_origin: tuple[float, float, float] | None = None,
+    work_offsets: dict[int, tuple[float, float, float]] | None = None,
     preview: Path | None = None,
 ):
     """Dry-run a G-code file on a machine profile (``fabkit simulate``).
+
+    ``work_offsets`` gives G55-G59 (keys 550..590) their zeros, machine mm.
 
     Returns the :class:`~fabkit.gcode.simulate.Simulation`; writes ``preview`` (PNG)
     when asked, also when the program has errors (the picture helps find them).
@@ -713,7 +716,13 @@ def simulate_program(
     program = Path(program)
     text = read_program(program)
     m = load_machine(machine)
-    sim = simulate(text, m, laser_mode=laser_mode, work_offset=work_origin)
+    sim = simulate(
+        text,
+        m,
+        laser_mode=laser_mode,
+        work_offset=work_origin,
+        work_offsets=work_offsets,
+    )
     if preview is not None:
         from fabkit.gcode.preview import render_preview
 

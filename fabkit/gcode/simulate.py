@@ -311,19 +311,23 @@ def simulate(
         table = _MotionTable.of(motions)
         # the work Z zero of each motion: where the stock surface is, as the program
         # itself may move it (G10 L20, G92, another coordinate system)
-        z_zero = np.zeros(len(motions))
+        zeros = np.zeros((len(motions), 3))
         bounds = [start for start, _ in program.work_zeros[1:]] + [len(motions)]
         for (start, zero), end in zip(program.work_zeros, bounds, strict=True):
-            z_zero[start:end] = zero[2]
+            zeros[start:end] = zero
+        z_zero = zeros[:, 2]
         paths = _paths(table, timing)
         cut, feed, rapid = _lengths(table, paths, z_zero)
         _check(table, paths, machine, z_zero, errors, warnings)
         # the job's own extents: every point of every motion, but not where the
-        # machine was before the first one (home, usually)
+        # machine was before the first one (home, usually); in work coordinates,
+        # each point from the work zero its motion ran in
         every = np.vstack([paths.points, paths.starts[1:]])
         machine_box = (every.min(axis=0), every.max(axis=0))
-        shift = np.asarray(origin, float)
-        work_box = (machine_box[0] - shift, machine_box[1] - shift)
+        work = np.vstack(
+            [paths.points - zeros[paths.owners], (paths.starts - zeros)[1:]]
+        )
+        work_box = (work.min(axis=0), work.max(axis=0))
     found = sorted(listed + list(errors.findings()), key=lambda f: f.line)
     if len(found) > MAX_LISTED:
         rest = len(found) - MAX_LISTED

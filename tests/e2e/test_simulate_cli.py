@@ -116,3 +116,20 @@ def test_errors_are_one_line_with_the_line_number(tmp_path, capsys):
     assert "missing.nc: cannot be read" in capsys.readouterr().err
     assert main(["simulate", str(nc), "--machine", "no-such-machine"]) == 1
     assert "generic-router-800" in capsys.readouterr().err
+
+
+def test_other_coordinate_systems_are_given_with_wcs(tmp_path, capsys):
+    nc = tmp_path / "g55.nc"
+    nc.write_text("G21 G90 G94\nG55\nG0 X10 Y10 Z5\nG1 Z-1 F300\nG1 X60 F800\nG0 Z5\n")
+    # never set, G55's zero is machine zero: X 10 is past the travel's 0
+    assert main(["simulate", str(nc), "--json"]) == 1  # errors: exit 1
+    capsys.readouterr()
+    assert main(["simulate", str(nc), "--json", "--wcs", "g55=-400,-400,-60"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    # extents in the program's own coordinates (G55's), not G54's
+    box = doc["work_extents_mm"]
+    assert (box["min"], box["max"]) == ([10.0, 10.0, -1.0], [60.0, 10.0, 5.0])
+    with pytest.raises(SystemExit) as exit_info:
+        main(["simulate", str(nc), "--wcs", "G54=1,2,3"])
+    assert exit_info.value.code == 2
+    assert "G55..G59=X,Y,Z" in capsys.readouterr().err
