@@ -1044,6 +1044,9 @@ FILL_WORK = 450_000
 gaps (only when the last sheet is under 30 % full). One unit is one containment test
 of a part in a free region; building a sheet's free region costs
 :data:`FREE_REGION_WORK`."""
+NO_FIT_WORK = 10
+"""Work units of one placed part in a no-fit search of :func:`_find_spot` (about as
+long as 10 containment tests)."""
 FREE_REGION_WORK = 1000
 """Work units of building one sheet's free region in :func:`_find_spot`."""
 SPARSE = 0.3
@@ -1295,19 +1298,29 @@ def _find_spot(
 
     The part is turned by one of ``angles``.
 
-    Spends ``work`` (a :class:`_Work`): :data:`FREE_REGION_WORK` per free region and
-    1 per containment test; None as soon as it runs out. The candidates are every
-    corner of the part put on every corner of the free region, in that order, and the
-    first that fits wins; only the pieces of the free region that can hold the part
-    (by area and by box) are tried. The tests run in vectorised batches, but the work
-    counted and the spot found are those of trying one candidate after the other.
+    Each sheet is searched first with no-fit polygons (:func:`_no_fit_spot`: every
+    position at once, exact for convex shapes, the lowest wins), which costs
+    :data:`NO_FIT_WORK` units per placed part and angle. Only where a placed part or
+    the part itself is not convex, and that found nothing, are the part's corners put
+    on the corners of the free region (:data:`FREE_REGION_WORK` for the region, 1 per
+    containment test; only the pieces that can hold the part, by area and box, are
+    tried; vectorised, but counted as one by one). None as soon as the work runs out.
     """
     area = polygon_area(outline)
+    convex_part = _is_convex(outline)
     for k in range(n_sheets):
         placed = shapes[k]
         taken = sum(g.area for g in placed)
         if usable.area - taken < area:
             continue
+        for angle in angles:
+            if not work.spend(NO_FIT_WORK * (len(placed) + 1)):
+                return None
+            shift = _no_fit_spot(_rotate(outline, angle), placed, usable, spacing)
+            if shift is not None:
+                return k, float(angle), float(shift[0]), float(shift[1])
+        if convex_part and all(_is_convex(g) for g in placed):
+            continue  # the no-fit search missed nothing
         if not work.spend(FREE_REGION_WORK):
             return None
         blocked = shapely.unary_union(placed).buffer(
@@ -1348,6 +1361,88 @@ def _find_spot(
                     return None
     return None
 
+
+def _is_convex(shape) -> bool:
+    """Whether a polygon (array of points or shapely Polygon) is its own hull."""
+    poly = shape if isinstance(shape, shapely.Geometry) else shapely.Polygon(shape)
+    return poly.area >= poly.convex_hull.area * (1.0 - 1e-9) - 1e-9
+
+
+def _no_fit_spot(turned, placed, usable, spacing):
+    """The lowest, then leftmost shift that puts ``turned`` clear of ``placed``, or None.
+
+    Works on convex hulls, which only keeps more clear: the shifts that keep the
+    part's hull ``spacing`` (and a hair) away from a placed part's hull are those
+    outside their no-fit polygon, the hull of the grown placed hull minus the part's
+    hull (Minkowski difference, exact for convex shapes); the shifts that keep it in
+    the usable area form a rectangle. Any point of that rectangle outside every
+    no-fit polygon is a place; the lowest is taken, and checked once more with the
+    true shapes.
+    """
+    part = shapely.convex_hull(shapely.MultiPoint(turned))
+    ring = np.asarray(getattr(part, "exterior", part).coords)
+    lo, hi = turned.min(axis=0), turned.max(axis=0)
+    x0, y0, x1, y1 = usable.bounds
+    room = shapely.box(x0 - lo[0], y0 - lo[1], x1 - hi[0], y1 - hi[1])
+    if x1 - hi[0] < x0 - lo[0] or y1 - hi[1] < y0 - lo[1]:
+        return None
+    clear = spacing + _NFP_MARGIN_MM
+    if len(placed):
+        grown = shapely.convex_hull(
+            shapely.buffer(
+                np.asarray(placed), clear, join_style="mitre", mitre_limit=10.0
+            )
+        )
+        minus_part = _ccw(-ring[:-1])
+        nfps = [
+            shapely.Polygon(
+                _minkowski_sum(_ccw(np.asarray(g.exterior.coords)[:-1]), minus_part)
+            )
+            for g in grown
+        ]
+        feasible = room.difference(shapely.unary_union(nfps))
+    else:
+        feasible = room
+    if feasible.is_empty:
+        return None
+    points = shapely.get_coordinates(feasible)
+    for x, y in points[np.lexsort((points[:, 0], points[:, 1]))][:_NFP_TRIES]:
+        moved = shapely.Polygon(turned + np.array([x, y]))
+        inside = usable.buffer(_TOL_MM).contains(moved)
+        if inside and (
+            not len(placed)
+            or float(np.min(shapely.distance(moved, np.asarray(placed)))) >= spacing
+        ):
+            return float(x), float(y)
+    return None
+
+
+def _ccw(points: np.ndarray) -> np.ndarray:
+    """A convex polygon's vertices counter-clockwise, from its lowest (then leftmost)."""
+    x, y = points[:, 0], points[:, 1]
+    if np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y) < 0:
+        points = points[::-1]
+    start = np.lexsort((points[:, 0], points[:, 1]))[0]
+    return np.roll(points, -start, axis=0)
+
+
+def _minkowski_sum(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The Minkowski sum of two convex polygons given by :func:`_ccw`, its vertices.
+
+    From the two lowest vertices, the edges of both taken in the order of their
+    direction (both polygons' edges turn once around, counter-clockwise).
+    """
+    edges = np.concatenate([np.roll(a, -1, axis=0) - a, np.roll(b, -1, axis=0) - b])
+    angles = np.mod(np.arctan2(edges[:, 1], edges[:, 0]), 2.0 * np.pi)
+    steps = edges[np.argsort(angles, kind="stable")]
+    return a[0] + b[0] + np.vstack([np.zeros(2), np.cumsum(steps, axis=0)[:-1]])
+
+
+_NFP_MARGIN_MM = 1e-4
+"""Extra clearance the no-fit search keeps, so that a spot on the edge of a no-fit
+polygon still passes the spacing check."""
+_NFP_TRIES = 8
+"""Lowest points of the feasible region the no-fit search checks with true shapes."""
 
 _SPOT_BATCH = 512
 """Candidate spots :func:`_find_spot` tests with one vectorised shapely call."""

@@ -491,3 +491,95 @@ def test_random_sets_nest_validly_along_the_grain(parts, spacing, seed):
         assert _across(layout) == []
         assert len(layout.placements) == len(parts)
     assert default.n_sheets <= paper.n_sheets
+
+
+# --- the gap filler's no-fit search ----------------------------------------------------
+
+
+def _convex(draw, n_max=9):
+    points = np.array(
+        draw(
+            st.lists(
+                st.tuples(st.floats(0, 50), st.floats(0, 50)),
+                min_size=3,
+                max_size=n_max,
+            )
+        )
+    )
+    import shapely
+
+    hull = shapely.MultiPoint(points).convex_hull
+    if hull.geom_type != "Polygon" or hull.area < 1.0:
+        return None
+    return np.asarray(hull.exterior.coords)[:-1]
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.data())
+def test_minkowski_sum_is_the_hull_of_the_pairwise_sums(data):
+    import shapely
+
+    from fabkit.fab.nest import _ccw, _minkowski_sum
+
+    a, b = _convex(data.draw), _convex(data.draw)
+    if a is None or b is None:
+        return
+    # either orientation and any start vertex
+    if data.draw(st.booleans()):
+        a = a[::-1]
+    a = np.roll(a, data.draw(st.integers(0, len(a) - 1)), axis=0)
+    got = shapely.Polygon(_minkowski_sum(_ccw(a), _ccw(b)))
+    want = shapely.MultiPoint((a[:, None] + b[None]).reshape(-1, 2)).convex_hull
+    assert got.is_valid
+    assert got.symmetric_difference(want).area <= 1e-6 * want.area
+
+
+def test_a_disk_finds_the_pocket_that_no_corner_fits():
+    import shapely
+
+    from fabkit.fab.nest import _find_spot, _Work
+
+    def rect(x0, y0, x1, y1):
+        return shapely.box(x0, y0, x1, y1)
+
+    usable = rect(0, 0, 100, 100)
+    # four plates leave a 40 x 40 pocket in the middle (36 x 36 with the spacing)
+    placed = [rect(0, 0, 100, 30), rect(0, 70, 100, 100), rect(0, 30, 30, 70)]
+    placed.append(rect(70, 30, 100, 70))
+    round_part = disk(34.0, n=64) + 17.0
+    spot = _find_spot(round_part, {0: placed}, usable, 2.0, 1, _Work(1e9))
+    assert spot is not None
+    _, angle, x, y = spot
+    moved = shapely.Polygon(Placement("D", 0, angle, x, y).apply(round_part))
+    assert usable.contains(moved)
+    assert min(moved.distance(p) for p in placed) >= 2.0
+    # a disk 2 mm too wide for the pocket finds nothing
+    assert _find_spot(disk(38.0, n=64), {0: placed}, usable, 2.0, 1, _Work(1e9)) is None
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.data())
+def test_any_spot_the_no_fit_search_finds_is_inside_and_clear(data):
+    import shapely
+
+    from fabkit.fab.nest import _no_fit_spot
+
+    usable = shapely.box(5, 5, 205, 155)
+    placed = []
+    for _ in range(data.draw(st.integers(0, 6))):
+        shape = _convex(data.draw)
+        if shape is None:
+            continue
+        at = np.array([data.draw(st.floats(0, 160)), data.draw(st.floats(0, 110))])
+        poly = shapely.Polygon(shape + at)
+        if all(poly.distance(p) >= 3.0 for p in placed):
+            placed.append(poly)
+    part = _convex(data.draw)
+    if part is None:
+        return
+    spot = _no_fit_spot(part, placed, usable, 3.0)
+    if spot is None:
+        return
+    moved = shapely.Polygon(part + np.array(spot))
+    assert usable.buffer(1e-6).contains(moved)
+    assert all(moved.distance(p) >= 3.0 for p in placed)
