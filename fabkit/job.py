@@ -38,11 +38,10 @@ __all__ = [
 ]
 
 STAGES = ("tessellate", "beams", "parts", "gcode", "booklet")
-
+"""The stages in the order they run; ``from_stage`` is one of these."""
 DESIGN_SEEDS = 3
 """Tessellation seeds ``run_job`` tries, from the first, when a design's beams cannot
 all be made into parts (:class:`~fabkit.errors.DesignError`) and no seed was given."""
-"""The stages in the order they run; ``from_stage`` is one of these."""
 log = logging.getLogger(__name__)
 
 DEFAULT_MATERIALS = {"router": "plywood-6mm", "laser": "plywood-3mm"}
