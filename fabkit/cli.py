@@ -574,7 +574,11 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     )
     _machine_option(p)
     _material_option(
-        p, ", ".join(f"{v} on a {k}" for k, v in DEFAULT_MATERIALS.items())
+        p,
+        "; ".join(
+            f"on a {k}: the first of {', '.join(v)} whose sheet fits the machine"
+            for k, v in DEFAULT_MATERIALS.items()
+        ),
     )
     p.add_argument(
         "--from",

@@ -31,6 +31,7 @@ __all__ = [
     "DEFAULT_MATERIALS",
     "STAGES",
     "JobReport",
+    "default_material",
     "duration",
     "job_summary",
     "run_job",
@@ -44,8 +45,12 @@ DESIGN_SEEDS = 3
 all be made into parts (:class:`~fabkit.errors.DesignError`) and no seed was given."""
 log = logging.getLogger(__name__)
 
-DEFAULT_MATERIALS = {"router": "plywood-6mm", "laser": "plywood-3mm"}
-"""The material used for a machine of each kind when none is given."""
+DEFAULT_MATERIALS = {
+    "router": ("plywood-6mm", "plywood-4mm-desktop"),
+    "laser": ("plywood-3mm", "acrylic-3mm"),
+}
+"""The materials tried, in order, for a machine of each kind when none is given: the
+first whose sheet fits the machine's work area is used."""
 
 ProgressFor = Callable[[str], contextlib.AbstractContextManager]
 """``progress_for(stage)``: a context giving that stage's progress callback or None."""
@@ -192,7 +197,7 @@ def run_job(
             f"--from {from_stage}: expected one of {', '.join(STAGES)}"
         )
     m = load_machine(machine)
-    mat = load_material(material or DEFAULT_MATERIALS[m.kind])
+    mat = load_material(material) if material else default_material(m)
     pipeline.check_machine_material(m, mat)
     job = Path(job)
     if job.exists() and not job.is_dir():
@@ -299,6 +304,32 @@ def run_job(
         booklet=booklet,
         report=report,
         summary=summary,
+    )
+
+
+def default_material(machine):
+    """The first of :data:`DEFAULT_MATERIALS` for ``machine``'s kind that fits it.
+
+    Raises
+    ------
+    InvalidInputError
+        If none fits: the first one's reason, with the names tried.
+    """
+    from fabkit.fab.material import load_material
+
+    names = DEFAULT_MATERIALS[machine.kind]
+    first = None
+    for name in names:
+        mat = load_material(name)
+        try:
+            pipeline.check_machine_material(machine, mat)
+        except InvalidInputError as err:
+            first = first or err
+            continue
+        return mat
+    raise InvalidInputError(
+        f"{first} (no bundled {machine.kind} material fits: tried {', '.join(names)}); "
+        "give one with --material"
     )
 
 

@@ -77,9 +77,11 @@ DEFAULT_MATERIAL = "plywood-6mm"
 MIN_CLEARANCE_MM = {"router": 1.0, "laser": 0.5}
 """Least material between a cut and the next part, beyond the tool diameter or kerf.
 
-``[parts] spacing_mm`` must be at least ``tool_diameter_mm`` (router) or ``kerf_mm``
-(laser) plus this: tool deflection and runout on a router, the heat-affected zone on a
-laser.
+``[parts] spacing_mm`` must be at least twice ``tool_diameter_mm`` (router) or
+``kerf_mm`` (laser) plus this: each part is cut outside its own outline, so between two
+neighbours two cuts take their width, and this much stays standing between them (tool
+deflection and runout on a router, the heat-affected zone on a laser). Closer, the cuts
+of neighbouring parts meet and free the waste between them as loose scraps.
 """
 
 
@@ -315,13 +317,14 @@ def load_material(name: str | Path) -> Material:
     else:
         width, width_key = cut["kerf_mm"], "kerf_mm"
     clearance = MIN_CLEARANCE_MM[process]
-    if parts["spacing_mm"] < width + clearance - 1e-9:
+    if parts["spacing_mm"] < 2 * width + clearance - 1e-9:
         raise fail(
             "parts",
             "spacing_mm",
-            f"spacing_mm = {parts['spacing_mm']:g}: expected at least [{process}] "
+            f"spacing_mm = {parts['spacing_mm']:g}: expected at least 2 x [{process}] "
             f"{width_key} ({width:g}) + {clearance:g} mm clearance "
-            f"= {width + clearance:g} mm",
+            f"= {2 * width + clearance:g} mm (each neighbour's cut takes {width:g} mm; "
+            "closer, the cuts free the waste between parts as loose scraps)",
         )
     router = RouterCut(**cut) if process == "router" else None
     laser = LaserCut(**cut) if process == "laser" else None

@@ -294,3 +294,32 @@ def test_a_design_that_never_can_be_cut_names_the_seeds_tried(
     assert main([*argv, "--seed", "5"]) == 1
     assert seeds == [5]
     assert "or tessellate with another --seed" in capsys.readouterr().err
+
+
+def test_a_desktop_router_gets_a_material_whose_sheet_fits_it(tmp_path, capsys):
+    # plywood-6mm's 600 x 400 sheets do not fit a 300 x 180 mm machine: the first
+    # default that fits is taken, and its dense small sheets (disks in a grid at the
+    # least spacing) cut cleanly: no loose scraps between parts
+    out = tmp_path / "desk"
+    argv = ["run", "-o", str(out), "--machine", "desktop-router-300", "--no-pictures"]
+    argv += ["--sites", "30", "--size", "200", "--height", "20"]
+    assert main(argv) == 0
+    doc = json.loads((out / "parts.json").read_text())
+    assert doc["material"]["name"] == "plywood-4mm-desktop"
+    assert doc["material"]["sheet_mm"] == [290.0, 170.0]
+    programs = json.loads((out / "sheets" / "programs.json").read_text())
+    assert len(programs["sheets"]) == len(doc["sheets"]) >= 2
+    assert all(s["worst_deviation_mm"] <= CAM_TOLERANCE_MM for s in programs["sheets"])
+    assert "on desktop-router-300" in capsys.readouterr().out
+
+
+def test_no_bundled_material_that_fits_is_one_line(monkeypatch, tmp_path, capsys):
+    from fabkit import job
+
+    monkeypatch.setitem(job.DEFAULT_MATERIALS, "router", ("plywood-6mm", "plywood-4mm"))
+    argv = ["run", "-o", str(tmp_path / "x"), "--machine", "desktop-router-300"]
+    assert main(argv) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert "no bundled router material fits: tried plywood-6mm, plywood-4mm" in err[0]
+    assert "--material" in err[0]

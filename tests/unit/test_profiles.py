@@ -80,7 +80,13 @@ GOOD_LASER = (
 
 def test_the_bundled_materials_load():
     names = list_profiles("profiles")
-    assert {"plywood-6mm", "plywood-4mm", "plywood-3mm", "acrylic-3mm"} <= set(names)
+    assert {
+        "plywood-6mm",
+        "plywood-4mm",
+        "plywood-4mm-desktop",
+        "plywood-3mm",
+        "acrylic-3mm",
+    } <= set(names)
     for name in names:
         m = load_material(name)
         assert m.thickness > 0
@@ -98,7 +104,7 @@ def test_every_bundled_material_has_its_cutting_section(name):
         assert isinstance(m.router, RouterCut)
         assert m.laser is None
         r = m.router
-        assert m.spacing >= r.tool_diameter_mm + MIN_CLEARANCE_MM["router"]
+        assert m.spacing >= 2 * r.tool_diameter_mm + MIN_CLEARANCE_MM["router"]
         assert 0 < r.step_down_mm <= m.thickness
         assert 0 <= r.breakthrough_mm <= 2
         assert 0 < r.tab_height_mm < m.thickness
@@ -109,7 +115,7 @@ def test_every_bundled_material_has_its_cutting_section(name):
         assert isinstance(m.laser, LaserCut)
         assert m.router is None
         c = m.laser
-        assert m.spacing >= c.kerf_mm + MIN_CLEARANCE_MM["laser"]
+        assert m.spacing >= 2 * c.kerf_mm + MIN_CLEARANCE_MM["laser"]
         assert 0 < c.cut_power_pct <= 100
         assert 0 < c.engrave_power_pct <= 100
         assert isinstance(c.cut_passes, int)
@@ -123,7 +129,8 @@ def test_the_bundled_tools_can_cut_the_parts_they_make(name):
     m = load_material(name)
     width = m.router.tool_diameter_mm if m.router else m.laser.kerf_mm
     assert width < m.tie_hole_diameter  # the cable-tie holes can be cut
-    assert m.spacing >= width  # neighbouring parts survive the cut between them
+    # two neighbours' cuts leave material standing between them: no loose scraps
+    assert m.spacing > 2 * width
     if m.router:
         passes = math.ceil(
             (m.thickness + m.router.breakthrough_mm) / m.router.step_down_mm
@@ -282,8 +289,8 @@ CUTTING_MISTAKES = [
         "tool_diameter_mm = 3.175",
         "tool_diameter_mm = 7.5",
         "spacing_mm",
-        r"\[parts\] spacing_mm = 8: expected at least \[router\] tool_diameter_mm \(7.5\) "
-        r"\+ 1 mm clearance = 8.5 mm",
+        r"\[parts\] spacing_mm = 8: expected at least 2 x \[router\] tool_diameter_mm "
+        r"\(7.5\) \+ 1 mm clearance = 16 mm",
     ),
     (
         "laser",
@@ -329,7 +336,7 @@ CUTTING_MISTAKES = [
         "spacing_mm = 8",
         "spacing_mm = 0.6",
         "spacing_mm",
-        r"expected at least \[laser\] kerf_mm \(0.2\) \+ 0.5 mm clearance = 0.7 mm",
+        r"expected at least 2 x \[laser\] kerf_mm \(0.2\) \+ 0.5 mm clearance = 0.9 mm",
     ),
 ]
 
