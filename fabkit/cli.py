@@ -684,8 +684,9 @@ def _add_send(sub: argparse._SubParsersAction) -> None:
         "send",
         help="stream a G-code program to a GRBL controller",
         description=(
-            "Pre-flight FILE.nc (the dry run on the machine profile, the controller's "
-            "settings and state, and with --check the controller's own check mode) "
+            "Pre-flight FILE.nc (the dry run on the machine profile and again from the "
+            "controller's own work offsets ($#), the controller's settings and state, "
+            "and with --check the controller's own check mode) "
             "before any motion line is sent, ask for confirmation, then stream it by "
             "character counting, showing progress. Ctrl-C holds the machine and asks "
             "whether to resume or abort. On error:N the machine is held and reset, "
