@@ -123,7 +123,10 @@ class GrblClient:
             # a status query, which changes nothing, shows whether GRBL is there
             try:
                 self.write(STATUS)
-                self.wait_for(Status, "status report")
+                # a board still in its bootloader may send its banner late instead
+                last = self.wait_for((Status, Banner), "status report")[-1]
+                if isinstance(last, Banner):
+                    self.banner = last
             except ConnectionLostError:
                 self.close()
                 raise ConnectionLostError(
@@ -131,7 +134,10 @@ class GrblClient:
                     f"{self.timeout_s:g} s; expected a line like \"Grbl 1.1h ['$' "
                     'for help]" (wrong port or baud?)'
                 ) from None
-            log.info("%s: no banner (the board did not reset); it answers '?'", port)
+            if self.banner is None:
+                log.info(
+                    "%s: no banner (the board did not reset); it answers '?'", port
+                )
 
     # ------------------------------------------------------------ low level
 
@@ -499,7 +505,7 @@ OFFSET_TOLERANCE_MM = 0.001
 
 # ------------------------------------------------------------------ stream
 
-BANNER_WAIT_S = 2.0
+BANNER_WAIT_S = 3.0
 """How long :class:`GrblClient` waits for the banner before it asks for a status
 report instead (a board that does not reset when the port opens sends none)."""
 STATUS_PERIOD_S = 0.2

@@ -188,6 +188,28 @@ def test_a_second_connection_without_a_banner_still_connects(connect, machine):
         second.close()
 
 
+def test_a_banner_that_comes_late_is_taken(monkeypatch):
+    # a board still in its bootloader when the first wait ends: the status query
+    # is lost, but the banner that follows shows GRBL is there
+    from fabkit.control.protocol import Banner
+
+    waits = []
+
+    def wait_for(self, kinds, what, *, within=None):
+        waits.append(kinds)
+        if len(waits) == 1:
+            raise ConnectionLostError("no GRBL banner")
+        return [Banner("1.1h")]
+
+    monkeypatch.setattr(GrblClient, "wait_for", wait_for)
+    client = GrblClient("loop://", timeout_s=0.3)
+    try:
+        assert client.banner == Banner("1.1h")
+        assert Banner in waits[1]  # the status wait takes a late banner too
+    finally:
+        client.close()
+
+
 def test_preflight_passes_a_good_job(connect, machine):
     _grbl, client = connect()
     assert preflight(client, machine, program(segments(50))) == []
