@@ -43,7 +43,7 @@ from fabkit.errors import ConnectionLostError, MachineError
 from fabkit.gcode.interpreter import COORDINATE_SYSTEMS
 from fabkit.gcode.machine import Machine
 from fabkit.gcode.resume import Resume
-from fabkit.gcode.simulate import Simulation, simulate
+from fabkit.gcode.simulate import Simulation, made_for, simulate
 
 __all__ = [
     "ABORT",
@@ -357,6 +357,13 @@ def preflight(
     if simulation is None:
         simulation = simulate(text, machine)
     problems = _dry_run_problems(simulation)
+    made = made_for(text)
+    if made is not None and made[1] != machine.name:
+        problems.append(
+            f"program line {made[0]}: made for {made[1]}, not {machine.name}: make it "
+            f"again with fabkit gcode --machine {machine.name}, or send it with "
+            f"--machine {made[1]} to that machine"
+        )
     state = client.status().state
     if state is MachineState.ALARM:
         # after a limit alarm GRBL answers nothing but status reports until a reset,

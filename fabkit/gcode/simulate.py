@@ -25,6 +25,7 @@ operations over all motions and planned segments at once, not motion by motion.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -39,7 +40,7 @@ from fabkit.gcode.parser import parse_program
 from fabkit.gcode.planner import Plan, plan
 from fabkit.gcode.program import ARC, DWELL, LINEAR, PROBE, RAPID, Motion
 
-__all__ = ["Finding", "Simulation", "simulate"]
+__all__ = ["Finding", "Simulation", "made_for", "simulate"]
 
 SURFACE_TOL_MM = 1e-6
 """How far below work Z = 0 a point must be to count as below the stock surface."""
@@ -291,6 +292,14 @@ def simulate(
     origin = systems[540]
     errors = _Collector()
     warnings = _Collector()
+    made = made_for(text)
+    if made is not None and made[1] != machine.name:
+        warnings.add(
+            "other-machine",
+            made[0],
+            f"the program says it was made for {made[1]}, not {machine.name}: make "
+            f"it again for {machine.name}, or dry-run it on {made[1]}",
+        )
     blocks, parse_errors = parse_program(text, strict=False)
     listed: list[Finding] = []
     for err in parse_errors:
@@ -408,6 +417,21 @@ def _cutting(table: _MotionTable, lowest_work_z: np.ndarray) -> np.ndarray:
 LONG_DWELL_S = 60.0
 """A dwell longer than this is named: P in milliseconds (Mach3 style) is a common
 mistake, and GRBL reads seconds."""
+
+
+_MADE_FOR = re.compile(r"^\((?:router|laser) ([^\s,:()]+)[,:]")
+
+
+def made_for(text: str) -> tuple[int, str] | None:
+    """(line, machine name) from the header fabkit's CAM writes, or None.
+
+    The header is ``(router NAME, ...)`` or ``(laser NAME: ...)`` in the first five
+    lines; a program from elsewhere has none.
+    """
+    for number, line in enumerate(text.splitlines()[:5], start=1):
+        if found := _MADE_FOR.match(line.strip()):
+            return number, found.group(1)
+    return None
 
 
 def _check(

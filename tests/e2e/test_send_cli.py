@@ -91,6 +91,15 @@ def test_a_program_with_utf8_comments_and_a_bom_is_sent(grbl, tmp_path, capsys):
     assert "blocks acknowledged" in capsys.readouterr().out
 
 
+def test_a_program_made_for_another_machine_is_refused(grbl, tmp_path, capsys):
+    nc = tmp_path / "job.nc"
+    nc.write_text("(router desktop-router-300, tool 3.175 mm)\n" + program(10))
+    assert main(["send", str(nc), "--port", grbl.port, "--yes"]) == 3
+    err = capsys.readouterr().err
+    assert "made for desktop-router-300, not generic-router-800" in err
+    assert grbl.executed == []
+
+
 def test_an_alarm_mid_job_names_the_last_acknowledged_line(tmp_path, capsys):
     with VirtualGrbl(MACHINE, speed="instant", faults=Faults(alarm_at_line=40)) as vg:
         nc = tmp_path / "job.nc"

@@ -127,6 +127,28 @@ def test_a_probe_move_is_named_as_assumed():
     assert "without a touch" in w.message
 
 
+def test_a_fabkit_program_made_for_another_machine_is_named():
+    from fabkit.gcode.simulate import made_for
+
+    head = "(fabkit sheet 1 of 3: 70 parts, plywood-6mm)\n(router big-router-2000, tool 3 mm)\n"
+    assert made_for(head + "G0 X1\n") == (2, "big-router-2000")
+    assert made_for("(laser co2-laser-600: kerf 0.2 mm, 2 passes)\nG0 X1\n") == (
+        1,
+        "co2-laser-600",
+    )
+    assert made_for("(router bits are sharp)\nG0 X1\n") is None  # no name, comma
+    assert made_for("G0 X1\n(router big-router-2000, tool 3 mm)\n") == (
+        2,
+        "big-router-2000",
+    )
+    sim = simulate(head + "G21 G90\nG0 Z5\n", ROUTER)
+    (w,) = sim.warnings
+    assert w.line == 2
+    assert "made for big-router-2000, not generic-router-800" in w.message
+    own = head.replace("big-router-2000", ROUTER.name)
+    assert not simulate(own + "G21 G90\nG0 Z5\n", ROUTER).warnings
+
+
 def test_a_dwell_of_more_than_a_minute_names_the_seconds_rule():
     (w,) = run("G4 P5000\n").warnings
     assert w.line == 4
