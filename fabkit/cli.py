@@ -660,7 +660,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
         print(
             f"  sheet {sh['number']}: {sh['parts']} parts, "
             f"{100 * sh['utilisation']:.0f} %, {_duration(sh['time_s'])} on "
-            f"{s['machine']} -> {job / sh['program']}"
+            f"{s['machine']} -> "
+            + (
+                f"{job / sh['engrave_program']} (engraving tool, first), then "
+                if sh.get("engrave_program")
+                else ""
+            )
+            + f"{job / sh['program']}"
         )
     print(
         f"  machine time {_duration(t['time_s'])} in all; worst cut deviation "

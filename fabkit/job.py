@@ -379,8 +379,13 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
                 "parts": len(sheet["parts"]),
                 "utilisation": sheet["utilisation"],
                 "program": f"sheets/{program['file']}",
+                "engrave_program": (
+                    f"sheets/{program['engrave_file']}"
+                    if "engrave_file" in program
+                    else None
+                ),
                 "lines": program["lines"],
-                "time_s": program["time_s"],
+                "time_s": program["time_s"] + program.get("engrave_time_s", 0.0),
                 "cut_mm": program["cut_mm"],
                 "rapid_mm": program["rapid_mm"],
                 "worst_deviation_mm": program["worst_deviation_mm"],
@@ -547,8 +552,13 @@ def write_report(
         lines.append(
             f"| {n} | {sh['parts']} | {100 * sh['utilisation']:.0f} % | "
             f"{duration(sh['time_s'])} | {sh['lines']} | {sh['cut_mm'] / 1000:.1f} m | "
-            f"{_mm(sh['worst_deviation_mm'])} | sheets/sheet-{n:02d}.nc, .dxf, .svg, "
-            ".png |"
+            f"{_mm(sh['worst_deviation_mm'])} | "
+            + (
+                f"{sh['engrave_program']} (first), "
+                if sh.get("engrave_program")
+                else ""
+            )
+            + f"sheets/sheet-{n:02d}.nc, .dxf, .svg, .png |"
         )
     lines += ["", "## Warnings", ""]
     lines += [f"- {x}" for x in summary["warnings"]] or ["None."]

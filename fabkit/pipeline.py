@@ -745,6 +745,11 @@ class SheetProgram:
     plain_travel_mm: float
     worst_mm: float | None
     warnings: tuple[str, ...]
+    engrave_path: Path | None = None
+    """The sheet's engraving program, run first with the engraving tool, when the
+    material engraves with a tool of its own (``[router] engrave_tool_diameter_mm``)."""
+    engrave_lines: int = 0
+    engrave_time_s: float = 0.0
 
 
 def sheet_parts_of(doc: dict) -> dict[int, list]:
@@ -830,11 +835,28 @@ def _sheet_program(
     Runs in a worker process: everything it needs comes in as arguments.
     """
     from fabkit.errors import SolverError
-    from fabkit.fab.cam import laser_program, router_program
+    from fabkit.fab.cam import laser_program, router_programs
     from fabkit.gcode.simulate import simulate
 
-    make = laser_program if m.is_laser else router_program
-    program = make(sheet_parts, mat, m, sheet=k, sheets=n_sheets)
+    if m.is_laser:
+        programs = {"": laser_program(sheet_parts, mat, m, sheet=k, sheets=n_sheets)}
+    else:
+        programs = router_programs(sheet_parts, mat, m, sheet=k, sheets=n_sheets)
+    engraving = programs.get("-engrave")
+    engrave_path, engrave_sim = None, None
+    if engraving is not None:
+        engrave_name = f"sheet-{k:02d}-engrave.nc"
+        (tmp / engrave_name).write_text(engraving.text, encoding="ascii")
+        engrave_sim = simulate(engraving.text, m)
+        deepest = engrave_sim.work_extents[0][2] if engrave_sim.work_extents else 0.0
+        if engrave_sim.errors or deepest < engraving.through_z_mm - 1e-6:
+            raise SolverError(
+                f"{engrave_name}: the engraving program fails the dry run on {m.name} "
+                f"or goes below its depth ({deepest:.3f} mm); this is a bug - please "
+                "report it with parts.json"
+            )
+        engrave_path = sheets_dir / engrave_name
+    program = programs[""]
     name = f"sheet-{k:02d}.nc"
     (tmp / name).write_text(program.text, encoding="ascii")
     sim = simulate(program.text, m)
@@ -881,7 +903,15 @@ def _sheet_program(
         travel_mm=program.travel_mm,
         plain_travel_mm=program.plain_travel_mm,
         worst_mm=worst,
-        warnings=tuple(str(w) for w in sim.warnings),
+        warnings=tuple(str(w) for w in sim.warnings)
+        + (
+            tuple(f"{engrave_path.name}: {w}" for w in engrave_sim.warnings)
+            if engrave_sim is not None
+            else ()
+        ),
+        engrave_path=engrave_path,
+        engrave_lines=engraving.lines if engraving is not None else 0,
+        engrave_time_s=engrave_sim.time_s if engrave_sim is not None else 0.0,
     )
 
 
@@ -964,6 +994,8 @@ def gcode(
         ordered = [results[k] for k in sorted(results)]
         for r in ordered:
             (tmp / r.path.name).replace(r.path)
+            if r.engrave_path is not None:
+                (tmp / r.engrave_path.name).replace(r.engrave_path)
             preview = tmp / f"{r.path.stem}-toolpath.png"
             if preview.is_file():
                 preview.replace(sheets_dir / preview.name)
@@ -987,6 +1019,15 @@ def gcode(
                             "worst_deviation_mm": r.worst_mm,
                             "warnings": list(r.warnings),
                         }
+                        | (
+                            {
+                                "engrave_file": r.engrave_path.name,
+                                "engrave_lines": r.engrave_lines,
+                                "engrave_time_s": round(r.engrave_time_s, 3),
+                            }
+                            if r.engrave_path is not None
+                            else {}
+                        )
                         for r in ordered
                     ],
                 },

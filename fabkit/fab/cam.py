@@ -43,7 +43,13 @@ from fabkit.errors import InvalidInputError
 from fabkit.fab.offset import circle_path_radius, oriented, tool_path
 from fabkit.fab.order import visit_order
 
-__all__ = ["CamProgram", "SheetPart", "laser_program", "router_program"]
+__all__ = [
+    "CamProgram",
+    "SheetPart",
+    "laser_program",
+    "router_program",
+    "router_programs",
+]
 
 PATH_TOLERANCE_MM = 0.005
 """How far beyond the tool radius an offset path may stray (chords of the corners)."""
@@ -210,8 +216,13 @@ def router_program(
     sheet: int,
     sheets: int,
     optimise: bool = True,
+    part: str = "all",
 ) -> CamProgram:
     """The router program of one sheet (see the module docstring).
+
+    ``part`` is ``"all"`` (labels, holes, outlines with the cutting tool),
+    ``"engrave"`` (the labels alone, with the profile's engraving tool) or ``"cut"``
+    (holes and outlines); :func:`router_programs` picks them for a material.
 
     Raises
     ------
@@ -230,6 +241,9 @@ def router_program(
             f"machine {machine.name}: no [spindle] section; it is a {machine.kind}, "
             "not a router"
         )
+    if part not in ("all", "engrave", "cut"):
+        raise InvalidInputError(f"router_program: part {part!r} is not all/engrave/cut")
+    engrave_only = part == "engrave"
     r = 0.5 * cut.tool_diameter_mm
     t = material.thickness
     through = t + cut.breakthrough_mm
@@ -237,18 +251,25 @@ def router_program(
     min_seg = cut.feed_mm_min / 60.0 * STREAM_S
     w = _Writer()
     w.comment(f"fabkit sheet {sheet} of {sheets}: {len(parts)} parts, {material.name}")
-    w.comment(f"router {machine.name}, tool {cut.tool_diameter_mm:g} mm")
+    tool = cut.engrave_tool_diameter_mm if engrave_only else cut.tool_diameter_mm
+    rpm = (
+        (cut.engrave_spindle_rpm or cut.spindle_rpm)
+        if engrave_only
+        else cut.spindle_rpm
+    )
+    what = {"all": "", "engrave": " engraving only, run first", "cut": " cut"}[part]
+    w.comment(f"router {machine.name}, tool {tool:g} mm{what}")
     w.comment(f"{'climb' if cut.climb else 'conventional'} milling, Z0 = stock top")
     w("G21 G90 G17 G94")
     w(f"G0 Z{cut.safe_z_mm:.3f}")
-    w(f"M3 S{round(machine.spindle.s_for_rpm(cut.spindle_rpm))}")
+    w(f"M3 S{round(machine.spindle.s_for_rpm(rpm))}")
     if cut.spin_up_s > 0:
         w(f"G4 P{cut.spin_up_s:g}")
     here = np.zeros(2)
     travel = plain = 0.0
 
     # 1. engraving
-    strokes = _strokes(parts, min_seg)
+    strokes = _strokes(parts, min_seg) if part != "cut" else []
     if strokes:
         w.comment("engrave labels")
         order, tr, pl = _order(
@@ -272,7 +293,7 @@ def router_program(
 
     # 2. holes: helices, then a flat circle at the through depth
     holes = []
-    for p in parts:
+    for p in parts if not engrave_only else ():
         for hx, hy, d in p.holes:
             try:
                 rc = circle_path_radius(d, cut.tool_diameter_mm)
@@ -312,7 +333,7 @@ def router_program(
 
     # 3. outlines: depth passes, ramped entries, tabs on the deep passes
     paths = []
-    for p in parts:
+    for p in parts if not engrave_only else ():
         for ring in tool_path(
             p.outline,
             r,
@@ -338,6 +359,8 @@ def router_program(
     w("M5")
     w("G0 X0.000 Y0.000")
     w("M30")
+    if engrave_only:
+        return CamProgram(w.text, sheet, -cut.engrave_depth_mm, tool, travel, plain)
     return CamProgram(
         w.text,
         sheet,
@@ -346,6 +369,27 @@ def router_program(
         travel,
         plain,
     )
+
+
+def router_programs(
+    parts: Sequence[SheetPart], material, machine, *, sheet: int, sheets: int
+) -> dict[str, CamProgram]:
+    """A sheet's router programs by file-name suffix, in the order they run.
+
+    ``{"": everything}``, or, when the material engraves with a tool of its own,
+    ``{"-engrave": the labels, "": holes and outlines}``: the engraving runs first,
+    while the sheet is whole.
+    """
+    if material.router is not None and material.router.engraves_separately:
+        return {
+            "-engrave": router_program(
+                parts, material, machine, sheet=sheet, sheets=sheets, part="engrave"
+            ),
+            "": router_program(
+                parts, material, machine, sheet=sheet, sheets=sheets, part="cut"
+            ),
+        }
+    return {"": router_program(parts, material, machine, sheet=sheet, sheets=sheets)}
 
 
 def _tab_intervals(total: float, count: int, width: float) -> list[tuple[float, float]]:

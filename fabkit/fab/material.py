@@ -121,6 +121,10 @@ ROUTER_KEYS: Mapping[str, Key] = {
     "engrave_feed_mm_min": Key(float, check=positive),
     "engrave_plunge_mm_min": Key(float, check=positive),
     "spin_up_s": Key(float, check=non_negative),
+    "engrave_tool_diameter_mm": Key(
+        float, check=non_negative, required=False, default=0.0
+    ),
+    "engrave_spindle_rpm": Key(float, check=non_negative, required=False, default=0.0),
 }
 
 LASER_KEYS: Mapping[str, Key] = {
@@ -203,6 +207,16 @@ class RouterCut:
     engrave_feed_mm_min: float
     engrave_plunge_mm_min: float
     spin_up_s: float  # dwell after M3 before the first plunge
+    engrave_tool_diameter_mm: float = 0.0
+    """Width of the engraving tool's cut at ``engrave_depth_mm`` (a V-bit's at that
+    depth); 0: the labels are engraved with the cutting tool, in the cutting program.
+    Otherwise each sheet gets an engraving program of its own, run first."""
+    engrave_spindle_rpm: float = 0.0  # the engraving tool's speed; 0: spindle_rpm
+
+    @property
+    def engraves_separately(self) -> bool:
+        """Whether the labels have a tool (and a program) of their own."""
+        return self.engrave_tool_diameter_mm > 0
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)

@@ -160,3 +160,37 @@ def test_wrong_machine_or_material_is_one_clear_line(job, capsys):
     err = capsys.readouterr().err
     assert "profile but" in err
     assert "\n" not in err.strip()
+
+
+def test_an_engraving_tool_of_its_own_gets_a_program_per_sheet_run_first(tmp_path):
+    from pathlib import Path
+
+    base = Path("profiles/plywood-6mm.toml").read_text()
+    assert "spin_up_s = 5.0" in base
+    profile = tmp_path / "ply6-vbit.toml"
+    profile.write_text(
+        base.replace('name = "plywood-6mm"', 'name = "ply6-vbit"').replace(
+            "spin_up_s = 5.0",
+            "spin_up_s = 5.0\nengrave_tool_diameter_mm = 0.6\nengrave_spindle_rpm = 16000",
+        )
+    )
+    out = tmp_path / "job"
+    argv = ["design", "--sites", "24", "--size", "400", "--no-picture", "-o", str(out)]
+    assert main(argv) == 0
+    assert main(["parts", str(out), "--material", str(profile), "--no-picture"]) == 0
+    argv = ["gcode", str(out), "--material", str(profile)]
+    assert main(argv) == 0
+    doc = json.loads((out / "sheets" / "programs.json").read_text())
+    machine = load_machine("generic-router-800")
+    depth = load_material(profile).router.engrave_depth_mm
+    for sheet in doc["sheets"]:
+        engrave = out / "sheets" / sheet["engrave_file"]
+        assert engrave.name == sheet["file"].replace(".nc", "-engrave.nc")
+        sim = simulate(engrave.read_text(), machine)
+        assert sim.errors == ()
+        assert sim.work_extents[0][2] == pytest.approx(-depth)  # never deeper
+        assert sheet["engrave_time_s"] == pytest.approx(sim.time_s, rel=1e-3)
+        cut = (out / "sheets" / sheet["file"]).read_text()
+        assert "(label" not in cut
+        assert "(label" in engrave.read_text()
+        assert sheet["worst_deviation_mm"] <= 0.02  # the cut still matches the plan

@@ -161,3 +161,46 @@ def test_walk_takes_every_vertex_between_its_ends(seed):
         np.testing.assert_array_equal(pts, ref_pts)
         assert (where[0], where[-1]) == (s0, s1)
         assert (np.diff(where) > 0).all()
+
+
+def test_a_separate_engraving_tool_splits_the_sheet_into_two_programs():
+    from fabkit.fab.cam import router_programs
+    from fabkit.gcode.simulate import simulate
+
+    material = load_material("plywood-6mm")
+    one = router_programs([PART], material, ROUTER, sheet=1, sheets=1)
+    assert list(one) == [""]  # the cutting tool engraves, in the one program
+    vbit = dataclasses.replace(
+        material.router, engrave_tool_diameter_mm=0.6, engrave_spindle_rpm=12000.0
+    )
+    material = dataclasses.replace(material, router=vbit)
+    two = router_programs([PART], material, ROUTER, sheet=1, sheets=1)
+    assert list(two) == ["-engrave", ""]  # engraving first
+    engrave, cut = two["-engrave"], two[""]
+    depth = vbit.engrave_depth_mm
+    em, cm = motions(engrave), motions(cut)
+    # the engraving program goes no deeper than the strokes, and draws each stroke
+    assert min(min(m.start[2], m.end[2]) for m in em) == pytest.approx(-depth)
+    at_depth = [
+        m for m in em if m.kind == "linear" and m.end[2] == pytest.approx(-depth)
+    ]
+    assert at_depth
+    ends = {tuple(np.round(m.end[:2], 6)) for m in at_depth}
+    assert (90.0, 60.0) in ends  # the stroke of PART
+    assert "tool 0.6 mm engraving only" in engrave.text
+    assert f"M3 S{round(ROUTER.spindle.s_for_rpm(12000.0))}" in engrave.text
+    assert engrave.tool_diameter_mm == 0.6
+    # the cutting program has holes and outlines, no stroke at the engraving depth
+    assert not [
+        m
+        for m in cm
+        if m.end[2] == pytest.approx(-depth)
+        and m.kind == "linear"
+        and m.start[2] == m.end[2]
+    ]
+    assert "label" not in cut.text
+    assert min(min(m.start[2], m.end[2]) for m in cm) == pytest.approx(
+        -(material.thickness + vbit.breakthrough_mm)
+    )
+    for program in (engrave, cut):
+        assert simulate(program.text, ROUTER).errors == ()

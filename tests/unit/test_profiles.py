@@ -155,6 +155,8 @@ def test_a_profile_by_path(tmp_path):
     assert m.router.climb is False
     assert m.laser is None
     assert m.keep_grain is False  # optional, off unless the profile says so
+    assert m.router.engrave_tool_diameter_mm == 0.0  # optional: the cutting tool
+    assert not m.router.engraves_separately
     path.write_text(
         GOOD.replace("spacing_mm = 8\n", "spacing_mm = 8\nkeep_grain = true\n")
     )
@@ -405,7 +407,7 @@ def test_the_cutting_section_is_required(tmp_path, good, process):
     )
 
 
-@pytest.mark.parametrize("key", list(ROUTER_KEYS))
+@pytest.mark.parametrize("key", [k for k, v in ROUTER_KEYS.items() if v.required])
 def test_every_router_key_is_required(tmp_path, key):
     lines = [ln for ln in GOOD.splitlines() if not ln.startswith(f"{key} =")]
     text = "\n".join(lines) + "\n"
