@@ -49,7 +49,7 @@ from fabkit.errors import GCodeError, InvalidInputError
 from fabkit.gcode.interpreter import Interpreter
 from fabkit.gcode.machine import Machine
 from fabkit.gcode.parser import parse_line
-from fabkit.gcode.program import Block, Motion, g_name
+from fabkit.gcode.program import ARC, Block, Motion, g_name
 
 __all__ = ["Resume", "line_at", "resume_plan"]
 
@@ -249,8 +249,8 @@ def line_at(
     For the hint after a stopped job: the controller holds up to a planner's worth
     of acknowledged lines that have not run yet, so the last acknowledged line is
     not where the tool is. The search looks at the ``window`` motions up to
-    ``last_line`` (straight chords, arcs by their end points) for the one nearest to
-    ``position_mm``.
+    ``last_line`` (arcs along their curve, cut into segments within 0.01 mm) for the
+    one nearest to ``position_mm``.
 
     Parameters
     ----------
@@ -282,16 +282,33 @@ def line_at(
     chosen = chosen[-window:]
     if not chosen:
         return None
+    from fabkit.gcode.verify import _arc_points
+
     p = np.asarray(position_mm, float) + np.asarray(work_offset_mm, float)
-    a = np.array([m.start for m in chosen], float)
-    b = np.array([m.end for m in chosen], float)
+    # every move as segments: a straight move is one, an arc is cut into short ones
+    starts, ends, owners = [], [], []
+    for k, m in enumerate(chosen):
+        if m.kind == ARC and m.centre is not None:
+            points = _arc_points(m, _ARC_ERROR_MM)
+        else:
+            points = np.array([m.start, m.end], float)
+        starts.append(points[:-1])
+        ends.append(points[1:])
+        owners.append(np.full(len(points) - 1, k))
+    a, b = np.concatenate(starts), np.concatenate(ends)
+    owner = np.concatenate(owners)
     d = b - a
     length_sq = np.einsum("ij,ij->i", d, d)
     t = np.where(
         length_sq > 0, np.einsum("ij,ij->i", p - a, d) / np.maximum(length_sq, 1e-30), 0
     )
     nearest = a + np.clip(t, 0.0, 1.0)[:, None] * d
-    distance = np.linalg.norm(nearest - p, axis=1)
+    distance = np.full(len(chosen), np.inf)
+    np.minimum.at(distance, owner, np.linalg.norm(nearest - p, axis=1))
     # the latest of equally near moves: the tool passes a point again later
     k = len(chosen) - 1 - int(np.argmin(distance[::-1]))
     return chosen[k].line
+
+
+_ARC_ERROR_MM = 0.01
+"""How far the segments :func:`line_at` cuts an arc into may stray from it."""

@@ -118,3 +118,15 @@ def test_inch_and_incremental_modes_are_restored_last():
     assert r.preamble[0].startswith("G21 G90")  # the preamble moves in mm, absolute
     assert r.preamble[-1] == "G20 G91 F10"
     assert r.position_mm == pytest.approx((25.4, 0.0, 0.0))
+
+
+def test_line_at_measures_an_arc_along_its_curve():
+    from fabkit.gcode.interpreter import interpret
+    from fabkit.gcode.parser import parse_program
+    from fabkit.gcode.resume import line_at
+
+    text = "G21 G90 G17\nG0 X0 Y0\nG2 X20 Y0 I10 J0 F600\nG1 X14 Y6\n"
+    motions = interpret(parse_program(text)[0]).motions
+    # stopped on top of the half circle: 10 mm from its chord, 5.7 mm from line 4
+    assert line_at(motions, (10.0, 10.0, 0.0)) == 3
+    assert line_at(motions, (14.5, 5.0, 0.0)) == 4
