@@ -197,8 +197,11 @@ def run_job(
             f"--from {from_stage}: expected one of {', '.join(STAGES)}"
         )
     m = load_machine(machine)
-    mat = load_material(material) if material else default_material(m)
-    pipeline.check_machine_material(m, mat)
+    if material:
+        mat = load_material(material)
+        pipeline.check_machine_material(m, mat)
+    else:
+        mat = default_material(m)  # checked against the machine there
     job = Path(job)
     if job.exists() and not job.is_dir():
         raise InvalidInputError(f"-o {job}: exists and is not a folder")

@@ -1313,10 +1313,13 @@ def _find_spot(
         taken = sum(g.area for g in placed)
         if usable.area - taken < area:
             continue
+        grown = _grown_hulls(placed, spacing)  # the same for every angle
         for angle in angles:
             if not work.spend(NO_FIT_WORK * (len(placed) + 1)):
                 return None
-            shift = _no_fit_spot(_rotate(outline, angle), placed, usable, spacing)
+            shift = _no_fit_spot(
+                _rotate(outline, angle), placed, usable, spacing, grown
+            )
             if shift is not None:
                 return k, float(angle), float(shift[0]), float(shift[1])
         if convex_part and all(_is_convex(g) for g in placed):
@@ -1368,8 +1371,29 @@ def _is_convex(shape) -> bool:
     return poly.area >= poly.convex_hull.area * (1.0 - 1e-9) - 1e-9
 
 
-def _no_fit_spot(turned, placed, usable, spacing):
+def _grown_hulls(placed, spacing) -> list[np.ndarray]:
+    """The placed parts' hulls grown by the spacing (and a hair).
+
+    As :func:`_ccw` vertex arrays: what :func:`_no_fit_spot` keeps the part's hull
+    out of.
+    """
+    if not len(placed):
+        return []
+    grown = shapely.convex_hull(
+        shapely.buffer(
+            np.asarray(placed),
+            spacing + _NFP_MARGIN_MM,
+            join_style="mitre",
+            mitre_limit=10.0,
+        )
+    )
+    return [_ccw(np.asarray(g.exterior.coords)[:-1]) for g in grown]
+
+
+def _no_fit_spot(turned, placed, usable, spacing, grown=None):
     """The lowest, then leftmost shift that puts ``turned`` clear of ``placed``, or None.
+
+    ``grown`` is :func:`_grown_hulls` of ``placed`` when the caller has it.
 
     Works on convex hulls, which only keeps more clear: the shifts that keep the
     part's hull ``spacing`` (and a hair) away from a placed part's hull are those
@@ -1386,29 +1410,21 @@ def _no_fit_spot(turned, placed, usable, spacing):
     room = shapely.box(x0 - lo[0], y0 - lo[1], x1 - hi[0], y1 - hi[1])
     if x1 - hi[0] < x0 - lo[0] or y1 - hi[1] < y0 - lo[1]:
         return None
-    clear = spacing + _NFP_MARGIN_MM
-    if len(placed):
-        grown = shapely.convex_hull(
-            shapely.buffer(
-                np.asarray(placed), clear, join_style="mitre", mitre_limit=10.0
-            )
-        )
+    if grown is None:
+        grown = _grown_hulls(placed, spacing)
+    if grown:
         minus_part = _ccw(-ring[:-1])
-        nfps = [
-            shapely.Polygon(
-                _minkowski_sum(_ccw(np.asarray(g.exterior.coords)[:-1]), minus_part)
-            )
-            for g in grown
-        ]
+        nfps = [shapely.Polygon(_minkowski_sum(g, minus_part)) for g in grown]
         feasible = room.difference(shapely.unary_union(nfps))
     else:
         feasible = room
     if feasible.is_empty:
         return None
     points = shapely.get_coordinates(feasible)
+    roomy = usable.buffer(_TOL_MM)
     for x, y in points[np.lexsort((points[:, 0], points[:, 1]))][:_NFP_TRIES]:
         moved = shapely.Polygon(turned + np.array([x, y]))
-        inside = usable.buffer(_TOL_MM).contains(moved)
+        inside = roomy.contains(moved)
         if inside and (
             not len(placed)
             or float(np.min(shapely.distance(moved, np.asarray(placed)))) >= spacing

@@ -50,6 +50,7 @@ from fabkit.gcode.interpreter import Interpreter
 from fabkit.gcode.machine import Machine
 from fabkit.gcode.parser import parse_line
 from fabkit.gcode.program import ARC, Block, Motion, g_name
+from fabkit.gcode.verify import arc_points
 
 __all__ = ["Resume", "line_at", "resume_plan"]
 
@@ -282,14 +283,12 @@ def line_at(
     chosen = chosen[-window:]
     if not chosen:
         return None
-    from fabkit.gcode.verify import _arc_points
-
     p = np.asarray(position_mm, float) + np.asarray(work_offset_mm, float)
     # every move as segments: a straight move is one, an arc is cut into short ones
     starts, ends, owners = [], [], []
     for k, m in enumerate(chosen):
         if m.kind == ARC and m.centre is not None:
-            points = _arc_points(m, _ARC_ERROR_MM)
+            points = arc_points(m, _ARC_ERROR_MM)
         else:
             points = np.array([m.start, m.end], float)
         starts.append(points[:-1])

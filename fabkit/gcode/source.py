@@ -12,11 +12,16 @@ helps, the line.
 from __future__ import annotations
 
 import codecs
+import re
 from pathlib import Path
 
 from fabkit.errors import InvalidInputError
 
 __all__ = ["read_program"]
+
+
+_CONTROL = re.compile(rb"[\x00-\x08\x0e-\x1f]")
+"""Control characters no text file holds (tab, line ends, form and line feeds may)."""
 
 
 def read_program(path: Path | str) -> str:
@@ -50,11 +55,9 @@ def read_program(path: Path | str) -> str:
         )
     if data.startswith(codecs.BOM_UTF8):
         data = data[len(codecs.BOM_UTF8) :]
-    control = next(
-        (k for k, byte in enumerate(data) if byte < 32 and byte not in b"\t\n\r\f\v"),
-        None,
-    )
-    if control is not None:
+    found = _CONTROL.search(data)
+    if found is not None:
+        control = found.start()
         line = data.count(b"\n", 0, control) + 1
         raise InvalidInputError(
             f"{path}: line {line}: byte 0x{data[control]:02x} is a control character: "

@@ -44,7 +44,14 @@ from shapely.geometry.base import BaseGeometry
 from fabkit.errors import InvalidInputError
 from fabkit.gcode.program import ARC, LINEAR, Motion
 
-__all__ = ["PartCheck", "Report", "compare", "freed_pieces", "swept_region"]
+__all__ = [
+    "PartCheck",
+    "Report",
+    "arc_points",
+    "compare",
+    "freed_pieces",
+    "swept_region",
+]
 
 _Z_SLACK_MM = 1e-7
 """A path this little above ``through_z_mm`` still counts as through (rounding in the
@@ -74,7 +81,7 @@ the smaller of the two areas."""
 # swept region
 
 
-def _arc_points(motion: Motion, error_mm: float) -> np.ndarray:
+def arc_points(motion: Motion, error_mm: float) -> np.ndarray:
     """The points of an arc (or helix) motion, start and end included, (k, 3) mm.
 
     Follows GRBL's conventions: the angle is measured in the plane's two axes
@@ -95,7 +102,7 @@ def _arc_points(motion: Motion, error_mm: float) -> np.ndarray:
     end = np.asarray(motion.end, dtype=np.float64)
     if motion.centre is None:
         raise InvalidInputError(
-            f"swept_region: line {motion.line}: arc motion without a centre; "
+            f"arc_points: line {motion.line}: arc motion without a centre; "
             "expected Motion.centre to be set for kind 'arc'"
         )
     centre = np.asarray(motion.centre, dtype=np.float64)
@@ -353,7 +360,7 @@ def swept_region(
             and min(motion.start[2], motion.end[2]) > level
         ):
             continue  # a G17 arc or helix entirely above the level
-        points = _arc_points(motion, arc_error).tolist()
+        points = arc_points(motion, arc_error).tolist()
         for run in [points] if is_laser else _below(points, level):
             paths += _pieces_of(np.asarray(run, dtype=np.float64)[:, :2])
     if slots:

@@ -53,14 +53,19 @@ def test_a_job_is_sent_once_in_order_and_logged(grbl, tmp_path, capsys):
     assert "blocks acknowledged" in capsys.readouterr().out
 
 
+def _refused(grbl, tmp_path, capsys, text: str) -> str:
+    """Send ``text``: it must be refused (exit 3) with nothing moved; the message."""
+    nc = tmp_path / "job.nc"
+    nc.write_text(text)
+    assert main(["send", str(nc), "--port", grbl.port, "--yes"]) == 3
+    assert grbl.executed == []  # nothing moved
+    return capsys.readouterr().err
+
+
 def test_a_program_that_fails_the_dry_run_is_refused_before_any_motion(
     grbl, tmp_path, capsys
 ):
-    nc = tmp_path / "bad.nc"
-    nc.write_text("G21 G90\nG0 X10\nG41 X5\n")
-    assert main(["send", str(nc), "--port", grbl.port, "--yes"]) == 3
-    assert "line 3" in capsys.readouterr().err
-    assert grbl.executed == []
+    assert "line 3" in _refused(grbl, tmp_path, capsys, "G21 G90\nG0 X10\nG41 X5\n")
 
 
 def test_a_work_zero_that_puts_the_job_outside_the_travel_is_refused(
@@ -72,13 +77,9 @@ def test_a_work_zero_that_puts_the_job_outside_the_travel_is_refused(
     # again (no banner this time: the controller did not reset)
     with GrblClient(grbl.port) as client:
         client.command("G10 L2 P1 X-20 Y-20 Z-50")
-    nc = tmp_path / "job.nc"
-    nc.write_text(program(100))
-    assert main(["send", str(nc), "--port", grbl.port, "--yes"]) == 3
-    err = capsys.readouterr().err
+    err = _refused(grbl, tmp_path, capsys, program(100))
     assert "from the controller's work offsets ($#: G54 at X-20 Y-20 Z-50" in err
     assert "outside the travel" in err
-    assert grbl.executed == []  # nothing moved
 
 
 def test_a_program_with_utf8_comments_and_a_bom_is_sent(grbl, tmp_path, capsys):
@@ -92,12 +93,9 @@ def test_a_program_with_utf8_comments_and_a_bom_is_sent(grbl, tmp_path, capsys):
 
 
 def test_a_program_made_for_another_machine_is_refused(grbl, tmp_path, capsys):
-    nc = tmp_path / "job.nc"
-    nc.write_text("(router desktop-router-300, tool 3.175 mm)\n" + program(10))
-    assert main(["send", str(nc), "--port", grbl.port, "--yes"]) == 3
-    err = capsys.readouterr().err
+    header = "(router desktop-router-300, tool 3.175 mm)\n"
+    err = _refused(grbl, tmp_path, capsys, header + program(10))
     assert "made for desktop-router-300, not generic-router-800" in err
-    assert grbl.executed == []
 
 
 def test_an_alarm_mid_job_names_the_last_acknowledged_line(tmp_path, capsys):
