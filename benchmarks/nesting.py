@@ -1,9 +1,10 @@
 """Nesting: sheets used by the paper's heuristic, rectpack and fabkit on the same parts.
 
-1. The beam and disk parts of bunny, teddy and fertility (k = 100, 1000 mm tall, 6 mm
-   plywood, beams 40 mm; sheets 600 x 400 mm, margin 10, spacing 6): sheets and
-   utilisation for ``nest(method="paper")``, for the best of rectpack's algorithms on
-   the same bounding boxes, and for ``nest()`` (default), with the area lower bound.
+1. The beam parts of bunny, teddy and fertility (k = 100, 1000 mm tall, 6 mm plywood,
+   beams 40 mm; sheets 600 x 400 mm, margin 10, spacing 6): sheets and utilisation for
+   ``nest(method="paper")``, for the best of rectpack's algorithms on the same bounding
+   boxes, and for ``nest()`` (default), with the area lower bound, the same with the
+   spacing, and ``strip_bound`` (the fewest sheets of any layout of beams in strips).
 2. Berkey-Wang classes 1-3 (2D bin packing, 150 instances, 90° turns, no spacing or
    margin): total bins of each method against the best-known total.
 
@@ -23,6 +24,7 @@ import numpy as np
 import rectpack
 
 from fabkit.errors import FabkitError
+from fabkit.fab.bounds import strip_bound
 from fabkit.fab.layout import SheetSpec
 from fabkit.fab.nest import lower_bound, nest, polygon_area, utilisation
 
@@ -154,10 +156,11 @@ def rectpack_best(sizes, bin_size, quick: bool, rotation=True) -> tuple[int, str
 
 
 def run_models(meshes: Path, quick: bool) -> None:
-    print("1. beam and disk parts on 600 x 400 mm sheets, margin 10 mm, spacing 6 mm")
+    print("1. beam parts on 600 x 400 mm sheets, margin 10 mm, spacing 6 mm")
     print("=" * 76)
     print(
         f"{'model':<14} {'parts':>5} {'source':<18} {'bound':>5} {'+gap':>4} "
+        f"{'strips':>11} "
         f"{'paper':>11} {'rectpack best':>13} {'default':>11} {'default s':>9} "
         f"{f'effort {LONG_EFFORT:g}':>16}"
     )
@@ -167,6 +170,10 @@ def run_models(meshes: Path, quick: bool) -> None:
         sources.add(source)
         bound = lower_bound(outlines, SHEET)
         bound_gap = lower_bound(outlines, SHEET, SPACING_MM)
+        strips, strips_cell = None, "-"  # disks are not beams: strips do not apply
+        if source == "pipeline":
+            strips = strip_bound(outlines, SHEET, SPACING_MM)
+            strips_cell = f"{strips.sheets:3d} ({strips.area_sheets:.3f})"
         paper = nest(outlines, SHEET, SPACING_MM, method="paper")
         sizes, bin_size = boxes(outlines, SHEET, SPACING_MM)
         rp_bins, rp_name = rectpack_best(sizes, bin_size, quick)
@@ -182,16 +189,29 @@ def run_models(meshes: Path, quick: bool) -> None:
 
         print(
             f"{name:<14} {len(outlines):5d} {source:<18} {bound:5d} {bound_gap:4d} "
-            f"{cell(paper):>11} "
+            f"{strips_cell:>11} {cell(paper):>11} "
             f"{f'{rp_bins:3d} ({rp_util:.3f})':>13} {cell(default):>11} {seconds:9.2f} "
             f"{cell(longer):>16}",
             flush=True,
         )
-        notes.append(f"  {name}: rectpack's best was {rp_name}")
+        note = f"  {name}: rectpack's best was {rp_name}"
+        if strips is not None:
+            rows = strips.length_mm / (SHEET.width - 2 * SHEET.margin + SPACING_MM)
+            note += (
+                f"; the strips are at least {strips.length_mm:,.0f} mm long, "
+                f"{rows:.2f} full-width rows"
+            )
+        notes.append(note)
     print("cells: sheets (utilisation = part area / (sheets * usable area))")
     print(
         "bound: ceil(part area / usable area); +gap: the same with every part grown by"
         " half the spacing (a valid, tighter bound)"
+    )
+    eight = (SHEET.height - 2 * SHEET.margin + SPACING_MM) / 8 - SPACING_MM
+    print(
+        "strips: strip_bound, beams in strips (rows or columns, ends interlocking at"
+        " best), the\nsheets that their least strip area takes (fractional in brackets);"
+        f" a sheet holds 8 rows\nof beams up to {eight:.2f} mm high"
     )
     print("\n".join(notes))
     if "synthetic stand-in" in sources:
