@@ -42,20 +42,23 @@ SPACING_MM = 6.0
 LONG_EFFORT = 8.0  # `nest(..., effort=8)`: eight times the default work
 
 
-def model_outlines(mesh_path: Path) -> tuple[dict[str, np.ndarray], str]:
-    """The beam and disk outlines of one model, and where they came from.
+def model_outlines(
+    mesh_path: Path, disks: bool = False
+) -> tuple[dict[str, np.ndarray], str]:
+    """The part outlines of one model, and where they came from.
 
-    Uses ``fabkit.pipeline.part_outlines_for_benchmark`` (beams only, 40 mm) when it
-    exists; otherwise a synthetic stand-in: 300 random trapezoids 60-200 mm long,
-    40 mm high, end angles within +-35°, and 196 disks of 60 mm (seeded by the mesh
-    name).
+    Uses ``fabkit.pipeline.part_outlines_for_benchmark`` (beams 40 mm, and with
+    ``disks`` the support disks) when it exists; otherwise a synthetic stand-in: 300
+    random trapezoids 60-200 mm long, 40 mm high, end angles within +-35°, and 196
+    disks of 60 mm (seeded by the mesh name).
     """
     try:
         from fabkit.pipeline import part_outlines_for_benchmark
     except ImportError:
         return _synthetic(mesh_path.stem), "synthetic stand-in"
     try:
-        return dict(part_outlines_for_benchmark(mesh_path, **MODEL_OPTIONS)), "pipeline"
+        parts = part_outlines_for_benchmark(mesh_path, **MODEL_OPTIONS, disks=disks)
+        return dict(parts), "pipeline"
     except FabkitError as err:
         print(f"  {mesh_path.name}: the pipeline failed ({err})", file=sys.stderr)
         return _synthetic(mesh_path.stem), "synthetic stand-in"
@@ -155,8 +158,11 @@ def rectpack_best(sizes, bin_size, quick: bool, rotation=True) -> tuple[int, str
 # --- 1. the models ----------------------------------------------------------------------
 
 
-def run_models(meshes: Path, quick: bool) -> None:
-    print("1. beam parts on 600 x 400 mm sheets, margin 10 mm, spacing 6 mm")
+def run_models(meshes: Path, quick: bool, disks: bool = False) -> None:
+    if disks:
+        print("\n1b. beam and support-disk parts, the same sheets (a whole job)")
+    else:
+        print("1. beam parts on 600 x 400 mm sheets, margin 10 mm, spacing 6 mm")
     print("=" * 76)
     print(
         f"{'model':<14} {'parts':>5} {'source':<18} {'bound':>5} {'+gap':>4} "
@@ -166,12 +172,12 @@ def run_models(meshes: Path, quick: bool) -> None:
     )
     notes, sources = [], set()
     for name in MODELS:
-        outlines, source = model_outlines(meshes / name)
+        outlines, source = model_outlines(meshes / name, disks)
         sources.add(source)
         bound = lower_bound(outlines, SHEET)
         bound_gap = lower_bound(outlines, SHEET, SPACING_MM)
         strips, strips_cell = None, "-"  # disks are not beams: strips do not apply
-        if source == "pipeline":
+        if source == "pipeline" and not disks:
             strips = strip_bound(outlines, SHEET, SPACING_MM)
             strips_cell = f"{strips.sheets:3d} ({strips.area_sheets:.3f})"
         paper = nest(outlines, SHEET, SPACING_MM, method="paper")
@@ -202,17 +208,20 @@ def run_models(meshes: Path, quick: bool) -> None:
                 f"{rows:.2f} full-width rows"
             )
         notes.append(note)
-    print("cells: sheets (utilisation = part area / (sheets * usable area))")
-    print(
-        "bound: ceil(part area / usable area); +gap: the same with every part grown by"
-        " half the spacing (a valid, tighter bound)"
-    )
-    eight = (SHEET.height - 2 * SHEET.margin + SPACING_MM) / 8 - SPACING_MM
-    print(
-        "strips: strip_bound, beams in strips (rows or columns, ends interlocking at"
-        " best), the\nsheets that their least strip area takes (fractional in brackets);"
-        f" a sheet holds 8 rows\nof beams up to {eight:.2f} mm high"
-    )
+    if disks:
+        print("columns as in 1; strips: - (disks do not lie in strips)")
+    else:
+        print("cells: sheets (utilisation = part area / (sheets * usable area))")
+        print(
+            "bound: ceil(part area / usable area); +gap: the same with every part grown"
+            " by half the spacing (a valid, tighter bound)"
+        )
+        eight = (SHEET.height - 2 * SHEET.margin + SPACING_MM) / 8 - SPACING_MM
+        print(
+            "strips: strip_bound, beams in strips (rows or columns, ends interlocking"
+            " at best), the\nsheets that their least strip area takes (fractional in"
+            f" brackets); a sheet holds 8 rows\nof beams up to {eight:.2f} mm high"
+        )
     print("\n".join(notes))
     if "synthetic stand-in" in sources:
         print(
@@ -422,6 +431,7 @@ def main() -> int:
     start = time.perf_counter()
     if not args.skip_models:
         run_models(args.meshes, args.quick)
+        run_models(args.meshes, args.quick, disks=True)
     if not args.skip_bw:
         path = None if args.generate_bw else args.bw_file or fetch_bw()
         run_berkey_wang(path, args.quick)

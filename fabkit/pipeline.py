@@ -1137,10 +1137,12 @@ def part_outlines_for_benchmark(
     sites: int = 100,
     size_mm: float = 1000.0,
     material: str = "plywood-6mm",
+    disks: bool = False,
 ) -> dict[str, np.ndarray]:
-    """The beam outlines of a model, as ``fabkit parts`` makes them (no disks).
+    """The part outlines of a model, as ``fabkit parts`` makes them.
 
-    For ``benchmarks/nesting.py``: tessellate, beams (40 mm), joints, parts.
+    For ``benchmarks/nesting.py``: tessellate, beams (40 mm), joints, parts; the beams
+    only, or with ``disks`` the support disks too.
     """
     from fabkit.fab.material import load_material
     from fabkit.fab.parts import make_parts
@@ -1154,5 +1156,5 @@ def part_outlines_for_benchmark(
     b = optimize(poly, surface, BeamOptions(height_mm=40.0))
     mat = load_material(material)
     order, s = _joints(b.v_minus, b.v_plus, b.edges, mat)
-    part_list, _ = make_parts(s, order, mat, disks=False)
+    part_list, _ = make_parts(s, order, mat, disks=disks)
     return {p.id: p.outline for p in part_list}

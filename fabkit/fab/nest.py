@@ -19,7 +19,11 @@ frame, mm) and a :class:`~fabkit.fab.layout.SheetSpec`, and returns a
     interlock at their slanted ends. Parts are merged greedily into
     pairs, pairs of pairs and so on (:func:`_merge_round`) while that saves box area;
     then the boxes of every merge level are packed with several MaxRects heuristics
-    and orderings, and the paper's and plain MaxRects' layouts are candidates too. The
+    and orderings, and the paper's and plain MaxRects' layouts are candidates too.
+    Round parts (support disks) also go, as a second version of every merge level,
+    into staggered blocks of a sheet's size (:func:`_disk_levels`,
+    :func:`fabkit.fab.circles.pack_circles`): disks in boxes cover at most 78.5 % of
+    the room, staggered up to 90.7 %. The
     layout with the fewest sheets wins, then the one with the least part area on its
     last sheet. When that last sheet is under 30 % full, a gap filler then tries to
     move its parts into the gaps of the other sheets, true shape
@@ -41,6 +45,7 @@ Every layout :func:`nest` returns has passed :func:`check_layout`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import logging
 import math
@@ -818,10 +823,8 @@ def _candidates(
     turned by 90° only if ``turns``.
     """
 
-    def fixed(pack_algo, bin_algo, sort_algo):
-        return lambda sizes: _pack_rectpack(
-            sizes, bin_size, pack_algo, bin_algo, sort_algo, turns=turns
-        )
+    def fixed(*config):
+        return _fixed_packer(config, bin_size, turns)
 
     def paper(sizes):
         return _pack_paper(sizes, bin_size, turns)
@@ -1023,6 +1026,7 @@ def nest(
     layout = _layout(items, sizes, packing, sheet, spacing, method, pre_turn)
     layout = dataclasses.replace(layout, grain=grain)
     if method == "default":
+        layout = _restaggered(layout, parts)
         layout = _empty_last_sheets(layout, parts, effort * FILL_WORK)
     problems = check_layout(layout, parts)
     if problems:
@@ -1482,14 +1486,24 @@ def _best_default(singles, bin_size, spacing, seed, n_candidates, turns):
         if len(merged) == len(levels[-1]):
             break
         levels.append(merged)
+    n_plain = len(levels)
+    levels += _disk_levels(levels, singles, usable, spacing)
     sizes = [
         _units_up(np.array([[i.width, i.height] for i in it]) + spacing)
         for it in levels
     ]
     areas = [np.array([i.area for i in it]) for it in levels]
     best, best_score = None, None
-    candidates = _candidates(levels, bin_size, seed, turns)
-    for count, (level, packer) in enumerate(itertools.islice(candidates, n_candidates)):
+    candidates = itertools.chain(
+        itertools.islice(
+            _candidates(levels[:n_plain], bin_size, seed, turns), n_candidates
+        ),
+        itertools.islice(
+            _disk_candidates(range(n_plain, len(levels)), bin_size, turns),
+            round(n_candidates * DISK_CANDIDATES / CANDIDATES),
+        ),
+    )
+    for count, (level, packer) in enumerate(candidates):
         packing = packer(sizes[level])
         if packing is None:
             continue
@@ -1498,3 +1512,157 @@ def _best_default(singles, bin_size, spacing, seed, n_candidates, turns):
             best, best_score = (levels[level], sizes[level], packing), score
         log.debug("nest candidate %d (level %d): %s", count, level, score)
     return best
+
+
+# --- round parts: support disks packed staggered --------------------------------------
+
+DISK_CANDIDATES = 44
+"""Extra candidates ``default`` tries at ``effort`` 1 when there are round parts: the
+merge levels with the round parts taken out of them and packed staggered instead
+(:func:`_disk_levels`), each with the paper's heuristic and every configuration of
+:data:`_RECT_CONFIGS`."""
+
+_ROUND_MIN = 4
+"""Fewest round parts worth packing staggered."""
+
+
+def _is_round(item: _Item) -> bool:
+    """A single part whose box is square and whose area is that of its inscribed disk."""
+    w, h = item.width, item.height
+    if len(item.members) != 1 or abs(w - h) > 0.02 * max(w, h, _TOL_MM):
+        return False
+    # a disk covers pi/4 of its box; a polygon on it a little less, or a little more
+    # where its box is narrower than the disk; a square 4/pi, an octagon 1.055
+    return 0.97 <= item.area / (math.pi / 4.0 * w * h) <= 1.02
+
+
+def _disk_levels(levels, singles, usable, spacing) -> list[list[_Item]]:
+    """Every merge level again, its round parts replaced by staggered blocks.
+
+    The round parts (:func:`_is_round`) are packed as disks into blocks of the usable
+    sheet size by :func:`fabkit.fab.circles.pack_circles` (each block one item); an
+    item of a level that holds a round part gives its other parts back as singles.
+    """
+    from fabkit.fab.circles import pack_circles
+
+    round_items = [it for it in singles if _is_round(it)]
+    if len(round_items) < _ROUND_MIN:
+        return []
+    round_ids = {it.members[0].part for it in round_items}
+    radii = []
+    for it in round_items:
+        centre = np.array([it.width, it.height]) / 2.0
+        radii.append(
+            max(float(np.linalg.norm(p - centre, axis=1).max()) for p in it.polygons)
+        )
+    slack = 2.0 / _UNITS_PER_MM  # box sizes are rounded up to whole units
+    blocks = []
+    for block in pack_circles(radii, usable[0] - slack, usable[1] - slack, spacing):
+        placed = [
+            _transformed(
+                round_items[i],
+                0,
+                (x - round_items[i].width / 2.0, y - round_items[i].height / 2.0),
+            )
+            for i, x, y in block
+        ]
+        blocks.append(functools.reduce(_combined, placed))
+    single_of = {it.members[0].part: it for it in singles}
+    out = []
+    for level in levels[1:]:
+        kept = [it for it in level if not round_ids & {m.part for m in it.members}]
+        loose = [
+            single_of[m.part]
+            for it in level
+            if round_ids & {m.part for m in it.members}
+            for m in it.members
+            if m.part not in round_ids
+        ]
+        out.append(kept + loose + blocks)
+    return out
+
+
+def _disk_candidates(levels: range, bin_size: tuple[int, int], turns: bool):
+    """(level, packer) for the staggered-disk levels.
+
+    The paper's heuristic, then every configuration of :data:`_RECT_CONFIGS`, level by
+    level.
+    """
+    for level in levels:
+        yield level, functools.partial(_pack_paper, bin_size=bin_size, turns=turns)
+        for config in _RECT_CONFIGS:
+            yield level, _fixed_packer(config, bin_size, turns)
+
+
+def _fixed_packer(config, bin_size: tuple[int, int], turns: bool):
+    """The packer of one (pack algorithm, bin algorithm, sort) configuration."""
+    return lambda sizes: _pack_rectpack(sizes, bin_size, *config, turns=turns)
+
+
+def _restaggered(layout: Layout, outlines: Mapping[str, np.ndarray]) -> Layout:
+    """The sheets that hold round parts only, packed again staggered.
+
+    A packing of boxes may leave disks in a square grid on sheets of their own. Their
+    disks go through :func:`fabkit.fab.circles.pack_circles` together, each keeping its
+    turn; the new blocks replace them when they need fewer sheets, or as many but fewer
+    disk area on the last sheet (which the gap filler then has less to move). Sheets that
+    end up empty go, and the later ones move up.
+    """
+    from fabkit.fab.circles import pack_circles
+
+    sheet = layout.sheet
+    by_sheet: dict[int, list[Placement]] = {}
+    for pl in layout.placements:
+        by_sheet.setdefault(pl.sheet, []).append(pl)
+    round_part = {
+        pid: _is_round(_single(pid, np.asarray(outlines[pid], float)))
+        for pid in outlines
+    }
+    sheets = [
+        k for k, pls in sorted(by_sheet.items()) if all(round_part[p.part] for p in pls)
+    ]
+    if not sheets:
+        return layout
+    disks = [pl for k in sheets for pl in by_sheet[k]]
+    centres, radii = [], []
+    for pl in disks:
+        outline = np.asarray(outlines[pl.part], float)
+        centre = (outline.min(axis=0) + outline.max(axis=0)) / 2.0
+        centres.append(centre)
+        radii.append(float(np.linalg.norm(outline - centre, axis=1).max()))
+    slack = 2.0 / _UNITS_PER_MM
+    blocks = pack_circles(
+        radii,
+        sheet.width - 2 * sheet.margin - slack,
+        sheet.height - 2 * sheet.margin - slack,
+        layout.spacing,
+    )
+    last = layout.n_sheets - 1
+    fewer = len(blocks) < len(sheets)
+    lighter = (
+        len(blocks) == len(sheets)
+        and sheets[-1] == last
+        and sum(math.pi * radii[i] ** 2 for i, _, _ in blocks[-1])
+        < sum(math.pi * radii[disks.index(pl)] ** 2 for pl in by_sheet[last]) - _TOL_MM
+    )
+    if not (fewer or lighter):
+        return layout
+    moved = []
+    for k, block in zip(sheets, blocks, strict=False):
+        for i, x, y in block:
+            pl = disks[i]
+            turned = Placement(pl.part, k, pl.angle_deg, 0.0, 0.0).apply(
+                centres[i][None]
+            )[0]
+            target = np.array([sheet.margin + x, sheet.margin + y])
+            moved.append(
+                Placement(pl.part, k, pl.angle_deg, *(target - turned).tolist())
+            )
+    kept = [pl for pl in layout.placements if pl.sheet not in set(sheets)]
+    used = sorted({pl.sheet for pl in kept + moved})
+    renumber = {k: n for n, k in enumerate(used)}
+    placements = sorted(
+        (dataclasses.replace(pl, sheet=renumber[pl.sheet]) for pl in kept + moved),
+        key=lambda p: (p.sheet, p.part),
+    )
+    return dataclasses.replace(layout, placements=tuple(placements), n_sheets=len(used))
