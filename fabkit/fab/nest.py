@@ -20,8 +20,8 @@ frame, mm) and a :class:`~fabkit.fab.layout.SheetSpec`, and returns a
     pairs, pairs of pairs and so on (:func:`_merge_round`) while that saves box area;
     then the boxes of every merge level are packed with several MaxRects heuristics
     and orderings, and the paper's and plain MaxRects' layouts are candidates too.
-    Round parts (support disks) also go, as a second version of every merge level,
-    into staggered blocks of a sheet's size (:func:`_disk_levels`,
+    Sheets that the boxes filled with round parts (support disks) only are then
+    packed again staggered (:func:`_restaggered`,
     :func:`fabkit.fab.circles.pack_circles`): disks in boxes cover at most 78.5 % of
     the room, staggered up to 90.7 %. The
     layout with the fewest sheets wins, then the one with the least part area on its
@@ -45,7 +45,6 @@ Every layout :func:`nest` returns has passed :func:`check_layout`.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import itertools
 import logging
 import math
@@ -823,8 +822,10 @@ def _candidates(
     turned by 90° only if ``turns``.
     """
 
-    def fixed(*config):
-        return _fixed_packer(config, bin_size, turns)
+    def fixed(pack_algo, bin_algo, sort_algo):
+        return lambda sizes: _pack_rectpack(
+            sizes, bin_size, pack_algo, bin_algo, sort_algo, turns=turns
+        )
 
     def paper(sizes):
         return _pack_paper(sizes, bin_size, turns)
@@ -1486,24 +1487,14 @@ def _best_default(singles, bin_size, spacing, seed, n_candidates, turns):
         if len(merged) == len(levels[-1]):
             break
         levels.append(merged)
-    n_plain = len(levels)
-    levels += _disk_levels(levels, singles, usable, spacing)
     sizes = [
         _units_up(np.array([[i.width, i.height] for i in it]) + spacing)
         for it in levels
     ]
     areas = [np.array([i.area for i in it]) for it in levels]
     best, best_score = None, None
-    candidates = itertools.chain(
-        itertools.islice(
-            _candidates(levels[:n_plain], bin_size, seed, turns), n_candidates
-        ),
-        itertools.islice(
-            _disk_candidates(range(n_plain, len(levels)), bin_size, turns),
-            round(n_candidates * DISK_CANDIDATES / CANDIDATES),
-        ),
-    )
-    for count, (level, packer) in enumerate(candidates):
+    candidates = _candidates(levels, bin_size, seed, turns)
+    for count, (level, packer) in enumerate(itertools.islice(candidates, n_candidates)):
         packing = packer(sizes[level])
         if packing is None:
             continue
@@ -1516,15 +1507,6 @@ def _best_default(singles, bin_size, spacing, seed, n_candidates, turns):
 
 # --- round parts: support disks packed staggered --------------------------------------
 
-DISK_CANDIDATES = 44
-"""Extra candidates ``default`` tries at ``effort`` 1 when there are round parts: the
-merge levels with the round parts taken out of them and packed staggered instead
-(:func:`_disk_levels`), each with the paper's heuristic and every configuration of
-:data:`_RECT_CONFIGS`."""
-
-_ROUND_MIN = 4
-"""Fewest round parts worth packing staggered."""
-
 
 def _is_round(item: _Item) -> bool:
     """A single part whose box is square and whose area is that of its inscribed disk."""
@@ -1534,69 +1516,6 @@ def _is_round(item: _Item) -> bool:
     # a disk covers pi/4 of its box; a polygon on it a little less, or a little more
     # where its box is narrower than the disk; a square 4/pi, an octagon 1.055
     return 0.97 <= item.area / (math.pi / 4.0 * w * h) <= 1.02
-
-
-def _disk_levels(levels, singles, usable, spacing) -> list[list[_Item]]:
-    """Every merge level again, its round parts replaced by staggered blocks.
-
-    The round parts (:func:`_is_round`) are packed as disks into blocks of the usable
-    sheet size by :func:`fabkit.fab.circles.pack_circles` (each block one item); an
-    item of a level that holds a round part gives its other parts back as singles.
-    """
-    from fabkit.fab.circles import pack_circles
-
-    round_items = [it for it in singles if _is_round(it)]
-    if len(round_items) < _ROUND_MIN:
-        return []
-    round_ids = {it.members[0].part for it in round_items}
-    radii = []
-    for it in round_items:
-        centre = np.array([it.width, it.height]) / 2.0
-        radii.append(
-            max(float(np.linalg.norm(p - centre, axis=1).max()) for p in it.polygons)
-        )
-    slack = 2.0 / _UNITS_PER_MM  # box sizes are rounded up to whole units
-    blocks = []
-    for block in pack_circles(radii, usable[0] - slack, usable[1] - slack, spacing):
-        placed = [
-            _transformed(
-                round_items[i],
-                0,
-                (x - round_items[i].width / 2.0, y - round_items[i].height / 2.0),
-            )
-            for i, x, y in block
-        ]
-        blocks.append(functools.reduce(_combined, placed))
-    single_of = {it.members[0].part: it for it in singles}
-    out = []
-    for level in levels[1:]:
-        kept = [it for it in level if not round_ids & {m.part for m in it.members}]
-        loose = [
-            single_of[m.part]
-            for it in level
-            if round_ids & {m.part for m in it.members}
-            for m in it.members
-            if m.part not in round_ids
-        ]
-        out.append(kept + loose + blocks)
-    return out
-
-
-def _disk_candidates(levels: range, bin_size: tuple[int, int], turns: bool):
-    """(level, packer) for the staggered-disk levels.
-
-    The paper's heuristic, then every configuration of :data:`_RECT_CONFIGS`, level by
-    level.
-    """
-    for level in levels:
-        yield level, functools.partial(_pack_paper, bin_size=bin_size, turns=turns)
-        for config in _RECT_CONFIGS:
-            yield level, _fixed_packer(config, bin_size, turns)
-
-
-def _fixed_packer(config, bin_size: tuple[int, int], turns: bool):
-    """The packer of one (pack algorithm, bin algorithm, sort) configuration."""
-    return lambda sizes: _pack_rectpack(sizes, bin_size, *config, turns=turns)
 
 
 def _restaggered(layout: Layout, outlines: Mapping[str, np.ndarray]) -> Layout:
