@@ -5,6 +5,7 @@
    ``nest(method="paper")``, for the best of rectpack's algorithms on the same bounding
    boxes, and for ``nest()`` (default), with the area lower bound, the same with the
    spacing, and ``strip_bound`` (the fewest sheets of any layout of beams in strips).
+   1b. The same with the models' support disks: a whole job's parts.
 2. Berkey-Wang classes 1-3 (2D bin packing, 150 instances, 90° turns, no spacing or
    margin): total bins of each method against the best-known total.
 

@@ -60,6 +60,7 @@ import shapely
 import shapely.affinity
 
 from fabkit.errors import InvalidInputError, NestingError
+from fabkit.fab.circles import pack_circles
 from fabkit.fab.layout import Layout, Placement, SheetSpec
 from fabkit.fab.part import signed_area
 
@@ -1450,13 +1451,32 @@ def _ccw(points: np.ndarray) -> np.ndarray:
 def _minkowski_sum(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The Minkowski sum of two convex polygons given by :func:`_ccw`, its vertices.
 
-    From the two lowest vertices, the edges of both taken in the order of their
-    direction (both polygons' edges turn once around, counter-clockwise).
+    From the two vertices where the edge directions start (the lowest ones), the edges
+    of both taken in the order of their direction (both polygons' edges turn once
+    around, counter-clockwise). Where each polygon starts is decided from the same
+    angles as the order, so that an edge that falls by a denormal's worth, whose
+    angle rounds to 0, does not start a turn that its lowest vertex ends.
     """
+    a, angles_a = _from_first_edge(a)
+    b, angles_b = _from_first_edge(b)
     edges = np.concatenate([np.roll(a, -1, axis=0) - a, np.roll(b, -1, axis=0) - b])
-    angles = np.mod(np.arctan2(edges[:, 1], edges[:, 0]), 2.0 * np.pi)
-    steps = edges[np.argsort(angles, kind="stable")]
+    steps = edges[np.argsort(np.r_[angles_a, angles_b], kind="stable")]
     return a[0] + b[0] + np.vstack([np.zeros(2), np.cumsum(steps, axis=0)[:-1]])
+
+
+def _from_first_edge(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A counter-clockwise convex polygon from its edge of least direction angle.
+
+    Returns the rolled vertices and the edges' angles in [0, 2 pi), in that order.
+    """
+    edges = np.roll(points, -1, axis=0) - points
+    angles = np.mod(np.arctan2(edges[:, 1], edges[:, 0]), 2.0 * np.pi)
+    start = int(np.argmin(angles))
+    for _ in range(len(points) - 1):  # the first of a run of parallel edges
+        if angles[start - 1] != angles[start]:
+            break
+        start = (start - 1) % len(points)
+    return np.roll(points, -start, axis=0), np.roll(angles, -start)
 
 
 _NFP_MARGIN_MM = 1e-4
@@ -1523,12 +1543,10 @@ def _restaggered(layout: Layout, outlines: Mapping[str, np.ndarray]) -> Layout:
 
     A packing of boxes may leave disks in a square grid on sheets of their own. Their
     disks go through :func:`fabkit.fab.circles.pack_circles` together, each keeping its
-    turn; the new blocks replace them when they need fewer sheets, or as many but fewer
-    disk area on the last sheet (which the gap filler then has less to move). Sheets that
-    end up empty go, and the later ones move up.
+    turn; the new blocks replace them when they need fewer sheets, or as many sheets
+    with less disk area on the last one (which the gap filler then has less to move).
+    Sheets that end up empty go, and the later ones move up.
     """
-    from fabkit.fab.circles import pack_circles
-
     sheet = layout.sheet
     by_sheet: dict[int, list[Placement]] = {}
     for pl in layout.placements:
@@ -1561,8 +1579,9 @@ def _restaggered(layout: Layout, outlines: Mapping[str, np.ndarray]) -> Layout:
     lighter = (
         len(blocks) == len(sheets)
         and sheets[-1] == last
-        and sum(math.pi * radii[i] ** 2 for i, _, _ in blocks[-1])
-        < sum(math.pi * radii[disks.index(pl)] ** 2 for pl in by_sheet[last]) - _TOL_MM
+        and sum(radii[i] ** 2 for i, _, _ in blocks[-1])
+        < sum(r**2 for r, pl in zip(radii, disks, strict=True) if pl.sheet == last)
+        - _TOL_MM
     )
     if not (fewer or lighter):
         return layout

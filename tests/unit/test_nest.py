@@ -534,6 +534,21 @@ def test_minkowski_sum_is_the_hull_of_the_pairwise_sums(data):
     assert got.symmetric_difference(want).area <= 1e-6 * want.area
 
 
+def test_minkowski_sum_with_an_edge_that_falls_by_a_denormal():
+    """Found by hypothesis: (0, 5e-324) -> (2, 0) falls, so (2, 0) is the lowest
+    vertex, yet the edge's angle rounds to 0 and sorted it first."""
+    import shapely
+
+    from fabkit.fab.nest import _ccw, _minkowski_sum
+
+    a = np.array([[0.0, 0.0], [0.0, 1.0], [2.0, 0.0]])
+    b = np.array([[0.0, 1.0], [0.0, 5e-324], [2.0, 0.0]])
+    got = shapely.Polygon(_minkowski_sum(_ccw(a), _ccw(b)))
+    want = shapely.Polygon([(0.0, 0.0), (4.0, 0.0), (0.0, 2.0)])  # hull of the sums
+    assert got.is_valid
+    assert got.symmetric_difference(want).area <= 1e-9
+
+
 def test_a_disk_finds_the_pocket_that_no_corner_fits():
     import shapely
 
