@@ -1568,12 +1568,11 @@ def _restaggered(layout: Layout, outlines: Mapping[str, np.ndarray]) -> Layout:
         centres.append(centre)
         radii.append(float(np.linalg.norm(outline - centre, axis=1).max()))
     slack = 2.0 / _UNITS_PER_MM
-    blocks = pack_circles(
-        radii,
-        sheet.width - 2 * sheet.margin - slack,
-        sheet.height - 2 * sheet.margin - slack,
-        layout.spacing,
-    )
+    width = sheet.width - 2 * sheet.margin - slack
+    height = sheet.height - 2 * sheet.margin - slack
+    if 2.0 * max(radii) > min(width, height):
+        return layout  # a disk about as large as the sheet: as the boxes put it
+    blocks = pack_circles(radii, width, height, layout.spacing)
     last = layout.n_sheets - 1
     fewer = len(blocks) < len(sheets)
     lighter = (

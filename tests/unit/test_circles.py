@@ -106,3 +106,11 @@ def test_sheets_with_other_parts_are_left_alone():
     layout = nest(parts, SheetSpec(600.0, 400.0, 10.0), 6.0, method="maxrects")
     assert layout.n_sheets == 1
     assert _restaggered(layout, parts) is layout
+
+
+def test_a_disk_as_large_as_the_sheet_stays_as_the_boxes_put_it():
+    t = np.linspace(0.0, 2.0 * np.pi, 64, endpoint=False)
+    big = {"D1": 190.0 * np.c_[np.cos(t), np.sin(t)]}  # 380 mm: the usable height
+    layout = nest(big, SheetSpec(600.0, 400.0, 10.0), 0.0)
+    assert layout.n_sheets == 1
+    assert check_layout(layout, big) == []
