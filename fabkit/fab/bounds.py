@@ -41,7 +41,7 @@ from scipy.optimize import linprog
 
 from fabkit.errors import NestingError
 from fabkit.fab.layout import SheetSpec
-from fabkit.fab.nest import _estimated_offsets, _flattest_turn, _single, _turned
+from fabkit.fab.nest import _estimated_offsets, _lying_flat
 
 __all__ = ["StripBound", "strip_bound"]
 
@@ -90,10 +90,7 @@ def strip_bound(
     height = sheet.height - 2 * sheet.margin + spacing
     if not outlines:
         return StripBound(0, 0.0, 0.0, 0.0)
-    items = []
-    for pid, outline in outlines.items():
-        outline = np.asarray(outline, float)
-        items.append(_single(pid, _turned(outline, _flattest_turn(outline))))
+    items = [_lying_flat(pid, np.asarray(o, float))[1] for pid, o in outlines.items()]
     n = len(items)
     w = np.array([it.width for it in items])
     h = np.array([it.height for it in items])

@@ -19,13 +19,12 @@ frame, mm) and a :class:`~fabkit.fab.layout.SheetSpec`, and returns a
     interlock at their slanted ends. Parts are merged greedily into
     pairs, pairs of pairs and so on (:func:`_merge_round`) while that saves box area;
     then the boxes of every merge level are packed with several MaxRects heuristics
-    and orderings, and the paper's and plain MaxRects' layouts are candidates too.
-    Sheets that the boxes filled with round parts (support disks) only are then
-    packed again staggered (:func:`_restaggered`,
-    :func:`fabkit.fab.circles.pack_circles`): disks in boxes cover at most 78.5 % of
-    the room, staggered up to 90.7 %. The
+    and orderings, and the paper's and plain MaxRects' layouts are candidates too. The
     layout with the fewest sheets wins, then the one with the least part area on its
-    last sheet. When that last sheet is under 30 % full, a gap filler then tries to
+    last sheet. Its sheets that hold round parts (support disks) only are then packed
+    again staggered (:func:`_restaggered`, :func:`fabkit.fab.circles.pack_circles`):
+    disks in boxes cover at most 78.5 % of the room, staggered up to 90.7 %. When
+    that last sheet is under 30 % full, a gap filler then tries to
     move its parts into the gaps of the other sheets, true shape
     (:func:`_empty_last_sheets`).
 
@@ -346,6 +345,12 @@ def _flattest_turn(outline: np.ndarray) -> float:
         if best_key is None or key < best_key:
             best, best_key = -math.degrees(a), key
     return best
+
+
+def _lying_flat(pid: str, outline: np.ndarray) -> tuple[float, _Item]:
+    """The turn of :func:`_flattest_turn` and the part's item turned by it."""
+    angle = _flattest_turn(outline)
+    return angle, _single(pid, _turned(outline, angle))
 
 
 def _turned(outline: np.ndarray, angle_deg: float) -> np.ndarray:
@@ -995,8 +1000,7 @@ def nest(
     pre_turn = dict.fromkeys(parts, 0.0)
     if method == "default" and turns:
         for n, (pid, outline) in enumerate(parts.items()):
-            angle = _flattest_turn(outline)
-            flat = _single(pid, _turned(outline, angle))
+            angle, flat = _lying_flat(pid, outline)
             if angle and (
                 _fits(flat, bin_size, sizes_of)
                 or not _fits(singles[n], bin_size, sizes_of)
@@ -1568,21 +1572,24 @@ def _restaggered(layout: Layout, outlines: Mapping[str, np.ndarray]) -> Layout:
         centres.append(centre)
         radii.append(float(np.linalg.norm(outline - centre, axis=1).max()))
     slack = 2.0 / _UNITS_PER_MM
-    width = sheet.width - 2 * sheet.margin - slack
-    height = sheet.height - 2 * sheet.margin - slack
-    if 2.0 * max(radii) > min(width, height):
-        return layout  # a disk about as large as the sheet: as the boxes put it
-    blocks = pack_circles(radii, width, height, layout.spacing)
+    try:
+        blocks = pack_circles(
+            radii,
+            sheet.width - 2 * sheet.margin - slack,
+            sheet.height - 2 * sheet.margin - slack,
+            layout.spacing,
+        )
+    except ValueError:  # a disk about as large as the sheet: as the boxes put it
+        return layout
     last = layout.n_sheets - 1
-    fewer = len(blocks) < len(sheets)
-    lighter = (
-        len(blocks) == len(sheets)
-        and sheets[-1] == last
-        and sum(radii[i] ** 2 for i, _, _ in blocks[-1])
-        < sum(r**2 for r, pl in zip(radii, disks, strict=True) if pl.sheet == last)
-        - _TOL_MM
-    )
-    if not (fewer or lighter):
+    if len(blocks) == len(sheets) and sheets[-1] == last:  # as many: a lighter last?
+        before = sum(
+            r**2 for r, pl in zip(radii, disks, strict=True) if pl.sheet == last
+        )
+        after = sum(radii[i] ** 2 for i, _, _ in blocks[-1])
+        if after >= before - _TOL_MM:
+            return layout
+    elif len(blocks) >= len(sheets):
         return layout
     moved = []
     for k, block in zip(sheets, blocks, strict=False):
@@ -1595,7 +1602,8 @@ def _restaggered(layout: Layout, outlines: Mapping[str, np.ndarray]) -> Layout:
             moved.append(
                 Placement(pl.part, k, pl.angle_deg, *(target - turned).tolist())
             )
-    kept = [pl for pl in layout.placements if pl.sheet not in set(sheets)]
+    redone = set(sheets)
+    kept = [pl for pl in layout.placements if pl.sheet not in redone]
     used = sorted({pl.sheet for pl in kept + moved})
     renumber = {k: n for n, k in enumerate(used)}
     placements = sorted(
