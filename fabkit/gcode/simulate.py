@@ -13,7 +13,8 @@ Warnings
     a feed move below the stock surface (work Z < 0) with the spindle off (routers);
     a rapid below the stock surface; the laser on during G0 when the controller is not
     in laser mode (it then stays on while moving fast); a feed above what the moving
-    axes allow (GRBL quietly slows down to their max rates); a laser power above S max.
+    axes allow (GRBL quietly slows down to their max rates); a spindle speed or laser
+    power above S max (on the line of the S word in force: S is modal).
 
 Warnings of one kind are reported once, with the first line and how many more lines
 have the same problem, so a program with a systematic mistake stays readable.
@@ -327,7 +328,11 @@ def simulate(
         z_zero = zeros[:, 2]
         paths = _paths(table, timing)
         cut, feed, rapid = _lengths(table, paths, z_zero)
-        _check(table, paths, machine, z_zero, errors, warnings)
+        s_lines = np.array(
+            [b.line for b in blocks if any(letter == "S" for letter, _ in b.words)],
+            np.int64,
+        )
+        _check(table, paths, machine, z_zero, s_lines, errors, warnings)
         # the job's own extents: every point of every motion, but not where the
         # machine was before the first one (home, usually); in work coordinates,
         # each point from the work zero its motion ran in
@@ -439,10 +444,14 @@ def _check(
     paths: _Paths,
     machine: Machine,
     z_zero: np.ndarray,
+    s_lines: np.ndarray,
     errors: _Collector,
     warnings: _Collector,
 ) -> None:
     """Add the travel errors and the warnings of all motions to the collectors.
+
+    ``s_lines``: the lines that hold an S word, ascending (an S above S max is
+    named on the line that set it).
 
     Each kind of problem is found for every motion at once; the kinds are then added
     in the order a motion-by-motion pass would meet them (by first motion, then in
@@ -455,6 +464,8 @@ def _check(
     is_feed = np.isin(kinds, (LINEAR, ARC, PROBE))
     # (first motion, collector, kind, message maker, motions with the problem)
     found: list[tuple[int, _Collector, str, Callable[[int], str], int]] = []
+    # (motion, kind) -> the line its finding names, where that is not the motion's
+    at_line: dict[tuple[int, str], int] = {}
 
     def note(into, kind, mask, message):
         if (hits := np.flatnonzero(mask)).size:
@@ -559,18 +570,34 @@ def _check(
         ),
     )
     s_max = machine.s_max
-    if s_max:
-        note(
-            warnings,
-            "power-above-max",
-            (table.spindles != 0) & (table.powers > s_max * (1 + 1e-9)),
-            lambda k: (
-                f"S{table.powers[k]:g} is above S max {s_max:g} ($30); "
-                "the controller clamps it"
-            ),
+    over = np.flatnonzero((table.spindles != 0) & (table.powers > s_max * (1 + 1e-9)))
+    if over.size and s_lines.size:
+        # S is modal: the power of a move was set by the last S word at or before
+        # it, and that line is the one to fix; it counts once for all its moves
+        setters = s_lines[
+            np.maximum(np.searchsorted(s_lines, table.lines[over], side="right") - 1, 0)
+        ]
+        k = int(over[0])
+
+        def too_high(k: int) -> str:
+            first_move = int(table.lines[k])
+            where = (
+                ""
+                if first_move == setters[0]
+                else f" (the first move at it is on line {first_move})"
+            )
+            return (
+                f"S{table.powers[k]:g} is above S max {s_max:g} ($30); the "
+                f"controller clamps it{where}"
+            )
+
+        found.append(
+            (k, warnings, "power-above-max", too_high, np.unique(setters).size)
         )
+        at_line[k, "power-above-max"] = int(setters[0])
     for k, into, kind, message, times in sorted(found, key=lambda f: f[0]):
-        into.add(kind, int(table.lines[k]), message(k), times=times)
+        line = at_line.get((k, kind), int(table.lines[k]))
+        into.add(kind, line, message(k), times=times)
 
 
 def _bare(err: Exception) -> str:

@@ -89,6 +89,27 @@ def test_each_warning(body, machine, kw, first_word):
     assert first_word in kinds(sim), [str(w) for w in sim.warnings]
 
 
+def test_a_power_above_s_max_is_named_where_the_s_word_is():
+    # S is modal: the line to fix is the one that set it, not the move that runs it
+    # (HEAD's M3 has the spindle on already, so the G0 after the S runs at it)
+    body = "G0 X10\nS30000\nG0 Z5\nM3\nG1 X20 F100\nG1 X30\nS2000\nG1 X40\n"
+    sim = run(body)
+    head = HEAD.count("\n")
+    (w,) = [w for w in sim.warnings if w.message.startswith("S30000")]
+    assert w.line == head + 2
+    assert w.more == 0  # one S line, however many moves run at it
+    assert f"first move at it is on line {head + 3}" in w.message
+    # two S lines above S max: the first named, the second counted
+    sim = run("M3 S25000\nG1 X10 F100\nS26000\nG1 X20\n")
+    (w,) = [w for w in sim.warnings if "above S max" in w.message]
+    assert (w.line, w.more) == (head + 1, 1)
+    assert f"first move at it is on line {head + 2}" in w.message
+    # S on the move's own line: no other line to name
+    (w,) = run("G1 X10 F100 S30000\n").warnings
+    assert w.line == head + 1
+    assert "first move" not in w.message
+
+
 CO2 = load_machine("co2-laser-600")  # air assist on M8
 
 
@@ -240,11 +261,13 @@ _PROGRAMS = st.builds(
 )
 
 
-def _reference(sim, machine):
+def _reference(sim, machine, text):
     """Lengths and findings of ``sim`` recomputed motion by motion, in plain Python.
 
     Returns (cut, feed, rapid) in mm and {kind: (first line, further lines)}.
     """
+    s_words = [n for n, row in enumerate(text.split("\n"), 1) if "S" in row]
+    over_power = set()
     seg = sim.plan.segments
     low, high = machine.machine_bounds
     z0 = sim.work_offset[2]
@@ -320,7 +343,11 @@ def _reference(sim, machine):
             if m.feed_mm_min > limit * (1 + 1e-9):
                 note("feed-above-max", m.line)
         if m.spindle and machine.s_max and m.power > machine.s_max * (1 + 1e-9):
-            note("power-above-max", m.line)
+            # named on the line of the S word in effect, once per such line
+            setter = max(n for n in s_words if n <= m.line)
+            if setter not in over_power:
+                over_power.add(setter)
+                note("power-above-max", setter)
     return (cut, feed, rapid), found
 
 
@@ -345,7 +372,7 @@ def test_lengths_and_findings_match_a_motion_by_motion_reference(
 ):
     sim = simulate(text, machine, laser_mode=laser_mode)
     assume(sim.motions and len(sim.errors) < MAX_LISTED)
-    lengths, expected = _reference(sim, machine)
+    lengths, expected = _reference(sim, machine, text)
     assert (sim.cut_mm, sim.feed_mm, sim.rapid_mm) == pytest.approx(
         lengths, rel=1e-9, abs=1e-9
     )
