@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import logging
 import math
 import os
@@ -47,11 +48,15 @@ def _progress(label: str) -> Iterator[Callable[[int, int], None] | None]:
         bar.close()
 
 
-def _positive_int(text: str) -> int:
+def _whole(text: str) -> int:
     try:
-        value = int(text)
+        return int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+
+
+def _positive_int(text: str) -> int:
+    value = _whole(text)
     if value <= 0:
         raise argparse.ArgumentTypeError(f"{value} must be > 0")
     return value
@@ -59,9 +64,28 @@ def _positive_int(text: str) -> int:
 
 def _number(text: str) -> float:
     try:
-        return float(text)
+        value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number")
+    return value
+
+
+def _sites(text: str) -> int:
+    value = _positive_int(text)
+    if value < 4:
+        raise argparse.ArgumentTypeError(
+            f"{value}: expected 4 or more cells (a closed mesh has at least 4 faces)"
+        )
+    return value
+
+
+def _seed(text: str) -> int:
+    value = _whole(text)
+    if not 0 <= value < 2**32:
+        raise argparse.ArgumentTypeError(f"{value}: expected a seed 0 .. 4294967295")
+    return value
 
 
 def _add_tessellate(sub: argparse._SubParsersAction) -> None:
@@ -103,7 +127,7 @@ def _tessellate_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--sites",
         "-k",
-        type=_positive_int,
+        type=_sites,
         default=100,
         metavar="K",
         help="number of cells = faces of the polygon mesh (default 100)",
@@ -117,7 +141,7 @@ def _tessellate_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--seed",
-        type=int,
+        type=_seed,
         default=None,
         metavar="S",
         help="seed of the initial sites; same seed, same result (default 0; fabkit "
@@ -126,7 +150,7 @@ def _tessellate_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--size",
-        type=_number,
+        type=_positive_float,
         default=500.0,
         metavar="MM",
         help="longest side of the bounding box after scaling, mm (default 500)",
@@ -212,7 +236,7 @@ def _add_beams(sub: argparse._SubParsersAction) -> None:
 def _beams_options(p: argparse.ArgumentParser, *, thickness: bool = True) -> None:
     p.add_argument(
         "--height",
-        type=_number,
+        type=_positive_float,
         default=40.0,
         metavar="MM",
         help="target beam height, mm (default 40)",
@@ -263,7 +287,7 @@ def _beams_options(p: argparse.ArgumentParser, *, thickness: bool = True) -> Non
     if thickness:  # `fabkit run` takes it from the material
         p.add_argument(
             "--thickness",
-            type=_number,
+            type=_positive_float,
             default=6.0,
             metavar="MM",
             help="sheet thickness of the slabs in beams.glb, mm (default 6)",
@@ -382,7 +406,7 @@ def _parts_options(p, materials, default, methods, policies, *, job=False) -> No
         )
     p.add_argument(
         "--nesting-effort",
-        type=_number,
+        type=_positive_float,
         default=1.0,
         metavar="E",
         help="how hard the default nester tries: 1 = 70 candidate layouts and the gap "
@@ -425,7 +449,8 @@ def _cmd_parts(args: argparse.Namespace) -> int:
     print("  per sheet: " + ", ".join(f"{100 * u:.0f} %" for u in r.per_sheet))
     parts_json = r.files[-1]
     print(
-        f"  wrote {parts_json} and {r.sheets} cut plans (.dxf, .svg, .png) in "
+        f"  wrote {parts_json} and {r.sheets} cut plans "
+        f"({'.dxf, .svg' if args.no_picture else '.dxf, .svg, .png'}) in "
         f"{parts_json.parent / 'sheets'}"
     )
     return EXIT_OK
@@ -678,7 +703,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         print(f"  warning: {warning}")
     print(
         f"  wrote {job}/: design.json, polymesh.obj, beams.obj, beams.glb, parts.json, "
-        f"sheets/ (.dxf .svg .png .nc per sheet), assembly.pdf, report.md"
+        f"sheets/ (.dxf .svg {'' if args.no_pictures else '.png '}.nc per sheet), "
+        "assembly.pdf, report.md"
     )
     return EXIT_OK
 
@@ -991,9 +1017,12 @@ def _cmd_virtual(args: argparse.Namespace) -> int:
         try:
             speed = float(speed.rstrip("x"))
         except ValueError:
+            speed = math.nan
+        if not (math.isfinite(speed) and speed > 0):
             raise InvalidInputError(
-                f"--speed {args.speed}: expected realtime, instant or a number"
-            ) from None
+                f"--speed {args.speed}: expected realtime, instant or a number > 0 "
+                "(10 runs ten times faster than the machine)"
+            )
     with VirtualGrbl(load_machine(args.machine), speed=speed, baud=args.baud) as vg:
         print(
             f"virtual GRBL 1.1 ({args.machine}) on {vg.port}; Ctrl-C stops it",
@@ -1114,12 +1143,28 @@ def _wcs(text: str) -> tuple[int, tuple[float, float, float]]:
     return int(name[1:]) * 10, _triple(xyz)
 
 
+def _check_picture_path(path: Path, option: str) -> None:
+    """A PNG to write: a .png name in a folder that is there (before any work)."""
+    if path.is_dir():
+        raise InvalidInputError(f"{option} {path}: is a folder; give a file name")
+    if path.suffix.lower() != ".png":
+        raise InvalidInputError(
+            f"{option} {path}: the picture is a PNG; give a name ending in .png"
+        )
+    if not path.parent.is_dir():
+        raise InvalidInputError(
+            f"{option} {path}: the folder {path.parent} does not exist; make it first"
+        )
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
     import json
 
     from fabkit.pipeline import simulate_program
 
     laser = None if args.laser_mode is None else args.laser_mode == "on"
+    if args.preview is not None:
+        _check_picture_path(args.preview, "--preview")
     sim = simulate_program(
         args.program,
         machine=args.machine,
@@ -1279,6 +1324,26 @@ def _join_axes(argv: Sequence[str]) -> list[str]:
     return out
 
 
+def _os_error(err: OSError) -> str:
+    """One line for a refused file operation: the path(s), the reason, a way out."""
+    reason = err.strerror or str(err)
+    if err.filename is None:
+        return reason
+    where = str(err.filename)
+    if getattr(err, "filename2", None) is not None:
+        where += f" -> {err.filename2}"
+    hint = {
+        errno.ENOENT: "check the path: a folder on it does not exist",
+        errno.ENOTDIR: "check the path: part of it is a file, not a folder",
+        errno.EISDIR: "give a file name, not a folder",
+        errno.EACCES: "choose a place you may write to",
+        errno.EPERM: "choose a place you may write to",
+        errno.ENOSPC: "free some disk space",
+        errno.EROFS: "choose a writable place",
+    }.get(err.errno, "check the path")
+    return f"{where}: {reason}; {hint}"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status."""
     parser = _parser()
@@ -1303,4 +1368,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.debug:
             raise
         print(f"fabkit: error: {err}", file=sys.stderr)
+        return EXIT_ERROR
+    except OSError as err:
+        # a file or folder the system refused: the path and the reason are the
+        # user's to fix (a folder under a file, no permission, a full disk)
+        if args.debug:
+            raise
+        print(f"fabkit: error: {_os_error(err)}", file=sys.stderr)
         return EXIT_ERROR

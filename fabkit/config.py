@@ -13,6 +13,7 @@ the section ``""``.
 from __future__ import annotations
 
 import difflib
+import math
 import re
 import tomllib
 from collections.abc import Callable, Mapping
@@ -101,6 +102,8 @@ def _convert(kind: Any, value: Any) -> tuple[Any, str | None]:
     if kind is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             return None, "a number"
+        if not math.isfinite(value):
+            return None, "a finite number"
         return float(value), None
     if kind is int:
         if isinstance(value, bool) or not isinstance(value, int):
@@ -112,9 +115,12 @@ def _convert(kind: Any, value: Any) -> tuple[Any, str | None]:
         return (value, None) if isinstance(value, bool) else (None, "true or false")
     if kind == "floats":
         if not isinstance(value, list) or any(
-            isinstance(v, bool) or not isinstance(v, int | float) for v in value
+            isinstance(v, bool)
+            or not isinstance(v, int | float)
+            or not math.isfinite(v)
+            for v in value
         ):
-            return None, "a list of numbers, e.g. [10, 15, 20]"
+            return None, "a list of finite numbers, e.g. [10, 15, 20]"
         return tuple(float(v) for v in value), None
     raise TypeError(f"unknown kind {kind!r}")
 
@@ -137,6 +143,11 @@ def load_profile(path: Path, schema: Mapping[str, Section]) -> dict[str, dict]:
         text = path.read_text(encoding="utf-8")
     except OSError as err:
         raise ProfileError(f"{path}: cannot read the profile ({err.strerror})") from err
+    except UnicodeDecodeError as err:
+        raise ProfileError(
+            f"{path}: not a UTF-8 text file (byte {err.start} is {err.object[err.start]:#04x}"
+            "); a profile is TOML text: save it as UTF-8"
+        ) from None
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
@@ -162,6 +173,26 @@ def load_profile(path: Path, schema: Mapping[str, Section]) -> dict[str, dict]:
                     f"unknown section [{name}]"
                     + (f"; did you mean [{hint[0]}]?" if hint else f"; known: {known}"),
                 ) from None
+        elif (
+            isinstance(value, list)
+            and value
+            and all(isinstance(v, dict) for v in value)
+            and name not in top_keys
+        ):
+            line = next(
+                (
+                    n + 1
+                    for n, row in enumerate(text.splitlines())
+                    if re.match(rf"^\s*\[\[\s*{re.escape(name)}\s*\]\]", row)
+                ),
+                None,
+            )
+            where = f"{path}:{line}" if line else f"{path}"
+            raise ProfileError(
+                f"{where}: [[{name}]] is an array of tables; write [{name}] (one table)"
+                if name in sections
+                else f"{where}: unknown array of tables [[{name}]]"
+            )
         elif name not in top_keys:
             hint = difflib.get_close_matches(name, list(top_keys), n=1)
             raise fail(

@@ -206,6 +206,16 @@ def run_job(
     if job.exists() and not job.is_dir():
         raise InvalidInputError(f"-o {job}: exists and is not a folder")
     _check_reuse(job, from_stage, mat.name)
+    if from_stage == "tessellate":  # the beams' own check, before any tessellating
+        size = float((tessellate or {}).get("size_mm", 500.0))
+        b = dict(beams or {})
+        tallest = max(b.get("heights_mm") or (b.get("height_mm", 40.0),))
+        if tallest >= 0.5 * size:
+            raise InvalidInputError(
+                f"--size {size:g}: beams {tallest:g} mm high cannot follow the surface "
+                "of a model less than twice their height; give a larger --size or "
+                "lower beams (--height)"
+            )
     progress_for = progress_for or _no_progress
     (job / "report.md").unlink(missing_ok=True)
     todo = STAGES[STAGES.index(from_stage) :]
@@ -561,7 +571,9 @@ def write_report(
                 if sh.get("engrave_program")
                 else ""
             )
-            + f"sheets/sheet-{n:02d}.nc, .dxf, .svg, .png |"
+            + f"sheets/sheet-{n:02d}.nc, .dxf, .svg"
+            + (", .png" if (job / "sheets" / f"sheet-{n:02d}.png").is_file() else "")
+            + " |"
         )
     lines += ["", "## Warnings", ""]
     lines += [f"- {x}" for x in summary["warnings"]] or ["None."]

@@ -9,6 +9,7 @@ written last, so a later stage never trusts the output of a failed one.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -233,7 +234,12 @@ def beams(
     """
     import json
 
-    from fabkit.export.design import read_design, write_atomic, write_design
+    from fabkit.export.design import (
+        checked_polymesh,
+        read_design,
+        write_atomic,
+        write_design,
+    )
     from fabkit.export.obj import format_obj
     from fabkit.geometry.beams import BeamOptions, optimize
     from fabkit.geometry.mesh import load_surface
@@ -247,7 +253,11 @@ def beams(
             f"{design_path}: no polymesh section; run `fabkit "
             f"tessellate -o {out_dir}` first"
         )
-    _drop_downstream(out_dir, "beams")  # parts, sheets and booklet of old beams
+    # every input is checked before anything of the old design goes
+    if not (math.isfinite(thickness_mm) and thickness_mm > 0):
+        raise InvalidInputError(
+            f"--thickness {thickness_mm:g}: must be a length > 0 mm (the material's)"
+        )
     options = BeamOptions(
         height_mm=height_mm,
         height_tol_mm=height_tol_mm,
@@ -257,15 +267,17 @@ def beams(
         parallel=parallel,
         normals=normals,
     )
-    src = design["source"]
-    surface = load_surface(
-        None if src.get("bundled") else src["path"],
-        size_mm=src["size_mm"],
-        up=src.get("up"),
-    )
-    poly = PolyMesh.from_faces(
-        np.array(design["polymesh"]["vertices_mm"]), design["polymesh"]["faces"]
-    )
+    vertices, faces = checked_polymesh(design, design_path)
+    src_path, size_mm = _design_source(design, design_path)
+    if max(options.heights_mm or (options.height_mm,)) >= 0.5 * size_mm:
+        raise InvalidInputError(
+            f"--height {max(options.heights_mm or (options.height_mm,)):g}: beams at "
+            f"least half as high as the model ({size_mm:g} mm) cannot follow its "
+            "surface; use lower beams or a larger --size when tessellating"
+        )
+    _drop_downstream(out_dir, "beams")  # parts, sheets and booklet of old beams
+    surface = load_surface(src_path, size_mm=size_mm, up=design["source"].get("up"))
+    poly = PolyMesh.from_faces(vertices, faces)
     problems = polymesh_problems(poly, euler=surface.euler_characteristic)
     if problems:
         raise InvalidInputError(
@@ -287,8 +299,13 @@ def beams(
 
     glb_path = out_dir / "beams.glb"
     png_path = out_dir / "beams.png"
-    write_atomic(obj_path, format_obj(quads.reshape(-1, 3), obj_faces, header).encode())
     cuttable = np.setdiff1d(np.arange(len(quads)), report["unmet"]["simple"])
+    if not len(cuttable):
+        raise InvalidInputError(
+            f"{design_path}: no beam came out as a simple quad (all {len(quads)} "
+            "cross themselves); try lower beams (--height) or fewer sites"
+        )
+    write_atomic(obj_path, format_obj(quads.reshape(-1, 3), obj_faces, header).encode())
     if len(cuttable) < len(quads):
         log.warning(
             "%d beams are not simple quads and are left out of beams.glb and "
@@ -339,7 +356,7 @@ def beams(
 DOWNSTREAM = {
     "tessellate": ("beams.obj", "beams.glb", "beams.png", "beams-report.json"),
     "beams": ("parts.json", "sheets"),
-    "parts": ("assembly.pdf",),
+    "parts": ("assembly.pdf", "report.md"),
 }
 """What each stage's later stages made from its output (removed when it runs again)."""
 
@@ -374,7 +391,7 @@ class PartsReport:
 
 
 def _beam_design(out_dir: Path) -> tuple[Path, dict]:
-    from fabkit.export.design import read_design
+    from fabkit.export.design import checked_beams, read_design
 
     design_path = Path(out_dir) / "design.json"
     design = read_design(design_path)
@@ -382,7 +399,36 @@ def _beam_design(out_dir: Path) -> tuple[Path, dict]:
         raise InvalidInputError(
             f"{design_path}: no beams section; run `fabkit beams {out_dir}` first"
         )
+    checked_beams(design, design_path)
     return design_path, design
+
+
+def _design_source(design: dict, path: Path) -> tuple[Path | None, float]:
+    """The mesh a design was made from (None: the bundled one) and its size, mm."""
+    src = design.get("source")
+    fix = "tessellate again"
+    if not isinstance(src, dict):
+        raise InvalidInputError(f"{path}: the source section is missing; {fix}")
+    size = src.get("size_mm")
+    if (
+        isinstance(size, bool)
+        or not isinstance(size, int | float)
+        or not (math.isfinite(size) and size > 0)
+    ):
+        raise InvalidInputError(
+            f"{path}: source.size_mm = {size!r}: expected a length > 0 mm; {fix}"
+        )
+    if src.get("bundled"):
+        return None, float(size)
+    mesh = src.get("path")
+    if not isinstance(mesh, str):
+        raise InvalidInputError(f"{path}: source.path is missing; {fix}")
+    if not Path(mesh).is_file():
+        raise InvalidInputError(
+            f"{path}: source.path {mesh}: the mesh this design was tessellated from is "
+            "not there; put it back, or tessellate again"
+        )
+    return Path(mesh), float(size)
 
 
 def _joints(v_minus, v_plus, edges, mat, radius_policy="per-joint", up=None):
@@ -657,25 +703,15 @@ def booklet(
     The PDF is written beside its final name and renamed over it only when complete,
     so a failed run leaves no partial booklet (and removes a stale one first).
     """
-    import json
-
     from fabkit.export.booklet import load_job, write_booklet
-    from fabkit.export.design import read_design
+    from fabkit.export.design import read_design, read_parts
 
     out_dir = Path(out_dir)
     target = out_dir / "assembly.pdf"
     parts_path = out_dir / "parts.json"
     target.unlink(missing_ok=True)  # an old booklet must not outlive a failed run
-    if not parts_path.is_file():
-        raise InvalidInputError(
-            f"{parts_path}: not found; run `fabkit parts {out_dir}` first"
-        )
-    try:
-        parts_doc = json.loads(parts_path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InvalidInputError(
-            f"{parts_path}: cannot be read as JSON ({exc}); re-run `fabkit parts`"
-        ) from None
+    (out_dir / "report.md").unlink(missing_ok=True)  # nor the finished job's report
+    parts_doc = read_parts(parts_path)
     design = read_design(out_dir / "design.json")
     job = load_job(parts_doc, design, str(parts_path))
     partial = out_dir / ".assembly.pdf.partial"
@@ -938,36 +974,44 @@ def gcode(
     import tempfile
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    from fabkit.export.design import write_atomic
+    from fabkit.export.design import read_parts, write_atomic
     from fabkit.fab.material import load_material
     from fabkit.gcode.machine import load_machine
 
     out_dir = Path(out_dir)
     parts_path = out_dir / "parts.json"
     sheets_dir = out_dir / "sheets"
-    if sheets_dir.is_dir():
-        for old in [*sheets_dir.glob("sheet-*.nc"), *sheets_dir.glob("*-toolpath.png")]:
-            old.unlink()
-        (sheets_dir / "programs.json").unlink(missing_ok=True)
-    if not parts_path.is_file():
-        raise InvalidInputError(
-            f"{parts_path}: not found; run `fabkit parts {out_dir}` first"
-        )
-    doc = json.loads(parts_path.read_text(encoding="utf-8"))
+    # every input is read and checked before the old programs go: a mistyped option
+    # must not cost the programs of the last good run
+    doc = read_parts(parts_path)
+    m = load_machine(machine)
     made_for = doc["material"]
     mat = load_material(material or made_for["name"])
     if abs(mat.thickness - made_for["thickness_mm"]) > 1e-9 or [
         mat.sheet_width,
         mat.sheet_height,
     ] != list(made_for["sheet_mm"]):
-        raise InvalidInputError(
-            f"--material {mat.name}: {parts_path} was nested for {made_for['name']} "
+        nested = (
+            f"{parts_path} was nested for {made_for['name']} "
             f"({made_for['thickness_mm']:g} mm, sheets {made_for['sheet_mm'][0]:g} x "
-            f"{made_for['sheet_mm'][1]:g} mm); run `fabkit parts {out_dir} --material "
-            f"{mat.name}` first"
+            f"{made_for['sheet_mm'][1]:g} mm)"
         )
-    m = load_machine(machine)
+        if material:
+            raise InvalidInputError(
+                f"--material {mat.name}: {nested}; run `fabkit parts {out_dir} "
+                f"--material {mat.name}` first"
+            )
+        raise InvalidInputError(
+            f"{nested}, but the profile {mat.name} now says {mat.thickness:g} mm, "
+            f"sheets {mat.sheet_width:g} x {mat.sheet_height:g} mm; run `fabkit parts "
+            f"{out_dir}` again"
+        )
     check_machine_material(m, mat)
+    (out_dir / "report.md").unlink(missing_ok=True)  # the job is not finished now
+    if sheets_dir.is_dir():
+        for old in [*sheets_dir.glob("sheet-*.nc"), *sheets_dir.glob("*-toolpath.png")]:
+            old.unlink()
+        (sheets_dir / "programs.json").unlink(missing_ok=True)
     by_sheet = sheet_parts_of(doc)
     n_sheets = len(doc["sheets"])
     tmp = Path(tempfile.mkdtemp(prefix=".gcode-", dir=out_dir))

@@ -22,6 +22,13 @@ Version 1 sections
     ``vertices_mm`` (v x 3), ``faces`` (lists of 0-based vertex indices, counter-
     clockwise seen from outside; face i is cell i), ``checks`` (``valence_3``,
     ``closed``, ``euler_characteristic``, ``faces``), ``file`` (``polymesh.obj``).
+``beams``
+    ``v_minus_mm``, ``v_plus_mm`` (v x 3: the normal edge of every vertex), ``edges``
+    (E x 2, 0-based vertex indices), and the beam stage's figures.
+
+A stage checks the sections it reads (:func:`checked_polymesh`,
+:func:`checked_beams`) before it removes anything; the parts file ``DIR/parts.json``
+is read through :func:`read_parts`, which checks every field the later stages use.
 
 Writes are atomic (a temporary file renamed into place), so a failed stage never leaves
 a half-written design behind.
@@ -30,23 +37,35 @@ a half-written design behind.
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from fabkit.errors import InvalidInputError
 
 __all__ = [
     "DESIGN_FORMAT",
     "DESIGN_VERSION",
+    "PARTS_FORMAT",
+    "PARTS_VERSION",
+    "checked_array",
+    "checked_beams",
+    "checked_polymesh",
     "read_design",
+    "read_parts",
     "write_atomic",
     "write_design",
 ]
 
 DESIGN_FORMAT = "fabkit-design"
 DESIGN_VERSION = 1
+PARTS_FORMAT = "fabkit-parts"
+PARTS_VERSION = 1
 
 
 def write_atomic(path: Path, data: bytes) -> None:
@@ -109,3 +128,246 @@ def read_design(path: Path) -> dict[str, Any]:
             f"version {DESIGN_VERSION} - run the stages again"
         )
     return doc
+
+
+# --- checked sections ------------------------------------------------------------------
+
+
+def checked_array(
+    value: Any,
+    columns: int,
+    where: str,
+    *,
+    min_rows: int = 0,
+    integer: bool = False,
+    fix: str,
+) -> np.ndarray:
+    """``value`` as an (n, columns) array of finite numbers (n >= ``min_rows``).
+
+    ``where`` names the file and field, ``fix`` says what to do; both go into the
+    one-line error for anything else (a string, ragged rows, NaN, fractions where
+    ``integer`` indices are needed).
+    """
+
+    def fail(what: str) -> InvalidInputError:
+        return InvalidInputError(f"{where}: {what}; {fix}")
+
+    if isinstance(value, str | bytes) or not isinstance(value, list | tuple):
+        raise fail(
+            f"expected a list of {columns}-number rows, got {type(value).__name__}"
+        )
+    try:
+        a = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise fail(f"expected a list of {columns}-number rows") from None
+    if a.size == 0:
+        a = a.reshape(0, columns)
+    if a.ndim != 2 or a.shape[1] != columns:
+        raise fail(f"expected rows of {columns} numbers, got shape {a.shape}")
+    if len(a) < min_rows:
+        raise fail(f"{len(a)} rows; at least {min_rows} expected")
+    bad = ~np.isfinite(a)
+    if bad.any():
+        row = int(np.flatnonzero(bad.any(axis=1))[0])
+        raise fail(f"row {row} holds {a[row].tolist()}: not a finite number")
+    if integer:
+        if (a != np.round(a)).any() or (a < 0).any():
+            row = int(np.flatnonzero(((a != np.round(a)) | (a < 0)).any(axis=1))[0])
+            raise fail(f"row {row} holds {a[row].tolist()}: not vertex indices")
+        return a.astype(np.int64)
+    return a
+
+
+def checked_polymesh(design: Mapping, path: Path) -> tuple[np.ndarray, list[list[int]]]:
+    """The polymesh section's vertices (v, 3) and faces, checked (see module doc)."""
+    fix = "run `fabkit tessellate` again"
+    mesh = _section(design, "polymesh", path, fix)
+    vertices = _rows(mesh, "polymesh", "vertices_mm", path, 3, fix, min_rows=4)
+    faces = _key(mesh, "faces", path, "polymesh", fix)
+    if not isinstance(faces, list) or len(faces) < 4:
+        raise InvalidInputError(
+            f"{path}: polymesh.faces: expected a list of at least 4 faces; {fix}"
+        )
+    out = []
+    for n, face in enumerate(faces):
+        ok = (
+            isinstance(face, list)
+            and len(face) >= 3
+            and all(
+                isinstance(v, int)
+                and not isinstance(v, bool)
+                and 0 <= v < len(vertices)
+                for v in face
+            )
+        )
+        if not ok:
+            raise InvalidInputError(
+                f"{path}: polymesh.faces[{n}] = {face!r}: expected 3 or more indices "
+                f"of the {len(vertices)} vertices; {fix}"
+            )
+        out.append(list(face))
+    return vertices, out
+
+
+def checked_beams(
+    design: Mapping, path: Path
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The beams section's v_minus, v_plus (v, 3) and edges (E, 2), checked."""
+    fix = f"run `fabkit beams {path.parent}` again"
+    beams = _section(design, "beams", path, fix)
+    v_minus = _rows(beams, "beams", "v_minus_mm", path, 3, fix, min_rows=4)
+    v_plus = _rows(beams, "beams", "v_plus_mm", path, 3, fix)
+    if len(v_plus) != len(v_minus):
+        raise InvalidInputError(
+            f"{path}: beams: {len(v_minus)} v_minus_mm but {len(v_plus)} v_plus_mm "
+            f"rows; {fix}"
+        )
+    edges = _rows(beams, "beams", "edges", path, 2, fix, min_rows=6, integer=True)
+    out_of_range = np.flatnonzero((edges >= len(v_minus)).any(axis=1))
+    if out_of_range.size or (edges[:, 0] == edges[:, 1]).any():
+        row = (
+            int(out_of_range[0])
+            if out_of_range.size
+            else int(np.flatnonzero(edges[:, 0] == edges[:, 1])[0])
+        )
+        raise InvalidInputError(
+            f"{path}: beams.edges row {row} = {edges[row].tolist()}: expected two "
+            f"different vertices of the {len(v_minus)}; {fix}"
+        )
+    return v_minus, v_plus, edges
+
+
+def _section(doc: Mapping, name: str, path: Path, fix: str) -> Mapping:
+    section = doc.get(name)
+    if not isinstance(section, Mapping):
+        raise InvalidInputError(
+            f"{path}: the {name} section is "
+            f"{'missing' if section is None else 'not an object'}; {fix}"
+        )
+    return section
+
+
+def _rows(
+    section: Mapping, name: str, key: str, path: Path, columns: int, fix: str, **kw
+) -> np.ndarray:
+    """``section[key]`` through :func:`checked_array`, named ``name.key``."""
+    return checked_array(
+        _key(section, key, path, name, fix),
+        columns,
+        f"{path}: {name}.{key}",
+        fix=fix,
+        **kw,
+    )
+
+
+def _key(section: Mapping, key: str, path: Path, name: str, fix: str) -> Any:
+    if key not in section:
+        raise InvalidInputError(f"{path}: {name}.{key} is missing; {fix}")
+    return section[key]
+
+
+def read_parts(path: Path) -> dict[str, Any]:
+    """Read ``parts.json`` and check every field the gcode and booklet stages use.
+
+    Raises
+    ------
+    InvalidInputError
+        One line naming the file, the part or field, what is wrong and that
+        ``fabkit parts`` makes the file again.
+    """
+    path = Path(path)
+    fix = f"run `fabkit parts {path.parent}` again"
+    if not path.is_file():
+        raise InvalidInputError(
+            f"{path}: not found; run `fabkit parts {path.parent}` first"
+        )
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise InvalidInputError(
+            f"{path}: not a JSON parts file ({err}); {fix}"
+        ) from None
+    if (
+        not isinstance(doc, dict)
+        or doc.get("format") != PARTS_FORMAT
+        or doc.get("version") != PARTS_VERSION
+    ):
+        got = (doc.get("format"), doc.get("version")) if isinstance(doc, dict) else None
+        raise InvalidInputError(
+            f"{path}: not a fabkit parts file of version {PARTS_VERSION} (format and "
+            f"version {got!r}); {fix}"
+        )
+    material = _section(doc, "material", path, fix)
+    if not isinstance(material.get("name"), str):
+        raise InvalidInputError(f"{path}: material.name is missing; {fix}")
+    _positive(material.get("thickness_mm"), f"{path}: material.thickness_mm", fix)
+    size = material.get("sheet_mm")
+    if not (isinstance(size, list) and len(size) == 2):
+        raise InvalidInputError(
+            f"{path}: material.sheet_mm = {size!r}: expected [width, height]; {fix}"
+        )
+    for n, v in enumerate(size):
+        _positive(v, f"{path}: material.sheet_mm[{n}]", fix)
+    sheets = doc.get("sheets")
+    if not isinstance(sheets, list) or not sheets:
+        raise InvalidInputError(f"{path}: sheets: expected a list of sheets; {fix}")
+    parts = doc.get("parts")
+    if not isinstance(parts, list) or not parts:
+        raise InvalidInputError(f"{path}: parts: expected a list of parts; {fix}")
+    seen: set[str] = set()
+    for n, part in enumerate(parts):
+        where = f"{path}: parts[{n}]"
+        if not isinstance(part, dict) or not isinstance(part.get("id"), str):
+            raise InvalidInputError(f"{where}: expected an object with an id; {fix}")
+        pid = part["id"]
+        where = f"{path}: part {pid}"
+        if pid in seen:
+            raise InvalidInputError(f"{where}: the id appears twice; {fix}")
+        seen.add(pid)
+        for key in ("kind", "label"):
+            if not isinstance(part.get(key), str):
+                raise InvalidInputError(f"{where}: {key} is missing; {fix}")
+        checked_array(
+            part.get("outline_mm"), 2, f"{where}: outline_mm", min_rows=3, fix=fix
+        )
+        holes = checked_array(part.get("holes_mm"), 3, f"{where}: holes_mm", fix=fix)
+        if (holes[:, 2] <= 0).any():
+            raise InvalidInputError(f"{where}: holes_mm: a hole diameter <= 0; {fix}")
+        strokes = part.get("engraving_mm")
+        if not isinstance(strokes, list):
+            raise InvalidInputError(f"{where}: engraving_mm: expected a list; {fix}")
+        for k, stroke in enumerate(strokes):
+            checked_array(stroke, 2, f"{where}: engraving_mm[{k}]", min_rows=2, fix=fix)
+        checked_array(part.get("to_3d"), 4, f"{where}: to_3d", min_rows=4, fix=fix)
+        sheet = part.get("sheet")
+        if not (
+            isinstance(sheet, int)
+            and not isinstance(sheet, bool)
+            and 1 <= sheet <= len(sheets)
+        ):
+            raise InvalidInputError(
+                f"{where}: sheet = {sheet!r}: expected a sheet number 1 .. "
+                f"{len(sheets)}; {fix}"
+            )
+        placement = part.get("placement")
+        if not isinstance(placement, dict):
+            raise InvalidInputError(f"{where}: placement is missing; {fix}")
+        for key in ("angle_deg", "x_mm", "y_mm"):
+            _finite(placement.get(key), f"{where}: placement.{key}", fix)
+    return doc
+
+
+def _finite(value: Any, where: str, fix: str) -> float:
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, int | float)
+        or not math.isfinite(value)
+    ):
+        raise InvalidInputError(f"{where} = {value!r}: expected a finite number; {fix}")
+    return float(value)
+
+
+def _positive(value: Any, where: str, fix: str) -> float:
+    if _finite(value, where, fix) <= 0:
+        raise InvalidInputError(f"{where} = {value!r}: expected a number > 0; {fix}")
+    return float(value)

@@ -628,8 +628,17 @@ def read_dxf_parts(path: str | os.PathLike[str]) -> dict[str, list]:
 
     try:
         doc = ezdxf.readfile(os.fspath(path))
-    except (OSError, ezdxf.DXFError) as err:
-        raise InvalidInputError(f"read_dxf_parts: {os.fspath(path)}: {err}") from err
+    except OSError as err:
+        raise InvalidInputError(
+            f"{os.fspath(path)}: cannot read the cut plan "
+            f"({err.strerror or 'not a DXF file'}); "
+            "give the sheet's .dxf that `fabkit parts` wrote"
+        ) from err
+    except ezdxf.DXFError as err:
+        raise InvalidInputError(
+            f"{os.fspath(path)}: not a readable DXF cut plan ({err}); give the sheet's "
+            ".dxf that `fabkit parts` wrote"
+        ) from err
     found: dict[str, list] = {
         "outlines": [],
         "circles": [],

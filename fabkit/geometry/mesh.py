@@ -172,6 +172,10 @@ def load_surface(
             f"{path.name}: unknown mesh type {path.suffix!r}; use one of "
             + ", ".join(SUPPORTED_SUFFIXES)
         )
+    if path.is_dir():
+        raise InvalidInputError(
+            f"{path.name}: is a folder ({path}), not a mesh file; give the file"
+        )
     if not path.is_file():
         raise InvalidInputError(
             f"{path.name}: no such file ({path}); "

@@ -230,7 +230,7 @@ def test_missing_or_broken_parts_file_is_one_clear_line(tmp_path, capsys):
     (tmp_path / "assembly.pdf").write_bytes(b"old")
     assert main(["booklet", str(tmp_path)]) == 1
     err = capsys.readouterr().err.strip()
-    assert "field 'parts' is missing" in err
+    assert "parts.json: the material section is missing" in err
     assert "\n" not in err
     assert not (tmp_path / "assembly.pdf").exists()  # no stale booklet is left
 

@@ -130,12 +130,19 @@ def test_other_formats_and_options(tmp_path, capsys):
         ),
         (["--isotropy", "2"], "--isotropy 2.0: must be in [0, 1]"),
         (["--up", "sideways"], "is not one of +X, -X, +Y, -Y, +Z, -Z"),
+        (["{folder}"], "model.obj: is a folder"),
     ],
 )
 def test_user_errors_are_one_line_and_write_nothing(
     tmp_path, meshes_dir, args, message
 ):
-    args = [a.replace("{open}", str(meshes_dir / "bunny_open.obj")) for a in args]
+    (tmp_path / "model.obj").mkdir()
+    args = [
+        a.replace("{open}", str(meshes_dir / "bunny_open.obj")).replace(
+            "{folder}", str(tmp_path / "model.obj")
+        )
+        for a in args
+    ]
     out = tmp_path / "out"
     run = subprocess.run(
         [sys.executable, "-m", "fabkit", "tessellate", *args, "-o", str(out)],
@@ -153,11 +160,33 @@ def test_user_errors_are_one_line_and_write_nothing(
     assert not out.exists()
 
 
-def test_usage_errors_exit_2(capsys):
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["tessellate", "--sites", "many", "-o", "x"], "'many' is not a whole number"),
+        (["tessellate", "--sites", "3", "-o", "x"], "4 or more cells"),
+        (["tessellate", "--seed", "-1", "-o", "x"], "expected a seed 0 .. 4294967295"),
+        (["tessellate", "--size", "inf", "-o", "x"], "--size: 'inf': expected"),
+        (["tessellate", "--isotropy", "nan", "-o", "x"], "expected a finite number"),
+        (["beams", "x", "--height", "inf"], "--height: 'inf': expected a number > 0"),
+        (["beams", "x", "--thickness", "0"], "--thickness: '0': expected a number > 0"),
+        (["parts", "x", "--nesting-effort", "0"], "--nesting-effort: '0': expected"),
+    ],
+)
+def test_usage_errors_exit_2(capsys, argv, message):
     with pytest.raises(SystemExit) as exit_info:
-        main(["tessellate", "--sites", "many", "-o", "x"])
+        main(argv)
     assert exit_info.value.code == 2
-    assert "'many' is not a whole number" in capsys.readouterr().err
+    assert message in capsys.readouterr().err
+
+
+def test_a_run_whose_beams_outgrow_the_model_stops_before_it_starts(tmp_path, capsys):
+    out = tmp_path / "job"
+    assert main(["run", "--size", "60", "-o", str(out), "--no-pictures"]) == 1
+    err = capsys.readouterr().err
+    assert "--size 60: beams 40 mm high" in err
+    assert len(err.strip().splitlines()) == 1
+    assert not out.exists() or not any(out.iterdir())
 
 
 def test_failed_stage_keeps_previous_design(tmp_path):

@@ -118,6 +118,49 @@ def test_errors_are_one_line_with_the_line_number(tmp_path, capsys):
     assert "generic-router-800" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--preview", "{tmp}/view.jpg"], "the picture is a PNG"),
+        (["--preview", "{tmp}/no-folder/view.png"], "no-folder does not exist"),
+        (["--preview", "{tmp}"], "is a folder; give a file name"),
+        (
+            [
+                "--verify-against",
+                "{tmp}/gone.dxf",
+                "--tool-diameter",
+                "3",
+                "--thickness",
+                "6",
+            ],
+            "gone.dxf: cannot read the cut plan",
+        ),
+        (
+            [
+                "--verify-against",
+                "{tmp}/empty.dxf",
+                "--tool-diameter",
+                "3",
+                "--thickness",
+                "6",
+            ],
+            "empty.dxf: cannot read the cut plan (not a DXF file)",
+        ),
+    ],
+)
+def test_bad_output_and_plan_paths_are_one_line(tmp_path, capsys, extra, message):
+    nc = tmp_path / "ok.nc"
+    nc.write_text("G21 G90 G94\nG0 X10 Y10 Z5\nM5\n")
+    (tmp_path / "empty.dxf").write_text("")
+    extra = [a.replace("{tmp}", str(tmp_path)) for a in extra]
+    assert main(["simulate", str(nc), *extra]) == 1
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1, err
+    assert message in err
+    assert "Traceback" not in err
+    assert not list(tmp_path.glob("*.png*"))
+
+
 def test_other_coordinate_systems_are_given_with_wcs(tmp_path, capsys):
     nc = tmp_path / "g55.nc"
     nc.write_text("G21 G90 G94\nG55\nG0 X10 Y10 Z5\nG1 Z-1 F300\nG1 X60 F800\nG0 Z5\n")

@@ -311,7 +311,7 @@ MISTAKES = [
         "travel_mm = [800, 600, 100]",
         "travel_mm = 800",
         "travel_mm",
-        r"\[work_area\] travel_mm = 800: expected a list of numbers",
+        r"\[work_area\] travel_mm = 800: expected a list of finite numbers",
     ),
     (
         ROUTER,

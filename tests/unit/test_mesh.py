@@ -503,7 +503,7 @@ def test_a_folder_is_not_a_file(tmp_path: Path) -> None:
     (tmp_path / "folder.obj").mkdir()
     with pytest.raises(InvalidInputError) as err:
         load_surface(tmp_path / "folder.obj")
-    _assert_one_line(err, "folder.obj", "no such file")
+    _assert_one_line(err, "folder.obj", "is a folder")
 
 
 @pytest.mark.parametrize("name", ["model.xyz", "model.3mf", "model", "model.obj.bak"])

@@ -466,6 +466,15 @@ def test_every_router_key_is_required(tmp_path, key):
             'spacing_mm = 8\nkeep_grain = "yes"\n',
             r"\[parts\] keep_grain = 'yes'",
         ),
+        # TOML has inf and nan; no length of a sheet or a part is either
+        ("width_mm = 600", "width_mm = inf", r":9: \[sheet\] width_mm = inf: .*finite"),
+        ("thickness_mm = 6", "thickness_mm = nan", r":6: .*expected a finite number"),
+        (
+            "stock_radii_mm = [10, 8, 20]",
+            "stock_radii_mm = [10, inf]",
+            r":20: .*a list of finite numbers",
+        ),
+        ("[sheet]", "[[sheet]]", r":8: \[\[sheet\]\] is an array of tables; write"),
     ],
 )
 def test_mistakes_are_one_clear_line(tmp_path, old, new, message):
@@ -485,3 +494,17 @@ def test_unknown_profile_name_suggests_the_closest():
     assert "bundled:" in str(err.value)
     with pytest.raises(ProfileError, match="no such profile file"):
         find_profile("nowhere.toml", "profiles")
+
+
+@pytest.mark.parametrize(
+    "encode",
+    [lambda t: t.encode("utf-16"), lambda t: b"\x89PNG\r\n\x1a\n" + t.encode()],
+    ids=["utf-16", "binary"],
+)
+def test_a_profile_that_is_not_utf8_text_is_one_line(tmp_path, encode):
+    path = tmp_path / "saved-wrong.toml"
+    path.write_bytes(encode(GOOD))
+    with pytest.raises(ProfileError, match="not a UTF-8 text file") as err:
+        load_material(path)
+    assert str(path) in str(err.value)
+    assert "\n" not in str(err.value)
