@@ -729,7 +729,9 @@ def _add_send(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("program", type=Path, metavar="FILE.nc")
     p.add_argument("--port", required=True, help="device path or pyserial URL")
-    p.add_argument("--baud", type=int, default=115200, help="(default: 115200)")
+    p.add_argument(
+        "--baud", type=_positive_int, default=115200, help="(default: 115200)"
+    )
     p.add_argument(
         "--machine",
         default=DEFAULT_MACHINE,
@@ -1002,7 +1004,9 @@ def _add_virtual(sub: argparse._SubParsersAction) -> None:
         default="realtime",
         help="realtime, instant, or a multiplier such as 10 (default: realtime)",
     )
-    p.add_argument("--baud", type=int, default=None, help="throttle to this baud rate")
+    p.add_argument(
+        "--baud", type=_positive_int, default=None, help="throttle to this baud rate"
+    )
     p.set_defaults(func=_cmd_virtual)
 
 

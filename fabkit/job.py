@@ -119,8 +119,10 @@ def _check_reuse(job: Path, start: str, material_name: str) -> None:
                 "reused; run with --from beams or earlier"
             )
     if "parts" in before:
+        from fabkit.export.design import read_parts
+
         _need(job / "parts.json", "the parts", "parts")
-        made_for = _read(job / "parts.json", "parts")
+        made_for = read_parts(job / "parts.json")
         if made_for["material"]["name"] != material_name:
             raise InvalidInputError(
                 f"{job / 'parts.json'} was nested for {made_for['material']['name']}, "
@@ -206,19 +208,25 @@ def run_job(
     if job.exists() and not job.is_dir():
         raise InvalidInputError(f"-o {job}: exists and is not a folder")
     _check_reuse(job, from_stage, mat.name)
-    if from_stage == "tessellate":  # the beams' own check, before any tessellating
+    # every option is checked before anything of the last run goes (report.md first)
+    todo = STAGES[STAGES.index(from_stage) :]
+    if from_stage == "tessellate":
+        from fabkit.geometry.cvt import CVTOptions
+
+        given = {"n_sites": int((tessellate or {}).get("sites", 100))}
+        if (tessellate or {}).get("isotropy") is not None:
+            given["isotropy"] = tessellate["isotropy"]
+        CVTOptions(**given)
         size = float((tessellate or {}).get("size_mm", 500.0))
-        b = dict(beams or {})
-        tallest = max(b.get("heights_mm") or (b.get("height_mm", 40.0),))
-        if tallest >= 0.5 * size:
-            raise InvalidInputError(
-                f"--size {size:g}: beams {tallest:g} mm high cannot follow the surface "
-                "of a model less than twice their height; give a larger --size or "
-                "lower beams (--height)"
-            )
+    elif "beams" in todo:
+        from fabkit.export.design import read_design
+
+        path = job / "design.json"
+        size = pipeline.design_source(read_design(path), path)[1]
+    if "beams" in todo:
+        pipeline.beam_options(size, **dict(beams or {}))
     progress_for = progress_for or _no_progress
     (job / "report.md").unlink(missing_ok=True)
-    todo = STAGES[STAGES.index(from_stage) :]
     seconds: dict[str, float] = {}
     reports: dict[str, Any] = {}
 

@@ -14,11 +14,12 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from fabkit import __version__
-from fabkit.errors import InvalidInputError
+from fabkit.errors import InvalidInputError, ProfileError
 
 __all__ = ["BeamsReport", "TessellateReport", "beams", "tessellate"]
 
@@ -212,6 +213,34 @@ class BeamsReport:
     files: tuple[Path, ...]
 
 
+def beam_options(size_mm: float, **options: Any):
+    """:class:`~fabkit.geometry.beams.BeamOptions` for a model ``size_mm`` long, checked.
+
+    ``options`` are the keyword arguments of :func:`beams` that are BeamOptions
+    fields. Beams as high as half the model, or a least length as long, cannot follow
+    its surface; both are refused here, before a stage removes anything.
+    """
+    from fabkit.geometry.beams import BeamOptions
+
+    if "heights_mm" in options:
+        options["heights_mm"] = tuple(options["heights_mm"])
+    checked = BeamOptions(**options)
+    tallest = max(checked.heights_mm or (checked.height_mm,))
+    if tallest >= 0.5 * size_mm:
+        raise InvalidInputError(
+            f"--height {tallest:g}: beams at least half as high as the model "
+            f"({size_mm:g} mm) cannot follow its surface; use lower beams or a larger "
+            "--size"
+        )
+    if checked.min_length_mm >= 0.5 * size_mm:
+        raise InvalidInputError(
+            f"--min-length {checked.min_length_mm:g}: beams at least half as long as "
+            f"the model ({size_mm:g} mm) cannot follow its surface; use a shorter "
+            "least length or a larger --size"
+        )
+    return checked
+
+
 def beams(
     out_dir: Path,
     *,
@@ -241,7 +270,7 @@ def beams(
         write_design,
     )
     from fabkit.export.obj import format_obj
-    from fabkit.geometry.beams import BeamOptions, optimize
+    from fabkit.geometry.beams import optimize
     from fabkit.geometry.mesh import load_surface
     from fabkit.geometry.polymesh import PolyMesh, polymesh_problems
 
@@ -258,7 +287,10 @@ def beams(
         raise InvalidInputError(
             f"--thickness {thickness_mm:g}: must be a length > 0 mm (the material's)"
         )
-    options = BeamOptions(
+    vertices, faces = checked_polymesh(design, design_path)
+    src_path, size_mm = design_source(design, design_path)
+    options = beam_options(
+        size_mm,
         height_mm=height_mm,
         height_tol_mm=height_tol_mm,
         heights_mm=tuple(heights_mm),
@@ -267,14 +299,6 @@ def beams(
         parallel=parallel,
         normals=normals,
     )
-    vertices, faces = checked_polymesh(design, design_path)
-    src_path, size_mm = _design_source(design, design_path)
-    if max(options.heights_mm or (options.height_mm,)) >= 0.5 * size_mm:
-        raise InvalidInputError(
-            f"--height {max(options.heights_mm or (options.height_mm,)):g}: beams at "
-            f"least half as high as the model ({size_mm:g} mm) cannot follow its "
-            "surface; use lower beams or a larger --size when tessellating"
-        )
     _drop_downstream(out_dir, "beams")  # parts, sheets and booklet of old beams
     surface = load_surface(src_path, size_mm=size_mm, up=design["source"].get("up"))
     poly = PolyMesh.from_faces(vertices, faces)
@@ -403,7 +427,7 @@ def _beam_design(out_dir: Path) -> tuple[Path, dict]:
     return design_path, design
 
 
-def _design_source(design: dict, path: Path) -> tuple[Path | None, float]:
+def design_source(design: dict, path: Path) -> tuple[Path | None, float]:
     """The mesh a design was made from (None: the bundled one) and its size, mm."""
     src = design.get("source")
     fix = "tessellate again"
@@ -417,6 +441,11 @@ def _design_source(design: dict, path: Path) -> tuple[Path | None, float]:
     ):
         raise InvalidInputError(
             f"{path}: source.size_mm = {size!r}: expected a length > 0 mm; {fix}"
+        )
+    up = src.get("up")
+    if up is not None and not isinstance(up, str):
+        raise InvalidInputError(
+            f'{path}: source.up = {up!r}: expected an axis such as "+Z"; {fix}'
         )
     if src.get("bundled"):
         return None, float(size)
@@ -519,8 +548,9 @@ def parts(
     if bad:
         k, ids = bad[0]
         raise SolverError(
-            f"parts check {k!r} fails for {', '.join(ids[:5])}: this is a bug - please "
-            "report it with design.json"
+            f"parts check {k!r} fails for {', '.join(ids[:5])}: if {design_path} was "
+            f"edited by hand, run `fabkit beams {out_dir}` again; if not, this is a bug "
+            "- please report it with design.json"
         )
     sheet = SheetSpec(mat.sheet_width, mat.sheet_height, mat.sheet_margin)
     outlines = {p.id: p.outline for p in part_list}
@@ -915,10 +945,16 @@ def _sheet_program(
             or check.worst_mm is None
             or check.worst_mm > CAM_TOLERANCE_MM
         ):
+            worst_text = (
+                "no part cut free"
+                if check.worst_mm is None
+                else f"worst {check.worst_mm:.3f} mm"
+            )
             raise SolverError(
-                f"{name}: the simulated cut differs from {dxf.name} "
-                f"(worst {check.worst_mm} mm; {'; '.join(check.problems[:3])}); "
-                "this is a bug - please report it with parts.json"
+                f"{name}: the simulated cut differs from {dxf.name} ("
+                + "; ".join([worst_text, *check.problems[:3]])
+                + "): if parts.json or the cut plans were edited by hand, run `fabkit "
+                "parts` again; if not, this is a bug - please report it with parts.json"
             )
         worst = check.worst_mm
     if picture:
@@ -986,7 +1022,16 @@ def gcode(
     doc = read_parts(parts_path)
     m = load_machine(machine)
     made_for = doc["material"]
-    mat = load_material(material or made_for["name"])
+    if material:
+        mat = load_material(material)
+    else:
+        try:
+            mat = load_material(made_for["name"])
+        except ProfileError as err:
+            raise ProfileError(
+                f"{parts_path}: material.name {made_for['name']!r} (the profile it "
+                f"was nested for): {err}"
+            ) from None
     if abs(mat.thickness - made_for["thickness_mm"]) > 1e-9 or [
         mat.sheet_width,
         mat.sheet_height,
@@ -998,8 +1043,9 @@ def gcode(
         )
         if material:
             raise InvalidInputError(
-                f"--material {mat.name}: {nested}; run `fabkit parts {out_dir} "
-                f"--material {mat.name}` first"
+                f"--material {mat.name} ({mat.thickness:g} mm, sheets "
+                f"{mat.sheet_width:g} x {mat.sheet_height:g} mm): {nested}; run "
+                f"`fabkit parts {out_dir} --material {mat.name}` first"
             )
         raise InvalidInputError(
             f"{nested}, but the profile {mat.name} now says {mat.thickness:g} mm, "

@@ -266,10 +266,10 @@ def load_job(
                 )
     if [s.number for s in steps] != list(range(1, len(steps) + 1)):
         raise InvalidInputError(f"{where}: the steps are not numbered 1, 2, 3, ...")
-    source = design_doc.get("source") or {}
-    model = str(
-        source.get("file") or design_doc.get("polymesh", {}).get("file") or "model"
-    )
+    source, mesh = (design_doc.get(k) for k in ("source", "polymesh"))
+    source = source if isinstance(source, Mapping) else {}
+    mesh = mesh if isinstance(mesh, Mapping) else {}
+    model = str(source.get("file") or mesh.get("file") or "model")
     return BookletJob(
         model=model,
         material=_field(parts_doc, "material", where),

@@ -113,9 +113,13 @@ def read_design(path: Path) -> dict[str, Any]:
             f"{path}: no design file; run `fabkit tessellate -o {path.parent}` first"
         )
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
+        doc = _strict_json(path.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise InvalidInputError(f"{path}: not a JSON design file ({err})") from err
+    except ValueError as err:
+        raise InvalidInputError(
+            f"{path}: {err}; run the stage that wrote it again"
+        ) from None
     if not isinstance(doc, dict) or doc.get("format") != DESIGN_FORMAT:
         raise InvalidInputError(
             f'{path}: "format" is not {DESIGN_FORMAT!r}; this is not '
@@ -131,6 +135,15 @@ def read_design(path: Path) -> dict[str, Any]:
 
 
 # --- checked sections ------------------------------------------------------------------
+
+
+def _strict_json(text: str) -> Any:
+    """``json.loads`` that refuses NaN and Infinity, which fabkit never writes."""
+
+    def constant(name: str) -> float:
+        raise ValueError(f"{name} is not a number JSON allows (fabkit never writes it)")
+
+    return json.loads(text, parse_constant=constant)
 
 
 def checked_array(
@@ -282,11 +295,13 @@ def read_parts(path: Path) -> dict[str, Any]:
             f"{path}: not found; run `fabkit parts {path.parent}` first"
         )
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
+        doc = _strict_json(path.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise InvalidInputError(
             f"{path}: not a JSON parts file ({err}); {fix}"
         ) from None
+    except ValueError as err:
+        raise InvalidInputError(f"{path}: {err}; {fix}") from None
     if (
         not isinstance(doc, dict)
         or doc.get("format") != PARTS_FORMAT
@@ -352,9 +367,102 @@ def read_parts(path: Path) -> dict[str, Any]:
         placement = part.get("placement")
         if not isinstance(placement, dict):
             raise InvalidInputError(f"{where}: placement is missing; {fix}")
-        for key in ("angle_deg", "x_mm", "y_mm"):
+        angle, x, y = (
             _finite(placement.get(key), f"{where}: placement.{key}", fix)
+            for key in ("angle_deg", "x_mm", "y_mm")
+        )
+        c, s_ = math.cos(math.radians(angle)), math.sin(math.radians(angle))
+        outline = np.asarray(part["outline_mm"], float)
+        on_sheet = outline @ np.array([[c, s_], [-s_, c]]) + (x, y)
+        w, h = size
+        if (on_sheet.min(axis=0) < -1e-6).any() or (
+            on_sheet.max(axis=0) > np.array([w, h]) + 1e-6
+        ).any():
+            raise InvalidInputError(
+                f"{where}: placement puts it outside its {w:g} x {h:g} mm sheet; {fix}"
+            )
+    _check_assembly(doc, path, seen, fix)
     return doc
+
+
+def _entries(doc: Mapping, name: str, path: Path, fix: str) -> list[dict]:
+    """The list ``doc[name]`` of objects, each with a string ``id`` (unique)."""
+    items = doc.get(name)
+    if not isinstance(items, list):
+        raise InvalidInputError(f"{path}: {name}: expected a list; {fix}")
+    ids = set()
+    for n, item in enumerate(items):
+        if not isinstance(item, dict) or not isinstance(item.get("id"), str):
+            raise InvalidInputError(
+                f"{path}: {name}[{n}]: expected an object with a string id; {fix}"
+            )
+        if item["id"] in ids:
+            raise InvalidInputError(
+                f"{path}: {name}: the id {item['id']} appears twice; {fix}"
+            )
+        ids.add(item["id"])
+    return items
+
+
+def _one_of(value: Any, ids: set[str]) -> bool:
+    return isinstance(value, str) and value in ids
+
+
+def _check_assembly(doc: Mapping, path: Path, part_ids: set[str], fix: str) -> None:
+    """Sheets, joints, beams and steps of a parts file, and what they name."""
+    for n, sheet in enumerate(doc["sheets"]):
+        where = f"{path}: sheets[{n}]"
+        if not isinstance(sheet, dict) or sheet.get("number") != n + 1:
+            raise InvalidInputError(f"{where}: expected number {n + 1}; {fix}")
+        listed = sheet.get("parts")
+        if not isinstance(listed, list) or not all(
+            _one_of(q, part_ids) for q in listed
+        ):
+            raise InvalidInputError(
+                f"{where}: parts: expected a list of the file's part ids; {fix}"
+            )
+        _finite(sheet.get("utilisation", 0.0), f"{where}: utilisation", fix)
+    joints = _entries(doc, "joints", path, fix)
+    joint_ids = {j["id"] for j in joints}
+    for j in joints:
+        where = f"{path}: joint {j['id']}"
+        checked_array([j.get("centre_mm")], 3, f"{where}: centre_mm", fix=fix)
+        disk = j.get("disk")
+        if disk is not None and not _one_of(disk, part_ids):
+            raise InvalidInputError(
+                f"{where}: disk = {disk!r}: not a part of the file; {fix}"
+            )
+    beams = _entries(doc, "beams", path, fix)
+    beam_ids = {b["id"] for b in beams}
+    for b in beams:
+        ends = b.get("joints")
+        if b["id"] not in part_ids or not (
+            isinstance(ends, list)
+            and len(ends) == 2
+            and all(_one_of(e, joint_ids) for e in ends)
+        ):
+            raise InvalidInputError(
+                f"{path}: beam {b['id']}: expected a part of that id and joints = "
+                f"[two joint ids of the file], got {ends!r}; {fix}"
+            )
+    steps = doc.get("steps")
+    if not isinstance(steps, list):
+        raise InvalidInputError(f"{path}: steps: expected a list; {fix}")
+    for n, step in enumerate(steps):
+        ok = (
+            isinstance(step, dict)
+            and step.get("step") == n + 1
+            and _one_of(step.get("beam"), beam_ids)
+            and _one_of(step.get("from"), joint_ids)
+            and _one_of(step.get("to"), joint_ids)
+        )
+        if not ok:
+            raise InvalidInputError(
+                f"{path}: steps[{n}] = {step!r}: expected step {n + 1} with a beam "
+                f"and two joints of the file; {fix}"
+            )
+    if not isinstance(doc.get("summary"), dict):
+        raise InvalidInputError(f"{path}: summary: expected an object; {fix}")
 
 
 def _finite(value: Any, where: str, fix: str) -> float:

@@ -74,11 +74,25 @@ PARTS_DAMAGE = {
     "not an object": (lambda doc: doc.clear() or doc.update({"x": 1}), "version"),
     "no parts": (_set("parts", value="abc"), "parts"),
     "outline as text": (_set("parts", 0, "outline_mm", value="abc"), "outline_mm"),
-    "outline NaN": (_set("parts", 2, "outline_mm", 1, value=[math.nan, 1.0]), "B3"),
+    "outline NaN": (_set("parts", 2, "outline_mm", 1, value=[math.nan, 1.0]), "NaN"),
     "sheet out of range": (_set("parts", 1, "sheet", value=99), "sheet = 99"),
     "ragged holes": (_set("parts", 0, "holes_mm", value=[[1, 2]]), "holes_mm"),
     "no placement": (lambda doc: doc["parts"][0].pop("placement"), "placement"),
     "thickness below 0": (_set("material", "thickness_mm", value=-3), "thickness_mm"),
+    "placed off its sheet": (
+        _set("parts", 0, "placement", "x_mm", value=-500),
+        "outside",
+    ),
+    "sheet without its number": (
+        lambda doc: doc["sheets"][0].pop("number"),
+        "sheets[0]",
+    ),
+    "sheet listing no part": (_set("sheets", 0, "parts", value=["X9"]), "sheets[0]"),
+    "joint without a centre": (lambda doc: doc["joints"][0].pop("centre_mm"), "J1"),
+    "disk of no part": (_set("joints", 0, "disk", value=[1, 2]), "disk = [1, 2]"),
+    "beam without joints": (_set("beams", 0, "joints", value=None), "beam B1"),
+    "step out of order": (_set("steps", 0, "step", value=7), "steps[0]"),
+    "summary as text": (_set("summary", value="abc"), "summary"),
     "twice the same id": (
         lambda doc: doc["parts"].append(copy.deepcopy(doc["parts"][0])),
         "twice",
@@ -105,7 +119,7 @@ def test_a_truncated_parts_file_is_one_line(job, capsys):
 DESIGN_DAMAGE = {
     "edges as text": (_set("beams", "edges", value="abc"), "beams.edges"),
     "edge to no vertex": (_set("beams", "edges", 0, value=[0, 10**6]), "row 0"),
-    "NaN corner": (_set("beams", "v_plus_mm", 3, 1, value=math.nan), "v_plus_mm"),
+    "NaN corner": (_set("beams", "v_plus_mm", 3, 1, value=math.nan), "NaN"),
     "2-D corners": (
         lambda doc: doc["beams"].update(
             v_minus_mm=[p[:2] for p in doc["beams"]["v_minus_mm"]]
@@ -143,6 +157,47 @@ def test_a_damaged_design_stops_beams_before_it_removes_anything(
     edit(job / "design.json", change)
     assert main(["beams", str(job)]) == 1
     one_error_line(capsys, "design.json", needle)
+    assert (job / "parts.json").is_file()
+
+
+@pytest.mark.parametrize(
+    ("change", "needle"),
+    [
+        (
+            _set("surface", "area_mm2", value=math.nan),
+            "NaN is not a number JSON allows",
+        ),
+        (_set("source", "up", value=5), "source.up = 5"),
+    ],
+)
+def test_a_design_field_beams_only_passes_on_is_checked_too(
+    job, capsys, change, needle
+):
+    before = (job / "parts.json").read_bytes()
+    edit(job / "design.json", change)
+    assert main(["beams", str(job)]) == 1
+    one_error_line(capsys, "design.json", needle)
+    assert (job / "parts.json").read_bytes() == before
+
+
+def test_the_booklet_does_without_a_damaged_source_section(job, capsys):
+    edit(job / "design.json", _set("source", value="abc"))  # only the title uses it
+    assert main(["booklet", str(job)]) == 0
+    assert (job / "assembly.pdf").is_file()
+
+
+def test_options_are_checked_before_a_run_unmarks_the_job(job, capsys):
+    (job / "report.md").write_text("# finished\n")
+    for bad in (["--height-tol", "-1"], ["--min-length", "1e9"], ["--heights", "0"]):
+        assert main(["run", "--from", "beams", "-o", str(job), *bad]) in (1, 2)
+        capsys.readouterr()
+        assert (job / "report.md").is_file(), bad
+        assert (job / "parts.json").is_file(), bad
+
+
+def test_a_least_length_as_long_as_the_model_is_refused(job, capsys):
+    assert main(["beams", str(job), "--min-length", "1e9"]) == 1
+    one_error_line(capsys, "--min-length 1e+09", "half as long as the model")
     assert (job / "parts.json").is_file()
 
 

@@ -184,7 +184,7 @@ def test_a_run_whose_beams_outgrow_the_model_stops_before_it_starts(tmp_path, ca
     out = tmp_path / "job"
     assert main(["run", "--size", "60", "-o", str(out), "--no-pictures"]) == 1
     err = capsys.readouterr().err
-    assert "--size 60: beams 40 mm high" in err
+    assert "--height 40: beams at least half as high as the model (60 mm)" in err
     assert len(err.strip().splitlines()) == 1
     assert not out.exists() or not any(out.iterdir())
 
