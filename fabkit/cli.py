@@ -73,7 +73,7 @@ def _number(text: str) -> float:
 
 
 def _sites(text: str) -> int:
-    value = _positive_int(text)
+    value = _whole(text)
     if value < 4:
         raise argparse.ArgumentTypeError(
             f"{value}: expected 4 or more cells (a closed mesh has at least 4 faces)"
@@ -1119,7 +1119,7 @@ def _positive_float(text: str) -> float:
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
     if not (value > 0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a number > 0")
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number > 0")
     return value
 
 
@@ -1250,9 +1250,18 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             print(f"fabkit: error: {args.program}: {e}", file=sys.stderr)
         return EXIT_ERROR
     if not verified:
+        hint = ""
+        if args.thickness is not None and not any(c.freed for c in check.parts):
+            hint = (
+                f"; no part came free at --thickness {args.thickness:g}: where "
+                "holding tabs keep the parts in the sheet, the tool goes all round "
+                "only down to the tops of the tabs; give that depth (the thickness "
+                "less the tab height)"
+            )
         print(
             f"fabkit: error: {args.program}: the cut differs from "
-            f"{args.verify_against} by more than {args.tolerance} mm or misses parts",
+            f"{args.verify_against} by more than {args.tolerance} mm or misses parts"
+            f"{hint}",
             file=sys.stderr,
         )
         return EXIT_ERROR

@@ -500,9 +500,10 @@ def parts(
     with its x axis along the sheet's x axis, turned by 0° or 180° only.
 
     Writes ``parts.json`` and ``sheets/sheet-NN.dxf``, ``.svg`` and ``.png``. The old
-    ``parts.json`` and ``sheets/`` are removed first and the new ones appear only when
-    everything has been built and checked, ``parts.json`` last, so a failed run leaves
-    nothing a later stage would take for its result.
+    ``parts.json``, ``sheets/``, booklet and ``report.md`` stay until everything new
+    has been built and checked; then they go and the new ones appear, ``parts.json``
+    last, so a failed run leaves the last good run (or nothing a later stage would
+    take for its result).
     """
     import json
     import shutil
@@ -524,7 +525,6 @@ def parts(
     up_vec = parse_axis(up or "+Z")
     parts_path = out_dir / "parts.json"
     sheets_dir = out_dir / "sheets"
-    _drop_downstream(out_dir, "beams")  # old parts, sheets and booklet
 
     b = design["beams"]
     v_minus, v_plus = np.array(b["v_minus_mm"]), np.array(b["v_plus_mm"])
@@ -590,6 +590,9 @@ def parts(
             )
             if progress:
                 progress(k + 1, layout.n_sheets)
+        # only now, with every part made, checked and nested, do the old parts,
+        # sheets and booklet go: a design that cannot be cut keeps the last good run
+        _drop_downstream(out_dir, "beams")
         tmp.replace(sheets_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

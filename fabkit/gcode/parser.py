@@ -255,6 +255,10 @@ _HINTS = {
 """What to do about a character that other controllers' programs carry."""
 
 
+_EXPONENT = re.compile(r"[0-9.][eE][-+]?[0-9]")
+"""A digit right before an E word: a number written with an exponent."""
+
+
 def _fail(line: int, code: int, what: str) -> GCodeError:
     return GCodeError(f"line {line}: {what} (GRBL error {code})", line, code)
 
@@ -489,6 +493,14 @@ def _parse_words(s: str, text: str, line: int, message: str | None) -> Block | N
             m += (code,)
         else:
             if letter not in _VALUE_LETTERS:
+                if letter == "E" and _EXPONENT.search(text):
+                    raise _fail(
+                        line,
+                        codes.UNSUPPORTED_COMMAND,
+                        f"E{num}: a number with an exponent (such as 1e{num}); GRBL "
+                        "reads no exponents and would take E for a word of its own: "
+                        "write the number out",
+                    )
                 raise _fail(
                     line,
                     codes.UNSUPPORTED_COMMAND,
@@ -577,7 +589,7 @@ def parse_line(text: str, line: int = 0) -> Block:
     >>> parse_line("G1 X1e3")
     Traceback (most recent call last):
     ...
-    fabkit.errors.GCodeError: line 0: E3: GRBL 1.1 has no E word ... (GRBL error 20)
+    fabkit.errors.GCodeError: line 0: E3: a number with an exponent ... (GRBL error 20)
     """
     block = _parse(text, line)
     return Block(line, text) if block is None else block

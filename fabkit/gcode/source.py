@@ -20,6 +20,9 @@ from fabkit.errors import InvalidInputError
 __all__ = ["read_program"]
 
 
+_COMMENTS = re.compile(r"\([^)\n]*\)?|;[^\n]*")
+"""Comments as GRBL reads them: in parentheses (to the line end if unclosed) or after ;."""
+
 _CONTROL = re.compile(rb"[\x00-\x08\x0e-\x1f]")
 """Control characters no text file holds (tab, line ends, form and line feeds may)."""
 
@@ -71,4 +74,8 @@ def read_program(path: Path | str) -> str:
         text = data.decode("latin-1")
     if not text.strip():
         raise InvalidInputError(f"{path}: empty: no G-code lines in it")
+    if not _COMMENTS.sub("", text).strip("% \t\r\n"):
+        raise InvalidInputError(
+            f"{path}: only comments, no G-code lines in it: nothing to run"
+        )
     return text

@@ -13,6 +13,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import re
 import shutil
 
 import pytest
@@ -20,6 +21,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from fabkit.cli import main
+from fabkit.config import find_profile
 from fabkit.errors import InvalidInputError
 from fabkit.export.booklet import load_job
 from fabkit.export.design import read_design, read_parts
@@ -310,3 +312,20 @@ def test_what_the_parts_reader_lets_through_the_stages_can_use(
     except InvalidInputError as err:
         refused = str(err)
     assert refused is None or str(path) in refused
+
+
+def test_a_material_the_design_cannot_be_cut_from_keeps_the_last_parts(
+    job, tmp_path, capsys
+):
+    profile = tmp_path / "huge-holes.toml"
+    text = (find_profile("plywood-6mm", "profiles")).read_text()
+    assert "tie_hole_diameter_mm = " in text
+    profile.write_text(
+        re.sub(r"tie_hole_diameter_mm = [0-9.]+", "tie_hole_diameter_mm = 55", text)
+    )
+    before = (job / "parts.json").read_bytes()
+    sheets = sorted(p.name for p in (job / "sheets").iterdir())
+    assert main(["parts", str(job), "--material", str(profile)]) == 1
+    one_error_line(capsys, "no room for two 55 mm tie holes")
+    assert (job / "parts.json").read_bytes() == before
+    assert sorted(p.name for p in (job / "sheets").iterdir()) == sheets

@@ -109,6 +109,25 @@ def test_router_tabs_hold_the_parts_in_the_sheet(job):
     assert check.not_freed  # through the full thickness only between the tabs
 
 
+def test_simulate_tells_how_to_verify_a_program_with_tabs(job, capsys):
+    out, material, machine = job
+    if machine.is_laser or not material.router.tab_count:
+        pytest.skip("tabs are for routers")
+    _, files = programs(out)
+    router = material.router
+    common = ["simulate", str(files[0]), "--machine", machine.name]
+    common += ["--verify-against", str(files[0].with_suffix(".dxf"))]
+    common += ["--tool-diameter", f"{router.tool_diameter_mm:g}"]
+    full = f"{material.thickness:g}"
+    assert main([*common, "--thickness", full]) == 1
+    err = capsys.readouterr().err
+    assert f"no part came free at --thickness {full}" in err
+    assert "less the tab height" in err
+    above_tabs = f"{material.thickness - router.tab_height_mm:g}"
+    assert main([*common, "--thickness", above_tabs]) == 0
+    assert "no errors" in capsys.readouterr().out
+
+
 def test_every_label_stroke_is_engraved_inside_its_part(job):
     out, material, machine = job
     doc, files = programs(out)

@@ -552,3 +552,19 @@ def test_fast_constructors_make_the_same_objects():
     assert repr(fast) == repr(slow)
     block = parser_module._new_block(1, "G1 X1", (10,), (), (("X", 1.0),), "m", 5)
     assert block == Block(1, "G1 X1", (10,), (), (("X", 1.0),), "m", 5)
+
+
+@pytest.mark.parametrize(
+    ("text", "hint"),
+    [
+        ("G1 X1e3 F100", "a number with an exponent"),
+        ("G2 X10 Y0 R1E30 F100", "a number with an exponent"),
+        ("G1 X10 E5 F100", "GRBL 1.1 has no E word"),  # a 3D printer's extruder word
+    ],
+)
+def test_an_exponent_is_told_from_an_e_word(text, hint):
+    with pytest.raises(GCodeError) as err:
+        parse_line(text, 4)
+    assert err.value.code == 20
+    assert hint in str(err.value)
+    assert str(err.value).startswith("line 4: E")

@@ -47,8 +47,9 @@ def test_text_files_read_the_same_and_simulate_cleanly(tmp_path, data):
         (codecs.BOM_UTF16_LE + JOB.encode("utf-16-le"), "UTF-16 text"),
         (JOB.encode("utf-16-be"), "UTF-16 text"),
         (b"G0 X1\nG0 Y1\n\x89PNG\x1a\x00\x00", "line 3: byte 0x1a is a control char"),
+        (b"%\n(header)\n; G0 X1\n(open to the end\n%\n", "only comments"),
     ],
-    ids=["empty", "blank", "utf-16 le", "utf-16 be no bom", "binary"],
+    ids=["empty", "blank", "utf-16 le", "utf-16 be no bom", "binary", "comments only"],
 )
 def test_what_is_not_gcode_is_one_line_naming_the_file(tmp_path, data, message):
     path = _file(tmp_path, data)
