@@ -122,7 +122,9 @@ def _check_reuse(job: Path, start: str, material_name: str) -> None:
         from fabkit.export.design import read_parts
 
         _need(job / "parts.json", "the parts", "parts")
-        made_for = read_parts(job / "parts.json")
+        made_for = read_parts(
+            job / "parts.json", "run with --from parts or earlier to make it again"
+        )
         if made_for["material"]["name"] != material_name:
             raise InvalidInputError(
                 f"{job / 'parts.json'} was nested for {made_for['material']['name']}, "

@@ -279,17 +279,19 @@ def _key(section: Mapping, key: str, path: Path, name: str, fix: str) -> Any:
     return section[key]
 
 
-def read_parts(path: Path) -> dict[str, Any]:
+def read_parts(path: Path, fix: str | None = None) -> dict[str, Any]:
     """Read ``parts.json`` and check every field the gcode and booklet stages use.
+
+    ``fix`` ends every error (default: run ``fabkit parts DIR`` again).
 
     Raises
     ------
     InvalidInputError
-        One line naming the file, the part or field, what is wrong and that
-        ``fabkit parts`` makes the file again.
+        One line naming the file, the part or field, what is wrong and how to make
+        the file again.
     """
     path = Path(path)
-    fix = f"run `fabkit parts {path.parent}` again"
+    fix = fix or f"run `fabkit parts {path.parent}` again"
     if not path.is_file():
         raise InvalidInputError(
             f"{path}: not found; run `fabkit parts {path.parent}` first"
