@@ -168,8 +168,14 @@ def test_user_errors_are_one_line_and_write_nothing(
         (["tessellate", "--seed", "-1", "-o", "x"], "expected a seed 0 .. 4294967295"),
         (["tessellate", "--size", "inf", "-o", "x"], "--size: 'inf': expected"),
         (["tessellate", "--isotropy", "nan", "-o", "x"], "expected a finite number"),
-        (["beams", "x", "--height", "inf"], "--height: 'inf': expected a finite number > 0"),
-        (["beams", "x", "--thickness", "0"], "--thickness: '0': expected a finite number > 0"),
+        (
+            ["beams", "x", "--height", "inf"],
+            "--height: 'inf': expected a finite number > 0",
+        ),
+        (
+            ["beams", "x", "--thickness", "0"],
+            "--thickness: '0': expected a finite number > 0",
+        ),
         (["parts", "x", "--nesting-effort", "0"], "--nesting-effort: '0': expected"),
     ],
 )
