@@ -414,7 +414,8 @@ class PartsReport:
     files: tuple[Path, ...]
 
 
-def _beam_design(out_dir: Path) -> tuple[Path, dict]:
+def _beam_design(out_dir: Path) -> tuple[Path, tuple[np.ndarray, ...]]:
+    """design.json and its checked beams (v_minus, v_plus, edges)."""
     from fabkit.export.design import checked_beams, read_design
 
     design_path = Path(out_dir) / "design.json"
@@ -423,8 +424,7 @@ def _beam_design(out_dir: Path) -> tuple[Path, dict]:
         raise InvalidInputError(
             f"{design_path}: no beams section; run `fabkit beams {out_dir}` first"
         )
-    checked_beams(design, design_path)
-    return design_path, design
+    return design_path, checked_beams(design, design_path)
 
 
 def design_source(design: dict, path: Path) -> tuple[Path | None, float]:
@@ -520,15 +520,12 @@ def parts(
     from fabkit.geometry.mesh import parse_axis
 
     out_dir = Path(out_dir)
-    design_path, design = _beam_design(out_dir)
+    design_path, (v_minus, v_plus, edges) = _beam_design(out_dir)
     mat = load_material(material)
     up_vec = parse_axis(up or "+Z")
     parts_path = out_dir / "parts.json"
     sheets_dir = out_dir / "sheets"
 
-    b = design["beams"]
-    v_minus, v_plus = np.array(b["v_minus_mm"]), np.array(b["v_plus_mm"])
-    edges = np.array(b["edges"], np.int64)
     order, s = _joints(v_minus, v_plus, edges, mat, radius_policy, up_vec)
     jc = joint_checks(s)
     jid, bid = order.joint_id, order.beam_id

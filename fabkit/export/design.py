@@ -47,6 +47,7 @@ from typing import Any
 import numpy as np
 
 from fabkit.errors import InvalidInputError
+from fabkit.fab.layout import Placement
 
 __all__ = [
     "DESIGN_FORMAT",
@@ -108,18 +109,12 @@ def write_design(path: Path, sections: dict[str, Any], *, extend: bool = True) -
 def read_design(path: Path) -> dict[str, Any]:
     """Read and check a design file; errors name the file and what is wrong."""
     path = Path(path)
-    if not path.is_file():
-        raise InvalidInputError(
-            f"{path}: no design file; run `fabkit tessellate -o {path.parent}` first"
-        )
-    try:
-        doc = _strict_json(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise InvalidInputError(f"{path}: not a JSON design file ({err})") from err
-    except ValueError as err:
-        raise InvalidInputError(
-            f"{path}: {err}; run the stage that wrote it again"
-        ) from None
+    doc = _read_json(
+        path,
+        "design",
+        missing=f"no design file; run `fabkit tessellate -o {path.parent}` first",
+        fix="run the stage that wrote it again",
+    )
     if not isinstance(doc, dict) or doc.get("format") != DESIGN_FORMAT:
         raise InvalidInputError(
             f'{path}: "format" is not {DESIGN_FORMAT!r}; this is not '
@@ -137,13 +132,22 @@ def read_design(path: Path) -> dict[str, Any]:
 # --- checked sections ------------------------------------------------------------------
 
 
-def _strict_json(text: str) -> Any:
-    """``json.loads`` that refuses NaN and Infinity, which fabkit never writes."""
+def _read_json(path: Path, what: str, *, missing: str, fix: str) -> Any:
+    """A JSON file fabkit wrote; NaN and Infinity (never written) are refused too."""
 
     def constant(name: str) -> float:
         raise ValueError(f"{name} is not a number JSON allows (fabkit never writes it)")
 
-    return json.loads(text, parse_constant=constant)
+    if not path.is_file():
+        raise InvalidInputError(f"{path}: {missing}")
+    try:
+        return json.loads(path.read_text(encoding="utf-8"), parse_constant=constant)
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise InvalidInputError(
+            f"{path}: not a JSON {what} file ({err}); {fix}"
+        ) from None
+    except ValueError as err:
+        raise InvalidInputError(f"{path}: {err}; {fix}") from None
 
 
 def checked_array(
@@ -292,18 +296,12 @@ def read_parts(path: Path, fix: str | None = None) -> dict[str, Any]:
     """
     path = Path(path)
     fix = fix or f"run `fabkit parts {path.parent}` again"
-    if not path.is_file():
-        raise InvalidInputError(
-            f"{path}: not found; run `fabkit parts {path.parent}` first"
-        )
-    try:
-        doc = _strict_json(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise InvalidInputError(
-            f"{path}: not a JSON parts file ({err}); {fix}"
-        ) from None
-    except ValueError as err:
-        raise InvalidInputError(f"{path}: {err}; {fix}") from None
+    doc = _read_json(
+        path,
+        "parts",
+        missing=f"not found; run `fabkit parts {path.parent}` first",
+        fix=fix,
+    )
     if (
         not isinstance(doc, dict)
         or doc.get("format") != PARTS_FORMAT
@@ -328,23 +326,16 @@ def read_parts(path: Path, fix: str | None = None) -> dict[str, Any]:
     sheets = doc.get("sheets")
     if not isinstance(sheets, list) or not sheets:
         raise InvalidInputError(f"{path}: sheets: expected a list of sheets; {fix}")
-    parts = doc.get("parts")
-    if not isinstance(parts, list) or not parts:
-        raise InvalidInputError(f"{path}: parts: expected a list of parts; {fix}")
-    seen: set[str] = set()
-    for n, part in enumerate(parts):
-        where = f"{path}: parts[{n}]"
-        if not isinstance(part, dict) or not isinstance(part.get("id"), str):
-            raise InvalidInputError(f"{where}: expected an object with an id; {fix}")
-        pid = part["id"]
-        where = f"{path}: part {pid}"
-        if pid in seen:
-            raise InvalidInputError(f"{where}: the id appears twice; {fix}")
-        seen.add(pid)
+    parts = _entries(doc, "parts", path, fix)
+    if not parts:
+        raise InvalidInputError(f"{path}: parts: the list is empty; {fix}")
+    seen = {part["id"] for part in parts}
+    for part in parts:
+        where = f"{path}: part {part['id']}"
         for key in ("kind", "label"):
             if not isinstance(part.get(key), str):
                 raise InvalidInputError(f"{where}: {key} is missing; {fix}")
-        checked_array(
+        outline = checked_array(
             part.get("outline_mm"), 2, f"{where}: outline_mm", min_rows=3, fix=fix
         )
         holes = checked_array(part.get("holes_mm"), 3, f"{where}: holes_mm", fix=fix)
@@ -373,9 +364,7 @@ def read_parts(path: Path, fix: str | None = None) -> dict[str, Any]:
             _finite(placement.get(key), f"{where}: placement.{key}", fix)
             for key in ("angle_deg", "x_mm", "y_mm")
         )
-        c, s_ = math.cos(math.radians(angle)), math.sin(math.radians(angle))
-        outline = np.asarray(part["outline_mm"], float)
-        on_sheet = outline @ np.array([[c, s_], [-s_, c]]) + (x, y)
+        on_sheet = Placement(part["id"], sheet - 1, angle, x, y).apply(outline)
         w, h = size
         if (on_sheet.min(axis=0) < -1e-6).any() or (
             on_sheet.max(axis=0) > np.array([w, h]) + 1e-6

@@ -39,7 +39,7 @@ from fabkit.gcode.interpreter import interpret
 from fabkit.gcode.machine import Machine
 from fabkit.gcode.parser import parse_program
 from fabkit.gcode.planner import Plan, plan
-from fabkit.gcode.program import ARC, DWELL, LINEAR, PROBE, RAPID, Motion
+from fabkit.gcode.program import ARC, DWELL, LINEAR, PROBE, RAPID, Block, Motion
 
 __all__ = ["Finding", "Simulation", "made_for", "simulate"]
 
@@ -328,11 +328,7 @@ def simulate(
         z_zero = zeros[:, 2]
         paths = _paths(table, timing)
         cut, feed, rapid = _lengths(table, paths, z_zero)
-        s_lines = np.array(
-            [b.line for b in blocks if any(letter == "S" for letter, _ in b.words)],
-            np.int64,
-        )
-        _check(table, paths, machine, z_zero, s_lines, errors, warnings)
+        _check(table, paths, machine, z_zero, blocks, errors, warnings)
         # the job's own extents: every point of every motion, but not where the
         # machine was before the first one (home, usually); in work coordinates,
         # each point from the work zero its motion ran in
@@ -444,14 +440,14 @@ def _check(
     paths: _Paths,
     machine: Machine,
     z_zero: np.ndarray,
-    s_lines: np.ndarray,
+    blocks: Sequence[Block],
     errors: _Collector,
     warnings: _Collector,
 ) -> None:
     """Add the travel errors and the warnings of all motions to the collectors.
 
-    ``s_lines``: the lines that hold an S word, ascending (an S above S max is
-    named on the line that set it).
+    ``blocks`` are the parsed program: an S above S max is named on the line of the
+    S word in force (they are scanned only when there is one).
 
     Each kind of problem is found for every motion at once; the kinds are then added
     in the order a motion-by-motion pass would meet them (by first motion, then in
@@ -462,14 +458,13 @@ def _check(
     below = lowest < -SURFACE_TOL_MM
     is_rapid = kinds == RAPID
     is_feed = np.isin(kinds, (LINEAR, ARC, PROBE))
-    # (first motion, collector, kind, message maker, motions with the problem)
-    found: list[tuple[int, _Collector, str, Callable[[int], str], int]] = []
-    # (motion, kind) -> the line its finding names, where that is not the motion's
-    at_line: dict[tuple[int, str], int] = {}
+    # (first motion, collector, kind, message maker, lines with the problem, the line
+    # to name when it is not the first motion's own)
+    found: list[tuple[int, _Collector, str, Callable[[int], str], int, int | None]] = []
 
     def note(into, kind, mask, message):
         if (hits := np.flatnonzero(mask)).size:
-            found.append((int(hits[0]), into, kind, message, hits.size))
+            found.append((int(hits[0]), into, kind, message, hits.size, None))
 
     low, high = (np.asarray(b, float) for b in machine.machine_bounds)
     outside = (paths.points < low - 1e-6) | (paths.points > high + 1e-6)
@@ -571,7 +566,13 @@ def _check(
     )
     s_max = machine.s_max
     over = np.flatnonzero((table.spindles != 0) & (table.powers > s_max * (1 + 1e-9)))
-    if over.size and s_lines.size:
+    s_lines = np.array(
+        [b.line for b in blocks if any(letter == "S" for letter, _ in b.words)]
+        if over.size
+        else [],
+        np.int64,
+    )
+    if s_lines.size:
         # S is modal: the power of a move was set by the last S word at or before
         # it, and that line is the one to fix; it counts once for all its moves
         setters = s_lines[
@@ -592,12 +593,18 @@ def _check(
             )
 
         found.append(
-            (k, warnings, "power-above-max", too_high, np.unique(setters).size)
+            (
+                k,
+                warnings,
+                "power-above-max",
+                too_high,
+                np.unique(setters).size,
+                int(setters[0]),
+            )
         )
-        at_line[k, "power-above-max"] = int(setters[0])
-    for k, into, kind, message, times in sorted(found, key=lambda f: f[0]):
-        line = at_line.get((k, kind), int(table.lines[k]))
-        into.add(kind, line, message(k), times=times)
+    for k, into, kind, message, times, line in sorted(found, key=lambda f: f[0]):
+        named = int(table.lines[k]) if line is None else line
+        into.add(kind, named, message(k), times=times)
 
 
 def _bare(err: Exception) -> str:
