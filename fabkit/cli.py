@@ -157,6 +157,7 @@ def _tessellate_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--up",
+        type=_axis,
         default=None,
         metavar="AXIS",
         help="the model's up axis: +X -X +Y -Y +Z -Z (default +Z; the bundled "
@@ -210,7 +211,23 @@ def _heights(text: str) -> tuple[float, ...]:
         ) from None
     if not values:
         raise argparse.ArgumentTypeError("give at least one height")
+    bad = [v for v in values if not (math.isfinite(v) and v > 0)]
+    if bad:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: {bad[0]:g} is not a height; every height is a finite number "
+            "> 0 mm"
+        )
     return values
+
+
+def _axis(text: str) -> str:
+    from fabkit.geometry.mesh import parse_axis
+
+    try:
+        parse_axis(text)
+    except InvalidInputError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    return text
 
 
 def _add_beams(sub: argparse._SubParsersAction) -> None:
@@ -399,6 +416,7 @@ def _parts_options(p, materials, default, methods, policies, *, job=False) -> No
     if not job:
         p.add_argument(
             "--up",
+            type=_axis,
             default="+Z",
             metavar="AXIS",
             help="build upwards along this axis of the model (default +Z, the up axis "
@@ -1282,6 +1300,9 @@ def _add_design(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_design(args: argparse.Namespace) -> int:
+    from fabkit.pipeline import beam_options
+
+    beam_options(args.size, **_beams_kwargs(args))  # refused before anything is made
     status = _cmd_tessellate(args)
     if status != EXIT_OK:
         return status

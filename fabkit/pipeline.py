@@ -228,7 +228,8 @@ def beam_options(size_mm: float, **options: Any):
     tallest = max(checked.heights_mm or (checked.height_mm,))
     if tallest >= 0.5 * size_mm:
         raise InvalidInputError(
-            f"--height {tallest:g}: beams at least half as high as the model "
+            f"{'--heights' if checked.heights_mm else '--height'} {tallest:g}: beams at "
+            "least half as high as the model "
             f"({size_mm:g} mm) cannot follow its surface; use lower beams or a larger "
             "--size"
         )
@@ -1202,6 +1203,19 @@ def verify_program(
 
     found = read_dxf_parts(dxf)
     designed = designed_parts_of_dxf(dxf, found)
+    border = found["sheet"]
+    if border:
+        stock = shapely.Polygon(max(border, key=lambda b: shapely.Polygon(b).area))
+    else:
+        every = np.vstack([o for o, _ in designed.values()])
+        stock = shapely.box(*every.min(axis=0) - 50, *every.max(axis=0) + 50)
+    x0, y0, x1, y1 = stock.bounds
+    if tool_diameter_mm >= min(x1 - x0, y1 - y0):
+        raise InvalidInputError(
+            f"--tool-diameter {tool_diameter_mm:g} mm is as wide as the sheet of {dxf} "
+            f"({x1 - x0:.0f} x {y1 - y0:.0f} mm); give the bit's diameter, or the "
+            "laser's kerf, in mm"
+        )
     region = shapely.affinity.translate(
         swept_region(
             motions,
@@ -1212,12 +1226,6 @@ def verify_program(
         -sx,
         -sy,
     )
-    border = found["sheet"]
-    if border:
-        stock = shapely.Polygon(max(border, key=lambda b: shapely.Polygon(b).area))
-    else:
-        every = np.vstack([o for o, _ in designed.values()])
-        stock = shapely.box(*every.min(axis=0) - 50, *every.max(axis=0) + 50)
     return compare(freed_pieces(region, stock), designed)
 
 

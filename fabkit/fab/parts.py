@@ -121,7 +121,8 @@ def _beam_part(s: Structure, e: int, jid: dict, name: str, m: Material):
         raise DesignError(
             f"{name} ({jid[i]}-{jid[j]}) is {length:.1f} mm long between its joint "
             f"cylinders: no room for two {m.tie_hole_diameter:g} mm tie holes; use a "
-            "larger --min-length in fabkit beams, fewer --sites or smaller holes"
+            "larger --min-length in fabkit beams, fewer --sites, or a smaller "
+            f"tie_hole_diameter_mm in the material profile ({m.path})"
         )
     holes = tuple(Hole(float(p[0]), float(p[1]), m.tie_hole_diameter) for p in ends)
     text = f"{jid[i]} {name} {jid[j]}"

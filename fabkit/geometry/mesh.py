@@ -11,6 +11,7 @@ it returns.
 from __future__ import annotations
 
 import logging
+import re
 from importlib import resources
 from pathlib import Path
 
@@ -74,10 +75,20 @@ def _rotation_to_z(up: np.ndarray) -> np.ndarray:
 def _read(path: Path) -> tuple[np.ndarray, np.ndarray]:
     import trimesh  # heavy import kept out of module level
 
+    obj = path.suffix.lower() == ".obj"
+    if obj and _obj_has_unusual_indices(path):
+        # trimesh reads index 0 as the first vertex and counts negative indices from
+        # the end of the file, so it would load a different surface without a word
+        where = _obj_face_problem(path)
+        if where is not None:
+            raise InvalidInputError(
+                f"{path.name}: {where}; export it again as STL, OBJ, PLY or OFF"
+            )
     try:
         loaded = trimesh.load(str(path), force="mesh", process=False)
     except Exception as err:  # trimesh raises many kinds; all mean "cannot read"
-        reason = " ".join(str(err).split()) or type(err).__name__  # keep it one line
+        where = _obj_face_problem(path) if obj else None
+        reason = where or " ".join(str(err).split()) or type(err).__name__
         raise InvalidInputError(
             f"{path.name}: cannot read the file ({reason}); "
             "export it again as STL, OBJ, PLY or OFF"
@@ -89,6 +100,14 @@ def _read(path: Path) -> tuple[np.ndarray, np.ndarray]:
             f"{path.name}: the file holds no triangles; "
             "export the surface as a triangle mesh (STL, OBJ, PLY or OFF)"
         )
+    outside = (faces < 0) | (faces >= len(vertices))
+    if outside.any():  # trimesh passes PLY indices through unchecked
+        face = int(np.flatnonzero(outside.any(axis=1))[0])
+        raise InvalidInputError(
+            f"{path.name}: face {face + 1} of {len(faces)} uses vertex "
+            f"{int(faces[face][outside[face]][0])}, but the file has {len(vertices)} "
+            f"vertices (0-{len(vertices) - 1}); export it again as STL, OBJ, PLY or OFF"
+        )
     if not np.isfinite(vertices).all():
         bad = int((~np.isfinite(vertices).all(axis=1)).sum())
         raise InvalidInputError(
@@ -96,6 +115,49 @@ def _read(path: Path) -> tuple[np.ndarray, np.ndarray]:
             "remove or repair them in the modelling program"
         )
     return vertices, faces
+
+
+_UNUSUAL_OBJ_INDEX = re.compile(rb"(?m)^f[^\n]*?[ \t](?:-|0+(?:[/ \t\r]|$))")
+
+
+def _obj_has_unusual_indices(path: Path) -> bool:
+    """Whether an OBJ file has a face index 0 or a negative one (a quick scan)."""
+    try:
+        return _UNUSUAL_OBJ_INDEX.search(path.read_bytes()) is not None
+    except OSError:
+        return False
+
+
+def _obj_face_problem(path: Path) -> str | None:
+    """The first OBJ face line that names a vertex the file does not have, if any.
+
+    OBJ counts vertices from 1 over the whole file; a negative index counts back from
+    the last vertex read so far. trimesh reports a bad index without its line.
+    """
+    try:
+        lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError:
+        return None
+    total = sum(1 for line in lines if line.startswith("v ") or line.startswith("v\t"))
+    seen = 0
+    for number, line in enumerate(lines, 1):
+        words = line.split()
+        if not words:
+            continue
+        if words[0] == "v":
+            seen += 1
+        elif words[0] == "f":
+            for word in words[1:]:
+                try:
+                    index = int(word.split("/")[0])
+                except ValueError:
+                    return f"line {number}: {word!r} is not a vertex index"
+                if index == 0 or index > total or -index > seen:
+                    return (
+                        f"line {number}: face vertex {index}, but the file has {total} "
+                        f"vertices (1-{total}, or -1 to -{seen} counting back here)"
+                    )
+    return None
 
 
 def _weld(

@@ -326,6 +326,10 @@ def test_a_material_the_design_cannot_be_cut_from_keeps_the_last_parts(
     before = (job / "parts.json").read_bytes()
     sheets = sorted(p.name for p in (job / "sheets").iterdir())
     assert main(["parts", str(job), "--material", str(profile)]) == 1
-    one_error_line(capsys, "no room for two 55 mm tie holes")
+    one_error_line(
+        capsys,
+        "no room for two 55 mm tie holes",
+        f"tie_hole_diameter_mm in the material profile ({profile})",
+    )
     assert (job / "parts.json").read_bytes() == before
     assert sorted(p.name for p in (job / "sheets").iterdir()) == sheets

@@ -129,7 +129,6 @@ def test_other_formats_and_options(tmp_path, capsys):
             "closed - fill the holes first",
         ),
         (["--isotropy", "2"], "--isotropy 2.0: must be in [0, 1]"),
-        (["--up", "sideways"], "is not one of +X, -X, +Y, -Y, +Z, -Z"),
         (["{folder}"], "model.obj: is a folder"),
     ],
 )
@@ -177,6 +176,13 @@ def test_user_errors_are_one_line_and_write_nothing(
             "--thickness: '0': expected a finite number > 0",
         ),
         (["parts", "x", "--nesting-effort", "0"], "--nesting-effort: '0': expected"),
+        (
+            ["tessellate", "--up", "sideways", "-o", "x"],
+            "argument --up: up axis 'sideways' is not one of +X, -X, +Y, -Y, +Z, -Z",
+        ),
+        (["parts", "x", "--up", "+Q"], "argument --up: up axis '+Q' is not one of"),
+        (["beams", "x", "--heights", "30,inf"], "--heights: '30,inf': inf is not a"),
+        (["design", "--heights", "0", "-o", "x"], "--heights: '0': 0 is not a height"),
     ],
 )
 def test_usage_errors_exit_2(capsys, argv, message):
@@ -193,6 +199,16 @@ def test_a_run_whose_beams_outgrow_the_model_stops_before_it_starts(tmp_path, ca
     assert "--height 40: beams at least half as high as the model (60 mm)" in err
     assert len(err.strip().splitlines()) == 1
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_design_checks_the_beam_options_before_it_tessellates(tmp_path, capsys):
+    out = tmp_path / "job"
+    argv = ["design", "--heights", "30,300", "-o", str(out), "--no-picture"]
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert "--heights 300: beams at least half as high as the model (500 mm)" in err
+    assert len(err.strip().splitlines()) == 1
+    assert not out.exists()
 
 
 def test_failed_stage_keeps_previous_design(tmp_path):

@@ -176,3 +176,32 @@ def test_other_coordinate_systems_are_given_with_wcs(tmp_path, capsys):
         main(["simulate", str(nc), "--wcs", "G54=1,2,3"])
     assert exit_info.value.code == 2
     assert "G55..G59=X,Y,Z" in capsys.readouterr().err
+
+
+def test_a_tool_as_wide_as_the_sheet_is_refused_before_any_sweep(
+    sheet, tmp_path, capsys
+):
+    # a diameter typed in the wrong unit (1e7 mm) would buffer every cut with
+    # thousands of segments a quarter turn for minutes; the sheet bounds it
+    status = main(
+        [
+            "simulate",
+            str(_write(tmp_path, program(sheet))),
+            "--verify-against",
+            str(sheet),
+            "--tool-diameter",
+            "1e7",
+            "--thickness",
+            str(THICKNESS),
+        ]
+    )
+    err = capsys.readouterr().err
+    assert status == 1
+    assert len(err.strip().splitlines()) == 1, err
+    assert "--tool-diameter 1e+07 mm is as wide as the sheet" in err
+
+
+def _write(tmp_path, text):
+    nc = tmp_path / "p.nc"
+    nc.write_text(text)
+    return nc

@@ -545,6 +545,39 @@ def test_empty_or_garbage_files(tmp_path: Path, name: str, data: bytes) -> None:
     _assert_one_line(err, name, "STL, OBJ, PLY or OFF")
 
 
+PLY_HEAD = (
+    b"ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\n"
+    b"property float z\nelement face 4\nproperty list uchar int vertex_indices\n"
+    b"end_header\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n"
+)
+TETRA_OBJ = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\n"
+BAD_INDICES = [
+    ("high.obj", TETRA_OBJ + b"f 1 3 2\nf 1 2 9\nf 1 4 3\nf 2 3 4\n", "line 6", "9"),
+    ("zero.obj", TETRA_OBJ + b"f 1 3 2\nf 1 2 4\nf 0 4 3\nf 2 3 4\n", "line 7", "0"),
+    # -4 is fine on line 5, but a face before the fourth vertex cannot reach back 4
+    ("back.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf -1 -2 -4\nv 0 0 1\n", "line 4", "-4"),
+    (
+        "high.ply",
+        PLY_HEAD + b"3 0 2 1\n3 0 1 9\n3 0 3 2\n3 1 2 3\n",
+        "face 2 of 4",
+        "9",
+    ),
+]
+
+
+@pytest.mark.parametrize(
+    ("name", "data", "where", "index"), BAD_INDICES, ids=[b[0] for b in BAD_INDICES]
+)
+def test_a_face_index_out_of_range_is_named_with_its_line(
+    tmp_path: Path, name: str, data: bytes, where: str, index: str
+) -> None:
+    path = tmp_path / name
+    path.write_bytes(data)
+    with pytest.raises(InvalidInputError) as err:
+        load_surface(path)
+    _assert_one_line(err, name, where, f"vertex {index},", "STL, OBJ, PLY or OFF")
+
+
 def test_truncated_binary_files(tmp_path: Path) -> None:
     for name in ("cut.stl", "cut.ply"):
         full = _write(
