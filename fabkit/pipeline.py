@@ -378,26 +378,47 @@ def beams(
     )
 
 
-DOWNSTREAM = {
-    "tessellate": ("beams.obj", "beams.glb", "beams.png", "beams-report.json"),
-    "beams": ("parts.json", "sheets"),
-    "parts": ("assembly.pdf", "report.md"),
+STAGE_OUTPUTS = {
+    "beams": ("beams.obj", "beams.glb", "beams.png", "beams-report.json"),
+    "parts": ("parts.json", "sheets"),
+    "gcode": ("sheets/sheet-*.nc", "sheets/*-toolpath.png", "sheets/programs.json"),
+    "booklet": ("assembly.pdf",),
 }
-"""What each stage's later stages made from its output (removed when it runs again)."""
+"""What each stage writes into a job folder (glob patterns); tessellate's files are
+never removed by another stage."""
+READS = {"beams": "tessellate", "parts": "beams", "gcode": "parts", "booklet": "parts"}
+"""The stage whose output each stage is made from."""
+FINISHED_MARK = "report.md"
+"""Written last by ``fabkit run``: removed whenever any stage changes the folder."""
 
 
-def _drop_downstream(out_dir: Path, stage: str) -> None:
-    """Remove what later stages made from ``stage``'s old output, so none outlives it."""
+def later_stages(stage: str) -> list[str]:
+    """Every stage made, directly or not, from ``stage``'s output, in run order."""
+    later: list[str] = []
+    for name, source in READS.items():  # in run order: a source comes before
+        if source == stage or source in later:
+            later.append(name)
+    return later
+
+
+def _drop_downstream(out_dir: Path, stage: str, *, own: bool = False) -> None:
+    """Remove what later stages made from ``stage``'s old output, so none outlives it.
+
+    With ``own`` the stage's own old output goes too (a stage that writes its files
+    afresh rather than over the old ones). The finished-job mark always goes.
+    """
     import shutil
 
-    stages = list(DOWNSTREAM)
-    for later in stages[stages.index(stage) :]:
-        for name in DOWNSTREAM[later]:
-            path = Path(out_dir) / name
-            if path.is_dir():
-                shutil.rmtree(path)
-            else:
-                path.unlink(missing_ok=True)
+    out_dir = Path(out_dir)
+    (out_dir / FINISHED_MARK).unlink(missing_ok=True)
+    stages = ([stage] if own else []) + later_stages(stage)
+    for name in stages:
+        for pattern in STAGE_OUTPUTS.get(name, ()):
+            for path in out_dir.glob(pattern):
+                if path.is_dir():
+                    shutil.rmtree(path)
+                else:
+                    path.unlink(missing_ok=True)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -590,7 +611,7 @@ def parts(
                 progress(k + 1, layout.n_sheets)
         # only now, with every part made, checked and nested, do the old parts,
         # sheets and booklet go: a design that cannot be cut keeps the last good run
-        _drop_downstream(out_dir, "beams")
+        _drop_downstream(out_dir, "parts", own=True)
         tmp.replace(sheets_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -740,8 +761,8 @@ def booklet(
     out_dir = Path(out_dir)
     target = out_dir / "assembly.pdf"
     parts_path = out_dir / "parts.json"
-    target.unlink(missing_ok=True)  # an old booklet must not outlive a failed run
-    (out_dir / "report.md").unlink(missing_ok=True)  # nor the finished job's report
+    # an old booklet must not outlive a failed run, nor the finished job's report
+    _drop_downstream(out_dir, "booklet", own=True)
     parts_doc = read_parts(parts_path)
     design = read_design(out_dir / "design.json")
     job = load_job(parts_doc, design, str(parts_path))
@@ -826,15 +847,17 @@ def sheet_parts_of(doc: dict) -> dict[int, list]:
     :class:`~fabkit.fab.cam.SheetPart` s.
     """
     from fabkit.fab.cam import SheetPart
+    from fabkit.fab.layout import Placement
 
     by_sheet: dict[int, list] = {}
     for p in doc["parts"]:
-        a = np.radians(p["placement"]["angle_deg"])
-        rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
-        shift = np.array([p["placement"]["x_mm"], p["placement"]["y_mm"]])
+        at = p["placement"]
+        placement = Placement(
+            p["id"], int(p["sheet"]) - 1, at["angle_deg"], at["x_mm"], at["y_mm"]
+        )
 
-        def put(points, rot=rot, shift=shift):
-            return np.asarray(points, float).reshape(-1, 2) @ rot.T + shift
+        def put(points, placement=placement):
+            return placement.apply(np.asarray(points, float).reshape(-1, 2))
 
         holes = tuple((*put([[hx, hy]])[0], d) for hx, hy, d in p["holes_mm"])
         part = SheetPart(
@@ -1054,11 +1077,7 @@ def gcode(
             f"{out_dir}` again"
         )
     check_machine_material(m, mat)
-    (out_dir / "report.md").unlink(missing_ok=True)  # the job is not finished now
-    if sheets_dir.is_dir():
-        for old in [*sheets_dir.glob("sheet-*.nc"), *sheets_dir.glob("*-toolpath.png")]:
-            old.unlink()
-        (sheets_dir / "programs.json").unlink(missing_ok=True)
+    _drop_downstream(out_dir, "gcode", own=True)  # old programs; not finished now
     by_sheet = sheet_parts_of(doc)
     n_sheets = len(doc["sheets"])
     tmp = Path(tempfile.mkdtemp(prefix=".gcode-", dir=out_dir))

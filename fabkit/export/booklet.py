@@ -44,6 +44,7 @@ from reportlab.lib.units import mm
 from reportlab.pdfgen.canvas import Canvas
 
 from fabkit.errors import InvalidInputError
+from fabkit.fab.layout import Placement
 
 __all__ = [
     "GRID",
@@ -111,9 +112,8 @@ class PartDoc:
 
     def on_sheet(self, points: np.ndarray) -> np.ndarray:
         """Part-frame points -> sheet points (mm)."""
-        a = math.radians(self.angle_deg)
-        c, s = math.cos(a), math.sin(a)
-        return points @ np.array([[c, s], [-s, c]]) + np.array([self.x, self.y])
+        placement = Placement(self.id, self.sheet - 1, self.angle_deg, self.x, self.y)
+        return placement.apply(points)
 
     def in_space(self, points: np.ndarray) -> np.ndarray:
         """Part-frame points (z = 0, the mid-plane) -> model space (mm)."""

@@ -191,7 +191,11 @@ def test_the_booklet_does_without_a_damaged_source_section(job, capsys):
 def test_options_are_checked_before_a_run_unmarks_the_job(job, capsys):
     (job / "report.md").write_text("# finished\n")
     for bad in (["--height-tol", "-1"], ["--min-length", "1e9"], ["--heights", "0"]):
-        assert main(["run", "--from", "beams", "-o", str(job), *bad]) in (1, 2)
+        try:
+            status = main(["run", "--from", "beams", "-o", str(job), *bad])
+        except SystemExit as usage:  # argparse refuses some values itself
+            status = usage.code
+        assert status in (1, 2)
         capsys.readouterr()
         assert (job / "report.md").is_file(), bad
         assert (job / "parts.json").is_file(), bad
