@@ -42,6 +42,7 @@ from fabkit.control.protocol import RESUME as CYCLE_START
 from fabkit.errors import ConnectionLostError, MachineError
 from fabkit.gcode.interpreter import COORDINATE_SYSTEMS
 from fabkit.gcode.machine import Machine
+from fabkit.gcode.parser import program_lines
 from fabkit.gcode.resume import Resume
 from fabkit.gcode.simulate import Simulation, made_for, simulate
 
@@ -757,7 +758,7 @@ class Streamer:
         if resume is not None:
             for line in resume.preamble:
                 blocks += self._block(None, line)
-        for number, line in enumerate(text.splitlines(), start=1):
+        for number, line in enumerate(program_lines(text), start=1):
             if number >= first:
                 sent = resume.text_of(number, line) if resume is not None else line
                 blocks += self._block(number, sent, line)
@@ -1207,12 +1208,23 @@ def check_program(
             f"{client.port}: the controller refused check mode ($C): {final}"
         )
     lines = [
-        "" if line.lstrip().startswith("$") else line for line in text.splitlines()
+        "" if line.lstrip().startswith("$") else line for line in program_lines(text)
     ]
     streamer = Streamer(
         client, "\n".join(lines), rx_buffer=rx_buffer, stop_on_error=False
     )
-    result = streamer.run()
+    try:
+        result = streamer.run()
+    except BaseException:
+        # leave check mode if the link still allows it, or the next job is refused
+        # ("in state Check"); outside check mode (an alarm ended it) GRBL refuses
+        # the $C, which changes nothing
+        try:
+            if isinstance(client.command("$C")[-1], Ok):
+                client.wait_for(Banner, "banner after leaving check mode")
+        except Exception:  # the first error is the one to report
+            log.debug("could not leave check mode after an error", exc_info=True)
+        raise
     if result.alarm is None:  # an alarm has ended check mode already
         final = client.command("$C")[-1]
         if isinstance(final, Error | Alarm):

@@ -12,9 +12,9 @@ nothing, as in GRBL. :func:`interpret` runs a whole program and gives a
 GRBL's rules, in the order GRBL checks them (error numbers in brackets):
 
 - Feed rate: G1/G2/G3/G38.x need a feed rate other than zero [22]; in G93 (inverse
-  time) every block with a motion command and axis words needs its own F, G0
-  included, as in GRBL [22]. In G94, F is modal (mm/min, or inch/min in G20); after
-  G93 it must be given again.
+  time) every block with a feed motion (not G0, not G80) and axis words needs its
+  own F, as in GRBL 1.1f and later (1.1e and earlier asked it of G0 too) [22]. In
+  G94, F is modal (mm/min, or inch/min in G20); after G93 it must be given again.
 - G4 needs P (seconds) [28]; G43.1 needs Z and no other axis [37]; G10 needs axis
   words [26], P or L [28], P0-P6 [29] and L2 (without R) or L20 [20]; G92 needs axis
   words [26]; G53 works with G0/G1 only [30].
@@ -594,12 +594,12 @@ class Interpreter:
         feed_mode = self._feed_mode if fmode_c is None else fmode_c
         inch = self._inch if units_c is None else units_c == 200
         if feed_mode == 930:
-            if f is None and kind == _MOTION_AXES:
+            if f is None and kind == _MOTION_AXES and motion not in (0, 800):
                 raise _fail(
                     line,
                     codes.UNDEFINED_FEED_RATE,
-                    "in G93 (inverse time) every block with a move needs its own F, "
-                    "G0 included",
+                    "in G93 (inverse time) every feed move needs its own F (G0 does "
+                    "not)",
                 )
             feed = 0.0 if f is None else f
         elif f is None:

@@ -46,6 +46,7 @@ __all__ = [
     "M_GROUPS",
     "parse_line",
     "parse_program",
+    "program_lines",
 ]
 
 MAX_LINE_CHARS = 79  # grbl/protocol.h: LINE_BUFFER_SIZE 80, one byte is the terminator
@@ -595,10 +596,26 @@ def parse_line(text: str, line: int = 0) -> Block:
     return Block(line, text) if block is None else block
 
 
-def _split_lines(text: str) -> list[str]:
+def program_lines(text: str) -> list[str]:
+    r"""The lines of a program as GRBL sees them: a line ends at ``\n``, ``\r\n`` or ``\r``.
+
+    Only these end a line: a form feed, vertical tab or U+0085 (what byte 0x85 of a
+    Windows-1252 comment becomes when read as Latin-1) is part of its line, as on the
+    controller, whereas ``str.splitlines`` would end a line there and shift the
+    numbers of all that follow. The dry run, the streamer, check mode and resume
+    number lines by this one function.
+
+    Examples
+    --------
+    >>> program_lines("G0 X1\r\nG1 X2 F100\x0c\rM5")
+    ['G0 X1', 'G1 X2 F100\x0c', 'M5']
+    """
     if "\r" in text:
         text = text.replace("\r\n", "\n").replace("\r", "\n")
-    return text.split("\n")
+    lines = text.split("\n")
+    if len(lines) > 1 and not lines[-1]:
+        lines.pop()  # the end of the last line, not a line of its own
+    return lines
 
 
 def parse_program(
@@ -645,7 +662,7 @@ def parse_program(
     collecting = gc.isenabled()
     gc.disable()
     try:
-        for number, raw in enumerate(_split_lines(text), 1):
+        for number, raw in enumerate(program_lines(text), 1):
             try:
                 block = _parse(raw, number)
             except GCodeError as err:

@@ -48,7 +48,7 @@ import numpy as np
 from fabkit.errors import GCodeError, InvalidInputError
 from fabkit.gcode.interpreter import Interpreter
 from fabkit.gcode.machine import Machine
-from fabkit.gcode.parser import parse_line
+from fabkit.gcode.parser import parse_line, program_lines
 from fabkit.gcode.program import ARC, Block, Motion, g_name
 from fabkit.gcode.verify import arc_points
 
@@ -135,7 +135,7 @@ def resume_plan(
         If ``line`` is outside the program, no block follows it, a line before it
         fails to run, or a G92 or tool-length offset is in effect there.
     """
-    lines = text.splitlines()
+    lines = program_lines(text)
     if not 1 <= line <= len(lines):
         raise InvalidInputError(
             f"resume from line {line}: the program has lines 1 to {len(lines)}"

@@ -37,7 +37,7 @@ import numpy as np
 
 from fabkit.gcode.interpreter import interpret
 from fabkit.gcode.machine import Machine
-from fabkit.gcode.parser import parse_program
+from fabkit.gcode.parser import parse_program, program_lines
 from fabkit.gcode.planner import Plan, plan
 from fabkit.gcode.program import ARC, DWELL, LINEAR, PROBE, RAPID, Block, Motion
 
@@ -349,7 +349,7 @@ def simulate(
     return Simulation(
         machine=machine.name,
         laser_mode=laser,
-        lines=text.count("\n") + (0 if text.endswith("\n") or not text else 1),
+        lines=len(program_lines(text)) if text else 0,
         motions=len(motions),
         time_s=float(timing.total_s) if timing is not None else 0.0,
         cut_mm=cut,
@@ -429,7 +429,7 @@ def made_for(text: str) -> tuple[int, str] | None:
     The header is ``(router NAME, ...)`` or ``(laser NAME: ...)`` in the first five
     lines; a program from elsewhere has none.
     """
-    for number, line in enumerate(text.splitlines()[:5], start=1):
+    for number, line in enumerate(program_lines(text[:4096])[:5], start=1):
         if found := _MADE_FOR.match(line.strip()):
             return number, found.group(1)
     return None

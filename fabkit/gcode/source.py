@@ -33,7 +33,8 @@ def read_program(path: Path | str) -> str:
     Raises
     ------
     InvalidInputError
-        If the file cannot be read, is empty, is UTF-16 or holds control characters.
+        If the file cannot be read, is empty, is UTF-16 or holds control characters
+        (other than a DOS end-of-file mark, 0x1a, at its end).
 
     Examples
     --------
@@ -58,6 +59,9 @@ def read_program(path: Path | str) -> str:
         )
     if data.startswith(codecs.BOM_UTF8):
         data = data[len(codecs.BOM_UTF8) :]
+    # a DOS end-of-file mark (Ctrl-Z), which some older CAM tools still write; GRBL
+    # drops it like every byte below a space
+    data = data.rstrip(b"\x1a")
     found = _CONTROL.search(data)
     if found is not None:
         control = found.start()
@@ -69,9 +73,13 @@ def read_program(path: Path | str) -> str:
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError:
-        # another 8-bit encoding (Latin-1, Windows-1252), usually in a comment;
-        # outside one, the parser names the line
-        text = data.decode("latin-1")
+        # another 8-bit encoding, usually in a comment; outside one, the parser names
+        # the line. Windows-1252 first: read as Latin-1, its "…" (0x85) would be
+        # the control character U+0085
+        try:
+            text = data.decode("cp1252")
+        except UnicodeDecodeError:  # one of the five bytes Windows-1252 leaves out
+            text = data.decode("latin-1")
     if not text.strip():
         raise InvalidInputError(f"{path}: empty: no G-code lines in it")
     if not _COMMENTS.sub("", text).strip("% \t\r\n"):

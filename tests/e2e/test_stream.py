@@ -137,6 +137,39 @@ def test_error_stops_the_stream_at_that_line(connect):
     assert "M9" in words
 
 
+@pytest.mark.parametrize("inside", ["\x0c", "\x0b", "\u0085", "\u2028"])
+def test_lines_are_numbered_as_the_dry_run_numbers_them(connect, machine, inside):
+    # str.splitlines() ends a line at each of these; GRBL and the parser do not
+    from fabkit.gcode.simulate import simulate
+
+    _grbl, client = connect()
+    moves = segments(30)
+    moves[5] = f"(a comment with {inside} in it)"
+    moves[8] = f"G1 X12 Y12{inside if inside.isascii() else ''}"
+    moves[20] = "G93 G1 X5 Y5"  # error:22 on the controller and in the dry run
+    text = program(moves)
+    dry = simulate(text, machine)
+    assert [f.line for f in dry.errors] == [len(HEADER) + 21]
+    result = stream(client, text)
+    assert result.error is not None
+    assert result.error.line == len(HEADER) + 21
+    assert result.error.text == "G93 G1 X5 Y5"
+
+
+def test_check_mode_is_left_when_the_stream_fails(connect, monkeypatch):
+    from fabkit.control import stream as streaming
+
+    _grbl, client = connect()
+
+    def broken(self):
+        raise RuntimeError("the stream failed")
+
+    monkeypatch.setattr(streaming.Streamer, "run", broken)
+    with pytest.raises(RuntimeError, match="the stream failed"):
+        streaming.check_program(client, program(segments(5)))
+    assert client.status().state is MachineState.IDLE  # not left in Check
+
+
 def test_alarm_mid_job_is_reported_and_acks_are_not_miscounted(connect):
     alarm_at = 300  # the 300th line the controller receives
     _grbl, client = connect(faults=Faults(alarm_at_line=alarm_at, alarm_code=1))

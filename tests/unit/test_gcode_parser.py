@@ -94,7 +94,7 @@ BAD = [
     ("G1", 22, 1),  # G1 alone still needs a feed rate
     ("G1 X1 F0", 22, 1),
     ("G1 X1 F100\nG93 G1 X2", 22, 2),  # G93 wants F in every block
-    ("G93\nG0 X1", 22, 2),  # ... GRBL 1.1 asks even G0 for it
+    ("G93\nG0 X1\nG2 X2 I0.5", 22, 3),  # ... but not G0 (GRBL 1.1f and later)
     ("G1 X1 F100\nG93 G1 X2 F1\nG94 G1 X3", 22, 3),  # F is gone after G93
     ("G21\n\n(setup)\n; more\nG1 X1", 22, 5),  # line numbers are the file's
     ("G10 L2 P1", 26, 1),
@@ -132,6 +132,13 @@ BAD = [
     ("G38.2 Z0 F100", 33, 1),  # already there
     ("G0 X1\nG1 X2 F100 S100 T1 P1", 36, 2),
 ]
+
+
+def test_g0_needs_no_f_in_inverse_time():
+    # GRBL 1.1f's change log: G0 in G93 no longer needs an F word
+    rapid, cut = _run("G93\nG0 X5 Y5\nG1 X10 F2").motions
+    assert rapid.kind == RAPID
+    assert cut.feed_mm_min == pytest.approx(5.0 * 2)  # 5 mm in 1/2 min
 
 
 @pytest.mark.parametrize(("program", "code", "line"), BAD)

@@ -8,6 +8,7 @@ import pytest
 
 from fabkit.errors import InvalidInputError
 from fabkit.gcode.machine import load_machine
+from fabkit.gcode.parser import program_lines
 from fabkit.gcode.simulate import simulate
 from fabkit.gcode.source import read_program
 
@@ -68,3 +69,33 @@ def test_a_letter_outside_a_comment_is_an_error_on_its_line(tmp_path):
 def test_a_missing_file_is_one_line(tmp_path):
     with pytest.raises(InvalidInputError, match="cannot be read"):
         read_program(tmp_path / "nothing.nc")
+
+
+def test_a_windows_1252_ellipsis_in_a_comment_is_text_not_a_line_end(tmp_path):
+    # 0x85 is "…" in Windows-1252, and U+0085 (a line end to str.splitlines) in
+    # Latin-1; GRBL ends lines only at \n and \r
+    data = (
+        b"G21 G90\n(Tasche 3 mm tief\x85 Werkzeug \x96 Fr\xe4ser)\nG0 X1\nG1 X2 F100\n"
+    )
+    text = read_program(_file(tmp_path, data))
+    assert "…" in text
+    assert program_lines(text)[2] == "G0 X1"
+    sim = simulate(text, load_machine("generic-router-800"))
+    assert sim.errors == ()
+    assert sim.lines == 4
+
+
+def test_a_dos_end_of_file_mark_is_dropped_but_not_in_the_middle(tmp_path):
+    text = read_program(_file(tmp_path, JOB.encode() + b"\x1a"))
+    assert text == JOB
+    with pytest.raises(InvalidInputError, match="line 2: byte 0x1a"):
+        read_program(_file(tmp_path, b"G0 X1\n\x1aG0 Y1\n"))
+
+
+def test_a_form_feed_belongs_to_its_line(tmp_path):
+    text = read_program(_file(tmp_path, b"G21 G90\nG0 X1\x0c\nG0 X2\rG0 X3\r\n"))
+    assert program_lines(text) == ["G21 G90", "G0 X1\x0c", "G0 X2", "G0 X3"]
+    sim = simulate(text, load_machine("generic-router-800"))
+    assert sim.errors == ()
+    assert sim.lines == 4
+    assert sim.motions == 3
