@@ -13,6 +13,7 @@ import errno
 import logging
 import math
 import os
+import re
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -1090,6 +1091,15 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
         help="machine position of G54's zero, mm (default: the profile's)",
     )
     p.add_argument(
+        "--start",
+        type=_triple,
+        default=None,
+        metavar="X,Y,Z",
+        help="machine position of the tool when the program starts, mm (default: "
+        "machine zero, where homing leaves it); the first move and every G91 move "
+        "start from it",
+    )
+    p.add_argument(
         "--wcs",
         type=_wcs,
         action="append",
@@ -1193,6 +1203,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         laser_mode=laser,
         work_origin=args.work_origin,
         work_offsets=dict(args.wcs),
+        start=args.start,
         preview=args.preview,
     )
     check = None
@@ -1341,8 +1352,15 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+_TRIPLE_OPTIONS = ("--work-origin", "--start")
+_NEGATIVE_TRIPLE = re.compile(r"-[0-9.][0-9.eE+-]*(,[-+]?[0-9.][0-9.eE+-]*)*")
+
+
 def _join_axes(argv: Sequence[str]) -> list[str]:
-    """``--up -Z`` as ``--up=-Z``: argparse would take ``-Z`` for an option."""
+    """``--up -Z`` as ``--up=-Z``, ``--start -300,-200,0`` as ``--start=-300,...``.
+
+    argparse would take a value that starts with ``-`` for an option.
+    """
     out: list[str] = []
     skip = False
     for k, arg in enumerate(argv):
@@ -1350,8 +1368,10 @@ def _join_axes(argv: Sequence[str]) -> list[str]:
             skip = False
             continue
         nxt = argv[k + 1] if k + 1 < len(argv) else ""
-        if arg == "--up" and nxt.upper() in ("-X", "-Y", "-Z"):
-            out.append(f"--up={nxt}")
+        if (arg == "--up" and nxt.upper() in ("-X", "-Y", "-Z")) or (
+            arg in _TRIPLE_OPTIONS and _NEGATIVE_TRIPLE.fullmatch(nxt)
+        ):
+            out.append(f"{arg}={nxt}")
             skip = True
         else:
             out.append(arg)

@@ -788,11 +788,14 @@ def simulate_program(
     laser_mode: bool | None = None,
     work_origin: tuple[float, float, float] | None = None,
     work_offsets: dict[int, tuple[float, float, float]] | None = None,
+    start: tuple[float, float, float] | None = None,
     preview: Path | None = None,
 ):
     """Dry-run a G-code file on a machine profile (``fabkit simulate``).
 
-    ``work_offsets`` gives G55-G59 (keys 550..590) their zeros, machine mm.
+    ``work_offsets`` gives G55-G59 (keys 550..590) their zeros, machine mm; ``start``
+    is the machine position the program starts from (default machine zero). A start
+    outside the machine's travel is refused: no controller can be there.
 
     Returns the :class:`~fabkit.gcode.simulate.Simulation`; writes ``preview`` (PNG)
     when asked, also when the program has errors (the picture helps find them).
@@ -804,12 +807,26 @@ def simulate_program(
     program = Path(program)
     text = read_program(program)
     m = load_machine(machine)
+    if start is not None:
+        low, high = m.machine_bounds
+        outside = [
+            f"{axis} {v:g} not in {lo:g} .. {hi:g}"
+            for axis, v, lo, hi in zip("XYZ", start, low, high, strict=True)
+            if not lo - 1e-6 <= v <= hi + 1e-6
+        ]
+        if outside:
+            raise InvalidInputError(
+                f"--start {','.join(f'{v:g}' for v in start)}: outside the travel of "
+                f"{m.name} ({'; '.join(outside)} mm, machine coordinates); give the "
+                "machine position (MPos) the controller reports"
+            )
     sim = simulate(
         text,
         m,
         laser_mode=laser_mode,
         work_offset=work_origin,
         work_offsets=work_offsets,
+        start=start,
     )
     if preview is not None:
         from fabkit.gcode.preview import render_preview

@@ -32,6 +32,7 @@ from fabkit.control.protocol import (
     MachineState,
     Offsets,
     Ok,
+    ParserState,
     Response,
     Setting,
     Status,
@@ -365,7 +366,8 @@ def preflight(
             f"again with fabkit gcode --machine {machine.name}, or send it with "
             f"--machine {made[1]} to that machine"
         )
-    state = client.status().state
+    status = client.status()
+    state = status.state
     if state is MachineState.ALARM:
         # after a limit alarm GRBL answers nothing but status reports until a reset,
         # so the settings are read on the next try, once it is unlocked
@@ -411,13 +413,15 @@ def preflight(
             f"controller is in state {state.value}; expected Idle before a job"
         )
     inch = bool(actual.get(13, 0))
-    offset_problems, again, where = _offset_check(client.offsets(), machine, text, inch)
-    if again is not None:  # the dry run from the controller's offsets counts instead
+    offsets = client.offsets()
+    position = _machine_position(client, status, offsets, inch)
+    offset_problems, again, where = _offset_check(
+        offsets, machine, text, inch, position
+    )
+    if again is not None:  # the dry run from the controller's state counts instead
         problems = [
             p for p in problems if not p.startswith("program line")
-        ] + _dry_run_problems(
-            again, f"from the controller's work offsets ($#: {where}): "
-        )
+        ] + _dry_run_problems(again, f"from the controller's {where}: ")
     problems += offset_problems
     if check and not problems:
         result = check_program(client, text, rx_buffer=machine.rx_buffer_bytes)
@@ -441,25 +445,62 @@ def _dry_run_problems(simulation: Simulation, prefix: str = "") -> list[str]:
     ]
 
 
+def _machine_position(
+    client: GrblClient, status: Status, offsets: dict[str, Offsets], inch: bool
+) -> tuple[float, float, float] | None:
+    """Where the tool is, machine mm, from a status report; None if it cannot tell.
+
+    GRBL reports MPos or WPos as ``$10`` asks; from WPos the machine position is
+    WPos + WCO, and WCO (sent only every few reports) is the active coordinate
+    system's zero (``$G``) plus G92 plus the tool length offset on Z (``$#``).
+    """
+    scale = 25.4 if inch else 1.0
+    if status.mpos is not None and len(status.mpos) >= 3:
+        return tuple(v * scale for v in status.mpos[:3])
+    if status.wpos is None or len(status.wpos) < 3:
+        return None
+    if status.wco is not None and len(status.wco) >= 3:
+        pairs = zip(status.wpos[:3], status.wco[:3], strict=True)
+        return tuple((w + c) * scale for w, c in pairs)
+    words = next(
+        (r.words for r in client.command("$G") if isinstance(r, ParserState)), ()
+    )
+    system = next((w for w in words if w in {f"G{n}" for n in range(54, 60)}), "G54")
+    wco = [0.0, 0.0, 0.0]
+    for name in (system, "G92"):
+        if (found := offsets.get(name)) is not None:
+            wco = [a + b for a, b in zip(wco, found.xyz[:3], strict=False)]
+    if (tlo := offsets.get("TLO")) is not None and tlo.xyz:
+        wco[2] += tlo.xyz[0]
+    return tuple((w + c) * scale for w, c in zip(status.wpos[:3], wco, strict=True))
+
+
 def _offset_check(
-    offsets: dict[str, Offsets], machine: Machine, text: str, inch: bool
+    offsets: dict[str, Offsets],
+    machine: Machine,
+    text: str,
+    inch: bool,
+    position: Sequence[float] | None = None,
 ) -> tuple[list[str], Simulation | None, str]:
-    """The controller's own work offsets (``$#``) against the dry run's.
+    """The controller's own work offsets (``$#``) and tool position against the dry run's.
 
     The profile's ``work_origin_mm`` is where G54's zero is expected; the operator
     usually sets it on the stock, so the controller's G54-G59 are what the job will
-    use. When they differ from what the dry run assumed, or the program uses
-    G55-G59, the program is simulated again from them; that simulation, and a line
-    naming the offsets, are returned. A G92 or tool length offset left on the
-    controller is a problem: fabkit's programs do not expect one.
+    use. The first move starts where the tool is (``position``, machine mm), not at
+    machine zero as the dry run assumes, and a G91 program depends on it throughout;
+    G28 and G30 go to the positions the controller stored. When any of this differs
+    from what the dry run assumed, or the program uses G55-G59, the program is
+    simulated again from the controller's state; that simulation, and a phrase
+    naming what it started from, are returned. A G92 or tool length offset left on
+    the controller is a problem: fabkit's programs do not expect one.
 
     Returns
     -------
     problems : list of str
     again : Simulation or None
-        The dry run from the controller's offsets, when it was needed.
+        The dry run from the controller's state, when it was needed.
     where : str
-        The controller's G54, and the profile's when it differs.
+        What the dry run started from: the offsets, the tool position.
     """
     scale = 25.4 if inch else 1.0
 
@@ -490,8 +531,19 @@ def _offset_check(
     differs = any(
         abs(a - b) > OFFSET_TOLERANCE_MM for a, b in zip(g54, profile, strict=False)
     )
-    used = [n for n in range(55, 60) if f"G{n}" in text.upper()]
-    if not (differs or used):
+    upper = text.upper()
+    used = [n for n in range(55, 60) if f"G{n}" in upper]
+    stored = {name: xyz(name) for name in ("G28", "G30")}
+    homes = {
+        name.lower(): tuple(found[:3])
+        for name, found in stored.items()
+        if found is not None and len(found) >= 3 and name in upper
+    }
+    moved = position is not None and any(abs(v) > OFFSET_TOLERANCE_MM for v in position)
+    away = {
+        k: v for k, v in homes.items() if any(abs(c) > OFFSET_TOLERANCE_MM for c in v)
+    }
+    if not (differs or used or moved or away):
         return problems, None, ""
 
     def at(name: str, xyz: Sequence[float]) -> str:
@@ -499,12 +551,28 @@ def _offset_check(
             f"{a}{v:g}" for a, v in zip("XYZ", xyz, strict=False)
         )
 
-    where = at("G54", g54) + " (machine)"
+    where = "work offsets ($#: " + at("G54", g54) + " (machine)"
     if differs:
         where += ", not the profile's " + at("G54", profile)[7:]
     for n in used:
         where += ", " + at(f"G{n}", systems.get(n * 10, (0.0, 0.0, 0.0)))
-    return problems, simulate(text, machine, work_offsets=systems), where
+    for name, found in away.items():
+        where += ", " + at(name.upper(), found)
+    where += ")"
+    if moved:
+        where += (
+            " and tool position (MPos "
+            + " ".join(f"{a}{v:g}" for a, v in zip("XYZ", position, strict=False))
+            + ")"
+        )
+    again = simulate(
+        text,
+        machine,
+        work_offsets=systems,
+        start=position if moved else None,
+        **away,
+    )
+    return problems, again, where
 
 
 OFFSET_TOLERANCE_MM = 0.001

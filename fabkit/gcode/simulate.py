@@ -83,6 +83,8 @@ class Simulation:
     motion_list: tuple[Motion, ...] = field(repr=False, default=())
     plan: Plan | None = field(repr=False, default=None)
     work_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    start: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Machine position the program started from (machine zero: home)."""
 
     @property
     def ok(self) -> bool:
@@ -110,6 +112,7 @@ class Simulation:
             "cut_mm": self.cut_mm,
             "feed_mm": self.feed_mm,
             "rapid_mm": self.rapid_mm,
+            "start_mm": list(self.start),
             "work_extents_mm": box(self.work_extents),
             "machine_extents_mm": box(self.machine_extents),
             "errors": findings(self.errors),
@@ -254,6 +257,36 @@ def _paths(table: _MotionTable, timing: Plan | None) -> _Paths:
     return _Paths(starts=starts, points=points, offsets=offsets)
 
 
+def _extents(paths: _Paths, zeros: np.ndarray) -> tuple[tuple, tuple]:
+    """The job's own extents, in machine and in work coordinates: (lo, hi) each.
+
+    Every point of every motion counts, but not where the machine was before the job
+    (home, usually): along each axis, only from the first move that leaves the
+    starting position along it. A program that starts with ``G0 Z5`` at home does
+    not stretch the X and Y extents to home. In work coordinates each point is taken
+    from the work zero its motion ran in (``zeros``, one row per motion).
+    """
+    n = paths.starts.shape[0]
+    owners = np.concatenate([paths.owners, np.arange(1, n)])
+    every = np.vstack([paths.points, paths.starts[1:]])
+    work = every - zeros[owners]
+    is_start = np.concatenate(
+        [np.zeros(paths.points.shape[0], bool), np.ones(n - 1, bool)]
+    )
+    boxes = [np.zeros((2, 3)), np.zeros((2, 3))]
+    for axis in range(3):
+        left = np.flatnonzero(paths.points[:, axis] != paths.starts[0, axis])
+        if left.size:
+            first = paths.owners[left[0]]  # the motion that leaves the start
+            keep = np.where(is_start, owners > first, owners >= first)
+        else:  # never moves along this axis: its one position
+            keep = np.ones(owners.size, bool)
+        for box, values in zip(boxes, (every, work), strict=True):
+            chosen = values[keep, axis]
+            box[:, axis] = chosen.min(), chosen.max()
+    return (boxes[0][0], boxes[0][1]), (boxes[1][0], boxes[1][1])
+
+
 def simulate(
     text: str,
     machine: Machine,
@@ -261,6 +294,9 @@ def simulate(
     laser_mode: bool | None = None,
     work_offset: tuple[float, float, float] | None = None,
     work_offsets: Mapping[int, Sequence[float]] | None = None,
+    start: Sequence[float] | None = None,
+    g28: Sequence[float] | None = None,
+    g30: Sequence[float] | None = None,
 ) -> Simulation:
     """Dry-run ``text`` (a whole program) on ``machine``.
 
@@ -279,6 +315,13 @@ def simulate(
         controller reports them (``$#``); its G54, when given, overrides
         ``work_offset``. Systems not given have their zero at machine zero, as on a
         controller where they were never set.
+    start : (3,) float, optional
+        Machine position of the tool when the program starts; by default machine
+        zero, where homing leaves it. A program's first move, and every G91 move,
+        depends on it (a laser job in "current position" mode is all G91).
+    g28, g30 : (3,) float, optional
+        The positions stored by G28.1 and G30.1 (``$#``), machine mm; by default
+        machine zero, as on a controller where they were never set.
 
     Returns
     -------
@@ -307,7 +350,18 @@ def simulate(
         listed.append(
             Finding(err.line_number or 0, _bare(err), getattr(err, "code", None))
         )
-    program = interpret(blocks, strict=False, laser_mode=laser, work_offsets=systems)
+    at = {
+        key: tuple(map(float, value))
+        for key, value in (
+            ("machine_position", start),
+            ("g28_position", g28),
+            ("g30_position", g30),
+        )
+        if value is not None
+    }
+    program = interpret(
+        blocks, strict=False, laser_mode=laser, work_offsets=systems, **at
+    )
     for err in program.errors:
         listed.append(
             Finding(err.line_number or 0, _bare(err), getattr(err, "code", None))
@@ -323,21 +377,15 @@ def simulate(
         # itself may move it (G10 L20, G92, another coordinate system)
         zeros = np.zeros((len(motions), 3))
         bounds = [start for start, _ in program.work_zeros[1:]] + [len(motions)]
-        for (start, zero), end in zip(program.work_zeros, bounds, strict=True):
-            zeros[start:end] = zero
+        for (first, zero), end in zip(program.work_zeros, bounds, strict=True):
+            zeros[first:end] = zero
         z_zero = zeros[:, 2]
         paths = _paths(table, timing)
         cut, feed, rapid = _lengths(table, paths, z_zero)
-        _check(table, paths, machine, z_zero, blocks, errors, warnings)
-        # the job's own extents: every point of every motion, but not where the
-        # machine was before the first one (home, usually); in work coordinates,
-        # each point from the work zero its motion ran in
-        every = np.vstack([paths.points, paths.starts[1:]])
-        machine_box = (every.min(axis=0), every.max(axis=0))
-        work = np.vstack(
-            [paths.points - zeros[paths.owners], (paths.starts - zeros)[1:]]
+        _check(
+            table, paths, machine, z_zero, blocks, errors, warnings, start is not None
         )
-        work_box = (work.min(axis=0), work.max(axis=0))
+        machine_box, work_box = _extents(paths, zeros)
     found = sorted(listed + list(errors.findings()), key=lambda f: f.line)
     if len(found) > MAX_LISTED:
         rest = len(found) - MAX_LISTED
@@ -362,6 +410,7 @@ def simulate(
         motion_list=motions,
         plan=timing,
         work_offset=origin,
+        start=at.get("machine_position", (0.0, 0.0, 0.0)),
     )
 
 
@@ -443,11 +492,14 @@ def _check(
     blocks: Sequence[Block],
     errors: _Collector,
     warnings: _Collector,
+    started_at_given: bool = False,
 ) -> None:
     """Add the travel errors and the warnings of all motions to the collectors.
 
     ``blocks`` are the parsed program: an S above S max is named on the line of the
-    S word in force (they are scanned only when there is one).
+    S word in force (they are scanned only when there is one). ``started_at_given``
+    says whether the start position was given (the travel message of a G91 program
+    then does not ask for it).
 
     Each kind of problem is found for every motion at once; the kinds are then added
     in the order a motion-by-motion pass would meet them (by first motion, then in
@@ -479,12 +531,21 @@ def _check(
     side_at = np.full(kinds.size, -1)  # per motion: -1 inside, 2 axis + (0 low, 1 high)
     side_at[culprits] = 2 * axis_at[culprits] + (value_at >= low[axis_at])[culprits]
 
+    fix = "move the work origin or shrink the job"
+    if any(910 in b.g for b in blocks):  # G91: the moves depend on where it starts
+        fix = (
+            "move the tool, the work origin or shrink the job (a G91 program moves "
+            "from wherever the tool is)"
+            if started_at_given
+            else "give the tool's position with --start, move the work origin or "
+            "shrink the job (a G91 program moves from wherever the tool is)"
+        )
+
     def travel(k):
         axis = axis_at[k]
         return (
             f"{'XYZ'[axis]} = {value_at[k]:.3f} mm (machine) is outside the "
-            f"travel {low[axis]:.3f} .. {high[axis]:.3f} mm of {machine.name}; "
-            "move the work origin or shrink the job"
+            f"travel {low[axis]:.3f} .. {high[axis]:.3f} mm of {machine.name}; {fix}"
         )
 
     for axis in range(3):

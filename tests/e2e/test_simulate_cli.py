@@ -205,3 +205,34 @@ def _write(tmp_path, text):
     nc = tmp_path / "p.nc"
     nc.write_text(text)
     return nc
+
+
+RELATIVE = "G21 G91 G94\nM3 S12000\nG1 X100 F2000\nG1 Y50\nG1 X-100\nG1 Y-50\nM5\n"
+
+
+def test_a_relative_job_is_dry_run_from_the_start_given(tmp_path, capsys):
+    nc = _write(tmp_path, RELATIVE)
+    # from machine zero, X+100 leaves the travel; the message asks for --start
+    assert main(["simulate", str(nc), "--json"]) == 1
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["start_mm"] == [0.0, 0.0, 0.0]
+    assert any("--start" in e["message"] for e in doc["errors"]), doc["errors"]
+    # negative values after the option, as an operator types them
+    assert main(["simulate", str(nc), "--start", "-300,-200,-10", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["start_mm"] == [-300.0, -200.0, -10.0]
+    origin = [795.0, 795.0, 80.0]  # machine zero in the profile's work coordinates
+    low = [s + o for s, o in zip(doc["start_mm"], origin, strict=True)]
+    assert doc["work_extents_mm"]["min"][:2] == pytest.approx(low[:2])
+    assert doc["work_extents_mm"]["max"][:2] == pytest.approx(
+        [low[0] + 100, low[1] + 50]
+    )
+
+
+def test_a_start_outside_the_travel_is_one_line(tmp_path, capsys):
+    nc = _write(tmp_path, RELATIVE)
+    assert main(["simulate", str(nc), "--start", "300,-200,0"]) == 1
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1, err
+    assert "--start 300,-200,0: outside the travel of generic-router-800" in err
+    assert "X 300 not in -800 .. 0" in err

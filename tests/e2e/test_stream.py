@@ -8,6 +8,7 @@ from __future__ import annotations
 import itertools
 import time
 
+import numpy as np
 import pytest
 
 from fabkit.control.protocol import Alarm, MachineState, Ok, clean_block
@@ -284,6 +285,98 @@ def test_preflight_dry_runs_from_the_controllers_own_work_offsets(connect, machi
     assert all("G54 at X-20 Y-20 Z-50 (machine)" in p for p in problems), problems
     assert all("not the profile's X-795 Y-795 Z-80" in p for p in problems), problems
     assert any("outside the travel" in p for p in problems), problems
+
+
+RELATIVE = "G21 G91 G94\nM3 S12000\nG1 X100 F2000\nG1 Y50\nG1 X-100\nG1 Y-50\nM5\nG90\n"
+"""A G91 job, as laser tools write for "current position": it goes where the tool is."""
+
+
+def test_preflight_dry_runs_a_relative_job_from_where_the_tool_is(connect, machine):
+    _grbl, client = connect()
+    # from machine zero (the corner, travel -800 .. 0) X+100 leaves the travel
+    problems = preflight(client, machine, RELATIVE)
+    assert any("outside the travel" in p for p in problems), problems
+    assert all("MPos" not in p for p in problems), problems
+    # with the tool moved out onto the bed, the same job fits
+    assert isinstance(client.command("G90 G53 G0 X-300 Y-200")[-1], Ok)
+    wait_idle(client)
+    assert preflight(client, machine, RELATIVE) == []
+    # 50 mm from the X end of the travel, it does not: named with the position
+    assert isinstance(client.command("G90 G53 G0 X-50 Y-200")[-1], Ok)
+    wait_idle(client)
+    problems = preflight(client, machine, RELATIVE)
+    assert any("outside the travel" in p for p in problems), problems
+    assert all("tool position (MPos X-50 Y-200 Z0)" in p for p in problems), problems
+    assert all("--start" not in p for p in problems), problems
+
+
+def test_preflight_takes_the_controllers_g28_position(connect, machine):
+    _grbl, client = connect()
+    text = "G21 G90 G94\nG0 Z5\nG0 X10 Y10\nG28 G91 Z0\nG90\nG28\n"
+    assert preflight(client, machine, text) == []  # G28 at machine zero
+    assert isinstance(client.command("G53 G0 X-100 Y-100 Z-10")[-1], Ok)
+    wait_idle(client)
+    assert isinstance(client.command("G28.1")[-1], Ok)  # stores X-100 Y-100 Z-10
+    assert isinstance(client.command("G53 G0 X0 Y0 Z0")[-1], Ok)
+    wait_idle(client)
+    assert preflight(client, machine, text) == []
+    # and the dry run went there: stored in the problems' phrase when one is found
+    from fabkit.control.stream import _offset_check
+
+    _, again, where = _offset_check(client.offsets(), machine, text, False, (0, 0, 0))
+    assert "G28 at X-100 Y-100 Z-10" in where
+    assert again is not None
+    assert np.allclose(again.motion_list[-1].end, (-100, -100, -10))
+
+
+class _ParserStateOnly:
+    """A client stub that answers ``$G`` only."""
+
+    def __init__(self, words):
+        self.words = words
+
+    def command(self, line):
+        from fabkit.control.protocol import ParserState
+
+        assert line == "$G"
+        return [ParserState(self.words), Ok()]
+
+
+@pytest.mark.parametrize(
+    ("status", "words", "inch", "expected"),
+    [
+        # MPos reported ($10=1): taken as it is
+        ({"mpos": (-1.0, -2.0, -3.0)}, (), False, (-1, -2, -3)),
+        # WPos with WCO in the same report: MPos = WPos + WCO
+        (
+            {"wpos": (1.0, 2.0, 3.0), "wco": (-10.0, -20.0, -30.0)},
+            (),
+            False,
+            (-9, -18, -27),
+        ),
+        # WPos alone: WCO from the active system (G55 here), G92 and TLO on Z
+        ({"wpos": (1.0, 2.0, 3.0)}, ("G1", "G55", "G21"), False, (-99, -198, -293.5)),
+        # reported in inches ($13=1)
+        ({"mpos": (-1.0, 0.0, 0.0)}, (), True, (-25.4, 0, 0)),
+    ],
+)
+def test_the_machine_position_comes_from_mpos_or_wpos(status, words, inch, expected):
+    from fabkit.control.protocol import Offsets, Status
+    from fabkit.control.stream import _machine_position
+
+    offsets = {
+        "G54": Offsets("G54", (-5.0, -5.0, -5.0)),
+        "G55": Offsets("G55", (-100.0, -200.0, -300.0)),
+        "G92": Offsets("G92", (0.0, 0.0, 2.0)),
+        "TLO": Offsets("TLO", (1.5,)),
+    }
+    got = _machine_position(
+        _ParserStateOnly(words),
+        Status(state=MachineState.IDLE, **status),
+        offsets,
+        inch,
+    )
+    assert np.allclose(got, expected)
 
 
 def test_preflight_refuses_a_g92_or_tool_length_offset(connect, machine):

@@ -8,7 +8,7 @@ import re
 
 import numpy as np
 import pytest
-from hypothesis import assume, given
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from fabkit.gcode.machine import load_machine
@@ -29,6 +29,40 @@ def kinds(sim):
     return [w.message.split(" ")[0] for w in sim.warnings]
 
 
+@given(
+    moves=st.lists(
+        st.tuples(
+            st.sampled_from("XYZ"),
+            st.floats(-20, 200, allow_nan=False).map(lambda v: round(v, 3)),
+        ),
+        min_size=1,
+        max_size=12,
+    )
+)
+@settings(max_examples=60, deadline=None)
+def test_extents_count_each_axis_from_its_first_move(moves):
+    # the reference: walk the moves by hand; along each axis the extents take the
+    # positions from the first move that changes it (home is not part of the job)
+    sim = simulate(
+        "G21 G90 G94\n" + "".join(f"G1 {a}{v} F1000\n" for a, v in moves), ROUTER
+    )
+    home = np.array([795.0, 795.0, 80.0])  # work coordinates of machine zero
+    position, seen = home.copy(), [[], [], []]
+    moved = [False, False, False]
+    for a, v in moves:
+        k = "XYZ".index(a)
+        moved[k] = moved[k] or v != position[k]
+        position[k] = v
+        for j in range(3):
+            if moved[j]:
+                seen[j].append(position[j])
+    lo, hi = sim.work_extents
+    for j in range(3):
+        values = seen[j] or [home[j]]
+        assert lo[j] == pytest.approx(min(values), abs=1e-6)
+        assert hi[j] == pytest.approx(max(values), abs=1e-6)
+
+
 def test_a_clean_program_has_no_findings_and_adds_up():
     sim = run("G0 X10 Y10\nG1 Z-3 F300\nG1 X110 F1200\nG1 Y60\nG0 Z5\nM5\nM30\n")
     assert sim.ok
@@ -41,9 +75,10 @@ def test_a_clean_program_has_no_findings_and_adds_up():
     assert sim.feed_mm == pytest.approx(8 + 150, abs=1e-6)
     assert sim.cut_mm == pytest.approx(3 + 150, abs=1e-6)  # the part below Z 0
     lo, hi = sim.work_extents
-    # the first move starts at home; the job reaches Z 5 at most (its first G0 Z5)
+    # the job reaches Z 5 at most (its first G0 Z5); that move, at home X and Y,
+    # does not make home part of the job's X and Y extents
     assert np.allclose(lo, [10, 10, -3])
-    assert np.allclose(hi, [795, 795, 5])
+    assert np.allclose(hi, [110, 60, 5])
     assert sim.time_s > (8 / 300 + 150 / 1200) * 60  # feeds alone, no acceleration
 
 
