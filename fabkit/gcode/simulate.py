@@ -381,7 +381,7 @@ def simulate(
             zeros[first:end] = zero
         z_zero = zeros[:, 2]
         paths = _paths(table, timing)
-        cut, feed, rapid = _lengths(table, paths, z_zero)
+        cut, feed, rapid = _lengths(table, paths, z_zero, machine.is_laser)
         _check(
             table, paths, machine, z_zero, blocks, errors, warnings, start is not None
         )
@@ -415,12 +415,12 @@ def simulate(
 
 
 def _lengths(
-    table: _MotionTable, paths: _Paths, z_zero: np.ndarray
+    table: _MotionTable, paths: _Paths, z_zero: np.ndarray, laser_machine: bool = False
 ) -> tuple[float, float, float]:
     """Cut, feed and rapid length (mm) of all motions.
 
-    A feed move cuts when :func:`_cutting` says so: a laser move over its whole
-    length, a router move where work Z < 0 (pieces crossing Z 0 are clipped there).
+    A move cuts when :func:`_cutting` says so: a laser move over its whole length, a
+    router move where work Z < 0 (pieces crossing Z 0 are clipped there).
     """
     lengths = np.linalg.norm(paths.points - paths.previous, axis=1)  # of each piece
     per_motion = np.bincount(paths.owners, lengths, minlength=table.kinds.size)
@@ -433,10 +433,9 @@ def _lengths(
     with np.errstate(divide="ignore", invalid="ignore"):
         part = np.where(span > 0, np.clip(-lo / span, 0.0, 1.0), (lo < 0).astype(float))
     below = np.bincount(paths.owners, lengths * part, minlength=table.kinds.size)
-    cutting = _cutting(table, _lowest_work_z(paths, z_zero))
-    cut = (
-        per_motion[cutting & table.lasers].sum() + below[cutting & ~table.lasers].sum()
-    )
+    cutting = _cutting(table, _lowest_work_z(paths, z_zero), laser_machine)
+    beam = _beams(table, laser_machine)
+    cut = per_motion[cutting & beam].sum() + below[cutting & ~beam].sum()
     return (
         float(cut),
         float(per_motion[is_feed].sum()),
@@ -453,15 +452,32 @@ def _lowest_work_z(paths: _Paths, z_zero: np.ndarray) -> np.ndarray:
     return np.minimum(lowest, paths.starts[:, 2]) - z_zero
 
 
-def _cutting(table: _MotionTable, lowest_work_z: np.ndarray) -> np.ndarray:
-    """(n,) bool: feed moves that remove material.
+def _beams(table: _MotionTable, laser_machine: bool) -> np.ndarray:
+    """(n,) bool: motions made by a laser beam rather than a spindle.
 
-    The laser on, or the spindle on below the surface.
+    In laser mode ($32=1) every motion; on a laser machine with laser mode off the
+    laser still burns, as a spindle would run, on every move while it is on.
+    """
+    return table.lasers | laser_machine
+
+
+def _cutting(
+    table: _MotionTable, lowest_work_z: np.ndarray, laser_machine: bool = False
+) -> np.ndarray:
+    """(n,) bool: moves that remove material.
+
+    The laser on at a power above 0, or the spindle on below the surface, on a feed
+    move; on a laser machine out of laser mode ($32=0) GRBL leaves the laser on
+    during G0 too, so rapids burn as well.
     """
     spinning = np.isin(table.spindles, (3, 4))
-    fires = table.lasers & (table.powers > 0)
-    below = ~table.lasers & (lowest_work_z < -SURFACE_TOL_MM)
-    return np.isin(table.kinds, (LINEAR, ARC)) & spinning & (fires | below)
+    beam = _beams(table, laser_machine)
+    fires = beam & (table.powers > 0)
+    below = ~beam & (lowest_work_z < -SURFACE_TOL_MM)
+    moves = np.isin(table.kinds, (LINEAR, ARC)) | (
+        (table.kinds == RAPID) & beam & ~table.lasers
+    )
+    return moves & spinning & (fires | below)
 
 
 LONG_DWELL_S = 60.0

@@ -421,3 +421,13 @@ def test_lengths_and_findings_match_a_motion_by_motion_reference(
     assert list(got) == [k for k in in_order if k.startswith("travel")] + [
         k for k in in_order if not k.startswith("travel")
     ]
+
+
+def test_a_laser_out_of_laser_mode_burns_on_every_move_while_on():
+    # $32=0 on a laser: GRBL runs it like a spindle, on G1 and on G0 alike
+    body = "G0 X10 Y10\nM3 S500\nG1 X60 F1000\nG0 X60 Y30\nG1 X10\nM5\nG0 X0 Y0\n"
+    on = run(body, LASER)
+    off = run(body, LASER, laser_mode=False)
+    assert on.cut_mm == pytest.approx(100.0, abs=1e-6)  # the two G1 moves
+    assert off.cut_mm == pytest.approx(120.0, abs=1e-6)  # and the G0 between them
+    assert any("G0" in w.message for w in off.warnings)  # and it says so
