@@ -59,6 +59,7 @@ from fabkit.gcode.parser import (
     M_GROUPS,
     MAX_LINE_NUMBER,
     MAX_TOOL_NUMBER,
+    line_number_text,
 )
 from fabkit.gcode.program import ARC, DWELL, LINEAR, PROBE, RAPID, Block, Motion, g_name
 
@@ -582,7 +583,8 @@ class Interpreter:
             raise _fail(
                 line,
                 codes.INVALID_LINE_NUMBER,
-                f"N{block.n} is above GRBL's largest line number {MAX_LINE_NUMBER:,}",
+                f"N{line_number_text(block.n)} is above GRBL's largest line number "
+                f"{MAX_LINE_NUMBER:,}",
             )
         if n_axis and not kind:
             kind = _MOTION_AXES  # axis words alone: the modal motion uses them

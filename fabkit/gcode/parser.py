@@ -260,6 +260,34 @@ _EXPONENT = re.compile(r"[0-9.][eE][-+]?[0-9]")
 """A digit right before an E word: a number written with an exponent."""
 
 
+_NESTED = re.compile(r"\([^)]*\(")
+
+
+def _nested(text: str) -> str:
+    """A hint for a line whose comment holds parentheses of its own, else ""."""
+    if _NESTED.search(text):
+        return (
+            "; a comment in parentheses ends at the first ')' (GRBL has no nested "
+            "comments): remove the inner parentheses"
+        )
+    return ""
+
+
+def _shown(text: str, limit: int = 40) -> str:
+    """``text`` stripped, cut to ``limit`` characters for a message."""
+    text = text.strip()
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def line_number_text(n: float) -> str:
+    """An N word's value for a message: whole digits, or 8 significant ones if huge.
+
+    >>> line_number_text(120), line_number_text(1.1111111e25)
+    ('120', '1.1111111e+25')
+    """
+    return str(int(n)) if abs(n) < 1e12 else f"{n:.8g}"
+
+
 def _fail(line: int, code: int, what: str) -> GCodeError:
     return GCodeError(f"line {line}: {what} (GRBL error {code})", line, code)
 
@@ -430,7 +458,7 @@ def _parse_words(s: str, text: str, line: int, message: str | None) -> Block | N
         # GRBL itself would run it ($H homes, $X unlocks, $J= jogs); fabkit keeps
         # them out of programs, where they would run blind in the middle of a job
         raise GCodeError(
-            f"line {line}: '{s[:12]}' is a GRBL system command: fabkit does not run "
+            f"line {line}: {_shown(text)!r} is a GRBL system command: fabkit does not run "
             "system commands from a program; give it at the controller before the "
             "job and remove the line",
             line,
@@ -448,14 +476,14 @@ def _parse_words(s: str, text: str, line: int, message: str | None) -> Block | N
                 line,
                 codes.EXPECTED_COMMAND_LETTER,
                 f"{bad!r} where a word letter should be; words are a letter and "
-                "a number, e.g. X10" + _HINTS.get(bad[0], ""),
+                "a number, e.g. X10" + _HINTS.get(bad[0], "") + _nested(text),
             )
         if not num:
             raise _fail(
                 line,
                 codes.BAD_NUMBER_FORMAT,
                 f"{letter} has no number after it (GRBL reads digits with an optional "
-                "sign and one point, e.g. X-1.5; no exponent)",
+                "sign and one point, e.g. X-1.5; no exponent)" + _nested(text),
             )
         if letter == "G":
             info = _G_INFO.get(num)
@@ -536,7 +564,8 @@ def _parse_words(s: str, text: str, line: int, message: str | None) -> Block | N
         raise _fail(
             line,
             codes.INVALID_LINE_NUMBER,
-            f"N{n} is above GRBL's largest line number {MAX_LINE_NUMBER:,}; "
+            f"N{line_number_text(n)} is above GRBL's largest line number "
+            f"{MAX_LINE_NUMBER:,}; "
             "renumber the lines or drop the N words",
         )
     return _new_block(line, text, g, m, tuple(words.items()), message, n)

@@ -162,6 +162,16 @@ def test_system_commands_are_refused_in_a_program_without_a_grbl_code(text):
     assert err.line_number == text.count("\n") + 1
     assert "system command" in str(err)
     assert "(GRBL error" not in str(err)
+    assert repr(text.split("\n")[-1].strip()) in str(err)  # the whole command shown
+
+
+def test_a_nested_comment_gets_a_hint_and_a_huge_line_number_reads():
+    _, errors = parse_program(
+        "( Vectric (mm) post )\nN111111111111111111111111 G0 X1\n", strict=False
+    )
+    assert [e.code for e in errors] == [2, 27]
+    assert "GRBL has no nested comments" in str(errors[0])
+    assert "N1.1111111e+23 is above" in str(errors[1])  # GRBL keeps 8 digits
 
 
 @pytest.mark.parametrize(
