@@ -134,10 +134,16 @@ class Program:
     motions: list[Motion]
     errors: list[GCodeError]
     state: InterpreterState
+    notes: tuple[tuple[int, str, str], ...] = ()
+    """(line, kind, message): lines GRBL may run differently (see Interpreter.notes)."""
     work_zeros: tuple[tuple[int, tuple[float, float, float]], ...] = ()
     """Where the work zero was (machine mm: the active G54-G59 zero plus G92, plus the
     tool length offset on Z), as (index of the first motion from it, zero), one entry
     at index 0 and one for each change (a program's own G10 L20, G92, G55 ...)."""
+
+
+_F32_EPS = 2.0**-23
+"""The relative rounding of GRBL's 32-bit floats (float is double on the AVR)."""
 
 
 def _motion_factory():
@@ -385,6 +391,9 @@ class Interpreter:
         self._speed = 0.0
         self._tool = 0
         self._sync = False
+        self.notes: list[tuple[int, str, str]] = []
+        """(line, kind, message) of lines GRBL may run differently than planned here:
+        the dry run gives them as warnings."""
         self._refresh()
 
     def _refresh(self) -> None:
@@ -955,13 +964,33 @@ class Interpreter:
                 )
             r *= scale
             h2 = 4.0 * r * r - dx * dx - dy * dy
-            if h2 < 0.0:
+            # GRBL computes this in 32-bit floats from coordinates it rounded to 32
+            # bits: within that rounding a half circle may go either way
+            big = max(abs(v) for v in (*start, *target, 1.0))
+            noise = _F32_EPS * (
+                8.0 * (4.0 * r * r + dx * dx + dy * dy)
+                + 4.0 * big * (abs(dx) + abs(dy))
+            )
+            if h2 < -noise:
+                half = 0.5 * math.hypot(dx, dy)
                 raise _fail(
                     line,
                     codes.ARC_RADIUS_ERROR,
-                    f"{name} R{abs(r):.4f} mm is less than half the distance to the end "
-                    f"({math.hypot(dx, dy) / 2:.4f} mm); use a larger R",
+                    f"{name} R{abs(r):.4f} mm is {half - abs(r):.2g} mm less than half "
+                    f"the distance to the end ({half:.5f} mm); use a larger R",
                 )
+            if h2 <= noise:
+                self.notes.append(
+                    (
+                        line,
+                        "half-circle-r",
+                        f"{name} with R is a half circle to within GRBL's 32-bit "
+                        "rounding: GRBL may refuse it (error 34) or not, depending on "
+                        "the last digit; write it with I and J, or try it with send "
+                        "--check",
+                    )
+                )
+                h2 = 0.0
             chord = math.hypot(dx, dy)
             if chord == 0.0:
                 raise _fail(
@@ -1154,5 +1183,6 @@ def interpret(
         motions=motions,
         errors=errors,
         state=interpreter.state,
+        notes=tuple(interpreter.notes),
         work_zeros=tuple(zeros),
     )

@@ -366,6 +366,8 @@ def simulate(
         listed.append(
             Finding(err.line_number or 0, _bare(err), getattr(err, "code", None))
         )
+    for line, kind, message in program.notes:
+        warnings.add(kind, line, message)
     motions = tuple(program.motions)
     timing = plan(motions, machine.kinematics) if motions else None
 

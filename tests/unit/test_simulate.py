@@ -339,10 +339,13 @@ def _reference(sim, machine, text):
             rapid += length
         else:
             feed += length
-        if m.kind in (LINEAR, ARC) and spinning:
-            if m.laser and m.power > 0:
+        # a laser out of laser mode burns like a spindle runs: on G0 moves too
+        beam = m.laser or machine.is_laser
+        burns = m.kind in (LINEAR, ARC) or (m.kind == RAPID and beam and not m.laser)
+        if burns and spinning:
+            if beam and m.power > 0:
                 cut += length
-            elif not m.laser and is_below:
+            elif not beam and is_below:
                 cut += below_length
         for p in points[1:] or points:
             out = [
@@ -431,3 +434,34 @@ def test_a_laser_out_of_laser_mode_burns_on_every_move_while_on():
     assert on.cut_mm == pytest.approx(100.0, abs=1e-6)  # the two G1 moves
     assert off.cut_mm == pytest.approx(120.0, abs=1e-6)  # and the G0 between them
     assert any("G0" in w.message for w in off.warnings)  # and it says so
+
+
+@given(
+    x=st.floats(1, 500).map(lambda v: round(v, 3)),
+    y=st.floats(60, 500).map(lambda v: round(v, 3)),
+    r=st.floats(0.5, 50).map(lambda v: round(v, 4)),
+    clockwise=st.booleans(),
+)
+@settings(max_examples=80, deadline=None)
+def test_an_r_half_circle_is_a_warning_not_an_error(x, y, r, clockwise):
+    # GRBL decides 4 r^2 - d^2 < 0 in 32-bit floats: for d = 2 r exactly (a slot's
+    # end written with R) it goes either way, so the dry run cannot say and warns
+    end = round(x + 2 * r, 4)
+    g = "G2" if clockwise else "G3"
+    sim = run(f"G0 X{x} Y{y}\nG1 Z-1 F300\n{g} X{end} Y{y} R{r} F800\nG0 Z5\n")
+    assert [e.code for e in sim.errors] == []
+    assert any("half circle" in w.message and w.line == 6 for w in sim.warnings)
+    (arc,) = [m for m in sim.motion_list if m.kind == ARC]
+    assert arc.centre[0] - arc.start[0] == pytest.approx(end / 2 - x / 2, abs=1e-3)
+
+
+def test_an_r_clearly_too_small_is_error_34_saying_by_how_much():
+    sim = run("G0 X0 Y10\nG1 Z-1 F300\nG2 X20 Y10 R9.999 F800\n")
+    assert [e.code for e in sim.errors] == [34]
+    assert "0.001 mm less than half the distance to the end (10.00000 mm)" in (
+        sim.errors[0].message
+    )
+    assert not any("half circle" in w.message for w in sim.warnings)
+    fine = run("G0 X0 Y10\nG1 Z-1 F300\nG2 X20 Y10 R10.01 F800\n")
+    assert fine.errors == ()
+    assert not any("half circle" in w.message for w in fine.warnings)
