@@ -850,10 +850,11 @@ def _ask_hold(display: _StreamDisplay):
     def ask(p) -> str:
         previous = signal.signal(signal.SIGINT, signal.default_int_handler)
         try:
-            print(
-                f"\nfabkit: machine held after line {p.line} ({display.describe(p)})",
-                file=sys.stderr,
-            )
+            if p.paused_at is not None:  # the program's own M0 (a tool change, ...)
+                what = f"program paused by M0 on line {p.paused_at}"
+            else:
+                what = f"machine held after line {p.line}"
+            print(f"\nfabkit: {what} ({display.describe(p)})", file=sys.stderr)
             while True:
                 print("[r]esume or [a]bort? ", end="", file=sys.stderr, flush=True)
                 answer = sys.stdin.readline()

@@ -17,9 +17,10 @@ from __future__ import annotations
 import collections
 import itertools
 import logging
+import re
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from fabkit.control.protocol import (
     HOLD,
@@ -646,6 +647,9 @@ class Progress:
     remaining_s: float | None
     status: Status | None
     work_position: tuple[float, ...] | None = None
+    paused_at: int | None = None
+    """Program line of the M0 that paused the job (GRBL waits for cycle start), when
+    the program paused itself rather than the operator."""
 
     @property
     def fraction(self) -> float:
@@ -728,6 +732,11 @@ class _Block:
     text: str
     block: str
     size: int  # bytes on the wire, newline included
+    pause: bool = False  # M0: GRBL holds once the planner is empty and acks on resume
+
+
+_PAUSE = re.compile(r"M0+(?![0-9.])")
+"""M0 in a cleaned block (upper case, no spaces): the program pause (M00 too)."""
 
 
 def _fits(in_flight_bytes: int, size: int, rx_buffer: int) -> bool:
@@ -848,6 +857,8 @@ class Streamer:
         self._alarm: Alarm | None = None
         self._aborted = False
         self._stopping = False
+        self._resumed_pause: int | None = None  # the M0 block last asked about
+        self._in_hold = False
         self._was_reset = False
         self._switched_off = False
         self._discarded: tuple[int, ...] = ()
@@ -872,7 +883,9 @@ class Streamer:
                 f"{where}: block of {size} bytes does not fit the controller's "
                 f"receive buffer of {self.rx_buffer} bytes"
             )
-        return [_Block(number, written if written is not None else sent, block, size)]
+        written = written if written is not None else sent
+        pause = "M" in block and bool(_PAUSE.search(block))
+        return [_Block(number, written, block, size, pause)]
 
     @property
     def total(self) -> int:
@@ -1102,6 +1115,15 @@ class Streamer:
             )
             if self._on_progress is not None:
                 self._on_progress(self._progress())
+            if (
+                response.state is MachineState.HOLD
+                and response.sub_state == 0
+                and self._in_flight
+                and self._in_flight[0][1].pause
+                and self._in_flight[0][0] != self._resumed_pause
+                and not (self._stopping or self._hold_requested or self._in_hold)
+            ):
+                self._program_pause(*self._in_flight[0])
         elif isinstance(response, Alarm):
             self._alarm = response
             self._emit(
@@ -1192,10 +1214,37 @@ class Streamer:
 
         self._await(held, "complete the feed hold (Hold:0)")
 
+    def _program_pause(self, index: int, block: _Block) -> None:
+        """The program's own M0 has held the machine: ask as after a requested hold.
+
+        GRBL answers the M0 line only after cycle start, so nothing is sent meanwhile
+        (the stream waits for that answer anyway). A report of the same pause that
+        was on its way before the cycle start does not ask again.
+        """
+        self._resumed_pause = index
+        self._emit(
+            {
+                "event": "pause",
+                "t": time.time(),
+                "line": block.number,
+                "block": block.block,
+            }
+        )
+        progress = replace(self._progress(), paused_at=block.number)
+        self._decide(self._on_hold(progress) if self._on_hold else ABORT)
+
     def _hold(self) -> None:
         self._hold_requested = False
-        self._hold_complete()
-        choice = self._on_hold(self._progress()) if self._on_hold else ABORT
+        self._in_hold = True  # the reports of this hold are not a program pause
+        try:
+            self._hold_complete()
+            choice = self._on_hold(self._progress()) if self._on_hold else ABORT
+        finally:
+            self._in_hold = False
+        self._decide(choice)
+
+    def _decide(self, choice: str) -> None:
+        """Carry out what ``on_hold`` chose for a machine in Hold:0."""
         if choice == RESUME:
             self._write(CYCLE_START)
             self._emit({"event": "resume", "t": time.time()})

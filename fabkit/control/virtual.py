@@ -22,7 +22,9 @@ board answers on its USB serial port, so any sender (pyserial, ``fabkit stream
   their planned time (:func:`fabkit.gcode.planner.plan`, per line) divided by the
   speed multiplier. Lines GRBL synchronises on (G4, G10, G28.1/G30.1, G92, G43.1/G49,
   a change of work coordinate system, coolant or spindle state, M0/M2/M30, ``$n=``
-  writes) wait for the planner to empty first; G4 is acked after its dwell.
+  writes) wait for the planner to empty first; G4 is acked after its dwell. M0 then
+  holds (``Hold:0``) and is acked only after cycle start (``~``), as GRBL's program
+  pause does (not in check mode).
 - States Idle, Run, Hold:1 / Hold:0, Alarm, Check; soft limits (ALARM:2 for a target
   outside the travel $130-$132), ``$$ $# $G $I $N $C $X $H $n=value``. After ALARM:1
   or ALARM:2 (a critical event) it says ``[MSG:Reset to continue]`` and answers only
@@ -178,6 +180,9 @@ class _Job:
     segments: collections.deque = field(default_factory=collections.deque)
     sync_before: bool = False
     sync_after: bool = False
+    pause: bool = False
+    """M0: once the planner is empty, hold until cycle start, then ack."""
+    paused: bool = False
     queued: int = 0
     done: int = 0
     apply: Callable[[], None] | None = None
@@ -502,6 +507,14 @@ class VirtualGrbl:
             return False
         if job.sync_after and self._queue:
             return False
+        if job.pause:  # the planner is empty (M0 syncs first): hold until resumed
+            if not job.paused:
+                job.paused = True
+                self._hold = True
+                self._hold_done_at = time.monotonic()
+                return False
+            if self._hold:
+                return False
         self._reply(job.number, "ok")
         return True
 
@@ -631,6 +644,7 @@ class VirtualGrbl:
             motions,
             sync_before=sync,
             sync_after=40 in block.g,
+            pause=0 in block.m,
         )
         if motions:
             self._segments(job)

@@ -843,6 +843,15 @@ class Interpreter:
             sync = True
             if flow_c != 0:
                 self._end_program()
+            else:
+                self.notes.append(
+                    (
+                        line,
+                        "pause",
+                        "M0 pauses the program: GRBL holds until cycle start (fabkit "
+                        "send asks you to resume or abort there)",
+                    )
+                )
         self._sync = sync
 
     def _check_words(self, w: dict, words: tuple, line: int) -> None:

@@ -277,3 +277,37 @@ def test_resume_from_past_the_end_is_one_line(grbl, tmp_path, capsys):
     assert "resume from line 999" in err
     assert len(err.strip().splitlines()) == 1
     assert grbl.executed == []
+
+
+def test_a_program_pause_is_named_and_resumed_from_the_prompt(tmp_path):
+    import subprocess
+    import sys
+
+    vg = VirtualGrbl(MACHINE, speed="instant").start()
+    nc = tmp_path / "job.nc"
+    nc.write_text(
+        "G21 G90 G94\nG0 Z5\nM5\nM0 (change the bit)\nM3 S12000\nG0 X20\nM5\n"
+    )
+    try:
+        run = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "fabkit",
+                "send",
+                str(nc),
+                "--port",
+                vg.port,
+                "--yes",
+            ],
+            input="r\n",
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=False,
+        )
+    finally:
+        vg.stop()
+    assert run.returncode == 0, run.stderr
+    assert "program paused by M0 on line 4" in run.stderr
+    assert [line for line, _ in vg.executed] == ["G0Z5", "G0X20"]

@@ -449,6 +449,42 @@ def held_job(connect, choice: str, *, hold_at: int = 40):
     return grbl, client, moves, result, seen, events
 
 
+@pytest.mark.parametrize("choice", ["resume", "abort"])
+def test_a_program_pause_asks_the_operator_and_waits(connect, choice):
+    # GRBL's M0: once the moves before it have run, Hold:0, and no answer to the M0
+    # line until cycle start; the stream must ask, not wait in silence
+    from fabkit.control.stream import Streamer
+
+    grbl, client = connect(speed=50)
+    before, after = long_moves(6), long_moves(12)[6:]
+    text = program([*before, "M5", "M0 (change the bit)", "M3 S10000", *after, "M5"])
+    pause_line = len(HEADER) + len(before) + 2
+    asked, events = [], []
+
+    def on_hold(p):
+        asked.append((p.paused_at, grbl.state, len(grbl.executed)))
+        return choice
+
+    result = Streamer(client, text, log=events.append, on_hold=on_hold).run()
+    assert [a[0] for a in asked] == [pause_line]  # asked once, naming the M0 line
+    assert asked[0][1].startswith("Hold")
+    assert asked[0][2] == 1 + len(before)  # the header's G0 Z5 and every move before
+    assert [e["line"] for e in events if e["event"] == "pause"] == [pause_line]
+    if choice == "resume":
+        assert result.ok, result
+        wait_idle(client)
+        assert [t for t, _ in grbl.executed] == [
+            clean_block(m) for m in ("G0 Z5", *before, *after)
+        ]
+        acks = [e["line"] for e in events if e["event"] == "ack"]
+        assert acks == sorted(acks)
+        assert len(acks) == len(set(acks)) == result.lines_total
+    else:
+        assert result.aborted
+        assert result.reset
+        assert len(grbl.executed) == 1 + len(before)  # nothing after the M0 ran
+
+
 def test_hold_then_resume_runs_every_block_once_in_order(connect):
     grbl, client, moves, result, seen, events = held_job(connect, "resume")
     assert result.ok, result
