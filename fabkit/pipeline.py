@@ -126,7 +126,7 @@ def tessellate(
         files.append(png_path)
     from fabkit.export.design import write_atomic
 
-    write_atomic(obj_path, obj_text.encode("ascii"))
+    write_atomic(obj_path, obj_text.encode("utf-8"))
 
     area, cell_sites = base.dual.cell_areas, base.dual.sites
     lo, hi = surface.bounds

@@ -34,4 +34,4 @@ def format_obj(
 
 def write_obj(path: Path, vertices: np.ndarray, faces, header: str = "") -> None:
     """Write :func:`format_obj` atomically."""
-    write_atomic(Path(path), format_obj(vertices, faces, header).encode("ascii"))
+    write_atomic(Path(path), format_obj(vertices, faces, header).encode("utf-8"))

@@ -218,3 +218,14 @@ def test_failed_stage_keeps_previous_design(tmp_path):
     assert main(["tessellate", "does-not-exist.obj", "-o", str(out)]) == 1
     assert (out / "design.json").read_bytes() == before
     assert not list(out.glob(".*"))  # no temporary files left behind
+
+
+def test_a_mesh_with_a_non_ascii_name_tessellates(tmp_path, meshes_dir, capsys):
+    mesh = tmp_path / "modèle ü.obj"
+    mesh.write_bytes((meshes_dir / "spot.obj").read_bytes())
+    out = tmp_path / "job"
+    argv = ["tessellate", str(mesh), "--sites", "12", "--no-picture", "-o", str(out)]
+    assert main(argv) == 0, capsys.readouterr().err
+    text = (out / "polymesh.obj").read_text(encoding="utf-8")
+    assert "modèle ü.obj" in text
+    assert sum(line.startswith("f ") for line in text.splitlines()) == 12
