@@ -444,7 +444,7 @@ def _parts_options(p, materials, default, methods, policies, *, job=False) -> No
 
 
 def _cmd_parts(args: argparse.Namespace) -> int:
-    from fabkit.pipeline import parts
+    from fabkit.pipeline import clash_warning, parts
 
     with _progress("sheets") as progress:
         r = parts(
@@ -466,6 +466,8 @@ def _cmd_parts(args: argparse.Namespace) -> int:
         "the spacing"
     )
     print("  per sheet: " + ", ".join(f"{100 * u:.0f} %" for u in r.per_sheet))
+    if r.clashes:
+        print("  warning: " + clash_warning(r.clashes))
     parts_json = r.files[-1]
     print(
         f"  wrote {parts_json} and {r.sheets} cut plans "

@@ -422,6 +422,15 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
                 f"{len(ids)} beams do not meet the {name} constraint "
                 "(beams-report.json lists them)"
             )
+    if parts_doc.get("clashes"):
+        warnings.append(
+            pipeline.clash_warning(
+                [
+                    (*c["beams"], c["distance_mm"], tuple(c["at_mm"]))
+                    for c in parts_doc["clashes"]
+                ]
+            )
+        )
     if s["sheets"] > s["lower_bound_with_spacing"] + 1:
         warnings.append(
             f"{s['sheets']} sheets where the area allows {s['lower_bound_with_spacing']} "

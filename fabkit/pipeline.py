@@ -434,6 +434,27 @@ class PartsReport:
     per_sheet: tuple[float, ...]
     material: str
     files: tuple[Path, ...]
+    clashes: tuple[tuple[str, str, float, tuple[float, float, float]], ...] = ()
+    """Beams closer than the material thickness away from their joints (see
+    :func:`~fabkit.fab.parts.beam_clashes_of`)."""
+
+
+def clash_warning(clashes) -> str:
+    """One line about beams that pass through each other, for the summary and report.
+
+    ``clashes`` are (beam id, beam id, distance mm, where mm), closest first.
+    """
+    shown = ", ".join(
+        f"{a}-{b} ({d:.1f} mm at {at[0]:.0f},{at[1]:.0f},{at[2]:.0f})"
+        for a, b, d, at in clashes[:3]
+    )
+    return (
+        f"{len(clashes)} pairs of beams pass through each other or come "
+        f"closer than the material's thickness away from their joints ({shown}"
+        f"{', ...' if len(clashes) > 3 else ''}): the model is thinner there than "
+        "about twice the beam height, or folds inwards; use lower beams (--height) "
+        "or a larger --size (parts.json lists every pair under clashes)"
+    )
 
 
 def _beam_design(out_dir: Path) -> tuple[Path, tuple[np.ndarray, ...]]:
@@ -537,7 +558,7 @@ def parts(
     from fabkit.fab.layout import SheetSpec
     from fabkit.fab.material import load_material
     from fabkit.fab.nest import lower_bound, nest, utilisation
-    from fabkit.fab.parts import make_parts, part_checks
+    from fabkit.fab.parts import beam_clashes_of, make_parts, part_checks
     from fabkit.geometry.joints import joint_checks
     from fabkit.geometry.mesh import parse_axis
 
@@ -571,6 +592,9 @@ def parts(
             f"edited by hand, run `fabkit beams {out_dir}` again; if not, this is a bug "
             "- please report it with design.json"
         )
+    # beams that pass through each other away from their joints: where the model is
+    # thinner than about twice the beam height, or folds inwards
+    clashes = beam_clashes_of(part_list, info, mat.thickness)
     sheet = SheetSpec(mat.sheet_width, mat.sheet_height, mat.sheet_margin)
     outlines = {p.id: p.outline for p in part_list}
     grain = mat.keep_grain if keep_grain is None else keep_grain
@@ -712,7 +736,12 @@ def parts(
             "part_area_mm2": total,
             "cable_ties": 2 * len(beams_doc),
             "radius_mm": [float(s.radius.min()), float(s.radius.max())],
+            "clashes": len(clashes),
         },
+        "clashes": [
+            {"beams": [a, b], "distance_mm": round(d, 3), "at_mm": rounded(at)}
+            for a, b, d, at in clashes
+        ],
         "checks": {
             "joints": {
                 "overlaps": len(jc["overlaps"]),
@@ -733,6 +762,7 @@ def parts(
         per_sheet=tuple(d["utilisation"] for d in sheet_docs),
         material=mat.name,
         files=(*files, parts_path),
+        clashes=tuple(clashes),
     )
 
 

@@ -373,7 +373,26 @@ def read_parts(path: Path, fix: str | None = None) -> dict[str, Any]:
                 f"{where}: placement puts it outside its {w:g} x {h:g} mm sheet; {fix}"
             )
     _check_assembly(doc, path, seen, fix)
+    _check_clashes(doc, path, seen, fix)
     return doc
+
+
+def _check_clashes(doc: Mapping, path: Path, part_ids: set[str], fix: str) -> None:
+    """The ``clashes`` list (beams too close; older files have none)."""
+    clashes = doc.get("clashes", [])
+    if not isinstance(clashes, list):
+        raise InvalidInputError(f"{path}: clashes: expected a list; {fix}")
+    for n, clash in enumerate(clashes):
+        where = f"{path}: clashes[{n}]"
+        pair = clash.get("beams") if isinstance(clash, dict) else None
+        if not (
+            isinstance(pair, list)
+            and len(pair) == 2
+            and all(_one_of(b, part_ids) for b in pair)
+        ):
+            raise InvalidInputError(f"{where}: beams: expected two beam ids; {fix}")
+        _finite(clash.get("distance_mm"), f"{where}: distance_mm", fix)
+        checked_array([clash.get("at_mm")], 3, f"{where}: at_mm", fix=fix)
 
 
 def _entries(doc: Mapping, name: str, path: Path, fix: str) -> list[dict]:

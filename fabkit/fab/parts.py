@@ -322,6 +322,34 @@ def _is_simple(p: np.ndarray) -> bool:
     return bool(poly.is_valid and poly.area > 0)
 
 
+def beam_clashes_of(
+    parts: list[Part], info: dict[str, BeamInfo], clearance_mm: float
+) -> list[tuple[str, str, float, tuple[float, float, float]]]:
+    """Pairs of trimmed beams with no joint in common closer than ``clearance_mm``.
+
+    Each beam part's outline, put back in 3D by its ``to_3d``, is its trimmed
+    mid-quad; two beams at one joint meet there by design (the joint checks cover
+    them), any other two must stay a material thickness apart or their slabs
+    overlap. Returns (beam id, beam id, distance mm, where mm), closest first.
+    """
+    from fabkit.geometry.clearance import beam_clashes
+
+    beams = [p for p in parts if p.id in info and len(p.outline) == 4]
+    if len(beams) < 2:
+        return []
+    quads = np.stack(
+        [
+            (np.column_stack([p.outline, np.zeros(4), np.ones(4)]) @ p.to_3d.T)[:, :3]
+            for p in beams
+        ]
+    )
+    joints = np.array([(info[p.id].left, info[p.id].right) for p in beams])
+    return [
+        (beams[c.beams[0]].id, beams[c.beams[1]].id, c.distance_mm, c.at_mm)
+        for c in beam_clashes(quads, joints, clearance_mm)
+    ]
+
+
 def part_checks(
     parts: list[Part], s: Structure, info: dict[str, BeamInfo], clearance: float
 ) -> dict[str, list[str]]:

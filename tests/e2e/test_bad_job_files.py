@@ -95,6 +95,17 @@ PARTS_DAMAGE = {
     "beam without joints": (_set("beams", 0, "joints", value=None), "beam B1"),
     "step out of order": (_set("steps", 0, "step", value=7), "steps[0]"),
     "summary as text": (_set("summary", value="abc"), "summary"),
+    "clash of an unknown beam": (
+        _set(
+            "clashes",
+            value=[{"beams": ["B1", "X9"], "distance_mm": 0, "at_mm": [0, 0, 0]}],
+        ),
+        "clashes[0]: beams",
+    ),
+    "clash without a place": (
+        _set("clashes", value=[{"beams": ["B1", "B2"], "distance_mm": 1.0}]),
+        "clashes[0]: at_mm",
+    ),
     "twice the same id": (
         lambda doc: doc["parts"].append(copy.deepcopy(doc["parts"][0])),
         "twice",

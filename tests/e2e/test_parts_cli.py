@@ -190,3 +190,74 @@ def test_keep_grain_lays_every_part_along_the_sheet(job, capsys):
     angles = [p["placement"]["angle_deg"] for p in doc["parts"]]
     assert any(abs((a + 90.0) % 180.0 - 90.0) > 1e-6 for a in angles)
     capsys.readouterr()
+
+
+def _trimmed_samples(doc, step_mm=1.0):
+    """Points on every beam part's trimmed mid-quad in 3D, by beam id (dense grid)."""
+    out = {}
+    for p in doc["parts"]:
+        if p["kind"] != "beam":
+            continue
+        outline = np.asarray(p["outline_mm"], float)
+        lo, hi = outline.min(axis=0), outline.max(axis=0)
+        xs = np.arange(lo[0], hi[0] + step_mm, step_mm)
+        ys = np.arange(lo[1], hi[1] + step_mm, step_mm)
+        grid = np.array([(x, y) for x in xs for y in ys])
+        poly = Polygon(outline).buffer(1e-9)
+        flat = np.array([g for g in grid if poly.contains(Point(g))] + list(outline))
+        h = np.column_stack([flat, np.zeros(len(flat)), np.ones(len(flat))])
+        out[p["id"]] = (h @ np.asarray(p["to_3d"], float).T)[:, :3]
+    return out
+
+
+def _joints_of(doc):
+    return {b["id"]: set(b["joints"]) for b in doc["beams"]}
+
+
+def test_beams_that_pass_through_each_other_are_named(tmp_path, capsys):
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    # a capsule 60 mm across under 40 mm beams: the beams of opposite sides cross
+    mesh = tmp_path / "capsule.stl"
+    trimesh.creation.capsule(height=240, radius=30, count=[24, 24]).export(mesh)
+    out = tmp_path / "job"
+    argv = ["design", str(mesh), "--sites", "24", "--size", "500", "-o", str(out)]
+    assert main([*argv, "--no-picture"]) == 0
+    assert main(["parts", str(out), "--no-picture"]) == 0
+    printed = capsys.readouterr().out
+    doc = json.loads((out / "parts.json").read_text())
+    clashes = doc["clashes"]
+    assert clashes
+    assert doc["summary"]["clashes"] == len(clashes)
+    assert f"warning: {len(clashes)} pairs of beams pass through each other" in printed
+    samples, joints = _trimmed_samples(doc), _joints_of(doc)
+    thickness = doc["material"]["thickness_mm"]
+    for c in clashes[:12]:
+        a, b = c["beams"]
+        assert not joints[a] & joints[b]  # beams at one joint meet by design
+        sampled = cKDTree(samples[b]).query(samples[a])[0].min()
+        assert c["distance_mm"] <= sampled + 1e-6
+        assert sampled < thickness + 1.5  # the sample's 1 mm grid, diagonally
+
+
+def test_a_model_thick_enough_has_no_clashes(tmp_path):
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    mesh = tmp_path / "ball.stl"
+    trimesh.creation.icosphere(subdivisions=3).export(mesh)
+    out = tmp_path / "job"
+    argv = ["design", str(mesh), "--sites", "30", "--size", "400", "-o", str(out)]
+    assert main([*argv, "--no-picture"]) == 0
+    assert main(["parts", str(out), "--no-picture"]) == 0
+    doc = json.loads((out / "parts.json").read_text())
+    assert doc["clashes"] == []
+    assert doc["summary"]["clashes"] == 0
+    samples, joints = _trimmed_samples(doc, step_mm=2.0), _joints_of(doc)
+    trees = {k: cKDTree(v) for k, v in samples.items()}
+    for a in samples:
+        for b in samples:
+            if a < b and not joints[a] & joints[b]:
+                gap = trees[b].query(samples[a], distance_upper_bound=6.0)[0].min()
+                assert gap >= 6.0 - 1e-6, (a, b, gap)

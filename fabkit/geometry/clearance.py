@@ -1,0 +1,232 @@
+"""Beams that pass through each other: the clearance between beams that share no joint.
+
+Beams meet only at their joints: two beams with a joint in common cross there by
+design (the joint cylinders trim them back). Any other pair must keep apart by at
+least the material's thickness, or their slabs overlap and the structure cannot be
+put together. Where the model is thinner than about twice the beam height (a leg, a
+thin handle, a narrow waist), the beams of opposite sides, each offset inwards by
+its height, reach through one another; no tessellation of that model at that size
+avoids it.
+
+Distances are between the beams' mid-quads (v_i^-, v_i^+, v_j^+, v_j^-), each split
+into two triangles: 0 where they intersect, else the least of the vertex-to-triangle
+and edge-to-edge distances, which is the exact distance of two disjoint triangles.
+Candidate pairs come from a k-d tree on the quads' centres, so the check is about
+linear in the number of beams.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Clash", "beam_clashes", "triangle_distances"]
+
+_TRIANGLES = np.array([[0, 1, 2], [0, 2, 3]])
+"""A quad's two triangles, by corner."""
+
+
+@dataclass(frozen=True)
+class Clash:
+    """Two beams (edge indices) closer than the clearance; ``at`` is midway, mm."""
+
+    beams: tuple[int, int]
+    distance_mm: float
+    at_mm: tuple[float, float, float]
+
+
+def beam_clashes(
+    quads: np.ndarray, edges: np.ndarray, clearance_mm: float
+) -> list[Clash]:
+    """Pairs of beams that share no joint and come closer than ``clearance_mm``.
+
+    Parameters
+    ----------
+    quads : (E, 4, 3) float
+        Beam mid-quads, mm.
+    edges : (E, 2) int
+        The joints (vertices) at each beam's ends.
+    clearance_mm : float
+        The least distance allowed between beams that share no joint: the material
+        thickness (two slabs, each half of it on either side of its quad).
+
+    Returns
+    -------
+    list of Clash
+        Closest first.
+
+    Examples
+    --------
+    Two beams 4 mm apart, one above the other, and a third far away:
+
+    >>> q = np.array([[0, 0, 0], [10, 0, 0], [10, 0, 5], [0, 0, 5]], float)
+    >>> quads = np.stack([q, q + [0, 4, 0], q + [0, 50, 0]])
+    >>> clash, = beam_clashes(quads, np.array([[0, 1], [2, 3], [4, 5]]), 6.0)
+    >>> clash.beams, round(clash.distance_mm, 6)
+    ((0, 1), 4.0)
+    """
+    from scipy.spatial import cKDTree
+
+    quads = np.asarray(quads, float)
+    edges = np.asarray(edges)
+    if len(quads) < 2:
+        return []
+    centre = quads.mean(axis=1)
+    reach = np.linalg.norm(quads - centre[:, None], axis=2).max(axis=1)
+    tree = cKDTree(centre)
+    pairs = tree.query_pairs(
+        2.0 * float(reach.max()) + clearance_mm, output_type="ndarray"
+    )
+    if not len(pairs):
+        return []
+    a, b = pairs[:, 0], pairs[:, 1]
+    near = (
+        np.linalg.norm(centre[a] - centre[b], axis=1)
+        <= reach[a] + reach[b] + clearance_mm
+    )
+    shared = (edges[a][:, :, None] == edges[b][:, None, :]).any(axis=(1, 2))
+    keep = near & ~shared
+    a, b = a[keep], b[keep]
+    if not len(a):
+        return []
+    # every pair of triangles of the two quads: 4 per pair of beams
+    ta = quads[a][:, _TRIANGLES]  # (P, 2, 3, 3)
+    tb = quads[b][:, _TRIANGLES]
+    tri_a = np.repeat(ta, 2, axis=1).reshape(-1, 3, 3)
+    tri_b = np.tile(tb, (1, 2, 1, 1)).reshape(-1, 3, 3)
+    dist, pa, pb = triangle_distances(tri_a, tri_b)
+    dist = dist.reshape(-1, 4)
+    best = dist.argmin(axis=1)
+    rows = np.arange(len(a)) * 4 + best
+    found = dist[np.arange(len(a)), best] < clearance_mm
+    out = [
+        Clash(
+            (int(a[k]), int(b[k])),
+            float(dist[k, best[k]]),
+            tuple(float(v) for v in 0.5 * (pa[rows[k]] + pb[rows[k]])),
+        )
+        for k in np.flatnonzero(found)
+    ]
+    return sorted(out, key=lambda c: (c.distance_mm, c.beams))
+
+
+def triangle_distances(
+    t1: np.ndarray, t2: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Distance between triangles ``t1[k]`` and ``t2[k]``, with a closest point on each.
+
+    ``t1``, ``t2``: (n, 3, 3). Intersecting triangles are 0 apart (the points are
+    where an edge of one passes through the other). Degenerate triangles are
+    measured by their edges.
+    """
+    n = len(t1)
+    best = np.full(n, np.inf)
+    p1 = np.zeros((n, 3))
+    p2 = np.zeros((n, 3))
+
+    def take(d, q1, q2):
+        better = d < best
+        best[better] = d[better]
+        p1[better] = q1[better]
+        p2[better] = q2[better]
+
+    for i in range(3):
+        s0, s1 = t1[:, i], t1[:, (i + 1) % 3]
+        for j in range(3):
+            d, q1, q2 = _segment_distances(s0, s1, t2[:, j], t2[:, (j + 1) % 3])
+            take(d, q1, q2)
+    for i in range(3):
+        d, q = _point_triangle(t1[:, i], t2)
+        take(d, t1[:, i], q)
+        d, q = _point_triangle(t2[:, i], t1)
+        take(d, q, t2[:, i])
+    for first, second in ((t1, t2), (t2, t1)):
+        for i in range(3):
+            hit, point = _segment_through(first[:, i], first[:, (i + 1) % 3], second)
+            if hit.any():
+                take(np.where(hit, 0.0, np.inf), point, point)
+    return best, p1, p2
+
+
+def _segment_distances(p0, p1, q0, q1):
+    """Closest points of segments p0-p1 and q0-q1 (rows), and their distance.
+
+    The usual clamped solution of the two-parameter least-squares problem, with a
+    segment of no length treated as a point.
+    """
+    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    a = np.einsum("ij,ij->i", d1, d1)
+    e = np.einsum("ij,ij->i", d2, d2)
+    f = np.einsum("ij,ij->i", d2, r)
+    c = np.einsum("ij,ij->i", d1, r)
+    b = np.einsum("ij,ij->i", d1, d2)
+    tiny = 1e-24
+    point_1, point_2 = a <= tiny, e <= tiny
+    a_safe = np.where(point_1, 1.0, a)
+    e_safe = np.where(point_2, 1.0, e)
+    denom = a * e - b * b
+    general = np.clip(
+        (b * f - c * e) / np.where(denom > tiny * a_safe * e_safe, denom, 1.0), 0.0, 1.0
+    )
+    general = np.where(denom > tiny * a_safe * e_safe, general, 0.0)  # parallel
+    t_general = (b * general + f) / e_safe
+    low, high = t_general < 0.0, t_general > 1.0
+    s = np.where(low, np.clip(-c / a_safe, 0.0, 1.0), general)
+    s = np.where(high, np.clip((b - c) / a_safe, 0.0, 1.0), s)
+    t = np.clip(t_general, 0.0, 1.0)
+    # one or both segments are points
+    s = np.where(point_2, np.clip(-c / a_safe, 0.0, 1.0), s)
+    t = np.where(point_2, 0.0, t)
+    s = np.where(point_1, 0.0, s)
+    t = np.where(point_1, np.clip(f / e_safe, 0.0, 1.0), t)
+    t = np.where(point_1 & point_2, 0.0, t)
+    c1 = p0 + s[:, None] * d1
+    c2 = q0 + t[:, None] * d2
+    return np.linalg.norm(c1 - c2, axis=1), c1, c2
+
+
+def _point_triangle(p, tri):
+    """Distance from points ``p`` to triangles ``tri`` (rows), and the closest points."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    normal = np.cross(b - a, c - a)
+    size = np.linalg.norm(normal, axis=1)
+    ok = size > 1e-12 * np.maximum(np.einsum("ij,ij->i", b - a, b - a), 1e-300)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        unit = normal / np.where(ok, size, 1.0)[:, None]
+    height = np.einsum("ij,ij->i", p - a, unit)
+    foot = p - height[:, None] * unit
+    inside = ok & _inside(foot, a, b, c, unit)
+    dist = np.where(inside, np.abs(height), np.inf)
+    closest = np.where(inside[:, None], foot, 0.0)
+    for u, v in ((a, b), (b, c), (c, a)):  # outside: the nearest edge
+        d, q, _ = _segment_distances(u, v, p, p)
+        better = d < dist
+        dist = np.where(better, d, dist)
+        closest = np.where(better[:, None], q, closest)
+    return dist, closest
+
+
+def _inside(point, a, b, c, unit):
+    """Whether ``point`` (in the triangle's plane) lies in triangle a, b, c."""
+    signs = [
+        np.einsum("ij,ij->i", np.cross(v - u, point - u), unit)
+        for u, v in ((a, b), (b, c), (c, a))
+    ]
+    return (signs[0] >= 0) & (signs[1] >= 0) & (signs[2] >= 0)
+
+
+def _segment_through(p0, p1, tri):
+    """Whether segment p0-p1 passes through triangle ``tri`` (rows), and where."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    normal = np.cross(b - a, c - a)
+    size = np.linalg.norm(normal, axis=1)
+    ok = size > 0
+    unit = normal / np.where(ok, size, 1.0)[:, None]
+    h0 = np.einsum("ij,ij->i", p0 - a, unit)
+    h1 = np.einsum("ij,ij->i", p1 - a, unit)
+    crosses = ok & (h0 * h1 < 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(crosses, h0 / (h0 - h1), 0.0)
+    point = p0 + t[:, None] * (p1 - p0)
+    return crosses & _inside(point, a, b, c, unit), point
