@@ -10,8 +10,11 @@ it returns.
 
 from __future__ import annotations
 
+import codecs
+import io
 import logging
 import re
+import struct
 from importlib import resources
 from pathlib import Path
 
@@ -72,22 +75,63 @@ def _rotation_to_z(up: np.ndarray) -> np.ndarray:
     return np.array([r1, r2, r3])
 
 
+def _content_type(data: bytes) -> str | None:
+    """The mesh format the bytes hold (".stl", ".obj", ".ply", ".off"), if clear."""
+    if len(data) >= 84:
+        (count,) = struct.unpack_from("<I", data, 80)
+        if 84 + 50 * count == len(data):
+            return ".stl"  # binary STL: an 80-byte header, a count, 50 bytes a facet
+    head = data[:4096].lstrip()
+    if head.startswith(b"ply"):
+        return ".ply"
+    if head[:4] in (b"OFF\n", b"OFF\r", b"OFF ") or head.startswith((b"COFF", b"NOFF")):
+        return ".off"
+    if head.startswith(b"solid") and b"facet" in data[:65536]:
+        return ".stl"
+    if re.search(rb"(?m)^v[ \t]", head) and re.search(rb"(?m)^f[ \t]", data):
+        return ".obj"
+    return None
+
+
 def _read(path: Path) -> tuple[np.ndarray, np.ndarray]:
     import trimesh  # heavy import kept out of module level
 
-    obj = path.suffix.lower() == ".obj"
-    if obj and _obj_has_unusual_indices(path):
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise InvalidInputError(
+            f"{path.name}: cannot read the file ({err.strerror}); check its permissions"
+        ) from None
+    if data.startswith(codecs.BOM_UTF8):  # Windows tools mark UTF-8 text with it
+        data = data[len(codecs.BOM_UTF8) :]
+    kind = path.suffix.lower()
+    found = _content_type(data)
+    if found is not None and found != kind:
+        log.info(
+            "%s: the contents are %s, not %s; read as %s",
+            path.name,
+            found[1:].upper(),
+            kind[1:].upper(),
+            found[1:].upper(),
+        )
+        kind = found
+    obj = kind == ".obj"
+    if obj:
+        data = data.replace(b"\t", b" ")  # OBJ allows tabs between fields
+    if obj and _UNUSUAL_OBJ_INDEX.search(data) is not None:
         # trimesh reads index 0 as the first vertex and counts negative indices from
         # the end of the file, so it would load a different surface without a word
-        where = _obj_face_problem(path)
+        where = _obj_face_problem(data)
         if where is not None:
             raise InvalidInputError(
                 f"{path.name}: {where}; export it again as STL, OBJ, PLY or OFF"
             )
     try:
-        loaded = trimesh.load(str(path), force="mesh", process=False)
+        loaded = trimesh.load(
+            io.BytesIO(data), file_type=kind[1:], force="mesh", process=False
+        )
     except Exception as err:  # trimesh raises many kinds; all mean "cannot read"
-        where = _obj_face_problem(path) if obj else None
+        where = _obj_face_problem(data) if obj else None
         reason = where or " ".join(str(err).split()) or type(err).__name__
         raise InvalidInputError(
             f"{path.name}: cannot read the file ({reason}); "
@@ -118,26 +162,16 @@ def _read(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 _UNUSUAL_OBJ_INDEX = re.compile(rb"(?m)^f[^\n]*?[ \t](?:-|0+(?:[/ \t\r]|$))")
+"""An OBJ face index 0 or a negative one (a quick scan before the full one)."""
 
 
-def _obj_has_unusual_indices(path: Path) -> bool:
-    """Whether an OBJ file has a face index 0 or a negative one (a quick scan)."""
-    try:
-        return _UNUSUAL_OBJ_INDEX.search(path.read_bytes()) is not None
-    except OSError:
-        return False
-
-
-def _obj_face_problem(path: Path) -> str | None:
+def _obj_face_problem(data: bytes) -> str | None:
     """The first OBJ face line that names a vertex the file does not have, if any.
 
     OBJ counts vertices from 1 over the whole file; a negative index counts back from
     the last vertex read so far. trimesh reports a bad index without its line.
     """
-    try:
-        lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
-    except OSError:
-        return None
+    lines = data.decode("utf-8", errors="replace").splitlines()
     total = sum(1 for line in lines if line.startswith("v ") or line.startswith("v\t"))
     seen = 0
     for number, line in enumerate(lines, 1):
@@ -160,6 +194,62 @@ def _obj_face_problem(path: Path) -> str | None:
     return None
 
 
+MAX_CAPS_MENDED = 1000
+"""At most this many flat triangles (caps) are mended; more are only dropped."""
+
+
+def _mend_caps(vertices: np.ndarray, faces: np.ndarray, caps: np.ndarray) -> np.ndarray:
+    """Split the neighbour of each cap at the cap's middle vertex; returns new faces.
+
+    A cap is a triangle of no area with three distinct corners, one of them on the
+    edge between the other two: what mesh repair leaves where an edge was split on
+    one side only. Dropping it alone would open a slit (a T-junction); splitting the
+    triangle across its long edge at the middle corner closes the surface again.
+    The caps themselves are left in place (same indices) for the caller to drop.
+    """
+    faces = faces.copy()
+    flat = set(caps.tolist())
+    extra: list[list[int]] = []
+    owner: dict[tuple[int, int], int] = {}  # directed edge -> face (index in all)
+
+    def rows():
+        return np.vstack([faces, np.array(extra, np.int64).reshape(-1, 3)])
+
+    for k, f in enumerate(faces.tolist()):
+        for u, v in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0])):
+            owner[(u, v)] = k
+    for cap in caps.tolist():
+        a, b, c = faces[cap].tolist()
+        sides = ((a, b, c), (b, c, a), (c, a, b))  # edge (u, v) and the corner across
+        lengths = [np.linalg.norm(vertices[v] - vertices[u]) for u, v, _ in sides]
+        u, v, m = sides[int(np.argmax(lengths))]
+        other = owner.get((v, u))
+        if other is None or other == cap:
+            continue
+        if owner.get((m, v)) in (None, cap) or owner.get((u, m)) in (None, cap):
+            continue  # no split edge on the other side: a stray face, only dropped
+        current = faces[other] if other < len(faces) else extra[other - len(faces)]
+        w = next((int(x) for x in current if x not in (u, v, m)), None)
+        if w is None or other in flat:
+            continue  # the neighbour is degenerate too: nothing to split
+        # (v, u, w) in its own cyclic order becomes (v, m, w) and (m, u, w)
+        first, second = [v, m, w], [m, u, w]
+        if other < len(faces):
+            faces[other] = first
+        else:
+            extra[other - len(faces)] = first
+        extra.append(second)
+        new = len(faces) + len(extra) - 1
+        for p, q in ((v, m), (m, w), (w, v)):
+            owner[(p, q)] = other
+        for p, q in ((m, u), (u, w), (w, m)):
+            owner[(p, q)] = new
+        for p, q in ((a, b), (b, c), (c, a)):
+            if owner.get((p, q)) == cap:
+                del owner[(p, q)]
+    return rows()
+
+
 def _weld(
     vertices: np.ndarray, faces: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, int, int]:
@@ -179,6 +269,21 @@ def _weld(
     c = vertices[faces]
     area = 0.5 * np.linalg.norm(np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]), axis=1)
     zero = repeated | (area <= 1e-12 * max(float(area.mean()), 1e-300))
+    caps = np.flatnonzero(zero & ~repeated)
+    if 0 < len(caps) <= MAX_CAPS_MENDED and len(caps) < len(faces):
+        faces = _mend_caps(vertices, faces, caps)
+        c = vertices[faces]
+        cross = np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0])
+        flat = 0.5 * np.linalg.norm(cross, axis=1) <= 1e-12 * max(
+            float(area.mean()), 1e-300
+        )
+        zero = np.zeros(len(faces), bool)
+        zero[caps] = True
+        zero |= flat | (
+            (faces[:, 0] == faces[:, 1])
+            | (faces[:, 1] == faces[:, 2])
+            | (faces[:, 2] == faces[:, 0])
+        )
     faces = faces[~zero]
     used = np.unique(faces)
     remap = np.full(len(vertices), -1, np.int64)
@@ -244,13 +349,21 @@ def load_surface(
             "check the path and the working directory"
         )
     vertices, faces = _read(path)
+    n_read = len(faces)
     vertices, faces, welded, dropped = _weld(vertices, faces)
     if welded or dropped:
         log.info(
-            "%s: welded %d duplicate vertices, dropped %d zero-area faces",
+            "%s: welded %d duplicate vertices, dropped %d zero-area faces (a flat "
+            "one between two corners of a split edge closes the split instead)",
             path.name,
             welded,
             dropped,
+        )
+    if len(faces) < 4 <= n_read:
+        raise InvalidInputError(
+            f"{path.name}: {n_read} faces, but {len(faces)} keep an area once vertices "
+            f"closer than 1e-9 of the model's size are merged: the surface is "
+            "degenerate (collapsed to a point, a line or a plane); export it again"
         )
     check_closed_manifold(vertices, faces, path.name)
 

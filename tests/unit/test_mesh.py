@@ -7,6 +7,7 @@ about two seconds.
 
 from __future__ import annotations
 
+import codecs
 from pathlib import Path
 
 import numpy as np
@@ -891,3 +892,75 @@ def test_face_adjacency_needs_a_closed_surface() -> None:
     surface = Surface(vertices=CUBE_V, faces=CUBE_F[2:], name="open_cube")
     with pytest.raises(TopologyError, match=r"^open_cube: 4 half-edges have no twin"):
         _ = surface.face_adjacency
+
+
+def _obj_text(vertices, faces) -> str:
+    return "".join(
+        f"v {float(x)!r} {float(y)!r} {float(z)!r}\n" for x, y, z in vertices
+    ) + "".join("f " + " ".join(str(i + 1) for i in f) + "\n" for f in faces)
+
+
+@pytest.mark.parametrize(
+    ("name", "make"),
+    [
+        ("tabs.obj", lambda t: t.replace(" ", "\t").encode()),
+        ("bom.obj", lambda t: codecs.BOM_UTF8 + t.encode()),
+        (
+            "crlf-bom-tabs.obj",
+            lambda t: (
+                codecs.BOM_UTF8 + t.replace(" ", "\t").replace("\n", "\r\n").encode()
+            ),
+        ),
+    ],
+)
+def test_obj_with_tabs_or_a_byte_order_mark_reads_the_same(tmp_path, name, make):
+    path = tmp_path / name
+    path.write_bytes(make(_obj_text(SPHERE_V, SPHERE_F)))
+    reference = load_surface(_write(tmp_path / "plain.obj", SPHERE_V, SPHERE_F))
+    got = load_surface(path)
+    assert _face_keys(got) == _face_keys(reference)
+
+
+@pytest.mark.parametrize(
+    ("written", "named"),
+    [(".stl", ".obj"), (".obj", ".stl"), (".ply", ".off"), (".off", ".stl")],
+)
+def test_a_file_is_read_by_its_contents_when_its_suffix_is_wrong(
+    tmp_path, written, named, caplog
+):
+    real = _write(tmp_path / f"real{written}", SPHERE_V, SPHERE_F)
+    wrong = tmp_path / f"model{named}"
+    wrong.write_bytes(real.read_bytes())
+    with caplog.at_level("INFO", logger="fabkit.geometry.mesh"):
+        got = load_surface(wrong)
+    assert _face_keys(got) == _face_keys(load_surface(real))
+    assert (
+        f"the contents are {written[1:].upper()}, not {named[1:].upper()}"
+        in caplog.text
+    )
+
+
+def test_a_flat_triangle_in_a_split_edge_is_mended_not_opened(tmp_path):
+    # an edge split on one side only and the slit filled with a flat triangle, as
+    # mesh repair tools leave it: dropping that triangle alone would open the surface
+    vertices = np.asarray(SPHERE_V, float)
+    faces = [list(f) for f in np.asarray(SPHERE_F)]
+    a, b, c = faces[0]
+    m = len(vertices)
+    vertices = np.vstack([vertices, 0.5 * (vertices[a] + vertices[b])])
+    faces[0] = [a, m, c]
+    faces += [[m, b, c], [b, m, a]]  # the second half, and the flat cap
+    path = _write(tmp_path / "split.obj", vertices, faces)
+    got = load_surface(path)
+    assert len(got.faces) == len(SPHERE_F) + 2  # both neighbours of the edge split
+    reference = load_surface(_write(tmp_path / "plain.obj", SPHERE_V, SPHERE_F))
+    assert got.area == pytest.approx(reference.area, rel=1e-9)
+
+
+def test_a_surface_that_collapses_on_welding_says_so(tmp_path):
+    vertices = np.asarray(SPHERE_V, float).copy()
+    vertices[:, 1:] = 0.0  # every corner on one line: no face keeps an area
+    path = _write(tmp_path / "flat.obj", vertices, SPHERE_F)
+    with pytest.raises(InvalidInputError) as err:
+        load_surface(path)
+    _assert_one_line(err, "flat.obj", f"{N_FACES} faces, but", "degenerate")
