@@ -198,6 +198,16 @@ def _cmd_tessellate(args: argparse.Namespace) -> int:
         f"{r.triangles} triangles; {r.repairs} repairs, {r.split_corners} corners split, "
         f"attempt {r.attempts}"
     )
+    if r.surface_gap is not None:
+        from fabkit.pipeline import GAP_WARNING, gap_warning
+
+        gap = r.surface_gap
+        print(
+            f"  surface to polygon mesh: 99 % within {gap['p99']:.1f} mm "
+            f"({100 * gap['share']:.1f} % of the size), max {gap['max']:.1f} mm"
+        )
+        if gap["share"] > GAP_WARNING:
+            print(f"  warning: {gap_warning(gap)}")
     print(f"  time: {timing}")
     print("  wrote " + ", ".join(str(f) for f in r.files))
     return EXIT_OK

@@ -422,6 +422,9 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
                 f"{len(ids)} beams do not meet the {name} constraint "
                 "(beams-report.json lists them)"
             )
+    gap = design.get("polymesh", {}).get("surface_gap_mm")
+    if isinstance(gap, dict) and gap.get("share", 0) > pipeline.GAP_WARNING:
+        warnings.append(pipeline.gap_warning(gap))
     if parts_doc.get("clashes"):
         warnings.append(
             pipeline.clash_warning(

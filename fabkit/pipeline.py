@@ -51,6 +51,8 @@ class TessellateReport:
     triangles: int
     seconds: dict[str, float]
     files: tuple[Path, ...]
+    surface_gap: dict | None = None
+    """:func:`surface_gap_stats`: how far the surface is from the polygon mesh."""
 
 
 def tessellate(
@@ -130,6 +132,7 @@ def tessellate(
 
     area, cell_sites = base.dual.cell_areas, base.dual.sites
     lo, hi = surface.bounds
+    gap = surface_gap_stats(surface, poly)
     design = {
         "generator": f"fabkit {__version__}",
         "units": "mm",
@@ -177,6 +180,7 @@ def tessellate(
                 "closed": True,
                 "euler_characteristic": poly.euler_characteristic,
             },
+            "surface_gap_mm": gap,
         },
     }
     write_design(design_path, design, extend=False)
@@ -201,7 +205,46 @@ def tessellate(
         triangles=len(tess.surface.faces),
         seconds=seconds,
         files=tuple(files),
+        surface_gap=gap,
     )
+
+
+#: A polygon mesh farther than this share of the model's size from 1 % of the surface
+#: does not follow the model (a handful of cells on a flat plate can give a small
+#: tetrahedron in its middle: 70 %); the tessellation warns. Measured at k = 100,
+#: 500 mm: bunny 8.5 %, armadillo 7.6 %, Spot 5.3 %, hand 3.3 % (thin ears and
+#: fingers make the max alone 11-15 %).
+GAP_WARNING = 0.2
+
+
+def gap_warning(gap: dict) -> str:
+    """One line for a polygon mesh that does not follow its model."""
+    return (
+        f"1 % of the surface is more than {gap['p99']:.0f} mm "
+        f"({100 * gap['share']:.0f} % of the size) from the polygon mesh: it does not "
+        "follow the model; use more --sites"
+    )
+
+
+def surface_gap_stats(surface, poly) -> dict:
+    """How far the input surface is from the polygon mesh: max, 99th percentile, mm.
+
+    Measured from the surface's vertices (at most 20,000, evenly picked) to the
+    mesh's faces; ``share`` is the 99th percentile over the model's longest side
+    (the max alone is a thin ear or finger the cells cut across).
+    """
+    from fabkit.geometry.clearance import surface_gap
+
+    points = np.asarray(surface.vertices, float)
+    if len(points) > 20_000:
+        points = points[np.linspace(0, len(points) - 1, 20_000).astype(np.int64)]
+    gap = surface_gap(points, poly.vertices, poly.faces)
+    size = float(np.ptp(np.asarray(surface.vertices), axis=0).max()) or 1.0
+    return {
+        "max": round(float(gap.max()), 3),
+        "p99": round(float(np.percentile(gap, 99)), 3),
+        "share": round(float(np.percentile(gap, 99)) / size, 4),
+    }
 
 
 @dataclass(frozen=True, kw_only=True)

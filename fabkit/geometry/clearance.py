@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Clash", "beam_clashes", "triangle_distances"]
+__all__ = ["Clash", "beam_clashes", "surface_gap", "triangle_distances"]
 
 _TRIANGLES = np.array([[0, 1, 2], [0, 2, 3]])
 """A quad's two triangles, by corner."""
@@ -109,6 +109,35 @@ def beam_clashes(
         for k in np.flatnonzero(found)
     ]
     return sorted(out, key=lambda c: (c.distance_mm, c.beams))
+
+
+def surface_gap(
+    points: np.ndarray, vertices: np.ndarray, faces, *, candidates: int = 8
+) -> np.ndarray:
+    """Distance from each point to a polygon mesh (its faces fanned into triangles).
+
+    Each point is measured against the ``candidates`` triangles whose centres are
+    nearest to it, so the result never underestimates the distance and is exact
+    wherever one of those triangles is the closest, which for a mesh that follows
+    the surface is everywhere (mm, like the input).
+
+    >>> square = np.array([[0, 0, 0], [10, 0, 0], [10, 10, 0], [0, 10, 0]], float)
+    >>> surface_gap(np.array([[5.0, 5, 3], [20, 5, 0]]), square, [[0, 1, 2, 3]]).tolist()
+    [3.0, 10.0]
+    """
+    from scipy.spatial import cKDTree
+
+    vertices = np.asarray(vertices, float)
+    tris = np.array(
+        [(f[0], f[k], f[k + 1]) for f in faces for k in range(1, len(f) - 1)], np.int64
+    )
+    triangles = vertices[tris]
+    k = min(candidates, len(triangles))
+    _, nearest = cKDTree(triangles.mean(axis=1)).query(points, k=k)
+    nearest = np.asarray(nearest).reshape(len(points), k)
+    repeated = np.repeat(np.asarray(points, float), k, axis=0)
+    dist, _ = _point_triangle(repeated, triangles[nearest.reshape(-1)])
+    return dist.reshape(len(points), k).min(axis=1)
 
 
 def triangle_distances(

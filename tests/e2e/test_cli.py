@@ -229,3 +229,30 @@ def test_a_mesh_with_a_non_ascii_name_tessellates(tmp_path, meshes_dir, capsys):
     text = (out / "polymesh.obj").read_text(encoding="utf-8")
     assert "modèle ü.obj" in text
     assert sum(line.startswith("f ") for line in text.splitlines()) == 12
+
+
+def test_a_polygon_mesh_that_misses_the_model_is_named(tmp_path, capsys):
+    import json
+
+    import trimesh
+
+    # four cells on a flat plate: the dual is a small tetrahedron in its middle
+    plate = tmp_path / "plate.stl"
+    trimesh.creation.box(extents=(100, 100, 5)).export(plate)
+    out = tmp_path / "job"
+    assert (
+        main(["tessellate", str(plate), "--sites", "4", "--no-picture", "-o", str(out)])
+        == 0
+    )
+    printed = capsys.readouterr().out
+    gap = json.loads((out / "design.json").read_text())["polymesh"]["surface_gap_mm"]
+    assert gap["share"] > 0.5  # measured: 0.70
+    assert "does not follow the model; use more --sites" in printed
+    # the bundled Spot at 100 cells follows it: no warning
+    out = tmp_path / "spot"
+    assert main(["tessellate", "--no-picture", "-o", str(out)]) == 0
+    printed = capsys.readouterr().out
+    gap = json.loads((out / "design.json").read_text())["polymesh"]["surface_gap_mm"]
+    assert gap["share"] < 0.1
+    assert gap["p99"] <= gap["max"]
+    assert "does not follow" not in printed
