@@ -73,6 +73,15 @@ def _number(text: str) -> float:
     return value
 
 
+def _isotropy(text: str) -> float:
+    value = _number(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(
+            f"{value:g} must be in [0, 1] (0 the paper's metric, 1 ordinary CVT)"
+        )
+    return value
+
+
 def _sites(text: str) -> int:
     value = _whole(text)
     if value < 4:
@@ -135,7 +144,7 @@ def _tessellate_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--isotropy",
-        type=_number,
+        type=_isotropy,
         default=None,
         metavar="W",
         help="0 = the paper's anisotropic metric, 1 = ordinary CVT (default 0.1)",

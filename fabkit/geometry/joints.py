@@ -201,13 +201,23 @@ def structure(
     if len(gone):
         e = int(gone[0])
         v = int(i[e]) if radius[i[e]] >= radius[j[e]] else int(j[e])
+
+        def shown(r: float) -> str:  # two beams in line need a cylinder without end
+            return f"{r:.3g}" if r < 1e4 else "unbounded"
+
+        in_line = (
+            f"two beams at {jn[v]} lie in line (seen along its normal edge they make "
+            f"{smallest[v]:.1f} degrees)"
+            if max(radius[i[e]], radius[j[e]]) >= 1e4
+            else f"seen along its normal edge, two beams at {jn[v]} make "
+            f"{smallest[v]:.1f} degrees"
+        )
         raise DesignError(
             f"{bn[e]} ({jn[int(i[e])]}-{jn[int(j[e])]}): the joint cylinders at its "
-            f"ends (r = {radius[i[e]]:.3g} and {radius[j[e]]:.3g} mm) leave nothing of "
-            f"it ({len(gone)} beams in all); seen along its normal edge, two beams at "
-            f"{jn[v]} make {smallest[v]:.1f} degrees - run fabkit beams with a larger "
-            "--min-joint-angle or --min-length, or use fewer --sites or a thinner "
-            "material"
+            f"ends (r = {shown(radius[i[e]])} and {shown(radius[j[e]])} mm) leave "
+            f"nothing of it ({len(gone)} beams in all); {in_line} - run fabkit beams "
+            "with a larger --min-joint-angle or --min-length, or use fewer --sites or "
+            "a thinner material"
         )
     return Structure(
         edges=edges,

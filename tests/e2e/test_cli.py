@@ -128,7 +128,6 @@ def test_other_formats_and_options(tmp_path, capsys):
             "bunny_open.obj: 223 boundary edges in 5 holes; the surface must be "
             "closed - fill the holes first",
         ),
-        (["--isotropy", "2"], "--isotropy 2.0: must be in [0, 1]"),
         (["{folder}"], "model.obj: is a folder"),
     ],
 )
@@ -167,6 +166,10 @@ def test_user_errors_are_one_line_and_write_nothing(
         (["tessellate", "--seed", "-1", "-o", "x"], "expected a seed 0 .. 4294967295"),
         (["tessellate", "--size", "inf", "-o", "x"], "--size: 'inf': expected"),
         (["tessellate", "--isotropy", "nan", "-o", "x"], "expected a finite number"),
+        (
+            ["tessellate", "--isotropy", "2", "-o", "x"],
+            "--isotropy: 2 must be in [0, 1]",
+        ),
         (
             ["beams", "x", "--height", "inf"],
             "--height: 'inf': expected a finite number > 0",
