@@ -24,7 +24,8 @@ board answers on its USB serial port, so any sender (pyserial, ``fabkit stream
   a change of work coordinate system, coolant or spindle state, M0/M2/M30, ``$n=``
   writes) wait for the planner to empty first; G4 is acked after its dwell. M0 then
   holds (``Hold:0``) and is acked only after cycle start (``~``), as GRBL's program
-  pause does (not in check mode).
+  pause does (not in check mode). The probe input never triggers: G38.2 and G38.4
+  end in ALARM:5 (probe fail), G38.3 and G38.5 end quietly.
 - States Idle, Run, Hold:1 / Hold:0, Alarm, Check; soft limits (ALARM:2 for a target
   outside the travel $130-$132), ``$$ $# $G $I $N $C $X $H $n=value``. After ALARM:1
   or ALARM:2 (a critical event) it says ``[MSG:Reset to continue]`` and answers only
@@ -108,6 +109,7 @@ REPORT_WCO_EVERY = 10
 
 ALARM_SOFT_LIMIT = 2
 ALARM_RESET_IN_MOTION = 3
+ALARM_PROBE_FAIL = 5
 ERROR_BAD_SYSTEM_COMMAND = 3
 ERROR_NOT_IDLE = 8
 # settings GRBL keeps as integers (the rest are reported with three decimals)
@@ -182,6 +184,8 @@ class _Job:
     sync_after: bool = False
     pause: bool = False
     """M0: once the planner is empty, hold until cycle start, then ack."""
+    probe_must_touch: bool = False
+    """G38.2 / G38.4: the virtual probe never touches, so its end is ALARM:5."""
     paused: bool = False
     queued: int = 0
     done: int = 0
@@ -481,6 +485,11 @@ class VirtualGrbl:
             job.done += 1
             if job.done == job.queued and not job.segments and job.motions:
                 self.executed.append((job.text, job.motions))
+                if job.probe_must_touch:  # no workpiece: the probe reached its end
+                    break
+        else:
+            return
+        self._raise_alarm(ALARM_PROBE_FAIL)
 
     def _position(self) -> tuple[float, float, float]:
         try:
@@ -645,6 +654,7 @@ class VirtualGrbl:
             sync_before=sync,
             sync_after=40 in block.g,
             pause=0 in block.m,
+            probe_must_touch=bool({382, 384}.intersection(block.g)),
         )
         if motions:
             self._segments(job)

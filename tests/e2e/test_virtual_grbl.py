@@ -298,3 +298,16 @@ def test_status_reports_carry_the_work_offset_now_and_then(connect, machine):
     assert any(r.overrides == (100, 100, 100) for r in reports)
     assert command(port, "G10 L20 P1 X0 Y0 Z0") == ["ok"]  # zero here: a new offset
     assert parse_response(status(port)).wco is not None
+
+
+def test_a_probe_that_must_touch_and_does_not_is_alarm_5(connect):
+    # nothing is under the virtual probe: G38.2 runs to its end and fails, G38.3
+    # (no error on failure) ends quietly
+    _grbl, port = connect(speed="instant")
+    assert command(port, "G38.3 Z-5 F300") == ["ok"]
+    assert wait_state(port, "Idle")
+    port.write(b"G38.2 Z-10 F300\n")  # GRBL waits for a probe cycle to end
+    assert wait_for(port, lambda line: line == "ALARM:5")
+    assert wait_state(port, "Alarm")
+    assert command(port, "$X")[-1] == "ok"
+    assert wait_state(port, "Idle")
