@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import gc
 import math
+import struct
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
@@ -144,6 +145,17 @@ class Program:
 
 _F32_EPS = 2.0**-23
 """The relative rounding of GRBL's 32-bit floats (float is double on the AVR)."""
+
+_F32 = struct.Struct("f")
+
+
+def _f32(value: float) -> float:
+    """``value`` rounded to a 32-bit float, as GRBL on an AVR keeps it."""
+    return _F32.unpack(_F32.pack(value))[0]
+
+
+DRIFT_WARNING_MM = 0.01
+"""A G91 program whose 32-bit position drifts farther than this is warned about."""
 
 
 def _motion_factory():
@@ -391,6 +403,12 @@ class Interpreter:
         self._speed = 0.0
         self._tool = 0
         self._sync = False
+        self._pos32: tuple[float, float, float] | None = None  # GRBL's float position
+        self._pos32_of: tuple[float, float, float] | None = None  # ... standing for
+        self.drift_mm = 0.0
+        """The largest gap seen between GRBL's 32-bit position and the exact one over
+        incremental (G91) moves, mm; ``drift_line`` is where."""
+        self.drift_line = 0
         self.notes: list[tuple[int, str, str]] = []
         """(line, kind, message) of lines GRBL may run differently than planned here:
         the dry run gives them as warnings."""
@@ -549,6 +567,8 @@ class Interpreter:
                             )
                         )
                         self._sync = False
+                        if not self._absolute:
+                            self._shadow(start, target, (x, y, z), scale, block.line)
                         self._pos = target
                     return
         m = block.m
@@ -838,6 +858,8 @@ class Interpreter:
                 )
             )
             sync = mkind == PROBE  # GRBL waits for a probe cycle to end
+            if not absolute and nonmodal != 530:
+                self._shadow(start, target, (x, y, z), scale, line)
             self._pos = target
         if flow_c is not None and flow_c != 1:  # M1 (optional stop) is ignored by GRBL
             sync = True
@@ -853,6 +875,30 @@ class Interpreter:
                     )
                 )
         self._sync = sync
+
+    def _shadow(self, start, target, given, scale: float, line: int) -> None:
+        """Follow an incremental move in GRBL's 32-bit floats, to measure the drift.
+
+        GRBL adds each G91 increment to its float position (float is 32 bits on the
+        AVR), so rounding adds up over many short moves (a raster): 250,000 steps of
+        0.1 mm from X300 end 1.5 mm off. The exact position is kept as it is; the
+        shadow starts again from it after any other move.
+        """
+        base = self._pos32 if self._pos32_of == start else tuple(map(_f32, start))
+        if scale == 1.0:
+            new = tuple(
+                b if w is None else _f32(_f32(w) + b)
+                for w, b in zip(given, base, strict=True)
+            )
+        else:
+            new = tuple(
+                b if w is None else _f32(_f32(_f32(w) * _f32(scale)) + b)
+                for w, b in zip(given, base, strict=True)
+            )
+        self._pos32, self._pos32_of = new, target
+        drift = max(abs(a - b) for a, b in zip(new, target, strict=True))
+        if drift > self.drift_mm:
+            self.drift_mm, self.drift_line = drift, line
 
     def _check_words(self, w: dict, words: tuple, line: int) -> None:
         """Checks the parser makes, repeated for blocks made by hand."""
@@ -1130,6 +1176,20 @@ class Interpreter:
         self._refresh()
 
 
+def _drift_note(interpreter: Interpreter) -> tuple[tuple[int, str, str], ...]:
+    if interpreter.drift_mm <= DRIFT_WARNING_MM:
+        return ()
+    return (
+        (
+            interpreter.drift_line,
+            "g91-drift",
+            f"after its incremental (G91) moves GRBL's 32-bit position is "
+            f"{interpreter.drift_mm:.3f} mm from the exact one here (each move's "
+            "rounding adds up); write the program in absolute coordinates (G90)",
+        ),
+    )
+
+
 def interpret(
     blocks: Iterable[Block], *, strict: bool = True, **interpreter_kwargs
 ) -> Program:
@@ -1192,6 +1252,6 @@ def interpret(
         motions=motions,
         errors=errors,
         state=interpreter.state,
-        notes=tuple(interpreter.notes),
+        notes=tuple(interpreter.notes) + _drift_note(interpreter),
         work_zeros=tuple(zeros),
     )

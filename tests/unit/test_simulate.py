@@ -465,3 +465,23 @@ def test_an_r_clearly_too_small_is_error_34_saying_by_how_much():
     fine = run("G0 X0 Y10\nG1 Z-1 F300\nG2 X20 Y10 R10.01 F800\n")
     assert fine.errors == ()
     assert not any("half circle" in w.message for w in fine.warnings)
+
+
+def test_a_long_g91_raster_warns_of_grbl_s_32_bit_drift():
+    # 20,000 steps of 0.01 mm from X100 (an engraving raster written in G91): GRBL
+    # adds each step to a 32-bit float; the reference does so with numpy's float32
+    steps = ["G1 X0.01 F3000", *["G1 X0.01"] * 19_999]
+    body = "G0 X100 Y100\nG91\nM3 S500\n" + "\n".join(steps) + "\nM5\nG90\n"
+    sim = run(body, LASER)
+    x32 = np.float32(100.0)
+    exact = 100.0
+    worst = 0.0
+    for _ in steps:
+        x32 = np.float32(x32 + np.float32(0.01))
+        exact += 0.01
+        worst = max(worst, abs(float(x32) - exact))
+    (drift,) = [w for w in sim.warnings if "32-bit position" in w.message]
+    assert f"{worst:.3f} mm from the exact one" in drift.message
+    assert worst > 0.01
+    short = run("G0 X300 Y100\nG91\nM3 S500\nG1 X0.1 F3000\nG1 X0.1\nM5\nG90\n", LASER)
+    assert not any("32-bit" in w.message for w in short.warnings)
