@@ -1333,9 +1333,17 @@ def _add_design(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_design(args: argparse.Namespace) -> int:
-    from fabkit.pipeline import beam_options
+    from fabkit.pipeline import beam_options, check_cell_size
 
-    beam_options(args.size, **_beams_kwargs(args))  # refused before anything is made
+    # refused before anything is made
+    options = beam_options(args.size, **_beams_kwargs(args))
+    check_cell_size(
+        args.mesh,
+        sites=args.sites,
+        size_mm=args.size,
+        up=args.up,
+        min_length_mm=options.min_length_mm,
+    )
     status = _cmd_tessellate(args)
     if status != EXIT_OK:
         return status

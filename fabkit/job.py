@@ -226,7 +226,15 @@ def run_job(
         path = job / "design.json"
         size = pipeline.design_source(read_design(path), path)[1]
     if "beams" in todo:
-        pipeline.beam_options(size, **dict(beams or {}))
+        checked = pipeline.beam_options(size, **dict(beams or {}))
+        if from_stage == "tessellate":
+            pipeline.check_cell_size(
+                mesh,
+                sites=given["n_sites"],
+                size_mm=size,
+                up=(tessellate or {}).get("up"),
+                min_length_mm=checked.min_length_mm,
+            )
     progress_for = progress_for or _no_progress
     (job / "report.md").unlink(missing_ok=True)
     seconds: dict[str, float] = {}

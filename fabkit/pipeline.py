@@ -285,6 +285,46 @@ def beam_options(size_mm: float, **options: Any):
     return checked
 
 
+CELL_SIDE_FLOOR = 0.6
+"""Cells whose mean side is below this share of the least beam length cannot be cut.
+
+Measured on the bundled Spot at 500 mm with 35 mm least length: 200 cells (sides
+30.5 mm, 0.87 of it) are cut; 300 (24.9 mm, 0.71) and 400 (21.6 mm) leave beams too
+short for their tie holes between the joint cylinders. Below 0.6 no seed helps.
+"""
+
+
+def check_cell_size(
+    mesh: Path | None,
+    *,
+    sites: int,
+    size_mm: float,
+    up: str | None,
+    min_length_mm: float,
+) -> None:
+    """Refuse a cell count that leaves the beams too short, before anything is made.
+
+    The mean cell of ``sites`` cells on the model's area, taken as a regular hexagon,
+    has sides s = sqrt(2 A / (3 sqrt 3 k)); beams run along the sides, and joint
+    cylinders at both ends trim them, so with s below
+    :data:`CELL_SIDE_FLOOR` times ``min_length_mm`` no design of this model can be cut
+    (``fabkit run`` would tessellate and build beams for three seeds first).
+    """
+    from fabkit.geometry.mesh import load_surface
+
+    area = load_surface(mesh, size_mm=size_mm, up=up).area
+    side = math.sqrt(2.0 * area / (3.0 * math.sqrt(3.0) * sites))
+    floor = CELL_SIDE_FLOOR * min_length_mm
+    if side < floor:
+        most = int(2.0 * area / (3.0 * math.sqrt(3.0) * floor**2))
+        raise InvalidInputError(
+            f"--sites {sites}: cells about {side:.0f} mm a side on this model at "
+            f"{size_mm:g} mm, too small for beams at least {min_length_mm:g} mm long "
+            f"(--min-length) once the joints trim them; use at most {most} sites, a "
+            "larger --size or a smaller --min-length"
+        )
+
+
 def beams(
     out_dir: Path,
     *,

@@ -259,3 +259,30 @@ def test_a_polygon_mesh_that_misses_the_model_is_named(tmp_path, capsys):
     assert gap["share"] < 0.1
     assert gap["p99"] <= gap["max"]
     assert "does not follow" not in printed
+
+
+@pytest.mark.parametrize("command", ["run", "design"])
+def test_cells_too_small_for_the_beams_are_refused_before_anything_is_made(
+    tmp_path, capsys, command
+):
+    import math
+    import re
+
+    from fabkit.geometry.mesh import load_surface
+
+    out = tmp_path / "job"
+    picture = "--no-pictures" if command == "run" else "--no-picture"
+    assert main([command, "--sites", "1000", "-o", str(out), picture]) == 1
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1, err
+    assert not out.exists() or not any(out.iterdir())  # nothing tessellated
+    # the figures: a regular hexagon of the mean cell area on the 500 mm Spot
+    area = load_surface(None, size_mm=500.0).area
+    side = math.sqrt(2 * area / (3 * math.sqrt(3) * 1000))
+    found = re.search(r"cells about (\d+) mm a side.*use at most (\d+) sites", err)
+    assert found, err
+    assert int(found[1]) == round(side)
+    most = int(found[2])
+    floor = 0.6 * 35.0  # the share of --min-length (35 mm) below which none is cut
+    assert math.sqrt(2 * area / (3 * math.sqrt(3) * most)) >= floor
+    assert math.sqrt(2 * area / (3 * math.sqrt(3) * (most + 1))) < floor
