@@ -208,15 +208,15 @@ def _cmd_tessellate(args: argparse.Namespace) -> int:
         f"attempt {r.attempts}"
     )
     if r.surface_gap is not None:
-        from fabkit.pipeline import GAP_WARNING, gap_warning
+        from fabkit.pipeline import gap_warning
 
         gap = r.surface_gap
         print(
             f"  surface to polygon mesh: 99 % within {gap['p99']:.1f} mm "
             f"({100 * gap['share']:.1f} % of the size), max {gap['max']:.1f} mm"
         )
-        if gap["share"] > GAP_WARNING:
-            print(f"  warning: {gap_warning(gap)}")
+        if (warning := gap_warning(gap)) is not None:
+            print(f"  warning: {warning}")
     print(f"  time: {timing}")
     print("  wrote " + ", ".join(str(f) for f in r.files))
     return EXIT_OK
@@ -1333,16 +1333,15 @@ def _add_design(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_design(args: argparse.Namespace) -> int:
-    from fabkit.pipeline import beam_options, check_cell_size
+    from fabkit.pipeline import design_options
 
     # refused before anything is made
-    options = beam_options(args.size, **_beams_kwargs(args))
-    check_cell_size(
+    design_options(
         args.mesh,
         sites=args.sites,
         size_mm=args.size,
         up=args.up,
-        min_length_mm=options.min_length_mm,
+        **_beams_kwargs(args),
     )
     status = _cmd_tessellate(args)
     if status != EXIT_OK:

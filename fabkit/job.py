@@ -225,16 +225,16 @@ def run_job(
 
         path = job / "design.json"
         size = pipeline.design_source(read_design(path), path)[1]
-    if "beams" in todo:
-        checked = pipeline.beam_options(size, **dict(beams or {}))
-        if from_stage == "tessellate":
-            pipeline.check_cell_size(
-                mesh,
-                sites=given["n_sites"],
-                size_mm=size,
-                up=(tessellate or {}).get("up"),
-                min_length_mm=checked.min_length_mm,
-            )
+    if "beams" in todo and from_stage == "tessellate":
+        pipeline.design_options(
+            mesh,
+            sites=given["n_sites"],
+            size_mm=size,
+            up=(tessellate or {}).get("up"),
+            **dict(beams or {}),
+        )
+    elif "beams" in todo:
+        pipeline.beam_options(size, **dict(beams or {}))
     progress_for = progress_for or _no_progress
     (job / "report.md").unlink(missing_ok=True)
     seconds: dict[str, float] = {}
@@ -431,8 +431,8 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
                 "(beams-report.json lists them)"
             )
     gap = design.get("polymesh", {}).get("surface_gap_mm")
-    if isinstance(gap, dict) and gap.get("share", 0) > pipeline.GAP_WARNING:
-        warnings.append(pipeline.gap_warning(gap))
+    if isinstance(gap, dict) and (warning := pipeline.gap_warning(gap)) is not None:
+        warnings.append(warning)
     if parts_doc.get("clashes"):
         warnings.append(
             pipeline.clash_warning(

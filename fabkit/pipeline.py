@@ -217,8 +217,13 @@ def tessellate(
 GAP_WARNING = 0.2
 
 
-def gap_warning(gap: dict) -> str:
-    """One line for a polygon mesh that does not follow its model."""
+def gap_warning(gap: dict) -> str | None:
+    """One line for a polygon mesh that does not follow its model, else None.
+
+    ``gap`` is :func:`surface_gap_stats`' figures; the limit :data:`GAP_WARNING`.
+    """
+    if gap.get("share", 0.0) <= GAP_WARNING:
+        return None
     return (
         f"1 % of the surface is more than {gap['p99']:.0f} mm "
         f"({100 * gap['share']:.0f} % of the size) from the polygon mesh: it does not "
@@ -239,11 +244,12 @@ def surface_gap_stats(surface, poly) -> dict:
     if len(points) > 20_000:
         points = points[np.linspace(0, len(points) - 1, 20_000).astype(np.int64)]
     gap = surface_gap(points, poly.vertices, poly.faces)
+    p99 = float(np.percentile(gap, 99))
     size = float(np.ptp(np.asarray(surface.vertices), axis=0).max()) or 1.0
     return {
         "max": round(float(gap.max()), 3),
-        "p99": round(float(np.percentile(gap, 99)), 3),
-        "share": round(float(np.percentile(gap, 99)) / size, 4),
+        "p99": round(p99, 3),
+        "share": round(p99 / size, 4),
     }
 
 
@@ -323,6 +329,25 @@ def check_cell_size(
             f"(--min-length) once the joints trim them; use at most {most} sites, a "
             "larger --size or a smaller --min-length"
         )
+
+
+def design_options(
+    mesh: Path | None, *, sites: int, size_mm: float, up: str | None, **beam_kw: Any
+):
+    """Check the options of a design from a mesh before anything is made.
+
+    The beam options (:func:`beam_options`) and the cell count against the least
+    beam length (:func:`check_cell_size`); returns the checked BeamOptions.
+    """
+    options = beam_options(size_mm, **beam_kw)
+    check_cell_size(
+        mesh,
+        sites=sites,
+        size_mm=size_mm,
+        up=up,
+        min_length_mm=options.min_length_mm,
+    )
+    return options
 
 
 def beams(

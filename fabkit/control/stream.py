@@ -547,25 +547,22 @@ def _offset_check(
     if not (differs or used or moved or away):
         return problems, None, ""
 
+    def coords(xyz: Sequence[float]) -> str:
+        return " ".join(f"{a}{v:g}" for a, v in zip("XYZ", xyz, strict=False))
+
     def at(name: str, xyz: Sequence[float]) -> str:
-        return f"{name} at " + " ".join(
-            f"{a}{v:g}" for a, v in zip("XYZ", xyz, strict=False)
-        )
+        return f"{name} at {coords(xyz)}"
 
     where = "work offsets ($#: " + at("G54", g54) + " (machine)"
     if differs:
-        where += ", not the profile's " + at("G54", profile)[7:]
+        where += ", not the profile's " + coords(profile)
     for n in used:
         where += ", " + at(f"G{n}", systems.get(n * 10, (0.0, 0.0, 0.0)))
     for name, found in away.items():
         where += ", " + at(name.upper(), found)
     where += ")"
     if moved:
-        where += (
-            " and tool position (MPos "
-            + " ".join(f"{a}{v:g}" for a, v in zip("XYZ", position, strict=False))
-            + ")"
-        )
+        where += f" and tool position (MPos {coords(position)})"
     again = simulate(
         text,
         machine,
@@ -1337,16 +1334,20 @@ def check_program(
         # ("in state Check"); outside check mode (an alarm ended it) GRBL refuses
         # the $C, which changes nothing
         try:
-            if isinstance(client.command("$C")[-1], Ok):
-                client.wait_for(Banner, "banner after leaving check mode")
+            _leave_check_mode(client)
         except Exception:  # the first error is the one to report
             log.debug("could not leave check mode after an error", exc_info=True)
         raise
     if result.alarm is None:  # an alarm has ended check mode already
-        final = client.command("$C")[-1]
-        if isinstance(final, Error | Alarm):
-            raise MachineError(
-                f"{client.port}: the controller did not leave check mode: {final}"
-            )
-        client.wait_for(Banner, "banner after leaving check mode")
+        _leave_check_mode(client)
     return result
+
+
+def _leave_check_mode(client: GrblClient) -> None:
+    """Toggle ``$C`` off and wait for the soft reset GRBL does on leaving it."""
+    final = client.command("$C")[-1]
+    if isinstance(final, Error | Alarm):
+        raise MachineError(
+            f"{client.port}: the controller did not leave check mode: {final}"
+        )
+    client.wait_for(Banner, "banner after leaving check mode")

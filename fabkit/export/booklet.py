@@ -45,6 +45,7 @@ from reportlab.pdfgen.canvas import Canvas
 
 from fabkit.errors import InvalidInputError
 from fabkit.fab.layout import Placement
+from fabkit.fab.part import in_model
 
 __all__ = [
     "GRID",
@@ -117,10 +118,7 @@ class PartDoc:
 
     def in_space(self, points: np.ndarray) -> np.ndarray:
         """Part-frame points (z = 0, the mid-plane) -> model space (mm)."""
-        homogeneous = np.column_stack(
-            [points, np.zeros(len(points)), np.ones(len(points))]
-        )
-        return (homogeneous @ self.to_3d.T)[:, :3]
+        return in_model(points, self.to_3d)
 
     @property
     def length(self) -> float:

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Hole", "Part", "signed_area"]
+__all__ = ["Hole", "Part", "in_model", "signed_area"]
 
 
 @dataclass(frozen=True)
@@ -59,6 +59,21 @@ class Part:
     def area(self) -> float:
         """Area of the outline, mm^2 (holes not subtracted)."""
         return signed_area(self.outline)
+
+    def in_model(self, points: np.ndarray) -> np.ndarray:
+        """Part-frame points (z = 0, the mid-plane) -> model space, (n, 3) mm."""
+        return in_model(points, self.to_3d)
+
+
+def in_model(points: np.ndarray, to_3d: np.ndarray) -> np.ndarray:
+    """(n, 2) part-frame points (z = 0) through the (4, 4) ``to_3d``: (n, 3) mm.
+
+    >>> in_model(np.array([[1.0, 2.0]]), np.eye(4)).tolist()
+    [[1.0, 2.0, 0.0]]
+    """
+    points = np.asarray(points, float).reshape(-1, 2)
+    homogeneous = np.column_stack([points, np.zeros(len(points)), np.ones(len(points))])
+    return (homogeneous @ np.asarray(to_3d, float).T)[:, :3]
 
 
 def signed_area(points: np.ndarray) -> float:

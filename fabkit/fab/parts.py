@@ -337,12 +337,7 @@ def beam_clashes_of(
     beams = [p for p in parts if p.id in info and len(p.outline) == 4]
     if len(beams) < 2:
         return []
-    quads = np.stack(
-        [
-            (np.column_stack([p.outline, np.zeros(4), np.ones(4)]) @ p.to_3d.T)[:, :3]
-            for p in beams
-        ]
-    )
+    quads = np.stack([p.in_model(p.outline) for p in beams])
     joints = np.array([(info[p.id].left, info[p.id].right) for p in beams])
     return [
         (beams[c.beams[0]].id, beams[c.beams[1]].id, c.distance_mm, c.at_mm)
@@ -402,8 +397,8 @@ def part_checks(
         if p.kind == "beam":
             beam = info[p.id]
             corners = s.trimmed[beam.edge]
-            flat = np.column_stack([p.outline, np.zeros(4), np.ones(4)]) @ p.to_3d.T
-            gap = max(np.linalg.norm(corners - q[:3], axis=1).min() for q in flat)
+            flat = p.in_model(p.outline)
+            gap = max(np.linalg.norm(corners - q, axis=1).min() for q in flat)
             if gap > 1e-6:
                 out["off_design"].append(p.id)
     return out

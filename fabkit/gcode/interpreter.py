@@ -885,16 +885,15 @@ class Interpreter:
         shadow starts again from it after any other move.
         """
         base = self._pos32 if self._pos32_of == start else tuple(map(_f32, start))
-        if scale == 1.0:
-            new = tuple(
-                b if w is None else _f32(_f32(w) + b)
-                for w, b in zip(given, base, strict=True)
-            )
-        else:
-            new = tuple(
-                b if w is None else _f32(_f32(_f32(w) * _f32(scale)) + b)
-                for w, b in zip(given, base, strict=True)
-            )
+        unit = _f32(scale)  # G20: GRBL multiplies by 25.4 in floats too
+
+        def step(w: float) -> float:
+            return _f32(w) if scale == 1.0 else _f32(_f32(w) * unit)
+
+        new = tuple(
+            b if w is None else _f32(step(w) + b)
+            for w, b in zip(given, base, strict=True)
+        )
         self._pos32, self._pos32_of = new, target
         drift = max(abs(a - b) for a, b in zip(new, target, strict=True))
         if drift > self.drift_mm:

@@ -551,12 +551,14 @@ def _check(
 
     fix = "move the work origin or shrink the job"
     if any(910 in b.g for b in blocks):  # G91: the moves depend on where it starts
-        fix = (
-            "move the tool, the work origin or shrink the job (a G91 program moves "
-            "from wherever the tool is)"
+        first = (
+            "move the tool,"
             if started_at_given
-            else "give the tool's position with --start, move the work origin or "
-            "shrink the job (a G91 program moves from wherever the tool is)"
+            else "give the tool's position with --start, move"
+        )
+        fix = (
+            f"{first} the work origin or shrink the job (a G91 program moves from "
+            "wherever the tool is)"
         )
 
     def travel(k):

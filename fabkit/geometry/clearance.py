@@ -165,14 +165,17 @@ def triangle_distances(
         for j in range(3):
             d, q1, q2 = _segment_distances(s0, s1, t2[:, j], t2[:, (j + 1) % 3])
             take(d, q1, q2)
+    planes_1, planes_2 = _planes(t1), _planes(t2)
     for i in range(3):
-        d, q = _point_triangle(t1[:, i], t2)
+        d, q = _point_triangle(t1[:, i], t2, planes_2)
         take(d, t1[:, i], q)
-        d, q = _point_triangle(t2[:, i], t1)
+        d, q = _point_triangle(t2[:, i], t1, planes_1)
         take(d, q, t2[:, i])
-    for first, second in ((t1, t2), (t2, t1)):
+    for first, second, planes in ((t1, t2, planes_2), (t2, t1, planes_1)):
         for i in range(3):
-            hit, point = _segment_through(first[:, i], first[:, (i + 1) % 3], second)
+            hit, point = _segment_through(
+                first[:, i], first[:, (i + 1) % 3], second, planes
+            )
             if hit.any():
                 take(np.where(hit, 0.0, np.inf), point, point)
     return best, p1, p2
@@ -215,14 +218,22 @@ def _segment_distances(p0, p1, q0, q1):
     return np.linalg.norm(c1 - c2, axis=1), c1, c2
 
 
-def _point_triangle(p, tri):
-    """Distance from points ``p`` to triangles ``tri`` (rows), and the closest points."""
+def _planes(tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit normals of triangles ``tri`` (rows), and which have one (not degenerate)."""
     a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
     normal = np.cross(b - a, c - a)
     size = np.linalg.norm(normal, axis=1)
     ok = size > 1e-12 * np.maximum(np.einsum("ij,ij->i", b - a, b - a), 1e-300)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        unit = normal / np.where(ok, size, 1.0)[:, None]
+    return normal / np.where(ok, size, 1.0)[:, None], ok
+
+
+def _point_triangle(p, tri, planes=None):
+    """Distance from points ``p`` to triangles ``tri`` (rows), and the closest points.
+
+    ``planes`` is :func:`_planes` of ``tri``, when the caller has it.
+    """
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    unit, ok = _planes(tri) if planes is None else planes
     height = np.einsum("ij,ij->i", p - a, unit)
     foot = p - height[:, None] * unit
     inside = ok & _inside(foot, a, b, c, unit)
@@ -245,13 +256,13 @@ def _inside(point, a, b, c, unit):
     return (signs[0] >= 0) & (signs[1] >= 0) & (signs[2] >= 0)
 
 
-def _segment_through(p0, p1, tri):
-    """Whether segment p0-p1 passes through triangle ``tri`` (rows), and where."""
+def _segment_through(p0, p1, tri, planes):
+    """Whether segment p0-p1 passes through triangle ``tri`` (rows), and where.
+
+    ``planes`` is :func:`_planes` of ``tri``; a degenerate triangle is passed by none.
+    """
     a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    normal = np.cross(b - a, c - a)
-    size = np.linalg.norm(normal, axis=1)
-    ok = size > 0
-    unit = normal / np.where(ok, size, 1.0)[:, None]
+    unit, ok = planes
     h0 = np.einsum("ij,ij->i", p0 - a, unit)
     h1 = np.einsum("ij,ij->i", p1 - a, unit)
     crosses = ok & (h0 * h1 < 0)

@@ -172,7 +172,7 @@ def _obj_face_problem(data: bytes) -> str | None:
     the last vertex read so far. trimesh reports a bad index without its line.
     """
     lines = data.decode("utf-8", errors="replace").splitlines()
-    total = sum(1 for line in lines if line.startswith("v ") or line.startswith("v\t"))
+    total = sum(1 for line in lines if line.startswith("v "))  # tabs are spaces now
     seen = 0
     for number, line in enumerate(lines, 1):
         words = line.split()
@@ -212,9 +212,6 @@ def _mend_caps(vertices: np.ndarray, faces: np.ndarray, caps: np.ndarray) -> np.
     extra: list[list[int]] = []
     owner: dict[tuple[int, int], int] = {}  # directed edge -> face (index in all)
 
-    def rows():
-        return np.vstack([faces, np.array(extra, np.int64).reshape(-1, 3)])
-
     for k, f in enumerate(faces.tolist()):
         for u, v in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0])):
             owner[(u, v)] = k
@@ -247,20 +244,16 @@ def _mend_caps(vertices: np.ndarray, faces: np.ndarray, caps: np.ndarray) -> np.
         for p, q in ((a, b), (b, c), (c, a)):
             if owner.get((p, q)) == cap:
                 del owner[(p, q)]
-    return rows()
+    return np.vstack([faces, np.array(extra, np.int64).reshape(-1, 3)])
 
 
-def _weld(
-    vertices: np.ndarray, faces: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, int, int]:
-    """Merge coincident vertices, drop degenerate faces and unused vertices."""
-    scale = float(np.ptp(vertices, axis=0).max()) or 1.0
-    key = np.round(vertices / (scale * 1e-9)).astype(np.int64)
-    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
-    inverse = inverse.reshape(-1)
-    welded = len(vertices) - len(first)
-    faces = inverse[faces]
-    vertices = vertices[first]
+def _degenerate(
+    vertices: np.ndarray, faces: np.ndarray, tiny: float | None = None
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Faces with a corner twice, faces of no area, and the area counted as none.
+
+    ``tiny`` defaults to 1e-12 of the faces' mean area (mm^2 or the file's units).
+    """
     repeated = (
         (faces[:, 0] == faces[:, 1])
         | (faces[:, 1] == faces[:, 2])
@@ -268,27 +261,40 @@ def _weld(
     )
     c = vertices[faces]
     area = 0.5 * np.linalg.norm(np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]), axis=1)
-    zero = repeated | (area <= 1e-12 * max(float(area.mean()), 1e-300))
-    caps = np.flatnonzero(zero & ~repeated)
+    if tiny is None:
+        tiny = 1e-12 * max(float(area.mean()), 1e-300)
+    return repeated, area <= tiny, tiny
+
+
+def _weld(
+    vertices: np.ndarray, faces: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, int, int, int]:
+    """Merge coincident vertices, mend caps, drop degenerate faces and unused vertices.
+
+    Returns the vertices, the faces, and how many vertices were welded, faces
+    dropped and faces split to mend a cap (see :func:`_mend_caps`).
+    """
+    scale = float(np.ptp(vertices, axis=0).max()) or 1.0
+    key = np.round(vertices / (scale * 1e-9)).astype(np.int64)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    welded = len(vertices) - len(first)
+    faces = inverse[faces]
+    vertices = vertices[first]
+    repeated, flat, tiny = _degenerate(vertices, faces)
+    caps = np.flatnonzero(flat & ~repeated)
+    mended = 0
     if 0 < len(caps) <= MAX_CAPS_MENDED and len(caps) < len(faces):
+        before = len(faces)
         faces = _mend_caps(vertices, faces, caps)
-        c = vertices[faces]
-        cross = np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0])
-        flat = 0.5 * np.linalg.norm(cross, axis=1) <= 1e-12 * max(
-            float(area.mean()), 1e-300
-        )
-        zero = np.zeros(len(faces), bool)
-        zero[caps] = True
-        zero |= flat | (
-            (faces[:, 0] == faces[:, 1])
-            | (faces[:, 1] == faces[:, 2])
-            | (faces[:, 2] == faces[:, 0])
-        )
+        mended = len(faces) - before
+        repeated, flat, _ = _degenerate(vertices, faces, tiny)
+    zero = repeated | flat
     faces = faces[~zero]
     used = np.unique(faces)
     remap = np.full(len(vertices), -1, np.int64)
     remap[used] = np.arange(len(used))
-    return vertices[used], remap[faces], welded, int(zero.sum())
+    return vertices[used], remap[faces], welded, int(zero.sum()), mended
 
 
 def load_surface(
@@ -350,14 +356,15 @@ def load_surface(
         )
     vertices, faces = _read(path)
     n_read = len(faces)
-    vertices, faces, welded, dropped = _weld(vertices, faces)
+    vertices, faces, welded, dropped, mended = _weld(vertices, faces)
     if welded or dropped:
         log.info(
-            "%s: welded %d duplicate vertices, dropped %d zero-area faces (a flat "
-            "one between two corners of a split edge closes the split instead)",
+            "%s: welded %d duplicate vertices, dropped %d zero-area faces, split %d "
+            "faces to close the edges such a face had filled",
             path.name,
             welded,
             dropped,
+            mended,
         )
     if len(faces) < 4 <= n_read:
         raise InvalidInputError(
