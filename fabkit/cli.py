@@ -321,6 +321,12 @@ def _beams_options(p: argparse.ArgumentParser, *, thickness: bool = True) -> Non
         default="polygon",
         help="where the start normals come from (default polygon, Eq. 9)",
     )
+    p.add_argument(
+        "--keep-clear",
+        action="store_true",
+        help="lower beams (at their joints, at most to half height) where they come "
+        "closer than the sheet thickness to a beam they share no joint with",
+    )
     if thickness:  # `fabkit run` takes it from the material
         p.add_argument(
             "--thickness",
@@ -341,11 +347,12 @@ def _beams_kwargs(args: argparse.Namespace) -> dict:
         "min_joint_angle_deg": args.min_joint_angle,
         "parallel": args.parallel,
         "normals": args.normals,
+        "keep_clear": args.keep_clear,
     }
 
 
 def _cmd_beams(args: argparse.Namespace) -> int:
-    from fabkit.pipeline import beams
+    from fabkit.pipeline import beams, clearance_line
 
     with _progress("beam iterations") as progress:
         r = beams(
@@ -372,6 +379,8 @@ def _cmd_beams(args: argparse.Namespace) -> int:
         f"{rep['solver']['finish_steps']} finishing steps, "
         f"{rep['solver']['seconds']:.2f} s"
     )
+    if rep.get("clearance"):
+        print("  " + clearance_line(rep["clearance"]))
     for name, ids in unmet.items():
         if ids:
             shown = ", ".join(str(b) for b in ids[:12]) + (
@@ -486,7 +495,7 @@ def _cmd_parts(args: argparse.Namespace) -> int:
     )
     print("  per sheet: " + ", ".join(f"{100 * u:.0f} %" for u in r.per_sheet))
     if r.clashes:
-        print("  warning: " + clash_warning(r.clashes))
+        print("  warning: " + clash_warning(r.clashes, r.kept_clear))
     parts_json = r.files[-1]
     print(
         f"  wrote {parts_json} and {r.sheets} cut plans "

@@ -425,11 +425,15 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
         )
     warnings = [f"sheet {sh['number']}: {w}" for sh in sheets for w in sh["warnings"]]
     for name, ids in beams_report["unmet"].items():
-        if ids:
+        # pairs too close: the trimmed beams' clash check below says it for the parts
+        if ids and name != "clearance":
             warnings.append(
                 f"{len(ids)} beams do not meet the {name} constraint "
                 "(beams-report.json lists them)"
             )
+    clear = beams_report.get("clearance")
+    if clear and clear["joints_lowered"]:
+        warnings.append(pipeline.clearance_line(clear))
     gap = design.get("polymesh", {}).get("surface_gap_mm")
     if isinstance(gap, dict) and (warning := pipeline.gap_warning(gap)) is not None:
         warnings.append(warning)
@@ -439,7 +443,8 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
                 [
                     (*c["beams"], c["distance_mm"], tuple(c["at_mm"]))
                     for c in parts_doc["clashes"]
-                ]
+                ],
+                pipeline.kept_clear(design),
             )
         )
     if s["sheets"] > s["lower_bound_with_spacing"] + 1:

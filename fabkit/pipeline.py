@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -262,15 +262,24 @@ class BeamsReport:
     files: tuple[Path, ...]
 
 
-def beam_options(size_mm: float, **options: Any):
+def beam_options(
+    size_mm: float,
+    *,
+    keep_clear: bool = False,
+    thickness_mm: float = 6.0,
+    **options: Any,
+):
     """:class:`~fabkit.geometry.beams.BeamOptions` for a model ``size_mm`` long, checked.
 
     ``options`` are the keyword arguments of :func:`beams` that are BeamOptions
-    fields. Beams as high as half the model, or a least length as long, cannot follow
-    its surface; both are refused here, before a stage removes anything.
+    fields; with ``keep_clear`` beams that share no joint are kept ``thickness_mm``
+    apart where lowering them allows. Beams as high as half the model, or a least
+    length as long, cannot follow its surface; both are refused here, before a stage
+    removes anything.
     """
     from fabkit.geometry.beams import BeamOptions
 
+    options["clearance_mm"] = thickness_mm if keep_clear else 0.0
     if "heights_mm" in options:
         options["heights_mm"] = tuple(options["heights_mm"])
     checked = BeamOptions(**options)
@@ -361,10 +370,15 @@ def beams(
     parallel: bool = False,
     normals: str = "polygon",
     thickness_mm: float = 6.0,
+    keep_clear: bool = False,
     progress: Progress | None = None,
     picture: bool = True,
 ) -> BeamsReport:
     """Optimise the beams of the polygon mesh in ``out_dir/design.json``.
+
+    With ``keep_clear``, beams that share no joint are kept ``thickness_mm`` apart
+    where lowering them at their joints allows it
+    (:func:`~fabkit.geometry.beams.keep_clear`).
 
     Writes ``beams.obj`` (one quad per beam: v_i^-, v_i^+, v_j^+, v_j^-),
     ``beams.glb`` (the beams as slabs ``thickness_mm`` thick, for any glTF viewer),
@@ -407,6 +421,8 @@ def beams(
         min_joint_angle_deg=min_joint_angle_deg,
         parallel=parallel,
         normals=normals,
+        keep_clear=keep_clear,
+        thickness_mm=thickness_mm,
     )
     _drop_downstream(out_dir, "beams")  # parts, sheets and booklet of old beams
     surface = load_surface(src_path, size_mm=size_mm, up=design["source"].get("up"))
@@ -470,6 +486,7 @@ def beams(
                     "min_joint_angle_deg": min_joint_angle_deg,
                     "parallel": parallel,
                     "normals": normals,
+                    "clearance_mm": options.clearance_mm,
                 },
                 "edges": result.edges.tolist(),
                 "twisted": np.flatnonzero(result.twisted).tolist(),
@@ -545,12 +562,32 @@ class PartsReport:
     clashes: tuple[tuple[str, str, float, tuple[float, float, float]], ...] = ()
     """Beams closer than the material thickness away from their joints (see
     :func:`~fabkit.fab.parts.beam_clashes_of`)."""
+    kept_clear: bool = False
+    """The beams were built with ``--keep-clear``."""
 
 
-def clash_warning(clashes) -> str:
+def clearance_line(clear: Mapping[str, Any]) -> str:
+    """One line on what the beams stage did to keep beams apart (beams-report.json)."""
+    n = len(clear["joints_lowered"])
+    text = (
+        f"clearance {clear['clearance_mm']:g} mm: {clear['pairs_found']} pairs of "
+        "beams with no joint in common came closer"
+    )
+    if n:
+        text += (
+            f"; lowered {len(clear['beams_lowered'])} beams at {n} joints (lowest end "
+            f"{clear['lowest_lowered_end_mm']:.1f} mm)"
+        )
+    if clear["pairs_left"]:
+        text += f"; {clear['pairs_left']} pairs left (beams-report.json: clearance)"
+    return text
+
+
+def clash_warning(clashes, kept_clear: bool = False) -> str:
     """One line about beams that pass through each other, for the summary and report.
 
-    ``clashes`` are (beam id, beam id, distance mm, where mm), closest first.
+    ``clashes`` are (beam id, beam id, distance mm, where mm), closest first;
+    ``kept_clear``: the beams were built with ``--keep-clear`` (else it is suggested).
     """
     shown = ", ".join(
         f"{a}-{b} ({d:.1f} mm at {at[0]:.0f},{at[1]:.0f},{at[2]:.0f})"
@@ -560,13 +597,22 @@ def clash_warning(clashes) -> str:
         f"{len(clashes)} pairs of beams pass through each other or come "
         f"closer than the material's thickness away from their joints ({shown}"
         f"{', ...' if len(clashes) > 3 else ''}): the model is thinner there than "
-        "about twice the beam height, or folds inwards; use lower beams (--height) "
-        "or a larger --size (parts.json lists every pair under clashes)"
+        "about twice the beam height, or folds inwards; use lower beams (--height), "
+        "a larger --size"
+        + ("" if kept_clear else ", or --keep-clear (lowers them at their joints)")
+        + " (parts.json lists every pair under clashes)"
     )
 
 
-def _beam_design(out_dir: Path) -> tuple[Path, tuple[np.ndarray, ...]]:
-    """design.json and its checked beams (v_minus, v_plus, edges)."""
+def kept_clear(design: Mapping) -> bool:
+    """Whether the beams in ``design`` were built with ``--keep-clear``."""
+    options = design.get("beams", {}).get("options", {})
+    value = options.get("clearance_mm", 0) if isinstance(options, Mapping) else 0
+    return isinstance(value, (int, float)) and value > 0
+
+
+def _beam_design(out_dir: Path) -> tuple[Path, tuple[np.ndarray, ...], bool]:
+    """design.json, its checked beams (v_minus, v_plus, edges), :func:`kept_clear`."""
     from fabkit.export.design import checked_beams, read_design
 
     design_path = Path(out_dir) / "design.json"
@@ -575,7 +621,7 @@ def _beam_design(out_dir: Path) -> tuple[Path, tuple[np.ndarray, ...]]:
         raise InvalidInputError(
             f"{design_path}: no beams section; run `fabkit beams {out_dir}` first"
         )
-    return design_path, checked_beams(design, design_path)
+    return design_path, checked_beams(design, design_path), kept_clear(design)
 
 
 def design_source(design: dict, path: Path) -> tuple[Path | None, float]:
@@ -671,7 +717,7 @@ def parts(
     from fabkit.geometry.mesh import parse_axis
 
     out_dir = Path(out_dir)
-    design_path, (v_minus, v_plus, edges) = _beam_design(out_dir)
+    design_path, (v_minus, v_plus, edges), clear = _beam_design(out_dir)
     mat = load_material(material)
     up_vec = parse_axis(up or "+Z")
     parts_path = out_dir / "parts.json"
@@ -871,6 +917,7 @@ def parts(
         material=mat.name,
         files=(*files, parts_path),
         clashes=tuple(clashes),
+        kept_clear=clear,
     )
 
 

@@ -23,6 +23,10 @@ v_j^-``. A beam can be cut from a flat sheet only if its quad is planar (Eq. 8).
    advancing at least l_min, joint angles, normal edges against their beams and
    against n_i*) are minimised under exact planarity by Levenberg-Marquardt steps,
    then the shape is brought back towards the input keeping every bound.
+5. Clearance (:func:`keep_clear`, when ``clearance_mm`` > 0): beams that share no
+   joint and come closer than the material thickness (opposite sides of a thin
+   part) are lowered at the joints near the place; moving an offset point along its
+   own normal edge keeps all three quads at that joint planar.
 
 What cannot be met is reported beam by beam with the reason, never silently
 compromised.
@@ -50,6 +54,7 @@ __all__ = [
     "end_heights",
     "fit_lengths",
     "height_bounds",
+    "keep_clear",
     "optimize",
     "polygon_normals",
     "project_heights",
@@ -105,6 +110,11 @@ class BeamOptions:
     w_length: float = 1.0
     w_closeness: float = 0.1
     """Weight of keeping the mid-points v_i on the input surface."""
+    clearance_mm: float = 0.0
+    """Beams with no joint in common are kept at least this far apart (the material
+    thickness) where lowering them allows: where two come closer, each is lowered at
+    the joints near the place, at most to half height (:func:`keep_clear`); 0, the
+    default, leaves every height as the other bounds make it."""
     max_iterations: int = 30
     tolerance: float = 1e-4
     """ShapeUp stops when no offset point moves more than this fraction of h* per step."""
@@ -140,6 +150,11 @@ class BeamOptions:
             raise InvalidInputError(
                 f"--min-joint-angle {self.min_joint_angle_deg}: must be in [0, 110) "
                 "degrees (three beams share 360)"
+            )
+        if not (np.isfinite(self.clearance_mm) and self.clearance_mm >= 0):
+            raise InvalidInputError(
+                f"clearance {self.clearance_mm}: must be a length >= 0 mm (the "
+                "material's thickness, or 0 for none)"
             )
         if self.normals not in ("polygon", "surface"):
             raise InvalidInputError(
@@ -471,6 +486,9 @@ def optimize(
         x, flipped = _orient(x, edges, n_star)  # ... and to the signs of normal edges
         x, more = _polish(x, edges, options, surface, n_star)
         finish.update(more, turned=flipped)
+    clear = None
+    if options.clearance_mm > 0 and finish["converged"]:
+        x, clear = keep_clear(x, edges, options)
     seconds = time.perf_counter() - t0
     result = BeamMesh(
         mesh=mesh,
@@ -481,7 +499,7 @@ def optimize(
         seconds=seconds,
         twisted=_twisted(x, edges),
     )
-    report = _report(result, surface, options)
+    report = _report(result, surface, options, clear)
     report["solver"] = {
         "shapeup_iterations": iterations,
         "shapeup_planarity_max_mm": shapeup_planarity,
@@ -494,6 +512,136 @@ def optimize(
     }
     object.__setattr__(result, "report", report)
     return result
+
+
+@dataclass(frozen=True)
+class Clearance:
+    """What :func:`keep_clear` did: the joints it lowered and the pairs it left."""
+
+    clearance_mm: float
+    steps: int
+    pairs_before: int
+    lowered: dict[int, tuple[float, float]]
+    """joint -> its normal edge's length before and after, mm."""
+    left: tuple
+    """:class:`~fabkit.geometry.clearance.Clash` of the pairs still too close."""
+
+
+CLEAR_STEP = 0.1
+"""Each step of :func:`keep_clear` shortens a normal edge by this share of its length."""
+CLEAR_FLOOR = 0.5
+"""... down to this share of it: lower beams take too little of a label and tie holes
+(at 0.3 of 40 mm, parts of the bundled Spot had no room for their ids)."""
+
+
+def keep_clear(
+    x: np.ndarray, edges: np.ndarray, options: BeamOptions
+) -> tuple[np.ndarray, Clearance]:
+    """Lower beams where two with no joint in common come closer than the clearance.
+
+    Where a model is thinner than about twice the beam height, beams on opposite
+    sides reach into one another with the halves of them inside the surface. For each
+    such pair (:func:`~fabkit.geometry.clearance.beam_clashes` on the mid-quads),
+    each beam is lowered at its joint nearer the place (both joints when the place is
+    in its middle third, or the near one is as low as allowed): the joint's normal
+    edge is shortened about its mid-point,
+    by :data:`CLEAR_STEP` of its length per step, to at most :data:`CLEAR_FLOOR` of it.
+
+    Both offset points stay on the line of the normal edge, which every quad at the
+    joint contains, so planarity stays exact; the mid-points do not move, so the
+    mid-edges, and the heights at every joint not lowered, are exactly as they were,
+    and at a lowered joint every height shrinks in the normal edge's ratio. A step
+    that would make an offset edge shorter than ``min_length_mm`` is not taken.
+
+    Returns
+    -------
+    x, and a :class:`Clearance` record; the pairs still too close (where the polygon
+    mesh itself comes that close, or half heights are not enough) are in ``left``.
+    """
+    from fabkit.geometry.clearance import beam_clashes
+
+    x = x.copy()
+    twisted = _twisted(x, edges)
+    length0 = np.linalg.norm(x[1::2] - x[0::2], axis=1)
+    at_vertex: dict[int, list[int]] = {}
+    for e, ends in enumerate(edges.tolist()):
+        for v in ends:
+            at_vertex.setdefault(v, []).append(e)
+
+    def clashes():
+        quads = beam_quads(x[0::2], x[1::2], edges, twisted)
+        return beam_clashes(quads, edges, options.clearance_mm)
+
+    def offset_edges(v):
+        beams = at_vertex[v]
+        return _offset_lengths(x, edges[beams], twisted[beams])
+
+    def can_lower(v):
+        length = np.linalg.norm(x[2 * v + 1] - x[2 * v])
+        return length - CLEAR_STEP * length0[v] >= CLEAR_FLOOR * length0[v] - 1e-9
+
+    found = clashes()
+    before = len(found)
+    steps = 0
+    for steps in range(1, 4 * round((1.0 - CLEAR_FLOOR) / CLEAR_STEP) + 1):
+        if not found:
+            steps -= 1
+            break
+        joints = set()
+        for c in found:
+            for beam in c.beams:
+                a, b = edges[beam]
+                ma, mb = (
+                    0.5 * (x[2 * a] + x[2 * a + 1]),
+                    0.5 * (x[2 * b] + x[2 * b + 1]),
+                )
+                along = mb - ma
+                reach = float(np.dot(along, along))
+                t = (
+                    float(np.dot(np.asarray(c.at_mm) - ma, along)) / reach
+                    if reach > 1e-18
+                    else 0.5
+                )
+                near = [a] if t < 1 / 3 else [b] if t > 2 / 3 else [a, b]
+                # a near joint at its floor hands the step to the far one
+                joints.update([a, b] if not any(can_lower(v) for v in near) else near)
+        moved = 0
+        for v in sorted(int(v) for v in joints):
+            lo, hi = x[2 * v].copy(), x[2 * v + 1].copy()
+            length = float(np.linalg.norm(hi - lo))
+            new = length - CLEAR_STEP * length0[v]
+            if new < CLEAR_FLOOR * length0[v] - 1e-9:
+                continue
+            was = offset_edges(v)
+            mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo) * (new / length)
+            x[2 * v], x[2 * v + 1] = mid - half, mid + half
+            now = offset_edges(v)
+            if np.any((now < options.min_length_mm - 1e-9) & (now < was)):
+                x[2 * v], x[2 * v + 1] = lo, hi
+                continue
+            moved += 1
+        if not moved:
+            break
+        found = clashes()
+    length = np.linalg.norm(x[1::2] - x[0::2], axis=1)
+    lowered = {
+        int(v): (float(length0[v]), float(length[v]))
+        for v in np.flatnonzero(length < length0 - 1e-9)
+    }
+    return x, Clearance(options.clearance_mm, steps, before, lowered, tuple(found))
+
+
+def _offset_lengths(
+    x: np.ndarray, edges: np.ndarray, twisted: np.ndarray
+) -> np.ndarray:
+    """(2n,) mm: both offset edges of beams ``edges`` (twisted ones joined across)."""
+    q = beam_quads(x[0::2], x[1::2], edges, twisted)
+    return np.concatenate(
+        [
+            np.linalg.norm(q[:, 3] - q[:, 0], axis=1),
+            np.linalg.norm(q[:, 2] - q[:, 1], axis=1),
+        ]
+    )
 
 
 def _orient(
@@ -1169,8 +1317,17 @@ def _stats(a: np.ndarray) -> dict:
     }
 
 
-def _report(beams: BeamMesh, surface: Surface, options: BeamOptions) -> dict:
-    """Every constraint's residuals, the heights at both ends, the shape's distance."""
+def _report(
+    beams: BeamMesh,
+    surface: Surface,
+    options: BeamOptions,
+    clear: Clearance | None = None,
+) -> dict:
+    """Every constraint's residuals, the heights at both ends, the shape's distance.
+
+    At joints that :func:`keep_clear` lowered the lower height bound shrinks in the
+    same ratio as the normal edge; they are listed under ``clearance``.
+    """
     edges = beams.edges
     i, j = edges[:, 0], edges[:, 1]
     quads = beams.quads
@@ -1183,7 +1340,16 @@ def _report(beams: BeamMesh, surface: Surface, options: BeamOptions) -> dict:
     heights = end_heights(x, edges)
     h_i, h_j = heights[: len(edges)], heights[len(edges) :]
     low, high, level = height_bounds(h_i, h_j, options)
-    height_err = np.maximum(low - heights, 0) + np.maximum(heights - high, 0)
+    # keep_clear shrinks every height at a joint in its normal edge's ratio (the
+    # mid-edges stay), so the lower bound shrinks with it: an end low before is
+    # still reported
+    ratio = np.ones(len(beams.v_minus))
+    for v, (before, after) in (clear.lowered if clear else {}).items():
+        ratio[v] = after / before
+    lowered_end = ratio[np.concatenate([i, j])] < 1.0
+    height_err = np.maximum(low * ratio[np.concatenate([i, j])] - heights, 0) + (
+        np.maximum(heights - high, 0)
+    )
     offset_len = np.concatenate(
         [
             np.linalg.norm(quads[:, 3] - quads[:, 0], axis=1),
@@ -1268,7 +1434,11 @@ def _report(beams: BeamMesh, surface: Surface, options: BeamOptions) -> dict:
             "min_length": bad_length,
             "simple": not_simple,
             "joint_angle": narrow,
+            "clearance": sorted(
+                {b for c in (clear.left if clear else ()) for b in c.beams}
+            ),
         },
+        "clearance": _clearance_report(beams, clear, heights, lowered_end),
         "twisted": {
             "beams": np.flatnonzero(twisted).tolist(),
             "note": "normal edges point to opposite sides of these beams (the "
@@ -1301,6 +1471,59 @@ def _report(beams: BeamMesh, surface: Surface, options: BeamOptions) -> dict:
             }
             for v in narrow
         ],
+    }
+
+
+def _clearance_report(beams, clear, heights, lowered_end) -> dict | None:
+    """The ``clearance`` section: joints lowered, beams lowered, pairs left and why."""
+    if clear is None:
+        return None
+    from fabkit.geometry.clearance import segment_distances
+
+    edges = beams.edges
+    E = len(edges)
+    mids = 0.5 * (beams.v_minus + beams.v_plus)
+    left = []
+    for c in clear.left:
+        a, b = c.beams
+        gap = float(
+            segment_distances(
+                mids[edges[[a], 0]],
+                mids[edges[[a], 1]],
+                mids[edges[[b], 0]],
+                mids[edges[[b], 1]],
+            )[0][0]
+        )
+        why = (
+            f"their mid-edges are {gap:.1f} mm apart: the polygon mesh itself comes "
+            "closer than the clearance here (a part thinner than the cells can "
+            "follow); use more --sites or a larger --size"
+            if gap < clear.clearance_mm
+            else f"{c.distance_mm:.1f} mm apart with both lowered as far as allowed "
+            "(half the normal edge); use lower beams (--height) or a larger --size"
+        )
+        left.append(
+            {
+                "beams": [int(a), int(b)],
+                "distance_mm": c.distance_mm,
+                "mid_edges_mm": gap,
+                "at_mm": list(c.at_mm),
+                "why": why,
+            }
+        )
+    ends = np.flatnonzero(lowered_end)
+    return {
+        "clearance_mm": clear.clearance_mm,
+        "pairs_found": clear.pairs_before,
+        "pairs_left": len(clear.left),
+        "steps": clear.steps,
+        "joints_lowered": [
+            {"joint": v, "normal_edge_mm": [before, after]}
+            for v, (before, after) in sorted(clear.lowered.items())
+        ],
+        "beams_lowered": sorted({int(b % E) for b in ends}),
+        "lowest_lowered_end_mm": float(heights[ends].min()) if len(ends) else None,
+        "left": left,
     }
 
 

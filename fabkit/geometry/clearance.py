@@ -21,7 +21,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Clash", "beam_clashes", "surface_gap", "triangle_distances"]
+__all__ = [
+    "Clash",
+    "beam_clashes",
+    "quad_distances",
+    "segment_distances",
+    "surface_gap",
+    "triangle_distances",
+]
 
 _TRIANGLES = np.array([[0, 1, 2], [0, 2, 3]])
 """A quad's two triangles, by corner."""
@@ -111,6 +118,20 @@ def beam_clashes(
     return sorted(out, key=lambda c: (c.distance_mm, c.beams))
 
 
+def quad_distances(points: np.ndarray, quads: np.ndarray) -> np.ndarray:
+    """Distance from ``points[k]`` to the quad ``quads[k]`` (its two triangles), mm.
+
+    >>> q = np.array([[[0, 0, 0], [10, 0, 0], [10, 10, 0], [0, 10, 0]]], float)
+    >>> quad_distances(np.array([[5.0, 5, 3]]), q).tolist()
+    [3.0]
+    """
+    points = np.asarray(points, float)
+    tris = np.asarray(quads, float)[:, _TRIANGLES]  # (n, 2, 3, 3)
+    first, _ = _point_triangle(points, tris[:, 0])
+    second, _ = _point_triangle(points, tris[:, 1])
+    return np.minimum(first, second)
+
+
 def surface_gap(
     points: np.ndarray, vertices: np.ndarray, faces, *, candidates: int = 8
 ) -> np.ndarray:
@@ -163,7 +184,7 @@ def triangle_distances(
     for i in range(3):
         s0, s1 = t1[:, i], t1[:, (i + 1) % 3]
         for j in range(3):
-            d, q1, q2 = _segment_distances(s0, s1, t2[:, j], t2[:, (j + 1) % 3])
+            d, q1, q2 = segment_distances(s0, s1, t2[:, j], t2[:, (j + 1) % 3])
             take(d, q1, q2)
     planes_1, planes_2 = _planes(t1), _planes(t2)
     for i in range(3):
@@ -181,7 +202,7 @@ def triangle_distances(
     return best, p1, p2
 
 
-def _segment_distances(p0, p1, q0, q1):
+def segment_distances(p0, p1, q0, q1):
     """Closest points of segments p0-p1 and q0-q1 (rows), and their distance.
 
     The usual clamped solution of the two-parameter least-squares problem, with a
@@ -240,7 +261,7 @@ def _point_triangle(p, tri, planes=None):
     dist = np.where(inside, np.abs(height), np.inf)
     closest = np.where(inside[:, None], foot, 0.0)
     for u, v in ((a, b), (b, c), (c, a)):  # outside: the nearest edge
-        d, q, _ = _segment_distances(u, v, p, p)
+        d, q, _ = segment_distances(u, v, p, p)
         better = d < dist
         dist = np.where(better, d, dist)
         closest = np.where(better[:, None], q, closest)

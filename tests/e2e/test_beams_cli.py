@@ -178,3 +178,23 @@ def test_a_closed_output_pipe_is_not_an_error(design_dir):
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 0
     assert b"Traceback" not in err
+
+
+def test_keep_clear_is_recorded_and_reported(design_dir, capsys):
+    argv = ["beams", str(design_dir), "--no-picture", "--thickness", "4"]
+    assert main([*argv, "--keep-clear"]) == 0
+    out = capsys.readouterr().out
+    design = json.loads((design_dir / "design.json").read_text())
+    report = json.loads((design_dir / "beams-report.json").read_text())
+    clear = report["clearance"]
+    assert design["beams"]["options"]["clearance_mm"] == 4.0
+    assert clear["clearance_mm"] == 4.0
+    assert 0 <= clear["pairs_left"] <= clear["pairs_found"]
+    assert f"clearance 4 mm: {clear['pairs_found']} pairs" in out
+    assert main(argv) == 0
+    design = json.loads((design_dir / "design.json").read_text())
+    assert design["beams"]["options"]["clearance_mm"] == 0.0
+    assert (
+        json.loads((design_dir / "beams-report.json").read_text())["clearance"] is None
+    )
+    assert "clearance" not in capsys.readouterr().out
