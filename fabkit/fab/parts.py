@@ -118,11 +118,32 @@ def _beam_part(s: Structure, e: int, jid: dict, name: str, m: Material):
     length = np.linalg.norm(mid_j - mid_i)
     ends = _tie_holes(outline, mid_i, mid_j, m)
     if ends is None:
+        across = _widest_circle(outline)
+        if across < m.tie_hole_diameter + 1.5:
+            ends_2d = (hi_i - lo_i, hi_j - lo_j)
+            sliver = ""
+            if across < 0.5 * min(abs(float(d[1])) for d in ends_2d):
+                lean = [
+                    np.degrees(np.arccos(min(abs(d[0]) / np.linalg.norm(d), 1.0)))
+                    for d in ends_2d
+                ]
+                sliver = (
+                    f" (a sliver: its trimmed ends lie at {lean[0]:.0f} and "
+                    f"{lean[1]:.0f} degrees to the beam)"
+                )
+            what = (
+                f"is at most {across:.1f} mm across{sliver}, too narrow for a "
+                f"{m.tie_hole_diameter:g} mm tie hole with 0.75 mm of wood round it"
+            )
+        else:
+            what = (
+                f"is {length:.1f} mm long between its joint cylinders: no room for "
+                f"two {m.tie_hole_diameter:g} mm tie holes"
+            )
         raise DesignError(
-            f"{name} ({jid[i]}-{jid[j]}) is {length:.1f} mm long between its joint "
-            f"cylinders: no room for two {m.tie_hole_diameter:g} mm tie holes; use a "
-            "larger --min-length in fabkit beams, fewer --sites, or a smaller "
-            f"tie_hole_diameter_mm in the material profile ({m.path})"
+            f"{name} ({jid[i]}-{jid[j]}) {what}; use a larger --min-length in fabkit "
+            "beams, fewer --sites, or a smaller tie_hole_diameter_mm in the material "
+            f"profile ({m.path})"
         )
     holes = tuple(Hole(float(p[0]), float(p[1]), m.tie_hole_diameter) for p in ends)
     text = f"{jid[i]} {name} {jid[j]}"
@@ -186,6 +207,17 @@ def _tie_holes(outline, mid_i, mid_j, m: Material):
     if np.linalg.norm(first - mid_i) > np.linalg.norm(second - mid_i):
         first, second = second, first
     return first, second
+
+
+def _widest_circle(outline: np.ndarray) -> float:
+    """Diameter (mm) of about the largest circle inside the outline (0.05 mm)."""
+    from shapely.geometry import Polygon
+    from shapely.ops import polylabel
+
+    poly = Polygon(outline)
+    if not poly.is_valid or poly.area <= 0:
+        return 0.0
+    return 2.0 * float(poly.exterior.distance(polylabel(poly, tolerance=0.05)))
 
 
 def _long_axis(outline: np.ndarray) -> float:

@@ -343,7 +343,7 @@ def test_a_material_the_design_cannot_be_cut_from_keeps_the_last_parts(
     assert main(["parts", str(job), "--material", str(profile)]) == 1
     one_error_line(
         capsys,
-        "no room for two 55 mm tie holes",
+        "too narrow for a 55 mm tie hole",
         f"tie_hole_diameter_mm in the material profile ({profile})",
     )
     assert (job / "parts.json").read_bytes() == before
