@@ -544,8 +544,8 @@ def keep_clear(
     such pair (:func:`~fabkit.geometry.clearance.beam_clashes` on the mid-quads),
     each beam is lowered at its joint nearer the place (both joints when the place is
     in its middle third, or the near one is as low as allowed): the joint's normal
-    edge is shortened about its mid-point,
-    by :data:`CLEAR_STEP` of its length per step, to at most :data:`CLEAR_FLOOR` of it.
+    edge is shortened about its mid-point, by :data:`CLEAR_STEP` of its length per
+    step, to at most :data:`CLEAR_FLOOR` of it.
 
     Both offset points stay on the line of the normal edge, which every quad at the
     joint contains, so planarity stays exact; the mid-points do not move, so the
@@ -583,37 +583,25 @@ def keep_clear(
     found = clashes()
     before = len(found)
     steps = 0
-    for steps in range(1, 4 * round((1.0 - CLEAR_FLOOR) / CLEAR_STEP) + 1):
-        if not found:
-            steps -= 1
-            break
+    # each joint takes at most (1 - floor) / step steps; a clash may move from one
+    # joint's end to the other's, so allow four times that many
+    while found and steps < 4 * round((1.0 - CLEAR_FLOOR) / CLEAR_STEP):
+        steps += 1
         joints = set()
         for c in found:
             for beam in c.beams:
                 a, b = edges[beam]
-                ma, mb = (
-                    0.5 * (x[2 * a] + x[2 * a + 1]),
-                    0.5 * (x[2 * b] + x[2 * b + 1]),
-                )
-                along = mb - ma
-                reach = float(np.dot(along, along))
-                t = (
-                    float(np.dot(np.asarray(c.at_mm) - ma, along)) / reach
-                    if reach > 1e-18
-                    else 0.5
-                )
+                t = _along(x, a, b, np.asarray(c.at_mm))
                 near = [a] if t < 1 / 3 else [b] if t > 2 / 3 else [a, b]
                 # a near joint at its floor hands the step to the far one
-                joints.update([a, b] if not any(can_lower(v) for v in near) else near)
+                joints.update(near if any(can_lower(v) for v in near) else [a, b])
         moved = 0
-        for v in sorted(int(v) for v in joints):
+        for v in sorted(int(v) for v in joints if can_lower(v)):
             lo, hi = x[2 * v].copy(), x[2 * v + 1].copy()
             length = float(np.linalg.norm(hi - lo))
-            new = length - CLEAR_STEP * length0[v]
-            if new < CLEAR_FLOOR * length0[v] - 1e-9:
-                continue
+            scale = (length - CLEAR_STEP * length0[v]) / length
             was = offset_edges(v)
-            mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo) * (new / length)
+            mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo) * scale
             x[2 * v], x[2 * v + 1] = mid - half, mid + half
             now = offset_edges(v)
             if np.any((now < options.min_length_mm - 1e-9) & (now < was)):
@@ -629,6 +617,14 @@ def keep_clear(
         for v in np.flatnonzero(length < length0 - 1e-9)
     }
     return x, Clearance(options.clearance_mm, steps, before, lowered, tuple(found))
+
+
+def _along(x: np.ndarray, a: int, b: int, point: np.ndarray) -> float:
+    """Where ``point`` lies along the mid-edge from joint a (0) to joint b (1)."""
+    ma, mb = 0.5 * (x[2 * a] + x[2 * a + 1]), 0.5 * (x[2 * b] + x[2 * b + 1])
+    along = mb - ma
+    reach = float(along @ along)
+    return float((point - ma) @ along) / reach if reach > 1e-18 else 0.5
 
 
 def _offset_lengths(
