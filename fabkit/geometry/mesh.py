@@ -354,6 +354,36 @@ def load_surface(
             f"{path.name}: no such file ({path}); "
             "check the path and the working directory"
         )
+    vertices, faces = _prepared(path)
+    rotation = _rotation_to_z(up_axis)
+    rotated = vertices @ rotation.T
+    lo, hi = rotated.min(axis=0), rotated.max(axis=0)
+    scale = size_mm / float((hi - lo).max())
+    offset = -np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]]) * scale
+    transform = np.eye(4)
+    transform[:3, :3] = scale * rotation
+    transform[:3, 3] = offset
+    return Surface(
+        vertices=rotated * scale + offset,
+        faces=faces,
+        name=path.name,
+        transform=transform,
+    )
+
+
+_PREPARED: dict[tuple[str, bytes], tuple[np.ndarray, np.ndarray]] = {}
+"""The last mesh read, welded, checked and oriented, by file name and content: a run
+checks its cell size, tessellates and builds beams from one file (three reads, 1.7 s
+each for a 269k-face model, now one)."""
+
+
+def _prepared(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The closed, outward-oriented mesh in ``path``, in the file's units (read-only)."""
+    import hashlib
+
+    key = (path.name, hashlib.blake2b(path.read_bytes(), digest_size=16).digest())
+    if key in _PREPARED:
+        return _PREPARED[key]
     vertices, faces = _read(path)
     n_read = len(faces)
     vertices, faces, welded, dropped, mended = _weld(vertices, faces)
@@ -383,20 +413,11 @@ def load_surface(
         log.info("%s: faces point inward; turned them outward", path.name)
         faces = faces[:, ::-1].copy()
 
-    rotation = _rotation_to_z(up_axis)
-    rotated = vertices @ rotation.T
-    lo, hi = rotated.min(axis=0), rotated.max(axis=0)
-    scale = size_mm / float((hi - lo).max())
-    offset = -np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]]) * scale
-    transform = np.eye(4)
-    transform[:3, :3] = scale * rotation
-    transform[:3, 3] = offset
-    return Surface(
-        vertices=rotated * scale + offset,
-        faces=faces,
-        name=path.name,
-        transform=transform,
-    )
+    vertices.flags.writeable = False
+    faces.flags.writeable = False
+    _PREPARED.clear()
+    _PREPARED[key] = (vertices, faces)
+    return vertices, faces
 
 
 def subdivide(surface: Surface) -> Surface:

@@ -964,3 +964,29 @@ def test_a_surface_that_collapses_on_welding_says_so(tmp_path):
     with pytest.raises(InvalidInputError) as err:
         load_surface(path)
     _assert_one_line(err, "flat.obj", f"{N_FACES} faces, but", "degenerate")
+
+
+def test_a_mesh_read_again_is_not_parsed_again_but_a_changed_one_is(
+    tmp_path, monkeypatch
+):
+    import fabkit.geometry.mesh as mesh_module
+
+    box = trimesh.creation.box(extents=(1.0, 2.0, 3.0))
+    path = tmp_path / "box.stl"
+    box.export(path)
+    reads = []
+    real_read = mesh_module._read
+    monkeypatch.setattr(mesh_module, "_read", lambda p: reads.append(p) or real_read(p))
+    first = load_surface(path, size_mm=300)
+    again = load_surface(path, size_mm=600, up="+Y")  # other size and up: no re-read
+    assert len(reads) == 1
+    assert np.ptp(first.vertices, axis=0).max() == pytest.approx(300)
+    assert np.ptp(again.vertices, axis=0).max() == pytest.approx(600)
+    # its y (2 of the longest 3) is up now
+    assert np.ptp(again.vertices, axis=0)[2] == pytest.approx(400)
+    # the same number of bytes, other content (a wider box): read again
+    box.apply_scale((2.0, 1.0, 1.0))
+    box.export(path)
+    wider = load_surface(path, size_mm=300)
+    assert len(reads) == 2
+    assert np.ptp(wider.vertices, axis=0)[0] == pytest.approx(300 * 2 / 3)
