@@ -263,8 +263,11 @@ def router_program(
     w("G21 G90 G17 G94")
     w(f"G0 Z{cut.safe_z_mm:.3f}")
     w(f"M3 S{round(machine.spindle.s_for_rpm(rpm))}")
-    if cut.spin_up_s > 0:
-        w(f"G4 P{cut.spin_up_s:g}")
+    # the spindle's own ramp (machine) or the material's wish, whichever is longer;
+    # the resume preamble waits the machine's
+    spin_up = max(cut.spin_up_s, machine.spindle.spin_up_s)
+    if spin_up > 0:
+        w(f"G4 P{spin_up:g}")
     here = np.zeros(2)
     travel = plain = 0.0
 
@@ -355,7 +358,8 @@ def router_program(
             _outline(w, path, depths, cut, z_tab, r)
             here = path[0]
 
-    w(f"G0 Z{cut.safe_z_mm:.3f}")
+    if w.lines[-1] != f"G0 Z{cut.safe_z_mm:.3f}":  # an outline ends there already
+        w(f"G0 Z{cut.safe_z_mm:.3f}")
     w("M5")
     w("G0 X0.000 Y0.000")
     w("M30")
@@ -404,6 +408,12 @@ def _tab_intervals(total: float, count: int, width: float) -> list[tuple[float, 
 
 
 def _outline(w: _Writer, path: np.ndarray, depths, cut, z_tab: float, r: float) -> None:
+    """Every depth pass of one closed tool path: a ramped entry, then a full lap.
+
+    Ramps and laps alike never go below ``z_tab`` over a tab: a ramp that reaches
+    below the tab height while it crosses a tab (the deep passes start with one)
+    would cut the tab away.
+    """
     ring = np.vstack([path, path[:1]])
     total = float(np.linalg.norm(np.diff(ring, axis=0), axis=1).sum())
     tabs = _tab_intervals(total, cut.tab_count, cut.tab_width_mm + 2 * r)
@@ -411,7 +421,7 @@ def _outline(w: _Writer, path: np.ndarray, depths, cut, z_tab: float, r: float) 
     w(f"G0 Z{cut.retract_z_mm:.3f}")
     w(f"G1 Z0.000 F{round(cut.plunge_mm_min)}")
     z_prev = 0.0
-    feed = round(cut.feed_mm_min)
+    along = _Along(w, path, total, tabs, z_tab, cut)
     s = 0.0  # where along the path the tool is (arc length, grows over the laps)
     for depth in depths:
         z = -depth
@@ -419,47 +429,80 @@ def _outline(w: _Writer, path: np.ndarray, depths, cut, z_tab: float, r: float) 
         if cut.ramp_angle_deg > 0:
             ramp = min((z_prev - z) / math.tan(math.radians(cut.ramp_angle_deg)), total)
         if ramp > 1e-6:
-            pts, at = _walk(path, s, s + ramp)
-            zs = z_prev + (z - z_prev) * (at - s) / ramp
-            for p, zz in zip(pts[1:], zs[1:], strict=True):
-                w(f"G1 {_xy(p)} Z{zz:.3f} F{round(cut.plunge_mm_min)}")  # ramp entry
+            along.cut(s, s + ramp, z_prev, z)  # ramp entry
             s += ramp
         else:
-            w(f"G1 Z{z:.3f} F{round(cut.plunge_mm_min)}")
-        lifted = z < z_tab - 1e-9 and tabs
-        pts, at = _walk(path, s, s + total)
-        if not lifted:
-            for p in pts[1:]:
-                w(f"G1 {_xy(p)} F{feed}")
-        else:
-            _with_tabs(
-                w, path, s, total, tabs, z, z_tab, feed, round(cut.plunge_mm_min)
-            )
+            along.plunge(z)
+        along.cut(s, s + total, z, z)
         s += total
         z_prev = z
     w(f"G0 Z{cut.safe_z_mm:.3f}")
 
 
-def _with_tabs(w, path, s, total, tabs, z, z_tab, feed, plunge) -> None:
-    """One lap from arc length ``s`` at depth ``z``, lifting to ``z_tab`` over tabs."""
-    cuts = sorted(
-        {
-            s,
-            s + total,
-            *(s + ((a - s) % total) for a, _ in tabs),
-            *(s + ((b - s) % total) for _, b in tabs),
-        }
-    )
-    for a, b in itertools.pairwise(cuts):
-        mid = ((a + b) / 2) % total
-        over = any(lo <= mid <= hi or lo <= mid + total <= hi for lo, hi in tabs)
-        if over:
-            w(f"G1 Z{z_tab:.3f} F{plunge}")
-        pts, _ = _walk(path, a, b)
-        for p in pts[1:]:
-            w(f"G1 {_xy(p)} F{feed}")
-        if over:
-            w(f"G1 Z{z:.3f} F{plunge}")
+class _Along:
+    """Moves along a closed tool path, Z linear in arc length, lifted over tabs.
+
+    ``tabs`` are arc-length intervals of one lap; over them the tool stays at or
+    above ``z_tab`` (lifting straight up where a tab starts and going straight down
+    where it ends); a ramp is split where it crosses ``z_tab`` so that every move is
+    exact.
+    """
+
+    def __init__(self, w, path, total, tabs, z_tab, cut) -> None:
+        self.w, self.path, self.total, self.tabs, self.z_tab = (
+            w,
+            path,
+            total,
+            tabs,
+            z_tab,
+        )
+        self.feed, self.slow = round(cut.feed_mm_min), round(cut.plunge_mm_min)
+        self.z = 0.0  # where the tool is
+
+    def plunge(self, z: float) -> None:
+        self.w(f"G1 Z{z:.3f} F{self.slow}")
+        self.z = z
+
+    def over_tab(self, s: float) -> bool:
+        at = s % self.total
+        return any(lo <= at <= hi for lo, hi in self.tabs)
+
+    def cut(self, s0: float, s1: float, z0: float, z1: float) -> None:
+        """From arc length ``s0`` to ``s1``, Z from ``z0`` to ``z1``."""
+        ramp = abs(z1 - z0) > 1e-12
+
+        def z_at(s):
+            return z0 + (z1 - z0) * (s - s0) / (s1 - s0) if ramp else z1
+
+        marks = {s0, s1}
+        if self.tabs and min(z0, z1) < self.z_tab - 1e-9:
+            first = math.floor(s0 / self.total) - 1
+            for lap in range(first, math.floor(s1 / self.total) + 2):
+                for lo, hi in self.tabs:
+                    marks.update(
+                        m
+                        for m in (lap * self.total + lo, lap * self.total + hi)
+                        if s0 < m < s1
+                    )
+            if ramp and min(z0, z1) < self.z_tab < max(z0, z1):
+                marks.add(s0 + (self.z_tab - z0) / (z1 - z0) * (s1 - s0))
+        for a, b in itertools.pairwise(sorted(marks)):
+            over = self.over_tab(0.5 * (a + b)) and bool(self.tabs)
+
+            def height(s, over=over):
+                z = z_at(s)
+                return max(z, self.z_tab) if over else z
+
+            if abs(height(a) - self.z) > 1e-9:  # up onto a tab, or down off it
+                self.plunge(height(a))
+            pts, at = _walk(self.path, a, b)
+            for p, s in zip(pts[1:], at[1:], strict=True):
+                z = height(s)
+                if abs(z - self.z) > 1e-12:
+                    self.w(f"G1 {_xy(p)} Z{z:.3f} F{self.slow}")
+                else:
+                    self.w(f"G1 {_xy(p)} F{self.feed}")
+                self.z = z
 
 
 def laser_program(

@@ -637,6 +637,11 @@ def _best_match(
     for i in tree.query(shape, predicate="intersects"):
         other = candidates[i]
         overlap = shape.intersection(other).area
+        if overlap < _MATCH_SHARE * min(shape.area, other.area):
+            # GEOS's floating overlay can lose two near-coincident polygons
+            # altogether (their intersection came out as a few points); snap
+            # rounding to 1e-9 mm cannot
+            overlap = shapely.intersection(shape, other, grid_size=1e-9).area
         if overlap >= _MATCH_SHARE * min(shape.area, other.area) and (
             overlap > best_overlap
         ):

@@ -204,3 +204,35 @@ def test_a_separate_engraving_tool_splits_the_sheet_into_two_programs():
     )
     for program in (engrave, cut):
         assert simulate(program.text, ROUTER).errors == ()
+
+
+@pytest.mark.parametrize(("machine_s", "material_s"), [(7.0, 5.0), (2.0, 9.0), (0, 0)])
+def test_the_spin_up_dwell_is_the_longer_of_machine_and_material(machine_s, material_s):
+    material = load_material("plywood-6mm")
+    material = dataclasses.replace(
+        material, router=dataclasses.replace(material.router, spin_up_s=material_s)
+    )
+    machine = dataclasses.replace(
+        ROUTER, spindle=dataclasses.replace(ROUTER.spindle, spin_up_s=machine_s)
+    )
+    lines = router_program(
+        [PART], material, machine, sheet=1, sheets=1
+    ).text.splitlines()
+    dwells = [line for line in lines if line.startswith("G4")]
+    longer = max(machine_s, material_s)
+    assert dwells == ([f"G4 P{longer:g}"] if longer else [])
+    # the dwell comes after M3 and before the first move down into the stock
+    if longer:
+        first_cut = next(k for k, line in enumerate(lines) if line.startswith("G1 Z-"))
+        spindle_on = next(k for k, line in enumerate(lines) if line.startswith("M3"))
+        assert spindle_on < lines.index(dwells[0]) < first_cut
+
+
+def test_a_program_ends_with_one_move_to_safe_height():
+    material = load_material("plywood-6mm")
+    lines = router_program(
+        [PART], material, ROUTER, sheet=1, sheets=1
+    ).text.splitlines()
+    safe = f"G0 Z{material.router.safe_z_mm:.3f}"
+    assert lines[-4:] == [safe, "M5", "G0 X0.000 Y0.000", "M30"]
+    assert lines[-5] != safe

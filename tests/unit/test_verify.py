@@ -504,6 +504,17 @@ def test_compare_rejects_malformed_designs():
     diameter=9.78125,
     tolerance=TOL,
 )
+# a triangle the cut matches to 1e-9 mm, whose overlap with it GEOS's floating
+# overlay gave as a few points (area 0), so the part was "not freed"
+@example(
+    points=[
+        (1.5, 39.78725756525335),
+        (69.2422261871647, 76.20408036769264),
+        (76.20408036769264, 1e-13),
+    ],
+    diameter=10.85163358386836,
+    tolerance=0.01,
+)
 def test_offset_convex_polygon_frees_the_polygon(points, diameter, tolerance):
     hull = shapely.MultiPoint(points).convex_hull
     assume(isinstance(hull, Polygon) and hull.area > 20.0)
