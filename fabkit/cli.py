@@ -929,12 +929,25 @@ def _cmd_send(args: argparse.Namespace) -> int:
     log_path = args.program.with_suffix(".log.jsonl")
     with (
         GrblClient(args.port, args.baud, timeout_s=args.timeout) as client,
-        log_path.open("w") as log_file,
+        # appended to: the record of where an earlier attempt stopped is kept
+        log_path.open("a") as log_file,
     ):
 
         def log(event: dict) -> None:
             log_file.write(json.dumps(event) + "\n")
             log_file.flush()  # the log of a job that dies must hold its last event
+
+        log(
+            {
+                "t": _time.time(),
+                "event": "start",
+                "program": str(args.program),
+                "port": args.port,
+                "machine": machine.name,
+                "check": bool(args.check),
+                "resume_from": args.resume_from,
+            }
+        )
 
         problems = preflight(
             client, machine, text, check=args.check, simulation=simulation

@@ -423,6 +423,8 @@ _FLOAT_RE = re.compile(r"[-+]?(?:\d{1,20}(?:\.\d{0,20})?|\.\d{1,20})", re.ASCII)
 _INT_RE = re.compile(r"\d{1,9}", re.ASCII)
 _LETTERS_RE = re.compile(r"[A-Za-z]*", re.ASCII)
 _ERROR_RE = re.compile(r"error:(\d{1,9})", re.ASCII)
+_WORDED_RE = re.compile(r"(error|ALARM):\s*(\D.*)", re.ASCII | re.IGNORECASE)
+_CONTROL_RE = re.compile(r"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]")
 _ALARM_RE = re.compile(r"ALARM:(\d{1,9})", re.ASCII)
 _SETTING_RE = re.compile(rf"\$(\d{{1,9}})=({_FLOAT_RE.pattern})", re.ASCII)
 _BANNER_RE = re.compile(r"Grbl(?:HAL)? (\S+)(?: \[.*\])?", re.ASCII)
@@ -488,8 +490,11 @@ def _parse_status(inner: str) -> Status:
     if fs is not None and f is not None:
         raise _MalformedError("both FS and F")
     feed = spindle = None
-    if fs is not None:
-        feed, spindle = _floats(fs, 2)
+    if fs is not None:  # grblHAL with spindle feedback adds the actual speed
+        rates = _floats(fs)
+        if len(rates) < 2:
+            raise _MalformedError(fs)
+        feed, spindle = rates[:2]
     elif f is not None:
         feed = _float(f)
     bf = take("Bf")
@@ -500,9 +505,9 @@ def _parse_status(inner: str) -> Status:
     return Status(
         state=_STATES[name],
         sub_state=_int(sub) if has_sub else None,
-        mpos=_floats(mpos) if mpos is not None else None,
-        wpos=_floats(wpos) if wpos is not None else None,
-        wco=_floats(wco) if wco is not None else None,
+        mpos=_axes(mpos),
+        wpos=_axes(wpos),
+        wco=_axes(wco),
         feed=feed,
         spindle=spindle,
         buffer_blocks=blocks,
@@ -513,6 +518,16 @@ def _parse_status(inner: str) -> Status:
         accessories=_letters(acc) if acc is not None else None,
         extras=tuple(values.items()),
     )
+
+
+def _axes(text: str | None) -> tuple[float, ...] | None:
+    """A position of at least X, Y and Z (a report cut short is not one)."""
+    if text is None:
+        return None
+    values = _floats(text)
+    if len(values) < 3:
+        raise _MalformedError(text)
+    return values
 
 
 def _parse_bracket(inner: str) -> Response:
@@ -569,13 +584,18 @@ def parse_response(line: str) -> Response:
     >>> parse_response("garbage")
     Unknown(text='garbage')
     """
-    text = line.strip()
+    text = _CONTROL_RE.sub("", line).strip()  # a NUL or other noise byte
     if text == "ok":
         return Ok()
     if match := _ERROR_RE.fullmatch(text):
         return Error(int(match[1]))
     if match := _ALARM_RE.fullmatch(text):
         return Alarm(int(match[1]))
+    # GRBL 0.9 and some forks say it in words ("error: Unsupported statement",
+    # "ALARM: Hard limit"): still a refused line, still an alarm
+    if match := _WORDED_RE.fullmatch(text):
+        kind, words = match[1], match[2].strip() or text
+        return Error(0, words) if kind.lower() == "error" else Alarm(0, words)
     if text.startswith("<") and text.endswith(">") and len(text) > 1:
         try:
             return _parse_status(text[1:-1])

@@ -30,6 +30,7 @@ from fabkit.control.protocol import (
     Alarm,
     Banner,
     Error,
+    Feedback,
     MachineState,
     Offsets,
     Ok,
@@ -37,6 +38,7 @@ from fabkit.control.protocol import (
     Response,
     Setting,
     Status,
+    Unknown,
     clean_block,
     parse_response,
 )
@@ -316,7 +318,33 @@ class GrblClient:
         final = replies[-1]
         if isinstance(final, Error | Alarm):
             raise final.to_exception()
-        return {r.name: r for r in replies if isinstance(r, Offsets)}
+        found = {r.name: r for r in replies if isinstance(r, Offsets)}
+        missing = [name for name in OFFSETS_EXPECTED if name not in found]
+        if missing:
+            unread = [r.text for r in replies if isinstance(r, Feedback | Unknown)]
+            raise MachineError(
+                f"the controller's $# reply lacks {', '.join(missing)}"
+                + (f" (unreadable: {unread[0]!r})" if unread else "")
+                + ": without every stored offset the job cannot be checked against "
+                "where the machine will really go; send $# again, or check the "
+                "connection (noise on the USB cable garbles replies)"
+            )
+        return found
+
+
+OFFSETS_EXPECTED = (
+    "G54",
+    "G55",
+    "G56",
+    "G57",
+    "G58",
+    "G59",
+    "G28",
+    "G30",
+    "G92",
+    "TLO",
+)
+"""What GRBL's ``$#`` lists (then PRB): a reply without one of them was garbled."""
 
 
 # --------------------------------------------------------------- preflight
@@ -730,10 +758,21 @@ class _Block:
     block: str
     size: int  # bytes on the wire, newline included
     pause: bool = False  # M0: GRBL holds once the planner is empty and acks on resume
+    dwell_s: float = 0.0  # G4: GRBL is Idle while it dwells and acks afterwards
 
 
 _PAUSE = re.compile(r"M0+(?![0-9.])")
 """M0 in a cleaned block (upper case, no spaces): the program pause (M00 too)."""
+_DWELL = re.compile(r"G0*4(?![0-9.])")
+_DWELL_P = re.compile(r"P([0-9]*\.?[0-9]+)")
+"""G4 and its P (seconds in GRBL 1.1) in a cleaned block."""
+
+
+def _dwell_s(block: str) -> float:
+    if "G" not in block or not _DWELL.search(block):
+        return 0.0
+    p = _DWELL_P.search(block)
+    return float(p[1]) if p else 0.0
 
 
 def _fits(in_flight_bytes: int, size: int, rx_buffer: int) -> bool:
@@ -867,6 +906,8 @@ class Streamer:
         self._start = time.monotonic()
         self._heard_at = self._start
         self._acked_at = self._start
+        self._idle_since: float | None = None  # Idle with blocks unanswered, since
+        self._moved_at = self._start  # when the reported position last changed
         self._next_poll = self._start
 
     def _block(self, number: int | None, sent: str, written: str | None = None):
@@ -882,7 +923,7 @@ class Streamer:
             )
         written = written if written is not None else sent
         pause = "M" in block and bool(_PAUSE.search(block))
-        return [_Block(number, written, block, size, pause)]
+        return [_Block(number, written, block, size, pause, _dwell_s(block))]
 
     @property
     def total(self) -> int:
@@ -926,8 +967,11 @@ class Streamer:
                 self._send(index, block)
             self._drain()
             self._run_out()
+            self._emit({"event": "done", "t": time.time(), "acked": self._acked})
         except _StoppedError:
             pass
+        except ConnectionLostError as err:
+            raise self._give_up(err) from err.__cause__
         error = self._errors[0] if self._errors and self._stop_on_error else None
         return StreamResult(
             lines_total=self.total,
@@ -960,6 +1004,44 @@ class Streamer:
             f"{self.client.port}: {reason} after {self._sent} of {self.total} blocks "
             f"sent; {where}"
         )
+
+    def _give_up(self, err: ConnectionLostError) -> ConnectionLostError:
+        """Stop a controller fabkit can no longer follow; the error to raise.
+
+        Whatever the controller still holds (up to a receive buffer of program and
+        a planner full of moves) would run on unattended, spindle on: while the link
+        still works, a feed hold, then a soft reset, which also stops the spindle
+        and coolant and throws away the rest.
+        """
+        message = str(err)
+        if self._errors:  # the error that started the stop comes first
+            first = self._errors[0]
+            message = (
+                f"line {first.line}: error:{first.code} ({first.meaning}); then "
+                + message
+            )
+        try:
+            self.client.write(HOLD)
+            time.sleep(0.2)  # let the hold start decelerating before the reset
+            self.client.write(RESET)
+            message += "; fabkit sent a feed hold and a soft reset"
+            stopped = True
+        except ConnectionLostError:
+            message += (
+                "; the port is gone, so fabkit could not stop the controller: "
+                "check the machine and stop it there"
+            )
+            stopped = False
+        self._emit(
+            {
+                "event": "lost",
+                "t": time.time(),
+                "reason": message,
+                "last_acked_line": self._last_line,
+                "stop_sent": stopped,
+            }
+        )
+        return ConnectionLostError(message)
 
     def _write(self, data: bytes) -> None:
         try:
@@ -1003,12 +1085,24 @@ class Streamer:
         """
         seen = self._statuses
         done = (MachineState.IDLE, MachineState.CHECK)
+        timeout = self.client.timeout_s
+        self._moved_at = time.monotonic()
         while not (
             self._statuses > seen
             and self._status is not None
             and self._status.state in done
         ):
             self._step()
+            status = self._status
+            if (
+                status is not None
+                and status.state is MachineState.RUN
+                and time.monotonic() - self._moved_at >= timeout
+            ):
+                raise self._lost(
+                    f"every block is answered but the controller reports Run "
+                    f"without moving for {timeout:g} s"
+                )
 
     def _step(self) -> None:
         """Wait for one reply (or the next poll) and handle it."""
@@ -1030,16 +1124,26 @@ class Streamer:
         self._heard_at = now
         self._handle(response)
         status = self._status
+        waiting = self._in_flight[0][1] if self._in_flight else None
+        # Idle with blocks unanswered: a reply was lost, unless the oldest is a G4
+        # being waited out (GRBL reports Idle during a dwell and acks after it)
         if (
-            self._in_flight
-            and now - self._acked_at >= timeout
-            and status is not None
-            and status.state in (MachineState.IDLE, MachineState.CHECK)
+            waiting is None
+            or status is None
+            or status.state
+            not in (
+                MachineState.IDLE,
+                MachineState.CHECK,
+            )
         ):
+            self._idle_since = None
+        elif self._idle_since is None:
+            self._idle_since = now
+        elif now - self._idle_since >= timeout + waiting.dwell_s:
             raise self._lost(
                 f"the controller is {status.state.value} but {len(self._in_flight)} "
                 "blocks have had "
-                f"no reply for {timeout:g} s (a reply was lost)"
+                f"no reply for {now - self._idle_since:.3g} s (a reply was lost)"
             )
 
     def _progress(self) -> Progress:
@@ -1093,6 +1197,12 @@ class Streamer:
             self._ack(response)
         elif isinstance(response, Status):
             self._statuses += 1
+            before = self._status
+            if before is None or (response.mpos, response.wpos) != (
+                before.mpos,
+                before.wpos,
+            ):
+                self._moved_at = time.monotonic()
             self._status = response
             if response.wco is not None:
                 self._wco = response.wco
@@ -1112,6 +1222,21 @@ class Streamer:
             )
             if self._on_progress is not None:
                 self._on_progress(self._progress())
+            if (
+                response.state is MachineState.ALARM
+                and self._alarm is None
+                and not (self._expect_banner or self._stopping or self._aborted)
+                and not self._was_reset
+            ):
+                # the ALARM:N line itself was lost or garbled; GRBL answers nothing
+                # but status reports until a reset, so waiting would be forever
+                self._handle(
+                    Alarm(
+                        0,
+                        "the controller reports Alarm (its ALARM:N message did not "
+                        "arrive readable)",
+                    )
+                )
             if (
                 response.state is MachineState.HOLD
                 and response.sub_state == 0
@@ -1144,6 +1269,7 @@ class Streamer:
     def _ack(self, response: Ok | Error) -> None:
         if not self._in_flight:
             raise self._lost(f"a reply ({response}) with no block in flight")
+        self._idle_since = None
         index, block = self._in_flight.popleft()
         self._bytes -= block.size
         self._acked += 1

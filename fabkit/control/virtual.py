@@ -22,7 +22,8 @@ board answers on its USB serial port, so any sender (pyserial, ``fabkit stream
   their planned time (:func:`fabkit.gcode.planner.plan`, per line) divided by the
   speed multiplier. Lines GRBL synchronises on (G4, G10, G28.1/G30.1, G92, G43.1/G49,
   a change of work coordinate system, coolant or spindle state, M0/M2/M30, ``$n=``
-  writes) wait for the planner to empty first; G4 is acked after its dwell. M0 then
+  writes) wait for the planner to empty first; G4 is acked after its dwell (Idle
+  meanwhile, as GRBL reports it). M0 then
   holds (``Hold:0``) and is acked only after cycle start (``~``), as GRBL's program
   pause does (not in check mode). The probe input never triggers: G38.2 and G38.4
   end in ALARM:5 (probe fail), G38.3 and G38.5 end quietly.
@@ -77,7 +78,7 @@ from fabkit.gcode.interpreter import Interpreter
 from fabkit.gcode.machine import Machine
 from fabkit.gcode.parser import parse_line
 from fabkit.gcode.planner import plan
-from fabkit.gcode.program import ARC, LINEAR, Kinematics, Motion, g_name
+from fabkit.gcode.program import ARC, DWELL, LINEAR, Kinematics, Motion, g_name
 
 __all__ = [
     "BANNER",
@@ -135,6 +136,12 @@ class Faults:
         Run this line but send no reply to it.
     garble_reply_at : int or None
         Run this line but corrupt its reply (first character replaced by ``#``).
+    silent_alarm_at : int or None
+        As ``alarm_at_line``, but the ``ALARM:`` line is lost on the way: only the
+        status reports say Alarm.
+    stuck_run_after : int or None
+        From this line on, report Run for ever, whatever runs (a controller that
+        never settles).
     """
 
     alarm_at_line: int | None = None
@@ -142,6 +149,8 @@ class Faults:
     disconnect_after: int | None = None
     drop_reply_at: int | None = None
     garble_reply_at: int | None = None
+    silent_alarm_at: int | None = None
+    stuck_run_after: int | None = None
 
 
 @dataclass(eq=False)
@@ -275,6 +284,7 @@ class VirtualGrbl:
         self.faults = faults
         self.settings: dict[int, float] = dict(machine.grbl_settings())
         self.received: list[str] = []
+        self.resets = 0  # soft resets (Ctrl-X) received
         self.executed: list[tuple[str, list[Motion]]] = []
         self.overflows = 0
         self.dropped_bytes = 0
@@ -590,6 +600,8 @@ class VirtualGrbl:
             self._close_master()
         elif faults.alarm_at_line == number:
             self._raise_alarm(faults.alarm_code)
+        elif faults.silent_alarm_at == number:
+            self._raise_alarm(faults.alarm_code, quiet=True)
         else:
             job = self._handle(text, number)
             if job is not None and not self._feed_planner(job):
@@ -743,7 +755,12 @@ class VirtualGrbl:
             return "Check"
         if self._hold:
             return "Hold:0" if now >= self._hold_done_at else "Hold:1"
-        return "Run" if self._queue else "Idle"
+        stuck = self.faults.stuck_run_after
+        if stuck is not None and len(self.received) >= stuck:
+            return "Run"
+        # GRBL empties its planner before a G4 and reports Idle while it dwells
+        dwelling = len(self._queue) == 1 and self._queue[0].motion.kind == DWELL
+        return "Run" if self._queue and not dwelling else "Idle"
 
     def _status(self) -> str:
         now = time.monotonic()
@@ -858,6 +875,7 @@ class VirtualGrbl:
         self._new_interpreter()
 
     def _soft_reset(self) -> None:
+        self.resets += 1
         moving = bool(self._queue) and not (
             self._hold and time.monotonic() >= self._hold_done_at
         )
@@ -872,11 +890,12 @@ class VirtualGrbl:
         if self._alarm:
             self._write(UNLOCK_HINT + "\r\n")
 
-    def _raise_alarm(self, code: int) -> None:
+    def _raise_alarm(self, code: int, *, quiet: bool = False) -> None:
         self._flush()
         self._check = False
         self._alarm = True
-        self._write(f"ALARM:{code}\r\n")
+        if not quiet:
+            self._write(f"ALARM:{code}\r\n")
         if code in CRITICAL_ALARMS:
             # GRBL's critical event: nothing but status reports and a reset until reset
             self._critical = True

@@ -46,11 +46,21 @@ def test_a_job_is_sent_once_in_order_and_logged(grbl, tmp_path, capsys):
         json.loads(line)
         for line in nc.with_suffix(".log.jsonl").read_text().splitlines()
     ]
-    assert events[0]["event"] == "preflight"
-    assert events[0]["problems"] == []
+    assert events[0]["event"] == "start"
+    assert events[0]["machine"] == "generic-router-800"
+    assert events[1]["event"] == "preflight"
+    assert events[1]["problems"] == []
+    assert events[-1]["event"] == "done"
     acks = [e for e in events if e["event"] == "ack"]
     assert len(acks) == len([b for b in sent if b])
     assert "blocks acknowledged" in capsys.readouterr().out
+    # a second attempt is appended, the first one's record kept
+    assert main(["send", str(nc), "--port", grbl.port, "--yes"]) == 0
+    again = [
+        json.loads(x) for x in nc.with_suffix(".log.jsonl").read_text().splitlines()
+    ]
+    assert again[: len(events)] == events
+    assert [e["event"] for e in again].count("start") == 2
 
 
 def _refused(grbl, tmp_path, capsys, text: str) -> str:

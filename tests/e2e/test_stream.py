@@ -11,10 +11,10 @@ import time
 import numpy as np
 import pytest
 
-from fabkit.control.protocol import Alarm, MachineState, Ok, clean_block
+from fabkit.control.protocol import Alarm, MachineState, Ok, clean_block, parse_response
 from fabkit.control.stream import GrblClient, preflight, stream
 from fabkit.control.virtual import Faults, VirtualGrbl
-from fabkit.errors import ConnectionLostError
+from fabkit.errors import ConnectionLostError, MachineError
 from fabkit.gcode.machine import load_machine
 
 DEADLINE_S = 5.0
@@ -576,10 +576,64 @@ def test_progress_estimates_the_remaining_time(connect, machine):
 
 
 def test_a_lost_reply_is_caught_when_the_controller_goes_idle(connect):
-    _grbl, client = connect(faults=Faults(drop_reply_at=50))
+    grbl, client = connect(faults=Faults(drop_reply_at=50))
     client.timeout_s = 1.0
-    with pytest.raises(ConnectionLostError, match="reply was lost"):
-        stream(client, program(segments(200)))
+    events = []
+    with pytest.raises(ConnectionLostError, match="reply was lost") as err:
+        stream(client, program(segments(200)), log=events.append)
+    # what the controller still held must not run on unattended
+    assert "fabkit sent a feed hold and a soft reset" in str(err.value)
+    deadline = time.monotonic() + DEADLINE_S
+    while grbl.resets < 1:
+        assert time.monotonic() < deadline, "no soft reset reached the controller"
+        time.sleep(0.01)
+    lost = [e for e in events if e["event"] == "lost"]
+    assert len(lost) == 1
+    assert lost[0]["stop_sent"] is True
+    assert lost[0]["last_acked_line"] == events[-2].get(
+        "line", lost[0]["last_acked_line"]
+    )
+    assert not any(e["event"] == "done" for e in events)
+
+
+def test_a_dwell_longer_than_the_timeout_is_waited_out(connect):
+    """GRBL reports Idle during a G4 and answers it afterwards: not a lost reply."""
+    grbl, client = connect(speed=20.0)  # the 30 s dwell takes 1.5 s
+    client.timeout_s = 0.6
+    text = program(["M3 S1000", "G4 P30", "G1 X12 Y10 F3000", "M5"])
+    events = []
+    result = stream(client, text, log=events.append)
+    assert result.ok, result
+    assert [t for t, _ in grbl.executed][-1] == "G1X12Y10F3000"
+    assert result.lines_acked == result.lines_total
+    assert any(e["event"] == "done" for e in events)
+    idle = [e for e in events if e["event"] == "status" and e["state"] == "Idle"]
+    assert idle  # the dwell was reported Idle, as GRBL does
+
+
+def test_an_alarm_seen_only_in_the_status_stops_the_job(connect):
+    _grbl, client = connect(faults=Faults(silent_alarm_at=40, alarm_code=1))
+    client.timeout_s = 2.0
+    start = time.monotonic()
+    result = stream(client, program(segments(300)))
+    assert time.monotonic() - start < 2 * DEADLINE_S
+    assert not result.ok
+    assert result.alarm is not None
+    assert "reports Alarm" in result.alarm.meaning
+    assert result.lines_acked == 39
+
+
+def test_a_controller_stuck_in_run_after_the_last_answer_is_given_up(connect):
+    grbl, client = connect(faults=Faults(stuck_run_after=10))
+    client.timeout_s = 1.0
+    start = time.monotonic()
+    with pytest.raises(ConnectionLostError, match="reports Run without moving"):
+        stream(client, program(segments(20)))
+    assert time.monotonic() - start < DEADLINE_S
+    deadline = time.monotonic() + DEADLINE_S
+    while grbl.resets < 1:
+        assert time.monotonic() < deadline, "no soft reset reached the controller"
+        time.sleep(0.01)
 
 
 # ------------------------------------------------------------------ check mode
@@ -696,3 +750,25 @@ def _moving_lines_from(start: int) -> int:
         for k, line in enumerate(RESUME_JOB, start=1)
         if it.execute(parse_line(line)) and k >= start
     )
+
+
+def test_a_garbled_offsets_reply_is_refused_not_replaced(connect, machine, monkeypatch):
+    _grbl, client = connect()
+    real = client.command
+
+    def garbled(line):
+        replies = real(line)
+        if line != "$#":
+            return replies
+        out = []
+        for r in replies:  # one noise byte in G54, as a long USB cable gives
+            out.append(
+                parse_response("[G54:0.000,0.0\x7f#0,0.000]")
+                if str(r).startswith("Offsets(name='G54'")
+                else r
+            )
+        return out
+
+    monkeypatch.setattr(client, "command", garbled)
+    with pytest.raises(MachineError, match=r"\$# reply lacks G54 \(unreadable"):
+        preflight(client, machine, program(segments(5)))

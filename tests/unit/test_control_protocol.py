@@ -360,3 +360,38 @@ def test_clean_block_output_is_sendable(line):
     assert ";" not in block
     assert all(" " < c <= "\x7e" and not p.is_realtime(ord(c)) for c in block)
     assert p.clean_block(block) == block
+
+
+@pytest.mark.parametrize(
+    ("line", "expected"),
+    [
+        # GRBL 0.9 and forks that say it in words: still a refusal, still an alarm
+        ("error: Unsupported statement", p.Error(0, "Unsupported statement")),
+        ("error:Bad number format", p.Error(0, "Bad number format")),
+        ("ALARM: Hard/soft limit", p.Alarm(0, "Hard/soft limit")),
+        # a noise byte on the line does not lose the reply
+        ("\x00ok", p.Ok()),
+        ("ok\x00\r\n", p.Ok()),
+        ("\x13error:9", p.Error(9, ERROR_CODES[9])),
+        # grblHAL with spindle feedback: FS carries the actual speed as well
+        (
+            "<Run|MPos:1.000,2.000,3.000|FS:600,12000,11980>",
+            p.Status(state=S.RUN, mpos=(1.0, 2.0, 3.0), feed=600.0, spindle=12000.0),
+        ),
+    ],
+)
+def test_replies_from_other_firmware_and_noisy_lines(line, expected):
+    assert p.parse_response(line) == expected
+
+
+@pytest.mark.parametrize(
+    "line",
+    [
+        "<Run|MPos:1.000,2.000|FS:0,0>",  # cut short: no Z
+        "<Idle|WPos:5.000|FS:0,0>",
+        "<Idle|MPos:1,2,3|WCO:0,0>",
+        "<Idle|MPos:1,2,3|FS:600>",
+    ],
+)
+def test_a_status_report_cut_short_is_not_a_position(line):
+    assert isinstance(p.parse_response(line), p.Unknown)
