@@ -31,6 +31,7 @@ from fabkit.control.protocol import (
     Banner,
     Error,
     Feedback,
+    OFFSET_NAMES,
     MachineState,
     Offsets,
     Ok,
@@ -332,19 +333,8 @@ class GrblClient:
         return found
 
 
-OFFSETS_EXPECTED = (
-    "G54",
-    "G55",
-    "G56",
-    "G57",
-    "G58",
-    "G59",
-    "G28",
-    "G30",
-    "G92",
-    "TLO",
-)
-"""What GRBL's ``$#`` lists (then PRB): a reply without one of them was garbled."""
+OFFSETS_EXPECTED = tuple(name for name in OFFSET_NAMES if name != "PRB")
+"""What ``$#`` must list: the probe result (PRB) alone may be absent."""
 
 
 # --------------------------------------------------------------- preflight
