@@ -24,6 +24,7 @@ from dataclasses import dataclass, replace
 
 from fabkit.control.protocol import (
     HOLD,
+    OFFSET_NAMES,
     RESET,
     RX_BUFFER_BYTES,
     STATUS,
@@ -31,7 +32,6 @@ from fabkit.control.protocol import (
     Banner,
     Error,
     Feedback,
-    OFFSET_NAMES,
     MachineState,
     Offsets,
     Ok,
