@@ -396,6 +396,20 @@ def preflight(
             "you know where the tool is), and check the position"
         )
         return problems
+    if (
+        state is MachineState.IDLE
+        and status.buffer_bytes is not None
+        and status.buffer_bytes < machine.rx_buffer_bytes
+    ):
+        # an Idle controller's Bf gives its whole receive buffer as free; a smaller
+        # one than the streamer counts on would drop bytes and merge lines into
+        # wrong moves
+        problems.append(
+            f"the controller's receive buffer is {status.buffer_bytes} bytes (Bf "
+            f"while Idle), smaller than the profile's rx_buffer_bytes = "
+            f"{machine.rx_buffer_bytes}: set rx_buffer_bytes = {status.buffer_bytes} "
+            f"in {machine.name}'s profile"
+        )
     expected = machine.grbl_settings()
     actual = client.settings()
 

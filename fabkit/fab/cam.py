@@ -530,8 +530,13 @@ def laser_program(
     w.comment(f"laser {machine.name}: kerf {cut.kerf_mm:g} mm, {cut.cut_passes} passes")
     w("G21 G90 G17 G94")
     w("M4 S0")
-    if cut.air_assist:
+    # M8 only where the machine's air pump is on the coolant output; a pump with a
+    # switch of its own is the operator's to turn on
+    air = cut.air_assist and machine.laser.air_assist == "M8"
+    if air:
         w("M8")
+    elif cut.air_assist:
+        w.comment(f"{material.name} wants air assist: switch the pump on by hand")
     here = np.zeros(2)
     travel = plain = 0.0
     min_cut = cut.cut_speed_mm_min / 60.0 * STREAM_S
@@ -606,7 +611,7 @@ def laser_program(
                             w(_xy(p))
                 here = ring[0]
     w("M5")
-    if cut.air_assist:
+    if air:
         w("M9")
     w("G0 X0.000 Y0.000")
     w("M2")

@@ -264,6 +264,15 @@ class Material:
     """Cutting parameters when ``process == "laser"``, else None."""
 
 
+def engrave_width(m: Material) -> float:
+    """Width (mm) of an engraved stroke: engraving tool, cutting tool or laser kerf."""
+    if m.router is not None:
+        return m.router.engrave_tool_diameter_mm or m.router.tool_diameter_mm
+    if m.laser is not None:
+        return m.laser.kerf_mm
+    return 0.0
+
+
 def load_material(name: str | Path) -> Material:
     """The material profile ``name`` (bundled name or path to a .toml file), checked.
 

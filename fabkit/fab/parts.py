@@ -28,7 +28,7 @@ import numpy as np
 
 from fabkit.errors import DesignError, InvalidInputError
 from fabkit.fab.labels import place_label
-from fabkit.fab.material import Material
+from fabkit.fab.material import Material, engrave_width
 from fabkit.fab.part import Hole, Part, signed_area
 from fabkit.geometry.assembly import AssemblyOrder
 from fabkit.geometry.joints import Structure
@@ -233,25 +233,38 @@ def _long_axis(outline: np.ndarray) -> float:
 def _label(text, name, outline, holes, m: Material):
     """The label's strokes, tried along x and along the part's longest extent.
 
-    The full text in one line first; then on two lines (the beam id, and the joint
-    ids left and right); then the id alone, along and across.
+    The full text in one line, or on two lines (the beam id, and the joint ids left
+    and right); only where neither fits, the id alone, along and across. The groove
+    is as wide as the engraving tool, so each is tried first with the clearance kept
+    by the groove's edge (the centre line alone let a 3.175 mm bit nick 16 of 153
+    beam edges by up to 0.09 mm), then by its centre line: the joint ids are worth
+    more to the person who puts the beams together than a nick of a tenth of a
+    millimetre.
     """
     keep = [(h.x, h.y, 0.5 * h.diameter) for h in holes]
     slant = (_long_axis(outline) + 90.0) % 180.0 - 90.0  # keeps left on the left
     words = text.split()
-    for angle in (0.0, slant):
-        placed = _turned(angle, outline, keep, lambda o, k: _place(text, o, k, m))
-        if placed is not None:
-            return placed, text
-    if len(words) == 3:
-        for angle in (0.0, slant):
-            placed = _turned(angle, outline, keep, lambda o, k: _apart(words, o, k, m))
-            if placed is not None:
-                return placed, text
-    for angle in (0.0, slant, 90.0):
-        placed = _turned(angle, outline, keep, lambda o, k: _place(name, o, k, m))
-        if placed is not None:
-            return placed, name
+    widths = tuple(dict.fromkeys((engrave_width(m), 0.0)))
+
+    def place_with(width):
+        return lambda label, o, k: _place(label, o, k, m, width)
+
+    def full(place):
+        yield from ((a, lambda o, k: place(text, o, k)) for a in (0.0, slant))
+        if len(words) == 3:
+            yield from (
+                (a, lambda o, k: _apart(words, o, k, place)) for a in (0.0, slant)
+            )
+
+    def alone(place):
+        yield from ((a, lambda o, k: place(name, o, k)) for a in (0.0, slant, 90.0))
+
+    for tries, label in ((full, text), (alone, name)):
+        for width in widths:
+            for angle, make in tries(place_with(width)):
+                placed = _turned(angle, outline, keep, make)
+                if placed is not None:
+                    return placed, label
     size = np.ptp(outline, axis=0)
     raise InvalidInputError(
         f"{name} ({size[0]:.1f} x {size[1]:.1f} mm) has no room for its label "
@@ -270,7 +283,8 @@ def _turned(angle, outline, keep, place):
     return None if placed is None else [st @ turn.T for st in placed]
 
 
-def _place(text, outline, keep, m: Material):
+def _place(text, outline, keep, m: Material, width: float):
+    """Strokes of ``text`` inside the part, as grooves ``width`` wide, or None."""
     placed = place_label(
         text,
         outline,
@@ -278,20 +292,21 @@ def _place(text, outline, keep, m: Material):
         m.label_cap_height,
         m.label_min_cap_height,
         m.label_clearance,
+        line_width=width,
     )
     return None if placed is None else placed[0]
 
 
-def _apart(words, outline, keep, m: Material):
+def _apart(words, outline, keep, place):
     """The beam id on one line, the two joint ids (left, right) on another."""
     from shapely.geometry import LineString
 
     left_id, name, right_id = words
-    middle = _place(name, outline, keep, m)
+    middle = place(name, outline, keep)
     if middle is None:
         return None
     ink = [LineString(st) for st in middle if len(st) > 1]
-    ends = _place(f"{left_id}  {right_id}", outline, [*keep, *ink], m)
+    ends = place(f"{left_id}  {right_id}", outline, [*keep, *ink])
     return None if ends is None else [*middle, *ends]
 
 

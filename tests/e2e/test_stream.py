@@ -772,3 +772,20 @@ def test_a_garbled_offsets_reply_is_refused_not_replaced(connect, machine, monke
     monkeypatch.setattr(client, "command", garbled)
     with pytest.raises(MachineError, match=r"\$# reply lacks G54 \(unreadable"):
         preflight(client, machine, program(segments(5)))
+
+
+def test_preflight_refuses_a_receive_buffer_smaller_than_the_profiles(
+    connect, machine, monkeypatch
+):
+    import fabkit.control.virtual as virtual
+
+    monkeypatch.setattr(virtual, "RX_BUFFER_BYTES", 64)  # a board built with less
+    _grbl, client = connect()
+    problems = preflight(client, machine, program(segments(5)))
+    assert any(
+        "receive buffer is 64 bytes" in p and "rx_buffer_bytes = 64" in p
+        for p in problems
+    ), problems
+    monkeypatch.setattr(virtual, "RX_BUFFER_BYTES", 128)
+    _grbl, client = connect()
+    assert preflight(client, machine, program(segments(5))) == []

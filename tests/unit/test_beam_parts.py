@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from fabkit.errors import DesignError
-from fabkit.fab.material import load_material
+from fabkit.fab.material import engrave_width, load_material
 from fabkit.fab.parts import _beam_part, _widest_circle
 
 
@@ -71,3 +71,38 @@ def test_a_short_wide_beam_is_named_by_its_length():
         DesignError, match=r"is 7\.0 mm long between its joint cylinders"
     ):
         _beam_part(s, 0, JIDS, "B1", m)
+
+
+def _groove_gap(part):
+    """Least distance from a label stroke's centre line to the outline or a hole."""
+    from shapely.geometry import LineString, Point, Polygon
+
+    edges = [Polygon(part.outline).exterior] + [
+        Point(h.x, h.y).buffer(h.diameter / 2, 64).exterior for h in part.holes
+    ]
+    return min(
+        LineString(st).distance(e)
+        for st in part.engraving
+        if len(st) > 1
+        for e in edges
+    )
+
+
+@pytest.mark.parametrize("material", ["plywood-6mm", "plywood-4mm", "plywood-3mm"])
+def test_label_grooves_keep_the_clearance_with_their_edges(material):
+    m = load_material(material)
+    s = _structure([(10, -20), (10, 20), (90, 20), (90, -20)])
+    part, _, _ = _beam_part(s, 0, JIDS, "B1", m)
+    width = engrave_width(m)
+    assert width > 0
+    assert _groove_gap(part) >= m.label_clearance + width / 2 - 1e-6
+
+
+def test_a_label_that_only_fits_by_its_centre_line_is_still_made():
+    m = load_material("plywood-6mm")
+    # 8 mm high: the groove's edge cannot keep 1.5 mm at 3 mm cap height, the
+    # centre line can
+    s = _structure([(10, -4), (10, 4), (90, 4), (90, -4)])
+    part, _, _ = _beam_part(s, 0, JIDS, "B1", m)
+    gap = _groove_gap(part)
+    assert m.label_clearance - 1e-6 <= gap < m.label_clearance + engrave_width(m) / 2

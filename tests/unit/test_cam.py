@@ -108,7 +108,35 @@ def test_laser_program_powers_and_no_z():
     # every outline and hole is cut cut_passes times
     holes = [m for m in ms if m.kind == "arc"]
     assert len(holes) == cut.cut_passes
-    assert ("M8" in program.text) == cut.air_assist
+    # LASER (diode-laser-400) has no air pump on M8: the operator is told instead
+    assert LASER.laser.air_assist == "none"
+    assert "M8" not in program.text
+    assert "air assist: switch the pump on by hand" in program.text
+
+
+@pytest.mark.parametrize(
+    ("machine_air", "material_air"),
+    [("M8", True), ("M8", False), ("none", True), ("none", False)],
+)
+def test_air_assist_is_switched_only_where_the_machine_can(machine_air, material_air):
+    material = load_material("plywood-3mm")
+    material = dataclasses.replace(
+        material, laser=dataclasses.replace(material.laser, air_assist=material_air)
+    )
+    machine = dataclasses.replace(
+        LASER, laser=dataclasses.replace(LASER.laser, air_assist=machine_air)
+    )
+    lines = laser_program(
+        [PART], material, machine, sheet=1, sheets=1
+    ).text.splitlines()
+    on = machine_air == "M8" and material_air
+    assert ("M8" in lines) == on
+    assert ("M9" in lines) == on
+    if on:
+        assert lines.index("M8") < next(
+            k for k, x in enumerate(lines) if x.startswith("G1")
+        )
+        assert lines.index("M9") > lines.index("M5") - 1
 
 
 def _cut_report(parts, design):
