@@ -31,6 +31,12 @@ PART = SheetPart(
 )
 
 
+def _with(profile, section: str, **changes):
+    """``profile`` with some fields of its ``section`` (a frozen dataclass) changed."""
+    part = dataclasses.replace(getattr(profile, section), **changes)
+    return dataclasses.replace(profile, **{section: part})
+
+
 def motions(program, laser=False):
     return interpret(parse_program(program.text)[0], laser_mode=laser).motions
 
@@ -119,13 +125,8 @@ def test_laser_program_powers_and_no_z():
     [("M8", True), ("M8", False), ("none", True), ("none", False)],
 )
 def test_air_assist_is_switched_only_where_the_machine_can(machine_air, material_air):
-    material = load_material("plywood-3mm")
-    material = dataclasses.replace(
-        material, laser=dataclasses.replace(material.laser, air_assist=material_air)
-    )
-    machine = dataclasses.replace(
-        LASER, laser=dataclasses.replace(LASER.laser, air_assist=machine_air)
-    )
+    material = _with(load_material("plywood-3mm"), "laser", air_assist=material_air)
+    machine = _with(LASER, "laser", air_assist=machine_air)
     lines = laser_program(
         [PART], material, machine, sheet=1, sheets=1
     ).text.splitlines()
@@ -236,13 +237,8 @@ def test_a_separate_engraving_tool_splits_the_sheet_into_two_programs():
 
 @pytest.mark.parametrize(("machine_s", "material_s"), [(7.0, 5.0), (2.0, 9.0), (0, 0)])
 def test_the_spin_up_dwell_is_the_longer_of_machine_and_material(machine_s, material_s):
-    material = load_material("plywood-6mm")
-    material = dataclasses.replace(
-        material, router=dataclasses.replace(material.router, spin_up_s=material_s)
-    )
-    machine = dataclasses.replace(
-        ROUTER, spindle=dataclasses.replace(ROUTER.spindle, spin_up_s=machine_s)
-    )
+    material = _with(load_material("plywood-6mm"), "router", spin_up_s=material_s)
+    machine = _with(ROUTER, "spindle", spin_up_s=machine_s)
     lines = router_program(
         [PART], material, machine, sheet=1, sheets=1
     ).text.splitlines()
