@@ -195,7 +195,7 @@ class MachineState(enum.Enum):
     HOLD = "Hold"  # sub-state 0: hold complete, 1: decelerating to a stop
     JOG = "Jog"
     ALARM = "Alarm"
-    DOOR = "Door"  # sub-state 0 closed, 1 stopping, 2 open, 3 closing and restoring
+    DOOR = "Door"  # 0 closed, ready; 1 stopped, ajar; 2 opened, stopping; 3 restoring
     CHECK = "Check"  # $C: G-code check mode
     HOME = "Home"
     SLEEP = "Sleep"

@@ -1332,14 +1332,18 @@ class Streamer:
 
         def held() -> bool:
             s = self._status
+            # a safety door holds as well: Door:1 stopped with the door ajar, Door:0
+            # stopped and closed (GRBL resumes from either once the door is shut)
             return (
                 self._statuses > after
                 and s is not None
-                and s.state is MachineState.HOLD
-                and s.sub_state == 0
+                and (
+                    (s.state is MachineState.HOLD and s.sub_state == 0)
+                    or (s.state is MachineState.DOOR and s.sub_state in (0, 1))
+                )
             )
 
-        self._await(held, "complete the feed hold (Hold:0)")
+        self._await(held, "complete the feed hold (Hold:0 or a stopped Door)")
 
     def _program_pause(self, index: int, block: _Block) -> None:
         """The program's own M0 has held the machine: ask as after a requested hold.

@@ -27,8 +27,10 @@ board answers on its USB serial port, so any sender (pyserial, ``fabkit stream
   holds (``Hold:0``) and is acked only after cycle start (``~``), as GRBL's program
   pause does (not in check mode). The probe input never triggers: G38.2 and G38.4
   end in ALARM:5 (probe fail), G38.3 and G38.5 end quietly.
-- States Idle, Run, Hold:1 / Hold:0, Alarm, Check; soft limits (ALARM:2 for a target
-  outside the travel $130-$132), ``$$ $# $G $I $N $C $X $H $n=value``. After ALARM:1
+- States Idle, Run, Hold:1 / Hold:0, Door:2 / Door:1 / Door:0 (the 0x84 safety
+  door, resumed only once :meth:`VirtualGrbl.close_door` shut it), Alarm, Check; soft
+  limits (ALARM:2 for a target outside the travel $130-$132),
+  ``$$ $# $G $I $N $C $X $H $n=value``. After ALARM:1
   or ALARM:2 (a critical event) it says ``[MSG:Reset to continue]`` and answers only
   ``?`` until a soft reset; then it stays in Alarm until ``$X`` or ``$H``.
 - Status reports carry MPos, Bf and FS always, WCO every tenth report and whenever
@@ -100,6 +102,7 @@ CRITICAL_ALARMS = frozenset({1, 2})
 """Hard and soft limit: GRBL then answers only status reports until a soft reset."""
 
 RT_STATUS, RT_HOLD, RT_RESUME, RT_RESET = 0x3F, 0x21, 0x7E, 0x18  # ? ! ~ ctrl-x
+RT_DOOR = 0x84  # safety door
 HOLD_DECEL_S = 0.05
 """Time (before the speed multiplier) a feed hold takes to stop: Hold:1, then Hold:0."""
 POLL_S = 0.02
@@ -142,6 +145,11 @@ class Faults:
     stuck_run_after : int or None
         From this line on, report Run for ever, whatever runs (a controller that
         never settles).
+    door_at_line : int or None
+        Once this line has run, the safety door opens (as its switch, or the 0x84
+        real-time byte, would): a hold reported as ``Door:2`` while stopping, then
+        ``Door:1`` until :meth:`VirtualGrbl.close_door`, then ``Door:0``; cycle start
+        resumes only once the door is closed.
     """
 
     alarm_at_line: int | None = None
@@ -151,6 +159,7 @@ class Faults:
     garble_reply_at: int | None = None
     silent_alarm_at: int | None = None
     stuck_run_after: int | None = None
+    door_at_line: int | None = None
 
 
 @dataclass(eq=False)
@@ -285,6 +294,7 @@ class VirtualGrbl:
         self.settings: dict[int, float] = dict(machine.grbl_settings())
         self.received: list[str] = []
         self.resets = 0  # soft resets (Ctrl-X) received
+        self._door: str | None = None  # the safety door: None, "open" or "closed"
         self.executed: list[tuple[str, list[Motion]]] = []
         self.overflows = 0
         self.dropped_bytes = 0
@@ -441,6 +451,8 @@ class VirtualGrbl:
             self._resume()
         elif byte == RT_RESET:
             self._soft_reset()
+        elif byte == RT_DOOR:
+            self._open_door()
         elif byte >= 0x80:
             log.debug("virtual GRBL: extended real-time byte 0x%02x ignored", byte)
         elif len(self._rx) >= RX_BUFFER_BYTES:
@@ -606,6 +618,8 @@ class VirtualGrbl:
             job = self._handle(text, number)
             if job is not None and not self._feed_planner(job):
                 self._pending = job
+            if faults.door_at_line == number:
+                self._open_door()
 
     def _handle(self, text: str, number: int) -> _Job | None:
         """Run one line; a job that still has to reach the planner, or None."""
@@ -753,6 +767,10 @@ class VirtualGrbl:
             return "Alarm"
         if self._check:
             return "Check"
+        if self._hold and self._door is not None:
+            if self._door == "closed":
+                return "Door:0"
+            return "Door:1" if now >= self._hold_done_at else "Door:2"
         if self._hold:
             return "Hold:0" if now >= self._hold_done_at else "Hold:1"
         stuck = self.faults.stuck_run_after
@@ -859,9 +877,23 @@ class VirtualGrbl:
         self._hold_done_at = time.monotonic() + (decel if moving else 0.0)
 
     def _resume(self) -> None:
+        if self._door == "open":  # GRBL ignores cycle start until the door closes
+            return
         if self._hold and time.monotonic() >= self._hold_done_at:
             self._hold = False
+            self._door = None
             self._tick = time.monotonic()
+
+    def _open_door(self) -> None:
+        if self._alarm or self._check:
+            return
+        self._feed_hold()
+        self._door = "open"
+
+    def close_door(self) -> None:
+        """The safety door closes (its switch): ``Door:0``, cycle start may resume."""
+        if self._door == "open":
+            self._door = "closed"
 
     def _flush(self) -> None:
         """Empty every buffer; the machine stays where it is now."""
@@ -872,6 +904,7 @@ class VirtualGrbl:
         self._rx.clear()
         self._line.clear()
         self._hold = False
+        self._door = None
         self._new_interpreter()
 
     def _soft_reset(self) -> None:

@@ -789,3 +789,39 @@ def test_preflight_refuses_a_receive_buffer_smaller_than_the_profiles(
     monkeypatch.setattr(virtual, "RX_BUFFER_BYTES", 128)
     _grbl, client = connect()
     assert preflight(client, machine, program(segments(5))) == []
+
+
+@pytest.mark.parametrize("choice", ["resume", "abort"])
+def test_ctrl_c_while_the_safety_door_holds_asks_the_operator(connect, choice):
+    """GRBL reports a door hold as Door:N, never Hold:0: it still counts as held."""
+    from fabkit.control.stream import Streamer
+
+    grbl, client = connect(speed=20, faults=Faults(door_at_line=40))
+    moves = long_moves(80)
+    seen = {}
+
+    def on_progress(p):
+        if grbl.state.startswith("Door") and "asked" not in seen:
+            seen["asked"] = True
+            streamer.request_hold()  # the operator presses Ctrl-C
+
+    def on_hold(p):
+        seen["state"] = grbl.state
+        grbl.close_door()
+        return choice
+
+    streamer = Streamer(
+        client, program(moves), on_progress=on_progress, on_hold=on_hold
+    )
+    result = streamer.run()
+    assert seen["state"] in ("Door:1", "Door:0"), seen
+    if choice == "resume":
+        assert result.ok, result
+        wait_idle(client)
+        assert [t for t, _ in grbl.executed] == [clean_block("G0 Z5")] + [
+            clean_block(m) for m in moves
+        ]
+    else:
+        assert result.aborted
+        assert result.reset
+        assert grbl.resets == 1
