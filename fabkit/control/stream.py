@@ -144,6 +144,13 @@ class GrblClient:
                 log.info(
                     "%s: no banner (the board did not reset); it answers '?'", port
                 )
+        if self.banner is not None and self.banner.version.startswith("0."):
+            self.close()
+            raise MachineError(
+                f"{port}: the controller is GRBL {self.banner.version}; fabkit speaks "
+                "GRBL 1.1 (0.9's status reports, settings and real-time commands "
+                "differ): flash GRBL 1.1 or a 1.1-compatible firmware such as grblHAL"
+            )
 
     # ------------------------------------------------------------ low level
 

@@ -825,3 +825,17 @@ def test_ctrl_c_while_the_safety_door_holds_asks_the_operator(connect, choice):
         assert result.aborted
         assert result.reset
         assert grbl.resets == 1
+
+
+def test_grbl_0_9_is_named_and_refused(machine, monkeypatch):
+    import fabkit.control.virtual as virtual
+
+    monkeypatch.setattr(virtual, "BANNER", "\r\nGrbl 0.9j ['$' for help]\r\n")
+    grbl = VirtualGrbl(machine, speed="instant").start()
+    try:
+        with pytest.raises(
+            MachineError, match=r"is GRBL 0\.9j; fabkit speaks GRBL 1\.1"
+        ):
+            GrblClient(grbl.port, timeout_s=DEADLINE_S)
+    finally:
+        grbl.stop()
