@@ -487,7 +487,7 @@ class _Along:
             if ramp and min(z0, z1) < self.z_tab < max(z0, z1):
                 marks.add(s0 + (self.z_tab - z0) / (z1 - z0) * (s1 - s0))
         for a, b in itertools.pairwise(sorted(marks)):
-            over = self.over_tab(0.5 * (a + b)) and bool(self.tabs)
+            over = self.over_tab(0.5 * (a + b))
 
             def height(s, over=over):
                 z = z_at(s)

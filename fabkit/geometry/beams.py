@@ -1342,9 +1342,10 @@ def _report(
     ratio = np.ones(len(beams.v_minus))
     for v, (before, after) in (clear.lowered if clear else {}).items():
         ratio[v] = after / before
-    lowered_end = ratio[np.concatenate([i, j])] < 1.0
-    height_err = np.maximum(low * ratio[np.concatenate([i, j])] - heights, 0) + (
-        np.maximum(heights - high, 0)
+    end_ratio = ratio[np.concatenate([i, j])]
+    lowered_end = end_ratio < 1.0
+    height_err = np.maximum(low * end_ratio - heights, 0) + np.maximum(
+        heights - high, 0
     )
     offset_len = np.concatenate(
         [

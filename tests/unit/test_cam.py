@@ -137,7 +137,7 @@ def test_air_assist_is_switched_only_where_the_machine_can(machine_air, material
         assert lines.index("M8") < next(
             k for k, x in enumerate(lines) if x.startswith("G1")
         )
-        assert lines.index("M9") > lines.index("M5") - 1
+        assert lines.index("M9") > lines.index("M5")
 
 
 def _cut_report(parts, design):
