@@ -327,8 +327,8 @@ def router_program(
                     )
                 z = 0.0
                 while z > -through + 1e-9:
-                    z = max(z - pitch, -through)
-                    helix_feed = round(cut.plunge_mm_min)  # entering: the plunge feed
+                    z_was, z = z, max(z - pitch, -through)
+                    helix_feed = _descent_feed(cut, 2 * math.pi * rc, z_was - z)
                     w(f"{arc} X{sx:.3f} Y{sy:.3f} Z{z:.3f} I{-rc:.3f} J0 F{helix_feed}")
                 w(f"{arc} X{sx:.3f} Y{sy:.3f} I{-rc:.3f} J0 F{round(cut.feed_mm_min)}")
             w(f"G0 Z{cut.safe_z_mm:.3f}")
@@ -396,6 +396,21 @@ def router_programs(
     return {"": router_program(parts, material, machine, sheet=sheet, sheets=sheets)}
 
 
+def _descent_feed(cut, run: float, drop: float) -> int:
+    """Feed (mm/min, along the path as GRBL's F is) of a move ``run`` across, ``drop`` down.
+
+    The cutting feed, unless Z would then go down faster than the plunge feed. On a
+    ramp or a helix the angle limits the tool's load: at the plunge feed along the
+    path, a 5° ramp would lower Z at a twelfth of the plunge feed. A plunge straight
+    down gets the plunge feed.
+    """
+    feed = round(cut.feed_mm_min)
+    if abs(drop) <= 1e-12:
+        return feed
+    limit = math.floor(cut.plunge_mm_min * math.hypot(run, drop) / abs(drop))
+    return max(1, min(feed, limit))
+
+
 def _tab_intervals(total: float, count: int, width: float) -> list[tuple[float, float]]:
     """Arc-length intervals of the path where the tool lifts over a tab."""
     if count <= 0 or width >= total / max(count, 1):
@@ -456,6 +471,7 @@ class _Along:
             tabs,
             z_tab,
         )
+        self.cut_profile = cut
         self.feed, self.slow = round(cut.feed_mm_min), round(cut.plunge_mm_min)
         self.z = 0.0  # where the tool is
 
@@ -470,6 +486,10 @@ class _Along:
     def cut(self, s0: float, s1: float, z0: float, z1: float) -> None:
         """From arc length ``s0`` to ``s1``, Z from ``z0`` to ``z1``."""
         ramp = abs(z1 - z0) > 1e-12
+        # every piece of one ramp has its slope, so one feed serves them all
+        ramp_feed = (
+            _descent_feed(self.cut_profile, s1 - s0, z0 - z1) if ramp else self.slow
+        )
 
         def z_at(s):
             return z0 + (z1 - z0) * (s - s0) / (s1 - s0) if ramp else z1
@@ -499,7 +519,7 @@ class _Along:
             for p, s in zip(pts[1:], at[1:], strict=True):
                 z = height(s)
                 if abs(z - self.z) > 1e-12:
-                    self.w(f"G1 {_xy(p)} Z{z:.3f} F{self.slow}")
+                    self.w(f"G1 {_xy(p)} Z{z:.3f} F{ramp_feed}")
                 else:
                     self.w(f"G1 {_xy(p)} F{self.feed}")
                 self.z = z

@@ -191,7 +191,7 @@ class RouterCut:
     tool_diameter_mm: float  # end mill diameter; parts are cut on its centre line + r
     spindle_rpm: float
     feed_mm_min: float  # XY feed while cutting
-    plunge_mm_min: float  # Z feed into the material (and along a ramp's Z)
+    plunge_mm_min: float  # Z feed into the material (a ramp's Z: at most this)
     step_down_mm: float  # deepest cut per pass; 0 < step_down_mm <= thickness
     breakthrough_mm: (
         float  # last pass goes this far below the sheet, into the spoilboard

@@ -217,7 +217,9 @@ def _widest_circle(outline: np.ndarray) -> float:
     poly = Polygon(outline)
     if not poly.is_valid or poly.area <= 0:
         return 0.0
-    return 2.0 * float(poly.exterior.distance(polylabel(poly, tolerance=0.05)))
+    with np.errstate(all="ignore"):  # GEOS's search sets spurious flags on slivers
+        centre = polylabel(poly, tolerance=0.05)
+    return 2.0 * float(poly.exterior.distance(centre))
 
 
 def _long_axis(outline: np.ndarray) -> float:

@@ -180,12 +180,16 @@ def check_paths(paths, ring, r, tol, outside, boundary=None) -> None:
                 assert not enclosed(p).intersects(enclosed(q))
 
 
+def widest_circle_radius(polygon: Polygon, tolerance: float) -> float:
+    """Radius of the largest circle inside ``polygon`` (GEOS, within ``tolerance``)."""
+    with np.errstate(all="ignore"):  # GEOS's search sets spurious flags on slivers
+        return shapely.maximum_inscribed_circle(polygon, tolerance).length
+
+
 def is_collapsed(path: np.ndarray) -> bool:
     """Whether the path encloses (almost) nothing, so both walls are equally near."""
     inner = Polygon(path)
-    return (
-        inner.area < 1e-6 or shapely.maximum_inscribed_circle(inner, 1e-3).length < 0.01
-    )
+    return inner.area < 1e-6 or widest_circle_radius(inner, 1e-3) < 0.01
 
 
 def inside_or_too_small(ring, r, tol, min_seg=0.0):
@@ -196,8 +200,8 @@ def inside_or_too_small(ring, r, tol, min_seg=0.0):
     except InvalidInputError as err:
         message = str(err)
     assert "smaller than the tool" in message
-    widest = shapely.maximum_inscribed_circle(Polygon(ring), 1e-4)
-    assert widest.length <= r + tol  # a real inscribed circle, so no path could fit
+    widest = widest_circle_radius(Polygon(ring), 1e-4)
+    assert widest <= r + tol  # a real inscribed circle, so no path could fit
     return None
 
 

@@ -69,7 +69,9 @@ def test_router_passes_tabs_ramps_and_direction(climb):
     lifts = [m for m in ms if m.kind == "linear" and m.end[2] == pytest.approx(z_tab)]
     deep_passes = sum(1 for z in levels if z < z_tab - 1e-9)
     assert len([m for m in lifts if m.start[2] < z_tab]) == cut.tab_count * deep_passes
-    # ramped entries at the plunge feed: moves that go down while moving sideways
+    # ramped entries (moves that go down while moving sideways) and hole helices run
+    # as fast as they can with Z going down no faster than the plunge feed and the
+    # tool along the path no faster than the cutting feed
     ramps = [
         m
         for m in ms
@@ -77,8 +79,25 @@ def test_router_passes_tabs_ramps_and_direction(climb):
         and m.end[2] < m.start[2] - 1e-9
         and np.hypot(m.end[0] - m.start[0], m.end[1] - m.start[1]) > 1e-9
     ]
+    helices = [m for m in ms if m.kind == "arc" and m.end[2] < m.start[2] - 1e-9]
     assert ramps
-    assert all(m.feed_mm_min == pytest.approx(cut.plunge_mm_min) for m in ramps)
+    assert helices
+    for m in ramps + helices:
+        if m.kind == "arc":  # full turns: the circle's length across
+            across = (
+                2 * np.pi * np.hypot(m.start[0] - m.centre[0], m.start[1] - m.centre[1])
+            )
+        else:
+            across = np.hypot(m.end[0] - m.start[0], m.end[1] - m.start[1])
+        drop = m.start[2] - m.end[2]
+        z_rate = m.feed_mm_min * drop / np.hypot(across, drop)
+        fastest = min(
+            cut.feed_mm_min, cut.plunge_mm_min * np.hypot(across, drop) / drop
+        )
+        assert z_rate <= cut.plunge_mm_min * (1 + 1e-9)
+        assert m.feed_mm_min <= cut.feed_mm_min
+        assert m.feed_mm_min > fastest - 1.0  # F is an integer
+    assert max(m.feed_mm_min for m in ramps) == pytest.approx(cut.feed_mm_min)
     # direction: conventional runs an outline counter-clockwise, climb clockwise
     first_pass = [m for m in outline if m.end[2] == pytest.approx(levels[-1])]
     loop = np.array([m.end[:2] for m in first_pass])
