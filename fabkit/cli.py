@@ -908,7 +908,7 @@ def _cmd_send(args: argparse.Namespace) -> int:
     import signal
     import time as _time
 
-    from fabkit.control.stream import GrblClient, Streamer, preflight
+    from fabkit.control.stream import GrblClient, Streamer, preflight_job
     from fabkit.gcode.machine import load_machine
     from fabkit.gcode.resume import line_at, resume_plan
     from fabkit.gcode.simulate import simulate
@@ -949,9 +949,11 @@ def _cmd_send(args: argparse.Namespace) -> int:
             }
         )
 
-        problems = preflight(
+        checked = preflight_job(
             client, machine, text, check=args.check, simulation=simulation
         )
+        # the dry run from the controller's own offsets, tool position and modes
+        simulation, problems = checked.simulation, checked.problems
         log({"t": _time.time(), "event": "preflight", "problems": problems})
         if problems:
             for line in problems:

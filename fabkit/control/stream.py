@@ -45,9 +45,10 @@ from fabkit.control.protocol import (
 )
 from fabkit.control.protocol import RESUME as CYCLE_START
 from fabkit.errors import ConnectionLostError, MachineError
-from fabkit.gcode.interpreter import COORDINATE_SYSTEMS
+from fabkit.gcode.interpreter import COORDINATE_SYSTEMS, ModalState
 from fabkit.gcode.machine import Machine
 from fabkit.gcode.parser import program_lines
+from fabkit.gcode.program import Motion
 from fabkit.gcode.resume import Resume
 from fabkit.gcode.simulate import Simulation, made_for, simulate
 
@@ -57,11 +58,13 @@ __all__ = [
     "STATUS_PERIOD_S",
     "GrblClient",
     "LineError",
+    "Preflight",
     "Progress",
     "StreamResult",
     "Streamer",
     "check_program",
     "preflight",
+    "preflight_job",
     "stream",
 ]
 
@@ -309,6 +312,27 @@ class GrblClient:
             raise final.to_exception()
         return {r.number: r.value for r in replies if isinstance(r, Setting)}
 
+    def parser_state(self) -> tuple[str, ...]:
+        """The controller's modal words (``$G``), e.g. ``("G0", "G54", ..., "S0")``.
+
+        Raises
+        ------
+        MachineError
+            If the controller refuses ``$G`` or its reply lacks the ``[GC:...]`` line.
+        """
+        replies = self.command("$G")
+        final = replies[-1]
+        if isinstance(final, Error | Alarm):
+            raise final.to_exception()
+        words = next((r.words for r in replies if isinstance(r, ParserState)), None)
+        if words is None:
+            raise MachineError(
+                "the controller's $G reply lacks its [GC:...] line: without its modes "
+                "the job cannot be checked against what it will really do; send $G "
+                "again, or check the connection"
+            )
+        return words
+
     def offsets(self) -> dict[str, Offsets]:
         """The controller's stored offsets (``$#``): G54-G59, G28, G30, G92, TLO, PRB.
 
@@ -347,6 +371,17 @@ OFFSETS_EXPECTED = tuple(name for name in OFFSET_NAMES if name != "PRB")
 # --------------------------------------------------------------- preflight
 
 
+@dataclass(frozen=True, slots=True)
+class Preflight:
+    """What :func:`preflight_job` found."""
+
+    problems: list[str]
+    """One sentence per problem; empty when the job may start."""
+    simulation: Simulation
+    """The dry run that stands for the job: from the controller's offsets, tool
+    position and modes where they differ from the profile's."""
+
+
 def preflight(
     client: GrblClient,
     machine: Machine,
@@ -355,14 +390,33 @@ def preflight(
     check: bool = False,
     simulation: Simulation | None = None,
 ) -> list[str]:
+    """The problems :func:`preflight_job` finds (see there)."""
+    return preflight_job(
+        client, machine, text, check=check, simulation=simulation
+    ).problems
+
+
+def preflight_job(
+    client: GrblClient,
+    machine: Machine,
+    text: str,
+    *,
+    check: bool = False,
+    simulation: Simulation | None = None,
+) -> Preflight:
     """What would make ``text`` go wrong on the controller behind ``client``.
 
     Checks the program with :func:`~fabkit.gcode.simulate.simulate` for
     ``machine``, the controller's settings against ``machine.grbl_settings()``
     (``$32`` laser mode, ``$110``-``$112`` max rates, ``$130``-``$132`` travel
-    smaller than the profile's), and that the controller is Idle; with ``check``,
-    and when all that passed, runs the program through the controller's own check
-    mode (:func:`check_program`) and reports every line it refuses.
+    smaller than the profile's), and that the controller is Idle. Where the
+    controller's work offsets (``$#``), tool position or modes (``$G``) differ from
+    what the dry run assumed, the dry run from the controller's state is what counts;
+    leftover modes that the program does not set itself are a problem (it would run
+    otherwise than checked). With ``check``, and when all that passed, runs the
+    program through the controller's own check mode (:func:`check_program`) and
+    reports every line it refuses; leaving check mode resets the controller, and its
+    modes are checked again after it.
 
     Parameters
     ----------
@@ -379,8 +433,8 @@ def preflight(
 
     Returns
     -------
-    list of str
-        One sentence per problem; empty when the job may start.
+    Preflight
+        The problems and the dry run that stands for the job.
     """
     if simulation is None:
         simulation = simulate(text, machine)
@@ -402,7 +456,7 @@ def preflight(
             "reset it first (Ctrl-X); then home it with $H (or unlock it with $X once "
             "you know where the tool is), and check the position"
         )
-        return problems
+        return Preflight(problems, simulation)
     if (
         state is MachineState.IDLE
         and status.buffer_bytes is not None
@@ -454,15 +508,18 @@ def preflight(
         )
     inch = bool(actual.get(13, 0))
     offsets = client.offsets()
-    position = _machine_position(client, status, offsets, inch)
-    offset_problems, again, where = _offset_check(
+    modal = ModalState.from_words(client.parser_state(), report_inches=inch)
+    position = _machine_position(status, offsets, inch, modal)
+    offset_problems, setup, where = _offset_check(
         offsets, machine, text, inch, position
     )
-    if again is not None:  # the dry run from the controller's state counts instead
+    if setup is not None:  # the dry run from the controller's state counts instead
+        simulation = simulate(text, machine, **setup)
         problems = [
             p for p in problems if not p.startswith("program line")
-        ] + _dry_run_problems(again, f"from the controller's {where}: ")
+        ] + _dry_run_problems(simulation, f"from the controller's {where}: ")
     problems += offset_problems
+    problems += _mode_check(text, machine, setup or {}, simulation, modal)
     if check and not problems:
         result = check_program(client, text, rx_buffer=machine.rx_buffer_bytes)
         problems += [f"controller check ($C): {e}" for e in result.errors]
@@ -472,7 +529,12 @@ def preflight(
                 f"({result.alarm.meaning}) after line {result.last_acked_line}; "
                 "unlock with $X and check the position"
             )
-    return problems
+        # the reset that ends check mode restores the power-on modes, then the
+        # controller's $N startup lines: what the job meets may differ again
+        after = ModalState.from_words(client.parser_state(), report_inches=inch)
+        if after != modal:
+            problems += _mode_check(text, machine, setup or {}, simulation, after)
+    return Preflight(problems, simulation)
 
 
 def _dry_run_problems(simulation: Simulation, prefix: str = "") -> list[str]:
@@ -485,8 +547,135 @@ def _dry_run_problems(simulation: Simulation, prefix: str = "") -> list[str]:
     ]
 
 
+def _mode_check(
+    text: str,
+    machine: Machine,
+    setup: dict,
+    simulation: Simulation,
+    modal: ModalState,
+) -> list[str]:
+    """Whether the controller's leftover modes (``$G``) change what the program does.
+
+    GRBL keeps its modes between jobs (M30 resets motion, plane, distance, feed mode,
+    coordinate system, spindle and coolant, but not the units; a job stopped early,
+    or a sender's console, leaves anything). A program that does not set a mode
+    before it depends on it runs in whatever is left: the dry run from power-on
+    (``simulation``) is then not what happens. The program is simulated again from
+    the controller's modes; where its motions or errors differ, that is a problem
+    naming the modes, the first line that differs and the fix.
+    """
+    default = ModalState()
+    if modal == default:
+        return []
+    there = simulate(text, machine, **setup, modal=modal)
+    moves, theirs = simulation.motion_list, there.motion_list
+    first = next(
+        (
+            k
+            for k, (a, b) in enumerate(zip(moves, theirs, strict=False))
+            if not _same_motion(a, b)
+        ),
+        None,
+    )
+    if first is None and len(moves) != len(theirs):
+        first = min(len(moves), len(theirs))
+    errors = [(f.line, f.code) for f in simulation.errors]
+    their_errors = [(f.line, f.code) for f in there.errors]
+    if first is None and errors == their_errors:
+        return []  # the program sets every mode it uses
+    left = _mode_words(modal, default) + [
+        f"{letter}{mine:g}"
+        for letter, mine, power_on in (
+            ("F", modal.feed_rate, default.feed_rate),
+            ("S", modal.spindle_speed, default.spindle_speed),
+        )
+        if mine != power_on
+    ]
+    restore = _mode_words(default, modal)
+    fix = (
+        f"put {' '.join(restore)} at the top of the program, or send "
+        f"{' '.join(restore)} to the controller first (a soft reset, Ctrl-X, "
+        "restores them too unless a $N startup line sets them)"
+        if restore
+        else "set F (and S) in the program before the first move that needs them"
+    )
+    if first is not None:
+        here = moves[first] if first < len(moves) else None
+        then = theirs[first] if first < len(theirs) else None
+        what = (
+            f"line {(then or here).line} would run differently ({_motion_text(then)} "
+            f"instead of {_motion_text(here)})"
+        )
+    else:
+        new_errors = [f for f in there.errors if (f.line, f.code) not in errors]
+        what = (
+            f"line {new_errors[0].line} would fail ({new_errors[0].message})"
+            if new_errors
+            else "errors of the dry run would not happen"
+        )
+    return [
+        f"the controller is in {' '.join(left)} (left by an earlier job or a "
+        f"console; GRBL keeps modes between jobs, and M30 does not reset G20), and "
+        f"the program does not set them itself: {what}; {fix}"
+    ]
+
+
+def _same_motion(a: Motion, b: Motion) -> bool:
+    def near(p, q) -> bool:
+        if p is None or q is None:
+            return p is q
+        return all(abs(u - v) <= 1e-6 for u, v in zip(p, q, strict=True))
+
+    def turning(m: Motion) -> tuple:  # the plane and sense matter to arcs only
+        return (m.clockwise, tuple(m.plane)) if m.centre is not None else ()
+
+    def power(m: Motion) -> float:  # S matters with the spindle (or laser) on
+        return m.power if m.spindle else 0.0
+
+    return (
+        (a.kind, a.line, a.spindle, power(a), turning(a))
+        == (b.kind, b.line, b.spindle, power(b), turning(b))
+        and near(a.start, b.start)
+        and near(a.end, b.end)
+        and near(a.centre, b.centre)
+        and (a.feed_mm_min == b.feed_mm_min or near((a.feed_mm_min,), (b.feed_mm_min,)))
+    )
+
+
+_PLANE_OF_AXES = {(0, 1, 2): "XY (G17)", (2, 0, 1): "ZX (G18)", (1, 2, 0): "YZ (G19)"}
+
+
+def _motion_text(m: Motion | None) -> str:
+    if m is None:
+        return "no move"
+    end = " ".join(f"{a}{v:.3f}" for a, v in zip("XYZ", m.end, strict=True))
+    text = f"{m.kind} to machine {end}"
+    if m.kind != "rapid":
+        text += f" at F{m.feed_mm_min:g}"
+    if m.centre is not None:
+        text += f" in the {_PLANE_OF_AXES.get(tuple(m.plane), '?')} plane"
+    if m.spindle:
+        text += f", M{m.spindle} S{m.power:g}"
+    return text
+
+
+def _mode_words(modal: ModalState, other: ModalState) -> list[str]:
+    """The G and M words of ``modal`` where it differs from ``other`` (as ``$G``)."""
+    words = []
+    groups = ("motion", "coord_system", "plane", "units", "distance", "feed_mode")
+    for name in (*groups, "tool_length"):
+        code = getattr(modal, name)
+        if code != getattr(other, name):
+            words.append(f"G{code // 10}" + (f".{code % 10}" if code % 10 else ""))
+    if modal.spindle != other.spindle:
+        words.append(f"M{modal.spindle}")
+    if modal.coolant != other.coolant:
+        words.append(f"M{modal.coolant}")
+    return words
+
+
 def _machine_position(
-    client: GrblClient, status: Status, offsets: dict[str, Offsets], inch: bool
+    status: Status, offsets: dict[str, Offsets], inch: bool, modal: ModalState
 ) -> tuple[float, float, float] | None:
     """Where the tool is, machine mm, from a status report; None if it cannot tell.
 
@@ -502,10 +691,7 @@ def _machine_position(
     if status.wco is not None and len(status.wco) >= 3:
         pairs = zip(status.wpos[:3], status.wco[:3], strict=True)
         return tuple((w + c) * scale for w, c in pairs)
-    words = next(
-        (r.words for r in client.command("$G") if isinstance(r, ParserState)), ()
-    )
-    system = next((w for w in words if w in {f"G{n}" for n in range(54, 60)}), "G54")
+    system = f"G{modal.coord_system // 10}"
     wco = [0.0, 0.0, 0.0]
     for name in (system, "G92"):
         if (found := offsets.get(name)) is not None:
@@ -529,16 +715,17 @@ def _offset_check(
     use. The first move starts where the tool is (``position``, machine mm), not at
     machine zero as the dry run assumes, and a G91 program depends on it throughout;
     G28 and G30 go to the positions the controller stored. When any of this differs
-    from what the dry run assumed, or the program uses G55-G59, the program is
-    simulated again from the controller's state; that simulation, and a phrase
-    naming what it started from, are returned. A G92 or tool length offset left on
+    from what the dry run assumed, or the program uses G55-G59, the program must be
+    simulated again from the controller's state: the keywords for that, and a phrase
+    naming what it starts from, are returned. A G92 or tool length offset left on
     the controller is a problem: fabkit's programs do not expect one.
 
     Returns
     -------
     problems : list of str
-    again : Simulation or None
-        The dry run from the controller's state, when it was needed.
+    setup : dict or None
+        The keywords of :func:`simulate` for a dry run from the controller's state,
+        when one is needed.
     where : str
         What the dry run started from: the offsets, the tool position.
     """
@@ -602,14 +789,8 @@ def _offset_check(
     where += ")"
     if moved:
         where += f" and tool position (MPos {coords(position)})"
-    again = simulate(
-        text,
-        machine,
-        work_offsets=systems,
-        start=position if moved else None,
-        **away,
-    )
-    return problems, again, where
+    setup = {"work_offsets": systems, "start": position if moved else None, **away}
+    return problems, setup, where
 
 
 OFFSET_TOLERANCE_MM = 0.001

@@ -112,6 +112,57 @@ class ModalState:
     feed_rate: float = 0.0
     spindle_speed: float = 0.0
 
+    @classmethod
+    def from_words(cls, words: Sequence[str], *, report_inches: bool = False):
+        """The state a ``$G`` reply gives (``[GC:G0 G54 G17 G21 G90 G94 M5 M9 T0 F0 S0]``).
+
+        GRBL reports F in inch/min when ``$13`` (report inches) is on, whatever G20 or
+        G21 says; ``report_inches`` converts it back. Words GRBL 1.1 does not report
+        (a fork's extras) are passed over.
+
+        Examples
+        --------
+        >>> m = ModalState.from_words("G1 G55 G18 G20 G91 G94 G49 M3 M9 T2 F300 S900".split())
+        >>> m.motion, m.coord_system, m.plane, m.units, m.distance, m.spindle, m.feed_rate
+        (10, 550, 180, 200, 910, 3, 300.0)
+        >>> power_on = "G0 G54 G17 G21 G90 G94 M5 M9 T0 F0 S0"
+        >>> ModalState.from_words(power_on.split()) == ModalState()
+        True
+        """
+        groups = {
+            "motion": {0, 10, 20, 30, 382, 383, 384, 385, 800},
+            "coord_system": set(COORDINATE_SYSTEMS),
+            "plane": {170, 180, 190},
+            "units": {200, 210},
+            "distance": {900, 910},
+            "feed_mode": {930, 940},
+            "tool_length": {431, 490},
+        }
+        fields: dict[str, float] = {}
+        flood = False
+        for word in words:
+            letter, number = word[:1].upper(), word[1:]
+            try:
+                value = float(number)
+            except ValueError:
+                continue
+            if letter == "G":
+                code = round(value * 10)
+                for name, members in groups.items():
+                    if code in members:
+                        fields[name] = code
+            elif letter == "M" and value in (3, 4, 5):
+                fields["spindle"] = int(value)
+            elif letter == "M" and value in (7, 8):
+                flood = flood or value == 8
+            elif letter == "T" and value >= 0:
+                fields["tool"] = int(value)
+            elif letter == "F" and value >= 0:
+                fields["feed_rate"] = value * (MM_PER_INCH if report_inches else 1.0)
+            elif letter == "S" and value >= 0:
+                fields["spindle_speed"] = value
+        return cls(coolant=8 if flood else 9, **fields)
+
 
 @dataclass(frozen=True, kw_only=True)
 class InterpreterState:
@@ -350,6 +401,11 @@ class Interpreter:
     arc_turns : bool, optional
         Accept ``P`` on G2/G3 as the number of turns (LinuxCNC); GRBL 1.1 rejects it
         (error 36), and so does the default.
+    modal : ModalState, optional
+        The parser state to start from, as a controller reports it (``$G``); by
+        default GRBL's power-on state (G0 G54 G17 G21 G90 G94 G49 M5 M9, F0). GRBL
+        keeps its modes between jobs: M2/M30 do not reset G20, nothing resets a mode
+        a program left but a soft reset.
 
     Examples
     --------
@@ -372,6 +428,7 @@ class Interpreter:
         g28_position: Sequence[float] = _ORIGIN,
         g30_position: Sequence[float] = _ORIGIN,
         arc_turns: bool = False,
+        modal: ModalState | None = None,
     ) -> None:
         self._laser = bool(laser_mode)
         self._arc_turns = bool(arc_turns)
@@ -412,7 +469,25 @@ class Interpreter:
         self.notes: list[tuple[int, str, str]] = []
         """(line, kind, message) of lines GRBL may run differently than planned here:
         the dry run gives them as warnings."""
+        if modal is not None:
+            self._take(modal)
         self._refresh()
+
+    def _take(self, modal: ModalState) -> None:
+        """Start from ``modal`` (a controller's ``$G``) instead of GRBL's power-on state."""
+        self._motion = modal.motion
+        self._coord = COORDINATE_SYSTEMS.index(modal.coord_system)
+        self._plane = modal.plane
+        self._axes = _PLANES[modal.plane]
+        self._absolute = modal.distance == 900
+        self._feed_mode = modal.feed_mode
+        self._inch = modal.units == 200
+        self._tlo_mode = modal.tool_length
+        self._spindle = _SPINDLE_OF_M[modal.spindle]
+        self._flood = modal.coolant == 8
+        self._feed = float(modal.feed_rate)
+        self._speed = float(modal.spindle_speed)
+        self._tool = int(modal.tool)
 
     def _refresh(self) -> None:
         """Recompute work -> machine offsets after a change of G54-G59, G92 or TLO."""

@@ -35,7 +35,7 @@ from operator import attrgetter
 
 import numpy as np
 
-from fabkit.gcode.interpreter import interpret
+from fabkit.gcode.interpreter import ModalState, interpret
 from fabkit.gcode.machine import Machine
 from fabkit.gcode.parser import parse_program, program_lines
 from fabkit.gcode.planner import Plan, plan
@@ -297,6 +297,7 @@ def simulate(
     start: Sequence[float] | None = None,
     g28: Sequence[float] | None = None,
     g30: Sequence[float] | None = None,
+    modal: ModalState | None = None,
 ) -> Simulation:
     """Dry-run ``text`` (a whole program) on ``machine``.
 
@@ -322,6 +323,9 @@ def simulate(
     g28, g30 : (3,) float, optional
         The positions stored by G28.1 and G30.1 (``$#``), machine mm; by default
         machine zero, as on a controller where they were never set.
+    modal : ModalState, optional
+        The controller's parser state (``$G``) when the program starts; by default
+        GRBL's power-on state.
 
     Returns
     -------
@@ -360,7 +364,7 @@ def simulate(
         if value is not None
     }
     program = interpret(
-        blocks, strict=False, laser_mode=laser, work_offsets=systems, **at
+        blocks, strict=False, laser_mode=laser, work_offsets=systems, modal=modal, **at
     )
     for err in program.errors:
         listed.append(

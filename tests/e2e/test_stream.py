@@ -15,7 +15,9 @@ from fabkit.control.protocol import Alarm, MachineState, Ok, clean_block, parse_
 from fabkit.control.stream import GrblClient, preflight, stream
 from fabkit.control.virtual import Faults, VirtualGrbl
 from fabkit.errors import ConnectionLostError, MachineError
+from fabkit.gcode.interpreter import ModalState
 from fabkit.gcode.machine import load_machine
+from fabkit.gcode.simulate import simulate
 
 DEADLINE_S = 5.0
 
@@ -323,23 +325,51 @@ def test_preflight_takes_the_controllers_g28_position(connect, machine):
     # and the dry run went there: stored in the problems' phrase when one is found
     from fabkit.control.stream import _offset_check
 
-    _, again, where = _offset_check(client.offsets(), machine, text, False, (0, 0, 0))
+    _, setup, where = _offset_check(client.offsets(), machine, text, False, (0, 0, 0))
     assert "G28 at X-100 Y-100 Z-10" in where
-    assert again is not None
+    assert setup is not None
+    again = simulate(text, machine, **setup)
     assert np.allclose(again.motion_list[-1].end, (-100, -100, -10))
 
 
-class _ParserStateOnly:
-    """A client stub that answers ``$G`` only."""
+NO_UNITS = "G90 G94\nG0 Z5\nG0 X10 Y10\nG1 Z-1 F300\nG1 X30\nG0 Z5\nM30\n"
+"""A job that sets no units: it runs in whatever units the controller is left in."""
 
-    def __init__(self, words):
-        self.words = words
 
-    def command(self, line):
-        from fabkit.control.protocol import ParserState
+def test_preflight_refuses_a_job_that_leans_on_leftover_modes(connect, machine):
+    _grbl, client = connect()
+    assert preflight(client, machine, NO_UNITS) == []
+    # an earlier inch job (M30 does not reset G20) or a console left G20 active
+    assert isinstance(client.command("G20")[-1], Ok)
+    problems = preflight(client, machine, NO_UNITS)
+    assert len(problems) == 1, problems
+    assert "controller is in G20" in problems[0]
+    assert "line 2 would run differently" in problems[0]  # G0 Z5: 5 inches up
+    assert "put G21 at the top" in problems[0]
+    # the same job with its units set is not the controller's leftovers' to change
+    assert preflight(client, machine, "G21\n" + NO_UNITS) == []
 
-        assert line == "$G"
-        return [ParserState(self.words), Ok()]
+
+def test_preflight_names_an_arc_that_would_turn_in_the_leftover_plane(connect, machine):
+    _grbl, client = connect()
+    arc = "G21 G90 G94\nG0 Z5\nG0 X10 Y10\nG1 Z0 F300\nG2 X20 Y10 I5 J0\nG0 Z5\n"
+    assert isinstance(client.command("G18")[-1], Ok)
+    problems = preflight(client, machine, arc)
+    assert len(problems) == 1, problems
+    assert "controller is in G18" in problems[0]
+    assert "line 5 would run differently" in problems[0]
+    assert "ZX (G18) plane" in problems[0]
+    assert "put G17 at the top" in problems[0]
+
+
+def test_preflight_lets_harmless_leftovers_be(connect, machine):
+    _grbl, client = connect()
+    # what any finished job leaves: the last F, and G1 as the motion mode
+    assert isinstance(client.command("G1 X-0 F1234")[-1], Ok)
+    wait_idle(client)
+    assert isinstance(client.command("G91")[-1], Ok)
+    text = program(segments(20)).replace("G21 G90 G94", "G21 G90 G94 G17")
+    assert preflight(client, machine, text) == []
 
 
 @pytest.mark.parametrize(
@@ -371,10 +401,10 @@ def test_the_machine_position_comes_from_mpos_or_wpos(status, words, inch, expec
         "TLO": Offsets("TLO", (1.5,)),
     }
     got = _machine_position(
-        _ParserStateOnly(words),
         Status(state=MachineState.IDLE, **status),
         offsets,
         inch,
+        ModalState.from_words(words),
     )
     assert np.allclose(got, expected)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 from hypothesis import assume, given
@@ -277,3 +278,67 @@ def test_a_rejected_block_changes_nothing(lines):
             it.execute(block)
         except GCodeError:
             assert it.state == before
+
+
+# ------------------------------------------------- starting from a controller's modes
+
+_OFFSETS = {
+    540 + 10 * k: (-10.0 * (k + 1), -20.0 * (k + 1), -3.0 * k) for k in range(6)
+}
+
+
+@given(
+    motion=st.sampled_from(["G0", "G1"]),
+    system=st.sampled_from(["G54", "G55", "G56", "G57", "G58", "G59"]),
+    plane=st.sampled_from(["G17", "G18", "G19"]),
+    units=st.sampled_from(["G20", "G21"]),
+    distance=st.sampled_from(["G90", "G91"]),
+    spindle=st.sampled_from(["M3", "M4", "M5"]),
+    feed=st.integers(1, 5000),
+    inches=st.booleans(),
+    moves=st.lists(
+        st.tuples(
+            st.sampled_from(["X", "Y", "Z", "X Y", "Y Z"]),
+            st.integers(-50, 50),
+            st.integers(-50, 50),
+        ),
+        min_size=1,
+        max_size=6,
+    ),
+)
+def test_a_program_from_the_controllers_modes_runs_as_with_them_written_first(
+    motion, system, plane, units, distance, spindle, feed, inches, moves
+):
+    """``$G``'s words, read by ``ModalState.from_words``, start the interpreter where
+    the same words written as the program's first line would have put it."""
+    from fabkit.gcode.interpreter import MM_PER_INCH, ModalState
+
+    words = [motion, system, plane, units, distance, "G94", spindle, "M9", "T0"]
+    reported_feed = feed / MM_PER_INCH if inches else float(feed)  # $13 on: inch/min
+    modal = ModalState.from_words(
+        [*words, f"F{reported_feed:.6f}", "S100"], report_inches=inches
+    )
+    body = [
+        " ".join(f"{axis}{a if k == 0 else b}" for k, axis in enumerate(axes.split()))
+        for axes, a, b in moves
+    ]
+    # the words as a block: F in the program's units (G20: inch/min)
+    written = feed / MM_PER_INCH if units == "G20" else feed
+    first = " ".join(words) + f" F{written:.9g} S100"
+    with_words = interpret(
+        parse_program("\n".join([first, *body]))[0], work_offsets=_OFFSETS
+    )
+    from_modes = interpret(
+        parse_program("\n".join(body))[0], work_offsets=_OFFSETS, modal=modal
+    )
+    assert len(with_words.motions) == len(from_modes.motions)
+    for a, b in zip(with_words.motions, from_modes.motions, strict=True):
+        assert a.kind == b.kind
+        assert all(
+            math.isclose(u, v, abs_tol=1e-6) for u, v in zip(a.end, b.end, strict=True)
+        )
+        assert math.isclose(a.feed_mm_min, b.feed_mm_min, rel_tol=1e-5)
+        assert (a.spindle, a.power) == (b.spindle, b.power)
+    theirs, ours = from_modes.state.modal, with_words.state.modal
+    assert math.isclose(theirs.feed_rate, ours.feed_rate, rel_tol=1e-5)
+    assert dataclasses.replace(theirs, feed_rate=ours.feed_rate) == ours
