@@ -998,7 +998,7 @@ def _cmd_send(args: argparse.Namespace) -> int:
         finally:
             signal.signal(signal.SIGINT, previous)
             display.close()
-    stopped_at = None
+    stopped_at = position = None
     if result.last_acked_line is not None and result.status is not None:
         position = result.work_position
         if position is None and result.status.mpos is not None:  # no WCO reported
@@ -1012,13 +1012,28 @@ def _cmd_send(args: argparse.Namespace) -> int:
                 position,
                 work_offset_mm=simulation.work_offset,
                 last_line=result.last_acked_line,
+                # what the planner holds, and the move it runs
+                window=machine.planner_blocks + 1,
             )
-    hint = (
-        f"; the tool stopped on line {stopped_at}: continue with --resume-from "
-        f"{stopped_at}"
-        if stopped_at is not None
-        else ""
-    )
+    hint = ""
+    if stopped_at is not None:
+        unrun = (
+            f" (lines {stopped_at} to {result.last_acked_line} were answered but had "
+            "not run to their end)"
+            if stopped_at < result.last_acked_line
+            else ""
+        )
+        hint = (
+            f"; the tool stopped on line {stopped_at}{unrun}: continue with "
+            f"--resume-from {stopped_at}"
+        )
+    elif position is not None:
+        where = " ".join(f"{a}{v:.3f}" for a, v in zip("XYZ", position, strict=False))
+        hint = (
+            f"; the tool stopped at work {where}, on none of the last "
+            f"{machine.planner_blocks + 1} moves up to line {result.last_acked_line}: "
+            "find the line to resume from in the program"
+        )
     if result.error is not None:
         print(
             f"fabkit: error: {args.program}: {result.error}; the machine was held "
@@ -1040,7 +1055,7 @@ def _cmd_send(args: argparse.Namespace) -> int:
             f"fabkit: aborted: {args.program}: the controller was reset"
             f"{' and the spindle switched off' if result.switched_off else ''}; last "
             f"acknowledged line {result.last_acked_line}, "
-            f"{len(result.in_controller)} lines discarded{hint}",
+            f"{len(result.in_controller)} lines sent after it discarded{hint}",
             file=sys.stderr,
         )
         return EXIT_INTERRUPTED

@@ -52,7 +52,7 @@ from fabkit.gcode.parser import parse_line, program_lines
 from fabkit.gcode.program import ARC, Block, Motion, g_name
 from fabkit.gcode.verify import arc_points
 
-__all__ = ["Resume", "line_at", "resume_plan"]
+__all__ = ["LINE_AT_WITHIN_MM", "Resume", "line_at", "resume_plan"]
 
 _MOTION_G = frozenset({0, 10, 20, 30, 382, 383, 384, 385, 800})
 """Group 1: the motion modes (times ten)."""
@@ -237,6 +237,11 @@ def _explicit_motion(blocks: list[Block], motion: int) -> dict[int, str]:
     return {}
 
 
+LINE_AT_WITHIN_MM = 0.5
+"""How near a move the tool must be for :func:`line_at` to name its line (GRBL
+reports 0.001 mm; its arcs stray up to 0.002 mm from the curve)."""
+
+
 def line_at(
     motions: Sequence[Motion],
     position_mm: Sequence[float],
@@ -244,19 +249,24 @@ def line_at(
     work_offset_mm: Sequence[float] = (0.0, 0.0, 0.0),
     last_line: int | None = None,
     window: int = 64,
+    within_mm: float = LINE_AT_WITHIN_MM,
 ) -> int | None:
-    """The program line whose move passes nearest to where the tool stopped.
+    """The program line whose move the tool stopped on: the line to resume from.
 
     For the hint after a stopped job: the controller holds up to a planner's worth
     of acknowledged lines that have not run yet, so the last acknowledged line is
     not where the tool is. The search looks at the ``window`` motions up to
-    ``last_line`` (arcs along their curve, cut into segments within 0.01 mm) for the
-    one nearest to ``position_mm``.
+    ``last_line`` (a planner's worth: every motion before them has run to its end;
+    arcs along their curve, cut into segments within 0.01 mm) for the one nearest to
+    ``position_mm``. Where several pass as near (a plunge and the retract above the
+    same point, the start and end of a closed lap), the earliest wins: resuming there
+    runs again what may have run, never skips what may not have.
 
     Parameters
     ----------
     motions : sequence of Motion
-        The program's motions (``Simulation.motion_list``), machine coordinates.
+        The program's motions (``Simulation.motion_list``), machine coordinates, as
+        simulated from where the job really started.
     position_mm : (3,) float
         Where the tool is, work coordinates, mm.
     work_offset_mm : (3,) float, optional
@@ -264,12 +274,16 @@ def line_at(
     last_line : int, optional
         Only motions of lines up to this one.
     window : int, optional
-        How many motions back to look.
+        How many motions back to look: the controller's planner blocks plus the one
+        it runs.
+    within_mm : float, optional
+        The tool must be this near a move for its line to count.
 
     Returns
     -------
     int or None
-        The line, or None without motions.
+        The line; None without motions, or when no move of the window passes within
+        ``within_mm`` of the tool (the position tells nothing then).
 
     Examples
     --------
@@ -278,6 +292,8 @@ def line_at(
     ...              feed_mm_min=600) for n, x in ((3, 0.0), (4, 10.0), (5, 20.0))]
     >>> line_at(ms, (14.0, 0.2, 0.0))
     4
+    >>> line_at(ms, (14.0, 5.0, 0.0)) is None  # 5 mm off every move
+    True
     """
     chosen = [m for m in motions if last_line is None or m.line <= last_line]
     chosen = chosen[-window:]
@@ -304,8 +320,11 @@ def line_at(
     nearest = a + np.clip(t, 0.0, 1.0)[:, None] * d
     distance = np.full(len(chosen), np.inf)
     np.minimum.at(distance, owner, np.linalg.norm(nearest - p, axis=1))
-    # the latest of equally near moves: the tool passes a point again later
-    k = len(chosen) - 1 - int(np.argmin(distance[::-1]))
+    closest = float(distance.min())
+    if closest > within_mm:
+        return None
+    # the earliest of the equally near (within the arcs' segment error)
+    k = int(np.flatnonzero(distance <= closest + 2 * _ARC_ERROR_MM)[0])
     return chosen[k].line
 
 

@@ -228,9 +228,12 @@ def test_ctrl_c_then_abort_resets_and_names_the_line_to_resume_from(tmp_path):
 
     from fabkit.gcode.simulate import simulate
 
-    motions = [
-        m for m in simulate(nc.read_text(), MACHINE).motion_list if m.line == line
-    ]
+    motion_list = simulate(nc.read_text(), MACHINE).motion_list
+    # never past the move that had not run to its end when the machine held (resuming
+    # from a later line would skip it)
+    moving_lines = sorted({m.line for m in motion_list})
+    assert line <= moving_lines[executed_at_hold]
+    motions = [m for m in motion_list if m.line == line]
     assert motions
     p = np.array(vg.position_mm)
     a, b = np.array(motions[0].start), np.array(motions[-1].end)

@@ -130,3 +130,34 @@ def test_line_at_measures_an_arc_along_its_curve():
     # stopped on top of the half circle: 10 mm from its chord, 5.7 mm from line 4
     assert line_at(motions, (10.0, 10.0, 0.0)) == 3
     assert line_at(motions, (14.5, 5.0, 0.0)) == 4
+
+
+def test_line_at_names_the_earliest_of_moves_through_the_same_point():
+    """A plunge and the retract above the same point: the tool at Z 2 may be on
+    either; the plunge is named, so that resuming there cannot skip the cut."""
+    from fabkit.gcode.interpreter import interpret
+    from fabkit.gcode.parser import parse_program
+    from fabkit.gcode.resume import line_at
+
+    text = (
+        "G21 G90\nG0 X10 Y10 Z5\nG1 Z-1 F100\nG1 X30\nG1 Y30\nG1 X10\nG1 Y10\nG0 Z5\n"
+    )
+    motions = interpret(parse_program(text)[0]).motions
+    assert line_at(motions, (10.0, 10.0, 2.0)) == 3
+    assert line_at(motions, (20.0, 10.0, -1.0)) == 4  # on the lap: one move only
+
+
+def test_line_at_names_no_line_when_the_tool_is_off_every_move():
+    from fabkit.gcode.interpreter import interpret
+    from fabkit.gcode.parser import parse_program
+    from fabkit.gcode.resume import LINE_AT_WITHIN_MM, line_at
+
+    text = "G21 G90\nG0 X10 Y10\nG1 X30 F100\n"
+    motions = interpret(parse_program(text)[0]).motions
+    # the tool 2 mm beside the cut: the dry run did not start where the job did
+    assert line_at(motions, (20.0, 12.0, 0.0)) is None
+    off = 0.9 * LINE_AT_WITHIN_MM
+    assert line_at(motions, (20.0, 10.0 + off, 0.0)) == 3
+    # only the window's moves count: the first line's move lies outside a window of 1
+    assert line_at(motions, (5.0, 5.0, 0.0)) == 2
+    assert line_at(motions, (5.0, 5.0, 0.0), window=1) is None
