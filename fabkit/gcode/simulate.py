@@ -541,17 +541,20 @@ def _check(
             found.append((int(hits[0]), into, kind, message, hits.size, None))
 
     low, high = (np.asarray(b, float) for b in machine.machine_bounds)
-    outside = (paths.points < low - 1e-6) | (paths.points > high + 1e-6)
-    rows = np.flatnonzero(outside.any(axis=1))
-    # the first point of each motion outside the travel, and its first axis outside
-    culprits, first = np.unique(paths.owners[rows], return_index=True)
-    rows = rows[first]
-    axis_at = np.zeros(kinds.size, np.int64)
-    value_at = np.zeros(kinds.size)
-    axis_at[culprits] = outside[rows].argmax(axis=1)
-    value_at[culprits] = paths.points[rows, axis_at[culprits]]
-    side_at = np.full(kinds.size, -1)  # per motion: -1 inside, 2 axis + (0 low, 1 high)
-    side_at[culprits] = 2 * axis_at[culprits] + (value_at >= low[axis_at])[culprits]
+    # per axis and side, the motions whose path leaves the travel there, and the
+    # first point of each outside: a move that takes Z out while X is out already
+    # is named for Z too
+    beyond = (paths.points < low - 1e-6, paths.points > high + 1e-6)
+    leaving = []  # (axis, side, motions, value of each motion's first point out)
+    for axis in range(3):
+        for high_side, side in enumerate(("low", "high")):
+            rows = np.flatnonzero(beyond[high_side][:, axis])
+            owners, first = np.unique(paths.owners[rows], return_index=True)
+            mask = np.zeros(kinds.size, bool)
+            mask[owners] = True
+            values = np.zeros(kinds.size)
+            values[owners] = paths.points[rows[first], axis]
+            leaving.append((axis, side, mask, values))
 
     fix = "move the work origin or shrink the job"
     if any(910 in b.g for b in blocks):  # G91: the moves depend on where it starts
@@ -565,17 +568,14 @@ def _check(
             "wherever the tool is)"
         )
 
-    def travel(k):
-        axis = axis_at[k]
-        return (
-            f"{'XYZ'[axis]} = {value_at[k]:.3f} mm (machine) is outside the "
+    def travel(axis, values):
+        return lambda k: (
+            f"{'XYZ'[axis]} = {values[k]:.3f} mm (machine) is outside the "
             f"travel {low[axis]:.3f} .. {high[axis]:.3f} mm of {machine.name}; {fix}"
         )
 
-    for axis in range(3):
-        for high_side, side in enumerate(("low", "high")):
-            mask = side_at == 2 * axis + high_side
-            note(errors, f"travel-{axis}-{side}", mask, travel)
+    for axis, side, mask, values in leaving:
+        note(errors, f"travel-{axis}-{side}", mask, travel(axis, values))
     # a rapid straight up out of a cut is normal; one that ends below the surface
     # or moves sideways while below it runs the tool through the stock
     last_z = paths.points[paths.offsets[1:] - 1, 2] - z_zero

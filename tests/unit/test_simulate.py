@@ -101,6 +101,13 @@ def test_leaving_the_travel_is_an_error_naming_the_line_and_axis():
     )
 
 
+def test_each_axis_out_of_the_travel_is_named_on_the_line_that_takes_it_out():
+    # line 5 takes X out; line 6 takes Z out while X is still out
+    sim = run("G0 X10 Y10\nG0 X900\nG0 Z90\nG0 X10\n")
+    assert [(e.line, e.message[:1]) for e in sim.errors] == [(5, "X"), (6, "Z")]
+    assert [e.more for e in sim.errors] == [1, 1]
+
+
 def test_the_work_origin_moves_the_travel_check():
     body = "G0 X700 Y10\n"
     assert run(body).ok
@@ -347,15 +354,15 @@ def _reference(sim, machine, text):
                 cut += length
             elif not beam and is_below:
                 cut += below_length
-        for p in points[1:] or points:
-            out = [
-                (axis, "low" if p[axis] < low[axis] else "high")
-                for axis in range(3)
-                if not low[axis] - 1e-6 <= p[axis] <= high[axis] + 1e-6
-            ]
-            if out:
-                note("travel-{}-{}".format(*out[0]), m.line)
-                break
+        # every axis and side the motion leaves the travel on, once per motion
+        out = {
+            (axis, "low" if p[axis] < low[axis] else "high")
+            for p in points[1:] or points
+            for axis in range(3)
+            if not low[axis] - 1e-6 <= p[axis] <= high[axis] + 1e-6
+        }
+        for axis, side in sorted(out, key=lambda o: (o[0], o[1] == "high")):
+            note(f"travel-{axis}-{side}", m.line)
         if m.kind == RAPID:
             sideways = math.hypot(m.end[0] - m.start[0], m.end[1] - m.start[1]) > 1e-9
             if points[-1][2] - z0 < -1e-6 or (sideways and is_below):
