@@ -1094,12 +1094,23 @@ class Interpreter:
             r *= scale
             h2 = 4.0 * r * r - dx * dx - dy * dy
             # GRBL computes this in 32-bit floats from coordinates it rounded to 32
-            # bits: within that rounding a half circle may go either way
+            # bits: within that rounding a half circle may go either way, unless the
+            # numbers are exact in 32 bits (whole or binary fractions of mm), where
+            # GRBL's own arithmetic is followed step by step
             big = max(abs(v) for v in (*start, *target, 1.0))
             noise = _F32_EPS * (
                 8.0 * (4.0 * r * r + dx * dx + dy * dy)
                 + 4.0 * big * (abs(dx) + abs(dy))
             )
+            exact = all(
+                _f32(v) == v for v in (start[a0], start[a1], target[a0], target[a1], r)
+            )
+            known = exact and abs(h2) <= noise
+            if known:  # GRBL refuses it exactly when its h32 < 0
+                x, y = _f32(target[a0] - start[a0]), _f32(target[a1] - start[a1])
+                h32 = _f32(_f32(_f32(_f32(4.0 * r) * r) - _f32(x * x)) - _f32(y * y))
+                noise = -math.inf if h32 < 0 else 0.0
+                h2 = h2 if h32 < 0 else max(h2, 0.0)
             if h2 < -noise:
                 half = 0.5 * math.hypot(dx, dy)
                 raise _fail(
@@ -1108,7 +1119,7 @@ class Interpreter:
                     f"{name} R{abs(r):.4f} mm is {half - abs(r):.2g} mm less than half "
                     f"the distance to the end ({half:.5f} mm); use a larger R",
                 )
-            if h2 <= noise:
+            if h2 <= noise and not known:
                 self.notes.append(
                     (
                         line,
@@ -1119,7 +1130,7 @@ class Interpreter:
                         "--check",
                     )
                 )
-                h2 = 0.0
+            h2 = max(h2, 0.0)
             chord = math.hypot(dx, dy)
             if chord == 0.0:
                 raise _fail(

@@ -454,12 +454,43 @@ def test_an_r_half_circle_is_a_warning_not_an_error(x, y, r, clockwise):
     # GRBL decides 4 r^2 - d^2 < 0 in 32-bit floats: for d = 2 r exactly (a slot's
     # end written with R) it goes either way, so the dry run cannot say and warns
     end = round(x + 2 * r, 4)
+    origin = ROUTER.work_origin_mm
+    f32 = np.float32
+    # numbers exact in 32 bits are the next test's: GRBL's arithmetic is known there
+    assume(
+        not all(
+            float(f32(v)) == v
+            for v in (x + origin[0], end + origin[0], y + origin[1], r)
+        )
+    )
     g = "G2" if clockwise else "G3"
     sim = run(f"G0 X{x} Y{y}\nG1 Z-1 F300\n{g} X{end} Y{y} R{r} F800\nG0 Z5\n")
     assert [e.code for e in sim.errors] == []
     assert any("half circle" in w.message and w.line == 6 for w in sim.warnings)
     (arc,) = [m for m in sim.motion_list if m.kind == ARC]
     assert arc.centre[0] - arc.start[0] == pytest.approx(end / 2 - x / 2, abs=1e-3)
+
+
+@given(
+    x=st.integers(80, 4000).map(lambda v: v / 8),
+    k=st.integers(1, 100),
+    triple=st.sampled_from([(1, 0, 1), (0, 1, 1), (3, 4, 5), (4, 3, 5), (5, 12, 13)]),
+    clockwise=st.booleans(),
+)
+@settings(max_examples=100, deadline=None)
+def test_an_r_half_circle_of_numbers_exact_in_32_bits_is_no_warning(
+    x, k, triple, clockwise
+):
+    # eighths of a mm and a Pythagorean chord: exact in GRBL's 32-bit floats, where
+    # 4 r^2 - x^2 - y^2 is exactly 0 and GRBL runs the arc; a textbook "G2 X20 R10"
+    a, b, c = triple
+    dx, dy, r = a * k / 8, b * k / 8, c * k / 16
+    g = "G2" if clockwise else "G3"
+    sim = run(f"G0 X{x} Y100\nG1 Z-1 F300\n{g} X{x + dx} Y{100 + dy} R{r} F800\n")
+    assert [e.code for e in sim.errors if e.code is not None] == []  # no error 34
+    assert not any("half circle" in w.message for w in sim.warnings)
+    (arc,) = [m for m in sim.motion_list if m.kind == ARC]
+    assert math.dist(arc.centre[:2], arc.start[:2]) == pytest.approx(r, abs=1e-6)
 
 
 def test_an_r_clearly_too_small_is_error_34_saying_by_how_much():
