@@ -44,6 +44,7 @@ __all__ = [
     "MAX_NUMBER_DIGITS",
     "MAX_TOOL_NUMBER",
     "M_GROUPS",
+    "outside_comments",
     "parse_line",
     "parse_program",
     "program_lines",
@@ -309,6 +310,17 @@ def _clean(text: str) -> tuple[str, str | None]:
         kept.append(text[start:])
         text = "".join(kept)
     return text.translate(_CLEAN), message
+
+
+def outside_comments(text: str) -> str:
+    """A line without its ``( )`` and ``;`` comments, as written otherwise.
+
+    Examples
+    --------
+    >>> outside_comments("/G0 X1 (a / b) ; c/d")
+    '/G0 X1  '
+    """
+    return _COMMENT.sub("", text) if "(" in text or ";" in text else text
 
 
 def _block_factory():

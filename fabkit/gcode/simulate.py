@@ -37,7 +37,7 @@ import numpy as np
 
 from fabkit.gcode.interpreter import ModalState, interpret
 from fabkit.gcode.machine import Machine
-from fabkit.gcode.parser import parse_program, program_lines
+from fabkit.gcode.parser import outside_comments, parse_program, program_lines
 from fabkit.gcode.planner import Plan, plan
 from fabkit.gcode.program import ARC, DWELL, LINEAR, PROBE, RAPID, Block, Motion
 
@@ -349,6 +349,7 @@ def simulate(
             f"it again for {machine.name}, or dry-run it on {made[1]}",
         )
     blocks, parse_errors = parse_program(text, strict=False)
+    _program_flow_warnings(blocks, warnings)
     listed: list[Finding] = []
     for err in parse_errors:
         listed.append(
@@ -418,6 +419,33 @@ def simulate(
         work_offset=origin,
         start=at.get("machine_position", (0.0, 0.0, 0.0)),
     )
+
+
+def _program_flow_warnings(blocks: Sequence[Block], warnings: _Collector) -> None:
+    """Lines that run although their author may have meant them not to.
+
+    GRBL 1.1 has no block-delete switch: it drops a ``/`` and runs the line. And M2
+    or M30 ends nothing: it resets modes and GRBL reads on, so what follows runs.
+    """
+    end = None
+    for block in blocks:
+        if "/" in block.text and "/" in outside_comments(block.text):
+            warnings.add(
+                "block-delete",
+                block.line,
+                "'/' (block delete): GRBL 1.1 has no block-delete switch and runs the "
+                "line as if the '/' were not there; delete the line if it must not run",
+            )
+        if end is not None and (block.g or block.m or block.words):
+            warnings.add(
+                "after-end",
+                block.line,
+                f"this line comes after the program's end (M{end[1]} on line "
+                f"{end[0]}): GRBL runs on past M2 and M30 (they reset modes, they do "
+                f"not stop it); remove the lines after it, or the M{end[1]}",
+            )
+        if end is None and (flow := next((m for m in block.m if m in (2, 30)), None)):
+            end = (block.line, flow)
 
 
 def _lengths(

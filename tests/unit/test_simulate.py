@@ -523,3 +523,20 @@ def test_a_long_g91_raster_warns_of_grbl_s_32_bit_drift():
     assert worst > 0.01
     short = run("G0 X300 Y100\nG91\nM3 S500\nG1 X0.1 F3000\nG1 X0.1\nM5\nG90\n", LASER)
     assert not any("32-bit" in w.message for w in short.warnings)
+
+
+def test_a_block_delete_slash_and_lines_after_m30_are_warnings():
+    text = (
+        "G21 G90\nG0 Z5\n/G0 X10 Y10 (skip me)\nG0 X1 (a/b) ; c/d\nM30\n"
+        "(a comment is no line)\n\nG0 X20\nG0 Y20\n"
+    )
+    sim = simulate(text, ROUTER)
+    found = {(w.line, w.message.split(":")[0], w.more) for w in sim.warnings}
+    assert (3, "'/' (block delete)", 0) in found  # a slash in a comment is none
+    after = [w for w in sim.warnings if "after the program's end" in w.message]
+    assert [(w.line, w.more) for w in after] == [(8, 1)]
+    assert "M30 on line 5" in after[0].message
+    assert sim.errors == ()  # GRBL runs both: warnings only
+    assert sim.motion_list[-1].end[:2] == pytest.approx(
+        (20 + ROUTER.work_origin_mm[0], 20 + ROUTER.work_origin_mm[1])
+    )
