@@ -85,6 +85,10 @@ class Simulation:
     work_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
     start: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """Machine position the program started from (machine zero: home)."""
+    all_errors: tuple[Finding, ...] = field(repr=False, default=())
+    """Every error, where ``errors`` lists the first ``MAX_LISTED`` and counts the
+    rest in the last one's ``more`` (each line GRBL would refuse is one; travel
+    errors stay one per axis and side, counted)."""
 
     @property
     def ok(self) -> bool:
@@ -115,7 +119,7 @@ class Simulation:
             "start_mm": list(self.start),
             "work_extents_mm": box(self.work_extents),
             "machine_extents_mm": box(self.machine_extents),
-            "errors": findings(self.errors),
+            "errors": findings(self.all_errors or self.errors),  # none left out
             "warnings": findings(self.warnings),
             "ok": self.ok,
         }
@@ -393,7 +397,7 @@ def simulate(
             table, paths, machine, z_zero, blocks, errors, warnings, start is not None
         )
         machine_box, work_box = _extents(paths, zeros)
-    found = sorted(listed + list(errors.findings()), key=lambda f: f.line)
+    found = every = sorted(listed + list(errors.findings()), key=lambda f: f.line)
     if len(found) > MAX_LISTED:
         rest = len(found) - MAX_LISTED
         last = found[MAX_LISTED - 1]
@@ -418,6 +422,7 @@ def simulate(
         plan=timing,
         work_offset=origin,
         start=at.get("machine_position", (0.0, 0.0, 0.0)),
+        all_errors=tuple(every),
     )
 
 

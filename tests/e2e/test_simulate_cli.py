@@ -236,3 +236,19 @@ def test_a_start_outside_the_travel_is_one_line(tmp_path, capsys):
     assert len(err.strip().splitlines()) == 1, err
     assert "--start 300,-200,0: outside the travel of generic-router-800" in err
     assert "X 300 not in -800 .. 0" in err
+
+
+def test_json_lists_every_error_where_the_text_lists_the_first_ones(tmp_path, capsys):
+    from fabkit.gcode.simulate import MAX_LISTED
+
+    bad = MAX_LISTED + 7
+    nc = tmp_path / "many.nc"
+    nc.write_text("G21 G90 G94\n" + "G41 X1\n" * bad)  # G41: error 20 on each line
+    assert main(["simulate", str(nc), "--json"]) == 1
+    doc = json.loads(capsys.readouterr().out)
+    assert [e["line"] for e in doc["errors"]] == list(range(2, bad + 2))
+    assert {e["code"] for e in doc["errors"]} == {20}
+    assert all(e["more"] == 0 for e in doc["errors"])
+    assert main(["simulate", str(nc)]) == 1
+    err = capsys.readouterr().err
+    assert f"(and {bad - MAX_LISTED} more lines)" in err
