@@ -81,6 +81,7 @@ from fabkit.gcode.machine import Machine
 from fabkit.gcode.parser import parse_line
 from fabkit.gcode.planner import plan
 from fabkit.gcode.program import ARC, DWELL, LINEAR, Kinematics, Motion, g_name
+from fabkit.gcode.verify import arc_points
 
 __all__ = [
     "BANNER",
@@ -645,9 +646,17 @@ class VirtualGrbl:
             return None
         low, high = self._bounds()
         for motion in motions:
+            # GRBL checks every segment an arc is cut into, not only its end: an arc
+            # may bulge out of the travel between two ends inside it (its chords
+            # lie up to $12 inside the curve, the points here as far outside)
+            slack, points = SOFT_LIMIT_TOL_MM, (motion.end,)
+            if motion.kind == ARC and motion.centre is not None:
+                slack += self._kinematics().arc_tolerance_mm
+                points = arc_points(motion, self._kinematics().arc_tolerance_mm)[1:]
             if any(
-                not (lo - SOFT_LIMIT_TOL_MM <= v <= hi + SOFT_LIMIT_TOL_MM)
-                for lo, v, hi in zip(low, motion.end, high, strict=True)
+                not (lo - slack <= v <= hi + slack)
+                for point in points
+                for lo, v, hi in zip(low, point, high, strict=True)
             ):
                 log.warning(
                     "virtual GRBL: line %d %r goes to %s, outside the travel: ALARM:2",
@@ -784,7 +793,13 @@ class VirtualGrbl:
         now = time.monotonic()
         self._advance(now)
         feed = self._queue[0].feed_mm_min if self._queue and not self._hold else 0.0
-        speed = self._interpreter.modal.spindle_speed
+        # the speed the spindle runs at (GRBL's sys.spindle_speed): 0 once M5 ran
+        if self._queue:
+            running = self._queue[0].motion
+            speed = running.power if running.spindle else 0.0
+        else:
+            modal = self._interpreter.modal
+            speed = modal.spindle_speed if modal.spindle != 5 else 0.0
         blocks = PLANNER_BLOCKS - len(self._queue)
         free = RX_BUFFER_BYTES - len(self._rx)
         state, _, sub = self._state(now).partition(":")

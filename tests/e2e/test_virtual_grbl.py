@@ -207,6 +207,29 @@ def test_soft_limit_alarm_locks_until_reset_then_unlock(connect):
     assert [text for text, _ in grbl.executed] == ["G0 X1"]
 
 
+def test_an_arc_that_bulges_out_of_the_travel_is_a_soft_limit_alarm(connect):
+    grbl, port = connect(speed="instant")
+    # G54 at the profile's X-795: work X790 is machine X-5, and the half circle
+    # to Y120 about (790, 110) reaches machine X+5, past the travel's 0
+    assert command(port, "G0 X790 Y100") == ["ok"]
+    assert command(port, "G3 X790 Y120 I0 J10 F1000") == ["ALARM:2"]
+    assert [text for text, _ in grbl.executed] == ["G0 X790 Y100"]
+    port.write(b"\x18")
+    assert wait_for(port, lambda line: line == "[MSG:'$H'|'$X' to unlock]")
+    assert command(port, "$X")[-1] == "ok"
+    # the other way round it stays inside: no alarm
+    assert command(port, "G0 X790 Y100") == ["ok"]
+    assert command(port, "G2 X790 Y120 I0 J10 F1000") == ["ok"]
+
+
+def test_status_reports_spindle_speed_zero_once_m5_ran(connect):
+    _grbl, port = connect(speed="instant")
+    for line in ("M3 S10000", "G1 X5 F3000", "M5"):
+        assert command(port, line) == ["ok"]
+    report = wait_state(port, "Idle")
+    assert "|FS:0,0" in report, report
+
+
 def test_settings_report_is_the_machines(connect, machine):
     _, port = connect()
     lines = command(port, "$$")
