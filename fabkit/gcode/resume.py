@@ -10,7 +10,8 @@ preamble restores all of it, in the order a machinist would:
    line N expects;
 2. up to the program's own safe height (the highest Z it ever reaches);
 3. across to above the point line N starts from;
-4. spindle (with the profile's spin-up dwell) or laser and its S, and coolant;
+4. spindle (with the longer of the profile's spin-up and the program's own dwell
+   after its M3) or laser and its S, and coolant;
 5. down into the material at the feed the program last plunged with;
 6. back to the program's own units, distance mode, feed mode and feed rate.
 
@@ -154,16 +155,27 @@ def resume_plan(
     highest = -float("inf")
     plunge_mm_min = 0.0
     moved_z = False
+    spin_dwell_s = 0.0  # the program's own wait after it starts the spindle
+    spun_up = False  # the block before switched the spindle on or changed its speed
     state = it.state
     for block in blocks:
         if block.line == start:
             state = it.state
+        before = it.modal
         try:
             motions = it.execute(block)
         except GCodeError as err:
             if block.line < start:
                 raise _not_run(block.line, err) from None
             break  # a later error is the dry run's business, not the preamble's
+        if block.line < start and not _is_empty(block):
+            if spun_up and 40 in block.g:
+                spin_dwell_s = max(spin_dwell_s, block.word("P") or 0.0)
+            after = it.modal
+            spun_up = after.spindle in (3, 4) and (
+                before.spindle != after.spindle
+                or before.spindle_speed != after.spindle_speed
+            )
         for m in motions:
             highest = max(highest, m.end[2])  # where the program goes, not the start
             moved_z |= abs(m.end[2] - m.start[2]) > _TOL_MM
@@ -194,8 +206,12 @@ def resume_plan(
     preamble.append(f"G0 X{x:.3f} Y{y:.3f}")
     if modal.spindle in (3, 4):
         preamble.append(f"M{modal.spindle} S{modal.spindle_speed:g}")
-        if not laser and machine.spindle is not None and machine.spindle.spin_up_s > 0:
-            preamble.append(f"G4 P{machine.spindle.spin_up_s:g}")
+        # the machine's spin-up, or the program's own dwell after its M3 (a material
+        # may ask for a longer one), whichever is longer
+        machine_s = machine.spindle.spin_up_s if machine.spindle is not None else 0.0
+        spin_up_s = max(machine_s, spin_dwell_s)
+        if not laser and spin_up_s > 0:
+            preamble.append(f"G4 P{spin_up_s:g}")
     if modal.coolant in (7, 8):
         preamble.append(f"M{modal.coolant}")
     if safe_z > z + _TOL_MM:

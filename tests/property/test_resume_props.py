@@ -161,3 +161,16 @@ def test_line_at_names_no_line_when_the_tool_is_off_every_move():
     # only the window's moves count: the first line's move lies outside a window of 1
     assert line_at(motions, (5.0, 5.0, 0.0)) == 2
     assert line_at(motions, (5.0, 5.0, 0.0), window=1) is None
+
+
+@pytest.mark.parametrize(("dwell", "waited"), [(8, 8), (2, 5), (None, 5)])
+def test_the_spindle_waits_the_longer_of_the_machines_and_the_programs_dwell(
+    dwell, waited
+):
+    # generic-router-800 spins up in 5 s; a material may have asked the program for
+    # a longer wait after its M3 (8 s), which a resumed job must wait too
+    assert MACHINE.spindle.spin_up_s == 5
+    wait = f"G4 P{dwell}\n" if dwell is not None else ""
+    text = f"G21 G90\nG0 Z5\nM3 S12000\n{wait}G0 X10 Y10\nG1 Z-2 F300\nG1 X50 F1200\n"
+    r = resume_plan(text, len(text.splitlines()), MACHINE)
+    assert [b for b in r.preamble if b.startswith("G4")] == [f"G4 P{waited}"]
