@@ -1666,10 +1666,24 @@ def check_program(
 
 
 def _leave_check_mode(client: GrblClient) -> None:
-    """Toggle ``$C`` off and wait for the soft reset GRBL does on leaving it."""
+    """Toggle ``$C`` off and wait for the soft reset GRBL does on leaving it.
+
+    GRBL 1.1 resets, and sends its banner; a controller that sends none (a fork that
+    leaves check mode without a reset) is asked for its state instead: out of Check,
+    it has left.
+    """
     final = client.command("$C")[-1]
     if isinstance(final, Error | Alarm):
         raise MachineError(
             f"{client.port}: the controller did not leave check mode: {final}"
         )
-    client.wait_for(Banner, "banner after leaving check mode")
+    try:
+        client.wait_for(Banner, "banner after leaving check mode", within=BANNER_WAIT_S)
+    except ConnectionLostError:
+        state = client.status().state
+        if state is MachineState.CHECK:
+            raise MachineError(
+                f"{client.port}: the controller answered $C but stays in check mode; "
+                "send $C again, or reset it (Ctrl-X), before the job"
+            ) from None
+        log.info("%s: left check mode without a reset (%s)", client.port, state.value)

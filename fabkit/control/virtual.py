@@ -151,6 +151,9 @@ class Faults:
         real-time byte, would): a hold reported as ``Door:2`` while stopping, then
         ``Door:1`` until :meth:`VirtualGrbl.close_door`, then ``Door:0``; cycle start
         resumes only once the door is closed.
+    check_exit_resets : bool
+        Leaving check mode soft-resets the controller (GRBL 1.1, with a banner);
+        False leaves it without a reset, as some forks do.
     """
 
     alarm_at_line: int | None = None
@@ -161,6 +164,7 @@ class Faults:
     silent_alarm_at: int | None = None
     stuck_run_after: int | None = None
     door_at_line: int | None = None
+    check_exit_resets: bool = True
 
 
 @dataclass(eq=False)
@@ -735,7 +739,10 @@ class VirtualGrbl:
             if self._check:
                 self._write("[MSG:Disabled]\r\n")
                 reply(number, "ok")
-                self._soft_reset()
+                if self.faults.check_exit_resets:
+                    self._soft_reset()
+                else:
+                    self._check = False
                 return None
             if self._alarm or self._state(time.monotonic()) != "Idle":
                 reply(number, f"error:{ERROR_NOT_IDLE}")

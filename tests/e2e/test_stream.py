@@ -699,6 +699,16 @@ def test_preflight_with_check_reports_controller_errors(connect, machine):
     assert client.status().state is MachineState.IDLE
 
 
+def test_check_mode_is_left_by_a_controller_that_does_not_reset(connect, machine):
+    # a fork that leaves check mode without GRBL's soft reset sends no banner: its
+    # state says it has left
+    grbl, client = connect(faults=Faults(check_exit_resets=False))
+    good = program(segments(30))
+    assert preflight(client, machine, good, check=True) == []
+    assert client.status().state is MachineState.IDLE
+    assert grbl.resets == 0
+
+
 # ------------------------------------------------------------- resume from N
 
 
