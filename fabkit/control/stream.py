@@ -1400,6 +1400,7 @@ class Streamer:
                 self._wco = response.wco
             if response.buffer_blocks is not None:
                 self._planner_blocks = max(self._planner_blocks, response.buffer_blocks)
+            self._check_count(response)
             self._emit(
                 {
                     "event": "status",
@@ -1457,6 +1458,29 @@ class Streamer:
             self._emit({"event": "reset", "t": time.time()})
         else:  # [MSG:...] and the like acknowledge nothing
             self._emit({"event": "message", "t": time.time(), "text": str(response)})
+
+    def _check_count(self, report: Status) -> None:
+        """Whether the controller holds more bytes than fabkit counts unanswered.
+
+        What waits in GRBL's receive buffer was sent and is not answered yet, so it
+        is at most what fabkit counts in flight (bytes still on the wire, and
+        answers not read yet, only make it less). More means an ``ok`` came twice or
+        answered no block (noise): the count is wrong, and the next block could
+        overrun the buffer, where GRBL drops bytes and runs two lines as one. Only
+        status reports with ``Bf`` (``$10`` buffer data) tell.
+        """
+        if report.buffer_bytes is None or not self._in_flight:
+            return
+        if self._expect_banner or self._stopping or self._aborted or self._was_reset:
+            return
+        held = self.rx_buffer - report.buffer_bytes
+        if held > self._bytes:
+            raise self._lost(
+                f"the controller holds {held} bytes unanswered where fabkit counts "
+                f"{self._bytes} (Bf {report.buffer_bytes} of {self.rx_buffer}): an ok "
+                "came twice or answered no line (noise on the cable?), and the next "
+                "line could overrun its receive buffer"
+            )
 
     def _ack(self, response: Ok | Error) -> None:
         if not self._in_flight:

@@ -138,6 +138,8 @@ class Faults:
         without answering it (the port reports an error).
     drop_reply_at : int or None
         Run this line but send no reply to it.
+    double_replies : frozenset of int
+        Run these lines and send each reply twice (an ``ok`` doubled by noise).
     garble_reply_at : int or None
         Run this line but corrupt its reply (first character replaced by ``#``).
     silent_alarm_at : int or None
@@ -161,6 +163,7 @@ class Faults:
     disconnect_after: int | None = None
     drop_reply_at: int | None = None
     garble_reply_at: int | None = None
+    double_replies: frozenset[int] = frozenset()
     silent_alarm_at: int | None = None
     stuck_run_after: int | None = None
     door_at_line: int | None = None
@@ -886,6 +889,9 @@ class VirtualGrbl:
             log.info("virtual GRBL: reply %r to line %d garbled (fault)", reply, number)
             reply = "#" + reply[1:]
         self._write(reply + "\r\n")
+        if number in self.faults.double_replies:
+            log.info("virtual GRBL: reply %r to line %d doubled (fault)", reply, number)
+            self._write(reply + "\r\n")
 
     # ------------------------------------------------ holds, resets, alarms
 

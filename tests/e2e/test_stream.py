@@ -626,6 +626,46 @@ def test_a_lost_reply_is_caught_when_the_controller_goes_idle(connect):
     assert not any(e["event"] == "done" for e in events)
 
 
+def test_doubled_oks_stop_the_job_early(connect):
+    """Three replies doubled: fabkit counts three lines fewer in the controller than
+    it holds, and its receive buffer overruns. The job must stop soon, by the Bf
+    check of a status report or by the controller's error on a garbled line, never
+    run on to the end."""
+    grbl, client = connect(
+        speed=5.0, faults=Faults(double_replies=frozenset({60, 61, 62}))
+    )
+    events = []
+    stopped = None
+    try:
+        result = stream(client, program(segments(2000)), log=events.append)
+    except ConnectionLostError as err:
+        stopped = str(err)
+    if stopped is not None:
+        assert "an ok came twice" in stopped, stopped
+        assert "fabkit sent a feed hold and a soft reset" in stopped
+    else:
+        assert result.error is not None, result
+    assert not any(e["event"] == "done" for e in events)
+    assert len(grbl.executed) < 400
+
+
+def test_the_receive_buffer_check_trips_on_more_bytes_held_than_counted(connect):
+    from fabkit.control.protocol import Status
+    from fabkit.control.stream import Streamer
+
+    _grbl, client = connect()
+    streamer = Streamer(client, program(segments(10)), rx_buffer=128)
+    streamer._in_flight.append((0, streamer._blocks[0]))
+    streamer._bytes = streamer._blocks[0].size  # one block of 9 bytes in flight
+    held = Status(state=MachineState.RUN, buffer_blocks=10, buffer_bytes=128 - 9)
+    streamer._check_count(held)  # as many held as counted: fine
+    fewer = Status(state=MachineState.RUN, buffer_blocks=10, buffer_bytes=128)
+    streamer._check_count(fewer)  # fewer held (lines on the wire, being parsed): fine
+    more = Status(state=MachineState.RUN, buffer_blocks=10, buffer_bytes=128 - 40)
+    with pytest.raises(ConnectionLostError, match="holds 40 bytes unanswered"):
+        streamer._check_count(more)
+
+
 def test_a_dwell_longer_than_the_timeout_is_waited_out(connect):
     """GRBL reports Idle during a G4 and answers it afterwards: not a lost reply."""
     grbl, client = connect(speed=20.0)  # the 30 s dwell takes 1.5 s
