@@ -642,7 +642,14 @@ def _check(
             "mode ($32=0): set $32=1 or turn the laser off (M5) before rapids"
         ),
     )
-    limits = _axis_limited_rates(moved, machine)
+    # GRBL limits each planned segment by its own direction: an arc's chords turn
+    # with it (a full-circle helix is no Z move), so the slowest piece counts
+    limits = np.full(kinds.size, np.inf)
+    np.minimum.at(
+        limits,
+        paths.owners,
+        _axis_limited_rates(paths.points - paths.previous, machine),
+    )
     feeds = table.feeds_mm_min
     note(
         warnings,

@@ -377,13 +377,17 @@ def _reference(sim, machine, text):
             and m.power > 0
         ):
             note("laser-g0", m.line)
-        distance = math.dist(m.start, m.end)
-        if m.kind != RAPID and m.kind != DWELL and distance > 0:
+        if m.kind != RAPID and m.kind != DWELL:
+            # each planned piece in its own direction (an arc's chords turn with it)
             rates = machine.kinematics.max_rate_mm_min
             limit = min(
-                rates[axis] * distance / abs(m.end[axis] - m.start[axis])
-                for axis in range(3)
-                if abs(m.end[axis] - m.start[axis]) > 1e-12 * distance
+                (
+                    rates[axis] * math.dist(a, b) / abs(b[axis] - a[axis])
+                    for a, b in pieces
+                    for axis in range(3)
+                    if abs(b[axis] - a[axis]) > 1e-12 * math.dist(a, b)
+                ),
+                default=math.inf,
             )
             if m.feed_mm_min > limit * (1 + 1e-9):
                 note("feed-above-max", m.line)
@@ -431,6 +435,21 @@ def test_lengths_and_findings_match_a_motion_by_motion_reference(
     assert list(got) == [k for k in in_order if k.startswith("travel")] + [
         k for k in in_order if not k.startswith("travel")
     ]
+
+
+def test_a_full_circle_helix_is_limited_by_its_chords_not_its_ends():
+    # desktop-router-300: X, Y 1000 mm/min, Z 600. A full turn's ends differ in Z
+    # only, but its chords run mostly in X and Y: F700 is within what they allow
+    desktop = load_machine("desktop-router-300")
+    helix = "G0 X50 Y50\nG1 Z0 F200\nG2 X50 Y50 Z-0.3 I-1 J0 F700\n"
+    assert not any(
+        "above what the moving axes" in w.message for w in run(helix, desktop).warnings
+    )
+    plunge = "G0 X50 Y50\nG1 Z-0.3 F700\n"  # straight down: Z's 600 holds
+    found = [w.message for w in run(plunge, desktop).warnings]
+    assert any(
+        "F700 mm/min is above what the moving axes allow (600" in m for m in found
+    )
 
 
 def test_a_laser_out_of_laser_mode_burns_on_every_move_while_on():
