@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from fabkit import __version__, pipeline
-from fabkit.errors import DesignError, InvalidInputError
+from fabkit.errors import DesignError, InvalidInputError, ProfileError
 
 __all__ = [
     "DEFAULT_MATERIALS",
@@ -102,6 +102,27 @@ def _need(path: Path, what: str, stage: str) -> None:
             f"{path}: not found, so {what} cannot be reused; run with --from {stage} "
             "or earlier"
         )
+
+
+def _check_same_mesh(mesh: Path, job: Path, start: str) -> None:
+    """A mesh given with ``--from`` a later stage is the one the design was made from.
+
+    Only the tessellation reads the mesh; from a later stage the design in the job
+    is reused, so another mesh would be ignored without a word.
+    """
+    from fabkit.export.design import read_design
+
+    path = job / "design.json"
+    _need(path, "the tessellation", "tessellate")
+    source, _ = pipeline.design_source(read_design(path), path)
+    if source is not None and source.resolve() == mesh.resolve():
+        return
+    made_from = "the bundled model" if source is None else str(source)
+    raise InvalidInputError(
+        f"{mesh}: with --from {start} the design in {path} is reused, and it was made "
+        f"from {made_from}; leave the mesh out to go on with it, or run without --from "
+        f"to tessellate {mesh.name}"
+    )
 
 
 def _check_reuse(job: Path, start: str, material_name: str) -> None:
@@ -201,14 +222,31 @@ def run_job(
             f"--from {from_stage}: expected one of {', '.join(STAGES)}"
         )
     m = load_machine(machine)
-    if material:
-        mat = load_material(material)
-        pipeline.check_machine_material(m, mat)
-    else:
-        mat = default_material(m)  # checked against the machine there
     job = Path(job)
     if job.exists() and not job.is_dir():
         raise InvalidInputError(f"-o {job}: exists and is not a folder")
+    reused = STAGES[: STAGES.index(from_stage)]
+    if material:
+        mat = load_material(material)
+        pipeline.check_machine_material(m, mat)
+    elif "parts" in reused and (job / "parts.json").is_file():
+        # the parts are reused: the material is the one they were nested for
+        from fabkit.export.design import read_parts
+
+        nested = read_parts(job / "parts.json", "run with --from parts or earlier")
+        name = nested["material"]["name"]
+        try:
+            mat = load_material(name)
+        except ProfileError as err:
+            raise ProfileError(
+                f"{job / 'parts.json'}: material.name {name!r} (the profile the parts "
+                f"were nested for): {err}; or give --material"
+            ) from None
+        pipeline.check_machine_material(m, mat)
+    else:
+        mat = default_material(m)  # checked against the machine there
+    if mesh is not None and "tessellate" in reused:
+        _check_same_mesh(Path(mesh), job, from_stage)
     _check_reuse(job, from_stage, mat.name)
     # every option is checked before anything of the last run goes (report.md first)
     todo = STAGES[STAGES.index(from_stage) :]

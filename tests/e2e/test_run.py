@@ -177,6 +177,45 @@ def test_from_a_stage_with_another_material_says_which_stage_to_rerun(job, capsy
     assert len(err.strip().splitlines()) == 1
 
 
+def test_a_mesh_given_with_a_later_stage_must_be_the_designs(
+    job, meshes_dir, tmp_path, capsys
+):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(job, copy)
+    other = meshes_dir / "bunny.obj"
+    code = main(["run", str(other), "-o", str(copy), "--from", "booklet"])
+    assert code == 1
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1, err
+    assert "design.json is reused" in err
+    assert "the bundled model" in err  # what the design was made from
+    assert "run without --from" in err
+    assert (copy / "report.md").is_file()  # refused before anything changed
+
+
+def test_a_later_stage_takes_the_material_the_parts_were_nested_for(
+    job, tmp_path, capsys
+):
+    import json
+    import shutil
+
+    from fabkit.fab.material import load_material
+
+    copy = tmp_path / "copy"
+    shutil.copytree(job, copy)
+    # as if nested for 4 mm plywood (run --material plywood-4mm): the booklet, run
+    # again without --material, must not ask for the default 6 mm
+    doc = json.loads((copy / "parts.json").read_text())
+    four = load_material("plywood-4mm")
+    doc["material"].update(name=four.name, thickness_mm=four.thickness)
+    (copy / "parts.json").write_text(json.dumps(doc))
+    assert main(["run", "-o", str(copy), "--from", "booklet", "--no-pictures"]) == 0
+    assert "plywood-4mm" in capsys.readouterr().out
+    assert (copy / "report.md").is_file()
+
+
 def test_a_failed_stage_leaves_no_report(job, monkeypatch, tmp_path, capsys):
     import shutil
 
