@@ -155,8 +155,8 @@ def _tessellate_options(p: argparse.ArgumentParser) -> None:
         default=None,
         metavar="S",
         help="seed of the initial sites; same seed, same result (default 0; fabkit "
-        "run without --seed tries seeds 1 and 2 when a design's beams cannot all be "
-        "cut)",
+        "run without --seed tries seeds 1 and 2, then seed 0 with --isotropy 0.6 and "
+        "1, when a design's beams cannot all be cut)",
     )
     p.add_argument(
         "--size",

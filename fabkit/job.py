@@ -43,6 +43,9 @@ STAGES = ("tessellate", "beams", "parts", "gcode", "booklet")
 DESIGN_SEEDS = 3
 """Tessellation seeds ``run_job`` tries, from the first, when a design's beams cannot
 all be made into parts (:class:`~fabkit.errors.DesignError`) and no seed was given."""
+MORE_EVEN = (0.6, 1.0)
+"""Isotropies ``run`` tries, from the first seed, once its seeds failed (unless the
+isotropy was given): more even cells, less of the paper's curvature alignment."""
 log = logging.getLogger(__name__)
 
 DEFAULT_MATERIALS = {
@@ -291,18 +294,32 @@ def run_job(
             on_stage(name, time.perf_counter() - start)
 
     # A design whose beams cannot all be made into parts is tessellated again from
-    # the next seed, unless the seed was given (or the tessellation is reused).
+    # the next seed, unless the seed was given (or the tessellation is reused); then,
+    # unless the isotropy was given, with more even cells (on a cylinder the
+    # anisotropic cells stretch along the axis until two beams of a joint lie in
+    # line: a capsule failed on every seed at 0.1 and builds at 0.6)
     tess = dict(tessellate or {})
     fixed_seed = tess.get("seed") is not None or from_stage != "tessellate"
     first_seed = int(tess.pop("seed", None) or 0)
+    attempts = [(first_seed + k, tess.get("isotropy")) for k in range(DESIGN_SEEDS)]
+    if tess.get("isotropy") is None:
+        attempts += [(first_seed, iso) for iso in MORE_EVEN]
+    if fixed_seed:
+        attempts = attempts[:1]
+    tess.pop("isotropy", None)
     notes: list[str] = []
-    for attempt in range(1 if fixed_seed else DESIGN_SEEDS):
-        seed = first_seed + attempt
+    for attempt, (seed, isotropy) in enumerate(attempts):
         try:
             stage(
                 "tessellate",
-                lambda p, seed=seed: pipeline.tessellate(
-                    mesh, job, progress=p, picture=pictures, seed=seed, **tess
+                lambda p, seed=seed, isotropy=isotropy: pipeline.tessellate(
+                    mesh,
+                    job,
+                    progress=p,
+                    picture=pictures,
+                    seed=seed,
+                    isotropy=isotropy,
+                    **tess,
                 ),
             )
             stage(
@@ -334,14 +351,28 @@ def run_job(
                     else f"{err}; or run again with --from tessellate and another "
                     "--seed"
                 ) from None
-            if attempt == DESIGN_SEEDS - 1:
+            if attempt == len(attempts) - 1:
+                evener = (
+                    f", and seed {first_seed} at isotropy "
+                    + " and ".join(f"{iso:g}" for iso in MORE_EVEN)
+                    if len(attempts) > DESIGN_SEEDS
+                    else ""
+                )
                 raise DesignError(
-                    f"{err} (the tessellations of seeds {first_seed}-{seed} all gave "
-                    "such a beam)"
+                    f"{err} (the tessellations of seeds {first_seed}-"
+                    f"{first_seed + DESIGN_SEEDS - 1}{evener} all gave such a beam)"
                 ) from None
+            again, evener = attempts[attempt + 1]
             note = (
-                f"the design of seed {seed} could not be made into parts ({err}); "
-                f"tessellated again with seed {seed + 1}"
+                f"the design of seed {seed}"
+                + (f" at isotropy {isotropy:g}" if isotropy is not None else "")
+                + f" could not be made into parts ({err}); tessellated again with "
+                f"seed {again}"
+                + (
+                    f" and more even cells (isotropy {evener:g})"
+                    if evener != isotropy
+                    else ""
+                )
             )
             log.warning(note)
             notes.append(note)

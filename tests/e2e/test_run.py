@@ -323,9 +323,12 @@ def test_a_design_that_never_can_be_cut_names_the_seeds_tried(
     out = tmp_path / "never"
     argv = ["run", "-o", str(out), "--sites", "30", "--no-pictures"]
     assert main(argv) == 1
-    assert seeds == [0, 1, 2]
+    assert seeds == [0, 1, 2, 0, 0]  # then seed 0 with more even cells, twice
     err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1].endswith("(the tessellations of seeds 0-2 all gave such a beam)")
+    assert err[-1].endswith(
+        "(the tessellations of seeds 0-2, and seed 0 at isotropy 0.6 and 1 all gave "
+        "such a beam)"
+    )
     assert not (out / "report.md").exists()
     assert not (out / "parts.json").exists()
     # a seed given on the command line is kept: one try, and the hint names --seed
