@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from fabkit import __version__, pipeline
-from fabkit.errors import DesignError, InvalidInputError, ProfileError
+from fabkit.errors import DesignError, InvalidInputError
 
 __all__ = [
     "DEFAULT_MATERIALS",
@@ -237,14 +237,7 @@ def run_job(
         from fabkit.export.design import read_parts
 
         nested = read_parts(job / "parts.json", "run with --from parts or earlier")
-        name = nested["material"]["name"]
-        try:
-            mat = load_material(name)
-        except ProfileError as err:
-            raise ProfileError(
-                f"{job / 'parts.json'}: material.name {name!r} (the profile the parts "
-                f"were nested for): {err}; or give --material"
-            ) from None
+        mat = pipeline.nested_material(nested, job / "parts.json")
         pipeline.check_machine_material(m, mat)
     else:
         mat = default_material(m)  # checked against the machine there
@@ -381,7 +374,8 @@ def run_job(
         lambda p: pipeline.gcode(
             job,
             machine=machine,
-            material=str(material or mat.name),
+            # unless given, the one the parts were nested with (parts.json names it)
+            material=str(material) if material else None,
             picture=pictures,
             jobs=jobs,
             progress=p,

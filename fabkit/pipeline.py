@@ -624,6 +624,56 @@ def _beam_design(out_dir: Path) -> tuple[Path, tuple[np.ndarray, ...], bool]:
     return design_path, checked_beams(design, design_path), kept_clear(design)
 
 
+def nested_material(doc: dict, parts_path: Path):
+    """The material profile the parts in ``doc`` (a read ``parts.json``) were nested for.
+
+    The file they were nested with, where ``parts.json`` names one and it is still
+    there: a copy of a bundled profile, edited (another tool, say), may keep the
+    bundled name, which would load the bundled file instead. Else the profile of
+    that name (a ``parts.json`` of an earlier fabkit names no file).
+
+    Raises
+    ------
+    ProfileError
+        If the file named is gone, or no profile has the name.
+    """
+    from fabkit.fab.material import load_material
+
+    made_for = doc["material"]
+    profile = made_for.get("profile")
+    if isinstance(profile, str) and profile:
+        if not Path(profile).is_file():
+            raise ProfileError(
+                f"{parts_path}: material.profile {profile}: the profile the parts were "
+                f"nested with is not there; put it back, or give --material"
+            )
+        return load_material(Path(profile))
+    try:
+        return load_material(made_for["name"])
+    except ProfileError as err:
+        raise ProfileError(
+            f"{parts_path}: material.name {made_for['name']!r} (the profile it was "
+            f"nested for): {err}; or give --material"
+        ) from None
+
+
+def _check_spacing(mat, made_for: dict, parts_path: Path, out_dir: Path) -> None:
+    """The parts were nested far enough apart for ``mat``'s tool or kerf."""
+    from fabkit.fab.material import MIN_CLEARANCE_MM
+
+    width = mat.router.tool_diameter_mm if mat.router is not None else mat.laser.kerf_mm
+    need = 2 * width + MIN_CLEARANCE_MM[mat.process]
+    nested = made_for.get("spacing_mm")
+    if isinstance(nested, int | float) and nested < need - 1e-9:
+        what = "tool" if mat.router is not None else "kerf"
+        raise InvalidInputError(
+            f"{parts_path}: the parts were nested {nested:g} mm apart; {mat.name}'s "
+            f"{width:g} mm {what} needs {need:g} mm (two cuts and "
+            f"{MIN_CLEARANCE_MM[mat.process]:g} mm between them); run `fabkit parts "
+            f"{out_dir}` with this material first"
+        )
+
+
 def design_source(design: dict, path: Path) -> tuple[Path | None, float]:
     """The mesh a design was made from (None: the bundled one) and its size, mm."""
     src = design.get("source")
@@ -869,6 +919,8 @@ def parts(
             "margin_mm": mat.sheet_margin,
             "spacing_mm": mat.spacing,
             "tie_hole_diameter_mm": mat.tie_hole_diameter,
+            # the file itself: a copy of a bundled profile may keep its name
+            "profile": str(Path(mat.path).resolve()),
         },
         "up": rounded(up_vec),
         "radius_policy": radius_policy,
@@ -1248,16 +1300,8 @@ def gcode(
     doc = read_parts(parts_path)
     m = load_machine(machine)
     made_for = doc["material"]
-    if material:
-        mat = load_material(material)
-    else:
-        try:
-            mat = load_material(made_for["name"])
-        except ProfileError as err:
-            raise ProfileError(
-                f"{parts_path}: material.name {made_for['name']!r} (the profile it "
-                f"was nested for): {err}"
-            ) from None
+    mat = load_material(material) if material else nested_material(doc, parts_path)
+    _check_spacing(mat, made_for, parts_path, out_dir)
     if abs(mat.thickness - made_for["thickness_mm"]) > 1e-9 or [
         mat.sheet_width,
         mat.sheet_height,

@@ -213,3 +213,53 @@ def test_an_engraving_tool_of_its_own_gets_a_program_per_sheet_run_first(tmp_pat
         assert "(label" not in cut
         assert "(label" in engrave.read_text()
         assert sheet["worst_deviation_mm"] <= 0.02  # the cut still matches the plan
+
+
+def test_the_programs_use_the_profile_file_the_parts_were_nested_with(tmp_path, capsys):
+    # a copy of a bundled profile, edited (a 3 mm end mill) and keeping its name:
+    # the programs must be made for the copy, not for the bundled file of that name
+    bundled = load_material("plywood-6mm")
+    text = bundled.path.read_text()
+    assert "tool_diameter_mm = 6.0" not in text  # the edit below must change it
+    custom = tmp_path / "my shop" / "plywood-6mm.toml"
+    custom.parent.mkdir()
+    edited = re.sub(r"(?m)^tool_diameter_mm = [\d.]+", "tool_diameter_mm = 3.0", text)
+    assert edited != text
+    custom.write_text(edited)
+    out = tmp_path / "job"
+    argv = ["design", "--sites", "24", "--size", "400", "--no-picture", "-o", str(out)]
+    assert main(argv) == 0
+    assert main(["parts", str(out), "--material", str(custom), "--no-picture"]) == 0
+    assert main(["gcode", str(out)]) == 0  # no --material: the nest's own profile
+    sheet = (out / "sheets" / "sheet-01.nc").read_text()
+    assert "tool 3 mm" in sheet, sheet[:300]
+    # the file gone: said in one line, not replaced by the bundled one
+    custom.unlink()
+    capsys.readouterr()
+    assert main(["gcode", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert "is not there; put it back, or give --material" in err[0]
+
+
+def test_a_tool_too_wide_for_the_nests_spacing_is_one_line(tmp_path, capsys):
+    out = tmp_path / "job"
+    argv = ["design", "--sites", "24", "--size", "400", "--no-picture", "-o", str(out)]
+    assert main(argv) == 0
+    assert main(["parts", str(out), "--material", "plywood-6mm", "--no-picture"]) == 0
+    text = load_material("plywood-6mm").path.read_text()
+    wide = tmp_path / "wide.toml"
+    wide.write_text(
+        re.sub(
+            r"(?m)^spacing_mm = [\d.]+",
+            "spacing_mm = 30.0",
+            re.sub(r"(?m)^tool_diameter_mm = [\d.]+", "tool_diameter_mm = 12.0", text),
+        )
+    )
+    capsys.readouterr()
+    assert main(["gcode", str(out), "--material", str(wide)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert "mm apart" in err[0]
+    assert "12 mm tool needs 25 mm" in err[0]
+    assert "this is a bug" not in err[0]
