@@ -1253,7 +1253,8 @@ def _sheet_program(
         travel_mm=program.travel_mm,
         plain_travel_mm=program.plain_travel_mm,
         worst_mm=worst,
-        warnings=tuple(str(w) for w in sim.warnings)
+        warnings=program.notes
+        + tuple(str(w) for w in sim.warnings)
         + (
             tuple(f"{engrave_path.name}: {w}" for w in engrave_sim.warnings)
             if engrave_sim is not None

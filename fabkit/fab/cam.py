@@ -81,6 +81,9 @@ class CamProgram:
     travel_mm: float
     plain_travel_mm: float
     """Rapid travel in the optimised order, and in the plain part order."""
+    notes: tuple[str, ...] = ()
+    """What the program does otherwise than the profile asks (fewer tabs on a part
+    whose outline is too short for them), one sentence each."""
 
     @property
     def lines(self) -> int:
@@ -336,6 +339,7 @@ def router_program(
 
     # 3. outlines: depth passes, ramped entries, tabs on the deep passes
     paths = []
+    short: list[tuple[str, int]] = []  # parts whose outline holds fewer tabs
     for p in parts if not engrave_only else ():
         for ring in tool_path(
             p.outline,
@@ -355,7 +359,9 @@ def router_program(
         for k in order:
             pid, path = paths[k]
             w.comment(f"outline of {pid}")
-            _outline(w, path, depths, cut, z_tab, r)
+            tabs = _outline(w, path, depths, cut, z_tab, r)
+            if tabs < cut.tab_count:
+                short.append((pid, tabs))
             here = path[0]
 
     if w.lines[-1] != f"G0 Z{cut.safe_z_mm:.3f}":  # an outline ends there already
@@ -365,6 +371,17 @@ def router_program(
     w("M30")
     if engrave_only:
         return CamProgram(w.text, sheet, -cut.engrave_depth_mm, tool, travel, plain)
+    notes = ()
+    if short:
+        listed = ", ".join(f"{pid} {n}" for pid, n in short[:5])
+        more = f" and {len(short) - 5} more" if len(short) > 5 else ""
+        notes = (
+            f"{len(short)} parts hold fewer than the profile's {cut.tab_count} tabs "
+            f"(no more tabs of {cut.tab_width_mm:g} mm and the tool fit their "
+            f"outlines: {listed}{more}); a part with none is cut "
+            "free and may move: take those out by hand, or lower tab_count or "
+            "tab_width_mm",
+        )
     return CamProgram(
         w.text,
         sheet,
@@ -372,6 +389,7 @@ def router_program(
         cut.tool_diameter_mm,
         travel,
         plain,
+        notes,
     )
 
 
@@ -412,8 +430,14 @@ def _descent_feed(cut, run: float, drop: float) -> int:
 
 
 def _tab_intervals(total: float, count: int, width: float) -> list[tuple[float, float]]:
-    """Arc-length intervals of the path where the tool lifts over a tab."""
-    if count <= 0 or width >= total / max(count, 1):
+    """Arc-length intervals of the path where the tool lifts over a tab.
+
+    ``count`` tabs, or as many as fit with some path left between them (a short
+    outline holds fewer; the caller says so).
+    """
+    if width > 0:
+        count = min(count, math.ceil(total / width) - 1)
+    if count <= 0:
         return []
     step = total / count
     return [
@@ -422,8 +446,10 @@ def _tab_intervals(total: float, count: int, width: float) -> list[tuple[float, 
     ]
 
 
-def _outline(w: _Writer, path: np.ndarray, depths, cut, z_tab: float, r: float) -> None:
+def _outline(w: _Writer, path: np.ndarray, depths, cut, z_tab: float, r: float) -> int:
     """Every depth pass of one closed tool path: a ramped entry, then a full lap.
+
+    Returns the number of holding tabs the path got.
 
     Ramps and laps alike never go below ``z_tab`` over a tab: a ramp that reaches
     below the tab height while it crosses a tab (the deep passes start with one)
@@ -452,6 +478,7 @@ def _outline(w: _Writer, path: np.ndarray, depths, cut, z_tab: float, r: float) 
         s += total
         z_prev = z
     w(f"G0 Z{cut.safe_z_mm:.3f}")
+    return len(tabs)
 
 
 class _Along:

@@ -47,6 +47,7 @@ def test_router_passes_tabs_ramps_and_direction(climb):
     cut = dataclasses.replace(material.router, climb=climb)
     material = dataclasses.replace(material, router=cut)
     program = router_program([PART], material, ROUTER, sheet=1, sheets=1)
+    assert program.notes == ()  # the profile's tabs fit the part
     ms = motions(program)
     through = material.thickness + cut.breakthrough_mm
     z_tab = -(material.thickness - cut.tab_height_mm)
@@ -279,3 +280,36 @@ def test_a_program_ends_with_one_move_to_safe_height():
     safe = f"G0 Z{material.router.safe_z_mm:.3f}"
     assert lines[-4:] == [safe, "M5", "G0 X0.000 Y0.000", "M30"]
     assert lines[-5] != safe
+
+
+@pytest.mark.parametrize(
+    ("count", "width", "expected"), [(1000, 4.0, None), (2, 500.0, 0)]
+)
+def test_a_part_too_short_for_its_tabs_gets_what_fits_and_is_named(
+    count, width, expected
+):
+    material = load_material("plywood-6mm")
+    material = _with(material, "router", tab_count=count, tab_width_mm=width)
+    cut = material.router
+    program = router_program([PART], material, ROUTER, sheet=1, sheets=1)
+    (note,) = program.notes
+    assert "B1" in note
+    assert f"the profile's {count} tabs" in note
+    # the lifts at tab height on the deepest pass are the tabs the part got
+    z_tab = -(material.thickness - cut.tab_height_mm)
+    ms = motions(program)
+    through = -(material.thickness + cut.breakthrough_mm)
+    lifts = [
+        m
+        for m in ms
+        if m.kind == "linear"
+        and m.start[2] == pytest.approx(through)
+        and m.end[2] == pytest.approx(z_tab)
+    ]
+    got = int(note.split("B1 ")[1].split(")")[0])
+    assert len(lifts) == got
+    assert got < count
+    if expected is not None:
+        assert got == expected
+    else:  # as many as fit: each tab and the tool, with some path between them
+        assert got * (width + cut.tool_diameter_mm) < 2 * (100 + 60) + 20
