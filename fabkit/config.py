@@ -140,7 +140,7 @@ def load_profile(path: Path, schema: Mapping[str, Section]) -> dict[str, dict]:
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")
     except OSError as err:
         raise ProfileError(f"{path}: cannot read the profile ({err.strerror})") from err
     except UnicodeDecodeError as err:

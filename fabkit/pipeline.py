@@ -1162,6 +1162,34 @@ def check_machine_material(m, mat) -> None:
             f"does not fit its work area X {low[0]:g} .. {high[0]:g}, Y {low[1]:g} .. "
             f"{high[1]:g} mm (from its G54 origin); use a smaller sheet or another machine"
         )
+    _check_reach(m, mat)
+
+
+def _check_reach(m, mat) -> None:
+    """The material's heights and spindle speeds are within what the machine does."""
+    from fabkit.fab.material import key_at
+
+    cut = mat.router
+    if cut is None or m.spindle is None:
+        return
+    top = float(m.work_bounds[1][2])  # highest work Z: from the G54 origin up
+    for key in ("safe_z_mm", "retract_z_mm"):
+        value = getattr(cut, key)
+        if value > top + 1e-9:
+            raise InvalidInputError(
+                f"{key_at(mat, 'router', key)} = {value:g}: expected at most {top:g} "
+                f"mm ({m.name} reaches Z {top:g} above its work zero)"
+            )
+    for key in ("spindle_rpm", "engrave_spindle_rpm"):
+        rpm = getattr(cut, key)
+        if key == "engrave_spindle_rpm" and rpm == 0:
+            continue  # 0: the engraving runs at spindle_rpm
+        if not m.spindle.rpm_min <= rpm <= m.spindle.rpm_max:
+            raise InvalidInputError(
+                f"{key_at(mat, 'router', key)} = {rpm:g}: expected "
+                f"{m.spindle.rpm_min:g} .. {m.spindle.rpm_max:g} rpm ({m.name}'s "
+                "[spindle] range)"
+            )
 
 
 def _sheet_program(

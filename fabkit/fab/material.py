@@ -273,6 +273,17 @@ def engrave_width(m: Material) -> float:
     return 0.0
 
 
+def key_at(mat: Material, section: str, key: str) -> str:
+    """``FILE:LINE: [section] key`` of a material's profile, for messages."""
+    text = Path(mat.path).read_text(encoding="utf-8-sig")
+    line = line_of(text, section, key)
+    return (
+        f"{mat.path}:{line}: [{section}] {key}"
+        if line
+        else f"{mat.path}: [{section}] {key}"
+    )
+
+
 def load_material(name: str | Path) -> Material:
     """The material profile ``name`` (bundled name or path to a .toml file), checked.
 
@@ -285,7 +296,7 @@ def load_material(name: str | Path) -> Material:
     # Check every key there is first, then that the process has its own section and
     # not the other one, then (again, strictly) that the section has all its keys.
     v = load_profile(path, _lenient(SCHEMA))
-    text = path.read_text(encoding="utf-8")
+    text = path.read_text(encoding="utf-8-sig")
     present = {k for k, table in tomllib.loads(text).items() if isinstance(table, dict)}
 
     def fail(section: str, key: str | None, message: str) -> ProfileError:
@@ -348,6 +359,14 @@ def load_material(name: str | Path) -> Material:
             f"{width_key} ({width:g}) + {clearance:g} mm clearance "
             f"= {2 * width + clearance:g} mm (each neighbour's cut takes {width:g} mm; "
             "closer, the cuts free the waste between parts as loose scraps)",
+        )
+    if parts["tie_hole_diameter_mm"] < width - 1e-9:
+        raise fail(
+            "parts",
+            "tie_hole_diameter_mm",
+            f"tie_hole_diameter_mm = {parts['tie_hole_diameter_mm']:g}: expected at "
+            f"least [{process}] {width_key} ({width:g}): a hole narrower than the "
+            f"{'end mill' if process == 'router' else 'kerf'} cannot be cut",
         )
     router = RouterCut(**cut) if process == "router" else None
     laser = LaserCut(**cut) if process == "laser" else None

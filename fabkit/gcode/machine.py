@@ -451,7 +451,7 @@ def _read(path: Path) -> tuple[str, dict[str, Any]]:
     :func:`load_profile` reports unreadable files and bad TOML itself.
     """
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")
         return text, tomllib.loads(text)
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
         return "", {}

@@ -274,6 +274,21 @@ CUTTING_MISTAKES = [
     ("router", "spin_up_s = 3", "spin_up_s = -1", "spin_up_s", ">= 0"),
     (
         "router",
+        "tie_hole_diameter_mm = 5",
+        "tie_hole_diameter_mm = 2",
+        "tie_hole_diameter_mm",
+        r"expected at least \[router\] tool_diameter_mm \(3.175\): a hole narrower "
+        "than the end mill cannot be cut",
+    ),
+    (
+        "laser",
+        "tie_hole_diameter_mm = 5",
+        "tie_hole_diameter_mm = 0.1",
+        "tie_hole_diameter_mm",
+        r"expected at least \[laser\] kerf_mm \(0.2\)",
+    ),
+    (
+        "router",
         "engrave_feed_mm_min = 1000",
         "engrave_feed_mm_min = 0",
         "engrave_feed_mm_min",
@@ -508,3 +523,36 @@ def test_a_profile_that_is_not_utf8_text_is_one_line(tmp_path, encode):
         load_material(path)
     assert str(path) in str(err.value)
     assert "\n" not in str(err.value)
+
+
+def test_a_profile_saved_with_a_byte_order_mark_loads(tmp_path):
+    path = tmp_path / "notepad.toml"
+    path.write_bytes(b"\xef\xbb\xbf" + GOOD.replace("\n", "\r\n").encode())
+    assert load_material(path).name == "test"
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "key", "expected"),
+    [
+        ("safe_z_mm = 10", "safe_z_mm = 500", "safe_z_mm", "expected at most 80 mm"),
+        (
+            "spindle_rpm = 18000",
+            "spindle_rpm = 90000",
+            "spindle_rpm",
+            r"expected 0 .. 24000 rpm \(generic-router-800's \[spindle\] range\)",
+        ),
+    ],
+)
+def test_heights_and_speeds_beyond_the_machine_name_the_profile_line(
+    tmp_path, old, new, key, expected
+):
+    from fabkit.errors import InvalidInputError
+    from fabkit.gcode.machine import load_machine
+    from fabkit.pipeline import check_machine_material
+
+    text = GOOD.replace(old, new)
+    path = tmp_path / "high.toml"
+    path.write_text(text)
+    with pytest.raises(InvalidInputError, match=expected) as err:
+        check_machine_material(load_machine("generic-router-800"), load_material(path))
+    assert f"{path}:{_line_of(text, new)}: [router] {key} = " in str(err.value)
