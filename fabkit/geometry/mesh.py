@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fabkit.errors import InvalidInputError
+from fabkit.errors import InvalidInputError, TopologyError
 from fabkit.geometry.surface import Surface, check_closed_manifold
 
 __all__ = [
@@ -403,12 +403,20 @@ def _prepared(path: Path) -> tuple[np.ndarray, np.ndarray]:
             "degenerate (collapsed to a point, a line or a plane); export it again"
         )
     check_closed_manifold(vertices, faces, path.name)
+    _check_bounds_a_solid(vertices, faces, path.name)
 
     # about the centroid: far from the origin (e.g. UTM coordinates) the sum cancels out
     c = (vertices - vertices.mean(axis=0))[faces]
     volume = float(
         np.einsum("ij,ij->i", c[:, 0], np.cross(c[:, 1], c[:, 2])).sum() / 6.0
     )
+    extent = float(np.ptp(vertices, axis=0).max())
+    if abs(volume) <= FLAT_VOLUME * extent**3:
+        raise TopologyError(
+            f"{path.name}: the surface encloses no volume ({abs(volume):.3g} cubic "
+            f"units in a bounding box {extent:.4g} across): it is flat, or its two "
+            "sides lie on each other; fabkit needs the surface of a solid"
+        )
     if volume < 0:
         log.info("%s: faces point inward; turned them outward", path.name)
         faces = faces[:, ::-1].copy()
@@ -418,6 +426,41 @@ def _prepared(path: Path) -> tuple[np.ndarray, np.ndarray]:
     _PREPARED.clear()
     _PREPARED[key] = (vertices, faces)
     return vertices, faces
+
+
+FLAT_VOLUME = 1e-6
+"""A surface enclosing less than this fraction of its bounding cube is refused as flat."""
+CROSSING_FACES = (8, 0.002)
+"""A surface is refused as passing through itself when more faces than the larger of
+these (a count, a fraction of all faces) cross another: a few crossings in a tiny fold
+of a scan (bunny.obj has 3 pairs) change nothing that fabkit builds."""
+
+
+def _check_bounds_a_solid(vertices: np.ndarray, faces: np.ndarray, name: str) -> None:
+    """Refuse a surface that passes through itself (:mod:`fabkit.geometry.crossing`)."""
+    from fabkit.geometry.crossing import crossing_faces
+
+    pairs = crossing_faces(vertices, faces)
+    if not len(pairs):
+        return
+    involved = np.unique(pairs)
+    where = vertices[faces[involved]].mean(axis=(0, 1))
+    extent = float(np.ptp(vertices, axis=0).max())
+    near = ", ".join(f"{v:.4g}" if abs(v) > 1e-6 * extent else "0" for v in where)
+    count, fraction = CROSSING_FACES
+    if len(involved) > max(count, fraction * len(faces)):
+        raise TopologyError(
+            f"{name}: the surface passes through itself ({len(pairs)} pairs of faces "
+            f"cross, {len(involved)} faces of {len(faces)}, around {near} in the "
+            "file's units): it bounds no single solid; repair it (remesh it, or "
+            "make it one solid with a boolean union in a mesh editor)"
+        )
+    log.info(
+        "%s: %d pairs of faces cross in a small fold around %s; left as they are",
+        name,
+        len(pairs),
+        near,
+    )
 
 
 def subdivide(surface: Surface) -> Surface:

@@ -296,3 +296,45 @@ def test_describe_topology_of_face_subsets(chosen: set[int], complement: bool) -
     assert counted["nonmanifold_edges"] == 0
     assert counted["flipped_edges"] == 0
     assert (counted["boundary_edges"] == 0) == (len(faces) in (0, len(ICO_F)))
+
+
+# -- surfaces that pass through themselves ---------------------------------------------
+
+
+@given(
+    name=st.sampled_from(sorted(_closed_meshes())),
+    stretch=st.tuples(*[st.floats(0.05, 20.0)] * 3),
+    angles=st.tuples(*[st.floats(-np.pi, np.pi)] * 3),
+    shift=st.tuples(*[st.floats(-1e4, 1e4)] * 3),
+)
+def test_a_closed_surface_moved_and_stretched_crosses_nowhere(
+    name, stretch, angles, shift
+):
+    from scipy.spatial.transform import Rotation
+
+    from fabkit.geometry.crossing import crossing_faces
+
+    vertices, faces, _ = _closed_meshes()[name]
+    turned = Rotation.from_euler("xyz", angles).apply(vertices * np.array(stretch))
+    assert len(crossing_faces(turned + np.array(shift), faces)) == 0
+
+
+@given(
+    depth=st.floats(1.2, 1.9),
+    angles=st.tuples(*[st.floats(-np.pi, np.pi)] * 3),
+)
+def test_a_sphere_with_its_cap_pushed_through_crosses_itself(depth, angles):
+    from scipy.spatial.transform import Rotation
+
+    from fabkit.geometry.crossing import crossing_faces
+
+    mesh = trimesh.creation.icosphere(subdivisions=3)
+    vertices = np.asarray(mesh.vertices).copy()
+    cap = vertices[:, 2] > 0.5
+    vertices[cap, 2] -= depth  # the cap goes down through the bottom (at z = -1)
+    turned = Rotation.from_euler("xyz", angles).apply(vertices)
+    pairs = crossing_faces(turned, np.asarray(mesh.faces))
+    assert len(pairs) > 0
+    # every pair found really crosses: its faces share no vertex
+    f = np.asarray(mesh.faces)
+    assert not (f[pairs[:, 0]][:, :, None] == f[pairs[:, 1]][:, None, :]).any()

@@ -460,7 +460,37 @@ def _one_face_flipped(tmp_path: Path) -> Path:
     return _write(tmp_path / "flipped.obj", SPHERE_V, faces)
 
 
+def _pushed_through(tmp_path: Path) -> Path:
+    # the sphere's top cap pushed down through its bottom: closed and consistently
+    # oriented, but it crosses itself and bounds no single solid
+    vertices = SPHERE_V.copy()
+    centre = vertices.mean(axis=0)
+    radius = float(np.linalg.norm(vertices - centre, axis=1).max())
+    cap = vertices[:, 2] > centre[2] + 0.4 * radius
+    vertices[cap, 2] -= 1.8 * radius
+    return _write(tmp_path / "pushed.obj", vertices, SPHERE_F)
+
+
+def _flattened(tmp_path: Path) -> Path:
+    # the sphere squashed almost into its equator plane (its two sides 1e-7 of its
+    # size apart, more than the welding merges): closed, no volume to speak of
+    vertices = SPHERE_V.copy()
+    mid = vertices[:, 2].mean()
+    vertices[:, 2] = mid + 1e-7 * (vertices[:, 2] - mid)
+    return _write(tmp_path / "flat.obj", vertices, SPHERE_F)
+
+
 TOPOLOGY_ERRORS = [
+    pytest.param(
+        _pushed_through,
+        ["the surface passes through itself", "pairs of faces cross", "boolean union"],
+        id="self-crossing",
+    ),
+    pytest.param(
+        _flattened,
+        ["the surface encloses no volume", "the surface of a solid"],
+        id="flat",
+    ),
     pytest.param(
         _two_spheres,
         ["2 separate components", "keep the largest part or join them"],
@@ -990,3 +1020,17 @@ def test_a_mesh_read_again_is_not_parsed_again_but_a_changed_one_is(
     wider = load_surface(path, size_mm=300)
     assert len(reads) == 2
     assert np.ptp(wider.vertices, axis=0)[0] == pytest.approx(300 * 2 / 3)
+
+
+def test_a_small_fold_is_let_be_and_a_valid_surface_has_no_crossing(tmp_path: Path):
+    from fabkit.geometry.crossing import crossing_faces
+
+    assert len(crossing_faces(SPHERE_V, SPHERE_F)) == 0
+    # one vertex pulled through the opposite side of its own small neighbourhood:
+    # a few faces cross, within what CROSSING_FACES lets be
+    vertices = SPHERE_V.copy()
+    k = int(np.argmax(vertices[:, 2]))
+    centre = vertices.mean(axis=0)
+    vertices[k] = centre + 0.9 * (vertices[k] - centre)  # a dent, no crossing
+    assert len(crossing_faces(vertices, SPHERE_F)) == 0
+    load_surface(_write(tmp_path / "dent.obj", vertices, SPHERE_F))
