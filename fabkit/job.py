@@ -43,6 +43,9 @@ STAGES = ("tessellate", "beams", "parts", "gcode", "booklet")
 DESIGN_SEEDS = 3
 """Tessellation seeds ``run_job`` tries, from the first, when a design's beams cannot
 all be made into parts (:class:`~fabkit.errors.DesignError`) and no seed was given."""
+BEAMS_OFF_MODEL = 0.15
+"""The report warns when the beams' mid-surface lies farther than this share of the
+model's diagonal from it (Spot at the defaults: 6 %; at 100 mm and 16 sites: 56 %)."""
 MORE_EVEN = (0.6, 1.0)
 """Isotropies ``run`` tries, from the first seed, once its seeds failed (unless the
 isotropy was given): more even cells, less of the paper's curvature alignment."""
@@ -494,6 +497,14 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
                 f"{len(ids)} beams do not meet the {name} constraint "
                 "(beams-report.json lists them)"
             )
+    off = beams_report["surface_distance_mm"]
+    if off["max_rel_diagonal"] > BEAMS_OFF_MODEL:
+        warnings.append(
+            f"the beams' mid-surface lies up to {off['max']:.0f} mm "
+            f"({100 * off['max_rel_diagonal']:.0f} % of the model's diagonal) from the "
+            "model: the structure does not follow it; use more --sites or a larger "
+            "--size"
+        )
     clear = beams_report.get("clearance")
     if clear and clear["joints_lowered"]:
         warnings.append(pipeline.clearance_line(clear))
@@ -644,7 +655,8 @@ def write_report(
         f"- Beam heights {g['height_min_mm']:.2f} .. {g['height_max_mm']:.2f} mm (target "
         f"{g['height_target_mm']:g} +- {g['height_tolerance_mm']:g} mm); shortest offset "
         f"edge {g['shortest_offset_edge_mm']:.1f} mm.",
-        f"- Approximation: the beams' mid-surface is at most "
+        f"- Approximation: the beams' mid-surface (at the joints, along the beams "
+        f"and at the cells' centres) is at most "
         f"{g['surface_distance_max_mm']:.2f} mm from the input surface "
         f"({100 * g['surface_distance_max_rel_diagonal']:.2f} % of its bounding-box "
         f"diagonal), {g['surface_distance_rms_mm']:.2f} mm rms.",

@@ -1354,8 +1354,18 @@ def _report(
         ]
     )
     length_err = np.maximum(options.min_length_mm - offset_len, 0)
-    foot = closest_points(surface, mids)
-    dist = np.linalg.norm(mids - foot, axis=1)
+    # the structure's mid-surface, sampled at the joints, along every beam and at
+    # every cell's centre (a flat cell of a sphere sags in between its joints)
+    m = beams.mesh
+    sizes = np.diff(m.face_offsets)
+    owner = np.repeat(np.arange(len(sizes)), sizes)
+    centres = np.zeros((len(sizes), 3))
+    np.add.at(centres, owner, mids[m.face_indices])
+    centres /= sizes[:, None]
+    along = [mids[i] + t * (mids[j] - mids[i]) for t in (0.25, 0.5, 0.75)]
+    samples = np.vstack([mids, *along, centres])
+    foot = closest_points(surface, samples)
+    dist = np.linalg.norm(samples - foot, axis=1)
     E = len(edges)
     bad_height = sorted({int(b % E) for b in np.flatnonzero(height_err > 1e-6)})
     bad_length = sorted({int(b % E) for b in np.flatnonzero(length_err > 1e-6)})

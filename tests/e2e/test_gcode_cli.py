@@ -253,7 +253,7 @@ def test_a_tool_too_wide_for_the_nests_spacing_is_one_line(tmp_path, capsys):
         re.sub(
             r"(?m)^spacing_mm = [\d.]+",
             "spacing_mm = 30.0",
-            re.sub(r"(?m)^tool_diameter_mm = [\d.]+", "tool_diameter_mm = 12.0", text),
+            re.sub(r"(?m)^tool_diameter_mm = [\d.]+", "tool_diameter_mm = 5.0", text),
         )
     )
     capsys.readouterr()
@@ -261,5 +261,5 @@ def test_a_tool_too_wide_for_the_nests_spacing_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1, err
     assert "mm apart" in err[0]
-    assert "12 mm tool needs 25 mm" in err[0]
+    assert "5 mm tool needs 11 mm" in err[0]
     assert "this is a bug" not in err[0]

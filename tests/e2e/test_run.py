@@ -209,7 +209,9 @@ def test_a_later_stage_takes_the_material_the_parts_were_nested_for(
     # again without --material, must not ask for the default 6 mm
     doc = json.loads((copy / "parts.json").read_text())
     four = load_material("plywood-4mm")
-    doc["material"].update(name=four.name, thickness_mm=four.thickness)
+    doc["material"].update(
+        name=four.name, thickness_mm=four.thickness, profile=str(four.path.resolve())
+    )
     (copy / "parts.json").write_text(json.dumps(doc))
     assert main(["run", "-o", str(copy), "--from", "booklet", "--no-pictures"]) == 0
     assert "plywood-4mm" in capsys.readouterr().out
