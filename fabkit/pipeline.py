@@ -1169,6 +1169,25 @@ def _check_reach(m, mat) -> None:
     """The material's heights and spindle speeds are within what the machine does."""
     from fabkit.fab.material import key_at
 
+    rates = m.kinematics.max_rate_mm_min
+    xy, z = min(rates[0], rates[1]), rates[2]
+    section = mat.process
+    if mat.router is not None:
+        feeds = [("feed_mm_min", xy, "X and Y"), ("engrave_feed_mm_min", xy, "X and Y")]
+        feeds += [("plunge_mm_min", z, "Z"), ("engrave_plunge_mm_min", z, "Z")]
+    else:
+        feeds = [
+            ("cut_speed_mm_min", xy, "X and Y"),
+            ("engrave_speed_mm_min", xy, "X and Y"),
+        ]
+    for key, most, axes in feeds:
+        value = getattr(getattr(mat, section), key)
+        if value > most * (1 + 1e-9):
+            raise InvalidInputError(
+                f"{key_at(mat, section, key)} = {value:g}: expected at most {most:g} "
+                f"mm/min ({m.name}'s {axes} max rate): GRBL would run slower than "
+                "the program and its times say (mm/min, not mm/s?)"
+            )
     cut = mat.router
     if cut is None or m.spindle is None:
         return

@@ -541,6 +541,18 @@ def test_a_profile_saved_with_a_byte_order_mark_loads(tmp_path):
             "spindle_rpm",
             r"expected 0 .. 24000 rpm \(generic-router-800's \[spindle\] range\)",
         ),
+        (
+            "feed_mm_min = 1500",
+            "feed_mm_min = 1e9",
+            "feed_mm_min",
+            r"expected at most 5000 mm/min \(generic-router-800's X and Y max rate\)",
+        ),
+        (
+            "plunge_mm_min = 300",
+            "plunge_mm_min = 2000",
+            "plunge_mm_min",
+            r"expected at most 1500 mm/min \(generic-router-800's Z max rate\)",
+        ),
     ],
 )
 def test_heights_and_speeds_beyond_the_machine_name_the_profile_line(
