@@ -777,9 +777,17 @@ def _add_send(sub: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("program", type=Path, metavar="FILE.nc")
-    p.add_argument("--port", required=True, help="device path or pyserial URL")
     p.add_argument(
-        "--baud", type=_positive_int, default=115200, help="(default: 115200)"
+        "--port",
+        default=None,
+        help="device path or pyserial URL (default: the machine profile's "
+        "[connection] port)",
+    )
+    p.add_argument(
+        "--baud",
+        type=_positive_int,
+        default=None,
+        help="(default: the machine profile's [connection] baud_rate, 115200)",
     )
     p.add_argument(
         "--machine",
@@ -916,6 +924,15 @@ def _cmd_send(args: argparse.Namespace) -> int:
 
     text = read_program(args.program)
     machine = load_machine(args.machine)
+    if args.port is None:
+        if not machine.port:
+            raise InvalidInputError(
+                f"--port: not given, and {machine.name}'s profile names no [connection] "
+                "port; give --port (a device such as /dev/ttyUSB0 or COM3)"
+            )
+        args.port = machine.port
+    if args.baud is None:
+        args.baud = machine.baud_rate
     simulation = simulate(text, machine)
     resume = None
     if args.resume_from is not None:

@@ -324,3 +324,21 @@ def test_a_program_pause_is_named_and_resumed_from_the_prompt(tmp_path):
     assert run.returncode == 0, run.stderr
     assert "program paused by M0 on line 4" in run.stderr
     assert [line for line, _ in vg.executed] == ["G0Z5", "G0X20"]
+
+
+def test_the_port_defaults_to_the_machine_profiles(grbl, tmp_path, capsys):
+    import re
+
+    text = MACHINE.path.read_text()
+    mine = tmp_path / "my-router.toml"
+    mine.write_text(re.sub(r'(?m)^port = "[^"]*"', f'port = "{grbl.port}"', text))
+    nc = tmp_path / "job.nc"
+    nc.write_text(program(20))
+    assert main(["send", str(nc), "--machine", str(mine), "--yes"]) == 0
+    assert "blocks acknowledged" in capsys.readouterr().out
+    # a profile that names no port: one line asking for --port
+    mine.write_text(re.sub(r'(?m)^port = "[^"]*"', 'port = ""', text))
+    assert main(["send", str(nc), "--machine", str(mine), "--yes"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert "names no [connection] port; give --port" in err[0]
