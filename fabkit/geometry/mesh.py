@@ -115,6 +115,17 @@ def _read(path: Path) -> tuple[np.ndarray, np.ndarray]:
             found[1:].upper(),
         )
         kind = found
+    if kind == ".stl" and found is None and len(data) >= 84:
+        (count,) = struct.unpack_from("<I", data, 80)
+        if not data[:4096].lstrip().startswith(b"solid") and 84 + 50 * count > len(
+            data
+        ):
+            raise InvalidInputError(
+                f"{path.name}: a binary STL whose header promises {count} triangles "
+                f"but whose {len(data)} bytes hold {max(len(data) - 84, 0) // 50}: the "
+                "file is cut short (a copy or an export that stopped early); export it "
+                "again as STL, OBJ, PLY or OFF"
+            )
     obj = kind == ".obj"
     if obj:
         data = data.replace(b"\t", b" ")  # OBJ allows tabs between fields
@@ -340,14 +351,14 @@ def load_surface(
             f"{path.name}: size_mm = {size_mm}: must be a length > 0 mm; "
             "give the size of the longest side"
         )
+    if path.is_dir():
+        raise InvalidInputError(
+            f"{path.name}: is a folder ({path}), not a mesh file; give the file"
+        )
     if path.suffix.lower() not in SUPPORTED_SUFFIXES:
         raise InvalidInputError(
             f"{path.name}: unknown mesh type {path.suffix!r}; use one of "
             + ", ".join(SUPPORTED_SUFFIXES)
-        )
-    if path.is_dir():
-        raise InvalidInputError(
-            f"{path.name}: is a folder ({path}), not a mesh file; give the file"
         )
     if not path.is_file():
         raise InvalidInputError(

@@ -530,11 +530,12 @@ def test_missing_file(tmp_path: Path) -> None:
     _assert_one_line(err, "nowhere.obj", "no such file", str(path), "check the path")
 
 
-def test_a_folder_is_not_a_file(tmp_path: Path) -> None:
-    (tmp_path / "folder.obj").mkdir()
+@pytest.mark.parametrize("name", ["folder.obj", "models"])
+def test_a_folder_is_not_a_file(tmp_path: Path, name: str) -> None:
+    (tmp_path / name).mkdir()
     with pytest.raises(InvalidInputError) as err:
-        load_surface(tmp_path / "folder.obj")
-    _assert_one_line(err, "folder.obj", "is a folder")
+        load_surface(tmp_path / name)
+    _assert_one_line(err, name, "is a folder")  # not "unknown mesh type ''"
 
 
 @pytest.mark.parametrize("name", ["model.xyz", "model.3mf", "model", "model.obj.bak"])
@@ -1034,3 +1035,16 @@ def test_a_small_fold_is_let_be_and_a_valid_surface_has_no_crossing(tmp_path: Pa
     vertices[k] = centre + 0.9 * (vertices[k] - centre)  # a dent, no crossing
     assert len(crossing_faces(vertices, SPHERE_F)) == 0
     load_surface(_write(tmp_path / "dent.obj", vertices, SPHERE_F))
+
+
+def test_a_binary_stl_cut_short_says_so(tmp_path: Path) -> None:
+    whole = tmp_path / "whole.stl"
+    trimesh.Trimesh(SPHERE_V, SPHERE_F).export(whole)  # binary
+    data = whole.read_bytes()
+    cut = tmp_path / "cut.stl"
+    cut.write_bytes(data[: 84 + 50 * 10 + 7])  # ten facets and a bit of the next
+    with pytest.raises(InvalidInputError) as err:
+        load_surface(cut)
+    _assert_one_line(
+        err, "cut.stl", f"promises {len(SPHERE_F)} triangles", "hold 10", "cut short"
+    )
