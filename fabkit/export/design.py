@@ -150,6 +150,10 @@ def _read_json(path: Path, what: str, *, missing: str, fix: str) -> Any:
         raise InvalidInputError(f"{path}: {err}; {fix}") from None
 
 
+MAX_COORDINATE_MM = 1e7
+"""Coordinates in a job file beyond this (10 km) are a damaged file, not a model."""
+
+
 def checked_array(
     value: Any,
     columns: int,
@@ -187,6 +191,12 @@ def checked_array(
     if bad.any():
         row = int(np.flatnonzero(bad.any(axis=1))[0])
         raise fail(f"row {row} holds {a[row].tolist()}: not a finite number")
+    if not integer and (far := np.abs(a) > MAX_COORDINATE_MM).any():
+        row = int(np.flatnonzero(far.any(axis=1))[0])
+        raise fail(
+            f"row {row} holds {a[row].tolist()}: beyond +-{MAX_COORDINATE_MM:g} mm, "
+            "farther than any model fabkit makes"
+        )
     if integer:
         if (a != np.round(a)).any() or (a < 0).any():
             row = int(np.flatnonzero(((a != np.round(a)) | (a < 0)).any(axis=1))[0])

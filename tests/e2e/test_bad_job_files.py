@@ -133,6 +133,10 @@ DESIGN_DAMAGE = {
     "edges as text": (_set("beams", "edges", value="abc"), "beams.edges"),
     "edge to no vertex": (_set("beams", "edges", 0, value=[0, 10**6]), "row 0"),
     "NaN corner": (_set("beams", "v_plus_mm", 3, 1, value=math.nan), "NaN"),
+    "corner beyond any model": (
+        _set("beams", "v_plus_mm", 0, value=[1e308, 1e308, 1e308]),
+        "beams.v_plus_mm: row 0 holds [1e+308, 1e+308, 1e+308]: beyond",
+    ),
     "2-D corners": (
         lambda doc: doc["beams"].update(
             v_minus_mm=[p[:2] for p in doc["beams"]["v_minus_mm"]]
