@@ -772,7 +772,10 @@ def _check_fit(
     more = f" and {len(ids) - 5} more" if len(ids) > 5 else ""
     how = "in any turn tried" if turns else "along the grain (x along the sheet's x)"
     fix = (
-        "" if turns else "; a larger sheet or a material without keep_grain takes them"
+        "; a material with larger sheets takes them, or a smaller --size makes them "
+        "shorter"
+        if turns
+        else "; a larger sheet or a material without keep_grain takes them"
     )
     raise NestingError(
         f"{len(ids)} part(s) fit no sheet {how}: {sizes_mm}{more}; the usable "

@@ -129,10 +129,20 @@ class BeamOptions:
                 f"--heights {self.heights_mm}: every height must be > 0"
             )
         lowest = min(self.heights_mm or (self.height_mm,))
-        if not 0 <= self.height_tol_mm < lowest:
+        if self.height_tol_mm < 0:
             raise InvalidInputError(
-                f"--height-tol {self.height_tol_mm}: must be in [0, {lowest:g}) mm, "
-                "below the lowest beam height"
+                f"--height-tol {self.height_tol_mm}: must be >= 0 mm"
+            )
+        if not self.height_tol_mm < lowest:
+            given = (
+                f"--heights {min(self.heights_mm):g}"
+                if self.heights_mm
+                else (f"--height {self.height_mm:g}")
+            )
+            raise InvalidInputError(
+                f"{given} with --height-tol {self.height_tol_mm:g} (the tolerance "
+                f"must stay below the lowest beam height, {lowest:g} mm): give a "
+                f"larger height or a --height-tol below {lowest:g}"
             )
         if self.min_length_mm < 0:
             raise InvalidInputError(

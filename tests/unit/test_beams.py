@@ -176,6 +176,13 @@ def test_options_are_checked():
         bm.BeamOptions(height_mm=-1)
     with pytest.raises(ValueError, match="--normals"):
         bm.BeamOptions(normals="vertex")
+    # a low --height names itself with the (default) tolerance it meets
+    with pytest.raises(ValueError, match=r"--height 1 with --height-tol 2 \(the"):
+        bm.BeamOptions(height_mm=1)
+    with pytest.raises(ValueError, match=r"--heights 1\.5 with --height-tol 2"):
+        bm.BeamOptions(heights_mm=(1.5, 40.0))
+    with pytest.raises(ValueError, match="--height-tol -1: must be >= 0"):
+        bm.BeamOptions(height_tol_mm=-1)
 
 
 @settings(max_examples=30, deadline=None)
