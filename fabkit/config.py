@@ -70,6 +70,32 @@ def non_negative(value: float) -> str | None:
     return None if value >= 0 else "a number >= 0"
 
 
+_AT = re.compile(r"\s*\(at line (\d+), column (\d+)\)\s*$")
+
+
+def toml_error(path: Path, err: Exception) -> str:
+    """``FILE:LINE:COLUMN: not valid TOML: what``, with the usual causes named.
+
+    Examples
+    --------
+    >>> import tomllib
+    >>> try:
+    ...     tomllib.loads("feed = 1500 mm/min")
+    ... except tomllib.TOMLDecodeError as err:
+    ...     print(toml_error(Path("m.toml"), err))  # doctest: +ELLIPSIS
+    m.toml:1:13: not valid TOML: Expected newline or end of document after a statement (...)
+    """
+    message = str(err)
+    where = f"{path}"
+    if (found := _AT.search(message)) is not None:
+        where += f":{found.group(1)}:{found.group(2)}"
+        message = message[: found.start()]
+    return (
+        f"{where}: not valid TOML: {message} (text values need both quotes; a key, "
+        "an =, a value per line; [section] headers in brackets)"
+    )
+
+
 def line_of(text: str, section: str, key: str | None) -> int | None:
     """The 1-based line where ``key`` of ``section`` (or the section header) is set."""
     lines = text.splitlines()
@@ -151,7 +177,7 @@ def load_profile(path: Path, schema: Mapping[str, Section]) -> dict[str, dict]:
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
-        raise ProfileError(f"{path}: not valid TOML: {err}") from err
+        raise ProfileError(toml_error(path, err)) from None
 
     def fail(section: str, key: str | None, message: str) -> ProfileError:
         line = line_of(text, section, key)

@@ -293,6 +293,16 @@ def load_material(name: str | Path) -> Material:
         One line naming the file, the line, the key, the value and what is expected.
     """
     path = find_profile(str(name), "profiles")
+    try:
+        sections = tomllib.loads(path.read_text(encoding="utf-8-sig")).keys()
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        sections = set()  # load_profile says what is wrong with the file
+    if {"work_area", "connection"} & sections and "process" not in sections:
+        raise ProfileError(
+            f"{path}: a machine profile (it has [work_area] and [connection]), not a "
+            "material profile: give it as --machine, and a material "
+            "(profiles/README.md) as --material"
+        )
     # Check every key there is first, then that the process has its own section and
     # not the other one, then (again, strictly) that the section has all its keys.
     v = load_profile(path, _lenient(SCHEMA))

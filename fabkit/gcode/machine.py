@@ -549,6 +549,12 @@ def load_machine(name_or_path: str | Path = DEFAULT_MACHINE) -> Machine:
     path = find_profile(str(name_or_path), "machines")
     text, doc = _read(path)
     check = _Checker(path, text)
+    if "process" in doc and ({"router", "laser", "sheet"} & doc.keys()):
+        raise ProfileError(
+            f"{path}: a material profile (process = {doc['process']!r}, with its "
+            "sheet and cutting sections), not a machine profile: give it as "
+            "--material, and a machine (machines/README.md) as --machine"
+        )
     version = doc.get("schema")
     if type(version) is int and version != SCHEMA_VERSION:  # before keys it may add
         raise check.value(

@@ -490,7 +490,9 @@ def test_bad_toml_names_the_file(tmp_path):
     )
     with pytest.raises(ProfileError, match="not valid TOML") as err:
         load_machine(path)
-    assert str(path) in str(err.value)
+    line = path.read_text().splitlines().index("baud_rate = 115200 bps") + 1
+    assert str(err.value).startswith(f"{path}:{line}:")  # file:line:column, as others
+    assert "a key, an =, a value per line" in str(err.value)
 
 
 def test_unknown_machine_name_lists_the_bundled_ones():

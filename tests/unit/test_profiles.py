@@ -568,3 +568,18 @@ def test_heights_and_speeds_beyond_the_machine_name_the_profile_line(
     with pytest.raises(InvalidInputError, match=expected) as err:
         check_machine_material(load_machine("generic-router-800"), load_material(path))
     assert f"{path}:{_line_of(text, new)}: [router] {key} = " in str(err.value)
+
+
+def test_a_machine_and_a_material_profile_swapped_say_which_is_which():
+    from fabkit.gcode.machine import load_machine
+
+    material = load_material("plywood-6mm").path
+    with pytest.raises(
+        ProfileError, match=r"a material profile .* give it as --material"
+    ):
+        load_machine(material)
+    machine = load_machine("generic-router-800").path
+    with pytest.raises(
+        ProfileError, match=r"a machine profile .* give it as --machine"
+    ):
+        load_material(machine)
