@@ -63,6 +63,22 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _speed(text: str) -> str | float:
+    """``--speed``: realtime, instant, or a multiplier (10 or 10x)."""
+    if text in ("realtime", "instant"):
+        return text
+    try:
+        value = float(text.rstrip("x"))
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected realtime, instant or a number > 0 (10 runs ten times "
+            "faster than the machine)"
+        )
+    return value
+
+
 def _number(text: str) -> float:
     try:
         value = float(text)
@@ -1098,6 +1114,7 @@ def _add_virtual(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--machine", default=DEFAULT_MACHINE, metavar="NAME|FILE.toml")
     p.add_argument(
         "--speed",
+        type=_speed,
         default="realtime",
         help="realtime, instant, or a multiplier such as 10 (default: realtime)",
     )
@@ -1113,17 +1130,7 @@ def _cmd_virtual(args: argparse.Namespace) -> int:
     from fabkit.control.virtual import VirtualGrbl
     from fabkit.gcode.machine import load_machine
 
-    speed = args.speed
-    if speed not in ("realtime", "instant"):
-        try:
-            speed = float(speed.rstrip("x"))
-        except ValueError:
-            speed = math.nan
-        if not (math.isfinite(speed) and speed > 0):
-            raise InvalidInputError(
-                f"--speed {args.speed}: expected realtime, instant or a number > 0 "
-                "(10 runs ten times faster than the machine)"
-            )
+    speed = args.speed  # checked by _speed
     with VirtualGrbl(load_machine(args.machine), speed=speed, baud=args.baud) as vg:
         print(
             f"virtual GRBL 1.1 ({args.machine}) on {vg.port}; Ctrl-C stops it",

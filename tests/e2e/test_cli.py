@@ -186,6 +186,8 @@ def test_user_errors_are_one_line_and_write_nothing(
         (["parts", "x", "--up", "+Q"], "argument --up: up axis '+Q' is not one of"),
         (["beams", "x", "--heights", "30,inf"], "--heights: '30,inf': inf is not a"),
         (["design", "--heights", "0", "-o", "x"], "--heights: '0': 0 is not a height"),
+        (["virtual-grbl", "--speed", "fast"], "--speed: 'fast': expected realtime"),
+        (["virtual-grbl", "--speed", "-2"], "--speed: '-2': expected realtime"),
     ],
 )
 def test_usage_errors_exit_2(capsys, argv, message):
