@@ -20,7 +20,7 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 from fabkit import __version__
-from fabkit.errors import FabkitError, InvalidInputError
+from fabkit.errors import FabkitError, InvalidInputError, counted
 from fabkit.job import duration as _duration
 
 __all__ = ["main"]
@@ -504,8 +504,8 @@ def _cmd_parts(args: argparse.Namespace) -> int:
             progress=progress,
         )
     print(
-        f"{r.beams} beams and {r.disks} support disks of {r.material} on {r.sheets} "
-        f"sheets; utilisation {100 * r.utilisation:.1f} %; lower bound "
+        f"{r.beams} beams and {r.disks} support disks of {r.material} on "
+        f"{counted(r.sheets, 'sheet')}; utilisation {100 * r.utilisation:.1f} %; lower bound "
         f"{r.lower_bound} (part area / sheet area), {r.lower_bound_spacing} counting "
         "the spacing"
     )
@@ -743,7 +743,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     w, h = mat["sheet_mm"]
     print(
         f"{t['parts']} parts ({t['beams']} beams, {t['disks']} support disks) on "
-        f"{t['sheets']} sheets of {mat['name']} ({w:g} x {h:g} mm), material use "
+        f"{counted(t['sheets'], 'sheet')} of {mat['name']} ({w:g} x {h:g} mm), "
+        "material use "
         f"{100 * t['utilisation']:.1f} %; planarity max {g['planarity_max_mm']:.1e} mm"
     )
     for sh in s["sheets"]:

@@ -16,6 +16,7 @@ __all__ = [
     "ProfileError",
     "SolverError",
     "TopologyError",
+    "counted",
 ]
 
 
@@ -73,3 +74,14 @@ class MachineError(FabkitError, RuntimeError):
 
 class ConnectionLostError(MachineError):
     """The connection to the controller was lost."""
+
+
+def counted(n: int, singular: str, plural: str | None = None) -> str:
+    """``n`` and the noun in the number it takes, for messages.
+
+    Examples
+    --------
+    >>> counted(1, "hole"), counted(3, "hole"), counted(1, "vertex", "vertices")
+    ('1 hole', '3 holes', '1 vertex')
+    """
+    return f"{n} {singular if n == 1 else (plural or singular + 's')}"

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from fabkit import __version__, pipeline
-from fabkit.errors import DesignError, InvalidInputError
+from fabkit.errors import DesignError, InvalidInputError, counted
 
 __all__ = [
     "DEFAULT_MATERIALS",
@@ -494,7 +494,8 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
         # pairs too close: the trimmed beams' clash check below says it for the parts
         if ids and name != "clearance":
             warnings.append(
-                f"{len(ids)} beams do not meet the {name} constraint "
+                f"{counted(len(ids), 'beam')} "
+                f"{'does' if len(ids) == 1 else 'do'} not meet the {name} constraint "
                 "(beams-report.json lists them)"
             )
     off = beams_report["surface_distance_mm"]
@@ -523,7 +524,8 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
         )
     if s["sheets"] > s["lower_bound_with_spacing"] + 1:
         warnings.append(
-            f"{s['sheets']} sheets where the area allows {s['lower_bound_with_spacing']} "
+            f"{counted(s['sheets'], 'sheet')} where the area allows "
+            f"{s['lower_bound_with_spacing']} "
             "(counting the spacing): the parts nest poorly; a higher "
             "--nesting-effort may save a sheet"
         )
@@ -638,9 +640,10 @@ def write_report(
         f"| structure | {g['beams']} beams, {g['joints']} joints, {t['disks']} support "
         f"disks, {t['cable_ties']} cable ties, {t['steps']} assembly steps |",
         f"| material | {mat['name']} ({mat['process']}, {mat['thickness_mm']:g} mm), "
-        f"{t['sheets']} sheets of {w:g} x {h:g} mm |",
+        f"{counted(t['sheets'], 'sheet')} of {w:g} x {h:g} mm |",
         f"| material use | {100 * t['utilisation']:.1f} % of the sheets; lower bound "
-        f"{t['lower_bound']} sheets (area), {t['lower_bound_with_spacing']} counting "
+        f"{counted(t['lower_bound'], 'sheet')} (area), "
+        f"{t['lower_bound_with_spacing']} counting "
         "the spacing |",
         f"| machine | {summary['machine']}, {duration(t['time_s'])} estimated in all, "
         f"{t['cut_mm'] / 1000:.1f} m of cuts |",

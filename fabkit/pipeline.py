@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from fabkit import __version__
-from fabkit.errors import InvalidInputError, ProfileError
+from fabkit.errors import InvalidInputError, ProfileError, counted
 
 __all__ = ["BeamsReport", "TessellateReport", "beams", "tessellate"]
 
@@ -594,7 +594,8 @@ def clash_warning(clashes, kept_clear: bool = False) -> str:
         for a, b, d, at in clashes[:3]
     )
     return (
-        f"{len(clashes)} pairs of beams pass through each other or come "
+        f"{counted(len(clashes), 'pair')} of beams "
+        f"{'passes' if len(clashes) == 1 else 'pass'} through each other or come "
         f"closer than the material's thickness away from their joints ({shown}"
         f"{', ...' if len(clashes) > 3 else ''}): the model is thinner there than "
         "about twice the beam height, or folds inwards; use lower beams (--height), "

@@ -17,7 +17,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from fabkit.errors import InvalidInputError, TopologyError
+from fabkit.errors import InvalidInputError, TopologyError, counted
 
 __all__ = ["Surface", "check_closed_manifold", "closest_points", "describe_topology"]
 
@@ -265,18 +265,22 @@ def check_closed_manifold(vertices: np.ndarray, faces: np.ndarray, name: str) ->
     t = describe_topology(vertices, faces)
     if t["nonmanifold_edges"]:
         raise TopologyError(
-            f"{name}: {t['nonmanifold_edges']} edges are shared by more than two faces; "
+            f"{name}: {counted(t['nonmanifold_edges'], 'edge')} "
+            f"{'is' if t['nonmanifold_edges'] == 1 else 'are'} shared by more than two "
+            "faces; "
             "the surface must be a 2-manifold - separate the touching sheets"
         )
     if t["boundary_edges"]:
         raise TopologyError(
-            f"{name}: {t['boundary_edges']} boundary edges in {t['holes']} holes; "
+            f"{name}: {counted(t['boundary_edges'], 'boundary edge')} in "
+            f"{counted(t['holes'], 'hole')}; "
             "the surface must be closed - fill the holes first"
         )
     if t["nonmanifold_vertices"]:
         raise TopologyError(
-            f"{name}: {t['nonmanifold_vertices']} vertices join surface parts at a "
-            "single point; "
+            f"{name}: {counted(t['nonmanifold_vertices'], 'vertex', 'vertices')} "
+            f"{'joins' if t['nonmanifold_vertices'] == 1 else 'join'} surface parts at "
+            "a single point; "
             "the surface must be a 2-manifold - split those vertices"
         )
     if t["components"] != 1:
@@ -286,8 +290,10 @@ def check_closed_manifold(vertices: np.ndarray, faces: np.ndarray, name: str) ->
         )
     if t["flipped_edges"]:
         raise TopologyError(
-            f"{name}: faces are not consistently oriented ({t['flipped_edges']} edges run the "
-            "same way in both faces); re-orient the faces consistently"
+            f"{name}: faces are not consistently oriented "
+            f"({counted(t['flipped_edges'], 'edge')} "
+            f"{'runs' if t['flipped_edges'] == 1 else 'run'} the same way in both "
+            "faces); re-orient the faces consistently"
         )
 
 

@@ -498,12 +498,12 @@ TOPOLOGY_ERRORS = [
     ),
     pytest.param(
         _fin,
-        ["1 edges are shared by more than two faces", "separate the touching sheets"],
+        ["1 edge is shared by more than two faces", "separate the touching sheets"],
         id="edge-in-3-faces",
     ),
     pytest.param(
         _tetras_touching,
-        ["1 vertices join surface parts at a single point", "split those vertices"],
+        ["1 vertex joins surface parts at a single point", "split those vertices"],
         id="nonmanifold-vertex",
     ),
     pytest.param(
@@ -736,7 +736,9 @@ def test_open_cube_counts(faces, boundary_edges, holes, unused) -> None:
         "unused_vertices": unused,
     }
     if len(faces) >= 4:  # fewer faces are refused for that first
-        expected = f"^open_cube.obj: {boundary_edges} boundary edges in {holes} holes;"
+        edges = "edge" if boundary_edges == 1 else "edges"
+        in_holes = "1 hole" if holes == 1 else f"{holes} holes"
+        expected = f"^open_cube.obj: {boundary_edges} boundary {edges} in {in_holes};"
         with pytest.raises(TopologyError, match=expected):
             check_closed_manifold(CUBE_V, faces, "open_cube.obj")
 
