@@ -294,9 +294,17 @@ def load_material(name: str | Path) -> Material:
     """
     path = find_profile(str(name), "profiles")
     try:
-        sections = tomllib.loads(path.read_text(encoding="utf-8-sig")).keys()
+        raw = tomllib.loads(path.read_text(encoding="utf-8-sig"))
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
-        sections = set()  # load_profile says what is wrong with the file
+        raw = {}  # load_profile says what is wrong with the file
+    sections = raw.keys()
+    version = raw.get("schema")
+    if type(version) is int and version != SCHEMA_VERSION:  # before keys it may add
+        line = line_of(path.read_text(encoding="utf-8-sig"), "", "schema")
+        raise ProfileError(
+            f"{path}{f':{line}' if line else ''}: schema = {version}: this fabkit reads "
+            f"schema {SCHEMA_VERSION} material profiles; a newer fabkit reads this one"
+        )
     if {"work_area", "connection"} & sections and "process" not in sections:
         raise ProfileError(
             f"{path}: a machine profile (it has [work_area] and [connection]), not a "

@@ -469,7 +469,13 @@ def test_every_router_key_is_required(tmp_path, key):
             r"stock_radii_mm = \[10, 0\]: expected a number > 0",
         ),
         ("spacing_mm = 8\n", "", r"\[parts\].*missing key 'spacing_mm'"),
-        ("schema = 1", "schema = 2", "this fabkit reads schema 1"),
+        ("schema = 1", "schema = 2", r":1: schema = 2: this fabkit reads schema 1"),
+        (  # a key a newer schema may add: the version is what to say
+            'schema = 1\nname = "test"\nprocess = "router"\n\n[material]\nthickness_mm = 6',
+            'schema = 2\nname = "test"\nprocess = "router"\n\n[material]\nthickness_mm = 6'
+            "\ndensity_kg_m3 = 600",
+            r"bad.toml:1: schema = 2: this fabkit reads schema 1",
+        ),
         (
             "label_min_cap_height_mm = 3",
             "label_min_cap_height_mm = 9",
