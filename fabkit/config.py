@@ -193,11 +193,10 @@ def load_profile(path: Path, schema: Mapping[str, Section]) -> dict[str, dict]:
             if name not in sections:
                 hint = difflib.get_close_matches(name, list(sections), n=1)
                 known = ", ".join(f"[{s}]" for s in sections)
-                raise fail(
-                    "",
-                    None,
-                    f"unknown section [{name}]"
-                    + (f"; did you mean [{hint[0]}]?" if hint else f"; known: {known}"),
+                line = line_of(text, name, None)  # the section's own header
+                raise ProfileError(
+                    f"{path}{f':{line}' if line else ''}: unknown section [{name}]"
+                    + (f"; did you mean [{hint[0]}]?" if hint else f"; known: {known}")
                 ) from None
         elif (
             isinstance(value, list)

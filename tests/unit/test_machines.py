@@ -281,7 +281,7 @@ MISTAKES = [
         ROUTER,
         "[motion]",
         "[motoin]",
-        None,
+        "[motoin]",  # the line of the section's header
         r"unknown section \[motoin\]; did you mean \[motion\]\?",
     ),
     (
@@ -364,7 +364,7 @@ MISTAKES = [
         ROUTER,
         "[spindle]",
         "[spindle_]",
-        None,
+        "[spindle_]",  # the line of the section's header
         r"unknown section \[spindle_\]; did you mean \[spindle\]\?",
     ),
     # a router without [spindle], a laser without [laser]: missing sections

@@ -461,7 +461,11 @@ def test_every_router_key_is_required(tmp_path, key):
             r":3: process = 'plasma': "
             r"expected one of 'router', 'laser'",
         ),
-        ("[sheet]", "[sheets]", r"unknown section \[sheets\]; did you mean \[sheet\]"),
+        (
+            "[sheet]",
+            "[sheets]",
+            r":8: unknown section \[sheets\]; did you mean \[sheet\]",
+        ),
         (
             "stock_radii_mm = [10, 8, 20]",
             "stock_radii_mm = [10, 0]",
