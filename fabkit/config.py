@@ -13,6 +13,7 @@ the section ``""``.
 from __future__ import annotations
 
 import difflib
+import json
 import math
 import re
 import tomllib
@@ -68,6 +69,30 @@ def positive(value: float) -> str | None:
 def non_negative(value: float) -> str | None:
     """A check: the value must be >= 0."""
     return None if value >= 0 else "a number >= 0"
+
+
+def toml_text(value: Any, *, short: bool = False) -> str:
+    """A value as it is written in TOML (``true``, ``"yes"``, ``[1, 2]``), for messages.
+
+    A float keeps its point (``115200.0``: written so, it is no whole number);
+    ``short`` writes it as briefly as it goes (``5000``), for values already read.
+
+    Examples
+    --------
+    >>> toml_text(True), toml_text("yes"), toml_text([1.5, 2]), toml_text(8.0)
+    ('true', '"yes"', '[1.5, 2]', '8.0')
+    >>> toml_text([5000.0, 0.01], short=True)
+    '[5000, 0.01]'
+    """
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return f"{value:g}" if short else repr(value)
+    if isinstance(value, tuple | list):
+        return "[" + ", ".join(toml_text(v, short=short) for v in value) + "]"
+    if isinstance(value, str):
+        return json.dumps(value)
+    return repr(value)
 
 
 _AT = re.compile(r"\s*\(at line (\d+), column (\d+)\)\s*$")
@@ -255,7 +280,7 @@ def load_profile(path: Path, schema: Mapping[str, Section]) -> dict[str, dict]:
             spec = sec.keys[key]
             converted, expected = _convert(spec.kind, value)
             if expected is None and spec.choices and converted not in spec.choices:
-                expected = "one of " + ", ".join(repr(c) for c in spec.choices)
+                expected = "one of " + ", ".join(toml_text(c) for c in spec.choices)
             if expected is None and spec.check is not None:
                 if spec.kind == "floats":
                     bad = [v for v in converted if spec.check(v)]
@@ -263,7 +288,9 @@ def load_profile(path: Path, schema: Mapping[str, Section]) -> dict[str, dict]:
                 else:
                     expected = spec.check(converted)
             if expected is not None:
-                raise fail(name, key, f"{key} = {value!r}: expected {expected}")
+                raise fail(
+                    name, key, f"{key} = {toml_text(value)}: expected {expected}"
+                )
             values[key] = converted
         for key, spec in sec.keys.items():
             if key not in values:
@@ -282,7 +309,7 @@ def load_profile(path: Path, schema: Mapping[str, Section]) -> dict[str, dict]:
 
 def _describe(spec: Key) -> str:
     if spec.choices:
-        return "one of " + ", ".join(repr(c) for c in spec.choices)
+        return "one of " + ", ".join(toml_text(c) for c in spec.choices)
     return {
         float: "a number",
         int: "a whole number",

@@ -56,6 +56,7 @@ from fabkit.config import (
     load_profile,
     non_negative,
     positive,
+    toml_text,
 )
 from fabkit.errors import ProfileError
 
@@ -334,14 +335,14 @@ def load_material(name: str | Path) -> Material:
         raise fail(
             other,
             None,
-            f"not for process = {process!r}: expected a [{process}] section "
+            f"not for process = {toml_text(process)}: expected a [{process}] section "
             f"instead of [{other}]",
         )
     if process not in present:
         raise fail(
             "",
             "process",
-            f"process = {process!r}: expected a [{process}] section with its "
+            f"process = {toml_text(process)}: expected a [{process}] section with its "
             "cutting parameters (see profiles/README.md)",
         )
     v = load_profile(path, _strict(SCHEMA, process, other))

@@ -58,6 +58,7 @@ from fabkit.config import (
     load_profile,
     non_negative,
     positive,
+    toml_text,
 )
 from fabkit.errors import InvalidInputError, ProfileError
 from fabkit.gcode.program import Kinematics
@@ -457,17 +458,6 @@ def _read(path: Path) -> tuple[str, dict[str, Any]]:
         return "", {}
 
 
-def _show(value: Any) -> str:
-    """A value as it is written in TOML."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, float):
-        return f"{value:g}"
-    if isinstance(value, tuple | list):
-        return "[" + ", ".join(_show(v) for v in value) + "]"
-    return repr(value)
-
-
 class _Checker:
     """Raises :class:`ProfileError` in load_profile's one-line form for one file."""
 
@@ -481,7 +471,9 @@ class _Checker:
         return ProfileError(f"{where}: {name}{message}")
 
     def value(self, section: str, key: str, value: Any, expected: str) -> ProfileError:
-        return self.error(section, key, f"{key} = {_show(value)}: expected {expected}")
+        return self.error(
+            section, key, f"{key} = {toml_text(value, short=True)}: expected {expected}"
+        )
 
 
 def _check_triples(v: Mapping[str, dict], check: _Checker) -> None:

@@ -304,7 +304,7 @@ MISTAKES = [
         "junction_deviation_mm = 0.01",
         'junction_deviation_mm = "0.01"',
         "junction_deviation_mm",
-        r"\[motion\] junction_deviation_mm = '0.01': expected a number",
+        r'\[motion\] junction_deviation_mm = "0.01": expected a number',
     ),
     (
         ROUTER,
@@ -318,7 +318,7 @@ MISTAKES = [
         'machine_zero = "max"',
         'machine_zero = "top"',
         "machine_zero",
-        r"\[work_area\] machine_zero = 'top': expected one of 'max', 'min'",
+        r'\[work_area\] machine_zero = "top": expected one of "max", "min"',
     ),
     (
         ROUTER,
@@ -343,14 +343,14 @@ MISTAKES = [
         'kind = "router"',
         'kind = "plasma"',
         "kind",
-        r"kind = 'plasma': expected one of 'router', 'laser'",
+        r'kind = "plasma": expected one of "router", "laser"',
     ),
     (
         ROUTER,
         'controller = "grbl"',
         'controller = "marlin"',
         "controller",
-        r"controller = 'marlin': expected one of 'grbl'",
+        r'controller = "marlin": expected one of "grbl"',
     ),
     (ROUTER, "schema = 1", "schema = 2", "schema", r"schema = 2: expected 1 \(this"),
     (
@@ -358,7 +358,7 @@ MISTAKES = [
         'kind = "router"\n',
         "",
         None,
-        r"missing key 'kind' \(one of 'router', 'laser'\)",
+        r'missing key \'kind\' \(one of "router", "laser"\)',
     ),
     (
         ROUTER,
@@ -448,7 +448,7 @@ MISTAKES = [
         'air_assist = "M8"',
         'air_assist = "M9"',
         "air_assist",
-        r"\[laser\] air_assist = 'M9': expected one of 'M8', 'none'",
+        r'\[laser\] air_assist = "M9": expected one of "M8", "none"',
     ),
     (
         ROUTER,

@@ -384,7 +384,7 @@ def test_a_router_profile_with_a_laser_section_is_refused(tmp_path):
         load_material(path)
     line = _line_of(text, "[laser]")
     assert str(err.value) == (
-        f"{path}:{line}: [laser] not for process = 'router': expected a [router] "
+        f'{path}:{line}: [laser] not for process = "router": expected a [router] '
         "section instead of [laser]"
     )
 
@@ -395,7 +395,7 @@ def test_a_laser_profile_with_a_router_section_is_refused(tmp_path):
     path = tmp_path / "both.toml"
     path.write_text(text)
     with pytest.raises(
-        ProfileError, match=r"\[router\] not for process = 'laser'"
+        ProfileError, match=r'\[router\] not for process = "laser"'
     ) as e:
         load_material(path)
     assert str(e.value).startswith(f"{path}:{_line_of(text, '[router]')}: ")
@@ -405,7 +405,7 @@ def test_a_laser_section_in_a_router_profile_without_a_router_section(tmp_path):
     text = GOOD.split("[router]")[0] + LASER
     path = tmp_path / "swapped.toml"
     path.write_text(text)
-    with pytest.raises(ProfileError, match=r"\[laser\] not for process = 'router'"):
+    with pytest.raises(ProfileError, match=r'\[laser\] not for process = "router"'):
         load_material(path)
 
 
@@ -417,7 +417,7 @@ def test_the_cutting_section_is_required(tmp_path, good, process):
     with pytest.raises(ProfileError) as err:
         load_material(path)
     assert str(err.value) == (
-        f"{path}:{_line_of(text, 'process =')}: process = {process!r}: expected a "
+        f'{path}:{_line_of(text, "process =")}: process = "{process}": expected a '
         f"[{process}] section with its cutting parameters (see profiles/README.md)"
     )
 
@@ -447,7 +447,7 @@ def test_every_router_key_is_required(tmp_path, key):
             "thickness_mm = 6",
             'thickness_mm = "6"',
             r":6: \[material\] thickness_mm "
-            r"= '6': expected a number",
+            r'= "6": expected a number',
         ),
         (
             "margin_mm = 10",
@@ -458,8 +458,8 @@ def test_every_router_key_is_required(tmp_path, key):
         (
             'process = "router"',
             'process = "plasma"',
-            r":3: process = 'plasma': "
-            r"expected one of 'router', 'laser'",
+            r':3: process = "plasma": '
+            r'expected one of "router", "laser"',
         ),
         (
             "[sheet]",
@@ -489,7 +489,7 @@ def test_every_router_key_is_required(tmp_path, key):
         (
             "spacing_mm = 8\n",
             'spacing_mm = 8\nkeep_grain = "yes"\n',
-            r"\[parts\] keep_grain = 'yes'",
+            r'\[parts\] keep_grain = "yes"',
         ),
         # TOML has inf and nan; no length of a sheet or a part is either
         ("width_mm = 600", "width_mm = inf", r":9: \[sheet\] width_mm = inf: .*finite"),
