@@ -595,10 +595,12 @@ def clash_warning(clashes, kept_clear: bool = False) -> str:
     )
     return (
         f"{counted(len(clashes), 'pair')} of beams "
-        f"{'passes' if len(clashes) == 1 else 'pass'} through each other or come "
-        f"closer than the material's thickness away from their joints ({shown}"
+        f"{'passes' if len(clashes) == 1 else 'pass'} through each other or "
+        f"{'comes' if len(clashes) == 1 else 'come'} closer than the material's "
+        f"thickness away from their joints ({shown}"
         f"{', ...' if len(clashes) > 3 else ''}): the model is thinner there than "
-        "about twice the beam height, or folds inwards; use lower beams (--height), "
+        "about twice the beam height, folds inwards, or turns a sharp edge (a box's "
+        "corner); use lower beams (--height), "
         "a larger --size"
         + ("" if kept_clear else ", or --keep-clear (lowers them at their joints)")
         + " (parts.json lists every pair under clashes)"
