@@ -335,8 +335,9 @@ def check_cell_size(
         raise InvalidInputError(
             f"--sites {sites}: cells about {side:.0f} mm a side on this model at "
             f"{size_mm:g} mm, too small for beams at least {min_length_mm:g} mm long "
-            f"(--min-length) once the joints trim them; use at most {most} sites, a "
-            "larger --size or a smaller --min-length"
+            f"(--min-length) once the joints trim them; use at most {most} sites (a "
+            "bound: well below it designs are cut more often), a larger --size or a "
+            "smaller --min-length"
         )
 
 
