@@ -104,6 +104,16 @@ def _at_least_one(value: int) -> str | None:
     return None if value >= 1 else "a whole number >= 1"
 
 
+MIN_SHEET_MM = 20.0
+"""No sheet side is shorter: a 0.6 mm one is metres written as millimetres."""
+
+
+def _sheet_side(value: float) -> str | None:
+    if value >= MIN_SHEET_MM:
+        return None
+    return f"a length of at least {MIN_SHEET_MM:g} mm (sizes are in mm: metres given?)"
+
+
 ROUTER_KEYS: Mapping[str, Key] = {
     "tool_diameter_mm": Key(float, check=positive),
     "spindle_rpm": Key(float, check=positive),
@@ -150,8 +160,8 @@ SCHEMA = {
     "material": Section({"thickness_mm": Key(float, check=positive)}),
     "sheet": Section(
         {
-            "width_mm": Key(float, check=positive),
-            "height_mm": Key(float, check=positive),
+            "width_mm": Key(float, check=_sheet_side),
+            "height_mm": Key(float, check=_sheet_side),
             "margin_mm": Key(float, check=non_negative),
         }
     ),

@@ -81,6 +81,16 @@ DEFAULT_MACHINE = "generic-router-800"
 _AXES = "XYZ"
 Triple = tuple[float, float, float]
 
+
+def _line_fits(value: int) -> str | None:
+    """A check: a receive buffer that holds GRBL's longest line (80 characters + LF)."""
+    return (
+        None
+        if value >= 81
+        else "a whole number >= 81 (GRBL's longest line and its end)"
+    )
+
+
 _TOP = Section(
     {
         "schema": Key(int),
@@ -132,7 +142,7 @@ _CONNECTION = Section(
     {
         "port": Key(str, required=False, default=""),
         "baud_rate": Key(int, check=positive, required=False, default=115200),
-        "rx_buffer_bytes": Key(int, check=positive, required=False, default=128),
+        "rx_buffer_bytes": Key(int, check=_line_fits, required=False, default=128),
         "planner_blocks": Key(int, check=positive, required=False, default=15),
     },
     required=False,

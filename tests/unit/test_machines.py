@@ -279,6 +279,13 @@ MISTAKES = [
     ),
     (
         ROUTER,
+        "rx_buffer_bytes = 128",
+        "rx_buffer_bytes = 1",
+        "rx_buffer_bytes = 1",
+        r"\[connection\] rx_buffer_bytes = 1: expected a whole number >= 81",
+    ),
+    (
+        ROUTER,
         "[motion]",
         "[motoin]",
         "[motoin]",  # the line of the section's header

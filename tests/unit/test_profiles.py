@@ -491,6 +491,11 @@ def test_every_router_key_is_required(tmp_path, key):
             'spacing_mm = 8\nkeep_grain = "yes"\n',
             r'\[parts\] keep_grain = "yes"',
         ),
+        (  # metres written as millimetres
+            "width_mm = 600",
+            "width_mm = 0.6",
+            r":9: \[sheet\] width_mm = 0.6: expected a length of at least 20 mm",
+        ),
         # TOML has inf and nan; no length of a sheet or a part is either
         ("width_mm = 600", "width_mm = inf", r":9: \[sheet\] width_mm = inf: .*finite"),
         ("thickness_mm = 6", "thickness_mm = nan", r":6: .*expected a finite number"),
