@@ -8,7 +8,8 @@ corner), Z 0 on the stock's top face; the operator sets G54 there.
 
 Router program, in this order (the usual order of workshop CAM tools):
 
-1. preamble: ``G21 G90 G17 G94``, the tool up to the safe height, spindle on, a dwell
+1. preamble: ``G21 G90 G17 G94 G54`` (every mode the program relies on: GRBL
+   keeps modes between jobs), the tool up to the safe height, spindle on, a dwell
    for the spindle to reach speed;
 2. labels, engraved as single strokes, shallow;
 3. holes, as helices (G2/G3) down to the through depth, then one flat circle;
@@ -263,7 +264,7 @@ def router_program(
     what = {"all": "", "engrave": " engraving only, run first", "cut": " cut"}[part]
     w.comment(f"router {machine.name}, tool {tool:g} mm{what}")
     w.comment(f"{'climb' if cut.climb else 'conventional'} milling, Z0 = stock top")
-    w("G21 G90 G17 G94")
+    w("G21 G90 G17 G94 G54")  # every mode it relies on: GRBL keeps them between jobs
     w(f"G0 Z{cut.safe_z_mm:.3f}")
     w(f"M3 S{round(machine.spindle.s_for_rpm(rpm))}")
     # the spindle's own ramp (machine) or the material's wish, whichever is longer;
@@ -575,7 +576,7 @@ def laser_program(
     w = _Writer()
     w.comment(f"fabkit sheet {sheet} of {sheets}: {len(parts)} parts, {material.name}")
     w.comment(f"laser {machine.name}: kerf {cut.kerf_mm:g} mm, {cut.cut_passes} passes")
-    w("G21 G90 G17 G94")
+    w("G21 G90 G17 G94 G54")  # every mode it relies on: GRBL keeps them between jobs
     w("M4 S0")
     # M8 only where the machine's air pump is on the coolant output; a pump with a
     # switch of its own is the operator's to turn on

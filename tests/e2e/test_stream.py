@@ -919,3 +919,20 @@ def test_grbl_0_9_is_named_and_refused(machine, monkeypatch):
             GrblClient(grbl.port, timeout_s=DEADLINE_S)
     finally:
         grbl.stop()
+
+
+def test_fabkits_own_programs_set_every_mode_they_rely_on(connect, machine):
+    import numpy as np
+
+    from fabkit.fab.cam import SheetPart, router_program
+    from fabkit.fab.material import load_material
+
+    square = np.array([[50.0, 50.0], [150.0, 50.0], [150.0, 110.0], [50.0, 110.0]])
+    part = SheetPart("B1", square, ((80.0, 80.0, 5.0),), ())
+    text = router_program(
+        [part], load_material("plywood-6mm"), machine, sheet=1, sheets=1
+    ).text
+    _grbl, client = connect()
+    # what an inch job, a lathe-plane arc, a fixture offset and a G91 jog leave
+    assert isinstance(client.command("G20 G18 G55 G91 G93")[-1], Ok)
+    assert preflight(client, machine, text) == []
