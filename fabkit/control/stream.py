@@ -15,6 +15,7 @@ preamble. ``fabkit send`` consumes this module; the lines themselves are read wi
 from __future__ import annotations
 
 import collections
+import dataclasses
 import itertools
 import logging
 import re
@@ -567,22 +568,39 @@ def _mode_check(
     default = ModalState()
     if modal == default:
         return []
-    there = simulate(text, machine, **setup, modal=modal)
-    moves, theirs = simulation.motion_list, there.motion_list
-    first = next(
-        (
-            k
-            for k, (a, b) in enumerate(zip(moves, theirs, strict=False))
-            if not _same_motion(a, b)
-        ),
-        None,
-    )
-    if first is None and len(moves) != len(theirs):
-        first = min(len(moves), len(theirs))
     errors = [(f.line, f.code) for f in simulation.errors]
-    their_errors = [(f.line, f.code) for f in there.errors]
-    if first is None and errors == their_errors:
+
+    def differs(state: ModalState) -> tuple[Simulation, int | None, bool]:
+        """The dry run from ``state``, its first differing motion, whether any."""
+        there = simulate(text, machine, **setup, modal=state)
+        moves, theirs = simulation.motion_list, there.motion_list
+        first = next(
+            (
+                k
+                for k, (a, b) in enumerate(zip(moves, theirs, strict=False))
+                if not _same_motion(a, b)
+            ),
+            None,
+        )
+        if first is None and len(moves) != len(theirs):
+            first = min(len(moves), len(theirs))
+        their_errors = [(f.line, f.code) for f in there.errors]
+        return there, first, first is not None or errors != their_errors
+
+    there, first, changed = differs(modal)
+    if not changed:
         return []  # the program sets every mode it uses
+    moves, theirs = simulation.motion_list, there.motion_list
+    # name only the modes that matter: each left mode on its own
+    names = [f.name for f in dataclasses.fields(ModalState)]
+    left_fields = [n for n in names if getattr(modal, n) != getattr(default, n)]
+    culprits = [
+        n
+        for n in left_fields
+        if len(left_fields) == 1
+        or differs(replace(default, **{n: getattr(modal, n)}))[2]
+    ] or left_fields
+    modal = replace(default, **{n: getattr(modal, n) for n in culprits})
     left = _mode_words(modal, default) + [
         f"{letter}{mine:g}"
         for letter, mine, power_on in (
@@ -592,10 +610,11 @@ def _mode_check(
         if mine != power_on
     ]
     restore = _mode_words(default, modal)
+    them = "it" if len(left) == 1 else "them"
     fix = (
         f"put {' '.join(restore)} at the top of the program, or send "
         f"{' '.join(restore)} to the controller first (a soft reset, Ctrl-X, "
-        "restores them too unless a $N startup line sets them)"
+        f"restores {them} too unless a $N startup line sets {them})"
         if restore
         else "set F (and S) in the program before the first move that needs them"
     )
@@ -616,7 +635,7 @@ def _mode_check(
     return [
         f"the controller is in {' '.join(left)} (left by an earlier job or a "
         f"console; GRBL keeps modes between jobs, and M30 does not reset G20), and "
-        f"the program does not set them itself: {what}; {fix}"
+        f"the program does not set {them} itself: {what}; {fix}"
     ]
 
 

@@ -348,6 +348,11 @@ def test_preflight_refuses_a_job_that_leans_on_leftover_modes(connect, machine):
     assert "put G21 at the top" in problems[0]
     # the same job with its units set is not the controller's leftovers' to change
     assert preflight(client, machine, "G21\n" + NO_UNITS) == []
+    # of several leftovers only those that change the job are named (it has no arc)
+    assert isinstance(client.command("G18")[-1], Ok)
+    (problem,) = preflight(client, machine, NO_UNITS)
+    assert "controller is in G20 (" in problem
+    assert "G18" not in problem
 
 
 def test_preflight_names_an_arc_that_would_turn_in_the_leftover_plane(connect, machine):
