@@ -23,12 +23,21 @@ model a few milliseconds.
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
 __all__ = ["crossing_faces"]
 
+log = logging.getLogger(__name__)
+
 _CHUNK = 500_000
 """Candidate pairs tested at once (memory: about 1 kB each)."""
+_PAIR_BUDGET = 6_000_000
+"""Candidate pairs beyond which the check is skipped (about 4 s): a grid cannot part
+the faces of a fan round one vertex (a cylinder's cap of 2048 slivers: 9 million)."""
+_CELLS_PER_FACE = 16
+"""The grid is made coarser until faces meet at most this many cells on average."""
 
 
 def crossing_faces(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -60,7 +69,18 @@ def crossing_faces(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     lo, hi = tri.min(axis=1) - eps, tri.max(axis=1) + eps
     longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
     cell = max(float(np.median(longest)), 1e-6 * size)
+    # a few large faces among many small ones (a CAD export) would meet millions of
+    # cells: coarser cells, until every face meets few on average
+    while _cells_met(lo, hi, cell) > _CELLS_PER_FACE * len(tri):
+        cell *= 2.0
     pairs = _shared_cells(lo, hi, cell)
+    if pairs is None:
+        log.info(
+            "crossing check skipped: more than %d candidate pairs of faces (fans of "
+            "thousands of faces round one vertex)",
+            _PAIR_BUDGET,
+        )
+        return np.zeros((0, 2), np.int64)
     i, j = pairs[:, 0], pairs[:, 1]
     fi, fj = faces[i], faces[j]
     neighbours = (fi[:, :, None] == fj[:, None, :]).any(axis=(1, 2))
@@ -73,8 +93,17 @@ def crossing_faces(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.concatenate(found) if found else np.zeros((0, 2), np.int64)
 
 
-def _shared_cells(lo: np.ndarray, hi: np.ndarray, cell: float) -> np.ndarray:
-    """Pairs (i < j) of boxes that meet a common grid cell, each pair once."""
+def _cells_met(lo: np.ndarray, hi: np.ndarray, cell: float) -> int:
+    """How many (face, cell) memberships the grid of ``cell`` would hold."""
+    span = np.floor(hi / cell) - np.floor(lo / cell) + 1
+    return int(span.prod(axis=1).sum())
+
+
+def _shared_cells(lo: np.ndarray, hi: np.ndarray, cell: float) -> np.ndarray | None:
+    """Pairs (i < j) of boxes that meet a common grid cell, each pair once.
+
+    None when there would be more than :data:`_PAIR_BUDGET`.
+    """
     n = len(lo)
     origin = np.floor(lo.min(axis=0) / cell)
     a = (np.floor(lo / cell) - origin).astype(np.int64)
@@ -96,6 +125,8 @@ def _shared_cells(lo: np.ndarray, hi: np.ndarray, cell: float) -> np.ndarray:
     first[1:] = key[1:] != key[:-1]
     start = np.flatnonzero(first)
     members = np.diff(np.append(start, owner.size))
+    if int((members * (members - 1) // 2).sum()) > _PAIR_BUDGET:
+        return None  # fans of thousands of faces round one vertex: see crossing_faces
     # every member pairs with those after it in its cell
     after = (
         np.repeat(members, members)

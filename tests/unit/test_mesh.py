@@ -1050,3 +1050,17 @@ def test_a_binary_stl_cut_short_says_so(tmp_path: Path) -> None:
     _assert_one_line(
         err, "cut.stl", f"promises {len(SPHERE_F)} triangles", "hold 10", "cut short"
     )
+
+
+def test_the_crossing_check_gives_up_on_huge_fans_and_says_so(monkeypatch, caplog):
+    import logging
+
+    from fabkit.geometry import crossing
+
+    cylinder = trimesh.creation.cylinder(radius=1.0, height=0.05, sections=64)
+    v, f = np.asarray(cylinder.vertices), np.asarray(cylinder.faces)
+    assert len(crossing.crossing_faces(v, f)) == 0  # checked: 64-face fans are fine
+    monkeypatch.setattr(crossing, "_PAIR_BUDGET", 100)
+    with caplog.at_level(logging.INFO, logger="fabkit.geometry.crossing"):
+        assert len(crossing.crossing_faces(v, f)) == 0
+    assert "crossing check skipped" in caplog.text
