@@ -1131,8 +1131,8 @@ def _cmd_virtual(args: argparse.Namespace) -> int:
     from fabkit.control.virtual import VirtualGrbl
     from fabkit.gcode.machine import load_machine
 
-    speed = args.speed  # checked by _speed
-    with VirtualGrbl(load_machine(args.machine), speed=speed, baud=args.baud) as vg:
+    machine = load_machine(args.machine)
+    with VirtualGrbl(machine, speed=args.speed, baud=args.baud) as vg:
         print(
             f"virtual GRBL 1.1 ({args.machine}) on {vg.port}; Ctrl-C stops it",
             flush=True,

@@ -110,17 +110,14 @@ def _need(path: Path, what: str, stage: str) -> None:
         )
 
 
-def _check_same_mesh(mesh: Path, job: Path, start: str) -> None:
+def _check_same_mesh(mesh: Path, design: dict, path: Path, start: str) -> None:
     """A mesh given with ``--from`` a later stage is the one the design was made from.
 
     Only the tessellation reads the mesh; from a later stage the design in the job
-    is reused, so another mesh would be ignored without a word.
+    (``design``, read from ``path``) is reused, so another mesh would be ignored
+    without a word.
     """
-    from fabkit.export.design import read_design
-
-    path = job / "design.json"
-    _need(path, "the tessellation", "tessellate")
-    source, _ = pipeline.design_source(read_design(path), path)
+    source, _ = pipeline.design_source(design, path)
     if source is not None and source.resolve() == mesh.resolve():
         return
     made_from = "the bundled model" if source is None else str(source)
@@ -131,32 +128,25 @@ def _check_same_mesh(mesh: Path, job: Path, start: str) -> None:
     )
 
 
-def _check_reuse(job: Path, start: str, material_name: str) -> None:
-    """The outputs of the stages before ``start`` are there and fit this job."""
+def _check_reuse(
+    job: Path, start: str, material_name: str, design: dict | None, parts: dict | None
+) -> None:
+    """The outputs of the stages before ``start`` are there and fit this job.
+
+    ``design`` and ``parts`` are the read ``design.json`` and ``parts.json`` where
+    those stages are reused.
+    """
     before = STAGES[: STAGES.index(start)]
-    if "tessellate" in before:
-        _need(job / "design.json", "the tessellation", "tessellate")
-    if "beams" in before:
-        from fabkit.export.design import read_design
-
-        design = read_design(job / "design.json")
-        if "beams" not in design:
-            raise InvalidInputError(
-                f"{job / 'design.json'}: has no beams section, so the beams cannot be "
-                "reused; run with --from beams or earlier"
-            )
-    if "parts" in before:
-        from fabkit.export.design import read_parts
-
-        _need(job / "parts.json", "the parts", "parts")
-        made_for = read_parts(
-            job / "parts.json", "run with --from parts or earlier to make it again"
+    if "beams" in before and "beams" not in design:
+        raise InvalidInputError(
+            f"{job / 'design.json'}: has no beams section, so the beams cannot be "
+            "reused; run with --from beams or earlier"
         )
-        if made_for["material"]["name"] != material_name:
-            raise InvalidInputError(
-                f"{job / 'parts.json'} was nested for {made_for['material']['name']}, "
-                f"not {material_name}; run with --from parts to nest for it"
-            )
+    if parts is not None and parts["material"]["name"] != material_name:
+        raise InvalidInputError(
+            f"{job / 'parts.json'} was nested for {parts['material']['name']}, "
+            f"not {material_name}; run with --from parts to nest for it"
+        )
     if "gcode" in before:
         _need(job / "sheets" / "programs.json", "the G-code", "gcode")
 
@@ -232,21 +222,30 @@ def run_job(
     if job.exists() and not job.is_dir():
         raise InvalidInputError(f"-o {job}: exists and is not a folder")
     reused = STAGES[: STAGES.index(from_stage)]
+    design = parts = None  # each read once, where the stage that made it is reused
+    if "tessellate" in reused:
+        from fabkit.export.design import read_design
+
+        _need(job / "design.json", "the tessellation", "tessellate")
+        design = read_design(job / "design.json")
+    if "parts" in reused:
+        from fabkit.export.design import read_parts
+
+        _need(job / "parts.json", "the parts", "parts")
+        parts = read_parts(
+            job / "parts.json", "run with --from parts or earlier to make it again"
+        )
     if material:
         mat = load_material(material)
         pipeline.check_machine_material(m, mat)
-    elif "parts" in reused and (job / "parts.json").is_file():
-        # the parts are reused: the material is the one they were nested for
-        from fabkit.export.design import read_parts
-
-        nested = read_parts(job / "parts.json", "run with --from parts or earlier")
-        mat = pipeline.nested_material(nested, job / "parts.json")
+    elif parts is not None:  # the material is the one the parts were nested for
+        mat = pipeline.nested_material(parts, job / "parts.json")
         pipeline.check_machine_material(m, mat)
     else:
         mat = default_material(m)  # checked against the machine there
     if mesh is not None and "tessellate" in reused:
-        _check_same_mesh(Path(mesh), job, from_stage)
-    _check_reuse(job, from_stage, mat.name)
+        _check_same_mesh(Path(mesh), design, job / "design.json", from_stage)
+    _check_reuse(job, from_stage, mat.name, design, parts)
     # every option is checked before anything of the last run goes (report.md first)
     todo = STAGES[STAGES.index(from_stage) :]
     if from_stage == "tessellate":
@@ -258,10 +257,7 @@ def run_job(
         CVTOptions(**given)
         size = float((tessellate or {}).get("size_mm", 500.0))
     elif "beams" in todo:
-        from fabkit.export.design import read_design
-
-        path = job / "design.json"
-        size = pipeline.design_source(read_design(path), path)[1]
+        size = pipeline.design_source(design, job / "design.json")[1]
     if "beams" in todo and from_stage == "tessellate":
         pipeline.design_options(
             mesh,

@@ -663,10 +663,10 @@ def nested_material(doc: dict, parts_path: Path):
 
 def _check_spacing(mat, made_for: dict, parts_path: Path, out_dir: Path) -> None:
     """The parts were nested far enough apart for ``mat``'s tool or kerf."""
-    from fabkit.fab.material import MIN_CLEARANCE_MM
+    from fabkit.fab.material import MIN_CLEARANCE_MM, cut_width, least_spacing
 
-    width = mat.router.tool_diameter_mm if mat.router is not None else mat.laser.kerf_mm
-    need = 2 * width + MIN_CLEARANCE_MM[mat.process]
+    width = cut_width(mat)
+    need = least_spacing(mat.process, width)
     nested = made_for.get("spacing_mm")
     if isinstance(nested, int | float) and nested < need - 1e-9:
         what = "tool" if mat.router is not None else "kerf"

@@ -46,10 +46,10 @@ from fabkit.control.protocol import (
 )
 from fabkit.control.protocol import RESUME as CYCLE_START
 from fabkit.errors import ConnectionLostError, MachineError
-from fabkit.gcode.interpreter import COORDINATE_SYSTEMS, ModalState
+from fabkit.gcode.interpreter import COORDINATE_SYSTEMS, ModalState, plane_name
 from fabkit.gcode.machine import Machine
 from fabkit.gcode.parser import program_lines
-from fabkit.gcode.program import Motion
+from fabkit.gcode.program import Motion, g_name
 from fabkit.gcode.resume import Resume
 from fabkit.gcode.simulate import Simulation, made_for, simulate
 
@@ -294,6 +294,20 @@ class GrblClient:
             log.info("%s: while waiting for status: %r", self.port, response)
         return report
 
+    def answered(self, line: str) -> list[Response]:
+        """:meth:`command`'s replies, raising the controller's ``error:N`` or alarm.
+
+        Raises
+        ------
+        MachineError
+            If the controller refuses ``line``.
+        """
+        replies = self.command(line)
+        final = replies[-1]
+        if isinstance(final, Error | Alarm):
+            raise final.to_exception()
+        return replies
+
     def settings(self) -> dict[int, float]:
         """The controller's settings (``$$``).
 
@@ -307,10 +321,7 @@ class GrblClient:
         MachineError
             If the controller refuses ``$$``.
         """
-        replies = self.command("$$")
-        final = replies[-1]
-        if isinstance(final, Error | Alarm):
-            raise final.to_exception()
+        replies = self.answered("$$")
         return {r.number: r.value for r in replies if isinstance(r, Setting)}
 
     def parser_state(self) -> tuple[str, ...]:
@@ -321,10 +332,7 @@ class GrblClient:
         MachineError
             If the controller refuses ``$G`` or its reply lacks the ``[GC:...]`` line.
         """
-        replies = self.command("$G")
-        final = replies[-1]
-        if isinstance(final, Error | Alarm):
-            raise final.to_exception()
+        replies = self.answered("$G")
         words = next((r.words for r in replies if isinstance(r, ParserState)), None)
         if words is None:
             raise MachineError(
@@ -347,10 +355,7 @@ class GrblClient:
         MachineError
             If the controller refuses ``$#``.
         """
-        replies = self.command("$#")
-        final = replies[-1]
-        if isinstance(final, Error | Alarm):
-            raise final.to_exception()
+        replies = self.answered("$#")
         found = {r.name: r for r in replies if isinstance(r, Offsets)}
         missing = [name for name in OFFSETS_EXPECTED if name not in found]
         if missing:
@@ -661,9 +666,6 @@ def _same_motion(a: Motion, b: Motion) -> bool:
     )
 
 
-_PLANE_OF_AXES = {(0, 1, 2): "XY (G17)", (2, 0, 1): "ZX (G18)", (1, 2, 0): "YZ (G19)"}
-
-
 def _motion_text(m: Motion | None) -> str:
     if m is None:
         return "no move"
@@ -672,7 +674,7 @@ def _motion_text(m: Motion | None) -> str:
     if m.kind != "rapid":
         text += f" at F{m.feed_mm_min:g}"
     if m.centre is not None:
-        text += f" in the {_PLANE_OF_AXES.get(tuple(m.plane), '?')} plane"
+        text += f" in the {plane_name(m.plane)} plane"
     if m.spindle:
         text += f", M{m.spindle} S{m.power:g}"
     return text
@@ -685,7 +687,7 @@ def _mode_words(modal: ModalState, other: ModalState) -> list[str]:
     for name in (*groups, "tool_length"):
         code = getattr(modal, name)
         if code != getattr(other, name):
-            words.append(f"G{code // 10}" + (f".{code % 10}" if code % 10 else ""))
+            words.append(g_name(code))
     if modal.spindle != other.spindle:
         words.append(f"M{modal.spindle}")
     if modal.coolant != other.coolant:

@@ -658,8 +658,9 @@ class VirtualGrbl:
             # lie up to $12 inside the curve, the points here as far outside)
             slack, points = SOFT_LIMIT_TOL_MM, (motion.end,)
             if motion.kind == ARC and motion.centre is not None:
-                slack += self._kinematics().arc_tolerance_mm
-                points = arc_points(motion, self._kinematics().arc_tolerance_mm)[1:]
+                tolerance = self._arc_tolerance_mm
+                slack += tolerance
+                points = arc_points(motion, tolerance)[1:]
             if any(
                 not (lo - slack <= v <= hi + slack)
                 for point in points
@@ -980,13 +981,18 @@ class VirtualGrbl:
             g30_position=self._g30,
         )
 
+    @property
+    def _arc_tolerance_mm(self) -> float:
+        """$12: how far the chords GRBL cuts an arc into may stray from it."""
+        return self.settings.get(12, 0.002) or 0.002
+
     def _kinematics(self) -> Kinematics:
         s = self.settings
         return Kinematics(
             max_rate_mm_min=(s[110], s[111], s[112]),
             acceleration_mm_s2=(s[120], s[121], s[122]),
             junction_deviation_mm=s.get(11, 0.01),
-            arc_tolerance_mm=s.get(12, 0.002) or 0.002,
+            arc_tolerance_mm=self._arc_tolerance_mm,
             planner_blocks=PLANNER_BLOCKS,
         )
 

@@ -275,6 +275,16 @@ class Material:
     """Cutting parameters when ``process == "laser"``, else None."""
 
 
+def least_spacing(process: str, cut_width: float) -> float:
+    """The smallest gap (mm) between parts cut ``cut_width`` wide (see MIN_CLEARANCE_MM)."""
+    return 2 * cut_width + MIN_CLEARANCE_MM[process]
+
+
+def cut_width(m: Material) -> float:
+    """Width (mm) of the cut: the router's end mill or the laser's kerf."""
+    return m.router.tool_diameter_mm if m.router is not None else m.laser.kerf_mm
+
+
 def engrave_width(m: Material) -> float:
     """Width (mm) of an engraved stroke: engraving tool, cutting tool or laser kerf."""
     if m.router is not None:
@@ -305,18 +315,18 @@ def load_material(name: str | Path) -> Material:
     """
     path = find_profile(str(name), "profiles")
     try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8-sig"))
+        text = path.read_text(encoding="utf-8-sig")
+        raw = tomllib.loads(text)
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
-        raw = {}  # load_profile says what is wrong with the file
-    sections = raw.keys()
+        text, raw = "", {}  # load_profile says what is wrong with the file
     version = raw.get("schema")
     if type(version) is int and version != SCHEMA_VERSION:  # before keys it may add
-        line = line_of(path.read_text(encoding="utf-8-sig"), "", "schema")
+        line = line_of(text, "", "schema")
         raise ProfileError(
             f"{path}{f':{line}' if line else ''}: schema = {version}: this fabkit reads "
             f"schema {SCHEMA_VERSION} material profiles; a newer fabkit reads this one"
         )
-    if {"work_area", "connection"} & sections and "process" not in sections:
+    if {"work_area", "connection"} & raw.keys() and "process" not in raw:
         raise ProfileError(
             f"{path}: a machine profile (it has [work_area] and [connection]), not a "
             "material profile: give it as --machine, and a material "
@@ -325,8 +335,7 @@ def load_material(name: str | Path) -> Material:
     # Check every key there is first, then that the process has its own section and
     # not the other one, then (again, strictly) that the section has all its keys.
     v = load_profile(path, _lenient(SCHEMA))
-    text = path.read_text(encoding="utf-8-sig")
-    present = {k for k, table in tomllib.loads(text).items() if isinstance(table, dict)}
+    present = {k for k, table in raw.items() if isinstance(table, dict)}
 
     def fail(section: str, key: str | None, message: str) -> ProfileError:
         line = line_of(text, section, key)
@@ -334,11 +343,6 @@ def load_material(name: str | Path) -> Material:
         return ProfileError(f"{where}: {f'[{section}] ' if section else ''}{message}")
 
     top, parts, sheet = v[""], v["parts"], v["sheet"]
-    if top["schema"] != SCHEMA_VERSION:
-        raise ProfileError(
-            f"{path}: schema = {top['schema']}: this fabkit reads schema "
-            f"{SCHEMA_VERSION} material profiles"
-        )
     process = top["process"]
     other = "laser" if process == "router" else "router"
     if other in present:
@@ -380,14 +384,15 @@ def load_material(name: str | Path) -> Material:
     else:
         width, width_key = cut["kerf_mm"], "kerf_mm"
     clearance = MIN_CLEARANCE_MM[process]
-    if parts["spacing_mm"] < 2 * width + clearance - 1e-9:
+    if parts["spacing_mm"] < least_spacing(process, width) - 1e-9:
         raise fail(
             "parts",
             "spacing_mm",
             f"spacing_mm = {parts['spacing_mm']:g}: expected at least 2 x [{process}] "
             f"{width_key} ({width:g}) + {clearance:g} mm clearance "
-            f"= {2 * width + clearance:g} mm (each neighbour's cut takes {width:g} mm; "
-            "closer, the cuts free the waste between parts as loose scraps)",
+            f"= {least_spacing(process, width):g} mm (each neighbour's cut takes "
+            f"{width:g} mm; closer, the cuts free the waste between parts as loose "
+            "scraps)",
         )
     if parts["tie_hole_diameter_mm"] < width - 1e-9:
         raise fail(

@@ -71,6 +71,7 @@ __all__ = [
     "ModalState",
     "Program",
     "interpret",
+    "plane_name",
 ]
 
 MM_PER_INCH = 25.4
@@ -84,6 +85,14 @@ ARC_FULL_CIRCLE_RAD = 5e-7  # grbl/config.h ARC_ANGULAR_TRAVEL_EPSILON
 _MOTION_AXES, _NONMODAL_AXES, _TLO_AXES = 1, 2, 3
 _PLANES = {170: (0, 1, 2), 180: (2, 0, 1), 190: (1, 2, 0)}
 _PLANE_NAMES = {170: "XY (G17)", 180: "ZX (G18)", 190: "YZ (G19)"}
+
+
+def plane_name(axes: Sequence[int]) -> str:
+    """The plane of a motion's ``plane`` axes, named: (0, 1, 2) -> "XY (G17)"."""
+    code = next((c for c, a in _PLANES.items() if a == tuple(axes)), None)
+    return _PLANE_NAMES[code] if code is not None else str(tuple(axes))
+
+
 _SPINDLE_OF_M = {3: 3, 4: 4, 5: 0}
 _LETTERS = frozenset("FIJKLPRSTXYZ")
 _NO_WORDS: dict[str, float] = {}

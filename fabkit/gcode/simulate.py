@@ -78,17 +78,28 @@ class Simulation:
     rapid_mm: float
     work_extents: tuple[np.ndarray, np.ndarray] | None
     machine_extents: tuple[np.ndarray, np.ndarray] | None
-    errors: tuple[Finding, ...]
+    all_errors: tuple[Finding, ...]
+    """Every error, in line order (each line GRBL would refuse is one; travel errors
+    stay one per axis and side, counted in ``more``)."""
     warnings: tuple[Finding, ...]
     motion_list: tuple[Motion, ...] = field(repr=False, default=())
     plan: Plan | None = field(repr=False, default=None)
     work_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
     start: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """Machine position the program started from (machine zero: home)."""
-    all_errors: tuple[Finding, ...] = field(repr=False, default=())
-    """Every error, where ``errors`` lists the first ``MAX_LISTED`` and counts the
-    rest in the last one's ``more`` (each line GRBL would refuse is one; travel
-    errors stay one per axis and side, counted)."""
+
+    @cached_property
+    def errors(self) -> tuple[Finding, ...]:
+        """The first :data:`MAX_LISTED` errors, the last counting the rest in ``more``."""
+        found = self.all_errors
+        if len(found) <= MAX_LISTED:
+            return found
+        last = found[MAX_LISTED - 1]
+        rest = len(found) - MAX_LISTED
+        return (
+            *found[: MAX_LISTED - 1],
+            Finding(last.line, last.message, last.code, last.more + rest),
+        )
 
     @property
     def ok(self) -> bool:
@@ -119,7 +130,7 @@ class Simulation:
             "start_mm": list(self.start),
             "work_extents_mm": box(self.work_extents),
             "machine_extents_mm": box(self.machine_extents),
-            "errors": findings(self.all_errors or self.errors),  # none left out
+            "errors": findings(self.all_errors),  # none left out
             "warnings": findings(self.warnings),
             "ok": self.ok,
         }
@@ -397,14 +408,7 @@ def simulate(
             table, paths, machine, z_zero, blocks, errors, warnings, start is not None
         )
         machine_box, work_box = _extents(paths, zeros)
-    found = every = sorted(listed + list(errors.findings()), key=lambda f: f.line)
-    if len(found) > MAX_LISTED:
-        rest = len(found) - MAX_LISTED
-        last = found[MAX_LISTED - 1]
-        found = [
-            *found[: MAX_LISTED - 1],
-            Finding(last.line, last.message, last.code, last.more + rest),
-        ]
+    found = sorted(listed + list(errors.findings()), key=lambda f: f.line)
     return Simulation(
         machine=machine.name,
         laser_mode=laser,
@@ -416,13 +420,12 @@ def simulate(
         rapid_mm=rapid,
         work_extents=work_box,
         machine_extents=machine_box,
-        errors=tuple(found),
+        all_errors=tuple(found),
         warnings=warnings.findings(),
         motion_list=motions,
         plan=timing,
         work_offset=origin,
         start=at.get("machine_position", (0.0, 0.0, 0.0)),
-        all_errors=tuple(every),
     )
 
 

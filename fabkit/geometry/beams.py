@@ -37,7 +37,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -1366,12 +1366,7 @@ def _report(
     length_err = np.maximum(options.min_length_mm - offset_len, 0)
     # the structure's mid-surface, sampled at the joints, along every beam and at
     # every cell's centre (a flat cell of a sphere sags in between its joints)
-    m = beams.mesh
-    sizes = np.diff(m.face_offsets)
-    owner = np.repeat(np.arange(len(sizes)), sizes)
-    centres = np.zeros((len(sizes), 3))
-    np.add.at(centres, owner, mids[m.face_indices])
-    centres /= sizes[:, None]
+    centres = replace(beams.mesh, vertices=mids).face_centroids()
     along = [mids[i] + t * (mids[j] - mids[i]) for t in (0.25, 0.5, 0.75)]
     samples = np.vstack([mids, *along, centres])
     foot = closest_points(surface, samples)

@@ -213,3 +213,21 @@ def test_joint_angle_gradient_matches_finite_differences(seed):
         numeric[k] = (hi - lo) / (2 * h)
     assert np.allclose(grad, numeric, atol=1e-6 * (1 + np.abs(numeric).max()))
     assert res[0] == pytest.approx(np.pi - theta[0])
+
+
+def test_the_surface_distance_sees_cells_sag_between_their_joints():
+    # a dodecahedron's corners on a sphere: its flat cells lie inside it, their
+    # centres (R - inradius) away; the joints alone would say the beams touch it
+    dual_of = trimesh.creation.icosahedron()
+    dual_of.apply_scale(300.0)
+    mesh = _polymesh_of(dual_of)
+    radius = float(np.linalg.norm(mesh.vertices, axis=1).mean())
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=radius)
+    surface = Surface(vertices=sphere.vertices, faces=sphere.faces, name="sphere")
+    result = bm.optimize(
+        mesh, surface, bm.BeamOptions(height_mm=40, height_tol_mm=0.5, min_length_mm=0)
+    )
+    sag = radius - float(np.linalg.norm(mesh.face_centroids(), axis=1).min())
+    assert sag > 20.0  # a sag worth seeing: about 0.2 R
+    chord_error = radius * (1 - np.cos(np.pi / (5 * 2**5)))  # the icosphere's faces
+    assert result.report["surface_distance_mm"]["max"] >= sag - chord_error - 1.0
