@@ -346,13 +346,22 @@ def find_profile(name: str, kind: str) -> Path:
         Naming the profiles there are and the closest one.
     """
     path = Path(name)
-    if path.suffix == ".toml" or path.is_file():
+    # a name with a folder in it is a path: never looked up among the bundled ones
+    # (``../profiles/x`` would otherwise resolve inside the bundled folder)
+    as_path = len(path.parts) > 1 or path.is_absolute() or name.endswith("/")
+    if path.suffix == ".toml" or path.is_file() or as_path:
+        if path.is_dir():
+            raise ProfileError(f"{path}: a folder, not a profile file")
         if not path.is_file():
-            raise ProfileError(f"{path}: no such profile file")
+            toml = path.with_name(path.name + ".toml")
+            hint = f"; did you mean {toml}?" if toml.is_file() else ""
+            raise ProfileError(f"{path}: no such profile file{hint}")
         return path
     candidate = bundled_dir(kind) / f"{name}.toml"
     if candidate.is_file():
         return candidate
+    if path.is_dir():
+        raise ProfileError(f"{path}: a folder, not a profile file")
     names = list_profiles(kind)
     hint = difflib.get_close_matches(name, names, n=1)
     what = "material" if kind == "profiles" else "machine"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
 
@@ -524,6 +525,23 @@ def test_unknown_profile_name_suggests_the_closest():
     assert "bundled:" in str(err.value)
     with pytest.raises(ProfileError, match="no such profile file"):
         find_profile("nowhere.toml", "profiles")
+
+
+def test_a_name_with_a_folder_is_a_path_never_a_bundled_profile(tmp_path, monkeypatch):
+    # ``../profiles/plywood-6mm`` from inside the bundled folder's sibling would name
+    # the bundled file by accident when looked up as a name
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "mine").mkdir()
+    with pytest.raises(ProfileError, match="no such profile file") as err:
+        find_profile("../profiles/plywood-6mm", "profiles")
+    assert "bundled" not in str(err.value)
+    (tmp_path / "mine" / "birch.toml").write_text(GOOD)
+    with pytest.raises(ProfileError, match=r"did you mean mine/birch\.toml\?"):
+        find_profile("mine/birch", "profiles")
+    with pytest.raises(ProfileError, match="a folder, not a profile file"):
+        find_profile("mine/", "profiles")
+    assert find_profile("mine/birch.toml", "profiles") == Path("mine/birch.toml")
+    assert find_profile("plywood-6mm", "profiles").name == "plywood-6mm.toml"
 
 
 @pytest.mark.parametrize(
