@@ -488,7 +488,7 @@ def _parts_options(p, materials, default, methods, policies, *, job=False) -> No
 
 
 def _cmd_parts(args: argparse.Namespace) -> int:
-    from fabkit.pipeline import clash_warning, parts
+    from fabkit.pipeline import clash_warning, parts, tie_hole_line, tie_holes_warn
 
     with _progress("sheets") as progress:
         r = parts(
@@ -512,6 +512,8 @@ def _cmd_parts(args: argparse.Namespace) -> int:
     print("  per sheet: " + ", ".join(f"{100 * u:.0f} %" for u in r.per_sheet))
     if r.clashes:
         print("  warning: " + clash_warning(r.clashes, r.kept_clear))
+    if (holes := tie_hole_line(r.tie_holes)) is not None:
+        print(("  warning: " if tie_holes_warn(r.tie_holes) else "  note: ") + holes)
     parts_json = r.files[-1]
     print(
         f"  wrote {parts_json} and {r.sheets} cut plans "

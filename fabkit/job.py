@@ -518,6 +518,9 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
                 pipeline.kept_clear(design),
             )
         )
+    holes = s.get("tie_holes")
+    if holes and pipeline.tie_holes_warn(holes):
+        warnings.append(pipeline.tie_hole_line(holes))
     if s["sheets"] > s["lower_bound_with_spacing"] + 1:
         warnings.append(
             f"{counted(s['sheets'], 'sheet')} where the area allows "
@@ -559,6 +562,7 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
             ],
             "joint_angle_max_deg": beams_report["joint_angle_deg"]["max"],
             "joint_radius_mm": s["radius_mm"],
+            "tie_holes": s.get("tie_holes"),
         },
         "material": {
             "name": mat["name"],
@@ -593,6 +597,19 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
         "warnings": warnings,
         "files": files,
     }
+
+
+def _tie_hole_bullet(holes: Mapping | None) -> list[str]:
+    """The report's line on where the tie holes went (none for an older parts.json)."""
+    if not holes:
+        return []
+    text = (
+        f"- Tie holes: {holes['as_asked']} of {holes['beams']} beams have them "
+        f"{holes['from_end_mm']:g} mm from their trimmed ends (the profile's "
+        "tie_hole_from_end_mm)"
+    )
+    line = pipeline.tie_hole_line(holes)
+    return [text + ("; " + line if line else "") + "."]
 
 
 def duration(seconds: float) -> str:
@@ -662,6 +679,7 @@ def write_report(
         f"- Joint cylinder radii {g['joint_radius_mm'][0]:.1f} .. "
         f"{g['joint_radius_mm'][1]:.1f} mm; widest angle between two beams at a joint "
         f"{g['joint_angle_max_deg']:.0f} deg.",
+        *_tie_hole_bullet(g.get("tie_holes")),
         "",
         "## Sheets",
         "",

@@ -565,6 +565,8 @@ class PartsReport:
     :func:`~fabkit.fab.parts.beam_clashes_of`)."""
     kept_clear: bool = False
     """The beams were built with ``--keep-clear``."""
+    tie_holes: Mapping[str, Any] | None = None
+    """parts.json's summary of where the tie holes went (:func:`tie_hole_summary`)."""
 
 
 def clearance_line(clear: Mapping[str, Any]) -> str:
@@ -606,6 +608,64 @@ def clash_warning(clashes, kept_clear: bool = False) -> str:
         + ("" if kept_clear else ", or --keep-clear (lowers them at their joints)")
         + " (parts.json lists every pair under clashes)"
     )
+
+
+HOLE_OFF_MM = 1.0
+"""A tie hole this much nearer to or farther from its end than the profile's
+``tie_hole_from_end_mm`` counts as moved (a slanted end moves one by less)."""
+
+
+def tie_hole_summary(beams_doc: list[dict], from_end: float) -> dict:
+    """How many beams have their tie holes where the profile asks, for parts.json.
+
+    ``moved`` lists the others, shortest first: (beam id, length mm, layout).
+    """
+    moved = [
+        b
+        for b in beams_doc
+        if b["tie_holes"]["layout"] != "along"
+        or any(abs(d - from_end) > HOLE_OFF_MM for d in b["tie_holes"]["from_end_mm"])
+    ]
+    moved.sort(key=lambda b: b["length_mm"])
+    return {
+        "from_end_mm": from_end,
+        "beams": len(beams_doc),
+        "as_asked": len(beams_doc) - len(moved),
+        "across": sum(b["tie_holes"]["layout"] == "across" for b in moved),
+        "moved": [[b["id"], b["length_mm"], b["tie_holes"]["layout"]] for b in moved],
+    }
+
+
+def tie_holes_warn(holes: Mapping[str, Any]) -> bool:
+    """More than half the beams have their tie holes elsewhere than the profile says."""
+    return 2 * len(holes["moved"]) > holes["beams"]
+
+
+def tie_hole_line(holes: Mapping[str, Any]) -> str | None:
+    """One line on the beams whose tie holes are not where the profile asks, or None.
+
+    It is a warning (the profile's distance suits few of this design's beams) when
+    more than half of them are moved; else a note for the summary and the report.
+    """
+    moved = holes["moved"]
+    if not moved:
+        return None
+    asked, n = holes["from_end_mm"], len(moved)
+    shown = ", ".join(f"{b} {length:.0f} mm long" for b, length, _ in moved[:3])
+    across = holes["across"]
+    text = (
+        f"{counted(n, 'beam')} of {holes['beams']} {'is' if n == 1 else 'are'} too "
+        f"short for tie holes {asked:g} mm from {'its' if n == 1 else 'their'} ends "
+        f"(tie_hole_from_end_mm): {n - across} with the holes nearer the ends, "
+        f"{across} with them one above the other at the middle ({shown}"
+        f"{', ...' if n > 3 else ''}; parts.json lists them under summary, tie_holes)"
+    )
+    if tie_holes_warn(holes):
+        text += (
+            f"; the profile's {asked:g} mm suits few of these beams: a smaller "
+            "tie_hole_from_end_mm keeps the holes where it says"
+        )
+    return text
 
 
 def kept_clear(design: Mapping) -> bool:
@@ -888,6 +948,11 @@ def parts(
                 "edge": e,
                 "joints": [jid[beam.left], jid[beam.right]],
                 "twisted": beam.twisted,
+                "length_mm": round(beam.length, 3),
+                "tie_holes": {
+                    "layout": beam.hole_layout,
+                    "from_end_mm": [round(d, 3) for d in beam.hole_from_end],
+                },
             }
         )
     parts_doc = []
@@ -945,6 +1010,7 @@ def parts(
             "utilisation": util,
             "part_area_mm2": total,
             "cable_ties": 2 * len(beams_doc),
+            "tie_holes": tie_hole_summary(beams_doc, mat.tie_hole_from_end),
             "radius_mm": [float(s.radius.min()), float(s.radius.max())],
             "clashes": len(clashes),
         },
@@ -974,6 +1040,7 @@ def parts(
         files=(*files, parts_path),
         clashes=tuple(clashes),
         kept_clear=clear,
+        tie_holes=doc["summary"]["tie_holes"],
     )
 
 

@@ -4,8 +4,9 @@ Each trimmed beam becomes a flat outline in its own plane: x along the beam from
 lower-numbered joint to the other, y across it towards the v^+ side (outwards), z = x
 cross y; the part's z = 0 plane is the beam's mid-plane, its slab spans z in [-t/2,
 t/2]. A cable-tie hole sits near each end, on the line through the mid-points of the
-two trimmed ends, ``tie_hole_from_end`` in from the end (a stub too short for that gets
-both at its middle, one above the other). The label "J3 B12 J7" reads
+two trimmed ends, ``tie_hole_from_end`` in from the end (a beam too short for that
+gets them nearer its ends, a hole and 1.5 mm apart; a stub too short for two in a
+row gets both at its middle, one above the other). The label "J3 B12 J7" reads
 the joint at the left end, the beam, the joint at the right end, engraved on the +z
 face, sized down from the profile's cap height until it fits clear of edges and holes.
 
@@ -22,6 +23,7 @@ same plane, and the part records ``twisted``.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,6 +48,14 @@ class BeamInfo:
     left: int
     right: int
     twisted: bool
+    hole_from_end: tuple[float, float] = (0.0, 0.0)
+    """How far each tie hole's centre lies from the mid-point of its trimmed end, mm
+    (left, right): the profile's ``tie_hole_from_end_mm`` where the beam has room."""
+    hole_layout: str = "along"
+    """"along": the holes on the line through the mid-points of the trimmed ends;
+    "across": a stub's holes, one above the other at its middle."""
+    length: float = 0.0
+    """Between the mid-points of the trimmed ends, mm."""
 
 
 def make_parts(
@@ -116,8 +126,8 @@ def _beam_part(s: Structure, e: int, jid: dict, name: str, m: Material):
         )
     mid_i, mid_j = 0.5 * (lo_i + hi_i), 0.5 * (lo_j + hi_j)
     length = np.linalg.norm(mid_j - mid_i)
-    ends = _tie_holes(outline, mid_i, mid_j, m)
-    if ends is None:
+    candidates = _tie_holes(outline, mid_i, mid_j, m)
+    if not candidates:
         across = _widest_circle(outline)
         if across < m.tie_hole_diameter + 1.5:
             ends_2d = (hi_i - lo_i, hi_j - lo_j)
@@ -145,9 +155,18 @@ def _beam_part(s: Structure, e: int, jid: dict, name: str, m: Material):
             "beams, fewer --sites, or a smaller tie_hole_diameter_mm in the material "
             f"profile ({m.path})"
         )
-    holes = tuple(Hole(float(p[0]), float(p[1]), m.tie_hole_diameter) for p in ends)
     text = f"{jid[i]} {name} {jid[j]}"
-    strokes, label = _label(text, name, outline, holes, m)
+    # the first hole layout that leaves room for the full label, else the first one
+    # that takes any label: the joint ids are worth more than holes where asked
+    for alone, (k, (layout, ends)) in itertools.product(
+        (False, True), enumerate(candidates)
+    ):
+        holes = tuple(Hole(float(p[0]), float(p[1]), m.tie_hole_diameter) for p in ends)
+        last = alone and k == len(candidates) - 1
+        labelled = _label(text, name, outline, holes, m, alone=alone, fail=last)
+        if labelled is not None:
+            (strokes, label), hole_layout = labelled, layout
+            break
     part = Part(
         id=name,
         kind="beam",
@@ -158,16 +177,33 @@ def _beam_part(s: Structure, e: int, jid: dict, name: str, m: Material):
         label=label,
     )
     hole_3d = tuple(origin + p[0] * x + p[1] * y for p in ends)
-    return part, BeamInfo(edge=e, left=i, right=j, twisted=twisted), hole_3d
+    insets = tuple(
+        float(np.linalg.norm(np.asarray(p) - mid))
+        for p, mid in zip(ends, (mid_i, mid_j), strict=True)
+    )
+    beam = BeamInfo(
+        edge=e,
+        left=i,
+        right=j,
+        twisted=twisted,
+        hole_from_end=insets,
+        hole_layout=hole_layout,
+        length=float(length),
+    )
+    return part, beam, hole_3d
 
 
-def _tie_holes(outline, mid_i, mid_j, m: Material):
-    """Centres of the two tie holes, each with 0.75 mm of wood all round, or None.
+def _tie_holes(outline, mid_i, mid_j, m: Material) -> list[tuple[str, tuple]]:
+    """Where the two tie holes may go, best first, each with 0.75 mm of wood all round.
 
-    Each goes on the line through the mid-points of the trimmed ends,
-    ``tie_hole_from_end`` in from its end, or to the nearest point where it has its
-    wood all round (a slanted end); on a stub too short for two holes in a row, they
-    go at the two ends of the part's longest extent instead.
+    Each is ``(layout, (hole i, hole j))``, layout "along" or "across" the beam.
+
+    Along the line through the mid-points of the trimmed ends, ``tie_hole_from_end``
+    in from each end, or nearer the ends where the beam is too short for that with
+    the holes a hole and 1.5 mm apart; each moved to the nearest point where it has
+    its wood all round (a slanted end). Then, for a stub too short for two holes in a
+    row, the two ends of the longest extent of the part (one above the other, leaving
+    its middle for the label). Empty when neither has room.
     """
     from shapely.geometry import LineString, Point, Polygon
     from shapely.ops import nearest_points
@@ -176,17 +212,25 @@ def _tie_holes(outline, mid_i, mid_j, m: Material):
     apart = 2 * r + 1.5
     safe = Polygon(outline).buffer(-(r + 0.75))
     if safe.is_empty or safe.area <= 0:
-        return None
+        return []
     length = float(np.linalg.norm(mid_j - mid_i))
     u = (mid_j - mid_i) / max(length, 1e-300)
-    inset = min(m.tie_hole_from_end, 0.5 * length)
 
     def inside(point):
         return np.array(nearest_points(safe, Point(point))[0].coords[0])
 
-    ends = (inside(mid_i + inset * u), inside(mid_j - inset * u))
-    if np.linalg.norm(ends[1] - ends[0]) >= apart:
-        return ends
+    found = []
+    for inset in dict.fromkeys(
+        (min(m.tie_hole_from_end, 0.5 * length), 0.5 * (length - apart))
+    ):
+        if inset <= 0.0:
+            continue
+        ends = (inside(mid_i + inset * u), inside(mid_j - inset * u))
+        if np.linalg.norm(ends[1] - ends[0]) >= apart - 1e-9:
+            found.append(("along", ends))
+            if inset >= m.tie_hole_from_end - 1e-9:
+                return found  # where asked: nothing better to try
+            break
     # a stub: along the longest extent of where holes may go
     box = np.array(safe.minimum_rotated_rectangle.exterior.coords)[:3]
     sides = np.diff(box, axis=0)
@@ -198,15 +242,13 @@ def _tie_holes(outline, mid_i, mid_j, m: Material):
         LineString([centre - reach * axis, centre + reach * axis])
     )
     if chord.is_empty or chord.geom_type != "LineString" or chord.length < apart:
-        return None
+        return found
     # as far apart as they may go, to leave the middle for the label
-    a, b = (np.array(pt) for pt in (chord.coords[0], chord.coords[-1]))
-    first, second = a, b
-
+    first, second = (np.array(pt) for pt in (chord.coords[0], chord.coords[-1]))
     # the hole nearer to end i serves joint i
     if np.linalg.norm(first - mid_i) > np.linalg.norm(second - mid_i):
         first, second = second, first
-    return first, second
+    return [*found, ("across", (first, second))]
 
 
 def _widest_circle(outline: np.ndarray) -> float:
@@ -232,7 +274,7 @@ def _long_axis(outline: np.ndarray) -> float:
     return float(np.degrees(np.arctan2(long[1], long[0])))
 
 
-def _label(text, name, outline, holes, m: Material):
+def _label(text, name, outline, holes, m: Material, *, alone=True, fail=True):
     """The label's strokes, tried along x and along the part's longest extent.
 
     The full text in one line, or on two lines (the beam id, and the joint ids left
@@ -258,15 +300,17 @@ def _label(text, name, outline, holes, m: Material):
                 (a, lambda o, k: _apart(words, o, k, place)) for a in (0.0, slant)
             )
 
-    def alone(place):
+    def name_only(place):
         yield from ((a, lambda o, k: place(name, o, k)) for a in (0.0, slant, 90.0))
 
-    for tries, label in ((full, text), (alone, name)):
+    for tries, label in ((full, text), (name_only, name))[: 2 if alone else 1]:
         for width in widths:
             for angle, make in tries(place_with(width)):
                 placed = _turned(angle, outline, keep, make)
                 if placed is not None:
                     return placed, label
+    if not fail:
+        return None
     size = np.ptp(outline, axis=0)
     raise InvalidInputError(
         f"{name} ({size[0]:.1f} x {size[1]:.1f} mm) has no room for its label "

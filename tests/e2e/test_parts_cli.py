@@ -128,6 +128,41 @@ def test_summary_and_sheet_files(job, capsys):
     assert (job / "sheets" / "sheet-01.png").read_bytes().startswith(b"\x89PNG")
 
 
+def _end_midpoints(outline):
+    """Mid-points of a beam outline's two trimmed ends (its two steepest edges)."""
+    o = np.asarray(outline, float)
+    edges = [(o[k], o[(k + 1) % len(o)]) for k in range(len(o))]
+    steep = sorted(
+        edges, key=lambda e: abs(e[1][0] - e[0][0]) / np.linalg.norm(e[1] - e[0])
+    )
+    return sorted(((a + b) / 2 for a, b in steep[:2]), key=lambda m: m[0])
+
+
+def test_tie_holes_where_the_profile_says_or_listed_as_moved(job, capsys):
+    from fabkit.fab.material import load_material
+
+    doc = json.loads((job / "parts.json").read_text())
+    asked = load_material("plywood-6mm").tie_hole_from_end
+    holes = doc["summary"]["tie_holes"]
+    assert holes["from_end_mm"] == asked
+    moved = {b for b, _, _ in holes["moved"]}
+    parts = {p["id"]: p for p in doc["parts"]}
+    for beam in doc["beams"]:
+        part = parts[beam["id"]]
+        ends = _end_midpoints(part["outline_mm"])
+        centres = [np.array(h[:2]) for h in part["holes_mm"]]
+        # measured from the outline, not taken from what parts.json says
+        inset = [min(np.linalg.norm(c - m) for c in centres) for m in ends]
+        as_asked = all(abs(d - asked) <= 1.0 for d in inset)
+        assert as_asked == (beam["id"] not in moved), (beam["id"], inset)
+    assert holes["as_asked"] == len(doc["beams"]) - len(moved)
+    assert holes["as_asked"] > 0.8 * len(doc["beams"])
+    assert main(["parts", str(job), "--material", "plywood-6mm"]) == 0
+    out = capsys.readouterr().out
+    if moved:
+        assert f"note: {len(moved)} beams of {len(doc['beams'])} are too short" in out
+
+
 def test_errors_are_one_line_and_leave_no_stale_results(job, tmp_path, capsys):
     assert main(["parts", str(job), "--material", "plywod-6mm"]) == 1
     err = capsys.readouterr().err.strip().splitlines()

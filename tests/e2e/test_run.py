@@ -148,6 +148,11 @@ def test_report_has_the_figures_of_the_files(job):
     assert f"{len(doc['beams'])} beams" in report
     assert "Planarity" in report
     assert "Approximation" in report
+    holes = doc["summary"]["tie_holes"]
+    assert (
+        f"Tie holes: {holes['as_asked']} of {len(doc['beams'])} beams have them "
+        f"{holes['from_end_mm']:g} mm from their trimmed ends"
+    ) in report
     rows = [line for line in report.splitlines() if re.match(r"\| \d+ \|", line)]
     assert len(rows) == n
     for row, sheet in zip(rows, programs["sheets"], strict=True):

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from fabkit.errors import DesignError
 from fabkit.fab.material import engrave_width, load_material
@@ -106,3 +109,112 @@ def test_a_label_that_only_fits_by_its_centre_line_is_still_made():
     part, _, _ = _beam_part(s, 0, JIDS, "B1", m)
     gap = _groove_gap(part)
     assert m.label_clearance - 1e-6 <= gap < m.label_clearance + engrave_width(m) / 2
+
+
+def _hole_checks(part, beam, m):
+    """Both holes inside the part with 0.75 mm of wood, a hole and 1.5 mm apart."""
+    from shapely.geometry import Point, Polygon
+
+    poly = Polygon(part.outline)
+    r = m.tie_hole_diameter / 2
+    for h in part.holes:
+        assert poly.exterior.distance(Point(h.x, h.y)) >= r + 0.75 - 1e-6
+        assert poly.contains(Point(h.x, h.y))
+    a, b = part.holes
+    assert np.hypot(a.x - b.x, a.y - b.y) >= 2 * r + 1.5 - 1e-6
+
+
+def _box_beam(length):
+    """A 40 mm high rectangular beam ``length`` long in plywood-6mm, holes checked."""
+    m = load_material("plywood-6mm")
+    s = _structure([(10, -20), (10, 20), (10 + length, 20), (10 + length, -20)])
+    part, beam, _ = _beam_part(s, 0, JIDS, "B1", m)
+    _hole_checks(part, beam, m)
+    return part, beam
+
+
+@pytest.mark.parametrize("length", [80.0, 31.0])
+def test_tie_holes_sit_the_profiles_distance_from_the_ends_where_there_is_room(length):
+    # plywood-6mm: 12 mm, 5.5 mm holes, so room from 2 * 12 + 7 mm
+    part, beam = _box_beam(length)
+    assert beam.hole_layout == "along"
+    assert beam.hole_from_end == pytest.approx((12.0, 12.0), abs=1e-6)
+    assert beam.length == pytest.approx(length)
+    assert [h.y for h in part.holes] == pytest.approx([0.0, 0.0], abs=1e-9)
+
+
+def test_a_beam_too_short_for_the_distance_keeps_its_holes_in_a_row_nearer_the_ends():
+    # 25 mm: 12 mm in from each end would put the holes 1 mm apart; they go 7 mm
+    # apart, 9 mm from each end, on the beam's axis (they used to stand one above
+    # the other at the middle, 12.5 mm from both ends)
+    part, beam = _box_beam(25.0)
+    assert beam.hole_layout == "along"
+    assert beam.hole_from_end == pytest.approx((9.0, 9.0), abs=1e-6)
+    assert part.label == "J1 B1 J2"
+
+
+def test_a_stub_gets_its_holes_one_above_the_other():
+    # 12 mm long: holes in a row would overlap the wood they need
+    part, beam = _box_beam(12.0)
+    assert beam.hole_layout == "across"
+    assert [h.x for h in part.holes] == pytest.approx([16.0, 16.0], abs=0.01)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    length=st.floats(14.0, 120.0),
+    lean=st.tuples(st.floats(-30.0, 30.0), st.floats(-30.0, 30.0)),
+    from_end=st.floats(4.0, 40.0),
+)
+def test_tie_holes_keep_their_wood_and_never_sit_farther_in_than_needed(
+    length, lean, from_end
+):
+    m = dataclasses.replace(load_material("plywood-6mm"), tie_hole_from_end=from_end)
+    dx = [20 * np.tan(np.radians(a)) for a in lean]
+    s = _structure(
+        [
+            (10 - dx[0], -20),
+            (10 + dx[0], 20),
+            (10 + length + dx[1], 20),
+            (10 + length - dx[1], -20),
+        ]
+    )
+    try:
+        part, beam, _ = _beam_part(s, 0, JIDS, "B1", m)
+    except DesignError:
+        return  # no room for two holes: the error names the part (tests above)
+    _hole_checks(part, beam, m)
+    if beam.hole_layout == "along" and length >= 2 * from_end + 7.0 + 20.0:
+        # room to spare: only a slanted end moves a hole, and inwards
+        assert min(beam.hole_from_end) >= from_end - 1e-6
+
+
+def _beam_doc(name, length, layout, insets):
+    return {
+        "id": name,
+        "length_mm": length,
+        "tie_holes": {"layout": layout, "from_end_mm": list(insets)},
+    }
+
+
+def test_the_tie_hole_summary_counts_the_moved_beams_and_warns_past_half():
+    from fabkit.pipeline import tie_hole_line, tie_hole_summary, tie_holes_warn
+
+    beams = [
+        _beam_doc("B1", 80.0, "along", (12.0, 12.6)),  # a slanted end: within 1 mm
+        _beam_doc("B2", 25.0, "along", (9.0, 9.0)),
+        _beam_doc("B3", 12.0, "across", (12.6, 12.6)),  # at the middle, one above
+        _beam_doc("B4", 90.0, "along", (12.0, 12.0)),
+    ]
+    holes = tie_hole_summary(beams, 12.0)
+    assert (holes["as_asked"], holes["across"]) == (2, 1)
+    assert [b for b, _, _ in holes["moved"]] == ["B3", "B2"]  # shortest first
+    line = tie_hole_line(holes)
+    assert line.startswith("2 beams of 4 are too short for tie holes 12 mm from")
+    assert "1 with the holes nearer the ends, 1 with them one above the other" in line
+    assert "B3 12 mm long, B2 25 mm long;" in line
+    assert not tie_holes_warn(holes)
+    assert tie_hole_line(tie_hole_summary(beams[:1] + beams[3:], 12.0)) is None
+    many = tie_hole_summary(beams[1:3], 12.0)
+    assert tie_holes_warn(many)
+    assert "a smaller tie_hole_from_end_mm" in tie_hole_line(many)
