@@ -222,7 +222,9 @@ def run_job(
     if job.exists() and not job.is_dir():
         raise InvalidInputError(f"-o {job}: exists and is not a folder")
     reused = STAGES[: STAGES.index(from_stage)]
-    design = parts = None  # each read once, where the stage that made it is reused
+    # each read once, where the stage that made it is reused (not ``parts``: the
+    # parts stage's options)
+    design, parts_doc = None, None
     if "tessellate" in reused:
         from fabkit.export.design import read_design
 
@@ -232,20 +234,20 @@ def run_job(
         from fabkit.export.design import read_parts
 
         _need(job / "parts.json", "the parts", "parts")
-        parts = read_parts(
+        parts_doc = read_parts(
             job / "parts.json", "run with --from parts or earlier to make it again"
         )
     if material:
         mat = load_material(material)
         pipeline.check_machine_material(m, mat)
-    elif parts is not None:  # the material is the one the parts were nested for
-        mat = pipeline.nested_material(parts, job / "parts.json")
+    elif parts_doc is not None:  # the material is the one the parts were nested for
+        mat = pipeline.nested_material(parts_doc, job / "parts.json")
         pipeline.check_machine_material(m, mat)
     else:
         mat = default_material(m)  # checked against the machine there
     if mesh is not None and "tessellate" in reused:
         _check_same_mesh(Path(mesh), design, job / "design.json", from_stage)
-    _check_reuse(job, from_stage, mat.name, design, parts)
+    _check_reuse(job, from_stage, mat.name, design, parts_doc)
     # every option is checked before anything of the last run goes (report.md first)
     todo = STAGES[STAGES.index(from_stage) :]
     if from_stage == "tessellate":

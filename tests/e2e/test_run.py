@@ -372,3 +372,34 @@ def test_no_bundled_material_that_fits_is_one_line(monkeypatch, tmp_path, capsys
     assert len(err) == 1
     assert "no bundled router material fits: tried plywood-6mm, plywood-4mm" in err[0]
     assert "--material" in err[0]
+
+
+def test_run_hands_the_parts_options_to_the_parts_stage(job, monkeypatch, tmp_path):
+    # they were dropped on the way (a local of run_job shadowed them), so a run with
+    # --no-disks cut every disk and --keep-grain turned parts across the grain
+    import shutil
+
+    from fabkit import pipeline
+
+    copy = tmp_path / "copy"
+    shutil.copytree(job, copy)
+    seen = {}
+
+    class StopHereError(Exception):
+        pass
+
+    def parts(out_dir, **kwargs):
+        seen.update(kwargs)
+        raise StopHereError
+
+    monkeypatch.setattr(pipeline, "parts", parts)
+    argv = ["run", "-o", str(copy), "--from", "parts", "--radius-policy", "stock"]
+    argv += ["--nesting", "paper", "--no-disks", "--keep-grain"]
+    argv += ["--nesting-effort", "3"]
+    with pytest.raises(StopHereError):
+        main(argv)
+    assert seen["radius_policy"] == "stock"
+    assert seen["nesting"] == "paper"
+    assert seen["disks"] is False
+    assert seen["keep_grain"] is True
+    assert seen["nesting_effort"] == 3.0
