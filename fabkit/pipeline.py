@@ -851,7 +851,10 @@ def parts(
             "with design.json"
         )
     part_list, info = make_parts(s, order, mat, disks=disks)
-    pc = part_checks(part_list, s, info, mat.label_clearance)
+    disk_joints = {f"D{n + 1}": int(v) for n, v in enumerate(order.joint_order)}
+    pc = part_checks(
+        part_list, s, info, mat.label_clearance, disk_joints if disks else None
+    )
     bad = [(k, ids) for k, ids in pc.items() if ids]
     if bad:
         k, ids = bad[0]

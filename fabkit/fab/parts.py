@@ -13,7 +13,9 @@ face, sized down from the profile's cap height until it fits clear of edges and 
 A support disk (Fig. 9, right) lies against the v^- ends of a joint's beams, in the
 plane normal to the joint's axis; for each beam it has two holes, one to either side of
 the beam, in line (seen along the axis) with the beam's tie hole, so one cable tie goes
-down through the disk, through the beam and back up. Its id is ``D<n>`` for joint J<n>.
+down through the disk, through the beam and back up; a hole that would lie under a
+beam (seen along the axis) slides outwards until it is clear of every slab. Its id is
+``D<n>`` for joint J<n>; its mid-plane lies half its thickness below the v^- ends.
 
 Where the surface folds by more than 90 degrees between two joints, a beam's two normal
 edges point to opposite sides of it (a "twisted" beam, see the beams report); its flat
@@ -359,7 +361,8 @@ def _apart(words, outline, keep, place):
 def _disk_part(s: Structure, v: int, number: int, beam_holes, m: Material) -> Part:
     """The support disk of joint v against the v^- ends of its beams."""
     n = s.axis[v]
-    origin = s.centre[v] - 0.5 * s.height[v] * n
+    # the disk's mid-plane, half its thickness below the v^- ends it lies against
+    origin = s.centre[v] - 0.5 * (s.height[v] + s.thickness) * n
     first_edge = beam_holes[0][0] if beam_holes else None
     if first_edge is not None:
         end = 0 if s.edges[first_edge, 0] == v else 1
@@ -372,24 +375,36 @@ def _disk_part(s: Structure, v: int, number: int, beam_holes, m: Material) -> Pa
     to_3d = np.eye(4)
     to_3d[:3, 0], to_3d[:3, 1], to_3d[:3, 2], to_3d[:3, 3] = x, y, n, origin
     r_hole = 0.5 * m.tie_hole_diameter
-    side = 0.5 * s.thickness + r_hole + 1.0  # clear of the beam's face by 1 mm
-    centres: list[np.ndarray] = []
-    for e, p in beam_holes:
-        end = 0 if s.edges[e, 0] == v else 1
-        q = np.array([(p - origin) @ x, (p - origin) @ y])
-        u = s.direction[e, end]
-        u2 = np.array([u @ x, u @ y])
-        w = np.array([-u2[1], u2[0]]) / max(np.linalg.norm(u2), 1e-300)
+    side = 0.5 * s.thickness + r_hole + DISK_HOLE_CLEAR  # clear of the beam's face
+    flat = [
+        (
+            np.array([(p - origin) @ x, (p - origin) @ y]),
+            _unit(s.direction[e, 0 if s.edges[e, 0] == v else 1] @ np.stack([x, y], 1)),
+        )
+        for e, p in beam_holes
+    ]
+    holes: list[list[np.ndarray]] = []  # [centre, direction it may slide outwards]
+    for q, u in flat:
+        w = np.array([-u[1], u[0]])
         for c in (q + side * w, q - side * w):
             near = [
                 k
-                for k, o in enumerate(centres)
-                if np.linalg.norm(o - c) < 2 * r_hole + 1.0
+                for k, (o, _) in enumerate(holes)
+                if np.linalg.norm(o - c) < 2 * r_hole + DISK_HOLE_CLEAR
             ]
             if near:  # two beams' ties share one hole where they would crowd
-                centres[near[0]] = 0.5 * (centres[near[0]] + c)
+                o, d = holes[near[0]]
+                holes[near[0]] = [0.5 * (o + c), _unit(d + u)]
             else:
-                centres.append(c)
+                holes.append([c, u])
+    # every hole clear of every beam's slab (seen along the axis, a beam's slab is a
+    # strip as wide as the material): a shared hole between two beams at a small angle,
+    # or one beside a third beam, slides outwards to where the beams part
+    footprints = [_footprint(s, e, v, origin, x, y) for e, _ in beam_holes]
+    centres = [c for c, _ in holes]
+    for k, (c, d) in enumerate(holes):
+        others = np.array([o for i, o in enumerate(centres) if i != k]).reshape(-1, 2)
+        centres[k] = _clear_of(c, d, footprints, others, r_hole)
     reach = max((np.linalg.norm(c) for c in centres), default=s.radius[v])
     radius = reach + r_hole + m.disk_margin
     a = 2 * np.pi * np.arange(DISK_SEGMENTS) / DISK_SEGMENTS
@@ -406,6 +421,55 @@ def _disk_part(s: Structure, v: int, number: int, beam_holes, m: Material) -> Pa
         to_3d=to_3d,
         label=label,
     )
+
+
+DISK_HOLE_CLEAR = 1.0
+"""A support disk's tie holes keep this much of the disk between them and any beam's
+slab (seen along the joint axis), and between one another, mm."""
+
+DISK_HOLE_SLIDE = 60.0
+"""How far a disk hole under a beam may slide outwards to come clear, mm."""
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / max(float(np.linalg.norm(v)), 1e-300)
+
+
+def _footprint(s: Structure, e: int, v: int, origin, x, y):
+    """Beam ``e``'s slab seen along joint ``v``'s axis, in the disk's frame."""
+    from shapely.geometry import MultiPoint
+
+    corners = (s.trimmed[e] - origin) @ np.stack([x, y], axis=1)
+    return MultiPoint(corners).convex_hull.buffer(0.5 * s.thickness)
+
+
+def _clear_of(c, direction, footprints, others, r_hole: float) -> np.ndarray:
+    """Where a disk hole of radius ``r_hole`` near ``c`` has room: the nearest point.
+
+    Room: :data:`DISK_HOLE_CLEAR` from every footprint and from the ``others`` holes.
+
+    First along ``direction`` (outwards, where the beams part: 0.25 mm steps up to
+    :data:`DISK_HOLE_SLIDE`), else on rings round ``c`` (where two beams stay close
+    all along); ``c`` itself when nothing within reach is clear.
+    """
+    import shapely
+
+    steps = np.arange(0.0, DISK_HOLE_SLIDE + 1e-9, 0.25)
+    tries = [c[None, :] + steps[:, None] * direction[None, :]]
+    turn = np.linspace(0.0, 2.0 * np.pi, 72, endpoint=False)
+    ring = np.stack([np.cos(turn), np.sin(turn)], axis=1)
+    tries += [c[None, :] + r * ring for r in steps[1:]]
+    for points in tries:
+        pts = shapely.points(points)
+        gap = np.min([shapely.distance(f, pts) for f in footprints], axis=0)
+        apart = np.linalg.norm(points[:, None, :] - others[None, :, :], axis=2)
+        ok = np.flatnonzero(
+            (gap >= r_hole + DISK_HOLE_CLEAR - 1e-6)
+            & (apart >= 2 * r_hole + DISK_HOLE_CLEAR - 1e-6).all(axis=1)
+        )
+        if ok.size:
+            return points[ok[0]]
+    return c
 
 
 def _is_simple(p: np.ndarray) -> bool:
@@ -439,7 +503,11 @@ def beam_clashes_of(
 
 
 def part_checks(
-    parts: list[Part], s: Structure, info: dict[str, BeamInfo], clearance: float
+    parts: list[Part],
+    s: Structure,
+    info: dict[str, BeamInfo],
+    clearance: float,
+    disk_joints: dict[str, int] | None = None,
 ) -> dict[str, list[str]]:
     """The part promises of issue #4, checked with shapely; every list empty if all hold.
 
@@ -449,7 +517,11 @@ def part_checks(
       to its edge or a hole;
     - ``off_design``: beam parts whose corners, put back in 3D, are more than 1e-6 mm
       from the trimmed beam (the 2D-to-3D transform or the outline is wrong);
-    - ``unlabelled``: parts without engraving.
+    - ``unlabelled``: parts without engraving;
+    - ``disk_holes_blocked`` (with ``disk_joints``, disk id -> joint vertex): support
+      disks with a tie hole less than :data:`DISK_HOLE_CLEAR` from a slab of one of
+      the joint's beams (each put back in 3D and seen along the disk's axis) or from
+      another hole, so that a tie could not pass.
     """
     import shapely
     from shapely.geometry import LineString, Point, Polygon
@@ -460,8 +532,14 @@ def part_checks(
         "labels_outside": [],
         "off_design": [],
         "unlabelled": [],
+        "disk_holes_blocked": [],
     }
     slack = 1e-6
+    beams_at: dict[int, list[Part]] = {}
+    for p in parts:
+        if p.kind == "beam":
+            for v in (info[p.id].left, info[p.id].right):
+                beams_at.setdefault(v, []).append(p)
     for p in parts:
         poly = Polygon(p.outline)
         if not (poly.is_valid and poly.exterior.is_simple and poly.area > 0):
@@ -494,4 +572,33 @@ def part_checks(
             gap = max(np.linalg.norm(corners - q, axis=1).min() for q in flat)
             if gap > 1e-6:
                 out["off_design"].append(p.id)
+        if (
+            p.kind == "disk"
+            and disk_joints is not None
+            and p.holes
+            and _disk_holes_blocked(p, beams_at.get(disk_joints[p.id], []), s.thickness)
+        ):
+            out["disk_holes_blocked"].append(p.id)
     return out
+
+
+def _disk_holes_blocked(disk: Part, beams: list[Part], thickness: float) -> bool:
+    """A tie hole of ``disk`` crowds one of ``beams``' slabs or another hole."""
+    import shapely
+    from shapely.geometry import MultiPoint
+
+    frame = disk.to_3d[:3, :2]
+    origin = disk.to_3d[:3, 3]
+    centres = np.array([[h.x, h.y] for h in disk.holes])
+    r = 0.5 * max(h.diameter for h in disk.holes)
+    pts = shapely.points(centres)
+    for b in beams:
+        mid = b.in_model(b.outline)
+        z = b.to_3d[:3, 2] * 0.5 * thickness
+        slab = np.vstack([mid + z, mid - z])
+        hull = MultiPoint((slab - origin) @ frame).convex_hull
+        if (shapely.distance(hull, pts) < r + DISK_HOLE_CLEAR - 1e-3).any():
+            return True
+    apart = np.linalg.norm(centres[:, None] - centres[None, :], axis=2)
+    np.fill_diagonal(apart, np.inf)
+    return bool((apart < 2 * r + DISK_HOLE_CLEAR - 1e-3).any())

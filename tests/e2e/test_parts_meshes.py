@@ -48,13 +48,16 @@ def test_joint_and_part_checks_hold(meshes_dir, name, up):
     assert [p.id for p in parts[: len(beams.edges)]] == [
         f"B{n + 1}" for n in range(len(beams.edges))
     ]
-    assert part_checks(parts, s, info, material.label_clearance) == {
+    disk_joints = {f"D{n + 1}": int(v) for n, v in enumerate(order.joint_order)}
+    assert part_checks(parts, s, info, material.label_clearance, disk_joints) == {
         "not_simple": [],
         "holes_outside": [],
         "labels_outside": [],
         "off_design": [],
         "unlabelled": [],
+        "disk_holes_blocked": [],
     }
+    _disk_holes_clear_of_the_beams(parts, info, disk_joints, s, material)
     # and independently of part_checks: simple outlines, labels inside and clear
     clear = material.label_clearance - 1e-6
     for p in parts:
@@ -78,3 +81,27 @@ def test_joint_and_part_checks_hold(meshes_dir, name, up):
     # stubs, carry their own id only)
     full = sum(p.label.count(" ") == 2 for p in parts[: len(beams.edges)])
     assert full >= 0.95 * len(beams.edges)
+
+
+def _disk_holes_clear_of_the_beams(parts, info, disk_joints, s, material):
+    """Seen along its joint's axis, every disk hole misses every beam slab there
+    (a tie through it must pass the beams), and the disk lies against the v^- ends
+    of its beams, its mid-plane half its thickness below them."""
+    beams = [p for p in parts if p.kind == "beam"]
+    t, r = material.thickness, material.tie_hole_diameter / 2
+    for disk in (p for p in parts if p.kind == "disk"):
+        v = disk_joints[disk.id]
+        n = disk.to_3d[:3, 2]
+        ends = s.centre[v] - 0.5 * s.height[v] * n
+        assert (disk.to_3d[:3, 3] - ends) @ n == pytest.approx(-t / 2, abs=1e-6)
+        for beam in (b for b in beams if v in (info[b.id].left, info[b.id].right)):
+            corners = beam.in_model(beam.outline)
+            half = 0.5 * t * beam.to_3d[:3, 2]
+            seen = [
+                (q - disk.to_3d[:3, 3]) @ disk.to_3d[:3, :2]
+                for q in np.vstack([corners + half, corners - half])
+            ]
+            slab = Polygon(np.array(seen)).convex_hull
+            for h in disk.holes:
+                gap = slab.distance(Point(h.x, h.y))
+                assert gap >= r + 0.99, (disk.id, beam.id, round(gap - r, 2))
