@@ -856,10 +856,19 @@ class _Writer:
                 frame = self.structure.draw(c, box, step.number)
                 self.structure.joint_tags(c, frame, step)
                 c.setFillColor(_INK)
-                c.setFont("Helvetica-Bold", 7.6)
-                c.drawString(bx + 8, by + 20, step_caption(job, step))
-                c.setFont("Helvetica", 6.8)
-                c.drawString(bx + 8, by + 10, _step_note(job, step))
+                room = cw - 16
+                caption = step_caption(job, step)
+                size, _ = _fitted(c, caption, "Helvetica-Bold", 7.6, room, 1)
+                c.setFont("Helvetica-Bold", size)
+                c.drawString(bx + 8, by + 20, caption)
+                # a twisted beam's note with a new disk or two takes two lines
+                size, lines = _fitted(
+                    c, _step_note(job, step), "Helvetica", 6.8, room, 2
+                )
+                c.setFont("Helvetica", size)
+                top = by + (10 if len(lines) == 1 else 12)
+                for n, line in enumerate(lines):
+                    c.drawString(bx + 8, top - n * 1.05 * size, line)
             self._end()
 
     def assembly_list(self) -> None:
@@ -913,6 +922,21 @@ def _wrap(c: Canvas, text: str, font: str, size: float, width: float) -> list[st
         else:
             line = trial
     return [*lines, line] if line else lines
+
+
+def _fitted(
+    c: Canvas, text: str, font: str, size: float, width: float, max_lines: int
+) -> tuple[float, list[str]]:
+    """A font size for ``text`` in ``max_lines`` lines ``width`` points wide; the lines.
+
+    The largest size up to ``size`` at which it fits, down to 4.5 pt.
+    """
+    while True:
+        lines = _wrap(c, text, font, size, width)
+        widest = max((c.stringWidth(line, font, size) for line in lines), default=0.0)
+        if (len(lines) <= max_lines and widest <= width) or size <= 4.5:
+            return size, lines
+        size -= 0.1
 
 
 def _id_font(c: Canvas, text: str, outline: np.ndarray) -> float:

@@ -292,3 +292,43 @@ def test_earlier_stages_drop_what_was_made_from_their_old_output(job, tmp_path):
         assert not (copy / name).exists(), name
     assert (copy / "beams.obj").exists()
     assert main(["booklet", str(copy)]) == 1  # nothing stale to make a booklet from
+
+
+def test_step_texts_fit_their_cells(job, tmp_path, monkeypatch):
+    # a twisted beam's note with new disks ran 15-46 pt past its cell into the next
+    import fabkit.export.booklet as booklet
+
+    long_note = (
+        'Engraved "J123 B190 J124"; twisted: the thick edge faces out at J123. '
+        "New disk D186 at J186, D187 at J187."
+    )
+    monkeypatch.setattr(booklet, "_step_note", lambda job, step: long_note)
+    drawn = []
+    real = booklet.Canvas.drawString
+
+    def record(self, x, y, text, *args, **kwargs):
+        drawn.append((x, y, text, self._fontname, self._fontsize, self.getPageNumber()))
+        return real(self, x, y, text, *args, **kwargs)
+
+    monkeypatch.setattr(booklet.Canvas, "drawString", record)
+    copy = tmp_path / "notes"
+    shutil.copytree(job, copy)
+    assert main(["booklet", str(copy)]) == 0
+    notes = [d for d in drawn if d[2] and d[2].split()[0] in long_note.split()]
+    caps = [d for d in drawn if STEP_LINE.fullmatch(d[2] or "")]
+    assert caps
+    assert notes
+    # the cells' left edges are where the captions start; a cell is as wide as the
+    # step between them, and its text keeps 8 pt from each side
+    lefts = sorted({round(x, 3) for x, *_ in caps})
+    assert len(lefts) == booklet.GRID[0]
+    cell = lefts[1] - lefts[0]
+    measure = booklet.Canvas(str(tmp_path / "measure.pdf"))
+    for x, _, text, font, size, _ in notes + caps:
+        width = measure.stringWidth(text, font, size)
+        assert x + width <= x + cell - 16 + 0.01, (text, width - (cell - 16))
+    # under each caption, the note's lines hold every word of it, in order
+    for x, y, *_, page in caps:
+        under = [d[2] for d in notes if (d[0], d[5]) == (x, page) and y - 20 < d[1] < y]
+        assert len(under) == 2
+        assert " ".join(under).split() == long_note.split()
