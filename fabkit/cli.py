@@ -930,6 +930,20 @@ def _ask_hold(display: _StreamDisplay):
     return ask
 
 
+WARNINGS_SHOWN = 12
+"""Dry-run warnings send prints before it asks; the rest are counted."""
+
+
+def _warning_lines(simulation) -> list[str]:
+    """The dry run's warnings, one line each, the first :data:`WARNINGS_SHOWN`."""
+    found = [str(w) for w in simulation.warnings]
+    shown = found[:WARNINGS_SHOWN]
+    if len(found) > WARNINGS_SHOWN:
+        more = len(found) - WARNINGS_SHOWN
+        shown.append(f"and {counted(more, 'more warning')} (fabkit simulate lists all)")
+    return shown
+
+
 def _cmd_send(args: argparse.Namespace) -> int:
     import json
     import signal
@@ -1010,10 +1024,18 @@ def _cmd_send(args: argparse.Namespace) -> int:
                 f"resuming {args.program} at line {resume.line} after: "
                 + "; ".join(resume.preamble)
             )
+        # what the dry run warns of (a rapid below the stock, the spindle off while
+        # cutting, a laser power above $30) is the operator's to weigh before it goes
+        for line in _warning_lines(simulation):
+            print(f"fabkit: warning: {args.program}: {line}", file=sys.stderr)
         if not args.yes:
-            answer = input(
-                f"Send {args.program} to {args.port} ({machine.name})? [y/N] "
-            )
+            try:
+                answer = input(
+                    f"Send {args.program} to {args.port} ({machine.name})? [y/N] "
+                )
+            except EOFError:  # no one at the terminal (stdin closed or /dev/null)
+                answer = ""
+                print()
             if answer.strip().lower() not in ("y", "yes"):
                 print("not sent")
                 return EXIT_REFUSED

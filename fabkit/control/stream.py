@@ -120,8 +120,19 @@ class GrblClient:
         else:
             self._serial_errors += (termios.error,)
         try:
-            self._serial = serial.serial_for_url(port, baud, timeout=READ_SLICE_S)
+            # exclusive: a second sender on the port would take the replies meant
+            # for this one (POSIX: an advisory lock, which other fabkit processes
+            # and most senders honour)
+            self._serial = serial.serial_for_url(
+                port, baud, timeout=READ_SLICE_S, exclusive=True
+            )
         except (ValueError, *self._serial_errors) as err:
+            if "exclusively lock" in str(err):
+                raise MachineError(
+                    f"{port}: the port is busy: another program has it open (a "
+                    "second fabkit send, another sender or a serial monitor); close "
+                    "it first"
+                ) from err
             raise MachineError(f"{port}: cannot open the port: {err}") from err
         try:
             self.banner = self.wait_for(
@@ -414,8 +425,10 @@ def preflight_job(
 
     Checks the program with :func:`~fabkit.gcode.simulate.simulate` for
     ``machine``, the controller's settings against ``machine.grbl_settings()``
-    (``$32`` laser mode, ``$110``-``$112`` max rates, ``$130``-``$132`` travel
-    smaller than the profile's), and that the controller is Idle. Where the
+    (``$32`` laser mode, ``$30``/``$31`` S range, ``$110``-``$112`` max rates,
+    ``$120``-``$122`` accelerations, ``$11`` junction deviation, ``$12`` arc tolerance
+    coarser than the profile's, ``$130``-``$132`` travel smaller than the profile's),
+    and that the controller is Idle. Where the
     controller's work offsets (``$#``), tool position or modes (``$G``) differ from
     what the dry run assumed, the dry run from the controller's state is what counts;
     leftover modes that the program does not set itself are a problem (it would run
@@ -444,7 +457,8 @@ def preflight_job(
     """
     if simulation is None:
         simulation = simulate(text, machine)
-    problems = _dry_run_problems(simulation)
+    dry_run = _dry_run_problems(simulation)
+    problems: list[str] = []  # the dry run's come first, whichever dry run counts
     made = made_for(text)
     if made is not None and made[1] != machine.name:
         problems.append(
@@ -462,7 +476,7 @@ def preflight_job(
             "reset it first (Ctrl-X); then home it with $H (or unlock it with $X once "
             "you know where the tool is), and check the position"
         )
-        return Preflight(problems, simulation)
+        return Preflight(dry_run + problems, simulation)
     if (
         state is MachineState.IDLE
         and status.buffer_bytes is not None
@@ -508,6 +522,7 @@ def preflight_job(
                 f"${number} {name} max rate = {rate:g} mm/min on the controller; "
                 f"the profile (and the simulated time) uses {want:g} mm/min"
             )
+    problems += _scale_problems(setting, expected, machine)
     if state is not MachineState.IDLE:
         problems.append(
             f"controller is in state {state.value}; expected Idle before a job"
@@ -521,10 +536,8 @@ def preflight_job(
     )
     if setup is not None:  # the dry run from the controller's state counts instead
         simulation = simulate(text, machine, **setup)
-        problems = [
-            p for p in problems if not p.startswith("program line")
-        ] + _dry_run_problems(simulation, f"from the controller's {where}: ")
-    problems += offset_problems
+        dry_run = _dry_run_problems(simulation, f"from the controller's {where}: ")
+    problems = dry_run + problems + offset_problems
     problems += _mode_check(text, machine, setup or {}, simulation, modal)
     if check and not problems:
         result = check_program(client, text, rx_buffer=machine.rx_buffer_bytes)
@@ -541,6 +554,48 @@ def preflight_job(
         if after != modal:
             problems += _mode_check(text, machine, setup or {}, simulation, after)
     return Preflight(problems, simulation)
+
+
+def _scale_problems(setting, expected: dict[int, float], machine: Machine) -> list[str]:
+    """The controller's settings that scale the job, where they differ from the profile.
+
+    $30/$31 (the S range), $120-$122 (accelerations), $11 and $12;
+    ``setting(n)`` is the controller's value (None: not reported).
+    """
+    out = []
+    what = "laser power" if machine.is_laser else "spindle speed"
+    for number, name in ((30, "S max"), (31, "S min")):
+        value = setting(number)
+        if value is not None and abs(value - expected[number]) > 1e-6:
+            # GRBL maps S linearly between $31 and $30: another range scales every
+            # S word of the program
+            out.append(
+                f"${number} {name} = {value:g} on the controller; {machine.name} "
+                f"expects {expected[number]:g}: every S word would give another "
+                f"{what}; set ${number}={expected[number]:g} or fix the profile"
+            )
+    for axis, name in enumerate("XYZ"):
+        number = 120 + axis
+        value, want = setting(number), expected[number]
+        if value is not None and abs(value - want) > RATE_TOLERANCE * want:
+            out.append(
+                f"${number} {name} acceleration = {value:g} mm/s^2 on the controller; "
+                f"the profile (and the simulated time) uses {want:g} mm/s^2"
+            )
+    value = setting(12)
+    if value is not None and value > expected[12] * (1 + RATE_TOLERANCE):
+        out.append(
+            f"$12 arc tolerance = {value:g} mm on the controller, coarser than the "
+            f"profile's {expected[12]:g} mm that the cut check assumed: arcs would be "
+            f"cut up to {value:g} mm off their circle; set $12={expected[12]:g}"
+        )
+    value = setting(11)
+    if value is not None and abs(value - expected[11]) > RATE_TOLERANCE * expected[11]:
+        out.append(
+            f"$11 junction deviation = {value:g} mm on the controller; the profile "
+            f"(and the simulated time) uses {expected[11]:g} mm"
+        )
+    return out
 
 
 def _dry_run_problems(simulation: Simulation, prefix: str = "") -> list[str]:

@@ -102,7 +102,17 @@ def test_a_program_with_utf8_comments_and_a_bom_is_sent(grbl, tmp_path, capsys):
     assert "blocks acknowledged" in capsys.readouterr().out
 
 
-def test_a_program_made_for_another_machine_is_refused(grbl, tmp_path, capsys):
+@pytest.mark.parametrize("work_zero", [None, "G10 L2 P1 X-400 Y-400 Z-60"])
+def test_a_program_made_for_another_machine_is_refused(
+    grbl, tmp_path, capsys, work_zero
+):
+    # with G54 zeroed on the stock (not where the profile puts it) the dry run is
+    # redone from the controller's offsets: the refusal went with the old dry run
+    if work_zero is not None:
+        from fabkit.control.stream import GrblClient
+
+        with GrblClient(grbl.port) as client:
+            client.command(work_zero)
     header = "(router desktop-router-300, tool 3.175 mm)\n"
     err = _refused(grbl, tmp_path, capsys, header + program(10))
     assert "made for desktop-router-300, not generic-router-800" in err
@@ -342,3 +352,38 @@ def test_the_port_defaults_to_the_machine_profiles(grbl, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1, err
     assert "names no [connection] port; give --port" in err[0]
+
+
+def test_no_answer_at_the_prompt_sends_nothing(grbl, tmp_path, capsys, monkeypatch):
+    import io
+
+    nc = tmp_path / "job.nc"
+    nc.write_text(program(10))
+    monkeypatch.setattr("sys.stdin", io.StringIO(""))  # stdin at its end: EOF
+    assert main(["send", str(nc), "--port", grbl.port]) == 3
+    assert grbl.executed == []
+    captured = capsys.readouterr()
+    assert "not sent" in captured.out
+    assert "Traceback" not in captured.err
+
+
+def test_the_dry_runs_warnings_are_shown_before_the_job_goes(grbl, tmp_path, capsys):
+    nc = tmp_path / "job.nc"
+    # a block-delete line: GRBL runs it, a sender with block delete on would not
+    nc.write_text(program(10).replace("G0 Z5\nM5", "G0 Z5\n/G0 X20\nM5"))
+    assert main(["send", str(nc), "--port", grbl.port, "--yes"]) == 0
+    err = capsys.readouterr().err
+    assert f"fabkit: warning: {nc}: line " in err
+    assert "/" in err
+
+
+def test_a_port_another_sender_holds_is_busy(grbl, tmp_path, capsys):
+    from fabkit.control.stream import GrblClient
+
+    nc = tmp_path / "job.nc"
+    nc.write_text(program(10))
+    with GrblClient(grbl.port):
+        assert main(["send", str(nc), "--port", grbl.port, "--yes"]) != 0
+    err = capsys.readouterr().err
+    assert "the port is busy: another program has it open" in err
+    assert grbl.executed == []

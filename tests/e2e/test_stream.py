@@ -274,6 +274,28 @@ def test_preflight_reports_settings_that_differ(connect, machine):
     assert not any(p.startswith("$131") for p in problems), problems
 
 
+@pytest.mark.parametrize(
+    ("line", "start"),
+    [
+        ("$30=255", "$30 S max = 255 on the controller"),
+        ("$31=100", "$31 S min = 100"),
+        ("$121=2000", "$121 Y acceleration = 2000"),
+        ("$12=0.05", "$12 arc tolerance = 0.05 mm"),
+        ("$11=0.1", "$11 junction deviation = 0.1 mm"),
+    ],
+)
+def test_preflight_reports_scale_settings_that_differ(connect, machine, line, start):
+    # $30 = 255 on a controller whose profile says 1000: S650 would run at full
+    # power, the engraving's S150 at 59 %
+    _grbl, client = connect()
+    assert isinstance(client.command(line)[-1], Ok)
+    problems = preflight(client, machine, program(segments(5)))
+    assert [p for p in problems if p.startswith("$")] == [
+        p for p in problems if p.startswith(start)
+    ], problems
+    assert any(p.startswith(start) for p in problems), problems
+
+
 def test_preflight_dry_runs_from_the_controllers_own_work_offsets(connect, machine):
     _grbl, client = connect()
     text = program(segments(50))  # X 10..34.5, Y 10..10.5 in work coordinates
