@@ -12,7 +12,8 @@ preamble restores all of it, in the order a machinist would:
 3. across to above the point line N starts from;
 4. spindle (with the longer of the profile's spin-up and the program's own dwell
    after its M3) or laser and its S, and coolant;
-5. down into the material at the feed the program last plunged with;
+5. down into the material as fast as the program last went down (a ramp at the
+   cutting feed: its Z rate, a fraction of the feed);
 6. back to the program's own units, distance mode, feed mode and feed rate.
 
 The first block from line N that moves by a modal motion mode (an ``X.. Y..`` block
@@ -41,6 +42,7 @@ F1200
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -184,7 +186,11 @@ def resume_plan(
                 and m.kind == "linear"
                 and m.end[2] < m.start[2] - _TOL_MM
             ):
-                plunge_mm_min = m.feed_mm_min
+                # how fast Z went down: a ramp at the cutting feed descends at a
+                # fraction of it, and the preamble's plunge is straight down
+                drop = m.start[2] - m.end[2]
+                length = math.dist(m.start, m.end)
+                plunge_mm_min = m.feed_mm_min * drop / length
     if any(abs(v) > _TOL_MM for v in state.g92_offset) or (
         abs(state.tool_length_offset) > _TOL_MM
     ):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
@@ -174,3 +176,22 @@ def test_the_spindle_waits_the_longer_of_the_machines_and_the_programs_dwell(
     text = f"G21 G90\nG0 Z5\nM3 S12000\n{wait}G0 X10 Y10\nG1 Z-2 F300\nG1 X50 F1200\n"
     r = resume_plan(text, len(text.splitlines()), MACHINE)
     assert [b for b in r.preamble if b.startswith("G4")] == [f"G4 P{waited}"]
+
+
+@pytest.mark.parametrize(
+    ("entry", "feed"),
+    [
+        ("G1 Z-2 F300", 300.0),  # a straight plunge: its feed
+        # a 10 mm ramp down 2 mm at F1500: Z went down at 1500 * 2 / hypot(10, 2)
+        ("G1 X10 Z-2 F1500", 1500 * 2 / math.hypot(10, 2)),
+    ],
+)
+def test_the_tool_goes_down_no_faster_than_the_program_went_down(entry, feed):
+    # a ramp's cutting feed was taken for a plunge feed: G1 Z-3.15 F1500 straight
+    # into the wood, where the profile plunges at 400
+    m = load_machine("generic-router-800")
+    text = f"G21 G90\nG0 Z5\nM3 S12000\nG0 X0 Y0 Z0\n{entry}\nG1 X50 F1500\nX90\n"
+    r = resume_plan(text, 7, m)
+    down = [b for b in r.preamble if b.startswith("G1 Z")]
+    assert len(down) == 1
+    assert float(down[0].split("F")[1]) == pytest.approx(feed, rel=1e-3)
