@@ -20,7 +20,7 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 from fabkit import __version__
-from fabkit.errors import FabkitError, InvalidInputError, counted
+from fabkit.errors import ConnectionLostError, FabkitError, InvalidInputError, counted
 from fabkit.job import duration as _duration
 
 __all__ = ["main"]
@@ -944,6 +944,50 @@ def _warning_lines(simulation) -> list[str]:
     return shown
 
 
+def _stop_hint(machine, simulation, last_line, status, work_position) -> str:
+    """Where the tool stopped, from the last status report: the line to resume from.
+
+    GRBL answers a block when it takes it into its planner, so up to a planner's
+    worth of answered lines may not have run; the tool's position names the move it
+    was on (:func:`~fabkit.gcode.resume.line_at`), or, on none of them, the position.
+    """
+    from fabkit.gcode.resume import line_at
+
+    if last_line is None or status is None:
+        return ""
+    position = work_position
+    if position is None and status.mpos is not None:  # no WCO reported
+        origin = machine.work_origin_mm
+        position = tuple(m - o for m, o in zip(status.mpos, origin, strict=False))
+    if position is None:
+        return ""
+    stopped_at = line_at(
+        simulation.motion_list,
+        position,
+        work_offset_mm=simulation.work_offset,
+        last_line=last_line,
+        # what the planner holds, and the move it runs
+        window=machine.planner_blocks + 1,
+    )
+    if stopped_at is not None:
+        unrun = (
+            f" (lines {stopped_at} to {last_line} were answered but had "
+            "not run to their end)"
+            if stopped_at < last_line
+            else ""
+        )
+        return (
+            f"; the tool stopped on line {stopped_at}{unrun}: continue with "
+            f"--resume-from {stopped_at}"
+        )
+    where = " ".join(f"{a}{v:.3f}" for a, v in zip("XYZ", position, strict=False))
+    return (
+        f"; the tool stopped at work {where}, on none of the last "
+        f"{machine.planner_blocks + 1} moves up to line {last_line}: "
+        "find the line to resume from in the program"
+    )
+
+
 def _cmd_send(args: argparse.Namespace) -> int:
     import json
     import signal
@@ -951,7 +995,7 @@ def _cmd_send(args: argparse.Namespace) -> int:
 
     from fabkit.control.stream import GrblClient, Streamer, preflight_job
     from fabkit.gcode.machine import load_machine
-    from fabkit.gcode.resume import line_at, resume_plan
+    from fabkit.gcode.resume import resume_plan
     from fabkit.gcode.simulate import simulate
     from fabkit.gcode.source import read_program
 
@@ -1053,45 +1097,20 @@ def _cmd_send(args: argparse.Namespace) -> int:
         previous = signal.signal(signal.SIGINT, lambda *_: streamer.request_hold())
         try:
             result = streamer.run()
+        except ConnectionLostError as err:
+            # the last answered line may be up to a planner ahead of the tool (a
+            # board that lost power never ran those): where the last status put it
+            display.close()
+            stop = getattr(err, "stop", None) or (None, None, None)
+            hint = _stop_hint(machine, simulation, *stop)
+            print(f"fabkit: error: {err}{hint}", file=sys.stderr)
+            return EXIT_ERROR
         finally:
             signal.signal(signal.SIGINT, previous)
             display.close()
-    stopped_at = position = None
-    if result.last_acked_line is not None and result.status is not None:
-        position = result.work_position
-        if position is None and result.status.mpos is not None:  # no WCO reported
-            origin = machine.work_origin_mm
-            position = tuple(
-                m - o for m, o in zip(result.status.mpos, origin, strict=False)
-            )
-        if position is not None:
-            stopped_at = line_at(
-                simulation.motion_list,
-                position,
-                work_offset_mm=simulation.work_offset,
-                last_line=result.last_acked_line,
-                # what the planner holds, and the move it runs
-                window=machine.planner_blocks + 1,
-            )
-    hint = ""
-    if stopped_at is not None:
-        unrun = (
-            f" (lines {stopped_at} to {result.last_acked_line} were answered but had "
-            "not run to their end)"
-            if stopped_at < result.last_acked_line
-            else ""
-        )
-        hint = (
-            f"; the tool stopped on line {stopped_at}{unrun}: continue with "
-            f"--resume-from {stopped_at}"
-        )
-    elif position is not None:
-        where = " ".join(f"{a}{v:.3f}" for a, v in zip("XYZ", position, strict=False))
-        hint = (
-            f"; the tool stopped at work {where}, on none of the last "
-            f"{machine.planner_blocks + 1} moves up to line {result.last_acked_line}: "
-            "find the line to resume from in the program"
-        )
+    hint = _stop_hint(
+        machine, simulation, result.last_acked_line, result.status, result.work_position
+    )
     if result.error is not None:
         print(
             f"fabkit: error: {args.program}: {result.error}; the machine was held "

@@ -73,6 +73,9 @@ log = logging.getLogger(__name__)
 
 READ_SLICE_S = 0.05
 """How long one read of the port blocks; waits are made of such slices."""
+FRESH_STATUS_S = 1.0
+"""How long the streamer waits for the status report it asks for after an alarm."""
+
 RATE_TOLERANCE = 0.005
 """Relative difference of a max rate ($110-$112) that preflight reports."""
 
@@ -1309,7 +1312,10 @@ class Streamer:
                 "stop_sent": stopped,
             }
         )
-        return ConnectionLostError(message)
+        lost = ConnectionLostError(message)
+        # for the stop hint: the last answered line and where the tool last was
+        lost.stop = (self._last_line, self._status, self._work_position())
+        return lost
 
     def _write(self, data: bytes) -> None:
         try:
@@ -1517,6 +1523,7 @@ class Streamer:
                 self._program_pause(*self._in_flight[0])
         elif isinstance(response, Alarm):
             self._alarm = response
+            self._fresh_status()  # where the alarm stopped the tool, for the hint
             self._emit(
                 {
                     "event": "alarm",
@@ -1534,6 +1541,24 @@ class Streamer:
             self._emit({"event": "reset", "t": time.time()})
         else:  # [MSG:...] and the like acknowledge nothing
             self._emit({"event": "message", "t": time.time(), "text": str(response)})
+
+    def _fresh_status(self) -> None:
+        """Ask for a status report now and keep it (GRBL answers one in Alarm too).
+
+        The last one may be up to a poll interval old, the tool elsewhere by then.
+        """
+        try:
+            self.client.write(STATUS)
+            deadline = time.monotonic() + FRESH_STATUS_S
+            while time.monotonic() < deadline:
+                reply = self.client.read_response(deadline)
+                if isinstance(reply, Status):
+                    self._status = reply
+                    if reply.wco is not None:
+                        self._wco = reply.wco
+                    return
+        except ConnectionLostError:
+            pass  # the hint then comes from the last report there was
 
     def _check_count(self, report: Status) -> None:
         """Whether the controller holds more bytes than fabkit counts unanswered.

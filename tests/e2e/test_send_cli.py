@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import re
 
+import numpy as np
 import pytest
 
 from fabkit.cli import main
@@ -387,3 +389,35 @@ def test_a_port_another_sender_holds_is_busy(grbl, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "the port is busy: another program has it open" in err
     assert grbl.executed == []
+
+
+@pytest.mark.parametrize(
+    "fault",
+    [
+        Faults(alarm_at_line=60),  # the hint came from a status up to 0.2 s old
+        Faults(disconnect_after=60),  # the hint was missing: only the last answer
+    ],
+    ids=["alarm", "lost"],
+)
+def test_a_stop_mid_job_names_the_line_the_tool_was_on(tmp_path, capsys, fault):
+    from fabkit.gcode.simulate import simulate
+
+    text = program(200)
+    nc = tmp_path / "job.nc"
+    nc.write_text(text)
+    with VirtualGrbl(MACHINE, speed=10.0, faults=fault) as vg:
+        assert main(["send", str(nc), "--port", vg.port, "--yes"]) == 1
+        where = np.array(vg.position_mm)  # machine mm, where the alarm stopped it
+    err = capsys.readouterr().err
+    found = re.search(r"the tool stopped on line (\d+)", err)
+    assert found, err
+    stopped = int(found[1])
+    last = int(re.search(r"last acknowledged line (\d+)", err)[1])
+    assert stopped <= last
+    # the line named is a move of the program that had started when it stopped
+    moves = [m for m in simulate(text, MACHINE).motion_list if m.line == stopped]
+    assert moves
+    if fault.alarm_at_line is not None:  # stopped at once: on the move named
+        a, b = np.array(moves[0].start), np.array(moves[0].end)
+        t = np.clip((where - a) @ (b - a) / max((b - a) @ (b - a), 1e-12), 0, 1)
+        assert np.linalg.norm(a + t * (b - a) - where) < 0.05, (stopped, where)
