@@ -907,7 +907,9 @@ def _ask_hold(display: _StreamDisplay):
     def ask(p) -> str:
         previous = signal.signal(signal.SIGINT, signal.default_int_handler)
         try:
-            if p.paused_at is not None:  # the program's own M0 (a tool change, ...)
+            if p.note is not None:  # asked again: the cycle start did not take
+                what = p.note
+            elif p.paused_at is not None:  # the program's own M0 (a tool change)
                 what = f"program paused by M0 on line {p.paused_at}"
             else:
                 what = f"machine held after line {p.line}"
@@ -1091,6 +1093,7 @@ def _cmd_send(args: argparse.Namespace) -> int:
             log=log,
             on_progress=display,
             on_hold=_ask_hold(display),
+            on_notice=lambda text: print(f"\nfabkit: {text}", file=sys.stderr),
             simulation=simulation,
             resume=resume,
         )

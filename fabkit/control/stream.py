@@ -73,6 +73,10 @@ log = logging.getLogger(__name__)
 
 READ_SLICE_S = 0.05
 """How long one read of the port blocks; waits are made of such slices."""
+RESUME_CHECK_S = 1.5
+"""How long after a cycle start the machine may stay in a stopped hold before the
+operator is asked again (GRBL ignores it with the safety door open)."""
+
 FRESH_STATUS_S = 1.0
 """How long the streamer waits for the status report it asks for after an alarm."""
 
@@ -946,6 +950,8 @@ class Progress:
     paused_at: int | None = None
     """Program line of the M0 that paused the job (GRBL waits for cycle start), when
     the program paused itself rather than the operator."""
+    note: str | None = None
+    """Why the operator is asked again (a cycle start that did not take)."""
 
     @property
     def fraction(self) -> float:
@@ -1126,6 +1132,7 @@ class Streamer:
         log: Callable[[dict], None] | None = None,
         on_progress: Callable[[Progress], None] | None = None,
         on_hold: Callable[[Progress], str] | None = None,
+        on_notice: Callable[[str], None] | None = None,
         simulation: Simulation | None = None,
         resume: Resume | None = None,
         stop_on_error: bool = True,
@@ -1135,6 +1142,8 @@ class Streamer:
         self._emit = log if log is not None else (lambda event: None)
         self._on_progress = on_progress
         self._on_hold = on_hold
+        self._on_notice = on_notice
+        self._held_by: str | None = None  # a hold fabkit did not ask for, told once
         self._stop_on_error = stop_on_error
         self._hold_requested = False
         first = resume.line if resume is not None else 1
@@ -1512,6 +1521,7 @@ class Streamer:
                         "arrive readable)",
                     )
                 )
+            self._notice_hold(response)
             if (
                 response.state is MachineState.HOLD
                 and response.sub_state == 0
@@ -1541,6 +1551,36 @@ class Streamer:
             self._emit({"event": "reset", "t": time.time()})
         else:  # [MSG:...] and the like acknowledge nothing
             self._emit({"event": "message", "t": time.time(), "text": str(response)})
+
+    def _notice_hold(self, report: Status) -> None:
+        """Say so, once, when the machine holds without fabkit asking for it.
+
+        The safety door opened, or the machine's own feed-hold button was pressed.
+        """
+        held = report.state in (MachineState.HOLD, MachineState.DOOR)
+        if not held:
+            self._held_by = None
+            return
+        asked = self._stopping or self._hold_requested or self._in_hold
+        paused = bool(self._in_flight) and self._in_flight[0][1].pause  # its own M0
+        state = f"{report.state.value}:{report.sub_state}"
+        if asked or paused or self._held_by == report.state.value:
+            return
+        self._held_by = report.state.value
+        if report.state is MachineState.DOOR:
+            text = (
+                f"the controller holds ({state}): the safety door is open; close it, "
+                "then cycle start on the machine, or Ctrl-C here to resume or abort"
+            )
+        else:
+            text = (
+                f"the controller holds ({state}), not asked by fabkit (the machine's "
+                "own feed hold?): cycle start on the machine resumes, Ctrl-C here to "
+                "resume or abort"
+            )
+        self._emit({"event": "held", "t": time.time(), "state": state})
+        if self._on_notice is not None:
+            self._on_notice(text)
 
     def _fresh_status(self) -> None:
         """Ask for a status report now and keep it (GRBL answers one in Alarm too).
@@ -1692,6 +1732,14 @@ class Streamer:
         if choice == RESUME:
             self._write(CYCLE_START)
             self._emit({"event": "resume", "t": time.time()})
+            note = self._resume_refused()
+            if note is None:
+                return
+            # GRBL ignores cycle start while the door is open: ask again, never wait
+            # silently on a machine that will not move
+            self._emit({"event": "resume-refused", "t": time.time(), "note": note})
+            progress = replace(self._progress(), note=note)
+            self._decide(self._on_hold(progress) if self._on_hold else ABORT)
             return
         if choice != ABORT:
             raise ValueError(
@@ -1703,6 +1751,30 @@ class Streamer:
         )
         self._reset()
         raise _StoppedError
+
+    def _resume_refused(self) -> str | None:
+        """Why the cycle start just sent did not take (None: the machine goes on).
+
+        Polls for up to :data:`RESUME_CHECK_S`: the job goes on once the state is
+        no longer a stopped hold (Run, Idle, or Door:3 restoring the spindle).
+        """
+        after = self._polls
+        deadline = time.monotonic() + RESUME_CHECK_S
+        while time.monotonic() < deadline:
+            self._step()
+            s = self._status
+            if self._statuses <= after or s is None:
+                continue
+            if not (
+                (s.state is MachineState.HOLD and s.sub_state == 0)
+                or (s.state is MachineState.DOOR and s.sub_state in (0, 1))
+            ):
+                return None
+        s = self._status
+        if s is not None and s.state is MachineState.DOOR and s.sub_state == 1:
+            return "the safety door is still open (Door:1): close it, then resume"
+        state = "?" if s is None else f"{s.state.value}:{s.sub_state}"
+        return f"the controller did not resume ({state}); try again or abort"
 
     def _stop_after_error(self) -> None:
         """Hold, then reset: nothing buffered runs on, spindle and laser go off."""

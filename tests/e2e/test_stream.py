@@ -963,3 +963,44 @@ def test_fabkits_own_programs_set_every_mode_they_rely_on(connect, machine):
     # what an inch job, a lathe-plane arc, a fixture offset and a G91 jog leave
     assert isinstance(client.command("G20 G18 G55 G91 G93")[-1], Ok)
     assert preflight(client, machine, text) == []
+
+
+def test_a_resume_with_the_door_still_open_asks_again(connect):
+    # GRBL ignores cycle start while the door is open; fabkit waited on for ever
+    from fabkit.control.stream import RESUME, Streamer
+
+    grbl, client = connect(speed=20, faults=Faults(door_at_line=40))
+    moves = long_moves(80)
+    notices, asked, pressed = [], [], []
+
+    def on_progress(p):
+        if grbl.state == "Door:1" and notices and not pressed:
+            pressed.append(True)
+            streamer.request_hold()  # the operator presses Ctrl-C, once
+
+    def on_hold(p):
+        asked.append((grbl.state, p.note))
+        if len(asked) == 2:  # told the door is open: now it is shut
+            grbl.close_door()
+        return RESUME
+
+    streamer = Streamer(
+        client,
+        program(moves),
+        on_progress=on_progress,
+        on_hold=on_hold,
+        on_notice=notices.append,
+    )
+    result = streamer.run()
+    assert result.ok, result
+    # the door's hold was told as it came, once, though fabkit never asked for it
+    assert len(notices) == 1
+    assert "safety door is open" in notices[0]
+    assert asked[0] == ("Door:1", None)
+    assert asked[1][1] is not None, asked
+    assert "safety door is still open" in asked[1][1]
+    assert len(asked) == 2
+    wait_idle(client)
+    assert [t for t, _ in grbl.executed] == [clean_block("G0 Z5")] + [
+        clean_block(m) for m in moves
+    ]
