@@ -52,6 +52,7 @@ __all__ = [
     "PAPERS",
     "BookletJob",
     "PagePlan",
+    "footprint_size",
     "load_job",
     "page_plan",
     "step_caption",
@@ -655,14 +656,7 @@ class _Writer:
         self._start(f"Assembly booklet: {job.model}")
         x, y, w, h = self._content
         points = np.vstack(list(job.beam_polygons.values()))
-        up = job.up / np.linalg.norm(job.up)
-        right = self.structure.view.right  # horizontal: the view keeps verticals
-        size = (
-            np.ptp(points @ right),
-            np.ptp(points @ np.cross(up, right)),
-            np.ptp(points @ up),
-        )
-        table = self._bill_of_materials(size)
+        table = self._bill_of_materials(footprint_size(points, job.up))
         table_h = _ROW * (len(table) + 2)
         self.structure.draw(
             c, (x, y + table_h + 10, w, h - table_h - 10), len(job.steps), False
@@ -922,6 +916,31 @@ def _wrap(c: Canvas, text: str, font: str, size: float, width: float) -> list[st
         else:
             line = trial
     return [*lines, line] if line else lines
+
+
+def footprint_size(points: np.ndarray, up: np.ndarray) -> tuple[float, float, float]:
+    """Width, depth and height of a structure standing on ``up``, mm.
+
+    Width and depth are the sides of the smallest rectangle round its footprint
+    (the points seen from above), the longer one first; the height is its extent
+    along ``up``. (Measured along the drawing's view they grew with the view's
+    angle: a 1236 x 335 mm box printed as 1259 x 582 mm.)
+    """
+    import shapely
+
+    up = np.asarray(up, float) / np.linalg.norm(up)
+    across = np.eye(3)[int(np.argmin(np.abs(up)))]
+    e1 = np.cross(up, across)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    flat = np.asarray(points, float) @ np.stack([e1, e2], axis=1)
+    box = shapely.MultiPoint(flat).minimum_rotated_rectangle
+    if box.geom_type == "Polygon":
+        corners = np.array(box.exterior.coords)[:3]
+        sides = sorted(np.linalg.norm(np.diff(corners, axis=0), axis=1), reverse=True)
+    else:  # every point on a line (or one point)
+        sides = [float(np.ptp(flat, axis=0).max()), 0.0]
+    return float(sides[0]), float(sides[1]), float(np.ptp(points @ up))
 
 
 def _fitted(

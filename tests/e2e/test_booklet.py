@@ -175,6 +175,18 @@ def test_cover_bill_of_materials_matches_the_parts(doc, pages):
     up = np.array(doc["up"])
     assert abs(sides[2] - np.ptp(corners @ up)) <= 1.0
     assert max(sides) <= np.linalg.norm(np.ptp(corners, axis=0)) + 1.0
+    # width and depth: no narrower than the footprint in any direction across up,
+    # and their product no larger than the footprint's axis-aligned box
+    flat = corners - np.outer(corners @ up, up)
+    hull = shapely.MultiPoint(flat[:, :2] if abs(up[2]) > 0.9 else flat).convex_hull
+    widths = []
+    for a in np.radians(np.arange(0, 180, 1.0)):
+        d = np.array([np.cos(a), np.sin(a)])
+        widths.append(np.ptp(np.array(hull.exterior.coords) @ d))
+    assert sides[1] >= min(widths) - 1.0
+    assert sides[0] * sides[1] <= np.ptp(flat[:, 0]) * np.ptp(flat[:, 1]) + 2 * sum(
+        sides
+    )
 
 
 def test_same_input_gives_the_same_bytes_and_letter_is_letter(job, tmp_path):

@@ -117,3 +117,32 @@ def test_a_broken_job_file_is_named(change, message):
     with pytest.raises(InvalidInputError, match=message) as info:
         load_job(doc, {}, "DIR/parts.json")
     assert str(info.value).startswith("DIR/parts.json")
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    dims=st.tuples(st.floats(10, 2000), st.floats(10, 2000), st.floats(10, 2000)),
+    turn=st.floats(0, 360),
+    up=st.sampled_from(["+Z", "+Y", "-X"]),
+)
+def test_the_finished_size_is_the_boxs_whatever_its_turn(dims, turn, up):
+    # a box turned about the up axis keeps its width, depth and height; measured
+    # along the drawing's view a 1236 x 335 mm box printed as 1259 x 582 mm
+    from fabkit.export.booklet import footprint_size
+
+    w, d, h = dims
+    corners = np.array(
+        [[x, y, z] for x in (0, w) for y in (0, d) for z in (0, h)], float
+    )
+    a = np.radians(turn)
+    spin = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    # the box stands on +Z; then the whole thing is turned so that +Z goes to ``up``
+    to_up = {
+        "+Z": np.eye(3),
+        "+Y": np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], float),
+        "-X": np.array([[0, 0, -1], [0, 1, 0], [1, 0, 0]], float),
+    }[up]
+    points = corners @ spin.T @ to_up.T
+    axis = to_up @ np.array([0, 0, 1.0])
+    size = footprint_size(points, axis)
+    assert size == pytest.approx((max(w, d), min(w, d), h), rel=1e-6, abs=1e-6)
