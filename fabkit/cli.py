@@ -462,10 +462,10 @@ def _parts_options(p, materials, default, methods, policies, *, job=False) -> No
         p.add_argument(
             "--up",
             type=_axis,
-            default="+Z",
+            default=None,
             metavar="AXIS",
-            help="build upwards along this axis of the model (default +Z, the up axis "
-            "given to fabkit tessellate)",
+            help="build upwards along this axis of the model file (default: the up "
+            "axis the design was tessellated with)",
         )
     p.add_argument(
         "--nesting-effort",

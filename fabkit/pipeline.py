@@ -675,8 +675,11 @@ def kept_clear(design: Mapping) -> bool:
     return isinstance(value, (int, float)) and value > 0
 
 
-def _beam_design(out_dir: Path) -> tuple[Path, tuple[np.ndarray, ...], bool]:
-    """design.json, its checked beams (v_minus, v_plus, edges), :func:`kept_clear`."""
+def _beam_design(out_dir: Path) -> tuple[Path, tuple[np.ndarray, ...], bool, dict]:
+    """design.json's path, checked beams, :func:`kept_clear` and the design itself.
+
+    The beams are (v_minus, v_plus, edges).
+    """
     from fabkit.export.design import checked_beams, read_design
 
     design_path = Path(out_dir) / "design.json"
@@ -685,7 +688,29 @@ def _beam_design(out_dir: Path) -> tuple[Path, tuple[np.ndarray, ...], bool]:
         raise InvalidInputError(
             f"{design_path}: no beams section; run `fabkit beams {out_dir}` first"
         )
-    return design_path, checked_beams(design, design_path), kept_clear(design)
+    return design_path, checked_beams(design, design_path), kept_clear(design), design
+
+
+def model_axis(design: Mapping, axis: str) -> np.ndarray:
+    """``axis`` (+X ... -Z) of the model file, as a unit vector in the design's frame.
+
+    The design stands on the up axis its tessellation was given (+Z in its frame);
+    ``--up +Y`` of a model tessellated with ``--up +Y`` is that same +Z. A design
+    without a recorded transform takes the axis as it is.
+    """
+    from fabkit.geometry.mesh import parse_axis
+
+    vec = parse_axis(axis)
+    transform = design.get("source", {}).get("transform")
+    try:
+        rotation = np.asarray(transform, float)[:3, :3]
+    except (TypeError, ValueError, IndexError):
+        return vec
+    if rotation.shape != (3, 3) or not np.isfinite(rotation).all():
+        return vec
+    turned = rotation @ vec
+    norm = float(np.linalg.norm(turned))
+    return turned / norm if norm > 0 else vec
 
 
 def nested_material(doc: dict, parts_path: Path):
@@ -831,9 +856,10 @@ def parts(
     from fabkit.geometry.mesh import parse_axis
 
     out_dir = Path(out_dir)
-    design_path, (v_minus, v_plus, edges), clear = _beam_design(out_dir)
+    design_path, (v_minus, v_plus, edges), clear, design = _beam_design(out_dir)
     mat = load_material(material)
-    up_vec = parse_axis(up or "+Z")
+    # the model file's axis; by default the up its tessellation stood it on
+    up_vec = parse_axis("+Z") if up is None else model_axis(design, up)
     parts_path = out_dir / "parts.json"
     sheets_dir = out_dir / "sheets"
 

@@ -183,11 +183,18 @@ def test_errors_are_one_line_and_leave_no_stale_results(job, tmp_path, capsys):
 
 
 def test_up_axis_with_a_minus_sign_and_other_policies(job, capsys):
-    # `--up -Z` must not be taken for an option; building downwards starts at the top
-    argv = ["parts", str(job), "--up", "-Z", "--no-picture", "--no-disks"]
+    # the axis is the model file's: the bundled Spot stands on its +Y, so +Y is the
+    # design's +Z and the order is the default one
+    before = json.loads((job / "parts.json").read_text())["steps"]
+    assert main(["parts", str(job), "--up", "+Y", "--no-picture"]) == 0
+    doc = json.loads((job / "parts.json").read_text())
+    assert doc["up"] == pytest.approx([0.0, 0.0, 1.0], abs=1e-9)
+    assert doc["steps"] == before
+    # `--up -Y` must not be taken for an option; building downwards starts at the top
+    argv = ["parts", str(job), "--up", "-Y", "--no-picture", "--no-disks"]
     assert main([*argv, "--nesting-effort", "0.5"]) == 0
     doc = json.loads((job / "parts.json").read_text())
-    assert doc["up"] == [0.0, 0.0, -1.0]
+    assert doc["up"] == pytest.approx([0.0, 0.0, -1.0], abs=1e-9)
     top = max(j["centre_mm"][2] for j in doc["joints"])
     assert doc["joints"][0]["centre_mm"][2] == pytest.approx(top)
     assert doc["summary"]["disks"] == 0
