@@ -621,11 +621,22 @@ def _cmd_gcode(args: argparse.Namespace) -> int:
             jobs=args.jobs,
             progress=progress,
         )
-    total = sum(r.time_s for r in results)
-    print(f"{len(results)} programs for {args.machine}; estimated {_duration(total)}")
+    # the engraving programs (a tool of the material's own) run too: counted in
+    total = sum(r.time_s + r.engrave_time_s for r in results)
+    engraving = sum(1 for r in results if r.engrave_path is not None)
+    print(
+        f"{len(results)} programs for {args.machine}"
+        + (f" and {engraving} engraving programs" if engraving else "")
+        + f"; estimated {_duration(total)}"
+    )
     for r in results:
         worst = "-" if r.worst_mm is None else f"{r.worst_mm:.3f} mm"
         saved = 100 * (1 - r.travel_mm / r.plain_travel_mm) if r.plain_travel_mm else 0
+        if r.engrave_path is not None:
+            print(
+                f"  {r.engrave_path.name} (first, engraving tool): "
+                f"{_duration(r.engrave_time_s)}"
+            )
         print(
             f"  {r.path.name}: {r.lines} lines, {_duration(r.time_s)}, cut "
             f"{r.cut_mm / 1000:.2f} m, rapids {r.rapid_mm / 1000:.2f} m (travel "

@@ -242,7 +242,7 @@ def run_job(
         pipeline.check_machine_material(m, mat)
     elif parts_doc is not None:  # the material is the one the parts were nested for
         mat = pipeline.nested_material(parts_doc, job / "parts.json")
-        pipeline.check_machine_material(m, mat)
+        pipeline.check_machine_material(m, mat, job / "parts.json")
     else:
         mat = default_material(m)  # checked against the machine there
     if mesh is not None and "tessellate" in reused:
@@ -656,7 +656,8 @@ def write_report(
         f"disks, {t['cable_ties']} cable ties, {t['steps']} assembly steps |",
         f"| material | {mat['name']} ({mat['process']}, {mat['thickness_mm']:g} mm), "
         f"{counted(t['sheets'], 'sheet')} of {w:g} x {h:g} mm |",
-        f"| material use | {100 * t['utilisation']:.1f} % of the sheets; lower bound "
+        f"| material use | {100 * t['utilisation']:.1f} % of the sheets inside their "
+        "margins; lower bound "
         f"{counted(t['lower_bound'], 'sheet')} (area), "
         f"{t['lower_bound_with_spacing']} counting "
         "the spacing |",

@@ -1236,8 +1236,11 @@ def _workers(tasks: int, jobs: int | None) -> int:
     return max(1, min(int(jobs), tasks))
 
 
-def check_machine_material(m, mat) -> None:
+def check_machine_material(m, mat, nested: Path | None = None) -> None:
     """Refuse a machine and a material that cannot make a job together.
+
+    ``nested``: the parts.json whose material ``mat`` is (not a --material given),
+    for the message.
 
     Raises
     ------
@@ -1246,9 +1249,17 @@ def check_machine_material(m, mat) -> None:
         material's sheet does not fit the machine's work area.
     """
     if m.is_laser != (mat.process == "laser"):
+        kind = "laser" if m.is_laser else "router"
+        if nested is not None:
+            raise InvalidInputError(
+                f"{nested} was nested for {mat.name}, a {mat.process} material, but "
+                f"{m.name} is a {m.kind}: nest the parts for a {kind} material first "
+                f"(fabkit parts {nested.parent} --material NAME), or choose a "
+                f"{mat.process} --machine"
+            )
         raise InvalidInputError(
             f"--material {mat.name} is a {mat.process} profile but {m.name} is a "
-            f"{m.kind}; choose a {'laser' if m.is_laser else 'router'} material"
+            f"{m.kind}; choose a {kind} material"
         )
     low, high = (np.asarray(b, float) for b in m.work_bounds)
     if (
@@ -1470,7 +1481,7 @@ def gcode(
             f"sheets {mat.sheet_width:g} x {mat.sheet_height:g} mm; run `fabkit parts "
             f"{out_dir}` again"
         )
-    check_machine_material(m, mat)
+    check_machine_material(m, mat, None if material else parts_path)
     _drop_downstream(out_dir, "gcode", own=True)  # old programs; not finished now
     by_sheet = sheet_parts_of(doc)
     n_sheets = len(doc["sheets"])

@@ -772,7 +772,8 @@ class _Writer:
             sw, sh = (float(v) for v in m["sheet_mm"])
             util = 100 * float(doc.get("utilisation", 0.0))
             self._start(
-                f"Sheet {k} of {len(job.sheets)}: {len(on)} parts, {util:.0f} % used",
+                f"Sheet {k} of {len(job.sheets)}: {len(on)} parts on {util:.0f} % "
+                "of the area inside the margins",
                 landscape=sw > sh,
             )
             x, y, w, h = self._content

@@ -177,11 +177,15 @@ def test_wrong_machine_or_material_is_one_clear_line(job, capsys):
     other = "diode-laser-400" if not machine.is_laser else "generic-router-800"
     assert main(["gcode", str(out), "--machine", other]) == 1
     err = capsys.readouterr().err
-    assert "profile but" in err
+    # the material came from parts.json, not from a --material never given
+    assert f"{out / 'parts.json'} was nested for" in err
+    assert f"--material {_material.name}" not in err
     assert "\n" not in err.strip()
 
 
-def test_an_engraving_tool_of_its_own_gets_a_program_per_sheet_run_first(tmp_path):
+def test_an_engraving_tool_of_its_own_gets_a_program_per_sheet_run_first(
+    tmp_path, capsys
+):
     from pathlib import Path
 
     base = Path("profiles/plywood-6mm.toml").read_text()
@@ -198,8 +202,20 @@ def test_an_engraving_tool_of_its_own_gets_a_program_per_sheet_run_first(tmp_pat
     assert main(argv) == 0
     assert main(["parts", str(out), "--material", str(profile), "--no-picture"]) == 0
     argv = ["gcode", str(out), "--material", str(profile)]
+    capsys.readouterr()
     assert main(argv) == 0
+    printed = capsys.readouterr().out
     doc = json.loads((out / "sheets" / "programs.json").read_text())
+    # the estimate printed counts the engraving programs too (it left them out)
+    total = sum(s["time_s"] + s["engrave_time_s"] for s in doc["sheets"])
+    hours, rest = divmod(round(total), 3600)
+    minutes, seconds = divmod(rest, 60)
+    shown = (
+        f"{hours} h {minutes:02d} min {seconds:02d} s"
+        if hours
+        else f"{minutes} min {seconds:02d} s"
+    )
+    assert f"engraving programs; estimated {shown}" in printed
     machine = load_machine("generic-router-800")
     depth = load_material(profile).router.engrave_depth_mm
     for sheet in doc["sheets"]:
