@@ -157,9 +157,10 @@ class GrblClient:
                     self.banner = last
             except ConnectionLostError:
                 self.close()
+                waited = min(BANNER_WAIT_S, self.timeout_s) + self.timeout_s
                 raise ConnectionLostError(
                     f"{port}: no GRBL banner and no status report within "
-                    f"{self.timeout_s:g} s; expected a line like \"Grbl 1.1h ['$' "
+                    f"{waited:g} s; expected a line like \"Grbl 1.1h ['$' "
                     'for help]" (wrong port or baud?)'
                 ) from None
             if self.banner is None:
@@ -701,8 +702,9 @@ def _mode_check(
         )
     return [
         f"the controller is in {' '.join(left)} (left by an earlier job or a "
-        f"console; GRBL keeps modes between jobs, and M30 does not reset G20), and "
-        f"the program does not set {them} itself: {what}; {fix}"
+        "console; GRBL keeps modes between jobs"
+        + (", and M30 does not reset G20" if "G20" in left else "")
+        + f"), and the program does not set {them} itself: {what}; {fix}"
     ]
 
 
