@@ -1083,7 +1083,7 @@ def _cmd_send(args: argparse.Namespace) -> int:
             )
         # what the dry run warns of (a rapid below the stock, the spindle off while
         # cutting, a laser power above $30) is the operator's to weigh before it goes
-        for line in _warning_lines(simulation):
+        for line in [*checked.notes, *_warning_lines(simulation)]:
             print(f"fabkit: warning: {args.program}: {line}", file=sys.stderr)
         if not args.yes:
             try:

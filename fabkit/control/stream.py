@@ -405,6 +405,8 @@ class Preflight:
     simulation: Simulation
     """The dry run that stands for the job: from the controller's offsets, tool
     position and modes where they differ from the profile's."""
+    notes: tuple[str, ...] = ()
+    """What the operator should know but does not stop the job (homing off)."""
 
 
 def preflight(
@@ -531,6 +533,16 @@ def preflight_job(
                 f"the profile (and the simulated time) uses {want:g} mm/min"
             )
     problems += _scale_problems(setting, expected, machine)
+    notes = []
+    if actual.get(22) == 0:
+        # without homing the machine position counts from where the machine was
+        # switched on: the travel check below is only as good as that spot
+        notes.append(
+            "homing is off on the controller ($22=0): machine positions, and so the "
+            "check that the job stays inside the travel, count from where the "
+            "machine was switched on; home it ($22=1, $H) or check the job's reach "
+            "by hand"
+        )
     if state is not MachineState.IDLE:
         problems.append(
             f"controller is in state {state.value}; expected Idle before a job"
@@ -561,7 +573,7 @@ def preflight_job(
         after = ModalState.from_words(client.parser_state(), report_inches=inch)
         if after != modal:
             problems += _mode_check(text, machine, setup or {}, simulation, after)
-    return Preflight(problems, simulation)
+    return Preflight(problems, simulation, tuple(notes))
 
 
 def _scale_problems(setting, expected: dict[int, float], machine: Machine) -> list[str]:

@@ -421,3 +421,18 @@ def test_a_stop_mid_job_names_the_line_the_tool_was_on(tmp_path, capsys, fault):
         a, b = np.array(moves[0].start), np.array(moves[0].end)
         t = np.clip((where - a) @ (b - a) / max((b - a) @ (b - a), 1e-12), 0, 1)
         assert np.linalg.norm(a + t * (b - a) - where) < 0.05, (stopped, where)
+
+
+def test_homing_off_is_said_before_the_job_goes(grbl, tmp_path, capsys):
+    from fabkit.control.stream import GrblClient
+
+    with GrblClient(grbl.port) as client:
+        client.command("$22=0")
+    nc = tmp_path / "job.nc"
+    nc.write_text(program(10))
+    assert main(["send", str(nc), "--port", grbl.port, "--yes"]) == 0
+    assert "homing is off on the controller ($22=0)" in capsys.readouterr().err
+    with GrblClient(grbl.port) as client:
+        client.command("$22=1")
+    assert main(["send", str(nc), "--port", grbl.port, "--yes"]) == 0
+    assert "homing is off" not in capsys.readouterr().err
