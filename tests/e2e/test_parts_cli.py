@@ -114,6 +114,7 @@ def test_labels_carry_the_ids_of_the_assembly(job):
         "labels_outside": 0,
         "off_design": 0,
         "unlabelled": 0,
+        "disk_holes_blocked": 0,
     }
 
 
