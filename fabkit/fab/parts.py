@@ -455,7 +455,8 @@ def _clear_of(c, direction, footprints, others, r_hole: float) -> np.ndarray:
     import shapely
 
     steps = np.arange(0.0, DISK_HOLE_SLIDE + 1e-9, 0.25)
-    tries = [c[None, :] + steps[:, None] * direction[None, :]]
+    tries = [c[None, :]]  # most holes have room where they are
+    tries += [c[None, :] + steps[1:, None] * direction[None, :]]
     turn = np.linspace(0.0, 2.0 * np.pi, 72, endpoint=False)
     ring = np.stack([np.cos(turn), np.sin(turn)], axis=1)
     tries += [c[None, :] + r * ring for r in steps[1:]]
