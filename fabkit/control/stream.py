@@ -1772,10 +1772,12 @@ class Streamer:
         Polls for up to :data:`RESUME_CHECK_S`: the job goes on once the state is
         no longer a stopped hold (Run, Idle, or Door:3 restoring the spindle).
         """
-        after = self._polls
+        after, acked = self._polls, self._acked
         deadline = time.monotonic() + RESUME_CHECK_S
         while time.monotonic() < deadline:
             self._step()
+            if self._acked > acked:  # a line was answered (an M0's, say): it went on
+                return None
             s = self._status
             if self._statuses <= after or s is None:
                 continue
