@@ -444,33 +444,46 @@ def _footprint(s: Structure, e: int, v: int, origin, x, y):
 
 
 def _clear_of(c, direction, footprints, others, r_hole: float) -> np.ndarray:
-    """Where a disk hole of radius ``r_hole`` near ``c`` has room: the nearest point.
+    """Where a disk hole of radius ``r_hole`` near ``c`` has room, growing no disk.
 
     Room: :data:`DISK_HOLE_CLEAR` from every footprint and from the ``others`` holes.
-
-    First along ``direction`` (outwards, where the beams part: 0.25 mm steps up to
-    :data:`DISK_HOLE_SLIDE`), else on rings round ``c`` (where two beams stay close
-    all along); ``c`` itself when nothing within reach is clear.
+    Tried: ``c``; points along ``direction`` (outwards, where the beams part) and on
+    rings round ``c``, 0.25 mm apart up to :data:`DISK_HOLE_SLIDE`; of those with room,
+    the one nearest ``c`` among those no farther from the centre than ``c`` is, else
+    the one nearest the centre. ``c`` itself when nothing within reach has room.
     """
     import shapely
 
-    steps = np.arange(0.0, DISK_HOLE_SLIDE + 1e-9, 0.25)
-    tries = [c[None, :]]  # most holes have room where they are
-    tries += [c[None, :] + steps[1:, None] * direction[None, :]]
-    turn = np.linspace(0.0, 2.0 * np.pi, 72, endpoint=False)
-    ring = np.stack([np.cos(turn), np.sin(turn)], axis=1)
-    tries += [c[None, :] + r * ring for r in steps[1:]]
-    for points in tries:
+    def room(points: np.ndarray) -> np.ndarray:
         pts = shapely.points(points)
         gap = np.min([shapely.distance(f, pts) for f in footprints], axis=0)
         apart = np.linalg.norm(points[:, None, :] - others[None, :, :], axis=2)
-        ok = np.flatnonzero(
-            (gap >= r_hole + DISK_HOLE_CLEAR - 1e-6)
-            & (apart >= 2 * r_hole + DISK_HOLE_CLEAR - 1e-6).all(axis=1)
-        )
-        if ok.size:
-            return points[ok[0]]
-    return c
+        return (gap >= r_hole + DISK_HOLE_CLEAR - 1e-6) & (
+            apart >= 2 * r_hole + DISK_HOLE_CLEAR - 1e-6
+        ).all(axis=1)
+
+    if room(c[None, :])[0]:  # most holes have room where they are
+        return c
+    steps = np.arange(0.25, DISK_HOLE_SLIDE + 1e-9, 0.25)
+    turn = np.linspace(0.0, 2.0 * np.pi, 72, endpoint=False)
+    ring = np.stack([np.cos(turn), np.sin(turn)], axis=1)
+    points = np.vstack(
+        [c[None, :] + steps[:, None] * direction[None, :]]
+        + [c[None, :] + r * ring for r in steps[:40]]  # rings up to 10 mm round c
+    )
+    ok = room(points)
+    if not ok.any():
+        return c
+    points = points[ok]
+    reach = np.linalg.norm(points, axis=1)
+    moved = np.linalg.norm(points - c, axis=1)
+    inside = reach <= np.linalg.norm(c) + 1e-9
+    best = (
+        np.flatnonzero(inside)[np.argmin(moved[inside])]
+        if inside.any()
+        else (int(np.argmin(reach)))
+    )
+    return points[best]
 
 
 def _is_simple(p: np.ndarray) -> bool:
