@@ -126,6 +126,8 @@ def tessellate(
         tmp_png.replace(png_path)
         seconds["picture"] = time.perf_counter() - t1
         files.append(png_path)
+    else:  # an old mesh's picture would pass for this one's
+        png_path.unlink(missing_ok=True)
     from fabkit.export.design import write_atomic
 
     write_atomic(obj_path, obj_text.encode("utf-8"))
@@ -474,6 +476,8 @@ def beams(
             title=f"{surface.name}: {len(quads)} beams, {height_mm:g} mm high",
         )
         files.append(png_path)
+    else:  # the old beams' picture would pass for these
+        png_path.unlink(missing_ok=True)
     write_atomic(report_path, (json.dumps(report, indent=1) + "\n").encode())
     write_design(
         design_path,

@@ -198,3 +198,18 @@ def test_keep_clear_is_recorded_and_reported(design_dir, capsys):
         json.loads((design_dir / "beams-report.json").read_text())["clearance"] is None
     )
     assert "clearance" not in capsys.readouterr().out
+
+
+def test_no_picture_takes_away_the_old_designs_pictures(tmp_path):
+    # an old tessellation.png / beams.png would pass for the new design's
+    out = tmp_path / "d"
+    argv = ["design", "--sites", "24", "--size", "400", "-o", str(out)]
+    assert main(argv) == 0
+    assert (out / "tessellation.png").is_file()
+    assert (out / "beams.png").is_file()
+    assert main(["beams", str(out), "--height", "30", "--no-picture"]) == 0
+    assert not (out / "beams.png").exists()
+    assert (out / "tessellation.png").is_file()  # the mesh is the same
+    argv[2] = "30"
+    assert main([*argv, "--no-picture"]) == 0
+    assert not (out / "tessellation.png").exists()
