@@ -562,7 +562,7 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
             "surface_distance_max_rel_diagonal": beams_report["surface_distance_mm"][
                 "max_rel_diagonal"
             ],
-            "joint_angle_max_deg": beams_report["joint_angle_deg"]["max"],
+            "joint_angle_min_deg": beams_report["joint_angle_deg"].get("min"),
             "joint_radius_mm": s["radius_mm"],
             "tie_holes": s.get("tie_holes"),
         },
@@ -680,8 +680,13 @@ def write_report(
         f"({100 * g['surface_distance_max_rel_diagonal']:.2f} % of its bounding-box "
         f"diagonal), {g['surface_distance_rms_mm']:.2f} mm rms.",
         f"- Joint cylinder radii {g['joint_radius_mm'][0]:.1f} .. "
-        f"{g['joint_radius_mm'][1]:.1f} mm; widest angle between two beams at a joint "
-        f"{g['joint_angle_max_deg']:.0f} deg.",
+        f"{g['joint_radius_mm'][1]:.1f} mm"
+        + (
+            f"; narrowest angle between two beams at a joint "
+            f"{g['joint_angle_min_deg']:.0f} deg (it sets the largest cylinder)."
+            if g.get("joint_angle_min_deg") is not None
+            else "."
+        ),
         *_tie_hole_bullet(g.get("tie_holes")),
         "",
         "## Sheets",

@@ -1413,7 +1413,12 @@ def _report(
     )
     return {
         "beams": E,
-        "joint_angle_deg": _stats(joint_angle),
+        # per joint, the smallest angle between two of its beams; the least of them
+        # sets the largest joint cylinder
+        "joint_angle_deg": {
+            "min": float(joint_angle.min()) if joint_angle.size else 0.0,
+            **_stats(joint_angle),
+        },
         "planarity_mm": _stats(planarity),
         "planarity_rel_height": _stats(
             planarity / np.maximum(np.minimum(h_i, h_j), 1e-300)

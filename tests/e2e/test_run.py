@@ -148,6 +148,12 @@ def test_report_has_the_figures_of_the_files(job):
     assert f"{len(doc['beams'])} beams" in report
     assert "Planarity" in report
     assert "Approximation" in report
+    angles = json.loads((job / "beams-report.json").read_text())["joint_angle_deg"]
+    assert angles["min"] <= angles["p50"] <= angles["max"]
+    # the report named the largest of the per-joint smallest angles the widest one
+    assert f"narrowest angle between two beams at a joint {angles['min']:.0f} deg" in (
+        report
+    )
     holes = doc["summary"]["tie_holes"]
     assert (
         f"Tie holes: {holes['as_asked']} of {len(doc['beams'])} beams have them "
