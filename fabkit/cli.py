@@ -300,7 +300,8 @@ def _beams_options(p: argparse.ArgumentParser, *, thickness: bool = True) -> Non
         default=2.0,
         metavar="MM",
         help="allowed deviation from --height or from a beam's stock height, mm "
-        "(default 2; 0 snaps exactly)",
+        "(default 2; the smaller, the more beams may miss it: beams-report.json lists "
+        "them)",
     )
     p.add_argument(
         "--heights",
@@ -329,7 +330,9 @@ def _beams_options(p: argparse.ArgumentParser, *, thickness: bool = True) -> Non
     p.add_argument(
         "--parallel",
         action="store_true",
-        help="make both offset edges of a beam parallel",
+        help="aim for both offset edges of a beam parallel to it (a goal the "
+        "planarity and bound steps may give up: the summary and beams-report.json "
+        "name the beams that miss it by more than 0.5 degrees)",
     )
     p.add_argument(
         "--normals",

@@ -1323,6 +1323,13 @@ def _stats(a: np.ndarray) -> dict:
     }
 
 
+BOUND_SLACK = 1e-6
+"""Rounding allowed on the sine or cosine of a reported angle bound."""
+
+PARALLEL_SIN = np.sin(np.radians(0.5))
+"""With --parallel, an offset edge more than 0.5 degrees off its mid-edge is unmet."""
+
+
 def _report(
     beams: BeamMesh,
     surface: Surface,
@@ -1401,6 +1408,24 @@ def _report(
         beams, edge_dir, heights, height_err, offset_len, length_err, options
     )
     d_dir = _unit(beams.v_plus - beams.v_minus)
+    n_star = (
+        _surface_normals(surface, beams.mesh.vertices)
+        if options.normals == "surface"
+        else polygon_normals(beams.mesh)
+    )
+    tilt_sin = np.linalg.norm(np.cross(d_dir, n_star), axis=1)
+    # the polish keeps these bounds; where heights cannot all be met it may not
+    tilted = np.flatnonzero(
+        tilt_sin > np.sin(np.radians(options.max_tilt_deg)) + BOUND_SLACK
+    )
+    end_cos = np.abs(
+        np.concatenate(
+            [np.sum(d_dir[i] * edge_dir, axis=1), np.sum(d_dir[j] * edge_dir, axis=1)]
+        )
+    )
+    steep = np.flatnonzero(
+        end_cos > np.cos(np.radians(options.min_end_angle_deg)) + BOUND_SLACK
+    )
     parallel_err = np.concatenate(
         [
             np.linalg.norm(
@@ -1451,6 +1476,23 @@ def _report(
             "min_length": bad_length,
             "simple": not_simple,
             "joint_angle": narrow,
+            # beams with a normal edge at less than --min-end-angle to them
+            "end_angle": sorted({int(b % E) for b in steep}),
+            # beams with a normal edge leaning more than --max-tilt from n_i*
+            "tilt": sorted(
+                {
+                    int(e)
+                    for e in np.flatnonzero(np.isin(i, tilted) | np.isin(j, tilted))
+                }
+            ),
+            # --parallel: beams whose offset edges are not parallel to the mid-edge
+            "parallel": (
+                sorted(
+                    {int(b % E) for b in np.flatnonzero(parallel_err > PARALLEL_SIN)}
+                )
+                if options.parallel
+                else []
+            ),
             "clearance": sorted(
                 {b for c in (clear.left if clear else ()) for b in c.beams}
             ),

@@ -213,3 +213,34 @@ def test_no_picture_takes_away_the_old_designs_pictures(tmp_path):
     argv[2] = "30"
     assert main([*argv, "--no-picture"]) == 0
     assert not (out / "tessellation.png").exists()
+
+
+def test_parallel_offsets_missed_are_named(design_dir, capsys, tmp_path):
+    # --parallel was undone by the finishing steps without a word (offset edges up
+    # to 5 degrees off their beam); every beam it misses is now named
+    import shutil
+
+    out = tmp_path / "par"
+    shutil.copytree(design_dir, out)
+    assert main(["beams", str(out), "--parallel", "--no-picture"]) == 0
+    printed = capsys.readouterr().out
+    report = json.loads((out / "beams-report.json").read_text())
+    q = _quads(out / "beams.obj")  # v_i^-, v_i^+, v_j^+, v_j^- (twisted: crossed)
+    design = json.loads((out / "design.json").read_text())
+    beams = design["beams"]
+    mids = np.array(beams["v_minus_mm"]) + np.array(beams["v_plus_mm"])
+    edges = np.array(beams["edges"])
+    along = mids[edges[:, 1]] - mids[edges[:, 0]]
+    along /= np.linalg.norm(along, axis=1)[:, None]
+
+    def sines(a, b):
+        d = b - a
+        d /= np.linalg.norm(d, axis=1)[:, None]
+        return np.linalg.norm(np.cross(d, along), axis=1)
+
+    worst = np.maximum(sines(q[:, 0], q[:, 3]), sines(q[:, 1], q[:, 2]))
+    named = set(report["unmet"]["parallel"])
+    off = set(np.flatnonzero(worst > np.sin(np.radians(0.5)) + 1e-6).tolist())
+    assert named == off
+    if named:
+        assert f"NOT MET: parallel on {len(named)} beams" in printed

@@ -130,6 +130,9 @@ def test_solver_on_symmetric_solids(name):
         "min_length": [],
         "simple": [],
         "joint_angle": [],
+        "end_angle": [],
+        "tilt": [],
+        "parallel": [],
         "clearance": [],
     }
     assert rep["surface_distance_mm"]["max"] < 1.0
