@@ -406,7 +406,8 @@ def _cmd_beams(args: argparse.Namespace) -> int:
                 " ..." if len(ids) > 12 else ""
             )
             print(
-                f"  NOT MET: {name} on {len(ids)} beams (edge indices {shown}); "
+                f"  NOT MET: {name} on {counted(len(ids), 'beam')} (edge "
+                f"{'index' if len(ids) == 1 else 'indices'} {shown}); "
                 "see beams-report.json"
             )
     print("  wrote " + ", ".join(str(f) for f in r.files))

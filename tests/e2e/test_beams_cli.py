@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from fabkit.cli import main
+from fabkit.errors import counted
 from fabkit.geometry.beams import quad_planarity_mm
 from tests.shapes import beam_height_error
 
@@ -243,4 +244,4 @@ def test_parallel_offsets_missed_are_named(design_dir, capsys, tmp_path):
     off = set(np.flatnonzero(worst > np.sin(np.radians(0.5)) + 1e-6).tolist())
     assert named == off
     if named:
-        assert f"NOT MET: parallel on {len(named)} beams" in printed
+        assert f"NOT MET: parallel on {counted(len(named), 'beam')}" in printed
