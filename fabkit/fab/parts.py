@@ -14,7 +14,8 @@ A support disk (Fig. 9, right) lies against the v^- ends of a joint's beams, in 
 plane normal to the joint's axis; for each beam it has two holes, one to either side of
 the beam, in line (seen along the axis) with the beam's tie hole, so one cable tie goes
 down through the disk, through the beam and back up; a hole that would lie under a
-beam (seen along the axis) slides outwards until it is clear of every slab. Its id is
+beam (seen along the axis) moves to the nearest point clear of every slab, no farther
+from the disk's centre where one is. Its id is
 ``D<n>`` for joint J<n>; its mid-plane lies half its thickness below the v^- ends.
 
 Where the surface folds by more than 90 degrees between two joints, a beam's two normal
