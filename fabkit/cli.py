@@ -330,9 +330,8 @@ def _beams_options(p: argparse.ArgumentParser, *, thickness: bool = True) -> Non
     p.add_argument(
         "--parallel",
         action="store_true",
-        help="aim for both offset edges of a beam parallel to it (a goal the "
-        "planarity and bound steps may give up: the summary and beams-report.json "
-        "name the beams that miss it by more than 0.5 degrees)",
+        help="make both offset edges of a beam parallel to it (the summary and "
+        "beams-report.json name a beam that misses it by more than 0.5 degrees)",
     )
     p.add_argument(
         "--normals",

@@ -843,6 +843,9 @@ def _polish(
       ``min_joint_angle_deg`` (:func:`joint_angle_rows`);
     - how far a normal edge is closer than ``min_end_angle_deg`` to one of its beams;
     - how far each normal edge leans beyond ``max_tilt_deg`` from n_i*;
+    - with ``options.parallel``, each offset edge's part across its beam's mid-edge
+      (both offset edges parallel to it, Eq. 21; ShapeUp's projection alone is
+      undone by these steps);
     - a pull of the mid-points onto the input surface, so the shape is kept.
 
     Bounds come first, with the full pull to the surface for ``FULL_PULL_STEPS``
@@ -893,6 +896,35 @@ def _polish(
         )
         worst.append(scale * np.max(theta_min - theta, initial=0.0))
         return res, terms
+
+    w_par = POLISH_PARALLEL_WEIGHT * np.sqrt(options.w_parallel)
+
+    def parallel_rows(x, eh, ne, through_e):
+        """--parallel: each offset edge's part across its mid-edge, toward zero."""
+        out = []
+        for side in (0, 1):
+            other = 2 * j + np.where(twist, 1 - side, side)
+            q = x[other] - x[2 * i + side]
+            along = np.sum(q * eh, axis=1)
+            across = q - along[:, None] * eh  # P q, P = I - eh eh^T
+            rows = np.arange(E)
+            for c in range(3):
+                unit = np.zeros(3)
+                unit[c] = 1.0
+                g_q = unit[None, :] - eh[:, c : c + 1] * eh  # row c of P
+                # through eh = e / |e|: -((eh . q) P[c] + eh_c (P q)) / |e|
+                g_e = -(along[:, None] * g_q + eh[:, c : c + 1] * across) / ne[:, None]
+                out.append(
+                    (
+                        w_par * across[:, c],
+                        [
+                            (other, w_par * g_q),
+                            (2 * i + side, -w_par * g_q),
+                            *through_e(rows, w_par * g_e),
+                        ],
+                    )
+                )
+        return out
 
     def residuals(x):
         v_minus, v_plus = x[0::2], x[1::2]
@@ -995,6 +1027,8 @@ def _polish(
             )
         if len(pair_v):
             blocks.append(joint_angles(x, mids, worst))
+        if options.parallel:
+            blocks += parallel_rows(x, eh, ne, through_e)
         violation = max(worst)  # mm, against the true bounds
         half = np.full((V, 3), 0.5 * w_mid)
         blocks.append(
@@ -1322,6 +1356,9 @@ def _stats(a: np.ndarray) -> dict:
         "p99": float(p99),
     }
 
+
+POLISH_PARALLEL_WEIGHT = 3.0
+"""Weight of --parallel's rows in the polish, against the pull to the surface."""
 
 BOUND_SLACK = 1e-6
 """Rounding allowed on the sine or cosine of a reported angle bound."""

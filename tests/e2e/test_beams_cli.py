@@ -218,7 +218,8 @@ def test_no_picture_takes_away_the_old_designs_pictures(tmp_path):
 
 def test_parallel_offsets_missed_are_named(design_dir, capsys, tmp_path):
     # --parallel was undone by the finishing steps without a word (offset edges up
-    # to 5 degrees off their beam); every beam it misses is now named
+    # to 5 degrees off their beam): they keep it now, and a beam that misses it is
+    # named
     import shutil
 
     out = tmp_path / "par"
@@ -243,5 +244,7 @@ def test_parallel_offsets_missed_are_named(design_dir, capsys, tmp_path):
     named = set(report["unmet"]["parallel"])
     off = set(np.flatnonzero(worst > np.sin(np.radians(0.5)) + 1e-6).tolist())
     assert named == off
+    # and the finishing steps keep them parallel now: the worst was 2.7 degrees
+    assert worst.max() < np.sin(np.radians(0.5))
     if named:
         assert f"NOT MET: parallel on {counted(len(named), 'beam')}" in printed
