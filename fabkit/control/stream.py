@@ -436,9 +436,10 @@ def preflight_job(
     Checks the program with :func:`~fabkit.gcode.simulate.simulate` for
     ``machine``, the controller's settings against ``machine.grbl_settings()``
     (``$32`` laser mode, ``$30``/``$31`` S range, ``$110``-``$112`` max rates,
-    ``$120``-``$122`` accelerations, ``$11`` junction deviation, ``$12`` arc tolerance
-    coarser than the profile's, ``$130``-``$132`` travel smaller than the profile's),
-    and that the controller is Idle. Where the
+    ``$12`` arc tolerance coarser than the profile's, ``$130``-``$132`` travel smaller
+    than the profile's; ``$120``-``$122`` accelerations and ``$11`` junction deviation
+    that differ are notes, since they change only the time), and that the controller
+    is Idle. Where the
     controller's work offsets (``$#``), tool position or modes (``$G``) differ from
     what the dry run assumed, the dry run from the controller's state is what counts;
     leftover modes that the program does not set itself are a problem (it would run
@@ -532,8 +533,8 @@ def preflight_job(
                 f"${number} {name} max rate = {rate:g} mm/min on the controller; "
                 f"the profile (and the simulated time) uses {want:g} mm/min"
             )
-    problems += _scale_problems(setting, expected, machine)
-    notes = []
+    scale_problems, notes = _scale_problems(setting, actual, expected, machine)
+    problems += scale_problems
     if actual.get(22) == 0:
         # without homing the machine position counts from where the machine was
         # switched on: the travel check below is only as good as that spot
@@ -576,46 +577,51 @@ def preflight_job(
     return Preflight(problems, simulation, tuple(notes))
 
 
-def _scale_problems(setting, expected: dict[int, float], machine: Machine) -> list[str]:
+def _scale_problems(
+    setting, actual: dict[int, float], expected: dict[int, float], machine: Machine
+) -> tuple[list[str], list[str]]:
     """The controller's settings that scale the job, where they differ from the profile.
 
-    $30/$31 (the S range), $120-$122 (accelerations), $11 and $12;
-    ``setting(n)`` is the controller's value (None: not reported).
+    Problems: $30/$31 (the S range: every S word would give another power or speed)
+    and $12 coarser than the profile's (arcs off their circle by more than the cut
+    check allowed). Notes: $120-$122 and $11, which change only how long the job
+    takes. ``setting(n)`` is the controller's value, recording a problem when it
+    did not report it; ``actual`` its whole ``$$`` report.
     """
-    out = []
+    problems, notes = [], []
     what = "laser power" if machine.is_laser else "spindle speed"
     for number, name in ((30, "S max"), (31, "S min")):
         value = setting(number)
         if value is not None and abs(value - expected[number]) > 1e-6:
             # GRBL maps S linearly between $31 and $30: another range scales every
             # S word of the program
-            out.append(
+            problems.append(
                 f"${number} {name} = {value:g} on the controller; {machine.name} "
                 f"expects {expected[number]:g}: every S word would give another "
                 f"{what}; set ${number}={expected[number]:g} or fix the profile"
             )
-    for axis, name in enumerate("XYZ"):
-        number = 120 + axis
-        value, want = setting(number), expected[number]
-        if value is not None and abs(value - want) > RATE_TOLERANCE * want:
-            out.append(
-                f"${number} {name} acceleration = {value:g} mm/s^2 on the controller; "
-                f"the profile (and the simulated time) uses {want:g} mm/s^2"
-            )
     value = setting(12)
     if value is not None and value > expected[12] * (1 + RATE_TOLERANCE):
-        out.append(
+        problems.append(
             f"$12 arc tolerance = {value:g} mm on the controller, coarser than the "
             f"profile's {expected[12]:g} mm that the cut check assumed: arcs would be "
             f"cut up to {value:g} mm off their circle; set $12={expected[12]:g}"
         )
-    value = setting(11)
+    for axis, name in enumerate("XYZ"):
+        number = 120 + axis
+        value, want = actual.get(number), expected[number]
+        if value is not None and abs(value - want) > RATE_TOLERANCE * want:
+            notes.append(
+                f"${number} {name} acceleration = {value:g} mm/s^2 on the controller; "
+                f"the profile uses {want:g} mm/s^2, so the estimated times are off"
+            )
+    value = actual.get(11)
     if value is not None and abs(value - expected[11]) > RATE_TOLERANCE * expected[11]:
-        out.append(
+        notes.append(
             f"$11 junction deviation = {value:g} mm on the controller; the profile "
-            f"(and the simulated time) uses {expected[11]:g} mm"
+            f"uses {expected[11]:g} mm, so the estimated times are off"
         )
-    return out
+    return problems, notes
 
 
 def _dry_run_problems(simulation: Simulation, prefix: str = "") -> list[str]:

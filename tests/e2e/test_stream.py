@@ -275,25 +275,32 @@ def test_preflight_reports_settings_that_differ(connect, machine):
 
 
 @pytest.mark.parametrize(
-    ("line", "start"),
+    ("line", "start", "refused"),
     [
-        ("$30=255", "$30 S max = 255 on the controller"),
-        ("$31=100", "$31 S min = 100"),
-        ("$121=2000", "$121 Y acceleration = 2000"),
-        ("$12=0.05", "$12 arc tolerance = 0.05 mm"),
-        ("$11=0.1", "$11 junction deviation = 0.1 mm"),
+        ("$30=255", "$30 S max = 255 on the controller", True),
+        ("$31=100", "$31 S min = 100", True),
+        ("$12=0.05", "$12 arc tolerance = 0.05 mm", True),
+        # these change only the time the job takes: said, not refused
+        ("$121=2000", "$121 Y acceleration = 2000", False),
+        ("$11=0.1", "$11 junction deviation = 0.1 mm", False),
     ],
 )
-def test_preflight_reports_scale_settings_that_differ(connect, machine, line, start):
+def test_preflight_reports_scale_settings_that_differ(
+    connect, machine, line, start, refused
+):
     # $30 = 255 on a controller whose profile says 1000: S650 would run at full
     # power, the engraving's S150 at 59 %
+    from fabkit.control.stream import preflight_job
+
     _grbl, client = connect()
     assert isinstance(client.command(line)[-1], Ok)
-    problems = preflight(client, machine, program(segments(5)))
-    assert [p for p in problems if p.startswith("$")] == [
-        p for p in problems if p.startswith(start)
-    ], problems
-    assert any(p.startswith(start) for p in problems), problems
+    checked = preflight_job(client, machine, program(segments(5)))
+    problems = [p for p in checked.problems if p.startswith("$")]
+    notes = [n for n in checked.notes if n.startswith("$")]
+    found = problems if refused else notes
+    assert len(found) == 1, checked
+    assert found[0].startswith(start), checked
+    assert (notes if refused else problems) == [], checked
 
 
 def test_preflight_dry_runs_from_the_controllers_own_work_offsets(connect, machine):
