@@ -1118,8 +1118,7 @@ def _cmd_send(args: argparse.Namespace) -> int:
             # the last answered line may be up to a planner ahead of the tool (a
             # board that lost power never ran those): where the last status put it
             display.close()
-            stop = getattr(err, "stop", None) or (None, None, None)
-            hint = _stop_hint(machine, simulation, *stop)
+            hint = _stop_hint(machine, simulation, *(err.stop or (None, None, None)))
             print(f"fabkit: error: {err}{hint}", file=sys.stderr)
             return EXIT_ERROR
         finally:

@@ -73,7 +73,16 @@ class MachineError(FabkitError, RuntimeError):
 
 
 class ConnectionLostError(MachineError):
-    """The connection to the controller was lost."""
+    """The connection to the controller was lost.
+
+    ``stop``: where a stream stood when it was lost, for the hint on where to resume
+    (last answered program line, last status report, tool in work coordinates), or
+    None.
+    """
+
+    def __init__(self, message: str, *, stop: tuple | None = None) -> None:
+        super().__init__(message)
+        self.stop = stop
 
 
 def counted(n: int, singular: str, plural: str | None = None) -> str:

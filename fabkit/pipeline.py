@@ -679,11 +679,8 @@ def kept_clear(design: Mapping) -> bool:
     return isinstance(value, (int, float)) and value > 0
 
 
-def _beam_design(out_dir: Path) -> tuple[Path, tuple[np.ndarray, ...], bool, dict]:
-    """design.json's path, checked beams, :func:`kept_clear` and the design itself.
-
-    The beams are (v_minus, v_plus, edges).
-    """
+def _beam_design(out_dir: Path) -> tuple[Path, tuple[np.ndarray, ...], dict]:
+    """design.json's path, its checked beams (v_minus, v_plus, edges), the design."""
     from fabkit.export.design import checked_beams, read_design
 
     design_path = Path(out_dir) / "design.json"
@@ -692,29 +689,41 @@ def _beam_design(out_dir: Path) -> tuple[Path, tuple[np.ndarray, ...], bool, dic
         raise InvalidInputError(
             f"{design_path}: no beams section; run `fabkit beams {out_dir}` first"
         )
-    return design_path, checked_beams(design, design_path), kept_clear(design), design
+    return design_path, checked_beams(design, design_path), design
 
 
-def model_axis(design: Mapping, axis: str) -> np.ndarray:
+def model_axis(design: Mapping, axis: str, path: Path) -> np.ndarray:
     """``axis`` (+X ... -Z) of the model file, as a unit vector in the design's frame.
 
     The design stands on the up axis its tessellation was given (+Z in its frame);
     ``--up +Y`` of a model tessellated with ``--up +Y`` is that same +Z. A design
     without a recorded transform takes the axis as it is.
+
+    Raises
+    ------
+    InvalidInputError
+        When design.json (``path``) records a transform that is no rotation and
+        scale: the axis cannot be found in the design.
     """
     from fabkit.geometry.mesh import parse_axis
 
     vec = parse_axis(axis)
     transform = design.get("source", {}).get("transform")
+    if transform is None:
+        return vec
     try:
         rotation = np.asarray(transform, float)[:3, :3]
+        turned = rotation @ vec
     except (TypeError, ValueError, IndexError):
-        return vec
-    if rotation.shape != (3, 3) or not np.isfinite(rotation).all():
-        return vec
-    turned = rotation @ vec
+        turned = np.full(3, np.nan)
     norm = float(np.linalg.norm(turned))
-    return turned / norm if norm > 0 else vec
+    if not (np.isfinite(norm) and norm > 0):
+        raise InvalidInputError(
+            f"{path}: source.transform is not a 4 x 4 matrix of a rotation and scale, "
+            f"so --up {axis} cannot be found in the design; run `fabkit tessellate` "
+            "again, or leave --up out to build along the design's +Z"
+        )
+    return turned / norm
 
 
 def nested_material(doc: dict, parts_path: Path):
@@ -860,10 +869,11 @@ def parts(
     from fabkit.geometry.mesh import parse_axis
 
     out_dir = Path(out_dir)
-    design_path, (v_minus, v_plus, edges), clear, design = _beam_design(out_dir)
+    design_path, (v_minus, v_plus, edges), design = _beam_design(out_dir)
+    clear = kept_clear(design)
     mat = load_material(material)
     # the model file's axis; by default the up its tessellation stood it on
-    up_vec = parse_axis("+Z") if up is None else model_axis(design, up)
+    up_vec = parse_axis("+Z") if up is None else model_axis(design, up, design_path)
     parts_path = out_dir / "parts.json"
     sheets_dir = out_dir / "sheets"
 

@@ -1072,6 +1072,18 @@ def _dwell_s(block: str) -> float:
     return float(p[1]) if p else 0.0
 
 
+def _stopped_in_hold(s: Status | None) -> bool:
+    """Whether the machine stands still in a hold.
+
+    Hold:0, or a safety door's Door:1 (stopped, door ajar) or Door:0 (stopped, shut);
+    cycle start resumes from either once the door is shut.
+    """
+    return s is not None and (
+        (s.state is MachineState.HOLD and s.sub_state == 0)
+        or (s.state is MachineState.DOOR and s.sub_state in (0, 1))
+    )
+
+
 def _fits(in_flight_bytes: int, size: int, rx_buffer: int) -> bool:
     """Whether ``size`` more bytes fit: GRBL's ring buffer holds ``rx_buffer - 1``."""
     return in_flight_bytes + size <= rx_buffer - 1
@@ -1341,10 +1353,9 @@ class Streamer:
                 "stop_sent": stopped,
             }
         )
-        lost = ConnectionLostError(message)
-        # for the stop hint: the last answered line and where the tool last was
-        lost.stop = (self._last_line, self._status, self._work_position())
-        return lost
+        return ConnectionLostError(
+            message, stop=(self._last_line, self._status, self._work_position())
+        )
 
     def _write(self, data: bytes) -> None:
         try:
@@ -1613,9 +1624,7 @@ class Streamer:
             while time.monotonic() < deadline:
                 reply = self.client.read_response(deadline)
                 if isinstance(reply, Status):
-                    self._status = reply
-                    if reply.wco is not None:
-                        self._wco = reply.wco
+                    self._handle(reply)  # kept, logged and shown as any report
                     return
         except ConnectionLostError:
             pass  # the hint then comes from the last report there was
@@ -1704,17 +1713,7 @@ class Streamer:
         )
 
         def held() -> bool:
-            s = self._status
-            # a safety door holds as well: Door:1 stopped with the door ajar, Door:0
-            # stopped and closed (GRBL resumes from either once the door is shut)
-            return (
-                self._statuses > after
-                and s is not None
-                and (
-                    (s.state is MachineState.HOLD and s.sub_state == 0)
-                    or (s.state is MachineState.DOOR and s.sub_state in (0, 1))
-                )
-            )
+            return self._statuses > after and _stopped_in_hold(self._status)
 
         self._await(held, "complete the feed hold (Hold:0 or a stopped Door)")
 
@@ -1784,13 +1783,7 @@ class Streamer:
             self._step()
             if self._acked > acked:  # a line was answered (an M0's, say): it went on
                 return None
-            s = self._status
-            if self._statuses <= after or s is None:
-                continue
-            if not (
-                (s.state is MachineState.HOLD and s.sub_state == 0)
-                or (s.state is MachineState.DOOR and s.sub_state in (0, 1))
-            ):
+            if self._statuses > after and not _stopped_in_hold(self._status):
                 return None
         s = self._status
         if s is not None and s.state is MachineState.DOOR and s.sub_state == 1:

@@ -377,33 +377,29 @@ def _disk_part(s: Structure, v: int, number: int, beam_holes, m: Material) -> Pa
     to_3d[:3, 0], to_3d[:3, 1], to_3d[:3, 2], to_3d[:3, 3] = x, y, n, origin
     r_hole = 0.5 * m.tie_hole_diameter
     side = 0.5 * s.thickness + r_hole + DISK_HOLE_CLEAR  # clear of the beam's face
-    flat = [
-        (
-            np.array([(p - origin) @ x, (p - origin) @ y]),
-            _unit(s.direction[e, 0 if s.edges[e, 0] == v else 1] @ np.stack([x, y], 1)),
-        )
-        for e, p in beam_holes
-    ]
-    holes: list[list[np.ndarray]] = []  # [centre, direction it may slide outwards]
-    for q, u in flat:
+    frame = np.stack([x, y], axis=1)  # model mm -> the disk's plane
+    spots: list[list[np.ndarray]] = []  # [centre, the beams' outward direction]
+    for e, p in beam_holes:
+        q = (p - origin) @ frame
+        u = _unit(s.direction[e, 0 if s.edges[e, 0] == v else 1] @ frame)
         w = np.array([-u[1], u[0]])
         for c in (q + side * w, q - side * w):
             near = [
                 k
-                for k, (o, _) in enumerate(holes)
+                for k, (o, _) in enumerate(spots)
                 if np.linalg.norm(o - c) < 2 * r_hole + DISK_HOLE_CLEAR
             ]
             if near:  # two beams' ties share one hole where they would crowd
-                o, d = holes[near[0]]
-                holes[near[0]] = [0.5 * (o + c), _unit(d + u)]
+                o, d = spots[near[0]]
+                spots[near[0]] = [0.5 * (o + c), _unit(d + u)]
             else:
-                holes.append([c, u])
+                spots.append([c, u])
     # every hole clear of every beam's slab (seen along the axis, a beam's slab is a
     # strip as wide as the material): a shared hole between two beams at a small angle,
-    # or one beside a third beam, slides outwards to where the beams part
-    footprints = [_footprint(s, e, v, origin, x, y) for e, _ in beam_holes]
-    centres = [c for c, _ in holes]
-    for k, (c, d) in enumerate(holes):
+    # or one beside a third beam, moves to the nearest point with room (_clear_of)
+    footprints = [_footprint(s, e, origin, frame) for e, _ in beam_holes]
+    centres = [c for c, _ in spots]
+    for k, (c, d) in enumerate(spots):
         others = np.array([o for i, o in enumerate(centres) if i != k]).reshape(-1, 2)
         centres[k] = _clear_of(c, d, footprints, others, r_hole)
     reach = max((np.linalg.norm(c) for c in centres), default=s.radius[v])
@@ -436,11 +432,11 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / max(float(np.linalg.norm(v)), 1e-300)
 
 
-def _footprint(s: Structure, e: int, v: int, origin, x, y):
-    """Beam ``e``'s slab seen along joint ``v``'s axis, in the disk's frame."""
+def _footprint(s: Structure, e: int, origin, frame):
+    """Beam ``e``'s slab seen along the disk's axis, in its frame (``frame``: 3 x 2)."""
     from shapely.geometry import MultiPoint
 
-    corners = (s.trimmed[e] - origin) @ np.stack([x, y], axis=1)
+    corners = (s.trimmed[e] - origin) @ frame
     return MultiPoint(corners).convex_hull.buffer(0.5 * s.thickness)
 
 

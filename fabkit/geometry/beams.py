@@ -1498,9 +1498,9 @@ def _report(
         "shortest_offset_edge_mm": float(offset_len.min()),
         "length_error_mm": _stats(length_err),
         "parallel_sin": _stats(parallel_err),
-        "direction_sin": _stats(
-            np.linalg.norm(np.cross(d_dir, polygon_normals(beams.mesh)), axis=1)
-        ),
+        # against the n_i* the beams were built with (--normals surface: the
+        # surface's; it was measured against the polygon normals whatever the option)
+        "direction_sin": _stats(tilt_sin),
         "surface_distance_mm": {
             "max": float(dist.max()),
             "rms": float(np.sqrt(np.mean(dist**2))),

@@ -248,3 +248,5 @@ def test_parallel_offsets_missed_are_named(design_dir, capsys, tmp_path):
     assert worst.max() < np.sin(np.radians(0.5))
     if named:
         assert f"NOT MET: parallel on {counted(len(named), 'beam')}" in printed
+    else:
+        assert "NOT MET: parallel" not in printed

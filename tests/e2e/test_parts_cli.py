@@ -162,6 +162,8 @@ def test_tie_holes_where_the_profile_says_or_listed_as_moved(job, capsys):
     out = capsys.readouterr().out
     if moved:
         assert f"note: {len(moved)} beams of {len(doc['beams'])} are too short" in out
+    else:
+        assert "too short for tie holes" not in out
 
 
 def test_errors_are_one_line_and_leave_no_stale_results(job, tmp_path, capsys):

@@ -376,7 +376,7 @@ def test_the_dry_runs_warnings_are_shown_before_the_job_goes(grbl, tmp_path, cap
     assert main(["send", str(nc), "--port", grbl.port, "--yes"]) == 0
     err = capsys.readouterr().err
     assert f"fabkit: warning: {nc}: line " in err
-    assert "/" in err
+    assert "'/' (block delete)" in err  # the path holds a '/' too
 
 
 def test_a_port_another_sender_holds_is_busy(grbl, tmp_path, capsys):

@@ -65,3 +65,19 @@ def test_a_stage_removes_what_was_made_from_it_and_the_finished_mark(
 
 def test_every_stage_but_tessellate_has_outputs_and_a_source():
     assert set(STAGE_OUTPUTS) == set(READS) == set(ORDER[1:])
+
+
+def test_parts_up_is_an_axis_of_the_model_file(tmp_path):
+    from fabkit.errors import InvalidInputError
+    from fabkit.pipeline import model_axis
+
+    path = tmp_path / "design.json"
+    # the model stood on its +Y: file +Y is the design's +Z, file +Z its -Y
+    stood = [[2, 0, 0, 5], [0, 0, -2, 0], [0, 2, 0, 0], [0, 0, 0, 1]]
+    design = {"source": {"transform": stood}}
+    assert model_axis(design, "+Y", path) == pytest.approx([0, 0, 1])
+    assert model_axis(design, "-Z", path) == pytest.approx([0, 1, 0])
+    assert model_axis({}, "-X", path) == pytest.approx([-1, 0, 0])  # none recorded
+    for broken in ("x", [[0] * 4] * 4, [[1, 2]]):
+        with pytest.raises(InvalidInputError, match=r"source\.transform is not"):
+            model_axis({"source": {"transform": broken}}, "+Y", path)
