@@ -370,7 +370,7 @@ def _beams_kwargs(args: argparse.Namespace) -> dict:
 
 
 def _cmd_beams(args: argparse.Namespace) -> int:
-    from fabkit.pipeline import beams, clearance_line
+    from fabkit.pipeline import beams, clash_warning, clearance_line
 
     with _progress("beam iterations") as progress:
         r = beams(
@@ -399,6 +399,14 @@ def _cmd_beams(args: argparse.Namespace) -> int:
     )
     if rep.get("clearance"):
         print("  " + clearance_line(rep["clearance"]))
+    if rep["clashes"]:
+        # no beam ids before the parts stage: edge indices, as NOT MET gives them
+        pairs = [
+            (f"edges {c['beams'][0]}", c["beams"][1], c["distance_mm"], c["at_mm"])
+            for c in rep["clashes"]
+        ]
+        kept = bool(rep.get("clearance"))
+        print("  warning: " + clash_warning(pairs, kept, "beams-report.json"))
     for name, ids in unmet.items():
         if ids:
             shown = ", ".join(str(b) for b in ids[:12]) + (

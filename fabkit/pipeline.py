@@ -397,6 +397,7 @@ def beams(
     )
     from fabkit.export.obj import format_obj
     from fabkit.geometry.beams import optimize
+    from fabkit.geometry.clearance import beam_clashes
     from fabkit.geometry.mesh import load_surface
     from fabkit.geometry.polymesh import PolyMesh, polymesh_problems
 
@@ -438,6 +439,13 @@ def beams(
         )
     result = optimize(poly, surface, options, progress)
     quads = result.quads
+    report = result.report
+    # the parts stage names these by beam id; said here too, where --keep-clear and
+    # --height are still cheap to change
+    report["clashes"] = [
+        {"beams": list(c.beams), "distance_mm": c.distance_mm, "at_mm": list(c.at_mm)}
+        for c in beam_clashes(quads, result.edges, thickness_mm)
+    ]
     obj_faces = [np.arange(4 * e, 4 * e + 4) for e in range(len(quads))]
     header = (
         f"fabkit {__version__}: {len(quads)} beam quads of {surface.name}, mm; "
@@ -446,7 +454,6 @@ def beams(
     )
     obj_path = out_dir / "beams.obj"
     report_path = out_dir / "beams-report.json"
-    report = result.report
     from fabkit.export.beams import render_beams, write_beams_glb
 
     glb_path = out_dir / "beams.glb"
@@ -590,11 +597,12 @@ def clearance_line(clear: Mapping[str, Any]) -> str:
     return text
 
 
-def clash_warning(clashes, kept_clear: bool = False) -> str:
+def clash_warning(clashes, kept_clear: bool = False, listed: str = "parts.json") -> str:
     """One line about beams that pass through each other, for the summary and report.
 
     ``clashes`` are (beam id, beam id, distance mm, where mm), closest first;
-    ``kept_clear``: the beams were built with ``--keep-clear`` (else it is suggested).
+    ``kept_clear``: the beams were built with ``--keep-clear`` (else it is suggested);
+    ``listed``: the file that lists every pair under ``clashes``.
     """
     shown = ", ".join(
         f"{a}-{b} ({d:.1f} mm at {at[0]:.0f},{at[1]:.0f},{at[2]:.0f})"
@@ -610,7 +618,7 @@ def clash_warning(clashes, kept_clear: bool = False) -> str:
         "corner); use lower beams (--height), "
         "a larger --size"
         + ("" if kept_clear else ", or --keep-clear (lowers them at their joints)")
-        + " (parts.json lists every pair under clashes)"
+        + f" ({listed} lists every pair under clashes)"
     )
 
 

@@ -195,3 +195,13 @@ def read_obj(path) -> tuple[np.ndarray, list[list[int]]]:
         elif line.startswith("f "):
             faces.append([int(i.split("/")[0]) - 1 for i in line.split()[1:]])
     return np.array(vertices), faces
+
+
+def thin_capsule_args(folder) -> list[str]:
+    """A capsule 60 mm across and 300 mm long, as STL in ``folder``, with the
+    ``--sites`` and ``--size`` under which its 40 mm beams of opposite sides pass
+    through each other: the mesh argument and options of ``fabkit design``.
+    """
+    path = folder / "capsule.stl"
+    trimesh.creation.capsule(height=240, radius=30, count=[24, 24]).export(path)
+    return [str(path), "--sites", "24", "--size", "500"]

@@ -10,7 +10,7 @@ import pytest
 from fabkit.cli import main
 from fabkit.errors import counted
 from fabkit.geometry.beams import quad_planarity_mm
-from tests.shapes import beam_height_error
+from tests.shapes import beam_height_error, thin_capsule_args
 
 
 @pytest.fixture(scope="module")
@@ -250,3 +250,53 @@ def test_parallel_offsets_missed_are_named(design_dir, capsys, tmp_path):
         assert f"NOT MET: parallel on {counted(len(named), 'beam')}" in printed
     else:
         assert "NOT MET: parallel" not in printed
+
+
+def _quad_samples(quad, step_mm=1.0):
+    """Points on a planar quad (corners in order) on a grid about ``step_mm`` apart."""
+    a, b, c, d = quad
+    n = int(np.ceil(max(np.linalg.norm(b - a), np.linalg.norm(c - b)) / step_mm)) + 1
+    s, t = np.meshgrid(np.linspace(0, 1, n + 1), np.linspace(0, 1, n + 1))
+    s, t = s.reshape(-1, 1), t.reshape(-1, 1)
+    return (1 - s) * (1 - t) * a + s * (1 - t) * b + s * t * c + (1 - s) * t * d
+
+
+def test_the_beams_stage_names_beams_that_pass_through_each_other(tmp_path, capsys):
+    from scipy.spatial import cKDTree
+
+    # the parts stage named the pairs, the beams stage (where --height is cheap)
+    # said nothing
+    out = tmp_path / "job"
+    argv = ["tessellate", *thin_capsule_args(tmp_path), "-o", str(out)]
+    assert main([*argv, "--no-picture"]) == 0
+    assert main(["beams", str(out), "--no-picture", "--min-length", "0"]) == 0
+    printed = capsys.readouterr().out
+    report = json.loads((out / "beams-report.json").read_text())
+    edges = json.loads((out / "design.json").read_text())["beams"]["edges"]
+    clashes = report["clashes"]
+    assert clashes
+    first = clashes[0]["beams"]
+    assert "pass through each other" in printed
+    assert f"edges {first[0]}-{first[1]} " in printed
+    samples = [_quad_samples(q) for q in _quads(out / "beams.obj")]
+    trees = [cKDTree(s) for s in samples]
+    listed = {tuple(c["beams"]): c["distance_mm"] for c in clashes}
+    assert [c["distance_mm"] for c in clashes] == sorted(listed.values())
+    for a in range(len(edges)):
+        for b in range(a + 1, len(edges)):
+            if set(edges[a]) & set(edges[b]):
+                assert (a, b) not in listed  # beams at one joint meet by design
+                continue
+            sampled = trees[b].query(samples[a], distance_upper_bound=7.0)[0].min()
+            if (a, b) in listed:
+                assert listed[a, b] <= sampled + 1e-6
+                assert sampled < 6.0 + 1.5  # the grid's 1 mm, diagonally
+            else:  # every pair closer than the 6 mm material is listed
+                assert sampled >= 6.0 - 1e-6, (a, b, sampled)
+    # with --keep-clear the pairs left are the ones listed
+    argv = ["beams", str(out), "--no-picture", "--min-length", "0", "--keep-clear"]
+    assert main(argv) == 0
+    report = json.loads((out / "beams-report.json").read_text())
+    left = {tuple(c["beams"]) for c in report["clearance"]["left"]}
+    assert {tuple(c["beams"]) for c in report["clashes"]} == left
+    assert len(left) < len(listed)

@@ -11,6 +11,7 @@ import pytest
 from shapely.geometry import Point, Polygon
 
 from fabkit.cli import main
+from tests.shapes import thin_capsule_args
 
 
 @pytest.fixture(scope="module")
@@ -260,14 +261,10 @@ def _joints_of(doc):
 
 
 def test_beams_that_pass_through_each_other_are_named(tmp_path, capsys):
-    import trimesh
     from scipy.spatial import cKDTree
 
-    # a capsule 60 mm across under 40 mm beams: the beams of opposite sides cross
-    mesh = tmp_path / "capsule.stl"
-    trimesh.creation.capsule(height=240, radius=30, count=[24, 24]).export(mesh)
     out = tmp_path / "job"
-    argv = ["design", str(mesh), "--sites", "24", "--size", "500", "-o", str(out)]
+    argv = ["design", *thin_capsule_args(tmp_path), "-o", str(out)]
     assert main([*argv, "--no-picture"]) == 0
     assert main(["parts", str(out), "--no-picture"]) == 0
     printed = capsys.readouterr().out
