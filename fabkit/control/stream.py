@@ -544,6 +544,14 @@ def preflight_job(
             "machine was switched on; home it ($22=1, $H) or check the job's reach "
             "by hand"
         )
+    if actual.get(20) == 0:
+        # GRBL then runs a move past its travel into the machine's end stops (or the
+        # hard limit switches, $21, where there are any)
+        notes.append(
+            "soft limits are off on the controller ($20=0): nothing but fabkit's "
+            "check against the travel stops a move beyond it; turn them on ($20=1, "
+            "with homing) so the controller guards the travel too"
+        )
     if state is not MachineState.IDLE:
         problems.append(
             f"controller is in state {state.value}; expected Idle before a job"

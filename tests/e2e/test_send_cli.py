@@ -436,3 +436,20 @@ def test_homing_off_is_said_before_the_job_goes(grbl, tmp_path, capsys):
         client.command("$22=1")
     assert main(["send", str(nc), "--port", grbl.port, "--yes"]) == 0
     assert "homing is off" not in capsys.readouterr().err
+
+
+def test_soft_limits_off_is_said_before_the_job_goes(grbl, tmp_path, capsys):
+    from fabkit.control.stream import GrblClient
+
+    nc = tmp_path / "job.nc"
+    nc.write_text(program(10))
+    try:
+        for value, said in (("0", True), ("1", False)):
+            with GrblClient(grbl.port) as client:
+                client.command(f"$20={value}")
+            assert main(["send", str(nc), "--port", grbl.port, "--yes"]) == 0
+            err = capsys.readouterr().err
+            assert ("soft limits are off on the controller ($20=0)" in err) is said
+    finally:
+        with GrblClient(grbl.port) as client:
+            client.command("$20=1")
