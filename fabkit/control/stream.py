@@ -1646,18 +1646,28 @@ class Streamer:
         answered no block (noise): the count is wrong, and the next block could
         overrun the buffer, where GRBL drops bytes and runs two lines as one. Only
         status reports with ``Bf`` (``$10`` buffer data) tell.
+
+        Tighter, and so at once rather than by luck: GRBL's main loop empties the
+        receive buffer whenever it is free, so bytes wait there only while it is
+        busy with a line it has read out of the buffer and not answered yet (its
+        planner full, an arc being cut into segments, a dwell or a pause), and
+        that is the oldest block fabkit counts unanswered. So the bytes held are
+        at most the count less that block. An ``ok`` taken twice makes fabkit take
+        the next block for that one: the count then lacks exactly the line being
+        run, and the check trips on the first report with anything waiting.
         """
         if report.buffer_bytes is None or not self._in_flight:
             return
         if self._expect_banner or self._stopping or self._aborted or self._was_reset:
             return
         held = self.rx_buffer - report.buffer_bytes
-        if held > self._bytes:
+        waiting = self._bytes - self._in_flight[0][1].size  # behind the line run
+        if held > 0 and held > waiting:
             raise self._lost(
-                f"the controller holds {held} bytes unanswered where fabkit counts "
-                f"{self._bytes} (Bf {report.buffer_bytes} of {self.rx_buffer}): an ok "
-                "came twice or answered no line (noise on the cable?), and the next "
-                "line could overrun its receive buffer"
+                f"the controller holds {held} bytes waiting where fabkit counts at "
+                f"most {waiting} behind the line being run (Bf {report.buffer_bytes} "
+                f"of {self.rx_buffer}): an ok came twice or answered no line (noise "
+                "on the cable?), and the next line could overrun its receive buffer"
             )
 
     def _ack(self, response: Ok | Error) -> None:

@@ -683,20 +683,44 @@ def test_doubled_oks_stop_the_job_early(connect):
     assert len(grbl.executed) < 400
 
 
+@pytest.mark.parametrize("at", [60, 700])
+def test_one_doubled_ok_stops_the_job_within_a_few_lines(connect, at):
+    """One ``ok`` twice: fabkit takes the next line for answered, and from then on
+    counts the line the controller runs as done. The first status report with
+    anything waiting in the receive buffer shows it (it ran to the end before,
+    1986 of 2000 lines later, and was noticed only by the last ``ok`` left over)."""
+    grbl, client = connect(speed=5.0, faults=Faults(double_replies=frozenset({at})))
+    with pytest.raises(ConnectionLostError, match="an ok came twice") as err:
+        stream(client, program(segments(2000)))
+    assert "fabkit sent a feed hold and a soft reset" in str(err.value)
+    # the program's line at is block at - 2 of the motions (two setup lines first)
+    assert len(grbl.executed) < at + 40, len(grbl.executed)
+
+
 def test_the_receive_buffer_check_trips_on_more_bytes_held_than_counted(connect):
     from fabkit.control.protocol import Status
     from fabkit.control.stream import Streamer
 
     _grbl, client = connect()
     streamer = Streamer(client, program(segments(10)), rx_buffer=128)
-    streamer._in_flight.append((0, streamer._blocks[0]))
-    streamer._bytes = streamer._blocks[0].size  # one block of 9 bytes in flight
-    held = Status(state=MachineState.RUN, buffer_blocks=10, buffer_bytes=128 - 9)
-    streamer._check_count(held)  # as many held as counted: fine
-    fewer = Status(state=MachineState.RUN, buffer_blocks=10, buffer_bytes=128)
-    streamer._check_count(fewer)  # fewer held (lines on the wire, being parsed): fine
-    more = Status(state=MachineState.RUN, buffer_blocks=10, buffer_bytes=128 - 40)
-    with pytest.raises(ConnectionLostError, match="holds 40 bytes unanswered"):
+    first, second = streamer._blocks[:2]
+    for index, block in enumerate((first, second)):  # two blocks unanswered
+        streamer._in_flight.append((index, block))
+        streamer._bytes += block.size
+
+    def report(held):
+        return Status(state=MachineState.RUN, buffer_blocks=0, buffer_bytes=128 - held)
+
+    # the first is being run (GRBL read it out of its buffer), the second waits
+    streamer._check_count(report(second.size))
+    streamer._check_count(report(0))  # fewer held (on the wire, being read): fine
+    # both held: nothing can be running, so an ok was taken for a line not run
+    with pytest.raises(
+        ConnectionLostError, match=f"holds {first.size + second.size} bytes"
+    ):
+        streamer._check_count(report(first.size + second.size))
+    more = report(second.size + 1)
+    with pytest.raises(ConnectionLostError, match=f"at most {second.size} behind"):
         streamer._check_count(more)
 
 
