@@ -968,12 +968,18 @@ def _warning_lines(simulation) -> list[str]:
     return shown
 
 
-def _stop_hint(machine, simulation, last_line, status, work_position) -> str:
+def _stop_hint(
+    machine, simulation, last_line, status, work_position, refused=None
+) -> str:
     """Where the tool stopped, from the last status report: the line to resume from.
 
     GRBL answers a block when it takes it into its planner, so up to a planner's
     worth of answered lines may not have run; the tool's position names the move it
     was on (:func:`~fabkit.gcode.resume.line_at`), or, on none of them, the position.
+    ``refused``: the line the controller answered with an error. GRBL runs no part
+    of it and goes on with the next, so the resume is never after it (unless the
+    tool stopped before it), and the lines after it that ran started from
+    somewhere the dry run did not.
     """
     from fabkit.gcode.resume import line_at
 
@@ -983,16 +989,32 @@ def _stop_hint(machine, simulation, last_line, status, work_position) -> str:
     if position is None and status.mpos is not None:  # no WCO reported
         origin = machine.work_origin_mm
         position = tuple(m - o for m, o in zip(status.mpos, origin, strict=False))
+    stopped_at = None
+    if position is not None:
+        stopped_at = line_at(
+            simulation.motion_list,
+            position,
+            work_offset_mm=simulation.work_offset,
+            last_line=last_line,
+            # what the planner holds, and the move it runs
+            window=machine.planner_blocks + 1,
+        )
+    # the tool stopped before it came to the refused line: resume from there
+    before = stopped_at is not None and stopped_at < (refused or 0)
+    if refused is not None and refused <= last_line and not before:
+        after = (
+            f"; lines {refused + 1} to {last_line} were answered after it and "
+            f"may have run from where line {refused} started, not from where it "
+            "ends: check the work there"
+            if refused < last_line
+            else ""
+        )
+        return (
+            f"; line {refused} did not run{after}; mend line {refused} and continue with "
+            f"--resume-from {refused}"
+        )
     if position is None:
         return ""
-    stopped_at = line_at(
-        simulation.motion_list,
-        position,
-        work_offset_mm=simulation.work_offset,
-        last_line=last_line,
-        # what the planner holds, and the move it runs
-        window=machine.planner_blocks + 1,
-    )
     if stopped_at is not None:
         unrun = (
             f" (lines {stopped_at} to {last_line} were answered but had "
@@ -1133,7 +1155,12 @@ def _cmd_send(args: argparse.Namespace) -> int:
             signal.signal(signal.SIGINT, previous)
             display.close()
     hint = _stop_hint(
-        machine, simulation, result.last_acked_line, result.status, result.work_position
+        machine,
+        simulation,
+        result.last_acked_line,
+        result.status,
+        result.work_position,
+        refused=result.error.line if result.error is not None else None,
     )
     if result.error is not None:
         print(

@@ -148,6 +148,13 @@ class Faults:
     stuck_run_after : int or None
         From this line on, report Run for ever, whatever runs (a controller that
         never settles).
+    error_on_block : str or None
+        Answer ``error:{error_code}`` to the first line received as this block
+        (spaces dropped, upper case, as senders send it) and do not run it: a
+        controller that refuses what the dry run took (a build with other limits).
+        The lines after it run as GRBL's would, from wherever the tool is.
+    error_code : int
+        The error number for ``error_on_block`` (33, an arc's target, by default).
     door_at_line : int or None
         Once this line has run, the safety door opens (as its switch, or the 0x84
         real-time byte, would): a hold reported as ``Door:2`` while stopping, then
@@ -166,6 +173,8 @@ class Faults:
     double_replies: frozenset[int] = frozenset()
     silent_alarm_at: int | None = None
     stuck_run_after: int | None = None
+    error_on_block: str | None = None
+    error_code: int = 33
     door_at_line: int | None = None
     check_exit_resets: bool = True
 
@@ -622,6 +631,12 @@ class VirtualGrbl:
             self._raise_alarm(faults.alarm_code)
         elif faults.silent_alarm_at == number:
             self._raise_alarm(faults.alarm_code, quiet=True)
+        elif faults.error_on_block == "".join(text.split()).upper() and not any(
+            faults.error_on_block == "".join(t.split()).upper()
+            for t in self.received[:-1]
+        ):
+            log.info("virtual GRBL: line %d refused (fault)", number)
+            self._reply(number, f"error:{faults.error_code}")
         else:
             job = self._handle(text, number)
             if job is not None and not self._feed_planner(job):

@@ -453,3 +453,24 @@ def test_soft_limits_off_is_said_before_the_job_goes(grbl, tmp_path, capsys):
     finally:
         with GrblClient(grbl.port) as client:
             client.command("$20=1")
+
+
+@pytest.mark.parametrize("speed", ["instant", 20.0])
+def test_a_refused_line_is_never_skipped_by_the_resume_hint(tmp_path, capsys, speed):
+    """GRBL runs nothing of a line it answers with an error, and goes on with the
+    lines after it: the hint named a line past the refused one (from where the tool
+    ended up), and resuming there would never cut it."""
+    lines = ["G21 G90 G17", "G0 X10 Y10 Z5", "M3 S10000", "G1 Z-1 F300"]
+    lines += ["G1 X20 F600", "G1 Y20", "G1 X30", "G1 Y30", "G1 X40", "G1 Y40"]
+    text = "\n".join([*lines, "G0 Z5", "M5", "M30"]) + "\n"
+    nc = tmp_path / "job.nc"
+    nc.write_text(text)
+    faults = Faults(error_on_block="G1Y30")  # line 8
+    with VirtualGrbl(MACHINE, speed=speed, faults=faults) as vg:
+        assert main(["send", str(nc), "--port", vg.port, "--yes"]) == 1
+    err = capsys.readouterr().err
+    assert "line 8: 'G1 Y30': error:33" in err, err
+    resume = int(re.search(r"--resume-from (\d+)", err)[1])
+    assert resume <= 8, err
+    if resume == 8:
+        assert "line 8 did not run" in err
