@@ -1213,7 +1213,9 @@ class Interpreter:
         return _fail(
             line,
             codes.UNUSED_WORDS,
-            f"{extra}: no command in the block uses it; remove it",
+            f"{extra}: no command in the block uses "
+            f"{'them' if ' ' in extra else 'it'}; remove "
+            f"{'them' if ' ' in extra else 'it'}",
         )
 
     def _go_home(self, nonmodal, target, x, y, z, plane, sync, line, out) -> None:

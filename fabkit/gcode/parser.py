@@ -476,6 +476,18 @@ def _parse_words(s: str, text: str, line: int, message: str | None) -> Block | N
             line,
             None,
         )
+    if not s.isascii():
+        # GRBL takes every byte above 127 as a real-time command as it arrives
+        # (0x84 opens the safety door, 0x85 cancels a jog, 0x90-0x9f change the
+        # overrides): the line it would run is not this one, and the byte acts
+        bad = next(c for c in s if not c.isascii())
+        raise GCodeError(
+            f"line {line}: {bad!r} is not an ASCII character: GRBL takes such bytes "
+            "as real-time commands (a safety door, an override) and drops them from "
+            "the line; remove it, or put it in a comment",
+            line,
+            None,
+        )
     g: tuple[int, ...] = ()
     m: tuple[int, ...] = ()
     words: dict[str, float] = {}

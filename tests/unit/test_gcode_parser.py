@@ -585,3 +585,32 @@ def test_an_exponent_is_told_from_an_e_word(text, hint):
     assert err.value.code == 20
     assert hint in str(err.value)
     assert str(err.value).startswith("line 4: E")
+
+
+@pytest.mark.parametrize("char", ["\x85", "\x84", "é", "…"])
+def test_a_byte_above_127_outside_a_comment_is_refused_as_a_real_time_byte(char):
+    # GRBL takes it as a real-time command (0x84 opens the safety door), not as a
+    # character of the line: it was called GRBL error 1, which GRBL never sends
+    with pytest.raises(GCodeError) as err:
+        parse_line(f"G1 X20 F100{char}", 3)
+    assert err.value.code is None
+    assert str(err.value).startswith(f"line 3: {char!r} is not an ASCII character")
+    assert "real-time" in str(err.value)
+    assert parse_line(f"G1 X20 F100 (d{char}but)", 3).words == (
+        ("X", 20.0),
+        ("F", 100.0),
+    )
+
+
+@pytest.mark.parametrize(
+    ("text", "said"),
+    [
+        ("G0 X1 I5", "I5: no command in the block uses it; remove it"),
+        ("G0 X1 I5 J0", "I5 J0: no command in the block uses them; remove them"),
+    ],
+)
+def test_unused_words_are_named_with_their_number(text, said):
+    with pytest.raises(GCodeError) as err:
+        Interpreter().execute(parse_line(text, 2))
+    assert err.value.code == codes.UNUSED_WORDS
+    assert said in str(err.value)
