@@ -593,7 +593,8 @@ def _check(
             leaving.append((axis, side, mask, values))
 
     fix = "move the work origin or shrink the job"
-    if any(910 in b.g for b in blocks):  # G91: the moves depend on where it starts
+    relative = any(910 in b.g for b in blocks)
+    if relative:  # G91: the moves depend on where it starts
         first = (
             "move the tool,"
             if started_at_given
@@ -604,14 +605,35 @@ def _check(
             "wherever the tool is)"
         )
 
-    def travel(axis, values):
-        return lambda k: (
-            f"{'XYZ'[axis]} = {values[k]:.3f} mm (machine) is outside the "
-            f"travel {low[axis]:.3f} .. {high[axis]:.3f} mm of {machine.name}; {fix}"
-        )
+    def travel(axis, side, values):
+        def message(k):
+            if axis != 2:
+                return (
+                    f"{'XYZ'[axis]} = {values[k]:.3f} mm (machine) is outside the "
+                    f"travel {low[axis]:.3f} .. {high[axis]:.3f} mm of "
+                    f"{machine.name}; {fix}"
+                )
+            # depth is the common case (a cut deeper than the Z travel leaves below
+            # the work zero): say it in the program's own Z
+            reach = (low if side == "low" else high)[2] - z_zero[k]
+            what = (
+                "zero Z higher (the controller's G54; --work-origin in a dry run) or "
+                "cut less deep"
+                if side == "low"
+                else "zero Z lower or keep the moves lower"
+            )
+            if relative:
+                what = fix
+            return (
+                f"Z = {values[k]:.3f} mm (machine), work Z {values[k] - z_zero[k]:.3f}, "
+                f"is outside the travel {low[2]:.3f} .. {high[2]:.3f} mm of "
+                f"{machine.name}, which reaches work Z {reach:.3f} here; {what}"
+            )
+
+        return message
 
     for axis, side, mask, values in leaving:
-        note(errors, f"travel-{axis}-{side}", mask, travel(axis, values))
+        note(errors, f"travel-{axis}-{side}", mask, travel(axis, side, values))
     # a rapid straight up out of a cut is normal; one that ends below the surface
     # or moves sideways while below it runs the tool through the stock
     last_z = paths.points[paths.offsets[1:] - 1, 2] - z_zero

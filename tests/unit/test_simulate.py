@@ -247,7 +247,9 @@ def test_json_summary_has_the_figures():
 
 # ----------------------------------------- vectorised checks against a plain loop
 
-_TRAVEL = re.compile(r"([XYZ]) = (-?[\d.]+) mm \(machine\) is outside the travel")
+_TRAVEL = re.compile(
+    r"([XYZ]) = (-?[\d.]+) mm \(machine\)(?:, work Z -?[\d.]+,)? is outside the travel"
+)
 _WARNING_KINDS = {
     "rapid (G0) below": "rapid-below",
     "feed move below": "cut-spindle-off",
@@ -559,3 +561,19 @@ def test_a_block_delete_slash_and_lines_after_m30_are_warnings():
     assert sim.motion_list[-1].end[:2] == pytest.approx(
         (20 + ROUTER.work_origin_mm[0], 20 + ROUTER.work_origin_mm[1])
     )
+
+
+def test_a_cut_below_the_z_travel_is_told_in_the_programs_own_z():
+    # desktop-router-300: G54 Z at the bed top, 40 mm below machine zero, with 45 mm
+    # of Z travel: the machine reaches work Z -5 (a 6.5 mm cut was told only in
+    # machine figures, "Z = -46.5 mm (machine)")
+    from fabkit.gcode.machine import load_machine
+    from fabkit.gcode.simulate import simulate
+
+    text = "G21 G90\nG0 X10 Y10 Z5\nM3 S1000\nG1 Z-6.5 F100\nG0 Z5\nM5\nM30\n"
+    sim = simulate(text, load_machine("desktop-router-300"))
+    (error,) = [e for e in sim.errors if "outside the travel" in e.message]
+    assert error.line == 4
+    assert "work Z -6.500" in error.message
+    assert "reaches work Z -5.000 here" in error.message
+    assert "cut less deep" in error.message
