@@ -995,9 +995,11 @@ def _stop_hint(
             simulation.motion_list,
             position,
             work_offset_mm=simulation.work_offset,
-            last_line=last_line,
-            # what the planner holds, and the move it runs
-            window=machine.planner_blocks + 1,
+            # and the first line not answered: GRBL answers a probe (G38.x) only
+            # once it has run, and an arc once its last chord is in the planner
+            last_line=last_line + 1,
+            # what the planner holds, the move it runs and the one being read
+            window=machine.planner_blocks + 2,
         )
     # the tool stopped before it came to the refused line: resume from there
     before = stopped_at is not None and stopped_at < (refused or 0)

@@ -11,8 +11,8 @@ board answers on its USB serial port, so any sender (pyserial, ``fabkit stream
   into its line buffer whenever it is not waiting, so the buffer only fills while a
   line waits for planner room or for the planner to empty.
 - Real-time bytes ``?`` ``!`` ``~`` and 0x18 are taken out of the stream at once and
-  never occupy the buffer (nor do the 1.1 extended real-time bytes 0x80-0xFF, which
-  are ignored).
+  never occupy the buffer, nor do the 1.1 extended real-time bytes 0x80-0xFF: 0x84
+  (safety door) and 0x85 (jog cancel) act, the others are ignored.
 - A line ends at ``\n`` or ``\r`` (``\r\n`` is two lines, the empty one acked).
   Every G-code line is checked with :func:`fabkit.gcode.parser.parse_line` and
   :class:`fabkit.gcode.interpreter.Interpreter`; a rejected line gets ``error:N`` and
@@ -21,21 +21,43 @@ board answers on its USB serial port, so any sender (pyserial, ``fabkit stream
   of its blocks are in the planner, so acks come when GRBL's would. Blocks take
   their planned time (:func:`fabkit.gcode.planner.plan`, per line) divided by the
   speed multiplier. Lines GRBL synchronises on (G4, G10, G28.1/G30.1, G92, G43.1/G49,
-  a change of work coordinate system, coolant or spindle state, M0/M2/M30, ``$n=``
-  writes) wait for the planner to empty first; G4 is acked after its dwell (Idle
+  a change of work coordinate system, coolant or spindle state, M0/M2/M30) wait for
+  the planner to empty first; G4 is acked after its dwell (Idle
   meanwhile, as GRBL reports it). M0 then
   holds (``Hold:0``) and is acked only after cycle start (``~``), as GRBL's program
   pause does (not in check mode). The probe input never triggers: G38.2 and G38.4
   end in ALARM:5 (probe fail), G38.3 and G38.5 end quietly.
-- States Idle, Run, Hold:1 / Hold:0, Door:2 / Door:1 / Door:0 (the 0x84 safety
-  door, resumed only once :meth:`VirtualGrbl.close_door` shut it), Alarm, Check; soft
-  limits (ALARM:2 for a target outside the travel $130-$132),
-  ``$$ $# $G $I $N $C $X $H $n=value``. After ALARM:1
-  or ALARM:2 (a critical event) it says ``[MSG:Reset to continue]`` and answers only
-  ``?`` until a soft reset; then it stays in Alarm until ``$X`` or ``$H``.
-- Status reports carry MPos, Bf and FS always, WCO every tenth report and whenever
-  the work offset changes, and Ov (always 100 %: overrides are not modelled) with
-  the A field of accessories on the report after.
+- States Idle, Run, Jog, Hold:1 / Hold:0, Door:2 / Door:1 / Door:0 (the 0x84 safety
+  door, resumed only once :meth:`VirtualGrbl.close_door` shut it), Alarm, Check.
+  Soft limits, when ``$20=1``: ALARM:2 for a target outside the travel $130-$132.
+  After ALARM:1 or ALARM:2 (a critical event) it says ``[MSG:Reset to continue]`` and
+  answers only ``?`` until a soft reset; then it stays in Alarm until ``$X`` or ``$H``.
+- Jogging: ``$J=`` with X/Y/Z and F, optionally G20/G21, G90/G91, G53 and N (any
+  other word: error:16; no F: error:22), from Idle or Jog only (else error:8;
+  ``$J`` without ``=``: error:3). The jog runs at F in state Jog and leaves the
+  parser's modes as they were; a target outside the travel with ``$20=1`` is
+  refused with error:15 instead of an alarm. G-code lines during a jog get error:9.
+  The jog-cancel byte 0x85, a feed hold or the safety door stop a jog and drop what
+  is left of it (at once: the deceleration is not modelled) and it is Idle again.
+- ``$`` commands in the states GRBL takes them: ``$G``, ``$`` and ``$X`` always; ``$$``
+  but not in Run or Hold; ``$#``, ``$I``, ``$N``, ``$H`` and ``$n=value`` only in Idle
+  or Alarm (error:8 otherwise, in check mode too); ``$C`` on only from Idle, off
+  always. ``$H`` with ``$22=0`` is error:5. ``$$`` lists GRBL 1.1's whole set, the
+  machine profile's values over GRBL's defaults (:data:`DEFAULT_SETTINGS`), which
+  differ from GRBL's own in three: ``$10=3`` (GRBL: 1) so reports carry Bf, and
+  ``$20=1``, ``$22=1`` (GRBL: 0) since a profile with a travel is a homed machine.
+  Writes are checked as GRBL checks them: an unknown number is error:3, a negative
+  value error:4, ``$0`` under 3 error:6, ``$20=1`` without homing error:10, and
+  ``$22=0`` turns soft limits off too; masks and switches are kept as integers.
+- Status reports carry MPos (``$10`` bit 0 set) or WPos (clear), Bf (bit 1) and FS,
+  WCO every tenth report and whenever the work offset changes, and Ov (always
+  100 %: overrides are not modelled) with the A field of accessories on the report
+  after. With ``$13=1`` positions, WCO and the ``$#`` offsets are in inches (four
+  decimals) and feeds (FS, F of ``$G``) in inch/min.
+
+Not modelled: homing itself (``$H`` puts the machine at machine zero at once, and the
+power-on homing lock GRBL has with ``$22=1`` is left out so a session starts Idle),
+``$N`` and ``$I`` writes, ``$SLP``, ``$RST``, overrides and hard limits.
 
 Nothing here imports :mod:`fabkit.control`'s other modules: the replies are formatted
 locally. Used by ``tests/e2e`` and by rehearsals of a job without a machine.
@@ -85,6 +107,7 @@ from fabkit.gcode.verify import arc_points
 
 __all__ = [
     "BANNER",
+    "DEFAULT_SETTINGS",
     "PLANNER_BLOCKS",
     "RX_BUFFER_BYTES",
     "Faults",
@@ -104,6 +127,7 @@ CRITICAL_ALARMS = frozenset({1, 2})
 
 RT_STATUS, RT_HOLD, RT_RESUME, RT_RESET = 0x3F, 0x21, 0x7E, 0x18  # ? ! ~ ctrl-x
 RT_DOOR = 0x84  # safety door
+RT_JOG_CANCEL = 0x85
 HOLD_DECEL_S = 0.05
 """Time (before the speed multiplier) a feed hold takes to stop: Hold:1, then Hold:0."""
 POLL_S = 0.02
@@ -116,8 +140,38 @@ ALARM_SOFT_LIMIT = 2
 ALARM_RESET_IN_MOTION = 3
 ALARM_PROBE_FAIL = 5
 ERROR_BAD_SYSTEM_COMMAND = 3
+ERROR_SETTING_DISABLED = 5
+ERROR_STEP_PULSE_MIN = 6
 ERROR_NOT_IDLE = 8
-# settings GRBL keeps as integers (the rest are reported with three decimals)
+ERROR_SOFT_LIMIT_SETTING = 10
+ERROR_TRAVEL_EXCEEDED = 15
+ERROR_INVALID_JOG = 16
+MM_PER_INCH = 25.4
+
+DEFAULT_SETTINGS: dict[int, float] = {
+    0: 10, 1: 25, 2: 0, 3: 0, 4: 0, 5: 0, 6: 0,
+    10: 3, 11: 0.010, 12: 0.002, 13: 0,
+    20: 1, 21: 0, 22: 1, 23: 0, 24: 25.0, 25: 500.0, 26: 250, 27: 1.0,
+    30: 1000, 31: 0, 32: 0,
+    100: 250.0, 101: 250.0, 102: 250.0,
+    110: 500.0, 111: 500.0, 112: 500.0,
+    120: 10.0, 121: 10.0, 122: 10.0,
+    130: 200.0, 131: 200.0, 132: 200.0,
+}  # fmt: skip
+"""GRBL 1.1's settings and the values ``$$`` shows where the machine profile gives none.
+
+GRBL's build defaults, except three: ``$10=3`` (MPos and Bf; GRBL's default 1 leaves
+Bf out, and senders here count on it), ``$20=1`` and ``$22=1`` (soft limits and
+homing on; GRBL ships them off, but a profile with a travel describes a homed machine,
+and with them off every pre-flight would say so).
+"""
+_INTEGER_SETTINGS = frozenset({0, 1, 2, 3, 10, 23, 26})
+"""Settings GRBL keeps as whole numbers (a written fraction is cut off)."""
+_SWITCH_SETTINGS = frozenset({4, 5, 6, 13, 20, 21, 22, 32})
+"""Settings GRBL keeps as an on/off flag: any non-zero whole part is 1."""
+JOG_WORDS = frozenset("XYZF")
+JOG_G = frozenset({200, 210, 900, 910, 530})
+"""The only G-codes a jog may carry: G20/G21, G90/G91, G53."""
 _SYNC_G = frozenset({40, 100, 281, 301, 920, 921, 431, 490})
 _FLOW_M = frozenset({0, 2, 30})
 
@@ -225,7 +279,9 @@ class _Job:
     queued: int = 0
     done: int = 0
     apply: Callable[[], None] | None = None
-    """A callable run when the line takes effect (after its sync), e.g. a setting."""
+    """A callable run when the line takes effect (after its sync)."""
+    jog: bool = False
+    """A ``$J=`` line: the state is Jog while it moves, a jog cancel drops it."""
 
 
 def _speed_multiplier(speed: str | float) -> float:
@@ -252,8 +308,9 @@ class VirtualGrbl:
     Parameters
     ----------
     machine : Machine
-        The machine profile: its ``grbl_settings()`` are the initial ``$$``, its
-        travel the soft limits, its G54 origin the initial work offset.
+        The machine profile: its ``grbl_settings()`` are the initial ``$$`` (over
+        :data:`DEFAULT_SETTINGS`), its travel the soft limits, its G54 origin the
+        initial work offset.
     speed : {"instant", "realtime"} or float, optional
         How fast blocks execute: at once, in their planned time, or that many
         times faster than real time (0.1 is ten times slower).
@@ -308,7 +365,10 @@ class VirtualGrbl:
                 )
             faults = Faults(**faults)
         self.faults = faults
-        self.settings: dict[int, float] = dict(machine.grbl_settings())
+        self.settings: dict[int, float] = {
+            key: float(value)
+            for key, value in {**DEFAULT_SETTINGS, **machine.grbl_settings()}.items()
+        }
         self.received: list[str] = []
         self.resets = 0  # soft resets (Ctrl-X) received
         self._door: str | None = None  # the safety door: None, "open" or "closed"
@@ -470,6 +530,8 @@ class VirtualGrbl:
             self._soft_reset()
         elif byte == RT_DOOR:
             self._open_door()
+        elif byte == RT_JOG_CANCEL:
+            self._cancel_jog()
         elif byte >= 0x80:
             log.debug("virtual GRBL: extended real-time byte 0x%02x ignored", byte)
         elif len(self._rx) >= RX_BUFFER_BYTES:
@@ -656,7 +718,8 @@ class VirtualGrbl:
             return None
         if not (block.g or block.m or block.words):
             return _Job(text, number, [])  # empty or comment: ok, for syncing
-        if self._alarm:
+        if self._alarm or self._jogging():
+            # GRBL locks G-code out in Alarm and while a jog runs (jogs only)
             self._reply(number, f"error:{codes.SYSTEM_GC_LOCK}")
             return None
         it = self._interpreter
@@ -667,7 +730,8 @@ class VirtualGrbl:
             self._reply(number, f"error:{err.code}")
             return None
         low, high = self._bounds()
-        for motion in motions:
+        # soft limits ($20) off: GRBL runs the move, into the end stops if need be
+        for motion in motions if self.settings.get(20) else ():
             # GRBL checks every segment an arc is cut into, not only its end: an arc
             # may bulge out of the travel between two ends inside it (its chords
             # lie up to $12 inside the curve, the points here as far outside)
@@ -710,7 +774,8 @@ class VirtualGrbl:
             number,
             motions,
             sync_before=sync,
-            sync_after=40 in block.g,
+            # GRBL answers a dwell, and a probe, only once it has run
+            sync_after=bool({40, 382, 383, 384, 385}.intersection(block.g)),
             pause=0 in block.m,
             probe_must_touch=bool({382, 384}.intersection(block.g)),
         )
@@ -719,41 +784,43 @@ class VirtualGrbl:
         return job
 
     def _system(self, cmd: str, text: str, number: int) -> _Job | None:
-        """A ``$`` line (already without spaces, upper case)."""
+        """A ``$`` line (``cmd``: without spaces, upper case), as GRBL's system.c.
+
+        Which commands a state allows is GRBL's: printing the settings takes too long
+        for a running cycle, EEPROM writes and homing want the machine at rest (Idle,
+        or Alarm where one may set up or home), and nothing but a jog may join a jog.
+        """
         reply = self._reply
-        idle_or_alarm = self._alarm or self._state(time.monotonic()) == "Idle"
+        state = self._state(time.monotonic()).partition(":")[0]
+        at_rest = state in ("Idle", "Alarm")
         if cmd == "$":
             self._write(
                 "[HLP:$$ $# $G $I $N $x=val $Nx=line $J=line $SLP $C $X $H ~ ! ? "
                 "ctrl-x]\r\n"
             )
-        elif cmd == "$$":
-            for key in sorted(self.settings):
-                self._write(format_setting(Setting(key, self.settings[key])) + "\r\n")
-        elif cmd == "$I":
-            self._write(
-                format_version(Version(VERSION))
-                + "\r\n"
-                + format_options(Options("V", PLANNER_BLOCKS, RX_BUFFER_BYTES))
-                + "\r\n"
-            )
-        elif cmd == "$N":
-            self._write("$N0=\r\n$N1=\r\n")
-        elif cmd == "$G":
-            self._write(self._gc_report() + "\r\n")
-        elif cmd == "$#":
-            self._write(self._offsets_report())
-        elif cmd == "$X":
-            if self._alarm:
-                self._alarm = False
-                self._write("[MSG:Caution: Unlocked]\r\n")
-        elif cmd == "$H":
-            if not idle_or_alarm or self._check:
+        elif cmd.startswith("$J"):
+            if state not in ("Idle", "Jog"):
                 reply(number, f"error:{ERROR_NOT_IDLE}")
                 return None
-            self._alarm = False
-            self._pos = (0.0, 0.0, 0.0)
-            self._new_interpreter()
+            if not cmd.startswith("$J="):
+                reply(number, f"error:{ERROR_BAD_SYSTEM_COMMAND}")
+                return None
+            return self._jog(text, number)
+        elif cmd[:2] in ("$$", "$G", "$C", "$X") and len(cmd) > 2:
+            reply(number, f"error:{ERROR_BAD_SYSTEM_COMMAND}")
+            return None
+        elif cmd == "$$":
+            if state in ("Run", "Hold"):
+                reply(number, f"error:{ERROR_NOT_IDLE}")
+                return None
+            for key in sorted(self.settings):
+                self._write(format_setting(Setting(key, self.settings[key])) + "\r\n")
+        elif cmd == "$G":
+            self._write(self._gc_report() + "\r\n")
+        elif cmd == "$X":
+            if self._alarm:  # elsewhere $X does nothing, and says ok
+                self._alarm = False
+                self._write("[MSG:Caution: Unlocked]\r\n")
         elif cmd == "$C":
             if self._check:
                 self._write("[MSG:Disabled]\r\n")
@@ -763,11 +830,32 @@ class VirtualGrbl:
                 else:
                     self._check = False
                 return None
-            if self._alarm or self._state(time.monotonic()) != "Idle":
+            if state != "Idle":  # not from Alarm either: check mode starts clean
                 reply(number, f"error:{ERROR_NOT_IDLE}")
                 return None
             self._check = True
             self._write("[MSG:Enabled]\r\n")
+        elif not at_rest:
+            reply(number, f"error:{ERROR_NOT_IDLE}")
+            return None
+        elif cmd == "$#":
+            self._write(self._offsets_report())
+        elif cmd == "$I":
+            self._write(
+                format_version(Version(VERSION))
+                + "\r\n"
+                + format_options(Options("V", PLANNER_BLOCKS, RX_BUFFER_BYTES))
+                + "\r\n"
+            )
+        elif cmd == "$N":
+            self._write("$N0=\r\n$N1=\r\n")
+        elif cmd == "$H":
+            if not self.settings.get(22):
+                reply(number, f"error:{ERROR_SETTING_DISABLED}")
+                return None
+            self._alarm = False
+            self._pos = (0.0, 0.0, 0.0)
+            self._new_interpreter()
         elif "=" in cmd and cmd[1:].split("=", 1)[0].isdigit():
             key_text, value_text = cmd[1:].split("=", 1)
             try:
@@ -778,22 +866,115 @@ class VirtualGrbl:
             if not math.isfinite(value) or value < 0:
                 reply(number, f"error:{codes.NEGATIVE_VALUE}")
                 return None
-            if self._hold:
-                reply(number, f"error:{ERROR_NOT_IDLE}")
+            if (code := self._store_setting(int(key_text), value)) is not None:
+                reply(number, f"error:{code}")
                 return None
-            key = int(key_text)
-
-            def store(key: int = key, value: float = value) -> None:
-                self.settings[key] = value
-                if key == 32:
-                    self._laser = value != 0
-
-            return _Job(text, number, [], sync_before=True, apply=store)
         else:
             reply(number, f"error:{ERROR_BAD_SYSTEM_COMMAND}")
             return None
         reply(number, "ok")
         return None
+
+    def _store_setting(self, key: int, value: float) -> int | None:
+        """Write ``$key=value`` as GRBL checks it; the error number, or None if stored."""
+        if key not in DEFAULT_SETTINGS:
+            return ERROR_BAD_SYSTEM_COMMAND
+        whole = math.trunc(value)
+        if key in _SWITCH_SETTINGS:
+            value = 1.0 if whole else 0.0
+        elif key in _INTEGER_SETTINGS:
+            value = float(whole)
+        if key == 0 and value < 3:  # GRBL's shortest step pulse, microseconds
+            return ERROR_STEP_PULSE_MIN
+        if key == 20 and value and not self.settings.get(22):
+            # soft limits count from machine zero, which only homing finds
+            return ERROR_SOFT_LIMIT_SETTING
+        self.settings[key] = value
+        if key == 22 and not value:
+            self.settings[20] = 0.0  # GRBL turns soft limits off with homing
+        elif key == 32:
+            self._laser = value != 0
+        elif key == 13:
+            self._reported_wco = None  # GRBL sends WCO, in the new unit, at once
+        return None
+
+    def _jog(self, text: str, number: int) -> _Job | None:
+        """A ``$J=`` line (the state is Idle or Jog): queue its move, or refuse it.
+
+        GRBL runs a jog as a G1 at F from where the parser is (the end of the jogs
+        queued before it), in the parser's units and distance mode unless the line
+        sets its own, and keeps none of those modes afterwards.
+        """
+        try:
+            block = parse_line(text[text.index("=") + 1 :], number)
+        except GCodeError as err:
+            self._reply(number, f"error:{err.code}")
+            return None
+        letters = [letter for letter, _ in block.words]
+        if "F" not in letters:
+            self._reply(number, f"error:{codes.UNDEFINED_FEED_RATE}")
+            return None
+        axes = {letter: value for letter, value in block.words if letter in "XYZ"}
+        if (
+            block.m
+            or not JOG_G.issuperset(block.g)
+            or not JOG_WORDS.issuperset(letters)
+            or not axes
+        ):
+            self._reply(number, f"error:{ERROR_INVALID_JOG}")
+            return None
+        feed = dict(block.words)["F"]
+        if feed <= 0:
+            self._reply(number, f"error:{codes.UNDEFINED_FEED_RATE}")
+            return None
+        it = self._interpreter
+        modal = it.modal
+        inch = 200 in block.g or (210 not in block.g and modal.units == 200)
+        absolute = 900 in block.g or (910 not in block.g and modal.distance == 900)
+        scale = MM_PER_INCH if inch else 1.0
+        start = it.machine_position
+        offset = tuple(
+            m - w for m, w in zip(start, it.work_position, strict=True)
+        )  # WCO: the active system's zero plus G92 plus the tool length on Z
+        target = list(start)
+        for axis, letter in enumerate("XYZ"):
+            if letter not in axes:
+                continue
+            value = axes[letter] * scale
+            if 530 in block.g:  # machine coordinates, G91 or not
+                target[axis] = value
+            elif absolute:
+                target[axis] = value + offset[axis]
+            else:
+                target[axis] = start[axis] + value
+        end = (target[0], target[1], target[2])
+        if self.settings.get(20):
+            low, high = self._bounds()
+            if any(
+                not (lo - SOFT_LIMIT_TOL_MM <= v <= hi + SOFT_LIMIT_TOL_MM)
+                for lo, v, hi in zip(low, end, high, strict=True)
+            ):
+                # a jog past the travel is refused, not an alarm: nothing moved yet
+                self._reply(number, f"error:{ERROR_TRAVEL_EXCEEDED}")
+                return None
+        self._move_parser(end)
+        if end == start:
+            return _Job(text, number, [])
+        # the spindle and coolant keep running as the parser has them
+        motion = Motion(
+            line=number,
+            kind=LINEAR,
+            start=start,
+            end=end,
+            feed_mm_min=feed * scale,
+            spindle=0 if modal.spindle == 5 else modal.spindle,
+            power=modal.spindle_speed if modal.spindle != 5 else 0.0,
+            laser=self._laser,
+            flood=modal.coolant == 8,
+        )
+        job = _Job(text, number, [motion], jog=True)
+        self._segments(job)
+        return job
 
     # ------------------------------------------------------ states, reports
 
@@ -808,6 +989,8 @@ class VirtualGrbl:
             return "Door:1" if now >= self._hold_done_at else "Door:2"
         if self._hold:
             return "Hold:0" if now >= self._hold_done_at else "Hold:1"
+        if self._jogging():
+            return "Jog"
         stuck = self.faults.stuck_run_after
         if stuck is not None and len(self.received) >= stuck:
             return "Run"
@@ -850,20 +1033,43 @@ class VirtualGrbl:
             )
             if on
         )
+        # $10 bit 0: MPos (set) or WPos = MPos - WCO (clear); bit 1: buffer data
+        mask = int(self.settings.get(10, 3))
+        mpos = self._position()
+        wpos = tuple(m - c for m, c in zip(mpos, wco, strict=True))
+        unit = self._report_unit
+        # $13: GRBL reports rates in inch/min to one decimal, mm/min as whole numbers
+        feed = round(feed / unit, 1) if unit != 1.0 else round(feed)
         return format_status(
             Status(
                 state=MachineState(state),
                 sub_state=int(sub) if sub else None,
-                mpos=self._position(),
-                feed=round(feed),
+                mpos=self._in_report_units(mpos) if mask & 1 else None,
+                wpos=None if mask & 1 else self._in_report_units(wpos),
+                feed=feed,
                 spindle=round(speed),
-                buffer_blocks=blocks,
-                buffer_bytes=free,
-                wco=wco if send_wco else None,
+                buffer_blocks=blocks if mask & 2 else None,
+                buffer_bytes=free if mask & 2 else None,
+                wco=self._in_report_units(wco) if send_wco else None,
                 overrides=(100, 100, 100) if send_ov else None,
                 accessories=(accessories or None) if send_ov else None,
-            )
+            ),
+            decimals=self._report_decimals,
         )
+
+    @property
+    def _report_unit(self) -> float:
+        """The mm in one reported unit: 25.4 with ``$13=1`` (report inches), else 1."""
+        return MM_PER_INCH if self.settings.get(13) else 1.0
+
+    @property
+    def _report_decimals(self) -> int:
+        """GRBL's decimals for a reported position: 4 for inches, 3 for mm."""
+        return 4 if self.settings.get(13) else 3
+
+    def _in_report_units(self, values) -> tuple[float, ...]:
+        unit = self._report_unit
+        return tuple(v / unit for v in values)
 
     def _gc_report(self) -> str:
         m = self._interpreter.modal
@@ -877,25 +1083,33 @@ class VirtualGrbl:
             f"M{m.spindle}",
             f"M{m.coolant}",
             f"T{m.tool}",
-            f"F{m.feed_rate:g}",
+            self._gc_feed(m.feed_rate),
             f"S{m.spindle_speed:g}",
         ]
         return format_parser_state(ParserState(tuple(words)))
 
+    def _gc_feed(self, feed_mm_min: float) -> str:
+        """``$G``'s F word: mm/min, or inch/min to one decimal with ``$13=1``."""
+        if self.settings.get(13) and self._interpreter.modal.feed_mode == 940:
+            return f"F{round(feed_mm_min / MM_PER_INCH, 1):g}"
+        return f"F{feed_mm_min:g}"
+
     def _offsets_report(self) -> str:
         st = self._interpreter.state
+        units = self._in_report_units
         found = [
-            Offsets(g_name(code), tuple(offset))
+            Offsets(g_name(code), units(offset))
             for code, offset in sorted(st.work_offsets.items())
         ]
         found += [
-            Offsets("G28", tuple(st.g28_position)),
-            Offsets("G30", tuple(st.g30_position)),
-            Offsets("G92", tuple(st.g92_offset)),
-            Offsets("TLO", (st.tool_length_offset,)),
+            Offsets("G28", units(st.g28_position)),
+            Offsets("G30", units(st.g30_position)),
+            Offsets("G92", units(st.g92_offset)),
+            Offsets("TLO", units((st.tool_length_offset,))),
             Offsets("PRB", (0.0, 0.0, 0.0), is_probe_ok=False),
         ]
-        return "".join(format_offsets(o) + "\r\n" for o in found)
+        decimals = self._report_decimals
+        return "".join(format_offsets(o, decimals) + "\r\n" for o in found)
 
     def _reply(self, number: int, reply: str) -> None:
         if self.faults.drop_reply_at == number:
@@ -914,6 +1128,9 @@ class VirtualGrbl:
     def _feed_hold(self) -> None:
         if self._alarm or self._check or self._hold:
             return
+        if self._jogging():  # GRBL: a hold during a jog cancels the jog
+            self._cancel_jog()
+            return
         self._advance(time.monotonic())
         self._hold = True
         moving = bool(self._queue)
@@ -931,8 +1148,40 @@ class VirtualGrbl:
     def _open_door(self) -> None:
         if self._alarm or self._check:
             return
+        self._cancel_jog()  # a jog is dropped, then the door holds as from Idle
         self._feed_hold()
         self._door = "open"
+
+    def _jogging(self) -> bool:
+        """Whether a jog is in the planner or waiting for room there."""
+        if self._queue:
+            return self._queue[0].job.jog
+        return self._pending is not None and self._pending.jog
+
+    def _cancel_jog(self) -> None:
+        """0x85: stop a jog where it is and drop the rest of it (nothing otherwise).
+
+        GRBL decelerates, then empties its planner; here the stop is at once. A jog
+        line still waiting for planner room is acked with nothing of it run, and the
+        parser's position becomes the one the machine stopped at.
+        """
+        if not self._jogging():
+            return
+        self._advance(time.monotonic())
+        self._pos = self._position()
+        self._queue.clear()
+        if self._pending is not None and self._pending.jog:
+            self._pending.segments.clear()  # _process acks it next
+        self._move_parser(self._pos)
+
+    def _move_parser(self, position: tuple[float, float, float]) -> None:
+        """Put the parser at ``position`` (machine mm), its modes left alone.
+
+        A jog moves GRBL's parser position but no mode. The interpreter has no public
+        way to move it alone (a new one would lose G92 and the tool length offset),
+        so its position is set directly.
+        """
+        self._interpreter._pos = tuple(float(v) for v in position)
 
     def close_door(self) -> None:
         """The safety door closes (its switch): ``Door:0``, cycle start may resume."""

@@ -474,3 +474,18 @@ def test_a_refused_line_is_never_skipped_by_the_resume_hint(tmp_path, capsys, sp
     assert resume <= 8, err
     if resume == 8:
         assert "line 8 did not run" in err
+
+
+def test_a_failed_probe_names_the_probe_line_to_resume_from(tmp_path, capsys):
+    # GRBL answers G38.2 only once it has run: when it ends without touching
+    # (ALARM:5) the tool is at the end of the unanswered line, which the hint, on
+    # answered lines only, found on none of them
+    text = "G21 G90\nG0 X10 Y10 Z5\nG38.2 Z-5 F100\nG0 Z5\nG0 X20\nM30\n"
+    nc = tmp_path / "probe.nc"
+    nc.write_text(text)
+    with VirtualGrbl(MACHINE, speed=50.0) as vg:
+        assert main(["send", str(nc), "--port", vg.port, "--yes"]) == 1
+    err = capsys.readouterr().err
+    assert "ALARM:5" in err, err
+    assert "last acknowledged line 2" in err, err
+    assert "the tool stopped on line 3: continue with --resume-from 3" in err, err

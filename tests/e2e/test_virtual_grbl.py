@@ -230,17 +230,62 @@ def test_status_reports_spindle_speed_zero_once_m5_ran(connect):
     assert "|FS:0,0" in report, report
 
 
-def test_settings_report_is_the_machines(connect, machine):
-    _, port = connect()
+def settings(port) -> dict[int, float]:
     lines = command(port, "$$")
     assert lines[-1] == "ok"
-    reported = {
+    return {
         int(key[1:]): float(value)
         for key, value in (line.split("=") for line in lines[:-1])
     }
-    assert reported == pytest.approx(machine.grbl_settings())
+
+
+GRBL_SETTINGS = [
+    *range(7),
+    *range(10, 14),
+    *range(20, 28),
+    *range(30, 33),
+    *(base + axis for base in (100, 110, 120, 130) for axis in range(3)),
+]
+
+
+def test_settings_report_is_grbls_whole_set_with_the_machines_values(connect, machine):
+    _, port = connect()
+    reported = settings(port)
+    assert sorted(reported) == GRBL_SETTINGS
+    given = machine.grbl_settings()
+    assert {k: reported[k] for k in given} == pytest.approx(given)
+    # the rest GRBL's defaults, but MPos + Bf, soft limits and homing on
+    assert reported[0] == 10
+    assert reported[100] == 250
+    assert (reported[10], reported[20], reported[22], reported[13]) == (3, 1, 1, 0)
     assert command(port, "$110=1000") == ["ok"]
     assert "$110=1000.000" in command(port, "$$")
+
+
+def test_setting_writes_are_checked_as_grbl_checks_them(connect):
+    _, port = connect()
+    assert command(port, "$99=1") == ["error:3"]  # no such setting
+    assert command(port, "$11=-1") == ["error:4"]
+    assert command(port, "$0=2") == ["error:6"]  # step pulse under 3 us
+    assert command(port, "$10=2.7") == ["ok"]
+    assert command(port, "$13=5") == ["ok"]
+    reported = settings(port)
+    assert (reported[10], reported[13]) == (2, 1)  # a mask is whole, a switch 0/1
+
+
+def test_homing_off_refuses_h_and_takes_the_soft_limits_with_it(connect):
+    grbl, port = connect()
+    assert command(port, "$22=0") == ["ok"]
+    assert settings(port)[20] == 0  # GRBL turns soft limits off with homing
+    assert command(port, "$H") == ["error:5"]
+    assert command(port, "$20=1") == ["error:10"]  # soft limits need homing
+    # no soft limits: a move past the travel runs (into the end stops)
+    assert command(port, "G53 G0 X10") == ["ok"]
+    wait_state(port, "Idle")
+    assert grbl.position_mm[0] == pytest.approx(10.0)
+    assert command(port, "$22=1") == ["ok"]
+    assert command(port, "$20=1") == ["ok"]
+    assert command(port, "$H") == ["ok"]
 
 
 def test_build_info_and_check_mode(connect):
@@ -334,3 +379,183 @@ def test_a_probe_that_must_touch_and_does_not_is_alarm_5(connect):
     assert wait_state(port, "Alarm")
     assert command(port, "$X")[-1] == "ok"
     assert wait_state(port, "Idle")
+
+
+# ------------------------------------------------------------------ jogging
+
+
+def mpos(port) -> tuple[float, ...]:
+    return parse_response(wait_state(port, "Idle")).mpos
+
+
+def test_a_jog_moves_at_its_feed_in_state_jog_and_leaves_the_modes(connect):
+    grbl, port = connect(speed=4.0)
+    assert command(port, "$J=G91 X-20 F600") == ["ok"]  # 2 s of motion, 0.5 s here
+    report = status(port)
+    assert report.startswith("<Jog|"), report
+    assert "|FS:600," in report
+    assert command(port, "$$")[-1] == "ok"  # GRBL prints its settings while jogging
+    assert command(port, "G0 X1") == ["error:9"]  # no G-code during a jog
+    assert mpos(port) == pytest.approx((-20.0, 0.0, 0.0))
+    # the G91 stayed in the jog: the parser is in G90 G0 as before, F untouched
+    modes = command(port, "$G")[0]
+    assert modes.startswith("[GC:G0 "), modes
+    assert " G90 " in modes, modes
+    assert " F0 " in modes, modes
+    assert [text for text, _ in grbl.executed] == ["$J=G91 X-20 F600"]
+
+
+def test_jogs_in_work_machine_and_inch_coordinates(connect, machine):
+    _, port = connect()
+    ox, oy, oz = machine.work_origin_mm
+    assert command(port, "$J=G90 G21 X5 Y5 F1000") == ["ok"]  # work coordinates
+    assert mpos(port) == pytest.approx((ox + 5, oy + 5, 0.0))
+    assert command(port, "$J=G53 X-10 F300") == ["ok"]  # machine coordinates
+    assert mpos(port) == pytest.approx((-10.0, oy + 5, 0.0))
+    assert command(port, "$J=G20 G91 Y1 F10") == ["ok"]  # one inch
+    assert mpos(port) == pytest.approx((-10.0, oy + 5 + 25.4, 0.0))
+    assert command(port, "$J=Z-2 F100") == ["ok"]  # the parser's G90 G21 apply
+    assert mpos(port) == pytest.approx((-10.0, oy + 5 + 25.4, oz - 2))
+
+
+@pytest.mark.parametrize(
+    ("line", "reply"),
+    [
+        ("$J", "error:3"),  # no '='
+        ("$JX1F100", "error:3"),
+        ("$J=G91 X-1", "error:22"),  # F is required in every jog
+        ("$J=G91 X-1 F0", "error:22"),
+        ("$J=G91 F100", "error:16"),  # and an axis word
+        ("$J=G91 G1 X-1 F100", "error:16"),  # other G-codes, M, S, T are not taken
+        ("$J=G91 X-1 F100 M3", "error:16"),
+        ("$J=G91 X-1 F100 S100", "error:16"),
+        ("$J=G91 G54 X-1 F100", "error:16"),
+    ],
+)
+def test_jog_lines_grbl_refuses(connect, line, reply):
+    grbl, port = connect()
+    assert command(port, line) == [reply]
+    assert grbl.executed == []
+
+
+def test_a_jog_past_the_travel_is_error_15_not_an_alarm(connect):
+    grbl, port = connect()
+    assert command(port, "$J=G53 X10 F500") == ["error:15"]  # machine space -800..0
+    assert command(port, "$J=G91 Z-150 F500") == ["error:15"]  # Z travel is 100
+    assert status(port).startswith("<Idle|MPos:0.000,0.000,0.000|")
+    assert grbl.executed == []
+    assert command(port, "$20=0") == ["ok"]  # soft limits off: GRBL jogs anyway
+    assert command(port, "$J=G53 X10 F500") == ["ok"]
+    assert mpos(port) == pytest.approx((10.0, 0.0, 0.0))
+
+
+def test_jogs_are_refused_in_alarm_and_check_mode(connect):
+    _, port = connect(faults={"alarm_at_line": 1})
+    assert command(port, "G21") == ["ALARM:1"]
+    port.write(b"\x18")
+    assert wait_for(port, lambda line: line == "[MSG:'$H'|'$X' to unlock]")
+    assert command(port, "$J=G91 X-1 F100") == ["error:8"]  # Idle or Jog only
+    assert command(port, "$X")[-1] == "ok"
+    assert command(port, "$C") == ["[MSG:Enabled]", "ok"]
+    assert command(port, "$J=G91 X-1 F100") == ["error:8"]
+
+
+@pytest.mark.parametrize("stop", [b"\x85", b"!"])
+def test_jog_cancel_or_feed_hold_stops_a_jog_short_and_drops_it(connect, stop):
+    grbl, port = connect(speed=4.0)
+    assert command(port, "$J=G91 X-20 F600") == ["ok"]
+    assert command(port, "$J=G91 X-20 F600") == ["ok"]  # queued behind it
+    wait_state(port, "Jog")
+    port.write(stop)
+    stopped = mpos(port)  # Idle again, not Hold: the jog is cancelled
+    assert -20.0 < stopped[0] < 0.0, stopped
+    again = parse_response(status(port))
+    assert again.state is MachineState.IDLE
+    assert again.mpos == stopped  # nothing of either jog is left to run
+    assert grbl.executed == []
+    # the parser is where the machine stopped: a relative jog starts from there
+    assert command(port, "$J=G91 X-1 F600") == ["ok"]
+    assert mpos(port)[0] == pytest.approx(stopped[0] - 1.0, abs=1e-3)
+
+
+def test_jog_cancel_does_nothing_to_a_program(connect):
+    grbl, port = connect(speed=4.0)
+    assert command(port, "G91 G1 X-20 F600") == ["ok"]
+    wait_state(port, "Run")
+    port.write(b"\x85")
+    assert mpos(port) == pytest.approx((-20.0, 0.0, 0.0))
+    assert [text for text, _ in grbl.executed] == ["G91 G1 X-20 F600"]
+
+
+# ---------------------------------------------------------- $10, $13, states
+
+
+def test_status_mask_10_chooses_mpos_or_wpos_and_bf(connect, machine):
+    _, port = connect()
+    origin = machine.work_origin_mm
+    assert command(port, "G0 X10 Y20 Z-5") == ["ok"]
+    report = wait_state(port, "Idle")
+    assert "|MPos:" in report, report  # $10=3
+    assert "|Bf:" in report, report
+    assert command(port, "$10=0") == ["ok"]
+    report = status(port)
+    assert "MPos" not in report, report
+    assert "|Bf:" not in report, report
+    assert parse_response(report).wpos == pytest.approx((10.0, 20.0, -5.0))
+    assert command(port, "$10=2") == ["ok"]
+    got = parse_response(status(port))
+    assert got.wpos == pytest.approx((10.0, 20.0, -5.0))
+    assert got.mpos is None
+    assert got.buffer_blocks is not None
+    assert command(port, "$10=1") == ["ok"]
+    got = parse_response(status(port))
+    assert got.mpos == pytest.approx((origin[0] + 10, origin[1] + 20, origin[2] - 5))
+    assert got.wpos is None
+    assert got.buffer_blocks is None
+
+
+def test_report_inches_13_gives_positions_offsets_and_feeds_in_inches(connect, machine):
+    _, port = connect(speed=4.0)
+    assert command(port, "G0 X10 Y20 Z-5") == ["ok"]
+    in_mm = parse_response(wait_state(port, "Idle"))
+    assert command(port, "$13=1") == ["ok"]
+    report = status(port)
+    in_inch = parse_response(report)
+    assert report.startswith("<Idle|MPos:-30.9055,-30.5118,-3.3465|"), report
+    assert in_inch.mpos == pytest.approx([v / 25.4 for v in in_mm.mpos], abs=1e-4)
+    assert in_inch.wco == pytest.approx(  # sent at once after the change
+        [v / 25.4 for v in machine.work_origin_mm], abs=1e-4
+    )
+    offsets = command(port, "$#")
+    x, y, z = machine.work_origin_mm
+    assert offsets[0] == f"[G54:{x / 25.4:.4f},{y / 25.4:.4f},{z / 25.4:.4f}]"
+    assert "[TLO:0.0000]" in offsets
+    assert command(port, "G91 G1 X20 F600") == ["ok"]
+    report = status(port)
+    assert report.startswith("<Run|"), report
+    assert "|FS:23.6," in report, report  # 600 mm/min in inch/min
+    wait_state(port, "Idle")
+    assert " F23.6 " in command(port, "$G")[0]
+    assert command(port, "$13=0") == ["ok"]
+    assert "|MPos:-765.000,-775.000,-85.000|" in status(port)
+
+
+def test_dollar_commands_during_a_move_are_error_8(connect):
+    _, port = connect(speed=4.0)
+    assert command(port, "G91 G1 X-20 F600") == ["ok"]
+    assert status(port).startswith("<Run|")
+    for line in ("$$", "$#", "$I", "$N", "$13=1", "$H", "$C", "$J=X1 F100"):
+        assert command(port, line) == ["error:8"], line
+    assert command(port, "$G")[-1] == "ok"  # the parser state is always there
+    assert command(port, "$X") == ["ok"]  # not in Alarm: does nothing
+    port.write(b"!")
+    wait_state(port, "Hold:0")
+    for line in ("$$", "$#", "$10=0"):
+        assert command(port, line) == ["error:8"], line
+    port.write(b"~")
+    wait_state(port, "Idle")
+    assert settings(port)[13] == 0  # the write refused while moving never happened
+    assert command(port, "$C") == ["[MSG:Enabled]", "ok"]
+    for line in ("$#", "$I", "$10=0"):  # check mode is not Idle either
+        assert command(port, line) == ["error:8"], line
+    assert command(port, "$$")[-1] == "ok"
