@@ -402,7 +402,14 @@ def _cmd_beams(args: argparse.Namespace) -> int:
     if rep["clashes"]:
         # no beam ids before the parts stage: edge indices, as NOT MET gives them
         pairs = [
-            (f"edges {c['beams'][0]}", c["beams"][1], c["distance_mm"], c["at_mm"])
+            (
+                f"edges {c['beams'][0]}",
+                c["beams"][1],
+                c["distance_mm"],
+                c["at_mm"],
+                c["mesh_gap_mm"],
+                c["cause"],
+            )
             for c in rep["clashes"]
         ]
         kept = bool(rep.get("clearance"))

@@ -514,7 +514,13 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
         warnings.append(
             pipeline.clash_warning(
                 [
-                    (*c["beams"], c["distance_mm"], tuple(c["at_mm"]))
+                    (
+                        *c["beams"],
+                        c["distance_mm"],
+                        tuple(c["at_mm"]),
+                        c.get("mesh_gap_mm"),
+                        c.get("cause"),
+                    )
                     for c in parts_doc["clashes"]
                 ],
                 pipeline.kept_clear(design),

@@ -8,6 +8,7 @@ written last, so a later stage never trusts the output of a failed one.
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import time
@@ -397,7 +398,7 @@ def beams(
     )
     from fabkit.export.obj import format_obj
     from fabkit.geometry.beams import optimize
-    from fabkit.geometry.clearance import beam_clashes
+    from fabkit.geometry.clearance import beam_clashes, clash_causes
     from fabkit.geometry.mesh import load_surface
     from fabkit.geometry.polymesh import PolyMesh, polymesh_problems
 
@@ -442,9 +443,23 @@ def beams(
     report = result.report
     # the parts stage names these by beam id; said here too, where --keep-clear and
     # --height are still cheap to change
+    found = beam_clashes(quads, result.edges, thickness_mm)
+    gaps, causes = clash_causes(
+        [c.beams for c in found],
+        result.edges,
+        vertices,
+        faces,
+        min(options.heights_mm or (options.height_mm,)),
+    )
     report["clashes"] = [
-        {"beams": list(c.beams), "distance_mm": c.distance_mm, "at_mm": list(c.at_mm)}
-        for c in beam_clashes(quads, result.edges, thickness_mm)
+        {
+            "beams": list(c.beams),
+            "distance_mm": c.distance_mm,
+            "at_mm": list(c.at_mm),
+            "mesh_gap_mm": float(gap),
+            "cause": cause,
+        }
+        for c, gap, cause in zip(found, gaps, causes, strict=True)
     ]
     obj_faces = [np.arange(4 * e, 4 * e + 4) for e in range(len(quads))]
     header = (
@@ -571,9 +586,12 @@ class PartsReport:
     per_sheet: tuple[float, ...]
     material: str
     files: tuple[Path, ...]
-    clashes: tuple[tuple[str, str, float, tuple[float, float, float]], ...] = ()
+    clashes: tuple[
+        tuple[str, str, float, tuple[float, float, float], Any, Any], ...
+    ] = ()
     """Beams closer than the material thickness away from their joints (see
-    :func:`~fabkit.fab.parts.beam_clashes_of`)."""
+    :func:`~fabkit.fab.parts.beam_clashes_of`), each with its polygon-mesh gap (mm)
+    and cause (:func:`~fabkit.geometry.clearance.clash_causes`), or None, None."""
     kept_clear: bool = False
     """The beams were built with ``--keep-clear``."""
     tie_holes: Mapping[str, Any] | None = None
@@ -600,25 +618,41 @@ def clearance_line(clear: Mapping[str, Any]) -> str:
 def clash_warning(clashes, kept_clear: bool = False, listed: str = "parts.json") -> str:
     """One line about beams that pass through each other, for the summary and report.
 
-    ``clashes`` are (beam id, beam id, distance mm, where mm), closest first;
-    ``kept_clear``: the beams were built with ``--keep-clear`` (else it is suggested);
-    ``listed``: the file that lists every pair under ``clashes``.
+    ``clashes`` are (beam id, beam id, distance mm, where mm[, mesh gap mm, cause]),
+    closest first; the causes (:func:`~fabkit.geometry.clearance.clash_causes`) are
+    counted, each with what helps against it (a clash without one counts as a thin
+    model). ``kept_clear``: the beams were built with ``--keep-clear`` (else it is
+    suggested); ``listed``: the file that lists every pair under ``clashes``.
     """
+    from fabkit.geometry.clearance import CLASH_CAUSES
+
     shown = ", ".join(
-        f"{a}-{b} ({d:.1f} mm at {at[0]:.0f},{at[1]:.0f},{at[2]:.0f})"
-        for a, b, d, at in clashes[:3]
+        f"{c[0]}-{c[1]} ({c[2]:.1f} mm at {c[3][0]:.0f},{c[3][1]:.0f},{c[3][2]:.0f})"
+        for c in clashes[:3]
     )
+    counts = collections.Counter(
+        c[5] if len(c) > 5 and c[5] in CLASH_CAUSES else "thin" for c in clashes
+    )
+    helps = {
+        "cell": "use fewer --sites, lower beams (--height) or a larger --size",
+        "thin": "use lower beams (--height), a larger --size"
+        + ("" if kept_clear else ", or --keep-clear (lowers them at their joints)"),
+        "moved": "it shifts joints to lengthen edges shorter than --min-length and to "
+        "open narrow joint angles, which folds the structure where the cells are "
+        "small for the least length; use fewer --sites or a larger --size",
+    }
+    causes = [
+        f"{counts[name]} {CLASH_CAUSES[name]}: {helps[name]}"
+        for name in ("moved", "cell", "thin")
+        if counts[name]
+    ]
     return (
         f"{counted(len(clashes), 'pair')} of beams "
         f"{'passes' if len(clashes) == 1 else 'pass'} through each other or "
         f"{'comes' if len(clashes) == 1 else 'come'} closer than the material's "
         f"thickness away from their joints ({shown}"
-        f"{', ...' if len(clashes) > 3 else ''}): the model is thinner there than "
-        "about twice the beam height, folds inwards, or turns a sharp edge (a box's "
-        "corner); use lower beams (--height), "
-        "a larger --size"
-        + ("" if kept_clear else ", or --keep-clear (lowers them at their joints)")
-        + f" ({listed} lists every pair under clashes)"
+        f"{', ...' if len(clashes) > 3 else ''}): {'; '.join(causes)} ({listed} lists "
+        "every pair under clashes)"
     )
 
 
@@ -685,6 +719,34 @@ def kept_clear(design: Mapping) -> bool:
     options = design.get("beams", {}).get("options", {})
     value = options.get("clearance_mm", 0) if isinstance(options, Mapping) else 0
     return isinstance(value, (int, float)) and value > 0
+
+
+def _with_causes(clashes, info, edges, design: Mapping, design_path: Path) -> list:
+    """Each clash (a, b, distance, where) with its polygon-mesh gap and cause added.
+
+    :func:`~fabkit.geometry.clearance.clash_causes`; a design without its polygon
+    mesh or beam height has neither (None, None).
+    """
+    from fabkit.export.design import checked_polymesh
+    from fabkit.geometry.clearance import clash_causes
+
+    height = beam_height(design)
+    if not clashes or "polymesh" not in design or height is None:
+        return [(*c, None, None) for c in clashes]
+    vertices, faces = checked_polymesh(design, design_path)
+    pairs = [(info[a].edge, info[b].edge) for a, b, *_ in clashes]
+    gaps, causes = clash_causes(pairs, edges, vertices, faces, height)
+    return [
+        (*c, float(g), cause) for c, g, cause in zip(clashes, gaps, causes, strict=True)
+    ]
+
+
+def beam_height(design: Mapping) -> float | None:
+    """The beam height the design's beams were built for (the lowest stock one), mm."""
+    options = design.get("beams", {}).get("options", {})
+    stock = options.get("heights_mm") or []
+    height = min(stock) if stock else options.get("height_mm")
+    return float(height) if isinstance(height, (int, float)) else None
 
 
 def _beam_design(out_dir: Path) -> tuple[Path, tuple[np.ndarray, ...], dict]:
@@ -914,6 +976,7 @@ def parts(
     # beams that pass through each other away from their joints: where the model is
     # thinner than about twice the beam height, or folds inwards
     clashes = beam_clashes_of(part_list, info, mat.thickness)
+    clashes = _with_causes(clashes, info, edges, design, design_path)
     sheet = SheetSpec(mat.sheet_width, mat.sheet_height, mat.sheet_margin)
     outlines = {p.id: p.outline for p in part_list}
     grain = mat.keep_grain if keep_grain is None else keep_grain
@@ -1066,8 +1129,14 @@ def parts(
             "clashes": len(clashes),
         },
         "clashes": [
-            {"beams": [a, b], "distance_mm": round(d, 3), "at_mm": rounded(at)}
-            for a, b, d, at in clashes
+            {
+                "beams": [a, b],
+                "distance_mm": round(d, 3),
+                "at_mm": rounded(at),
+                "mesh_gap_mm": None if gap is None else round(gap, 3),
+                "cause": cause,
+            }
+            for a, b, d, at, gap, cause in clashes
         ],
         "checks": {
             "joints": {

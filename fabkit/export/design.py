@@ -403,6 +403,13 @@ def _check_clashes(doc: Mapping, path: Path, part_ids: set[str], fix: str) -> No
             raise InvalidInputError(f"{where}: beams: expected two beam ids; {fix}")
         _finite(clash.get("distance_mm"), f"{where}: distance_mm", fix)
         checked_array([clash.get("at_mm")], 3, f"{where}: at_mm", fix=fix)
+        if clash.get("mesh_gap_mm") is not None:  # older files have none
+            _finite(clash["mesh_gap_mm"], f"{where}: mesh_gap_mm", fix)
+        if clash.get("cause") not in (None, "cell", "thin", "moved"):
+            raise InvalidInputError(
+                f"{where}: cause: expected cell, thin or moved, not "
+                f"{clash['cause']!r}; {fix}"
+            )
 
 
 def _entries(doc: Mapping, name: str, path: Path, fix: str) -> list[dict]:

@@ -22,8 +22,10 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
+    "CLASH_CAUSES",
     "Clash",
     "beam_clashes",
+    "clash_causes",
     "quad_distances",
     "segment_distances",
     "surface_gap",
@@ -237,6 +239,85 @@ def segment_distances(p0, p1, q0, q1):
     c1 = p0 + s[:, None] * d1
     c2 = q0 + t[:, None] * d2
     return np.linalg.norm(c1 - c2, axis=1), c1, c2
+
+
+CLASH_CAUSES = {
+    "cell": "on two edges of one cell narrower than the beams are high",
+    "thin": "where the model is thinner than about twice the beam height, folds "
+    "inwards or turns a sharp edge",
+    "moved": "whose polygon-mesh edges lie a beam height or more apart, which the "
+    "beams stage moved together",
+}
+"""What brings two beams with no joint in common together, by the name
+:func:`clash_causes` gives it."""
+
+
+def clash_causes(
+    pairs,
+    edges: np.ndarray,
+    vertices: np.ndarray,
+    faces,
+    height_mm: float,
+) -> tuple[np.ndarray, list[str]]:
+    """Why each pair of beams comes too close: the polygon-mesh gap and a cause.
+
+    Beams stand centred on their polygon-mesh edges, half a height to either side.
+    Two beams on edges of one face (``"cell"``) converge into the cell and meet when
+    it is narrower than they are high: the cells are small for the beams. Two on
+    edges closer than a beam height otherwise (``"thin"``) meet through the model,
+    where it is thin, folds or turns a sharp edge. Edges a beam height or more apart
+    (``"moved"``) cannot meet unless the beams stage moved or tilted them together
+    (it shifts joints to lengthen edges shorter than the least length and to open
+    narrow joint angles, and where many edges are short that folds the structure).
+
+    Parameters
+    ----------
+    pairs : (k, 2) int
+        Beams (edge indices).
+    edges : (E, 2) int
+        The joints (polygon-mesh vertices) at each beam's ends.
+    vertices : (V, 3) float
+        The polygon mesh's vertices, mm.
+    faces : sequence of sequences of int
+        The polygon mesh's faces.
+    height_mm : float
+        The beam height.
+
+    Returns
+    -------
+    gaps : (k,) float
+        How far apart the two beams' polygon-mesh edges are, mm.
+    causes : list of str
+        Keys of :data:`CLASH_CAUSES`.
+
+    Examples
+    --------
+    >>> v = np.array([[0, 0, 0], [10, 0, 0], [0, 50, 0], [10, 50, 0]], float)
+    >>> clash_causes([[0, 1]], np.array([[0, 1], [2, 3]]), v, [], 40.0)
+    (array([50.]), ['moved'])
+    """
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    edges = np.asarray(edges)
+    vertices = np.asarray(vertices, float)
+    a, b = edges[pairs[:, 0]], edges[pairs[:, 1]]
+    gaps = segment_distances(
+        vertices[a[:, 0]], vertices[a[:, 1]], vertices[b[:, 0]], vertices[b[:, 1]]
+    )[0]
+    faces_of: dict[int, set[int]] = {}  # vertex -> the faces around it
+    for f, face in enumerate(faces):
+        for v in face:
+            faces_of.setdefault(int(v), set()).add(f)
+
+    def faces_on(edge) -> set[int]:
+        return faces_of.get(int(edge[0]), set()) & faces_of.get(int(edge[1]), set())
+
+    causes = [
+        "cell"
+        if faces_on(ea) & faces_on(eb)
+        else ("thin" if gap < height_mm else "moved")
+        for ea, eb, gap in zip(a, b, gaps, strict=True)
+    ]
+    return gaps, causes
 
 
 def _planes(tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -10,7 +10,7 @@ import pytest
 from fabkit.cli import main
 from fabkit.errors import counted
 from fabkit.geometry.beams import quad_planarity_mm
-from tests.shapes import beam_height_error, thin_capsule_args
+from tests.shapes import beam_height_error, read_obj, thin_capsule_args
 
 
 @pytest.fixture(scope="module")
@@ -293,6 +293,23 @@ def test_the_beams_stage_names_beams_that_pass_through_each_other(tmp_path, caps
                 assert sampled < 6.0 + 1.5  # the grid's 1 mm, diagonally
             else:  # every pair closer than the 6 mm material is listed
                 assert sampled >= 6.0 - 1e-6, (a, b, sampled)
+    # each pair's polygon-mesh gap and cause, from polymesh.obj: edges sampled every
+    # 0.5 mm, and the faces that hold both beams' edges
+    poly_v, poly_f = read_obj(out / "polymesh.obj")
+    on_face = [{frozenset((f[k], f[k - 1])) for k in range(len(f))} for f in poly_f]
+    for c in clashes:
+        a, b = (edges[n] for n in c["beams"])
+        t = np.linspace(0, 1, 400)[:, None]
+        pa = poly_v[a[0]] + t * (poly_v[a[1]] - poly_v[a[0]])
+        pb = poly_v[b[0]] + t * (poly_v[b[1]] - poly_v[b[0]])
+        sampled = cKDTree(pb).query(pa)[0].min()
+        assert c["mesh_gap_mm"] <= sampled + 1e-6
+        assert sampled - c["mesh_gap_mm"] < 0.5
+        shared = any({frozenset(a), frozenset(b)} <= f for f in on_face)
+        want = "cell" if shared else "thin" if sampled < 40.0 - 0.5 else "moved"
+        if not shared and abs(sampled - 40.0) < 0.5:
+            continue  # the sampling cannot tell
+        assert c["cause"] == want, (c, sampled)
     # with --keep-clear the pairs left are the ones listed
     argv = ["beams", str(out), "--no-picture", "--min-length", "0", "--keep-clear"]
     assert main(argv) == 0

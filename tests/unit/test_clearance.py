@@ -75,3 +75,27 @@ def test_beams_closer_than_the_clearance_are_found_and_joint_neighbours_are_not(
     assert [(c.beams, round(c.distance_mm, 9)) for c in clashes] == [((0, 1), 5.0)]
     assert clashes[0].at_mm[1] == pytest.approx(2.5)
     assert beam_clashes(quads, edges, 4.0) == []
+
+
+def test_clash_causes_tell_a_small_cell_a_thin_model_and_beams_moved_together():
+    from fabkit.geometry.clearance import clash_causes
+
+    # a square cell 30 mm across (vertices 0-3), and two edges off it: one 25 mm
+    # below the cell's first edge (through the model), one 80 mm away
+    v = np.array(
+        [
+            [0, 0, 0], [30, 0, 0], [30, 30, 0], [0, 30, 0],
+            [0, 0, -25], [30, 0, -25], [0, 0, 80], [30, 0, 80],
+        ],
+        float,
+    )  # fmt: skip
+    edges = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [6, 7]])
+    faces = [[0, 1, 2, 3]]
+    gaps, causes = clash_causes([[0, 2], [0, 4], [0, 5]], edges, v, faces, 40.0)
+    assert gaps == pytest.approx([30.0, 25.0, 80.0])
+    assert causes == ["cell", "thin", "moved"]
+    # a lower beam: the same 30 mm cell is no longer too narrow for its own edges,
+    # but the cause is the cell's still (they share it), and 25 mm is a thin model
+    # only under beams higher than that
+    _, causes = clash_causes([[0, 2], [0, 4]], edges, v, faces, 20.0)
+    assert causes == ["cell", "moved"]

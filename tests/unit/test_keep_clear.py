@@ -206,3 +206,27 @@ def test_the_clash_warning_suggests_keep_clear_only_when_not_used():
     clashes = [("B1", "B7", 0.0, (1.0, 2.0, 3.0))]
     assert "--keep-clear" in clash_warning(clashes)
     assert "--keep-clear" not in clash_warning(clashes, kept_clear=True)
+
+
+def test_the_clash_warning_counts_each_cause_with_what_helps_against_it():
+    at = (1.0, 2.0, 3.0)
+    clashes = [
+        ("B1", "B7", 0.0, at, 55.0, "moved"),
+        ("B2", "B8", 0.0, at, 61.0, "moved"),
+        ("B3", "B9", 1.0, at, 20.0, "cell"),
+        ("B4", "B5", 2.0, at, 12.0, "thin"),
+        ("B6", "B5", 2.0, at),  # an older parts.json: no cause, a thin model
+    ]
+    text = clash_warning(clashes)
+    assert text.startswith("5 pairs of beams pass through each other")
+    moved = text.index("2 whose polygon-mesh edges lie a beam height or more apart")
+    cell = text.index("1 on two edges of one cell")
+    thin = text.index("2 where the model is thinner")
+    assert moved < cell < thin  # the commonest cause on real models first
+    assert "fewer --sites" in text[moved:cell]
+    assert "--keep-clear" in text[thin:]
+    assert "--keep-clear" not in text[:thin]
+    only = clash_warning(clashes[:1])
+    assert "thinner" not in only
+    assert "one cell" not in only
+    assert only.startswith("1 pair of beams passes through each other")
