@@ -345,6 +345,13 @@ def _beams_options(p: argparse.ArgumentParser, *, thickness: bool = True) -> Non
         help="lower beams (at their joints, at most to half height) where they come "
         "closer than the sheet thickness to a beam they share no joint with",
     )
+    p.add_argument(
+        "--hold-apart",
+        action="store_true",
+        help="keep beams apart that the polygon mesh holds a beam height apart: far "
+        "fewer pass through each other where the cells are small, more beam ends miss "
+        "their height bounds",
+    )
     if thickness:  # `fabkit run` takes it from the material
         p.add_argument(
             "--thickness",
@@ -366,6 +373,7 @@ def _beams_kwargs(args: argparse.Namespace) -> dict:
         "parallel": args.parallel,
         "normals": args.normals,
         "keep_clear": args.keep_clear,
+        "hold_apart": args.hold_apart,
     }
 
 
@@ -413,7 +421,10 @@ def _cmd_beams(args: argparse.Namespace) -> int:
             for c in rep["clashes"]
         ]
         kept = bool(rep.get("clearance"))
-        print("  warning: " + clash_warning(pairs, kept, "beams-report.json"))
+        print(
+            "  warning: "
+            + clash_warning(pairs, kept, "beams-report.json", args.hold_apart)
+        )
     for name, ids in unmet.items():
         if ids:
             shown = ", ".join(str(b) for b in ids[:12]) + (
@@ -529,7 +540,10 @@ def _cmd_parts(args: argparse.Namespace) -> int:
     )
     print("  per sheet: " + ", ".join(f"{100 * u:.0f} %" for u in r.per_sheet))
     if r.clashes:
-        print("  warning: " + clash_warning(r.clashes, r.kept_clear))
+        print(
+            "  warning: "
+            + clash_warning(r.clashes, r.kept_clear, held_apart=r.held_apart)
+        )
     if (holes := tie_hole_line(r.tie_holes)) is not None:
         print(("  warning: " if tie_holes_warn(r.tie_holes) else "  note: ") + holes)
     parts_json = r.files[-1]

@@ -524,6 +524,7 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
                     for c in parts_doc["clashes"]
                 ],
                 pipeline.kept_clear(design),
+                held_apart=pipeline.held_apart(design),
             )
         )
     holes = s.get("tie_holes")

@@ -375,11 +375,14 @@ def beams(
     normals: str = "polygon",
     thickness_mm: float = 6.0,
     keep_clear: bool = False,
+    hold_apart: bool = False,
     progress: Progress | None = None,
     picture: bool = True,
 ) -> BeamsReport:
     """Optimise the beams of the polygon mesh in ``out_dir/design.json``.
 
+    With ``hold_apart`` the polish keeps beams apart that the polygon mesh holds a
+    beam height apart (:attr:`~fabkit.geometry.beams.BeamOptions.hold_apart`).
     With ``keep_clear``, beams that share no joint are kept ``thickness_mm`` apart
     where lowering them at their joints allows it
     (:func:`~fabkit.geometry.beams.keep_clear`).
@@ -427,6 +430,7 @@ def beams(
         parallel=parallel,
         normals=normals,
         keep_clear=keep_clear,
+        hold_apart=hold_apart,
         thickness_mm=thickness_mm,
     )
     _drop_downstream(out_dir, "beams")  # parts, sheets and booklet of old beams
@@ -514,6 +518,7 @@ def beams(
                     "parallel": parallel,
                     "normals": normals,
                     "clearance_mm": options.clearance_mm,
+                    "hold_apart": hold_apart,
                 },
                 "edges": result.edges.tolist(),
                 "twisted": np.flatnonzero(result.twisted).tolist(),
@@ -594,6 +599,8 @@ class PartsReport:
     and cause (:func:`~fabkit.geometry.clearance.clash_causes`), or None, None."""
     kept_clear: bool = False
     """The beams were built with ``--keep-clear``."""
+    held_apart: bool = False
+    """The beams were built with ``--hold-apart``."""
     tie_holes: Mapping[str, Any] | None = None
     """parts.json's summary of where the tie holes went (:func:`tie_hole_summary`)."""
 
@@ -615,14 +622,20 @@ def clearance_line(clear: Mapping[str, Any]) -> str:
     return text
 
 
-def clash_warning(clashes, kept_clear: bool = False, listed: str = "parts.json") -> str:
+def clash_warning(
+    clashes,
+    kept_clear: bool = False,
+    listed: str = "parts.json",
+    held_apart: bool = False,
+) -> str:
     """One line about beams that pass through each other, for the summary and report.
 
     ``clashes`` are (beam id, beam id, distance mm, where mm[, mesh gap mm, cause]),
     closest first; the causes (:func:`~fabkit.geometry.clearance.clash_causes`) are
     counted, each with what helps against it (a clash without one counts as a thin
     model). ``kept_clear``: the beams were built with ``--keep-clear`` (else it is
-    suggested); ``listed``: the file that lists every pair under ``clashes``.
+    suggested); ``listed``: the file that lists every pair under ``clashes``;
+    ``held_apart``: they were built with ``--hold-apart`` (else it is suggested).
     """
     from fabkit.geometry.clearance import CLASH_CAUSES
 
@@ -639,7 +652,9 @@ def clash_warning(clashes, kept_clear: bool = False, listed: str = "parts.json")
         + ("" if kept_clear else ", or --keep-clear (lowers them at their joints)"),
         "moved": "it shifts joints to lengthen edges shorter than --min-length and to "
         "open narrow joint angles, which folds the structure where the cells are "
-        "small for the least length; use fewer --sites or a larger --size",
+        "small for the least length; use "
+        + ("" if held_apart else "--hold-apart (more heights may miss their bounds), ")
+        + "fewer --sites or a larger --size",
     }
     causes = [
         f"{counts[name]} {CLASH_CAUSES[name]}: {helps[name]}"
@@ -719,6 +734,12 @@ def kept_clear(design: Mapping) -> bool:
     options = design.get("beams", {}).get("options", {})
     value = options.get("clearance_mm", 0) if isinstance(options, Mapping) else 0
     return isinstance(value, (int, float)) and value > 0
+
+
+def held_apart(design: Mapping) -> bool:
+    """Whether the beams in ``design`` were built with ``--hold-apart``."""
+    options = design.get("beams", {}).get("options", {})
+    return isinstance(options, Mapping) and options.get("hold_apart") is True
 
 
 def _with_causes(clashes, info, edges, design: Mapping, design_path: Path) -> list:
@@ -1160,6 +1181,7 @@ def parts(
         files=(*files, parts_path),
         clashes=tuple(clashes),
         kept_clear=clear,
+        held_apart=held_apart(design),
         tie_holes=doc["summary"]["tie_holes"],
     )
 

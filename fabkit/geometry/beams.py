@@ -115,6 +115,11 @@ class BeamOptions:
     thickness) where lowering them allows: where two come closer, each is lowered at
     the joints near the place, at most to half height (:func:`keep_clear`); 0, the
     default, leaves every height as the other bounds make it."""
+    hold_apart: bool = False
+    """The polish keeps mid-edges that the polygon mesh holds a beam height or more
+    apart from coming closer than that (:func:`_spread_pairs`): far fewer beams pass
+    through each other where small cells make the polish shift joints, and more beam
+    ends may miss their height bounds."""
     max_iterations: int = 30
     tolerance: float = 1e-4
     """ShapeUp stops when no offset point moves more than this fraction of h* per step."""
@@ -494,7 +499,8 @@ def optimize(
     if finish["converged"]:
         x = fit_lengths(x, edges, options)  # planarity is blind to lengths
         x, flipped = _orient(x, edges, n_star)  # ... and to the signs of normal edges
-        x, more = _polish(x, edges, options, surface, n_star)
+        held = mesh.vertices if options.hold_apart else None
+        x, more = _polish(x, edges, options, surface, n_star, held)
         finish.update(more, turned=flipped)
     clear = None
     if options.clearance_mm > 0 and finish["converged"]:
@@ -827,6 +833,7 @@ def _polish(
     options: BeamOptions,
     surface: Surface,
     n_star: np.ndarray,
+    vertices: np.ndarray | None = None,
     steps: int = 200,
 ) -> tuple[np.ndarray, dict]:
     """Bring heights and offset edges into their bounds while every quad stays planar.
@@ -843,6 +850,9 @@ def _polish(
       ``min_joint_angle_deg`` (:func:`joint_angle_rows`);
     - how far a normal edge is closer than ``min_end_angle_deg`` to one of its beams;
     - how far each normal edge leans beyond ``max_tilt_deg`` from n_i*;
+    - with ``vertices`` (``options.hold_apart``), how far the mid-edges of beams with
+      no joint in common, a beam height or more apart in the polygon mesh, have come
+      closer than that (:func:`_spread_pairs`);
     - with ``options.parallel``, each offset edge's part across its beam's mid-edge
       (both offset edges parallel to it, Eq. 21; ShapeUp's projection alone is
       undone by these steps);
@@ -897,7 +907,36 @@ def _polish(
         worst.append(scale * np.max(theta_min - theta, initial=0.0))
         return res, terms
 
+    from fabkit.geometry.clearance import segment_distances
+
     w_par = POLISH_PARALLEL_WEIGHT * np.sqrt(options.w_parallel)
+    spread = _spread_pairs(vertices, edges, options) if vertices is not None else None
+
+    def spread_rows(mids):
+        """Mid-edges the polygon mesh holds apart may not come closer than it did."""
+        a, b, aim = spread
+        p0, p1, q0, q1 = mids[i[a]], mids[j[a]], mids[i[b]], mids[j[b]]
+        d, c1, c2 = segment_distances(p0, p1, q0, q1)
+        rows = np.flatnonzero(d < aim)
+        if not rows.size:
+            return None
+        u = (c1[rows] - c2[rows]) / np.maximum(d[rows], 1e-9)[:, None]
+        ap, aq = p1[rows] - p0[rows], q1[rows] - q0[rows]
+        s_ = np.sum((c1[rows] - p0[rows]) * ap, 1) / np.maximum(
+            np.sum(ap * ap, 1), 1e-300
+        )
+        t_ = np.sum((c2[rows] - q0[rows]) * aq, 1) / np.maximum(
+            np.sum(aq * aq, 1), 1e-300
+        )
+        g = -SPREAD_WEIGHT * u  # of aim - d, through the mid-points (halves)
+        terms = []
+        for var, share in (
+            (i[a[rows]], 1 - s_), (j[a[rows]], s_),
+            (i[b[rows]], -(1 - t_)), (j[b[rows]], -t_),
+        ):  # fmt: skip
+            for k in (0, 1):
+                terms.append((2 * var + k, 0.5 * share[:, None] * g))
+        return SPREAD_WEIGHT * (aim[rows] - d[rows]), terms
 
     def parallel_rows(x, eh, ne, through_e):
         """--parallel: each offset edge's part across its mid-edge, toward zero."""
@@ -1029,6 +1068,8 @@ def _polish(
             blocks.append(joint_angles(x, mids, worst))
         if options.parallel:
             blocks += parallel_rows(x, eh, ne, through_e)
+        if spread is not None and len(spread[0]) and (rows := spread_rows(mids)):
+            blocks.append(rows)
         violation = max(worst)  # mm, against the true bounds
         half = np.full((V, 3), 0.5 * w_mid)
         blocks.append(
@@ -1356,6 +1397,46 @@ def _stats(a: np.ndarray) -> dict:
         "p99": float(p99),
     }
 
+
+SPREAD_WEIGHT = 1.0
+"""Weight of keeping mid-edges apart that the polygon mesh holds apart (polish)."""
+
+
+def _spread_pairs(vertices, edges, options):
+    """The pairs of beams the polish holds apart, and how far: (a, b, distance mm).
+
+    Pairs with no joint in common whose polygon-mesh edges lie between one and three
+    beam heights apart. Beams stand half a height to either side of their mid-edges;
+    two whose edges lie a height or more apart meet only where the polish brings them
+    together (it shifts joints for the least length and the joint angles, and on
+    small cells that folds the structure). They are kept a height apart.
+    """
+    from scipy.spatial import cKDTree
+
+    from fabkit.geometry.clearance import segment_distances
+
+    h = min(options.heights_mm or (options.height_mm,))
+    vertices = np.asarray(vertices, float)
+    centres = vertices[edges].mean(axis=1)
+    half = 0.5 * np.linalg.norm(vertices[edges[:, 1]] - vertices[edges[:, 0]], axis=1)
+    reach = 3.0 * h + 2.0 * float(half.max(initial=0.0))
+    pairs = cKDTree(centres).query_pairs(reach, output_type="ndarray")
+    if not len(pairs):
+        return np.zeros(0, int), np.zeros(0, int), np.zeros(0)
+    a, b = pairs[:, 0], pairs[:, 1]
+    apart = ~np.any(edges[a][:, :, None] == edges[b][:, None, :], axis=(1, 2))
+    a, b = a[apart], b[apart]
+    gap = segment_distances(
+        vertices[edges[a, 0]], vertices[edges[a, 1]],
+        vertices[edges[b, 0]], vertices[edges[b, 1]],
+    )[0]  # fmt: skip
+    keep = (gap >= h) & (gap < 3.0 * h)
+    return a[keep], b[keep], np.minimum(gap[keep], SPREAD_AIM * h)
+
+
+SPREAD_AIM = 1.0
+"""Mid-edges the polygon mesh holds at least a height apart are kept this many heights
+apart."""
 
 POLISH_PARALLEL_WEIGHT = 3.0
 """Weight of --parallel's rows in the polish, against the pull to the surface."""
