@@ -947,10 +947,9 @@ def parts(
     """
     import json
     import shutil
-    import tempfile
 
     from fabkit.errors import SolverError
-    from fabkit.export.design import write_atomic
+    from fabkit.export.design import temp_folder, write_atomic
     from fabkit.export.sheets import render_sheet_png, write_sheet_dxf, write_sheet_svg
     from fabkit.fab.layout import SheetSpec
     from fabkit.fab.material import load_material
@@ -1012,7 +1011,7 @@ def parts(
     by_id = {p.id: p for p in part_list}
     place = {pl.part: pl for pl in layout.placements}
 
-    tmp = Path(tempfile.mkdtemp(prefix=".sheets-", dir=out_dir))
+    tmp = temp_folder(".sheets-", out_dir)
     sheet_docs = []
     try:
         for k in range(layout.n_sheets):
@@ -1557,10 +1556,9 @@ def gcode(
     """
     import json
     import shutil
-    import tempfile
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    from fabkit.export.design import read_parts, write_atomic
+    from fabkit.export.design import read_parts, temp_folder, write_atomic
     from fabkit.fab.material import load_material
     from fabkit.gcode.machine import load_machine
 
@@ -1598,7 +1596,7 @@ def gcode(
     _drop_downstream(out_dir, "gcode", own=True)  # old programs; not finished now
     by_sheet = sheet_parts_of(doc)
     n_sheets = len(doc["sheets"])
-    tmp = Path(tempfile.mkdtemp(prefix=".gcode-", dir=out_dir))
+    tmp = temp_folder(".gcode-", out_dir)
     tasks = [
         (k, n_sheets, by_sheet.get(k, []), mat, m, sheets_dir, tmp, picture)
         for k in range(1, n_sheets + 1)

@@ -59,6 +59,7 @@ __all__ = [
     "checked_polymesh",
     "read_design",
     "read_parts",
+    "temp_folder",
     "write_atomic",
     "write_design",
 ]
@@ -69,6 +70,23 @@ PARTS_FORMAT = "fabkit-parts"
 PARTS_VERSION = 1
 
 
+def _umask() -> int:
+    umask = os.umask(0)
+    os.umask(umask)
+    return umask
+
+
+def temp_folder(prefix: str, parent: Path) -> Path:
+    """A new folder in ``parent`` to fill and rename into place, with the usual mode.
+
+    mkdtemp makes it 0700, which the folder keeps once renamed: on a shared workshop
+    computer no one else could open the cut files in it.
+    """
+    folder = Path(tempfile.mkdtemp(prefix=prefix, dir=parent))
+    folder.chmod(0o777 & ~_umask())
+    return folder
+
+
 def write_atomic(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file in the same folder."""
     path = Path(path)
@@ -76,9 +94,8 @@ def write_atomic(path: Path, data: bytes) -> None:
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
-        umask = os.umask(0)
-        os.umask(umask)
-        Path(tmp).chmod(0o666 & ~umask)  # mkstemp makes 0600; give the usual mode
+        # mkstemp makes 0600; give the usual mode
+        Path(tmp).chmod(0o666 & ~_umask())
         Path(tmp).replace(path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

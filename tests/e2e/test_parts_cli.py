@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from collections import deque
 
 import ezdxf
@@ -128,6 +129,11 @@ def test_summary_and_sheet_files(job, capsys):
         for f in sheet["files"]:
             assert (job / f).stat().st_size > 0
     assert (job / "sheets" / "sheet-01.png").read_bytes().startswith(b"\x89PNG")
+    # the folder is renamed into place from a temporary one, which is made 0700:
+    # others on a shared workshop computer could not open the cut files
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (job / "sheets").stat().st_mode & 0o777 == 0o777 & ~umask
 
 
 def _end_midpoints(outline):
