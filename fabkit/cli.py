@@ -176,7 +176,7 @@ def _tessellate_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--size",
-        type=_positive_float,
+        type=_model_size,
         default=500.0,
         metavar="MM",
         help="longest side of the bounding box after scaling, mm (default 500)",
@@ -1351,6 +1351,21 @@ def _positive_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
     if not (value > 0 and math.isfinite(value)):
         raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number > 0")
+    return value
+
+
+MAX_SIZE_MM = 1e6
+"""The largest --size taken: a kilometre; beyond it a model's coordinates would pass
+for a damaged job file's (design.json refuses them beyond 1e7 mm)."""
+
+
+def _model_size(text: str) -> float:
+    value = _positive_float(text)
+    if value > MAX_SIZE_MM:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: larger than any structure fabkit makes (at most "
+            f"{MAX_SIZE_MM:.0f} mm, a kilometre); give the longest side in millimetres"
+        )
     return value
 
 

@@ -165,6 +165,8 @@ def test_user_errors_are_one_line_and_write_nothing(
         (["tessellate", "--sites", "3", "-o", "x"], "4 or more cells"),
         (["tessellate", "--seed", "-1", "-o", "x"], "expected a seed 0 .. 4294967295"),
         (["tessellate", "--size", "inf", "-o", "x"], "--size: 'inf': expected"),
+        # it was taken, and design.json then refused as a damaged file
+        (["run", "--size", "1e9", "-o", "x"], "--size: '1e9': larger than any"),
         (["tessellate", "--isotropy", "nan", "-o", "x"], "expected a finite number"),
         (
             ["tessellate", "--isotropy", "2", "-o", "x"],
