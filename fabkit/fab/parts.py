@@ -314,11 +314,19 @@ def _label(text, name, outline, holes, m: Material, *, alone=True, fail=True):
                     return placed, label
     if not fail:
         return None
+    from fabkit.config import bundled_dir
+
     size = np.ptp(outline, axis=0)
+    # a bundled profile is not the user's to edit: a copy of it is
+    where = (
+        f"a copy of {m.path} (give the copy with --material FILE.toml)"
+        if m.path.parent.resolve() == bundled_dir("profiles").resolve()
+        else str(m.path)
+    )
     raise InvalidInputError(
         f"{name} ({size[0]:.1f} x {size[1]:.1f} mm) has no room for its label "
-        f"{name!r} at {m.label_min_cap_height:g} mm cap height; lower "
-        f"label_min_cap_height_mm in {m.path.name}"
+        f"{name!r} at {m.label_min_cap_height:g} mm cap height beside its tie holes; "
+        f"use higher beams (--height), or lower label_min_cap_height_mm in {where}"
     )
 
 

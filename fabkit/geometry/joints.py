@@ -216,8 +216,8 @@ def structure(
             f"{bn[e]} ({jn[int(i[e])]}-{jn[int(j[e])]}): the joint cylinders at its "
             f"ends (r = {shown(radius[i[e]])} and {shown(radius[j[e]])} mm) leave "
             f"nothing of it ({len(gone)} beams in all); {in_line} - run fabkit beams "
-            "with a larger --min-joint-angle or --min-length, or use fewer --sites or "
-            "a thinner material"
+            "with a larger --min-joint-angle or --min-length, or use fewer --sites, a "
+            "larger --size, lower beams (--height) or a thinner material"
         )
     return Structure(
         edges=edges,

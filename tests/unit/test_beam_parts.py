@@ -218,3 +218,27 @@ def test_the_tie_hole_summary_counts_the_moved_beams_and_warns_past_half():
     many = tie_hole_summary(beams[1:3], 12.0)
     assert tie_holes_warn(many)
     assert "a smaller tie_hole_from_end_mm" in tie_hole_line(many)
+
+
+@pytest.mark.parametrize("bundled", [True, False])
+def test_no_room_for_a_label_says_what_to_change_and_where(tmp_path, bundled):
+    from fabkit.config import bundled_dir
+    from fabkit.errors import InvalidInputError
+    from fabkit.fab.parts import _label
+
+    m = load_material("plywood-6mm")
+    if not bundled:  # the user's own profile: edit it
+        own = tmp_path / "mine.toml"
+        own.write_text((bundled_dir("profiles") / "plywood-6mm.toml").read_text())
+        m = load_material(str(own))
+    strip = np.array([[0.0, 0.0], [40.0, 0.0], [40.0, 2.0], [0.0, 2.0]])  # 2 mm high
+    with pytest.raises(InvalidInputError) as err:
+        _label("B62 J1 J2", "B62", strip, [], m)
+    text = str(err.value)
+    assert "B62 (40.0 x 2.0 mm) has no room for its label 'B62'" in text
+    assert "higher beams (--height)" in text
+    if bundled:  # not the bundled file: a copy of it, given with --material
+        assert f"in a copy of {m.path}" in text
+        assert "--material FILE.toml" in text
+    else:
+        assert f"in {own}" in text
