@@ -303,6 +303,10 @@ def beam_options(
     return checked
 
 
+FEW_SITES = 12
+"""Fewer cells than this cannot follow a model: the cell-size refusal then asks for a
+larger model rather than fewer sites (a 500 x 5 mm rod was told to use 6 sites, and
+the polygon mesh of 6 covered half its length)."""
 CELL_SIDE_FLOOR = 0.6
 """Cells whose mean side is below this share of the least beam length cannot be cut.
 
@@ -335,12 +339,19 @@ def check_cell_size(
     floor = CELL_SIDE_FLOOR * min_length_mm
     if side < floor:
         most = int(2.0 * area / (3.0 * math.sqrt(3.0) * floor**2))
+        # the cells grow with the model: this size gives them the least side
+        larger = math.ceil(size_mm * floor / side / 10.0) * 10.0
+        fewer = (
+            f"use at most {most} sites (a bound: well below it designs are cut more "
+            "often), "
+            if most >= FEW_SITES
+            else ""  # too few cells to follow any shape: only a larger model helps
+        )
         raise InvalidInputError(
             f"--sites {sites}: cells about {side:.0f} mm a side on this model at "
             f"{size_mm:g} mm, too small for beams at least {min_length_mm:g} mm long "
-            f"(--min-length) once the joints trim them; use at most {most} sites (a "
-            "bound: well below it designs are cut more often), a larger --size or a "
-            "smaller --min-length"
+            f"(--min-length) once the joints trim them; {fewer}a larger --size (at "
+            f"least {larger:g} mm for {sites} sites) or a smaller --min-length"
         )
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import re
 import subprocess
 import sys
 
@@ -290,3 +291,20 @@ def test_cells_too_small_for_the_beams_are_refused_before_anything_is_made(
     floor = 0.6 * 35.0  # the share of --min-length (35 mm) below which none is cut
     assert math.sqrt(2 * area / (3 * math.sqrt(3) * most)) >= floor
     assert math.sqrt(2 * area / (3 * math.sqrt(3) * (most + 1))) < floor
+    # the cells grow with the model: the size named gives them the least side
+    larger = int(re.search(r"at least (\d+) mm for 1000 sites", err)[1])
+    assert side * larger / 500.0 >= floor
+    assert side * (larger - 10) / 500.0 < floor
+
+
+def test_a_model_too_thin_for_any_cells_is_told_to_grow_not_to_use_fewer(
+    tmp_path, capsys
+):
+    # a rod 500 x 5 mm: the bound said "at most 6 sites", and 6 cells covered half
+    # of it; so few cells follow no shape, and only a larger model helps
+    rod = tmp_path / "rod.stl"
+    trimesh.creation.cylinder(radius=5.0, height=1000.0, sections=24).export(rod)
+    assert main(["design", str(rod), "-o", str(tmp_path / "job")]) == 1
+    err = capsys.readouterr().err
+    assert "use at most" not in err
+    assert re.search(r"a larger --size \(at least \d+ mm for 100 sites\)", err), err
