@@ -93,6 +93,17 @@ def _content_type(data: bytes) -> str | None:
     return None
 
 
+def _readable_by_contents(path: Path) -> bool:
+    """Whether the file holds a format fabkit reads, whatever its name's ending."""
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return True  # _read says why it cannot be read
+    if data.startswith(codecs.BOM_UTF8):
+        data = data[len(codecs.BOM_UTF8) :]
+    return _content_type(data) is not None
+
+
 def _read(path: Path) -> tuple[np.ndarray, np.ndarray]:
     import trimesh  # heavy import kept out of module level
 
@@ -115,11 +126,12 @@ def _read(path: Path) -> tuple[np.ndarray, np.ndarray]:
             found[1:].upper(),
         )
         kind = found
+    # an ASCII STL starts with "solid" and has facets; a binary one's free 80-byte
+    # header may start with "solid" too (some exporters write it there)
+    ascii_stl = data[:4096].lstrip().startswith(b"solid") and b"facet" in data[:65536]
     if kind == ".stl" and found is None and len(data) >= 84:
         (count,) = struct.unpack_from("<I", data, 80)
-        if not data[:4096].lstrip().startswith(b"solid") and 84 + 50 * count > len(
-            data
-        ):
+        if not ascii_stl and 84 + 50 * count > len(data):
             raise InvalidInputError(
                 f"{path.name}: a binary STL whose header promises {count} triangles "
                 f"but whose {len(data)} bytes hold {max(len(data) - 84, 0) // 50}: the "
@@ -150,6 +162,13 @@ def _read(path: Path) -> tuple[np.ndarray, np.ndarray]:
         ) from err
     vertices = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))), np.float64)
     faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))), np.int64)
+    if (len(faces) == 0 or len(vertices) == 0) and kind == ".stl" and ascii_stl:
+        ends = data.rstrip().rsplit(b"\n", 1)[-1].strip().startswith(b"endsolid")
+        raise InvalidInputError(
+            f"{path.name}: an ASCII STL from which no triangle could be read"
+            + ("" if ends else " (it stops before its endsolid line: it is cut short)")
+            + "; export it again as STL, OBJ, PLY or OFF"
+        )
     if len(faces) == 0 or len(vertices) == 0:
         raise InvalidInputError(
             f"{path.name}: the file holds no triangles; "
@@ -355,15 +374,18 @@ def load_surface(
         raise InvalidInputError(
             f"{path.name}: is a folder ({path}), not a mesh file; give the file"
         )
-    if path.suffix.lower() not in SUPPORTED_SUFFIXES:
-        raise InvalidInputError(
-            f"{path.name}: unknown mesh type {path.suffix!r}; use one of "
-            + ", ".join(SUPPORTED_SUFFIXES)
-        )
     if not path.is_file():
         raise InvalidInputError(
             f"{path.name}: no such file ({path}); "
             "check the path and the working directory"
+        )
+    if path.suffix.lower() not in SUPPORTED_SUFFIXES and not _readable_by_contents(
+        path
+    ):
+        raise InvalidInputError(
+            f"{path.name}: unknown mesh type {path.suffix or '(no ending)'!r}, and the "
+            "contents are none of them either; export it as one of "
+            + ", ".join(SUPPORTED_SUFFIXES)
         )
     vertices, faces = _prepared(path)
     rotation = _rotation_to_z(up_axis)

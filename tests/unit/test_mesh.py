@@ -541,13 +541,34 @@ def test_a_folder_is_not_a_file(tmp_path: Path, name: str) -> None:
 @pytest.mark.parametrize("name", ["model.xyz", "model.3mf", "model", "model.obj.bak"])
 def test_unknown_suffix(tmp_path: Path, name: str) -> None:
     path = tmp_path / name
-    path.write_bytes(b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    path.write_bytes(b"PK\x03\x04 a zip archive, as 3MF and GLB-like files are")
     with pytest.raises(InvalidInputError) as err:
         load_surface(path)
     _assert_one_line(
-        err, name, "unknown mesh type", "use one of .stl, .obj, .ply, .off"
+        err,
+        name,
+        "unknown mesh type",
+        "contents are none of them either",
+        "export it as one of .stl, .obj, .ply, .off",
     )
     assert SUPPORTED_SUFFIXES == (".stl", ".obj", ".ply", ".off")
+
+
+@pytest.mark.parametrize("name", ["model", "model.obj.bak", "scan.dat"])
+def test_an_unknown_ending_is_read_by_its_contents(tmp_path: Path, name: str) -> None:
+    # an icosphere as OBJ, and as a binary STL, under names that say neither
+    import trimesh
+
+    tetra = trimesh.creation.icosphere(subdivisions=1)
+    for kind in ("obj", "stl"):
+        path = tmp_path / f"{kind}-{name}"
+        path.write_bytes(
+            tetra.export(file_type=kind).encode()
+            if kind == "obj"
+            else tetra.export(file_type="stl")
+        )
+        surface = load_surface(path, size_mm=100.0)
+        assert len(surface.faces) == len(tetra.faces)
 
 
 UNREADABLE = [
@@ -1064,3 +1085,26 @@ def test_the_crossing_check_gives_up_on_huge_fans_and_says_so(monkeypatch, caplo
     with caplog.at_level(logging.INFO, logger="fabkit.geometry.crossing"):
         assert len(crossing.crossing_faces(v, f)) == 0
     assert "crossing check skipped" in caplog.text
+
+
+def test_stl_files_cut_short_are_named_so(tmp_path: Path) -> None:
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    # ASCII, stopped in the middle of a facet: it was "holds no triangles"
+    text = sphere.export(file_type="stl_ascii")
+    cut = tmp_path / "ascii.stl"
+    cut.write_text(text[: len(text) // 2])
+    with pytest.raises(InvalidInputError) as err:
+        load_surface(cut)
+    _assert_one_line(err, "ascii.stl", "an ASCII STL", "it is cut short")
+    # binary, with a header that starts with "solid" as some exporters write it
+    data = bytearray(sphere.export(file_type="stl"))
+    data[:5] = b"solid"
+    cut = tmp_path / "binary.stl"
+    cut.write_bytes(bytes(data[:5000]))
+    with pytest.raises(InvalidInputError) as err:
+        load_surface(cut)
+    _assert_one_line(
+        err, "binary.stl", f"promises {len(sphere.faces)} triangles", "cut short"
+    )
