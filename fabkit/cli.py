@@ -1620,6 +1620,13 @@ def _os_error(err: OSError) -> str:
         errno.ENOSPC: "free some disk space",
         errno.EROFS: "choose a writable place",
     }.get(err.errno, "check the path")
+    if err.errno == errno.ENOTDIR:  # name the file that stands where a folder must
+        path = Path(err.filename)
+        blocking = next(
+            (p for p in (*reversed(path.parents), path) if p.is_file()), None
+        )
+        if blocking is not None:
+            hint = f"{blocking} is a file, not a folder: choose another place"
     return f"{where}: {reason}; {hint}"
 
 

@@ -308,3 +308,14 @@ def test_a_model_too_thin_for_any_cells_is_told_to_grow_not_to_use_fewer(
     err = capsys.readouterr().err
     assert "use at most" not in err
     assert re.search(r"a larger --size \(at least \d+ mm for 100 sites\)", err), err
+
+
+@pytest.mark.parametrize("command", ["tessellate", "run"])
+def test_an_output_folder_under_a_file_names_the_file(tmp_path, capsys, command):
+    blocking = tmp_path / "afile"
+    blocking.write_text("not a folder")
+    assert main([command, "-o", str(blocking / "sub"), "--sites", "20"]) == 1
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1, err
+    assert f"{blocking} is a file, not a folder" in err
+    assert blocking.read_text() == "not a folder"
