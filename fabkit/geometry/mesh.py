@@ -451,7 +451,9 @@ def _prepared(path: Path) -> tuple[np.ndarray, np.ndarray]:
             "sides lie on each other; fabkit needs the surface of a solid"
         )
     if volume < 0:
-        log.info("%s: faces point inward; turned them outward", path.name)
+        # safe to mend, but worth a word: the exporter wrote the solid inside out,
+        # and other tools may read the file otherwise
+        log.warning("%s: faces point inward; turned them outward", path.name)
         faces = faces[:, ::-1].copy()
 
     vertices.flags.writeable = False

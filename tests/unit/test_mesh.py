@@ -1108,3 +1108,24 @@ def test_stl_files_cut_short_are_named_so(tmp_path: Path) -> None:
     _assert_one_line(
         err, "binary.stl", f"promises {len(sphere.faces)} triangles", "cut short"
     )
+
+
+def test_an_inside_out_mesh_is_turned_with_a_word(tmp_path: Path, caplog) -> None:
+    import logging
+
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    sphere.invert()
+    path = tmp_path / "inside-out.stl"
+    sphere.export(path)
+    with caplog.at_level(logging.WARNING, logger="fabkit"):
+        surface = load_surface(path, size_mm=100.0)
+    assert any(
+        "faces point inward; turned them outward" in r.message for r in caplog.records
+    )
+    v, f = surface.vertices, surface.faces
+    volume = (
+        np.einsum("ij,ij->i", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])).sum() / 6
+    )
+    assert volume > 0
