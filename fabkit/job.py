@@ -602,6 +602,7 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
             ),
             "booklet_pages": booklet_pages,
             "steps": len(parts_doc["steps"]),
+            "clashes": len(parts_doc.get("clashes", [])),
         },
         "warnings": warnings,
         "files": files,
@@ -673,6 +674,16 @@ def write_report(
         f"| cut check | every program passes the dry run; worst deviation of a cut part "
         f"from its design {_mm(t['worst_deviation_mm'])} |",
         f"| booklet | assembly.pdf, {t['booklet_pages']} pages |",
+        # said at the top as well as in the warnings: such a structure cannot be
+        # put together where they meet, whatever else the job gets right
+        "| assembly | "
+        + (
+            f"**{counted(t['clashes'], 'pair')} of beams "
+            f"{'passes' if t['clashes'] == 1 else 'pass'} through each other**: the "
+            "structure cannot be put together as designed there (see Warnings) |"
+            if t.get("clashes")
+            else "no two beams pass through each other away from their joints |"
+        ),
         "",
         "## Geometry",
         "",

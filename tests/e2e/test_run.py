@@ -17,6 +17,7 @@ import shapely
 from fabkit.cli import main
 from fabkit.control.protocol import clean_block
 from fabkit.control.virtual import VirtualGrbl
+from fabkit.errors import counted
 from fabkit.export.sheets import read_dxf_parts
 from fabkit.fab.material import load_material
 from fabkit.gcode.interpreter import Interpreter
@@ -159,6 +160,13 @@ def test_report_has_the_figures_of_the_files(job):
         f"Tie holes: {holes['as_asked']} of {len(doc['beams'])} beams have them "
         f"{holes['from_end_mm']:g} mm from their trimmed ends"
     ) in report
+    # beams that pass through each other are said in the table at the top, as a
+    # count that parts.json's clashes bear out
+    clashes = len(doc["clashes"])
+    if clashes:
+        assert f"| assembly | **{counted(clashes, 'pair')} of beams pass" in report
+    else:
+        assert "| assembly | no two beams pass through each other" in report
     rows = [line for line in report.splitlines() if re.match(r"\| \d+ \|", line)]
     assert len(rows) == n
     for row, sheet in zip(rows, programs["sheets"], strict=True):
