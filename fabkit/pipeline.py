@@ -1426,6 +1426,18 @@ def _check_reach(m, mat) -> None:
     if cut is None or m.spindle is None:
         return
     top = float(m.work_bounds[1][2])  # highest work Z: from the G54 origin up
+    bottom = float(m.work_bounds[0][2])  # lowest: Z0 is the stock's top
+    depth = mat.thickness + cut.breakthrough_mm
+    if -depth < bottom - 1e-9:
+        # else every program fails its own dry run, which reads as a bug of ours
+        raise InvalidInputError(
+            f"{key_at(mat, 'router', 'breakthrough_mm')}: the cuts go "
+            f"{mat.thickness:g} + {cut.breakthrough_mm:g} = {depth:g} mm below the "
+            f"stock's top, and {_profile_named(m.name, m.path, 'machines')} reaches "
+            f"{-bottom:g} mm below its work zero; "
+            "a machine with more Z travel, or its work_origin_mm Z lower in its "
+            "profile (the stock's top nearer the bed)"
+        )
     for key in ("safe_z_mm", "retract_z_mm"):
         value = getattr(cut, key)
         if value > top + 1e-9:
@@ -1443,6 +1455,15 @@ def _check_reach(m, mat) -> None:
                 f"{m.spindle.rpm_min:g} .. {m.spindle.rpm_max:g} rpm ({m.name}'s "
                 "[spindle] range)"
             )
+
+
+def _profile_named(name: str, path: Path | None, kind: str) -> str:
+    """A profile as the user knows it: its name, and its file unless it is bundled."""
+    from fabkit.config import bundled_dir
+
+    if path is None or Path(path).parent.resolve() == bundled_dir(kind).resolve():
+        return name
+    return f"{name} ({path})"
 
 
 def _sheet_program(
@@ -1568,7 +1589,9 @@ def gcode(
     import json
     import shutil
     from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
 
+    from fabkit.errors import SolverError
     from fabkit.export.design import read_parts, temp_folder, write_atomic
     from fabkit.fab.material import load_material
     from fabkit.gcode.machine import load_machine
@@ -1624,7 +1647,18 @@ def gcode(
             with ProcessPoolExecutor(workers) as pool:
                 futures = {pool.submit(_sheet_program, *t): t[0] for t in tasks}
                 for future in as_completed(futures):
-                    results[futures[future]] = future.result()
+                    try:
+                        results[futures[future]] = future.result()
+                    except BrokenProcessPool:
+                        # the system ended a worker (out of memory, most likely): no
+                        # traceback, but what to try
+                        raise SolverError(
+                            f"the worker making sheet {futures[future]}'s program "
+                            "was stopped by the system (out of memory?); run fabkit "
+                            "gcode with --jobs 1, and check the material's cut "
+                            "settings (a ramp or a step-down far smaller than usual "
+                            "makes very long programs)"
+                        ) from None
                     if progress:
                         progress(len(results), n_sheets)
         sheets_dir.mkdir(exist_ok=True)

@@ -100,6 +100,21 @@ def _between(
     return check
 
 
+MIN_RAMP_DEG = 1.0
+"""The shallowest ramp taken: a ramp is a pass's depth over tan(angle) long, 115 mm at
+1 degree for 2 mm, and at 0.001 degrees the program of one sheet filled 14 GB."""
+
+
+def _straight_or_ramp(value: float) -> str | None:
+    """A check: 0 (a straight plunge) or MIN_RAMP_DEG .. 45 degrees."""
+    if value == 0 or MIN_RAMP_DEG <= value <= 45.0:
+        return None
+    return (
+        f"0 (a straight plunge) or {MIN_RAMP_DEG:g} .. 45 degrees (a shallower ramp "
+        "runs for metres a pass)"
+    )
+
+
 def _at_least_one(value: int) -> str | None:
     return None if value >= 1 else "a whole number >= 1"
 
@@ -123,7 +138,7 @@ ROUTER_KEYS: Mapping[str, Key] = {
     "breakthrough_mm": Key(float, check=_between(0.0, 2.0)),
     "safe_z_mm": Key(float, check=positive),
     "retract_z_mm": Key(float, check=positive),
-    "ramp_angle_deg": Key(float, check=_between(0.0, 45.0)),
+    "ramp_angle_deg": Key(float, check=_straight_or_ramp),
     "tab_count": Key(int, check=non_negative),
     "tab_width_mm": Key(float, check=positive),
     "tab_height_mm": Key(float, check=positive),

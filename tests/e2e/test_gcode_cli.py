@@ -279,3 +279,40 @@ def test_a_tool_too_wide_for_the_nests_spacing_is_one_line(tmp_path, capsys):
     assert "mm apart" in err[0]
     assert "5 mm tool needs 11 mm" in err[0]
     assert "this is a bug" not in err[0]
+
+
+def test_a_machine_too_shallow_for_the_cuts_is_a_profile_mismatch_not_a_bug(
+    tmp_path, capsys
+):
+    # 10 mm of Z travel with the work zero 5 mm above its bottom: 6 mm plywood cut
+    # 0.3 mm through cannot be reached. Every program failed its own dry run, and
+    # fabkit called that a bug of its own
+    from pathlib import Path
+
+    base = Path("machines/generic-router-800.toml").read_text()
+    shallow = base.replace("[800.0, 800.0, 100.0]", "[800.0, 800.0, 10.0]").replace(
+        "[-795.0, -795.0, -80.0]", "[-795.0, -795.0, -5.0]"
+    )
+    assert shallow != base
+    machine = tmp_path / "shallow.toml"
+    machine.write_text(
+        shallow.replace('name = "generic-router-800"', 'name = "shallow"')
+    )
+    material = tmp_path / "ply6.toml"
+    material.write_text(
+        Path("profiles/plywood-6mm.toml")
+        .read_text()
+        .replace("safe_z_mm = 10.0", "safe_z_mm = 4.0")
+    )
+    out = tmp_path / "job"
+    argv = ["design", "--sites", "24", "--size", "400", "--no-picture", "-o", str(out)]
+    assert main(argv) == 0
+    assert main(["parts", str(out), "--material", str(material), "--no-picture"]) == 0
+    capsys.readouterr()
+    assert main(["gcode", str(out), "--machine", str(machine)]) == 1
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1, err
+    assert "the cuts go 6 + 0.3 = 6.3 mm below the stock's top" in err
+    assert f"shallow ({machine}) reaches 5 mm below its work zero" in err
+    assert "bug" not in err
+    assert not list((out / "sheets").glob("*.nc"))
