@@ -277,6 +277,11 @@ def _long_axis(outline: np.ndarray) -> float:
     return float(np.degrees(np.arctan2(long[1], long[0])))
 
 
+LABEL_NICK_MM = 0.1
+"""How far a label's groove may cross a part's edge or a hole where the full
+clearance leaves no room (a 3.175 mm bit with 1.5 mm clearance: 0.09 mm)."""
+
+
 def _label(text, name, outline, holes, m: Material, *, alone=True, fail=True):
     """The label's strokes, tried along x and along the part's longest extent.
 
@@ -284,14 +289,22 @@ def _label(text, name, outline, holes, m: Material, *, alone=True, fail=True):
     and right); only where neither fits, the id alone, along and across. The groove
     is as wide as the engraving tool, so each is tried first with the clearance kept
     by the groove's edge (the centre line alone let a 3.175 mm bit nick 16 of 153
-    beam edges by up to 0.09 mm), then by its centre line: the joint ids are worth
-    more to the person who puts the beams together than a nick of a tenth of a
-    millimetre.
+    beam edges by up to 0.09 mm), then letting the groove cross by at most
+    :data:`LABEL_NICK_MM`: the joint ids are worth more to the person who puts the
+    beams together than a nick of a tenth of a millimetre.
     """
     keep = [(h.x, h.y, 0.5 * h.diameter) for h in holes]
     slant = (_long_axis(outline) + 90.0) % 180.0 - 90.0  # keeps left on the left
     words = text.split()
-    widths = tuple(dict.fromkeys((engrave_width(m), 0.0)))
+    # the groove's edge keeps the clearance; failing that, it may nick the part's
+    # edge by LABEL_NICK_MM at most (the centre line alone let a 20 mm tool's groove
+    # run 8.5 mm past the part, into the gap to the next one)
+    width = engrave_width(m)
+    widths = tuple(
+        dict.fromkeys(
+            (width, max(0.0, width - 2.0 * (m.label_clearance + LABEL_NICK_MM)))
+        )
+    )
 
     def place_with(width):
         return lambda label, o, k: _place(label, o, k, m, width)

@@ -242,3 +242,23 @@ def test_no_room_for_a_label_says_what_to_change_and_where(tmp_path, bundled):
         assert "--material FILE.toml" in text
     else:
         assert f"in {own}" in text
+
+
+def test_a_wide_engraving_tool_nicks_an_edge_by_a_tenth_at_most():
+    # where the groove's edge cannot keep the clearance, the label was placed by
+    # its centre line whatever the tool: here an 8 mm tool's groove crossed the
+    # edge by 1.0 mm (a 20 mm one's, on the sweep's parts, by 8.5 mm)
+    from fabkit.fab.parts import LABEL_NICK_MM
+
+    base = load_material("plywood-6mm")
+    m = dataclasses.replace(
+        base, router=dataclasses.replace(base.router, engrave_tool_diameter_mm=8.0)
+    )
+    width = engrave_width(m)
+    assert width == 8.0
+    s = _structure([(10, -6), (10, 6), (90, 6), (90, -6)])  # 12 mm high
+    part, _, _ = _beam_part(s, 0, JIDS, "B1", m)
+    assert part.engraving
+    # the groove's edge is the centre line less half the tool
+    assert _groove_gap(part) - width / 2 >= -LABEL_NICK_MM - 1e-6
+    assert _groove_gap(part) < m.label_clearance + width / 2  # the fallback's case
