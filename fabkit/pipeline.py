@@ -1616,10 +1616,12 @@ def gcode(
             f"{made_for['sheet_mm'][1]:g} mm)"
         )
         if material:
+            # as the user gave it: a copy of a bundled profile keeps its name, and
+            # --material NAME would take the bundled one
             raise InvalidInputError(
-                f"--material {mat.name} ({mat.thickness:g} mm, sheets "
+                f"--material {material} ({mat.thickness:g} mm, sheets "
                 f"{mat.sheet_width:g} x {mat.sheet_height:g} mm): {nested}; run "
-                f"`fabkit parts {out_dir} --material {mat.name}` first"
+                f"`fabkit parts {out_dir} --material {material}` first"
             )
         raise InvalidInputError(
             f"{nested}, but the profile {mat.name} now says {mat.thickness:g} mm, "

@@ -183,6 +183,27 @@ def test_wrong_machine_or_material_is_one_clear_line(job, capsys):
     assert "\n" not in err.strip()
 
 
+def test_a_material_file_that_does_not_match_is_named_as_given(job, capsys, tmp_path):
+    # a copy of a bundled profile keeps its name key: the message named that, and
+    # told to run parts with --material NAME, which takes the bundled profile
+    from pathlib import Path
+
+    out, material, _machine = job
+    copy = tmp_path / "my-ply.toml"  # the job's own profile, on sheets 1 mm thicker
+    text = Path(material.path).read_text()
+    thicker = re.sub(
+        r"(?m)^thickness_mm = [\d.]+",
+        f"thickness_mm = {material.thickness + 1:g}",
+        text,
+    )
+    assert thicker != text
+    copy.write_text(thicker)
+    assert main(["gcode", str(out), "--material", str(copy)]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith(f"fabkit: error: --material {copy} (")
+    assert f"--material {copy}` first" in err
+
+
 def test_an_engraving_tool_of_its_own_gets_a_program_per_sheet_run_first(
     tmp_path, capsys
 ):
