@@ -139,7 +139,9 @@ def _output_options(p: argparse.ArgumentParser, picture_help: str) -> None:
         metavar="DIR",
         help="folder for the artifacts (created if missing)",
     )
-    p.add_argument("--no-picture", action="store_true", help=picture_help)
+    p.add_argument(
+        "--no-picture", "--no-pictures", action="store_true", help=picture_help
+    )
 
 
 def _tessellate_options(p: argparse.ArgumentParser) -> None:
@@ -282,7 +284,9 @@ def _add_beams(sub: argparse._SubParsersAction) -> None:
         "design", type=Path, metavar="DIR", help="folder of `fabkit tessellate`"
     )
     _beams_options(p)
-    p.add_argument("--no-picture", action="store_true", help="skip beams.png")
+    p.add_argument(
+        "--no-picture", "--no-pictures", action="store_true", help="skip beams.png"
+    )
     p.set_defaults(func=_cmd_beams)
 
 
@@ -460,7 +464,12 @@ def _add_parts(sub: argparse._SubParsersAction) -> None:
     _parts_options(
         p, list_profiles("profiles"), DEFAULT_MATERIAL, METHODS, RADIUS_POLICIES
     )
-    p.add_argument("--no-picture", action="store_true", help="skip the sheet PNGs")
+    p.add_argument(
+        "--no-picture",
+        "--no-pictures",
+        action="store_true",
+        help="skip the sheet PNGs",
+    )
     p.set_defaults(func=_cmd_parts)
 
 
@@ -725,7 +734,10 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     _beams_options(p, thickness=False)
     _parts_options(p, [], None, METHODS, RADIUS_POLICIES, job=True)
     p.add_argument("--paper", choices=sorted(PAPERS), default="a4")
-    p.add_argument("--no-pictures", action="store_true", help="skip every PNG")
+    # both spellings on every command: --no-picture on the stages, --no-pictures here
+    p.add_argument(
+        "--no-pictures", "--no-picture", action="store_true", help="skip every PNG"
+    )
     _jobs_option(p)
     p.set_defaults(func=_cmd_run)
 

@@ -298,9 +298,8 @@ def load_profile(path: Path, schema: Mapping[str, Section]) -> dict[str, dict]:
                     raise fail(
                         name,
                         None,
-                        f"missing key {key!r}"
-                        + (f" in [{name}]" if name else "")
-                        + f" ({_describe(spec)})",
+                        # fail() names the section already
+                        f"missing key {key!r} ({_describe(spec)})",
                     )
                 values[key] = spec.default
         out[name] = values

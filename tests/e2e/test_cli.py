@@ -319,3 +319,18 @@ def test_an_output_folder_under_a_file_names_the_file(tmp_path, capsys, command)
     assert len(err.strip().splitlines()) == 1, err
     assert f"{blocking} is a file, not a folder" in err
     assert blocking.read_text() == "not a folder"
+
+
+@pytest.mark.parametrize(
+    ("argv", "dest"),
+    [
+        (["parts", "x", "--no-pictures"], "no_picture"),
+        (["beams", "x", "--no-pictures"], "no_picture"),
+        (["tessellate", "-o", "x", "--no-pictures"], "no_picture"),
+        (["run", "--no-picture"], "no_pictures"),
+    ],
+)
+def test_both_spellings_of_no_pictures_are_taken_everywhere(argv, dest):
+    from fabkit.cli import _parser
+
+    assert getattr(_parser().parse_args(argv), dest) is True

@@ -401,7 +401,8 @@ MISTAKES = [
         "rpm_max = 24000\n",
         "",
         "[spindle]",
-        r"\[spindle\] missing key 'rpm_max' in \[spindle\] \(a number\)",
+        # the section once: it was "[spindle] missing key 'rpm_max' in [spindle]"
+        r"\[spindle\] missing key 'rpm_max' \(a number\)",
     ),
     # the wrong tool section for the kind
     (
