@@ -123,6 +123,20 @@ MIN_SHEET_MM = 20.0
 """No sheet side is shorter: a 0.6 mm one is metres written as millimetres."""
 
 
+MIN_THICKNESS_MM = 0.5
+"""No sheet is thinner: 0.05 is metres or inches written as millimetres (and was cut
+in seven passes with a breakthrough six times the sheet)."""
+
+
+def _thickness(value: float) -> str | None:
+    if value >= MIN_THICKNESS_MM:
+        return None
+    return (
+        f"a thickness of at least {MIN_THICKNESS_MM:g} mm (sizes are in mm: metres "
+        "or inches given?)"
+    )
+
+
 def _sheet_side(value: float) -> str | None:
     if value >= MIN_SHEET_MM:
         return None
@@ -172,7 +186,7 @@ SCHEMA = {
             "process": Key(str, choices=("router", "laser")),
         }
     ),
-    "material": Section({"thickness_mm": Key(float, check=positive)}),
+    "material": Section({"thickness_mm": Key(float, check=_thickness)}),
     "sheet": Section(
         {
             "width_mm": Key(float, check=_sheet_side),

@@ -504,6 +504,12 @@ def test_every_router_key_is_required(tmp_path, key):
             "width_mm = 0.6",
             r":9: \[sheet\] width_mm = 0.6: expected a length of at least 20 mm",
         ),
+        (  # a quarter inch, or metres: it was taken, and cut in seven passes
+            "thickness_mm = 6",
+            "thickness_mm = 0.25",
+            r":6: \[material\] thickness_mm = 0.25: expected a thickness of at least "
+            r"0.5 mm \(sizes are in mm: metres or inches given\?\)",
+        ),
         # TOML has inf and nan; no length of a sheet or a part is either
         ("width_mm = 600", "width_mm = inf", r":9: \[sheet\] width_mm = inf: .*finite"),
         ("thickness_mm = 6", "thickness_mm = nan", r":6: .*expected a finite number"),
