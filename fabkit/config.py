@@ -331,6 +331,15 @@ def bundled_dir(kind: str) -> Path:
     return here.parent / kind
 
 
+def is_bundled(path: Path | str | None, kind: str) -> bool:
+    """Whether ``path`` is a profile of ``kind`` that ships with fabkit.
+
+    Such a file is not the user's to edit: messages ask for a copy of it. None counts
+    as bundled.
+    """
+    return path is None or Path(path).parent.resolve() == bundled_dir(kind).resolve()
+
+
 def list_profiles(kind: str) -> list[str]:
     """The names of the bundled profiles of ``kind``, sorted."""
     return sorted(p.stem for p in bundled_dir(kind).glob("*.toml"))

@@ -1459,11 +1459,9 @@ def _check_reach(m, mat) -> None:
 
 def _profile_named(name: str, path: Path | None, kind: str) -> str:
     """A profile as the user knows it: its name, and its file unless it is bundled."""
-    from fabkit.config import bundled_dir
+    from fabkit.config import is_bundled
 
-    if path is None or Path(path).parent.resolve() == bundled_dir(kind).resolve():
-        return name
-    return f"{name} ({path})"
+    return name if is_bundled(path, kind) else f"{name} ({path})"
 
 
 def _sheet_program(

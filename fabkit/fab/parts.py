@@ -327,13 +327,12 @@ def _label(text, name, outline, holes, m: Material, *, alone=True, fail=True):
                     return placed, label
     if not fail:
         return None
-    from fabkit.config import bundled_dir
+    from fabkit.config import is_bundled
 
     size = np.ptp(outline, axis=0)
-    # a bundled profile is not the user's to edit: a copy of it is
     where = (
         f"a copy of {m.path} (give the copy with --material FILE.toml)"
-        if m.path.parent.resolve() == bundled_dir("profiles").resolve()
+        if is_bundled(m.path, "profiles")
         else str(m.path)
     )
     raise InvalidInputError(
