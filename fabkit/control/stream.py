@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import errno
 import itertools
 import logging
 import re
@@ -200,7 +201,16 @@ class GrblClient:
         """
         try:
             self._serial.write(data)
-            self._serial.flush()
+            for _ in range(FLUSH_TRIES):
+                try:
+                    self._serial.flush()
+                    break
+                except self._serial_errors as err:
+                    # a signal (Ctrl-C, which asks for a feed hold) interrupts the
+                    # wait for the bytes to leave, not the write: wait again. The
+                    # write itself is never repeated: that would send bytes twice
+                    if _errno_of(err) != errno.EINTR:
+                        raise
         except self._serial_errors as err:
             raise ConnectionLostError(f"{self.port}: write failed: {err}") from err
 
@@ -407,6 +417,18 @@ class Preflight:
     position and modes where they differ from the profile's."""
     notes: tuple[str, ...] = ()
     """What the operator should know but does not stop the job (homing off)."""
+
+
+FLUSH_TRIES = 5
+"""How often a write's wait for its bytes to leave is begun again after a signal."""
+
+
+def _errno_of(err: BaseException) -> int | None:
+    """The errno of an OSError, or of a termios.error (which carries it as args[0])."""
+    if isinstance(err, OSError):
+        return err.errno
+    args = getattr(err, "args", ())
+    return args[0] if args and isinstance(args[0], int) else None
 
 
 def preflight(

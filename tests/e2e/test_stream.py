@@ -1035,3 +1035,34 @@ def test_a_resume_with_the_door_still_open_asks_again(connect):
     assert [t for t, _ in grbl.executed] == [clean_block("G0 Z5")] + [
         clean_block(m) for m in moves
     ]
+
+
+def test_a_signal_during_the_wait_for_a_write_to_leave_is_not_a_lost_connection():
+    # Ctrl-C (a feed hold) landing in tcdrain made send stop with "connection lost
+    # (write failed: (4, 'Interrupted system call'))"; the bytes had been written
+    import termios
+
+    class Port:
+        def __init__(self, interruptions):
+            self.written, self.drains, self.left = [], 0, interruptions
+
+        def write(self, data):
+            self.written.append(data)
+
+        def flush(self):
+            self.drains += 1
+            if self.left:
+                self.left -= 1
+                raise termios.error(4, "Interrupted system call")
+
+    client = object.__new__(GrblClient)
+    client.port = "/dev/pts/test"
+    client._serial_errors = (OSError, termios.error)
+    client._serial = Port(interruptions=2)
+    client.write(b"G1 X1\n")
+    assert client._serial.written == [b"G1 X1\n"]  # never sent twice
+    assert client._serial.drains == 3
+    client._serial = Port(interruptions=0)
+    client._serial.flush = lambda: (_ for _ in ()).throw(termios.error(5, "I/O error"))
+    with pytest.raises(ConnectionLostError, match="write failed"):
+        client.write(b"G1 X2\n")  # any other failure is a lost port still
