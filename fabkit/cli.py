@@ -412,22 +412,17 @@ def _cmd_beams(args: argparse.Namespace) -> int:
     if rep.get("clearance"):
         print("  " + clearance_line(rep["clearance"]))
     if rep["clashes"]:
-        # no beam ids before the parts stage: edge indices, as NOT MET gives them
-        pairs = [
-            (
-                f"edges {c['beams'][0]}",
-                c["beams"][1],
-                c["distance_mm"],
-                c["at_mm"],
-                c["mesh_gap_mm"],
-                c["cause"],
-            )
-            for c in rep["clashes"]
-        ]
         kept = bool(rep.get("clearance"))
         print(
             "  warning: "
-            + clash_warning(pairs, kept, "beams-report.json", args.hold_apart)
+            # no beam ids before the parts stage: edge indices, as NOT MET gives them
+            + clash_warning(
+                rep["clashes"],
+                kept,
+                "beams-report.json",
+                args.hold_apart,
+                "edges {}-{}",
+            )
         )
     for name, ids in unmet.items():
         if ids:
@@ -1034,9 +1029,12 @@ def _stop_hint(
             # what the planner holds, the move it runs and the one being read
             window=machine.planner_blocks + 2,
         )
-    # the tool stopped before it came to the refused line: resume from there
-    before = stopped_at is not None and stopped_at < (refused or 0)
-    if refused is not None and refused <= last_line and not before:
+    # unless the tool stopped before it came to the refused line (resume there)
+    if (
+        refused is not None
+        and refused <= last_line
+        and (stopped_at is None or stopped_at >= refused)
+    ):
         after = (
             f"; lines {refused + 1} to {last_line} were answered after it and "
             f"may have run from where line {refused} started, not from where it "

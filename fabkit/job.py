@@ -513,16 +513,7 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
     if parts_doc.get("clashes"):
         warnings.append(
             pipeline.clash_warning(
-                [
-                    (
-                        *c["beams"],
-                        c["distance_mm"],
-                        tuple(c["at_mm"]),
-                        c.get("mesh_gap_mm"),
-                        c.get("cause"),
-                    )
-                    for c in parts_doc["clashes"]
-                ],
+                parts_doc["clashes"],
                 pipeline.kept_clear(design),
                 held_apart=pipeline.held_apart(design),
             )

@@ -12,7 +12,7 @@ import collections
 import logging
 import math
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -464,7 +464,7 @@ def beams(
         result.edges,
         vertices,
         faces,
-        min(options.heights_mm or (options.height_mm,)),
+        options.lowest_height_mm,
     )
     report["clashes"] = [
         {
@@ -602,12 +602,9 @@ class PartsReport:
     per_sheet: tuple[float, ...]
     material: str
     files: tuple[Path, ...]
-    clashes: tuple[
-        tuple[str, str, float, tuple[float, float, float], Any, Any], ...
-    ] = ()
+    clashes: tuple[Mapping[str, Any], ...] = ()
     """Beams closer than the material thickness away from their joints (see
-    :func:`~fabkit.fab.parts.beam_clashes_of`), each with its polygon-mesh gap (mm)
-    and cause (:func:`~fabkit.geometry.clearance.clash_causes`), or None, None."""
+    :func:`~fabkit.fab.parts.beam_clashes_of`): parts.json's ``clashes`` entries."""
     kept_clear: bool = False
     """The beams were built with ``--keep-clear``."""
     held_apart: bool = False
@@ -634,28 +631,32 @@ def clearance_line(clear: Mapping[str, Any]) -> str:
 
 
 def clash_warning(
-    clashes,
+    clashes: Sequence[Mapping[str, Any]],
     kept_clear: bool = False,
     listed: str = "parts.json",
     held_apart: bool = False,
+    pair: str = "{}-{}",
 ) -> str:
     """One line about beams that pass through each other, for the summary and report.
 
-    ``clashes`` are (beam id, beam id, distance mm, where mm[, mesh gap mm, cause]),
-    closest first; the causes (:func:`~fabkit.geometry.clearance.clash_causes`) are
-    counted, each with what helps against it (a clash without one counts as a thin
-    model). ``kept_clear``: the beams were built with ``--keep-clear`` (else it is
-    suggested); ``listed``: the file that lists every pair under ``clashes``;
-    ``held_apart``: they were built with ``--hold-apart`` (else it is suggested).
+    ``clashes`` are the entries of parts.json's (or beams-report.json's) ``clashes``,
+    closest first: ``beams``, ``distance_mm``, ``at_mm`` and ``cause``
+    (:func:`~fabkit.geometry.clearance.clash_causes`). The causes are counted, each
+    with what helps against it (an entry without one, from an older file, counts as
+    a thin model). ``kept_clear`` / ``held_apart``: the beams were built with
+    ``--keep-clear`` / ``--hold-apart`` (else it is suggested); ``listed``: the file
+    that lists every pair; ``pair``: how the two beams are named.
     """
     from fabkit.geometry.clearance import CLASH_CAUSES
 
-    shown = ", ".join(
-        f"{c[0]}-{c[1]} ({c[2]:.1f} mm at {c[3][0]:.0f},{c[3][1]:.0f},{c[3][2]:.0f})"
-        for c in clashes[:3]
-    )
+    def where(c: Mapping[str, Any]) -> str:
+        x, y, z = c["at_mm"]
+        at = f"{x:.0f},{y:.0f},{z:.0f}"
+        return f"{pair.format(*c['beams'])} ({c['distance_mm']:.1f} mm at {at})"
+
+    shown = ", ".join(where(c) for c in clashes[:3])
     counts = collections.Counter(
-        c[5] if len(c) > 5 and c[5] in CLASH_CAUSES else "thin" for c in clashes
+        c.get("cause") if c.get("cause") in CLASH_CAUSES else "thin" for c in clashes
     )
     helps = {
         "cell": "use fewer --sites, lower beams (--height) or a larger --size",
@@ -753,23 +754,32 @@ def held_apart(design: Mapping) -> bool:
     return isinstance(options, Mapping) and options.get("hold_apart") is True
 
 
-def _with_causes(clashes, info, edges, design: Mapping, design_path: Path) -> list:
-    """Each clash (a, b, distance, where) with its polygon-mesh gap and cause added.
+def _clash_entries(clashes, info, edges, design: Mapping, design_path: Path) -> list:
+    """parts.json's ``clashes``: each pair (a, b, distance, where) with its cause.
 
+    The polygon-mesh gap and cause come from
     :func:`~fabkit.geometry.clearance.clash_causes`; a design without its polygon
-    mesh or beam height has neither (None, None).
+    mesh or beam height has neither (None).
     """
     from fabkit.export.design import checked_polymesh
     from fabkit.geometry.clearance import clash_causes
 
     height = beam_height(design)
-    if not clashes or "polymesh" not in design or height is None:
-        return [(*c, None, None) for c in clashes]
-    vertices, faces = checked_polymesh(design, design_path)
-    pairs = [(info[a].edge, info[b].edge) for a, b, *_ in clashes]
-    gaps, causes = clash_causes(pairs, edges, vertices, faces, height)
+    gaps, causes = [None] * len(clashes), [None] * len(clashes)
+    if clashes and "polymesh" in design and height is not None:
+        vertices, faces = checked_polymesh(design, design_path)
+        pairs = [(info[a].edge, info[b].edge) for a, b, *_ in clashes]
+        found, causes = clash_causes(pairs, edges, vertices, faces, height)
+        gaps = [round(float(g), 3) for g in found]
     return [
-        (*c, float(g), cause) for c, g, cause in zip(clashes, gaps, causes, strict=True)
+        {
+            "beams": [a, b],
+            "distance_mm": round(d, 3),
+            "at_mm": np.round(np.asarray(at, float), 6).tolist(),
+            "mesh_gap_mm": gap,
+            "cause": cause,
+        }
+        for (a, b, d, at), gap, cause in zip(clashes, gaps, causes, strict=True)
     ]
 
 
@@ -1006,8 +1016,13 @@ def parts(
         )
     # beams that pass through each other away from their joints: where the model is
     # thinner than about twice the beam height, or folds inwards
-    clashes = beam_clashes_of(part_list, info, mat.thickness)
-    clashes = _with_causes(clashes, info, edges, design, design_path)
+    clashes = _clash_entries(
+        beam_clashes_of(part_list, info, mat.thickness),
+        info,
+        edges,
+        design,
+        design_path,
+    )
     sheet = SheetSpec(mat.sheet_width, mat.sheet_height, mat.sheet_margin)
     outlines = {p.id: p.outline for p in part_list}
     grain = mat.keep_grain if keep_grain is None else keep_grain
@@ -1159,16 +1174,7 @@ def parts(
             "radius_mm": [float(s.radius.min()), float(s.radius.max())],
             "clashes": len(clashes),
         },
-        "clashes": [
-            {
-                "beams": [a, b],
-                "distance_mm": round(d, 3),
-                "at_mm": rounded(at),
-                "mesh_gap_mm": None if gap is None else round(gap, 3),
-                "cause": cause,
-            }
-            for a, b, d, at, gap, cause in clashes
-        ],
+        "clashes": clashes,
         "checks": {
             "joints": {
                 "overlaps": len(jc["overlaps"]),

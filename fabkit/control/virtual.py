@@ -729,7 +729,6 @@ class VirtualGrbl:
         except GCodeError as err:
             self._reply(number, f"error:{err.code}")
             return None
-        low, high = self._bounds()
         # soft limits ($20) off: GRBL runs the move, into the end stops if need be
         for motion in motions if self.settings.get(20) else ():
             # GRBL checks every segment an arc is cut into, not only its end: an arc
@@ -740,11 +739,7 @@ class VirtualGrbl:
                 tolerance = self._arc_tolerance_mm
                 slack += tolerance
                 points = arc_points(motion, tolerance)[1:]
-            if any(
-                not (lo - slack <= v <= hi + slack)
-                for point in points
-                for lo, v, hi in zip(low, point, high, strict=True)
-            ):
+            if self._beyond_travel(points, slack):
                 log.warning(
                     "virtual GRBL: line %d %r goes to %s, outside the travel: ALARM:2",
                     number,
@@ -948,16 +943,11 @@ class VirtualGrbl:
             else:
                 target[axis] = start[axis] + value
         end = (target[0], target[1], target[2])
-        if self.settings.get(20):
-            low, high = self._bounds()
-            if any(
-                not (lo - SOFT_LIMIT_TOL_MM <= v <= hi + SOFT_LIMIT_TOL_MM)
-                for lo, v, hi in zip(low, end, high, strict=True)
-            ):
-                # a jog past the travel is refused, not an alarm: nothing moved yet
-                self._reply(number, f"error:{ERROR_TRAVEL_EXCEEDED}")
-                return None
-        self._move_parser(end)
+        if self.settings.get(20) and self._beyond_travel((end,), SOFT_LIMIT_TOL_MM):
+            # a jog past the travel is refused, not an alarm: nothing moved yet
+            self._reply(number, f"error:{ERROR_TRAVEL_EXCEEDED}")
+            return None
+        self._interpreter.move_to(end)
         if end == start:
             return _Job(text, number, [])
         # the spindle and coolant keep running as the parser has them
@@ -1152,6 +1142,15 @@ class VirtualGrbl:
         self._feed_hold()
         self._door = "open"
 
+    def _beyond_travel(self, points, slack: float) -> bool:
+        """Whether any of ``points`` (machine mm) lies outside the travel by > slack."""
+        low, high = self._bounds()
+        return any(
+            not (lo - slack <= v <= hi + slack)
+            for point in points
+            for lo, v, hi in zip(low, point, high, strict=True)
+        )
+
     def _jogging(self) -> bool:
         """Whether a jog is in the planner or waiting for room there."""
         if self._queue:
@@ -1172,16 +1171,7 @@ class VirtualGrbl:
         self._queue.clear()
         if self._pending is not None and self._pending.jog:
             self._pending.segments.clear()  # _process acks it next
-        self._move_parser(self._pos)
-
-    def _move_parser(self, position: tuple[float, float, float]) -> None:
-        """Put the parser at ``position`` (machine mm), its modes left alone.
-
-        A jog moves GRBL's parser position but no mode. The interpreter has no public
-        way to move it alone (a new one would lose G92 and the tool length offset),
-        so its position is set directly.
-        """
-        self._interpreter._pos = tuple(float(v) for v in position)
+        self._interpreter.move_to(self._pos)
 
     def close_door(self) -> None:
         """The safety door closes (its switch): ``Door:0``, cycle start may resume."""

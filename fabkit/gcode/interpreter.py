@@ -505,6 +505,15 @@ class Interpreter:
         self._off = (wx + gx, wy + gy, wz + gz + self._tlo)
         self._plain = self._absolute and not self._inch and self._off == _ORIGIN
 
+    def move_to(self, position: Sequence[float]) -> None:
+        """Put the parser at a machine position (mm), every mode and offset kept.
+
+        What a controller's own motion does to GRBL's parser: a ``$J=`` jog, or a
+        jog cancelled where the machine stopped. A new interpreter would lose G92
+        and the tool length offset.
+        """
+        self._pos = _xyz(position, "position")
+
     # ----------------------------------------------------------------- views
 
     @property

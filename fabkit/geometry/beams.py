@@ -124,6 +124,11 @@ class BeamOptions:
     tolerance: float = 1e-4
     """ShapeUp stops when no offset point moves more than this fraction of h* per step."""
 
+    @property
+    def lowest_height_mm(self) -> float:
+        """The lowest beam height asked for: the stock's lowest, or --height."""
+        return min(self.heights_mm or (self.height_mm,))
+
     def __post_init__(self) -> None:
         if not self.height_mm > 0:
             raise InvalidInputError(
@@ -133,7 +138,7 @@ class BeamOptions:
             raise InvalidInputError(
                 f"--heights {self.heights_mm}: every height must be > 0"
             )
-        lowest = min(self.heights_mm or (self.height_mm,))
+        lowest = self.lowest_height_mm
         if self.height_tol_mm < 0:
             raise InvalidInputError(
                 f"--height-tol {self.height_tol_mm}: must be >= 0 mm"
@@ -515,7 +520,7 @@ def optimize(
         seconds=seconds,
         twisted=_twisted(x, edges),
     )
-    report = _report(result, surface, options, clear)
+    report = _report(result, surface, options, n_star, clear)
     report["solver"] = {
         "shapeup_iterations": iterations,
         "shapeup_planarity_max_mm": shapeup_planarity,
@@ -1413,9 +1418,9 @@ def _spread_pairs(vertices, edges, options):
     """
     from scipy.spatial import cKDTree
 
-    from fabkit.geometry.clearance import segment_distances
+    from fabkit.geometry.clearance import edge_gaps
 
-    h = min(options.heights_mm or (options.height_mm,))
+    h = options.lowest_height_mm
     vertices = np.asarray(vertices, float)
     centres = vertices[edges].mean(axis=1)
     half = 0.5 * np.linalg.norm(vertices[edges[:, 1]] - vertices[edges[:, 0]], axis=1)
@@ -1426,10 +1431,7 @@ def _spread_pairs(vertices, edges, options):
     a, b = pairs[:, 0], pairs[:, 1]
     apart = ~np.any(edges[a][:, :, None] == edges[b][:, None, :], axis=(1, 2))
     a, b = a[apart], b[apart]
-    gap = segment_distances(
-        vertices[edges[a, 0]], vertices[edges[a, 1]],
-        vertices[edges[b, 0]], vertices[edges[b, 1]],
-    )[0]  # fmt: skip
+    gap = edge_gaps(a, b, edges, vertices)
     keep = (gap >= h) & (gap < 3.0 * h)
     return a[keep], b[keep], np.minimum(gap[keep], SPREAD_AIM * h)
 
@@ -1452,9 +1454,12 @@ def _report(
     beams: BeamMesh,
     surface: Surface,
     options: BeamOptions,
+    n_star: np.ndarray,
     clear: Clearance | None = None,
 ) -> dict:
     """Every constraint's residuals, the heights at both ends, the shape's distance.
+
+    ``n_star``: the normals the beams were built with (the tilt is against them).
 
     At joints that :func:`keep_clear` lowered the lower height bound shrinks in the
     same ratio as the normal edge; they are listed under ``clearance``.
@@ -1526,11 +1531,6 @@ def _report(
         beams, edge_dir, heights, height_err, offset_len, length_err, options
     )
     d_dir = _unit(beams.v_plus - beams.v_minus)
-    n_star = (
-        _surface_normals(surface, beams.mesh.vertices)
-        if options.normals == "surface"
-        else polygon_normals(beams.mesh)
-    )
     tilt_sin = np.linalg.norm(np.cross(d_dir, n_star), axis=1)
     # the polish keeps these bounds; where heights cannot all be met it may not
     tilted = np.flatnonzero(

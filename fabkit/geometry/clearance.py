@@ -26,6 +26,7 @@ __all__ = [
     "Clash",
     "beam_clashes",
     "clash_causes",
+    "edge_gaps",
     "quad_distances",
     "segment_distances",
     "surface_gap",
@@ -241,6 +242,16 @@ def segment_distances(p0, p1, q0, q1):
     return np.linalg.norm(c1 - c2, axis=1), c1, c2
 
 
+def edge_gaps(a, b, edges: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+    """The distances between the polygon-mesh edges of beams ``a`` and ``b`` (rows), mm."""
+    edges = np.asarray(edges)
+    vertices = np.asarray(vertices, float)
+    ea, eb = edges[np.asarray(a)], edges[np.asarray(b)]
+    return segment_distances(
+        vertices[ea[:, 0]], vertices[ea[:, 1]], vertices[eb[:, 0]], vertices[eb[:, 1]]
+    )[0]
+
+
 CLASH_CAUSES = {
     "cell": "on two edges of one cell narrower than the beams are high",
     "thin": "where the model is thinner than about twice the beam height, folds "
@@ -298,11 +309,8 @@ def clash_causes(
     """
     pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
     edges = np.asarray(edges)
-    vertices = np.asarray(vertices, float)
+    gaps = edge_gaps(pairs[:, 0], pairs[:, 1], edges, vertices)
     a, b = edges[pairs[:, 0]], edges[pairs[:, 1]]
-    gaps = segment_distances(
-        vertices[a[:, 0]], vertices[a[:, 1]], vertices[b[:, 0]], vertices[b[:, 1]]
-    )[0]
     faces_of: dict[int, set[int]] = {}  # vertex -> the faces around it
     for f, face in enumerate(faces):
         for v in face:

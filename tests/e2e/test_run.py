@@ -140,7 +140,7 @@ def test_booklet_holds_every_id(job):
         assert f"J{k}" in words
 
 
-def test_report_has_the_figures_of_the_files(job):
+def test_report_has_the_figures_of_the_files(job, tmp_path):
     report = (job / "report.md").read_text()
     doc = json.loads((job / "parts.json").read_text())
     programs = json.loads((job / "sheets" / "programs.json").read_text())
@@ -167,6 +167,16 @@ def test_report_has_the_figures_of_the_files(job):
         assert f"| assembly | **{counted(clashes, 'pair')} of beams pass" in report
     else:
         assert "| assembly | no two beams pass through each other" in report
+    # and the other case, from the same figures written again elsewhere
+    from fabkit.job import job_summary, write_report
+
+    summary = job_summary(job)
+    summary["totals"]["clashes"] = 0 if clashes else 3
+    other = write_report(tmp_path, summary, seconds={}).read_text()
+    if clashes:
+        assert "| assembly | no two beams pass through each other" in other
+    else:
+        assert "| assembly | **3 pairs of beams pass through each other**" in other
     rows = [line for line in report.splitlines() if re.match(r"\| \d+ \|", line)]
     assert len(rows) == n
     for row, sheet in zip(rows, programs["sheets"], strict=True):

@@ -10,7 +10,7 @@ import math
 
 import pytest
 
-from fabkit.errors import GCodeError
+from fabkit.errors import GCodeError, InvalidInputError
 from fabkit.gcode import codes
 from fabkit.gcode.interpreter import Interpreter, interpret
 from fabkit.gcode.parser import parse_line, parse_program
@@ -614,3 +614,20 @@ def test_unused_words_are_named_with_their_number(text, said):
         Interpreter().execute(parse_line(text, 2))
     assert err.value.code == codes.UNUSED_WORDS
     assert said in str(err.value)
+
+
+def test_move_to_puts_the_parser_elsewhere_with_its_modes_and_offsets():
+    # what a jog does to GRBL's parser: the position moves, nothing else
+    it = Interpreter()
+    for line in ("G21 G91", "G92 X5", "G43.1 Z2"):
+        it.execute(parse_line(line))
+    modal, work = it.modal, it.work_position
+    it.move_to((-10.0, -20.0, -30.0))
+    assert it.machine_position == (-10.0, -20.0, -30.0)
+    assert it.modal == modal
+    # the offsets hold: the work position moved by exactly what the machine did
+    assert it.work_position == pytest.approx(
+        (work[0] - 10.0, work[1] - 20.0, work[2] - 30.0)
+    )
+    with pytest.raises(InvalidInputError, match="position"):
+        it.move_to((0.0, float("nan"), 0.0))

@@ -203,19 +203,24 @@ def test_a_thin_capsule_keeps_planarity_and_loses_clashes(capsule_beams):
 
 
 def test_the_clash_warning_suggests_keep_clear_only_when_not_used():
-    clashes = [("B1", "B7", 0.0, (1.0, 2.0, 3.0))]
+    clashes = [{"beams": ["B1", "B7"], "distance_mm": 0.0, "at_mm": [1.0, 2.0, 3.0]}]
     assert "--keep-clear" in clash_warning(clashes)
     assert "--keep-clear" not in clash_warning(clashes, kept_clear=True)
 
 
 def test_the_clash_warning_counts_each_cause_with_what_helps_against_it():
     at = (1.0, 2.0, 3.0)
+
+    def clash(a, b, distance, cause=None):
+        entry = {"beams": [a, b], "distance_mm": distance, "at_mm": at}
+        return entry if cause is None else {**entry, "cause": cause}
+
     clashes = [
-        ("B1", "B7", 0.0, at, 55.0, "moved"),
-        ("B2", "B8", 0.0, at, 61.0, "moved"),
-        ("B3", "B9", 1.0, at, 20.0, "cell"),
-        ("B4", "B5", 2.0, at, 12.0, "thin"),
-        ("B6", "B5", 2.0, at),  # an older parts.json: no cause, a thin model
+        clash("B1", "B7", 0.0, "moved"),
+        clash("B2", "B8", 0.0, "moved"),
+        clash("B3", "B9", 1.0, "cell"),
+        clash("B4", "B5", 2.0, "thin"),
+        clash("B6", "B5", 2.0),  # an older parts.json: no cause, a thin model
     ]
     text = clash_warning(clashes)
     assert text.startswith("5 pairs of beams pass through each other")
