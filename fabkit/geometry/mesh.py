@@ -93,17 +93,6 @@ def _content_type(data: bytes) -> str | None:
     return None
 
 
-def _readable_by_contents(path: Path) -> bool:
-    """Whether the file holds a format fabkit reads, whatever its name's ending."""
-    try:
-        data = path.read_bytes()
-    except OSError:
-        return True  # _read says why it cannot be read
-    if data.startswith(codecs.BOM_UTF8):
-        data = data[len(codecs.BOM_UTF8) :]
-    return _content_type(data) is not None
-
-
 def _read(path: Path) -> tuple[np.ndarray, np.ndarray]:
     import trimesh  # heavy import kept out of module level
 
@@ -126,6 +115,12 @@ def _read(path: Path) -> tuple[np.ndarray, np.ndarray]:
             found[1:].upper(),
         )
         kind = found
+    if kind not in SUPPORTED_SUFFIXES:  # by its ending, and its contents say nothing
+        raise InvalidInputError(
+            f"{path.name}: unknown mesh type {path.suffix or '(no ending)'!r}, and the "
+            "contents are none of them either; export it as one of "
+            + ", ".join(SUPPORTED_SUFFIXES)
+        )
     # an ASCII STL starts with "solid" and has facets; a binary one's free 80-byte
     # header may start with "solid" too (some exporters write it there)
     ascii_stl = data[:4096].lstrip().startswith(b"solid") and b"facet" in data[:65536]
@@ -378,14 +373,6 @@ def load_surface(
         raise InvalidInputError(
             f"{path.name}: no such file ({path}); "
             "check the path and the working directory"
-        )
-    if path.suffix.lower() not in SUPPORTED_SUFFIXES and not _readable_by_contents(
-        path
-    ):
-        raise InvalidInputError(
-            f"{path.name}: unknown mesh type {path.suffix or '(no ending)'!r}, and the "
-            "contents are none of them either; export it as one of "
-            + ", ".join(SUPPORTED_SUFFIXES)
         )
     vertices, faces = _prepared(path)
     rotation = _rotation_to_z(up_axis)
