@@ -121,6 +121,72 @@ def _frame(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return a, np.cross(n, a)
 
 
+@dataclass(frozen=True, eq=False)
+class EndGeometry:
+    """What the joint cylinders of a planar beam mesh are made from (Eq. 22-24).
+
+    Attributes
+    ----------
+    centre, axis : (V, 3) float64
+        The mid-point of each normal edge (mm) and n_i, unit, from v_i^- to v_i^+.
+    direction : (E, 2, 3) float64
+        e'_ij at end i (``[:, 0]``) and e'_ji at end j (``[:, 1]``), unit.
+    radius_needed : (V,) float64
+        r_i of Eq. 24, mm.
+    smallest_deg : (V,) float64
+        The smallest angle between two beams of each joint, seen along n_i.
+    """
+
+    centre: np.ndarray
+    axis: np.ndarray
+    direction: np.ndarray
+    radius_needed: np.ndarray
+    smallest_deg: np.ndarray
+
+
+def end_geometry(
+    v_minus: np.ndarray, v_plus: np.ndarray, edges: np.ndarray, thickness: float
+) -> EndGeometry:
+    """Beam directions at every joint and the cylinder radius each joint needs.
+
+    Vectorised over joints of any valence: the neighbours around each joint are its
+    beams sorted by their angle about n_i, the last one's neighbour the first.
+    """
+    centre = 0.5 * (v_minus + v_plus)
+    d = v_plus - v_minus
+    axis = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
+    i, j = edges[:, 0], edges[:, 1]
+    V = len(v_minus)
+
+    def projected(at: np.ndarray, to: np.ndarray) -> np.ndarray:
+        e = centre[to] - centre[at]
+        n = axis[at]
+        p = e - np.sum(e * n, axis=1, keepdims=True) * n
+        return p / np.maximum(np.linalg.norm(p, axis=1, keepdims=True), 1e-300)
+
+    direction = np.stack([projected(i, j), projected(j, i)], axis=1)  # (E, 2, 3)
+
+    # the angles between neighbouring beams around every joint, seen along n_i
+    ends = np.concatenate([i, j])
+    dirs = np.concatenate([direction[:, 0], direction[:, 1]])
+    a, b = _frame(axis)
+    phi = np.arctan2(np.sum(dirs * b[ends], axis=1), np.sum(dirs * a[ends], axis=1))
+    order = np.lexsort((phi, ends))
+    key, angle = ends[order], phi[order]
+    first = np.flatnonzero(np.r_[True, key[1:] != key[:-1]][: len(key)])
+    last = np.r_[first[1:], len(key)][: len(first)] - 1
+    nxt = np.arange(len(key)) + 1  # each beam's neighbour counter-clockwise ...
+    nxt[last] = first  # ... the last one's is the first again, a turn on
+    gaps = (angle[nxt] - angle) % (2 * np.pi)
+    gaps[first[first == last]] = 2 * np.pi  # a joint with a single beam
+    r, _ = pair_radius(gaps, thickness)
+    needed = np.zeros(V)
+    np.maximum.at(needed, key, r)
+    smallest = np.full(V, 2 * np.pi)
+    np.minimum.at(smallest, key, gaps)
+    return EndGeometry(centre, axis, direction, needed, np.degrees(smallest))
+
+
 def structure(
     v_minus: np.ndarray,
     v_plus: np.ndarray,
@@ -153,36 +219,12 @@ def structure(
     jn = joint_names or {v: f"joint {v}" for v in range(V)}
     bn = beam_names or {e: f"beam {e}" for e in range(E)}
     t = options.thickness_mm
-    centre = 0.5 * (v_minus + v_plus)
-    d = v_plus - v_minus
-    axis = d / np.linalg.norm(d, axis=1, keepdims=True)
+    ends = end_geometry(v_minus, v_plus, edges, t)
+    centre, axis, direction = ends.centre, ends.axis, ends.direction
+    needed, smallest = ends.radius_needed, ends.smallest_deg
     i, j = edges[:, 0], edges[:, 1]
-
-    def projected(at: np.ndarray, to: np.ndarray) -> np.ndarray:
-        e = centre[to] - centre[at]
-        n = axis[at]
-        p = e - np.sum(e * n, axis=1, keepdims=True) * n
-        return p / np.linalg.norm(p, axis=1, keepdims=True)
-
-    direction = np.stack([projected(i, j), projected(j, i)], axis=1)  # (E, 2, 3)
-
-    # the angles between neighbouring beams around every joint, seen along n_i
-    ends = np.concatenate([i, j])
-    dirs = np.concatenate([direction[:, 0], direction[:, 1]])
-    a, b = _frame(axis)
-    phi = np.arctan2(np.sum(dirs * b[ends], axis=1), np.sum(dirs * a[ends], axis=1))
-    order = np.lexsort((phi, ends))
-    needed = np.zeros(V)
-    smallest = np.full(V, 360.0)
-    for v, group in _groups(ends[order], order):
-        angles = np.sort(phi[group])
-        gaps = np.diff(np.concatenate([angles, [angles[0] + 2 * np.pi]]))
-        r, _ = pair_radius(gaps, t)
-        needed[v] = r.max(initial=0.0)
-        smallest[v] = np.degrees(gaps.min(initial=2 * np.pi))
-
     radius = _apply_policy(needed, options, jn)
-    height = np.linalg.norm(d, axis=1)  # Eq. 26: the three normal edges are equal
+    height = np.linalg.norm(v_plus - v_minus, axis=1)  # Eq. 26: the three are equal
     ri, rj = radius[i][:, None], radius[j][:, None]
     trimmed = np.stack(
         [
@@ -230,15 +272,6 @@ def structure(
         trimmed=trimmed,
         thickness=t,
     )
-
-
-def _groups(sorted_keys: np.ndarray, items: np.ndarray):
-    """(key, items with that key) for runs of equal keys."""
-    if not len(sorted_keys):
-        return
-    cuts = np.flatnonzero(np.diff(sorted_keys)) + 1
-    for run in np.split(np.arange(len(sorted_keys)), cuts):
-        yield int(sorted_keys[run[0]]), items[run]
 
 
 def _apply_policy(needed: np.ndarray, options: JointOptions, names: dict) -> np.ndarray:

@@ -107,3 +107,25 @@ def test_pair_radius_solves_eq_23(theta, t):
     corner = r[0] * e + 0.5 * t * e_perp
     cross = other[0] * corner[1] - other[1] * corner[0]
     assert abs(cross) == pytest.approx(0.5 * t, rel=1e-9)
+
+
+def _gaps(angles):
+    """The angles between neighbours around a joint, the last one round to the first."""
+    ring = sorted(angles)
+    if len(ring) == 1:
+        return [360.0]
+    return [(b - a) % 360 for a, b in zip(ring, ring[1:] + ring[:1], strict=True)]
+
+
+@given(
+    st.lists(
+        st.floats(0.0, 359.0, allow_nan=False), min_size=1, max_size=6, unique=True
+    ).filter(lambda a: min(_gaps(a)) >= 10.0),  # else the cylinder eats the beams
+    st.floats(1.0, 12.0),
+)
+def test_joint_radius_comes_from_the_smallest_gap_for_any_valence(angles, t):
+    vm, vp, edges = _star(angles)
+    s = structure(vm, vp, edges, JointOptions(thickness_mm=t))
+    smallest = min(_gaps(angles))
+    expected = 0.5 * t / math.tan(math.radians(smallest) / 2) if smallest < 180 else 0
+    assert s.radius_needed[0] == pytest.approx(expected, rel=1e-9, abs=1e-9)
