@@ -5,11 +5,11 @@ residual (mm and relative to the beam height), the height range and how many bea
 40 +- 2 mm, the offset edges short of l_min, the bow ties, the mid-surface distance to
 the input, and the pairs of beams with no joint in common closer than 6 mm (that pass
 through each other). The goal of the issue is at most 0.3 s at k = 100. The
-tessellation is not timed here. With ``--hold-apart`` each k runs twice, without and
-with the polish term that keeps beams apart which the polygon mesh holds apart.
+tessellation is not timed here. Beams are held apart, as by default; with
+``--compare`` each k runs a second time without (``--no-hold-apart``).
 
     python benchmarks/beams.py [--mesh PATH] [--sites 100,1000] [--size 1000]
-                               [--min-length 35] [--hold-apart]
+                               [--min-length 35] [--compare]
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ def main() -> int:
     parser.add_argument("--sites", default="100,1000")
     parser.add_argument("--size", type=float, default=1000.0)
     parser.add_argument("--min-length", type=float, default=BeamOptions().min_length_mm)
-    parser.add_argument("--hold-apart", action="store_true")
+    parser.add_argument("--compare", action="store_true")
     args = parser.parse_args()
     surface = load_surface(args.mesh, size_mm=args.size, up=args.up)
     print(
@@ -49,7 +49,7 @@ def main() -> int:
     )
     for k in (int(s) for s in args.sites.split(",")):
         mesh = build_base_mesh(surface, CVTOptions(n_sites=k, seed=0)).mesh
-        for held in (False, True) if args.hold_apart else (False,):
+        for held in (True, False) if args.compare else (True,):
             _run(k, mesh, surface, args.min_length, held)
     return 0
 

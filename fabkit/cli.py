@@ -351,10 +351,12 @@ def _beams_options(p: argparse.ArgumentParser, *, thickness: bool = True) -> Non
     )
     p.add_argument(
         "--hold-apart",
-        action="store_true",
-        help="keep beams apart that the polygon mesh holds a beam height apart: far "
-        "fewer pass through each other where the cells are small, more beam ends miss "
-        "their height bounds",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="hold beams with no joint in common a sheet thickness apart, letting "
+        "heights and tilts miss their bounds where they must (the default); "
+        "--no-hold-apart keeps every height and lets beams pass through each other "
+        "where the cells are small",
     )
     if thickness:  # `fabkit run` takes it from the material
         p.add_argument(
@@ -362,7 +364,8 @@ def _beams_options(p: argparse.ArgumentParser, *, thickness: bool = True) -> Non
             type=_positive_float,
             default=6.0,
             metavar="MM",
-            help="sheet thickness of the slabs in beams.glb, mm (default 6)",
+            help="sheet thickness: of the slabs in beams.glb, and how far apart beams "
+            "are held, mm (default 6)",
         )
 
 
@@ -382,7 +385,7 @@ def _beams_kwargs(args: argparse.Namespace) -> dict:
 
 
 def _cmd_beams(args: argparse.Namespace) -> int:
-    from fabkit.pipeline import beams, clash_warning, clearance_line
+    from fabkit.pipeline import beams, clash_warning, clearance_line, given_up_note
 
     with _progress("beam iterations") as progress:
         r = beams(
@@ -431,8 +434,8 @@ def _cmd_beams(args: argparse.Namespace) -> int:
             )
             print(
                 f"  NOT MET: {name} on {counted(len(ids), 'beam')} (edge "
-                f"{'index' if len(ids) == 1 else 'indices'} {shown}); "
-                "see beams-report.json"
+                f"{'index' if len(ids) == 1 else 'indices'} {shown})"
+                f"{given_up_note(rep, name)}; see beams-report.json"
             )
     print("  wrote " + ", ".join(str(f) for f in r.files))
     return EXIT_OK

@@ -493,8 +493,9 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
         if ids and name != "clearance":
             warnings.append(
                 f"{counted(len(ids), 'beam')} "
-                f"{'does' if len(ids) == 1 else 'do'} not meet the {name} constraint "
-                "(beams-report.json lists them)"
+                f"{'does' if len(ids) == 1 else 'do'} not meet the {name} constraint"
+                f"{pipeline.given_up_note(beams_report, name)} (beams-report.json "
+                "lists them)"
             )
     off = beams_report["surface_distance_mm"]
     if off["max_rel_diagonal"] > BEAMS_OFF_MODEL:

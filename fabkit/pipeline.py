@@ -283,6 +283,7 @@ def beam_options(
     from fabkit.geometry.beams import BeamOptions
 
     options["clearance_mm"] = thickness_mm if keep_clear else 0.0
+    options["thickness_mm"] = thickness_mm
     if "heights_mm" in options:
         options["heights_mm"] = tuple(options["heights_mm"])
     checked = BeamOptions(**options)
@@ -386,14 +387,15 @@ def beams(
     normals: str = "polygon",
     thickness_mm: float = 6.0,
     keep_clear: bool = False,
-    hold_apart: bool = False,
+    hold_apart: bool = True,
     progress: Progress | None = None,
     picture: bool = True,
 ) -> BeamsReport:
     """Optimise the beams of the polygon mesh in ``out_dir/design.json``.
 
-    With ``hold_apart`` the polish keeps beams apart that the polygon mesh holds a
-    beam height apart (:attr:`~fabkit.geometry.beams.BeamOptions.hold_apart`).
+    With ``hold_apart`` (the default) the polish holds beams with no joint in common
+    a ``thickness_mm`` apart, heights giving way where they must
+    (:attr:`~fabkit.geometry.beams.BeamOptions.hold_apart`).
     With ``keep_clear``, beams that share no joint are kept ``thickness_mm`` apart
     where lowering them at their joints allows it
     (:func:`~fabkit.geometry.beams.keep_clear`).
@@ -630,6 +632,21 @@ def clearance_line(clear: Mapping[str, Any]) -> str:
     return text
 
 
+def given_up_note(beams_report: Mapping[str, Any], name: str) -> str:
+    """The note on beams that miss the ``name`` bound: ends given up to hold apart.
+
+    How many of their ends the polish gave up to hold beams apart ("" for none).
+    """
+    held = beams_report.get("hold_apart")
+    n = held.get("height_ends_given_up", 0) if isinstance(held, Mapping) else 0
+    if name != "height" or not n:
+        return ""
+    return (
+        f" ({counted(n, 'beam end')} given up to hold beams apart; --no-hold-apart "
+        "keeps the heights and lets beams pass through each other)"
+    )
+
+
 def clash_warning(
     clashes: Sequence[Mapping[str, Any]],
     kept_clear: bool = False,
@@ -665,7 +682,12 @@ def clash_warning(
         "moved": "it shifts joints to lengthen edges shorter than --min-length and to "
         "open narrow joint angles, which folds the structure where the cells are "
         "small for the least length; use "
-        + ("" if held_apart else "--hold-apart (more heights may miss their bounds), ")
+        + (
+            ""
+            if held_apart
+            else "the default --hold-apart instead of --no-hold-apart (more heights "
+            "may miss their bounds), "
+        )
         + "fewer --sites or a larger --size",
     }
     causes = [

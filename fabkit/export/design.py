@@ -198,7 +198,7 @@ def checked_array(
         a = np.array(value, dtype=np.float64)
     except (TypeError, ValueError):
         raise fail(f"expected a list of {columns}-number rows") from None
-    if a.size == 0:
+    if a.size == 0 and len(value) == 0:  # [[]] is one row of nothing, not none
         a = a.reshape(0, columns)
     if a.ndim != 2 or a.shape[1] != columns:
         raise fail(f"expected rows of {columns} numbers, got shape {a.shape}")

@@ -22,7 +22,9 @@ v_j^-``. A beam can be cut from a flat sheet only if its quad is planar (Eq. 8).
 4. A polish (:func:`_polish`): the bounds still violated (heights, offset edges
    advancing at least l_min, joint angles, normal edges against their beams and
    against n_i*) are minimised under exact planarity by Levenberg-Marquardt steps,
-   then the shape is brought back towards the input keeping every bound.
+   then the shape is brought back towards the input keeping every bound; with
+   ``hold_apart`` (the default), beams with no joint in common are then pushed a
+   material thickness apart, heights and tilts giving way where they must.
 5. Clearance (:func:`keep_clear`, when ``clearance_mm`` > 0): beams that share no
    joint and come closer than the material thickness (opposite sides of a thin
    part) are lowered at the joints near the place; moving an offset point along its
@@ -115,11 +117,20 @@ class BeamOptions:
     thickness) where lowering them allows: where two come closer, each is lowered at
     the joints near the place, at most to half height (:func:`keep_clear`); 0, the
     default, leaves every height as the other bounds make it."""
-    hold_apart: bool = False
-    """The polish keeps mid-edges that the polygon mesh holds a beam height or more
-    apart from coming closer than that (:func:`_spread_pairs`): far fewer beams pass
-    through each other where small cells make the polish shift joints, and more beam
-    ends may miss their height bounds."""
+    hold_apart: bool = True
+    """Beams with no joint in common are held apart: the polish keeps mid-edges that
+    the polygon mesh holds a beam height or more apart from coming closer than that
+    (:func:`_spread_pairs`), then pushes apart the trimmed slabs that still come
+    closer than ``thickness_mm`` (:func:`clash_rows`), letting heights fall below
+    their bounds and normal edges tilt where it must; a least length, an angle or an
+    upper height bound met stays met (one missed gets at most ``HARD_SLACK`` worse).
+    False keeps every height and lets beams pass through each other where small cells
+    make the polish shift joints."""
+    thickness_mm: float = 6.0
+    """The material's thickness: beams are slabs this thick, centred on their quads.
+    With ``hold_apart``, the polish keeps beams with no joint in common at least this
+    far apart, trimmed at their joint cylinders as the parts stage trims them
+    (:func:`clash_rows`)."""
     max_iterations: int = 30
     tolerance: float = 1e-4
     """ShapeUp stops when no offset point moves more than this fraction of h* per step."""
@@ -175,6 +186,11 @@ class BeamOptions:
             raise InvalidInputError(
                 f"clearance {self.clearance_mm}: must be a length >= 0 mm (the "
                 "material's thickness, or 0 for none)"
+            )
+        if not (np.isfinite(self.thickness_mm) and self.thickness_mm >= 0):
+            raise InvalidInputError(
+                f"--thickness {self.thickness_mm}: must be a length >= 0 mm (the "
+                "material's; 0 holds no beams apart)"
             )
         if self.normals not in ("polygon", "surface"):
             raise InvalidInputError(
@@ -520,7 +536,7 @@ def optimize(
         seconds=seconds,
         twisted=_twisted(x, edges),
     )
-    report = _report(result, surface, options, n_star, clear)
+    report = _report(result, surface, options, n_star, clear, finish.get("gave_way"))
     report["solver"] = {
         "shapeup_iterations": iterations,
         "shapeup_planarity_max_mm": shapeup_planarity,
@@ -528,6 +544,7 @@ def optimize(
         "finish_converged": finish["converged"],
         "polish_steps": finish.get("polish_steps", 0),
         "shape_steps": finish.get("shape_steps", 0),
+        "apart_steps": finish.get("apart_steps", 0),
         "normal_edges_turned": finish.get("turned", 0),
         "seconds": seconds,
     }
@@ -866,11 +883,17 @@ def _polish(
     Bounds come first, with the full pull to the surface for ``FULL_PULL_STEPS``
     steps, then, if some are still violated, with a weak one (``FEASIBLE_PULL``);
     once all hold, up to ``SHAPE_STEPS`` more steps bring the mid-points back towards
-    the surface, each keeping every bound. The bounds are one-sided (a residual only
-    where a bound is violated, aimed a little inside it). Each step solves the
-    Gauss-Newton system with the linearised planarity as a stiff penalty and a
-    Levenberg-Marquardt damping that grows until the merit falls with planarity
-    restored below 1e-10 (and to rounding level at the end).
+    the surface, each keeping every bound. With ``vertices``, two last phases then
+    hold beams apart (:func:`clash_rows`, weights ``CLASH_WEIGHTS``): a step may
+    lower heights and tilt normal edges; a least length, an angle or an upper height
+    bound that holds must still hold after it (one missed may get ``HARD_SLACK``
+    worse); last, normal edges whose highest end is above its bound are shortened to
+    it (:func:`_lower_tall`). The ends whose heights gave way are returned. The
+    bounds are one-sided (a residual only where a bound is violated, aimed a little
+    inside it). Each step solves the Gauss-Newton system with the linearised
+    planarity as a stiff penalty and a Levenberg-Marquardt damping that grows until
+    the merit falls with planarity restored below 1e-10 (and to rounding level at
+    the end).
     """
     E = len(edges)
     n_vars = len(x)
@@ -977,7 +1000,9 @@ def _polish(
         ne = np.maximum(np.linalg.norm(e, axis=1), 1e-300)
         eh = e / ne[:, None]
         blocks = []  # (residual (n,), [(variable (n,), gradient (n, 3))])
-        worst = [0.0]
+        worst = [0.0]  # how far each bound is missed, mm
+        hard = [0.0]  # ... of those holding beams apart may not give: lengths,
+        # angles, and heights above their bounds (lower beams clash less)
 
         def through_e(rows, g_e):
             # e = (x[2j] + x[2j+1] - x[2i] - x[2i+1]) / 2
@@ -996,7 +1021,8 @@ def _polish(
             across = d - along[:, None] * eh
             h = np.maximum(np.linalg.norm(across, axis=1), 1e-300)
             target = np.clip(h, a_lo, a_hi)
-            worst.append(np.max(np.maximum(lo - h, h - hi), initial=0.0))
+            worst.append(np.max(lo - h, initial=0.0))
+            hard.append(np.max(h - hi, initial=0.0))  # taller beams fit fewer rows
             rows = np.flatnonzero(np.abs(h - target) > 1e-12)
             g_d = across[rows] / h[rows, None]
             g_e = -(along[rows] / (h[rows] * ne[rows]))[:, None] * across[rows]
@@ -1016,7 +1042,7 @@ def _polish(
                 other = 2 * j + np.where(twist, 1 - side, side)
                 q = x[other] - x[2 * i + side]
                 a = np.sum(q * eh, axis=1)
-                worst.append(np.max(l_min - a, initial=0.0))
+                hard.append(np.max(l_min - a, initial=0.0))
                 rows = np.flatnonzero(a < aim_l_min)
                 g_e = (q[rows] - a[rows, None] * eh[rows]) / ne[rows, None]
                 blocks.append(
@@ -1035,7 +1061,7 @@ def _polish(
                 nd = np.linalg.norm(d, axis=1)
                 u = d / nd[:, None]
                 c = np.sum(u * eh, axis=1)
-                worst.append(scale * np.max(np.abs(c) - end_cos_max, initial=0.0))
+                hard.append(scale * np.max(np.abs(c) - end_cos_max, initial=0.0))
                 rows = np.flatnonzero(np.abs(c) > end_cos_aim)
                 sign = np.sign(c[rows])[:, None]
                 g_d = sign * (eh[rows] - c[rows, None] * u[rows]) / nd[rows, None]
@@ -1070,12 +1096,16 @@ def _polish(
                 )
             )
         if len(pair_v):
-            blocks.append(joint_angles(x, mids, worst))
+            blocks.append(joint_angles(x, mids, hard))
         if options.parallel:
             blocks += parallel_rows(x, eh, ne, through_e)
         if spread is not None and len(spread[0]) and (rows := spread_rows(mids)):
             blocks.append(rows)
-        violation = max(worst)  # mm, against the true bounds
+        if clash_weight > 0:
+            block, _ = clash_rows(x, edges, twist, options.thickness_mm, clash_weight)
+            if block is not None:
+                blocks.append(block)
+        violation = max(max(worst), max(hard))  # mm, against the true bounds
         half = np.full((V, 3), 0.5 * w_mid)
         blocks.append(
             (
@@ -1108,7 +1138,7 @@ def _polish(
             (np.concatenate(vals_), (np.concatenate(rows_), np.concatenate(cols_))),
             shape=(first, 3 * n_vars),
         )
-        return np.concatenate(res_) / scale, R / scale, violation
+        return np.concatenate(res_) / scale, R / scale, violation, np.array(hard)
 
     def constraints(x):
         c, grad = _plane_residuals(_quads(x, edges))
@@ -1119,15 +1149,21 @@ def _polish(
 
     twist = _twisted(x, edges)  # fixed: a step may not turn a beam over
     eye = sp.identity(3 * n_vars, format="csc")
+    clash_weight = 0.0  # the clash rows come in once the bounds are done
 
-    def run(x, max_steps, keep_feasible):
-        """Levenberg-Marquardt steps; with ``keep_feasible`` no step may break a bound."""
-        r, R, violation = residuals(x)
+    def run(x, max_steps, keep_feasible, hard_ceiling=None):
+        """Levenberg-Marquardt steps; with ``keep_feasible`` no step may break a bound.
+
+        With ``hard_ceiling`` (mm, one per entry of the residuals' ``hard``), the
+        steps go on whatever the bounds, and none may take a length or angle bound,
+        or a height's upper bound, past its ceiling.
+        """
+        r, R, violation, _ = residuals(x)
         c, J = constraints(x)
         taken, history = 0, []
         damping = 1e-6  # relative to the largest diagonal entry
         for _ in range(max_steps):
-            if violation <= 1e-9 and not keep_feasible:
+            if violation <= 1e-9 and not keep_feasible and hard_ceiling is None:
                 break
             # linearised planarity as a stiff penalty: a symmetric positive definite
             # system, several times cheaper to factorise than the indefinite KKT
@@ -1150,13 +1186,14 @@ def _polish(
                 if not np.all(np.isfinite(sol)):
                     break
                 y, _ = _gauss_newton(x + sol.reshape(-1, 3), edges, max_steps=6)
-                r_new, R_new, v_new = residuals(y)
+                r_new, R_new, v_new, hard = residuals(y)
                 c_new, J_new = constraints(y)
                 if (
                     float(r_new @ r_new) < merit
                     and np.abs(c_new).max() <= 1e-10
                     and np.array_equal(_twisted(y, edges), twist)
                     and (not keep_feasible or v_new <= 1e-9)
+                    and (hard_ceiling is None or np.all(hard <= hard_ceiling))
                 ):
                     accepted = True
                     damping = max(damping / 4, 1e-9)
@@ -1177,13 +1214,83 @@ def _polish(
     shaped = 0
     if violation > 1e-9:
         w_mid = FEASIBLE_PULL * w_full
-        x, violation, more = run(x, steps, keep_feasible=False)
+        x, violation, more = run(
+            x, steps if spread is None else WEAK_STEPS, keep_feasible=False
+        )
         taken += more
         if violation <= 1e-9:
             w_mid = w_full
             x, _, shaped = run(x, SHAPE_STEPS, keep_feasible=True)
+    gave_way = np.zeros(2 * E, bool)
+    apart = 0
+    if vertices is not None and options.thickness_mm > 0:
+        # beams apart: heights may go down and tilts give way; lengths, angles and
+        # heights upwards that are met stay met, and the others may get worse by
+        # HARD_SLACK at most
+        held = _ends_within(x, edges, low, high)
+        missed = residuals(x)[3]
+        ceiling = np.where(missed > 1e-9, missed + HARD_SLACK, 1e-9)  # met stays met
+        for weight in CLASH_WEIGHTS:
+            clash_weight = weight
+            x, violation, more = run(x, APART_STEPS, False, hard_ceiling=ceiling)
+            apart += more
+        x = _lower_tall(x, edges, high, l_min)
+        gave_way = held & ~_ends_within(x, edges, low, high)
     x, _ = _gauss_newton(x, edges)  # from 1e-10 down to rounding
-    return x, {"polish_steps": taken, "shape_steps": shaped}
+    return x, {
+        "polish_steps": taken,
+        "shape_steps": shaped,
+        "apart_steps": apart,
+        "gave_way": gave_way,
+    }
+
+
+def _lower_tall(x, edges, high, l_min) -> np.ndarray:
+    """Shorten normal edges about their mid-points until no beam end is too high.
+
+    Holding beams apart can leave a few ends above their bounds, and a beam lying
+    flat on the sheet that is higher than the others costs a row. Each joint's normal
+    edge is scaled by the largest factor that brings its highest end down to its
+    bound: the offset points stay on their normal edges (every quad stays exactly
+    planar), every beam direction and angle stays, every quad shrinks into itself (no
+    two beams come closer), and the other two ends there go down in the same ratio.
+    A joint where that would take an offset edge below l_min is left as it is.
+    """
+    i, j = edges[:, 0], edges[:, 1]
+    V = len(x) // 2
+    ends = np.concatenate([i, j])
+    h = end_heights(x, edges)
+    ratio = np.ones(V)
+    np.minimum.at(ratio, ends, np.minimum(high / np.maximum(h, 1e-300), 1.0))
+    if np.all(ratio >= 1.0):
+        return x
+    mids = 0.5 * (x[0::2] + x[1::2])
+    half = 0.5 * (x[1::2] - x[0::2])
+    y = x.copy()
+    y[0::2], y[1::2] = mids - ratio[:, None] * half, mids + ratio[:, None] * half
+    if l_min > 0:  # undo the joints whose offset edges would now fall short
+
+        def advance(z):
+            e = _unit(mids[j] - mids[i])
+            twist = _twisted(z, edges)
+            out = []
+            for side in (0, 1):
+                other = 2 * j + np.where(twist, 1 - side, side)
+                out.append(np.sum((z[other] - z[2 * i + side]) * e, axis=1))
+            return np.minimum(*out)
+
+        short = (advance(y) < l_min) & (advance(x) >= l_min)
+        back = np.zeros(V, bool)
+        back[i[short]] = back[j[short]] = True
+        for k in (0, 1):
+            y[2 * np.flatnonzero(back) + k] = x[2 * np.flatnonzero(back) + k]
+    return y
+
+
+def _ends_within(x, edges, low, high) -> np.ndarray:
+    """(2E,) bool: beam ends whose height is within its bounds (BOUND_SLACK)."""
+    h = end_heights(x, edges)
+    return (h >= low - BOUND_SLACK) & (h <= high + BOUND_SLACK)
 
 
 def joint_angle_rows(x, mids, pairs, theta_aim, scale):
@@ -1403,6 +1510,139 @@ def _stats(a: np.ndarray) -> dict:
     }
 
 
+CLASH_WEIGHTS = (0.3, 1.0)
+"""Weights of the polish's clash rows (:func:`clash_rows`), one phase each, against
+the pull to the surface and the one-sided bounds."""
+WEAK_STEPS = 60
+"""Steps of the polish's weak-pull phase when it holds beams apart (else 200): the
+mid-edge term keeps the merit falling slowly long after the structure has settled."""
+APART_STEPS = 60
+"""Steps of each phase that pushes slabs apart (about 20-30 are taken on Spot)."""
+HARD_SLACK = 0.5
+"""While the polish holds beams apart, a least length, angle or upper height bound met
+before stays met, and one missed may be missed by at most this much more (mm; angles
+as the polish weighs them, 0.5 is about 0.7 degrees at 40 mm beams)."""
+CLASH_AIM = 1.1
+"""The clash rows aim this many thicknesses apart: one-sided rows settle on what they
+aim at, from outside."""
+TRIM_CAP = 3.0
+"""The clash rows trim beam ends by at most this many thicknesses: two beams nearly
+in line need an endless cylinder (the joint-angle bound is there for those)."""
+
+
+def clash_rows(
+    x: np.ndarray,
+    edges: np.ndarray,
+    twist: np.ndarray,
+    thickness: float,
+    weight: float,
+) -> tuple[tuple | None, int]:
+    """The polish's rows that keep beams with no joint in common a thickness apart.
+
+    Each beam is taken as the parts stage will cut it: its quad trimmed at the joint
+    cylinders each joint needs (Eq. 24-25, per joint). Two flat convex quads are at
+    least ``s`` apart when some axis separates their corners by ``s`` (the
+    separating-axis test); the candidate axes are both quad normals, each quad's
+    in-plane side normals and the cross products of a side of one with a side of the
+    other. The largest such gap is the pair's separation: never more than their true
+    distance, and minus the depth to push them apart by when they pass through each
+    other. Every pair whose separation is below ``CLASH_AIM * thickness`` gets the row
+    ``weight * (aim - s)``, its gradient through the corner of each quad that is
+    extreme along the axis (the axis and the trim held fixed for the step).
+
+    Parameters
+    ----------
+    x : (2V, 3) float
+        Offset points, row 2v = v^-, 2v + 1 = v^+.
+    edges : (E, 2) int
+    twist : (E,) bool
+        Twisted beams (:func:`beam_quads`).
+    thickness, weight : float
+
+    Returns
+    -------
+    block : (residuals, [(variables, gradients)]) or None
+        The rows, in the polish's block form; None when no pair is too close.
+    clashing : int
+        Pairs less than ``thickness`` apart by this measure.
+    """
+    from scipy.spatial import cKDTree
+
+    from fabkit.geometry.joints import end_geometry
+
+    aim = CLASH_AIM * thickness
+    i, j = edges[:, 0], edges[:, 1]
+    corners = np.stack([2 * i, 2 * i + 1, 2 * j + 1, 2 * j], axis=1)
+    v_minus, v_plus = x[0::2], x[1::2]
+    ends = end_geometry(v_minus, v_plus, edges, thickness)
+    radius = np.minimum(ends.radius_needed, TRIM_CAP * thickness)
+    at_i = radius[i][:, None, None] * ends.direction[:, None, 0]
+    at_j = radius[j][:, None, None] * ends.direction[:, None, 1]
+    quads = x[corners] + np.concatenate([at_i, at_i, at_j, at_j], axis=1)
+    if np.any(twist):  # as beam_quads has them
+        corners[twist] = corners[twist][:, [0, 1, 3, 2]]
+        quads[twist] = quads[twist][:, [0, 1, 3, 2]]
+    centre = quads.mean(axis=1)
+    reach = np.linalg.norm(quads - centre[:, None], axis=2).max(axis=1)
+    pairs = cKDTree(centre).query_pairs(
+        2.0 * float(reach.max(initial=0.0)) + aim, output_type="ndarray"
+    )
+    if not len(pairs):
+        return None, 0
+    a, b = pairs[:, 0], pairs[:, 1]
+    near = np.linalg.norm(centre[a] - centre[b], axis=1) <= reach[a] + reach[b] + aim
+    near &= ~(edges[a][:, :, None] == edges[b][:, None, :]).any(axis=(1, 2))
+    a, b = a[near], b[near]
+    normal = _unit(np.cross(quads[:, 2] - quads[:, 0], quads[:, 3] - quads[:, 1]))
+    # most pairs lie apart along one of their normals: no need for the other axes
+    if len(a):
+        n2 = np.stack([normal[a], normal[b]], axis=1)  # (P, 2, 3)
+        on_a, on_b = n2 @ quads[a].transpose(0, 2, 1), n2 @ quads[b].transpose(0, 2, 1)
+        gap = np.maximum(
+            on_b.min(axis=2) - on_a.max(axis=2), on_a.min(axis=2) - on_b.max(axis=2)
+        )
+        a, b = a[gap.max(axis=1) < aim], b[gap.max(axis=1) < aim]
+    if not len(a):
+        return None, 0
+    sides = np.roll(quads, -1, axis=1) - quads  # (E, 4, 3)
+    in_plane = np.cross(normal[:, None, :], sides)
+    axes = np.concatenate(
+        [
+            normal[a][:, None],
+            normal[b][:, None],
+            in_plane[a],
+            in_plane[b],
+            np.cross(sides[a][:, :, None], sides[b][:, None, :]).reshape(-1, 16, 3),
+        ],
+        axis=1,
+    )  # (P, 26, 3)
+    length = np.linalg.norm(axes, axis=2)
+    usable = length > 1e-9 * max(float(np.abs(quads).max()), 1.0) ** 2
+    axes = axes / np.maximum(length, 1e-300)[:, :, None]
+    on_a = axes @ quads[a].transpose(0, 2, 1)  # (P, 26, 4): corners along each axis
+    on_b = axes @ quads[b].transpose(0, 2, 1)
+    up = on_b.min(axis=2) - on_a.max(axis=2)  # b beyond a along the axis
+    down = on_a.min(axis=2) - on_b.max(axis=2)  # a beyond b
+    gap = np.where(usable, np.maximum(up, down), -np.inf)
+    best = gap.argmax(axis=1)
+    sep = gap[np.arange(len(a)), best]
+    clashing = int(np.count_nonzero(sep < thickness))
+    close = np.flatnonzero(sep < aim)
+    if not len(close):
+        return None, clashing
+    k = best[close]
+    flip = up[close, k] < down[close, k]
+    u = axes[close, k] * np.where(flip, -1.0, 1.0)[:, None]  # b beyond a along u
+    ka = np.argmax(np.sum(u[:, None] * quads[a[close]], axis=2), axis=1)
+    kb = np.argmin(np.sum(u[:, None] * quads[b[close]], axis=2), axis=1)
+    rows = weight * (aim - sep[close])
+    grads = [
+        (corners[a[close], ka], weight * u),
+        (corners[b[close], kb], -weight * u),
+    ]
+    return (rows, grads), clashing
+
+
 SPREAD_WEIGHT = 1.0
 """Weight of keeping mid-edges apart that the polygon mesh holds apart (polish)."""
 
@@ -1456,6 +1696,7 @@ def _report(
     options: BeamOptions,
     n_star: np.ndarray,
     clear: Clearance | None = None,
+    gave_way: np.ndarray | None = None,
 ) -> dict:
     """Every constraint's residuals, the heights at both ends, the shape's distance.
 
@@ -1528,7 +1769,7 @@ def _report(
     joint_angle = smallest_joint_angles(beams.v_minus, beams.v_plus, edges)
     narrow = np.flatnonzero(joint_angle < options.min_joint_angle_deg - 1e-6).tolist()
     reasons = _why_unmet(
-        beams, edge_dir, heights, height_err, offset_len, length_err, options
+        beams, edge_dir, heights, height_err, offset_len, length_err, options, gave_way
     )
     d_dir = _unit(beams.v_plus - beams.v_minus)
     tilt_sin = np.linalg.norm(np.cross(d_dir, n_star), axis=1)
@@ -1616,6 +1857,14 @@ def _report(
             ),
         },
         "clearance": _clearance_report(beams, clear, heights, lowered_end),
+        "hold_apart": {
+            "on": options.hold_apart,
+            "height_ends_given_up": int(
+                np.count_nonzero(gave_way & (height_err > 1e-6))
+                if gave_way is not None
+                else 0
+            ),
+        },
         "twisted": {
             "beams": np.flatnonzero(twisted).tolist(),
             "note": "normal edges point to opposite sides of these beams (the "
@@ -1705,9 +1954,13 @@ def _clearance_report(beams, clear, heights, lowered_end) -> dict | None:
 
 
 def _why_unmet(
-    beams, edge_dir, heights, height_err, offset_len, length_err, options
+    beams, edge_dir, heights, height_err, offset_len, length_err, options, gave_way
 ) -> list[dict]:
-    """One entry per beam end or offset edge that misses its bound, saying why."""
+    """One entry per beam end or offset edge that misses its bound, saying why.
+
+    ``gave_way`` (2E,) bool, optional: the ends whose heights the polish gave up to
+    hold beams apart.
+    """
     edges = beams.edges
     E = len(edges)
     ends = np.concatenate([edges[:, 0], edges[:, 1]])
@@ -1737,7 +1990,13 @@ def _why_unmet(
             "height_mm": float(heights[b]),
             "sin_range": [float(s_min[v]), float(s_max[v])],
         }
-        if l_lo[v] > l_hi[v] * (1 + 1e-9):
+        if gave_way is not None and gave_way[b]:
+            entry["why"] = (
+                "given up to hold beams apart: the polish lets a height miss its "
+                "bounds before it lets two beams pass through each other "
+                "(--no-hold-apart keeps the heights)"
+            )
+        elif l_lo[v] > l_hi[v] * (1 + 1e-9):
             entry["why"] = (
                 f"the beams at vertex {v} meet its normal edge at angles with "
                 f"sines {s_min[v]:.3f}..{s_max[v]:.3f}: no one length of it gives "

@@ -157,8 +157,16 @@ def _cross(tri: np.ndarray, pairs: np.ndarray, eps: float) -> np.ndarray:
     )
     line = np.cross(n1, n2)
     length = np.linalg.norm(line, axis=1)
+    # planes this close to parallel cannot make the two pass through each other by
+    # the 100 eps counted below over the faces' extent (and where they "cross" is
+    # rounding: two far apart faces of a coarse torus, turned just so and read back
+    # from an 8-decimal OBJ, lie in one plane to 1e-8 and were counted)
+    extent = np.maximum(
+        np.linalg.norm(p - np.roll(p, 1, axis=1), axis=2).max(axis=1),
+        np.linalg.norm(q - np.roll(q, 1, axis=1), axis=2).max(axis=1),
+    )
     out = np.zeros(len(pairs), bool)
-    k = np.flatnonzero(~apart & (length > 1e-9))  # parallel planes: not counted
+    k = np.flatnonzero(~apart & (length * extent > 100 * eps))
     if not k.size:
         return out
     along = line[k] / length[k, None]

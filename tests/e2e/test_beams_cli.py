@@ -319,30 +319,38 @@ def test_the_beams_stage_names_beams_that_pass_through_each_other(tmp_path, caps
     assert len(left) < len(listed)
 
 
-def test_hold_apart_keeps_the_polish_from_folding_beams_into_each_other(
+def test_holding_apart_keeps_the_polish_from_folding_beams_into_each_other(
     tmp_path, capsys
 ):
     # Spot at 150 sites: 43 % of the polygon mesh's edges are shorter than the least
-    # length, and the polish's joint shifts fold beams into each other (379 pairs,
-    # most of them "moved": edges a beam height or more apart in the polygon mesh)
+    # length, and without --hold-apart the polish's joint shifts fold beams into each
+    # other (379 pairs, most of them "moved": edges a beam height or more apart in
+    # the polygon mesh)
     out = tmp_path / "spot"
     argv = ["tessellate", "--sites", "150", "--size", "500", "--no-picture"]
     assert main([*argv, "-o", str(out)]) == 0
     runs = {}
     for held in (False, True):
-        extra = ["--hold-apart"] if held else []
+        extra = [] if held else ["--no-hold-apart"]  # held apart by default
         assert main(["beams", str(out), "--no-picture", *extra]) == 0
         printed = capsys.readouterr().out
         report = json.loads((out / "beams-report.json").read_text())
         design = json.loads((out / "design.json").read_text())
         assert design["beams"]["options"]["hold_apart"] is held
+        assert report["hold_apart"]["on"] is held
         assert quad_planarity_mm(_quads(out / "beams.obj")).max() <= 1e-6 * 40
         moved = sum(c["cause"] == "moved" for c in report["clashes"])
+        given = report["hold_apart"]["height_ends_given_up"]
         runs[held] = (len(report["clashes"]), moved, len(report["unmet"]["height"]))
-        # --hold-apart is suggested against moved beams until it is used
-        assert ("--hold-apart" in printed) is (not held and moved > 0)
+        # holding apart is suggested against moved beams when it was turned off
+        suggested = "the default --hold-apart instead of --no-hold-apart" in printed
+        assert suggested is (not held and moved > 0)
+        # the ends given up are named as such, and only when holding apart
+        why = [r["why"] for r in report["unmet_reasons"] if "height_mm" in r]
+        assert sum(w.startswith("given up to hold beams apart") for w in why) == given
+        assert (given > 0) is (held and "given up to hold beams apart" in printed)
     (plain, plain_moved, _), (held, held_moved, heights) = runs[False], runs[True]
     assert plain_moved > 0.5 * plain  # the polish's folds, not the model, cause most
-    assert held <= plain / 4, runs
-    assert held_moved <= plain_moved / 4, runs
-    assert heights <= 0.2 * 444  # the price: some ends off 38-42 mm, each one named
+    assert held <= plain / 10, runs
+    assert held_moved <= plain_moved / 10, runs
+    assert heights <= 0.3 * 444  # the price: some ends off 38-42 mm, each one named

@@ -93,9 +93,22 @@ def test_beams_planar_and_bounds_met_or_named(meshes_dir, name, up, stock):
     )
     short = set(np.flatnonzero((offset < 30.0 - 1e-6).any(axis=1)).tolist())
     assert short == set(report["unmet"]["min_length"])
-    if not stock:  # measured: none short; 0-4 beams with a height off (fertility)
+    # heights given up to hold beams apart are named with that reason
+    given = {
+        r["beam"]
+        for r in report["unmet_reasons"]
+        if "height_mm" in r and r["why"].startswith("given up to hold beams apart")
+    }
+    assert len(given) <= report["hold_apart"]["height_ends_given_up"]
+    # measured (2026-12-24): none short; 0-17 beams with a height given up to hold
+    # beams apart (fertility, of 318), 0-7 with another height off (armadillo)
+    if not stock:
         assert not short
-        assert len(named) <= 0.03 * len(quads)
+        # holding apart lowers an end rather than raise it: no beam lies higher on
+        # the sheet than the bound (a higher one costs a row)
+        assert h.max() <= 42.0 + 1e-6
+        assert len(named - given) <= 0.03 * len(quads)
+        assert len(given) <= 0.08 * len(quads)
     # the joints need small cylinders only: seen along each normal edge, no two beams
     # closer than the minimum joint angle (40 degrees), or the joint is named
     angle = _smallest_joint_angles(beams.v_minus, beams.v_plus, beams.edges)
@@ -109,7 +122,8 @@ def test_beams_planar_and_bounds_met_or_named(meshes_dir, name, up, stock):
     assert 0 <= distance["rms"] <= distance["max"]
     print(
         f"{name} {'stock' if stock else '40+-2'}: {len(quads)} beams, "
-        f"{len(named)} with a height off, {len(short)} short, "
+        f"{len(named)} with a height off ({len(given)} given up to hold beams apart), "
+        f"{len(short)} short, "
         f"{len(report['unmet']['simple'])} bow ties, planarity "
         f"{quad_planarity_mm(quads).max():.1e} mm, surface rms {distance['rms']:.1f} mm"
     )

@@ -1129,3 +1129,33 @@ def test_an_inside_out_mesh_is_turned_with_a_word(tmp_path: Path, caplog) -> Non
         np.einsum("ij,ij->i", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])).sum() / 6
     )
     assert volume > 0
+
+
+def test_faces_in_one_plane_far_apart_do_not_cross(tmp_path: Path):
+    # a coarse torus turned so that two of its faces, 0.93 apart, lie in one plane to
+    # 1e-8 once read back from an 8-decimal OBJ: the line where their planes "meet"
+    # was rounding, and 6 such pairs were called crossing (found by hypothesis)
+    from fabkit.geometry.crossing import crossing_faces
+
+    torus = trimesh.creation.torus(2.0, 0.7, major_sections=12, minor_sections=6)
+    turn = np.array(
+        [[-1.0, 0.0, 0.0], [0.0, 0.8186398, 0.5743073], [0.0, 0.5743073, -0.8186398]]
+    )
+    path = tmp_path / "torus.obj"
+    placed = 2.0 * np.asarray(torus.vertices) @ turn.T
+    trimesh.Trimesh(placed, torus.faces, process=False).export(str(path))
+    raw = trimesh.load(str(path), force="mesh", process=False)
+    assert len(crossing_faces(np.asarray(raw.vertices), np.asarray(raw.faces))) == 0
+    assert load_surface(path, size_mm=1.0, up="-X").genus == 1
+    # two faces that do pass through each other at a small angle still count
+    v = np.array(
+        [
+            [0, 0, 0],
+            [2, 0, 0],
+            [0, 2, 0],
+            [0.5, 0.5, -0.01],
+            [0.5, 0.6, 0.01],
+            [1.2, 0.5, 0.01],
+        ]
+    )
+    assert len(crossing_faces(v, np.array([[0, 1, 2], [3, 4, 5]]))) == 1
