@@ -1266,25 +1266,25 @@ def _lower_tall(x, edges, high, l_min) -> np.ndarray:
         return x
     mids = 0.5 * (x[0::2] + x[1::2])
     half = 0.5 * (x[1::2] - x[0::2])
-    y = x.copy()
-    y[0::2], y[1::2] = mids - ratio[:, None] * half, mids + ratio[:, None] * half
-    if l_min > 0:  # undo the joints whose offset edges would now fall short
+    e = _unit(mids[j] - mids[i])
+    twist = _twisted(x, edges)  # scaling a normal edge about its mid-point keeps it
 
-        def advance(z):
-            e = _unit(mids[j] - mids[i])
-            twist = _twisted(z, edges)
-            out = []
-            for side in (0, 1):
-                other = 2 * j + np.where(twist, 1 - side, side)
-                out.append(np.sum((z[other] - z[2 * i + side]) * e, axis=1))
-            return np.minimum(*out)
+    def shortest_advance(z):
+        out = []
+        for side in (0, 1):
+            other = 2 * j + np.where(twist, 1 - side, side)
+            out.append(np.sum((z[other] - z[2 * i + side]) * e, axis=1))
+        return np.minimum(*out)
 
-        short = (advance(y) < l_min) & (advance(x) >= l_min)
-        back = np.zeros(V, bool)
-        back[i[short]] = back[j[short]] = True
-        for k in (0, 1):
-            y[2 * np.flatnonzero(back) + k] = x[2 * np.flatnonzero(back) + k]
-    return y
+    was_long = shortest_advance(x) >= l_min
+    for _ in range(5):  # undo the joints whose offset edges would now fall short
+        y = x.copy()
+        y[0::2], y[1::2] = mids - ratio[:, None] * half, mids + ratio[:, None] * half
+        short = was_long & (shortest_advance(y) < l_min) if l_min > 0 else []
+        if not np.any(short):
+            return y
+        ratio[i[short]] = ratio[j[short]] = 1.0
+    return x
 
 
 def _ends_within(x, edges, low, high) -> np.ndarray:
