@@ -1102,7 +1102,7 @@ def _polish(
         if spread is not None and len(spread[0]) and (rows := spread_rows(mids)):
             blocks.append(rows)
         if clash_weight > 0:
-            block, _ = clash_rows(x, edges, twist, options.thickness_mm, clash_weight)
+            block = clash_rows(x, edges, twist, options.thickness_mm, clash_weight)
             if block is not None:
                 blocks.append(block)
         violation = max(max(worst), max(hard))  # mm, against the true bounds
@@ -1269,12 +1269,12 @@ def _lower_tall(x, edges, high, l_min) -> np.ndarray:
     e = _unit(mids[j] - mids[i])
     twist = _twisted(x, edges)  # scaling a normal edge about its mid-point keeps it
 
-    def shortest_advance(z):
-        out = []
-        for side in (0, 1):
-            other = 2 * j + np.where(twist, 1 - side, side)
-            out.append(np.sum((z[other] - z[2 * i + side]) * e, axis=1))
-        return np.minimum(*out)
+    def shortest_advance(z):  # of the two offset edges, along the mid-edge
+        q = beam_quads(z[0::2], z[1::2], edges, twist)
+        return np.minimum(
+            np.sum((q[:, 3] - q[:, 0]) * e, axis=1),
+            np.sum((q[:, 2] - q[:, 1]) * e, axis=1),
+        )
 
     was_long = shortest_advance(x) >= l_min
     for _ in range(5):  # undo the joints whose offset edges would now fall short
@@ -1536,7 +1536,7 @@ def clash_rows(
     twist: np.ndarray,
     thickness: float,
     weight: float,
-) -> tuple[tuple | None, int]:
+) -> tuple | None:
     """The polish's rows that keep beams with no joint in common a thickness apart.
 
     Each beam is taken as the parts stage will cut it: its quad trimmed at the joint
@@ -1561,38 +1561,21 @@ def clash_rows(
 
     Returns
     -------
-    block : (residuals, [(variables, gradients)]) or None
+    (residuals, [(variables, gradients)]) or None
         The rows, in the polish's block form; None when no pair is too close.
-    clashing : int
-        Pairs less than ``thickness`` apart by this measure.
     """
-    from scipy.spatial import cKDTree
-
-    from fabkit.geometry.joints import end_geometry
+    from fabkit.geometry.clearance import near_pairs
+    from fabkit.geometry.joints import end_geometry, trim_offsets
 
     aim = CLASH_AIM * thickness
     i, j = edges[:, 0], edges[:, 1]
     corners = np.stack([2 * i, 2 * i + 1, 2 * j + 1, 2 * j], axis=1)
+    corners[twist] = corners[twist][:, [0, 1, 3, 2]]  # as beam_quads has them
     v_minus, v_plus = x[0::2], x[1::2]
     ends = end_geometry(v_minus, v_plus, edges, thickness)
     radius = np.minimum(ends.radius_needed, TRIM_CAP * thickness)
-    at_i = radius[i][:, None, None] * ends.direction[:, None, 0]
-    at_j = radius[j][:, None, None] * ends.direction[:, None, 1]
-    quads = x[corners] + np.concatenate([at_i, at_i, at_j, at_j], axis=1)
-    if np.any(twist):  # as beam_quads has them
-        corners[twist] = corners[twist][:, [0, 1, 3, 2]]
-        quads[twist] = quads[twist][:, [0, 1, 3, 2]]
-    centre = quads.mean(axis=1)
-    reach = np.linalg.norm(quads - centre[:, None], axis=2).max(axis=1)
-    pairs = cKDTree(centre).query_pairs(
-        2.0 * float(reach.max(initial=0.0)) + aim, output_type="ndarray"
-    )
-    if not len(pairs):
-        return None, 0
-    a, b = pairs[:, 0], pairs[:, 1]
-    near = np.linalg.norm(centre[a] - centre[b], axis=1) <= reach[a] + reach[b] + aim
-    near &= ~(edges[a][:, :, None] == edges[b][:, None, :]).any(axis=(1, 2))
-    a, b = a[near], b[near]
+    quads = x[corners] + trim_offsets(edges, ends.direction, radius)
+    a, b = near_pairs(quads, edges, aim)
     normal = _unit(np.cross(quads[:, 2] - quads[:, 0], quads[:, 3] - quads[:, 1]))
     # most pairs lie apart along one of their normals: no need for the other axes
     if len(a):
@@ -1603,7 +1586,7 @@ def clash_rows(
         )
         a, b = a[gap.max(axis=1) < aim], b[gap.max(axis=1) < aim]
     if not len(a):
-        return None, 0
+        return None
     sides = np.roll(quads, -1, axis=1) - quads  # (E, 4, 3)
     in_plane = np.cross(normal[:, None, :], sides)
     axes = np.concatenate(
@@ -1626,10 +1609,9 @@ def clash_rows(
     gap = np.where(usable, np.maximum(up, down), -np.inf)
     best = gap.argmax(axis=1)
     sep = gap[np.arange(len(a)), best]
-    clashing = int(np.count_nonzero(sep < thickness))
     close = np.flatnonzero(sep < aim)
     if not len(close):
-        return None, clashing
+        return None
     k = best[close]
     flip = up[close, k] < down[close, k]
     u = axes[close, k] * np.where(flip, -1.0, 1.0)[:, None]  # b beyond a along u
@@ -1640,7 +1622,7 @@ def clash_rows(
         (corners[a[close], ka], weight * u),
         (corners[b[close], kb], -weight * u),
     ]
-    return (rows, grads), clashing
+    return rows, grads
 
 
 SPREAD_WEIGHT = 1.0

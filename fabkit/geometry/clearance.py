@@ -27,6 +27,7 @@ __all__ = [
     "beam_clashes",
     "clash_causes",
     "edge_gaps",
+    "near_pairs",
     "quad_distances",
     "segment_distances",
     "surface_gap",
@@ -76,28 +77,9 @@ def beam_clashes(
     >>> clash.beams, round(clash.distance_mm, 6)
     ((0, 1), 4.0)
     """
-    from scipy.spatial import cKDTree
-
     quads = np.asarray(quads, float)
     edges = np.asarray(edges)
-    if len(quads) < 2:
-        return []
-    centre = quads.mean(axis=1)
-    reach = np.linalg.norm(quads - centre[:, None], axis=2).max(axis=1)
-    tree = cKDTree(centre)
-    pairs = tree.query_pairs(
-        2.0 * float(reach.max()) + clearance_mm, output_type="ndarray"
-    )
-    if not len(pairs):
-        return []
-    a, b = pairs[:, 0], pairs[:, 1]
-    near = (
-        np.linalg.norm(centre[a] - centre[b], axis=1)
-        <= reach[a] + reach[b] + clearance_mm
-    )
-    shared = (edges[a][:, :, None] == edges[b][:, None, :]).any(axis=(1, 2))
-    keep = near & ~shared
-    a, b = a[keep], b[keep]
+    a, b = near_pairs(quads, edges, clearance_mm)
     if not len(a):
         return []
     # every pair of triangles of the two quads: 4 per pair of beams
@@ -119,6 +101,34 @@ def beam_clashes(
         for k in np.flatnonzero(found)
     ]
     return sorted(out, key=lambda c: (c.distance_mm, c.beams))
+
+
+def near_pairs(
+    quads: np.ndarray, edges: np.ndarray, margin_mm: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Quads with no joint in common whose bounding spheres come within ``margin_mm``.
+
+    The candidates any closer test needs, from a k-d tree of the quads' centres;
+    returns the two index arrays ``a`` < ``b``.
+    """
+    from scipy.spatial import cKDTree
+
+    none = np.zeros(0, np.int64)
+    if len(quads) < 2:
+        return none, none
+    centre = quads.mean(axis=1)
+    reach = np.linalg.norm(quads - centre[:, None], axis=2).max(axis=1)
+    pairs = cKDTree(centre).query_pairs(
+        2.0 * float(reach.max()) + margin_mm, output_type="ndarray"
+    )
+    if not len(pairs):
+        return none, none
+    a, b = pairs[:, 0], pairs[:, 1]
+    near = (
+        np.linalg.norm(centre[a] - centre[b], axis=1) <= reach[a] + reach[b] + margin_mm
+    )
+    near &= ~(edges[a][:, :, None] == edges[b][:, None, :]).any(axis=(1, 2))
+    return a[near], b[near]
 
 
 def quad_distances(points: np.ndarray, quads: np.ndarray) -> np.ndarray:

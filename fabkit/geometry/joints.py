@@ -187,6 +187,20 @@ def end_geometry(
     return EndGeometry(centre, axis, direction, needed, np.degrees(smallest))
 
 
+def trim_offsets(
+    edges: np.ndarray, direction: np.ndarray, radius: np.ndarray
+) -> np.ndarray:
+    """(E, 4, 3): how each corner v_i^-, v_i^+, v_j^+, v_j^- moves to its cylinder.
+
+    Eq. 25: both corners at end i move r_i along e'_ij, both at end j r_j along
+    e'_ji; added to a beam's quad (in either corner order at j) it gives the trimmed
+    beam.
+    """
+    at_i = radius[edges[:, 0]][:, None, None] * direction[:, None, 0]
+    at_j = radius[edges[:, 1]][:, None, None] * direction[:, None, 1]
+    return np.concatenate([at_i, at_i, at_j, at_j], axis=1)
+
+
 def structure(
     v_minus: np.ndarray,
     v_plus: np.ndarray,
@@ -226,15 +240,8 @@ def structure(
     radius = _apply_policy(needed, options, jn)
     height = np.linalg.norm(v_plus - v_minus, axis=1)  # Eq. 26: the three are equal
     ri, rj = radius[i][:, None], radius[j][:, None]
-    trimmed = np.stack(
-        [
-            v_minus[i] + ri * direction[:, 0],
-            v_plus[i] + ri * direction[:, 0],
-            v_plus[j] + rj * direction[:, 1],
-            v_minus[j] + rj * direction[:, 1],
-        ],
-        axis=1,
-    )
+    untrimmed = np.stack([v_minus[i], v_plus[i], v_plus[j], v_minus[j]], axis=1)
+    trimmed = untrimmed + trim_offsets(edges, direction, radius)
     # what is left of the beam between the two cylinders, along the beam
     start = centre[i] + ri * direction[:, 0]
     stop = centre[j] + rj * direction[:, 1]

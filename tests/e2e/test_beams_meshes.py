@@ -93,13 +93,21 @@ def test_beams_planar_and_bounds_met_or_named(meshes_dir, name, up, stock):
     )
     short = set(np.flatnonzero((offset < 30.0 - 1e-6).any(axis=1)).tolist())
     assert short == set(report["unmet"]["min_length"])
-    # heights given up to hold beams apart are named with that reason
-    given = {
-        r["beam"]
+    # heights given up to hold beams apart are named with that reason, and only go
+    # down: the end named is below its lower bound in the corners recomputed above
+    given_ends = [
+        r
         for r in report["unmet_reasons"]
         if "height_mm" in r and r["why"].startswith("given up to hold beams apart")
-    }
-    assert len(given) <= report["hold_apart"]["height_ends_given_up"]
+    ]
+    given = {r["beam"] for r in given_ends}
+    assert len(given_ends) == report["hold_apart"]["height_ends_given_up"]
+    for r in given_ends:
+        end = 0 if beams.edges[r["beam"], 0] == r["vertex"] else 1
+        assert h[r["beam"], end] == pytest.approx(r["height_mm"], abs=1e-6)
+        assert off[r["beam"], end] > 1e-6
+        if not stock:
+            assert h[r["beam"], end] < 38.0
     # measured (2026-12-24): none short; 0-17 beams with a height given up to hold
     # beams apart (fertility, of 318), 0-7 with another height off (armadillo)
     if not stock:

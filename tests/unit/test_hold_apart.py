@@ -33,26 +33,24 @@ def _rectangle(centre, along, up, length=60.0, height=40.0):
 
 def _separation(x, thickness=6.0):
     """The measure the rows use: aim - residual / weight for the one pair."""
-    block, clashing = clash_rows(x, EDGES, NOT_TWISTED, thickness, 1.0)
+    block = clash_rows(x, EDGES, NOT_TWISTED, thickness, 1.0)
     if block is None:
-        return None, clashing
+        return None
     (res,), _ = block
-    return CLASH_AIM * thickness - res, clashing
+    return CLASH_AIM * thickness - res
 
 
 @pytest.mark.parametrize("gap", [0.0, 2.0, 5.9, 6.5])
 def test_parallel_slabs_are_as_far_apart_as_their_planes(gap):
     a = _rectangle([0, 0, 0], [1, 0, 0], [0, 0, 1])
     b = _rectangle([5, gap, 3], [1, 0, 0], [0, 0, 1])
-    sep, clashing = _separation(_offset_points(a, b))
-    assert sep == pytest.approx(gap, abs=1e-9)
-    assert clashing == (gap < 6.0)
+    assert _separation(_offset_points(a, b)) == pytest.approx(gap, abs=1e-9)
 
 
 def test_slabs_farther_than_the_aim_get_no_row():
     a = _rectangle([0, 0, 0], [1, 0, 0], [0, 0, 1])
     b = _rectangle([0, 7.0, 0], [1, 0, 0], [0, 0, 1])
-    assert clash_rows(_offset_points(a, b), EDGES, NOT_TWISTED, 6.0, 1.0) == (None, 0)
+    assert clash_rows(_offset_points(a, b), EDGES, NOT_TWISTED, 6.0, 1.0) is None
 
 
 def test_crossing_slabs_get_a_negative_separation_and_a_gradient_that_parts_them():
@@ -60,14 +58,14 @@ def test_crossing_slabs_get_a_negative_separation_and_a_gradient_that_parts_them
     a = _rectangle([0, 0, 0], [1, 0, 0], [0, 0, 1])
     b = _rectangle([0, 0, 5], [0, 1, 0], [0, 0, 1])
     x = _offset_points(a, b)
-    (res, terms), clashing = clash_rows(x, EDGES, NOT_TWISTED, 6.0, 1.0)
-    assert clashing == 1
+    res, terms = clash_rows(x, EDGES, NOT_TWISTED, 6.0, 1.0)
+    assert len(res) == 1
     assert CLASH_AIM * 6.0 - res[0] < 0
     # a small step against the gradient lowers the residual (Gauss-Newton's premise)
     step = np.zeros_like(x)
     for var, g in terms:
         step[var] -= 0.1 * g
-    (after, _), _ = clash_rows(x + step, EDGES, NOT_TWISTED, 6.0, 1.0)
+    after, _ = clash_rows(x + step, EDGES, NOT_TWISTED, 6.0, 1.0)
     assert after[0] < res[0]
 
 
@@ -100,7 +98,7 @@ def test_separation_never_exceeds_the_true_distance(
     b = _rectangle(offset, *frame(along_b, up_b))
     x = _offset_points(a, b)
     (true,) = beam_clashes(np.stack([a, b]), EDGES, 1e6)
-    sep, _ = _separation(x)
+    sep = _separation(x)
     if sep is None:  # no row: the pair is at least the aim apart
         assert true.distance_mm >= CLASH_AIM * 6.0 - 1e-9
         return
