@@ -415,6 +415,7 @@ def beams(
     from fabkit.export.obj import format_obj
     from fabkit.geometry.beams import optimize
     from fabkit.geometry.clearance import beam_clashes, clash_causes
+    from fabkit.geometry.joints import trimmed_quads
     from fabkit.geometry.mesh import load_surface
     from fabkit.geometry.polymesh import PolyMesh, polymesh_problems
 
@@ -459,8 +460,12 @@ def beams(
     quads = result.quads
     report = result.report
     # the parts stage names these by beam id; said here too, where --keep-clear and
-    # --height are still cheap to change
-    found = beam_clashes(quads, result.edges, thickness_mm)
+    # --height are still cheap to change, and measured the same way: on the beams
+    # trimmed at the cylinders their joints need (the default radius policy)
+    trimmed = trimmed_quads(
+        quads, result.v_minus, result.v_plus, result.edges, thickness_mm
+    )
+    found = beam_clashes(trimmed, result.edges, thickness_mm)
     gaps, causes = clash_causes(
         [c.beams for c in found],
         result.edges,

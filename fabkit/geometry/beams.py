@@ -579,7 +579,8 @@ def keep_clear(
 
     Where a model is thinner than about twice the beam height, beams on opposite
     sides reach into one another with the halves of them inside the surface. For each
-    such pair (:func:`~fabkit.geometry.clearance.beam_clashes` on the mid-quads),
+    such pair (:func:`~fabkit.geometry.clearance.beam_clashes` on the mid-quads
+    trimmed at their joints, :func:`~fabkit.geometry.joints.trimmed_quads`),
     each beam is lowered at its joint nearer the place (both joints when the place is
     in its middle third, or the near one is as low as allowed): the joint's normal
     edge is shortened about its mid-point, by :data:`CLEAR_STEP` of its length per
@@ -597,6 +598,7 @@ def keep_clear(
     mesh itself comes that close, or half heights are not enough) are in ``left``.
     """
     from fabkit.geometry.clearance import beam_clashes
+    from fabkit.geometry.joints import trimmed_quads
 
     x = x.copy()
     twisted = _twisted(x, edges)
@@ -606,9 +608,10 @@ def keep_clear(
         for v in ends:
             at_vertex.setdefault(v, []).append(e)
 
-    def clashes():
+    def clashes():  # as the parts stage cuts the beams: trimmed at their joints
         quads = beam_quads(x[0::2], x[1::2], edges, twisted)
-        return beam_clashes(quads, edges, options.clearance_mm)
+        trimmed = trimmed_quads(quads, x[0::2], x[1::2], edges, options.thickness_mm)
+        return beam_clashes(trimmed, edges, options.clearance_mm)
 
     def offset_edges(v):
         beams = at_vertex[v]
@@ -1565,16 +1568,16 @@ def clash_rows(
         The rows, in the polish's block form; None when no pair is too close.
     """
     from fabkit.geometry.clearance import near_pairs
-    from fabkit.geometry.joints import end_geometry, trim_offsets
+    from fabkit.geometry.joints import trimmed_quads
 
     aim = CLASH_AIM * thickness
     i, j = edges[:, 0], edges[:, 1]
     corners = np.stack([2 * i, 2 * i + 1, 2 * j + 1, 2 * j], axis=1)
     corners[twist] = corners[twist][:, [0, 1, 3, 2]]  # as beam_quads has them
     v_minus, v_plus = x[0::2], x[1::2]
-    ends = end_geometry(v_minus, v_plus, edges, thickness)
-    radius = np.minimum(ends.radius_needed, TRIM_CAP * thickness)
-    quads = x[corners] + trim_offsets(edges, ends.direction, radius)
+    quads = trimmed_quads(
+        x[corners], v_minus, v_plus, edges, thickness, TRIM_CAP * thickness
+    )
     a, b = near_pairs(quads, edges, aim)
     normal = _unit(np.cross(quads[:, 2] - quads[:, 0], quads[:, 3] - quads[:, 1]))
     # most pairs lie apart along one of their normals: no need for the other axes

@@ -8,7 +8,10 @@ thin handle, a narrow waist), the beams of opposite sides, each offset inwards b
 its height, reach through one another; no tessellation of that model at that size
 avoids it.
 
-Distances are between the beams' mid-quads (v_i^-, v_i^+, v_j^+, v_j^-), each split
+Distances are between the beams' mid-quads (v_i^-, v_i^+, v_j^+, v_j^-; the callers
+pass them trimmed at their joints, :func:`fabkit.geometry.joints.trimmed_quads`, as
+the parts stage cuts them: a trimmed end moves square to its joint's normal edge and
+can stand out of the untrimmed quad where the beam's height changes), each split
 into two triangles: 0 where they intersect, else the least of the vertex-to-triangle
 and edge-to-edge distances, which is the exact distance of two disjoint triangles.
 Candidate pairs come from a k-d tree on the quads' centres, so the check is about

@@ -17,6 +17,7 @@ edge (Eq. 26).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -201,6 +202,46 @@ def trim_offsets(
     return np.concatenate([at_i, at_i, at_j, at_j], axis=1)
 
 
+def _left_along(
+    centre: np.ndarray, direction: np.ndarray, radius: np.ndarray, edges: np.ndarray
+) -> np.ndarray:
+    """(E,): what the cylinders at a beam's ends leave of it; <= 0 when swallowed.
+
+    Measured along the beam, times its length between the joint centres.
+    """
+    i, j = edges[:, 0], edges[:, 1]
+    start = centre[i] + radius[i][:, None] * direction[:, 0]
+    stop = centre[j] + radius[j][:, None] * direction[:, 1]
+    return np.sum((stop - start) * (centre[j] - centre[i]), axis=1)
+
+
+def trimmed_quads(
+    quads: np.ndarray,
+    v_minus: np.ndarray,
+    v_plus: np.ndarray,
+    edges: np.ndarray,
+    thickness: float,
+    cap_mm: float = math.inf,
+) -> np.ndarray:
+    """(E, 4, 3): beam quads trimmed at the cylinders their joints need (Eq. 24-25).
+
+    The radius is each joint's own (the ``per-joint`` policy, the parts stage's
+    default), at most ``cap_mm``. ``quads`` are the untrimmed beams in either corner
+    order at j (:func:`~fabkit.geometry.beams.beam_quads`). A beam that the cylinders
+    at its two ends would swallow (which :func:`structure` refuses) keeps its
+    untrimmed quad, so that it is measured as the largest it could be rather than
+    turned inside out.
+    """
+    edges = np.asarray(edges, np.int64)
+    ends = end_geometry(v_minus, v_plus, edges, thickness)
+    radius = np.minimum(ends.radius_needed, cap_mm)
+    with np.errstate(invalid="ignore"):  # endless cylinders (beams in line): inf * 0
+        trimmed = quads + trim_offsets(edges, ends.direction, radius)
+        swallowed = ~(_left_along(ends.centre, ends.direction, radius, edges) > 0)
+    trimmed[swallowed] = quads[swallowed]
+    return trimmed
+
+
 def structure(
     v_minus: np.ndarray,
     v_plus: np.ndarray,
@@ -239,14 +280,10 @@ def structure(
     i, j = edges[:, 0], edges[:, 1]
     radius = _apply_policy(needed, options, jn)
     height = np.linalg.norm(v_plus - v_minus, axis=1)  # Eq. 26: the three are equal
-    ri, rj = radius[i][:, None], radius[j][:, None]
     untrimmed = np.stack([v_minus[i], v_plus[i], v_plus[j], v_minus[j]], axis=1)
     trimmed = untrimmed + trim_offsets(edges, direction, radius)
-    # what is left of the beam between the two cylinders, along the beam
-    start = centre[i] + ri * direction[:, 0]
-    stop = centre[j] + rj * direction[:, 1]
-    along = np.sum((stop - start) * (centre[j] - centre[i]), axis=1)
-    gone = np.flatnonzero(along <= 0)
+    with np.errstate(invalid="ignore"):  # an endless cylinder at both ends: inf - inf
+        gone = np.flatnonzero(~(_left_along(centre, direction, radius, edges) > 0))
     if len(gone):
         e = int(gone[0])
         v = int(i[e]) if radius[i[e]] >= radius[j[e]] else int(j[e])

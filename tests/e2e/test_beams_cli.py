@@ -10,6 +10,7 @@ import pytest
 from fabkit.cli import main
 from fabkit.errors import counted
 from fabkit.geometry.beams import quad_planarity_mm
+from fabkit.geometry.joints import trimmed_quads
 from tests.shapes import beam_height_error, read_obj, thin_capsule_args
 
 
@@ -278,7 +279,12 @@ def test_the_beams_stage_names_beams_that_pass_through_each_other(tmp_path, caps
     first = clashes[0]["beams"]
     assert "pass through each other" in printed
     assert f"edges {first[0]}-{first[1]} " in printed
-    samples = [_quad_samples(q) for q in _quads(out / "beams.obj")]
+    # the pairs are those of the beams as the parts stage trims them (its default
+    # per-joint radius policy; test_joints holds trimmed_quads to structure())
+    beams = json.loads((out / "design.json").read_text())["beams"]
+    v_minus, v_plus = np.array(beams["v_minus_mm"]), np.array(beams["v_plus_mm"])
+    trimmed = trimmed_quads(_quads(out / "beams.obj"), v_minus, v_plus, edges, 6.0)
+    samples = [_quad_samples(q) for q in trimmed]
     trees = [cKDTree(s) for s in samples]
     listed = {tuple(c["beams"]): c["distance_mm"] for c in clashes}
     assert [c["distance_mm"] for c in clashes] == sorted(listed.values())
@@ -324,8 +330,8 @@ def test_holding_apart_keeps_the_polish_from_folding_beams_into_each_other(
 ):
     # Spot at 150 sites: 43 % of the polygon mesh's edges are shorter than the least
     # length, and without --hold-apart the polish's joint shifts fold beams into each
-    # other (379 pairs, most of them "moved": edges a beam height or more apart in
-    # the polygon mesh)
+    # other (244 pairs of trimmed beams, 163 of them "moved": edges a beam height or
+    # more apart in the polygon mesh)
     out = tmp_path / "spot"
     argv = ["tessellate", "--sites", "150", "--size", "500", "--no-picture"]
     assert main([*argv, "-o", str(out)]) == 0
@@ -351,6 +357,6 @@ def test_holding_apart_keeps_the_polish_from_folding_beams_into_each_other(
         assert (given > 0) is (held and "given up to hold beams apart" in printed)
     (plain, plain_moved, _), (held, held_moved, heights) = runs[False], runs[True]
     assert plain_moved > 0.5 * plain  # the polish's folds, not the model, cause most
-    assert held <= plain / 10, runs
+    assert held <= plain / 6, runs
     assert held_moved <= plain_moved / 10, runs
     assert heights <= 0.3 * 444  # the price: some ends off 38-42 mm, each one named

@@ -279,6 +279,15 @@ def test_beams_that_pass_through_each_other_are_named(tmp_path, capsys):
     assert clashes
     assert doc["summary"]["clashes"] == len(clashes)
     assert f"warning: {len(clashes)} pairs of beams pass through each other" in printed
+    # the beams stage, where --height is cheap to change, named the same pairs at the
+    # same distances: both measure the beams trimmed at their joints
+    edge_of = {b["id"]: b["edge"] for b in doc["beams"]}
+    report = json.loads((out / "beams-report.json").read_text())
+    early = {tuple(c["beams"]): c["distance_mm"] for c in report["clashes"]}
+    late = {tuple(sorted(edge_of[b] for b in c["beams"])): c for c in clashes}
+    assert early.keys() == late.keys()
+    for pair, c in late.items():
+        assert c["distance_mm"] == pytest.approx(early[pair], abs=5e-4)  # 0.001 mm
     samples, joints = _trimmed_samples(doc), _joints_of(doc)
     thickness = doc["material"]["thickness_mm"]
     for c in clashes[:12]:

@@ -10,7 +10,13 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from fabkit.errors import InvalidInputError
-from fabkit.geometry.joints import JointOptions, joint_checks, pair_radius, structure
+from fabkit.geometry.joints import (
+    JointOptions,
+    joint_checks,
+    pair_radius,
+    structure,
+    trimmed_quads,
+)
 
 
 def _star(angles_deg, length=100.0, half_height=20.0):
@@ -93,6 +99,34 @@ def test_stock_too_small_and_beams_eaten_are_clear_errors():
         structure(vm, vp, edges, JointOptions(thickness_mm=6))
     with pytest.raises(InvalidInputError, match="radius-policy"):
         JointOptions(radius_policy="biggest")
+
+
+def test_trimmed_quads_are_the_beams_the_parts_stage_cuts():
+    # the beams and parts stages count clashes on these: per joint, as structure()
+    vm, vp, edges = _star((0, 60, 180))
+    s = structure(vm, vp, edges, JointOptions(thickness_mm=6.0))
+    i, j = edges.T
+    quads = np.stack([vm[i], vp[i], vp[j], vm[j]], axis=1)
+    np.testing.assert_allclose(trimmed_quads(quads, vm, vp, edges, 6.0), s.trimmed)
+    # a twisted beam's corners at j come swapped: each keeps its own trim
+    quads[1] = quads[1][[0, 1, 3, 2]]
+    np.testing.assert_allclose(
+        trimmed_quads(quads, vm, vp, edges, 6.0)[1], s.trimmed[1][[0, 1, 3, 2]]
+    )
+    # cylinders of 68.7 mm at 5 degrees swallow the 30 mm beams: structure() refuses
+    # them, trimmed_quads leaves them whole; a cap of 10 mm trims them by 10 mm
+    vm, vp, edges = _star((0, 5, 180), length=30.0)
+    i, j = edges.T
+    quads = np.stack([vm[i], vp[i], vp[j], vm[j]], axis=1)
+    np.testing.assert_array_equal(trimmed_quads(quads, vm, vp, edges, 6.0), quads)
+    capped = trimmed_quads(quads, vm, vp, edges, 6.0, cap_mm=10.0)
+    along = np.linalg.norm(capped[:, 2] - capped[:, 1], axis=1)
+    np.testing.assert_allclose(along, 20.0)  # single-beam far ends need no cylinder
+    # two beams in line (seen along n_i) need an endless cylinder: still whole, finite
+    vm, vp, edges = _star((0, 0, 90))
+    i, j = edges.T
+    quads = np.stack([vm[i], vp[i], vp[j], vm[j]], axis=1)
+    np.testing.assert_array_equal(trimmed_quads(quads, vm, vp, edges, 6.0), quads)
 
 
 @given(st.floats(0.05, math.pi - 0.05), st.floats(0.5, 20))

@@ -27,6 +27,7 @@ from fabkit.geometry.beams import (
 )
 from fabkit.geometry.clearance import beam_clashes
 from fabkit.geometry.cvt import CVTOptions
+from fabkit.geometry.joints import trimmed_quads
 from fabkit.geometry.polymesh import build_base_mesh
 from fabkit.pipeline import clash_warning
 from tests.shapes import _scaled
@@ -157,12 +158,17 @@ def capsule_beams():
     return plain, clear
 
 
+def _trimmed(result):
+    return trimmed_quads(result.quads, result.v_minus, result.v_plus, result.edges, 6.0)
+
+
 def test_a_thin_capsule_keeps_planarity_and_loses_clashes(capsule_beams):
     plain, clear = capsule_beams
     rep = clear.report["clearance"]
     assert plain.report["clearance"] is None
-    before = beam_clashes(plain.quads, plain.edges, 6.0)
-    after = beam_clashes(clear.quads, clear.edges, 6.0)
+    # counted as the parts stage cuts them: trimmed at their joints
+    before = beam_clashes(_trimmed(plain), plain.edges, 6.0)
+    after = beam_clashes(_trimmed(clear), clear.edges, 6.0)
     assert rep["pairs_found"] == len(before) > 0
     assert rep["pairs_left"] == len(after) < len(before)
     assert {tuple(p["beams"]) for p in rep["left"]} == {c.beams for c in after}
