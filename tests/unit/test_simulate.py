@@ -120,6 +120,7 @@ def test_the_work_origin_moves_the_travel_check():
         ("G0 X10\nG1 Z-2 F200\nG0 X50\n", ROUTER, {}, "rapid"),  # sideways at depth
         ("G0 X10 Z-1\n", ROUTER, {}, "rapid"),  # rapid plunge into the stock
         ("M5\nG1 Z-2 F200\n", ROUTER, {}, "feed"),  # cutting with the spindle off
+        ("M3 S0\nG1 Z-2 F200\n", ROUTER, {}, "feed"),  # ... or at S0, GRBL's off
         ("G1 X100 F20000\n", ROUTER, {}, "F20000"),  # above the 5000 mm/min rate
         ("M4 S500\nG0 X10\n", LASER, {"laser_mode": False}, "the"),  # laser on in G0
         ("M3 S30000\nG1 X10 F100\n", ROUTER, {}, "S30000"),  # above S max 24000
@@ -129,6 +130,19 @@ def test_each_warning(body, machine, kw, first_word):
     sim = run(body, machine, **kw)
     assert sim.ok
     assert first_word in kinds(sim), [str(w) for w in sim.warnings]
+
+
+def test_a_spindle_at_s0_cuts_nothing_and_is_named_as_standing_still():
+    # M3 S0 (or M3 before any S) is off in GRBL: the bit would stand in the stock
+    for body in ("M3 S0\nG1 Z-2 F200\nG1 X50\nG0 Z5\n", "S0\nG1 Z-2 F200\nG0 Z5\n"):
+        sim = run(body)
+        (w,) = sim.warnings
+        assert w.message.startswith("feed move below the stock surface")
+        assert "at S0, which GRBL does not turn" in w.message
+        assert sim.cut_mm == 0.0
+    sim = run("S1\nG1 Z-2 F200\nG0 Z5\n")  # below $31's minimum GRBL runs at it
+    assert not sim.warnings
+    assert sim.cut_mm == pytest.approx(2.0)
 
 
 def test_a_power_above_s_max_is_named_where_the_s_word_is():
@@ -343,7 +357,7 @@ def _reference(sim, machine, text):
                 below_length += math.dist(a, b) * -min(za, zb) / abs(za - zb)
         lowest = min(p[2] for p in points) - z0
         is_below = lowest < -1e-6
-        spinning = m.spindle in (3, 4)
+        spinning = m.spindle in (3, 4) and m.power > 0  # GRBL: S0 is off
         if m.kind == RAPID:
             rapid += length
         else:
@@ -369,7 +383,8 @@ def _reference(sim, machine, text):
             sideways = math.hypot(m.end[0] - m.start[0], m.end[1] - m.start[1]) > 1e-9
             if points[-1][2] - z0 < -1e-6 or (sideways and is_below):
                 note("rapid-below", m.line)
-        if m.kind in (LINEAR, ARC) and not m.laser and m.spindle == 0 and is_below:
+        still = m.spindle == 0 or m.power <= 0  # GRBL: S0 is off, even with M3
+        if m.kind in (LINEAR, ARC) and not m.laser and still and is_below:
             note("cut-spindle-off", m.line)
         if (
             m.kind == RAPID
