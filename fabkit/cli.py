@@ -1000,13 +1000,19 @@ def _warning_lines(simulation) -> list[str]:
 
 
 def _stop_hint(
-    machine, simulation, last_line, status, work_position, refused=None
+    machine, simulation, last_line, status, work_position, seen_line=None, refused=None
 ) -> str:
     """Where the tool stopped, from the last status report: the line to resume from.
 
     GRBL answers a block when it takes it into its planner, so up to a planner's
     worth of answered lines may not have run; the tool's position names the move it
     was on (:func:`~fabkit.gcode.resume.line_at`), or, on none of them, the position.
+    ``seen_line``: the last answered line when that report came. The moves around
+    the tool then are those up to it: on a dense program (0.2 mm moves at 2500
+    mm/min) forty more lines may be answered between two reports, and a lost link
+    ends the stream with a report that old. When it is older than ``last_line``,
+    the hint says where the tool was last seen (it may have gone on: resuming there
+    cuts some moves again rather than skip any).
     ``refused``: the line the controller answered with an error. GRBL runs no part
     of it and goes on with the next, so the resume is never after it (unless the
     tool stopped before it), and the lines after it that ran started from
@@ -1016,6 +1022,8 @@ def _stop_hint(
 
     if last_line is None or status is None:
         return ""
+    seen = last_line if seen_line is None else min(seen_line, last_line)
+    stale = seen < last_line
     position = work_position
     if position is None and status.mpos is not None:  # no WCO reported
         origin = machine.work_origin_mm
@@ -1028,7 +1036,7 @@ def _stop_hint(
             work_offset_mm=simulation.work_offset,
             # and the first line not answered: GRBL answers a probe (G38.x) only
             # once it has run, and an arc once its last chord is in the planner
-            last_line=last_line + 1,
+            last_line=seen + 1,
             # what the planner holds, the move it runs and the one being read
             window=machine.planner_blocks + 2,
         )
@@ -1051,6 +1059,14 @@ def _stop_hint(
         )
     if position is None:
         return ""
+    if stopped_at is not None and stale:
+        return (
+            f"; the last status report (when line {seen} was the last answered) "
+            f"had the tool on line {stopped_at}, and it may have gone on with what "
+            f"the controller held, up to line {last_line}: check where it stands, "
+            f"then continue with --resume-from {stopped_at} (moves it made after "
+            "that are cut again)"
+        )
     if stopped_at is not None:
         unrun = (
             f" (lines {stopped_at} to {last_line} were answered but had "
@@ -1064,8 +1080,8 @@ def _stop_hint(
         )
     where = " ".join(f"{a}{v:.3f}" for a, v in zip("XYZ", position, strict=False))
     return (
-        f"; the tool stopped at work {where}, on none of the last "
-        f"{machine.planner_blocks + 1} moves up to line {last_line}: "
+        f"; the tool {'was last seen' if stale else 'stopped'} at work {where}, on "
+        f"none of the last {machine.planner_blocks + 1} moves up to line {seen}: "
         "find the line to resume from in the program"
     )
 
@@ -1196,6 +1212,7 @@ def _cmd_send(args: argparse.Namespace) -> int:
         result.last_acked_line,
         result.status,
         result.work_position,
+        result.status_line,
         refused=result.error.line if result.error is not None else None,
     )
     if result.error is not None:

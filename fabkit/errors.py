@@ -76,8 +76,8 @@ class ConnectionLostError(MachineError):
     """The connection to the controller was lost.
 
     ``stop``: where a stream stood when it was lost, for the hint on where to resume
-    (last answered program line, last status report, tool in work coordinates), or
-    None.
+    (last answered program line, last status report, tool in work coordinates, last
+    answered line when that report came), or None.
     """
 
     def __init__(self, message: str, *, stop: tuple | None = None) -> None:

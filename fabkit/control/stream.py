@@ -1042,6 +1042,9 @@ class StreamResult:
         reset: the lines it discarded).
     status : Status or None
         The last status report.
+    status_line : int or None
+        The last acknowledged program line when that report came: a dense program
+        may have had many more lines answered after it.
     work_position : tuple of float or None
         Where the tool was then, work coordinates (see :class:`Progress`).
     elapsed_s : float
@@ -1060,6 +1063,7 @@ class StreamResult:
     switched_off: bool = False
     in_controller: tuple[int, ...] = ()
     status: Status | None = None
+    status_line: int | None = None
     work_position: tuple[float, ...] | None = None
     elapsed_s: float = 0.0
 
@@ -1241,6 +1245,9 @@ class Streamer:
         self._switched_off = False
         self._discarded: tuple[int, ...] = ()
         self._status: Status | None = None
+        # the last answered line when that report came: the moves around the tool
+        # then were the ones up to it, whatever was answered after
+        self._status_line: int | None = None
         self._wco: tuple[float, ...] | None = None
         self._statuses = 0  # status reports received
         self._polls = 0  # status reports asked for
@@ -1329,6 +1336,7 @@ class Streamer:
             in_controller=self._discarded
             or tuple(b.number for _, b in self._in_flight if b.number is not None),
             status=self._status,
+            status_line=self._status_line,
             work_position=self._work_position(),
             elapsed_s=time.monotonic() - self._start,
         )
@@ -1384,7 +1392,13 @@ class Streamer:
             }
         )
         return ConnectionLostError(
-            message, stop=(self._last_line, self._status, self._work_position())
+            message,
+            stop=(
+                self._last_line,
+                self._status,
+                self._work_position(),
+                self._status_line,
+            ),
         )
 
     def _write(self, data: bytes) -> None:
@@ -1548,6 +1562,7 @@ class Streamer:
             ):
                 self._moved_at = time.monotonic()
             self._status = response
+            self._status_line = self._last_line
             if response.wco is not None:
                 self._wco = response.wco
             if response.buffer_blocks is not None:

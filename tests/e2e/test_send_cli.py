@@ -409,9 +409,13 @@ def test_a_stop_mid_job_names_the_line_the_tool_was_on(tmp_path, capsys, fault):
         assert main(["send", str(nc), "--port", vg.port, "--yes"]) == 1
         where = np.array(vg.position_mm)  # machine mm, where the alarm stopped it
     err = capsys.readouterr().err
-    found = re.search(r"the tool stopped on line (\d+)", err)
+    # a lost link leaves the controller running what it holds: where it was seen
+    found = re.search(r"(?:the tool stopped|had the tool) on line (\d+)", err)
     assert found, err
     stopped = int(found[1])
+    assert f"--resume-from {stopped}" in err
+    if fault.disconnect_after is not None:
+        assert "it may have gone on with what the controller held" in err
     last = int(re.search(r"last acknowledged line (\d+)", err)[1])
     assert stopped <= last
     # the line named is a move of the program that had started when it stopped
