@@ -404,8 +404,22 @@ def simulate(
         z_zero = zeros[:, 2]
         paths = _paths(table, timing)
         cut, feed, rapid = _lengths(table, paths, z_zero, machine.is_laser)
+        # a program's own G10 may set them: then the dry run's zero is its
+        selected = {c for b in blocks for c in b.g if c in _OTHER_SYSTEMS}
+        unset = (
+            () if any(100 in b.g for b in blocks) else sorted(selected - set(systems))
+        )
         _check(
-            table, paths, machine, z_zero, blocks, errors, warnings, start is not None
+            table,
+            paths,
+            machine,
+            z_zero,
+            blocks,
+            errors,
+            warnings,
+            start is not None,
+            unset,
+            np.all(zeros == 0.0, axis=1),
         )
         machine_box, work_box = _extents(paths, zeros)
     found = sorted(listed + list(errors.findings()), key=lambda f: f.line)
@@ -522,6 +536,10 @@ def _cutting(
     return moves & spinning & (fires | below)
 
 
+_OTHER_SYSTEMS = frozenset((550, 560, 570, 580, 590))
+"""G55-G59 as block codes: coordinate systems whose zero a dry run must be given."""
+
+
 LONG_DWELL_S = 60.0
 """A dwell longer than this is named: P in milliseconds (Mach3 style) is a common
 mistake, and GRBL reads seconds."""
@@ -551,8 +569,14 @@ def _check(
     errors: _Collector,
     warnings: _Collector,
     started_at_given: bool = False,
+    unset_systems: Sequence[int] = (),
+    at_machine_zero: np.ndarray | None = None,
 ) -> None:
     """Add the travel errors and the warnings of all motions to the collectors.
+
+    ``unset_systems``: the G55-G59 (550 .. 590) the program selects whose zero was
+    not given (taken at machine zero); the travel errors of motions whose work zero
+    is machine zero (``at_machine_zero``, (n,) bool) name ``--wcs`` for them.
 
     ``blocks`` are the parsed program: an S above S max is named on the line of the
     S word in force (they are scanned only when there is one). ``started_at_given``
@@ -577,22 +601,31 @@ def _check(
             found.append((int(hits[0]), into, kind, message, hits.size, None))
 
     low, high = (np.asarray(b, float) for b in machine.machine_bounds)
-    # per axis and side, the motions whose path leaves the travel there, and the
-    # first point of each outside: a move that takes Z out while X is out already
-    # is named for Z too
+    # per axis and side, the motions whose path leaves the travel there, and how far
+    # each goes (an arc's bulge, not its first point out: the origin must move by
+    # that much): a move that takes Z out while X is out already is named for Z too
     beyond = (paths.points < low - 1e-6, paths.points > high + 1e-6)
-    leaving = []  # (axis, side, motions, value of each motion's first point out)
+    leaving = []  # (axis, side, motions, each motion's farthest value out)
     for axis in range(3):
         for high_side, side in enumerate(("low", "high")):
             rows = np.flatnonzero(beyond[high_side][:, axis])
-            owners, first = np.unique(paths.owners[rows], return_index=True)
             mask = np.zeros(kinds.size, bool)
-            mask[owners] = True
+            mask[paths.owners[rows]] = True
             values = np.zeros(kinds.size)
-            values[owners] = paths.points[rows[first], axis]
+            farthest = np.maximum if high_side else np.minimum
+            values[mask] = -np.inf if high_side else np.inf
+            farthest.at(values, paths.owners[rows], paths.points[rows, axis])
             leaving.append((axis, side, mask, values))
 
     fix = "move the work origin or shrink the job"
+    unset_hint = ""
+    if unset_systems:
+        names = ", ".join(f"G{code // 10}" for code in unset_systems)
+        unset_hint = (
+            f" ({names}: no zero given, so the dry run has it at machine zero, as on "
+            f"a controller where it was never set; give it with --wcs "
+            f"G{unset_systems[0] // 10}=X,Y,Z, as $# reports it)"
+        )
     relative = any(910 in b.g for b in blocks)
     if relative:  # G91: the moves depend on where it starts
         first = (
@@ -607,6 +640,12 @@ def _check(
 
     def travel(axis, side, values):
         def message(k):
+            text = plain(k)
+            if unset_hint and at_machine_zero is not None and at_machine_zero[k]:
+                text += unset_hint
+            return text
+
+        def plain(k):
             if axis != 2:
                 return (
                     f"{'XYZ'[axis]} = {values[k]:.3f} mm (machine) is outside the "

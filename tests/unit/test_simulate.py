@@ -108,6 +108,30 @@ def test_each_axis_out_of_the_travel_is_named_on_the_line_that_takes_it_out():
     assert [e.more for e in sim.errors] == [1, 1]
 
 
+def test_an_arc_out_of_the_travel_is_named_by_how_far_it_goes():
+    # a circle from work X5 with I-10 reaches work X-15, machine -810 (origin -795):
+    # its first point past -800 says 0.3 mm, the origin must move by 10
+    for arc in ("G2 X5 Y400 I-10 J0", "G3 X5 Y400 I-10 J0", "G2 X-15 Y400 R10"):
+        sim = run(f"G0 X5 Y400\nG1 Z-1 F300\n{arc} F500\nG0 Z5\n")
+        (err,) = sim.errors
+        value = float(_TRAVEL.match(err.message)[2])
+        assert value == pytest.approx(-810.0, abs=0.01), err.message
+
+
+def test_a_coordinate_system_never_given_is_named_with_wcs_when_out_of_travel():
+    # G55 not given: at machine zero, as on a controller where it was never set
+    (x, y) = run("G55\nG0 X10 Y10\n").errors
+    assert "--wcs G55=X,Y,Z" in x.message
+    assert "--wcs G55=X,Y,Z" in y.message
+    # in G55 the moves stay inside; the one out is in G54, whose zero was given
+    (g54,) = run("G55\nG0 X-10 Y-10\nG54\nG0 X900\n").errors
+    assert "--wcs" not in g54.message
+    assert run("G55\nG0 X10 Y10\n", work_offsets={550: (-400, -400, -50)}).ok
+    # a program that sets G55 itself (G10 L2 P2) needs no --wcs
+    sim = run("G10 L2 P2 X0 Y0 Z0\nG55\nG0 X10 Y10\n")
+    assert "--wcs" not in sim.errors[0].message
+
+
 def test_the_work_origin_moves_the_travel_check():
     body = "G0 X700 Y10\n"
     assert run(body).ok
