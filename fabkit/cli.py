@@ -468,6 +468,11 @@ def _add_parts(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="skip the sheet PNGs",
     )
+    _jobs_option(
+        p,
+        "processes packing the default nester's candidates (the layout is the same "
+        "for any number)",
+    )
     p.set_defaults(func=_cmd_parts)
 
 
@@ -538,6 +543,7 @@ def _cmd_parts(args: argparse.Namespace) -> int:
             keep_grain=args.keep_grain,
             picture=not args.no_picture,
             progress=progress,
+            jobs=args.jobs,
         )
     print(
         f"{r.beams} beams and {r.disks} support disks of {r.material} on "
@@ -606,14 +612,16 @@ def _machine_option(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _jobs_option(p: argparse.ArgumentParser) -> None:
+def _jobs_option(
+    p: argparse.ArgumentParser, what: str = "processes making the sheets' programs"
+) -> None:
     p.add_argument(
         "--jobs",
         "-j",
         type=_positive_int,
         default=None,
         metavar="N",
-        help="processes making the sheets' programs (default: one per core)",
+        help=f"{what} (default: one per core)",
     )
 
 
@@ -736,7 +744,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--no-pictures", "--no-picture", action="store_true", help="skip every PNG"
     )
-    _jobs_option(p)
+    _jobs_option(p, "processes for the nesting and the sheets' programs")
     p.set_defaults(func=_cmd_run)
 
 

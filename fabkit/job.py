@@ -191,7 +191,8 @@ def run_job(
     pictures : bool, optional
         Draw the PNG pictures of every stage.
     jobs : int, optional
-        Processes for the gcode stage (default: one per core).
+        Processes for the parts stage's nesting and the gcode stage (default: one
+        per core).
     progress_for : callable, optional
         ``progress_for(stage)`` gives a context manager yielding that stage's progress
         callback (or None).
@@ -333,6 +334,7 @@ def run_job(
                     material=str(material or mat.name),
                     progress=p,
                     picture=pictures,
+                    jobs=jobs,
                     **dict(parts or {}),
                 ),
             )

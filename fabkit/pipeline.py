@@ -981,11 +981,14 @@ def parts(
     keep_grain: bool | None = None,
     picture: bool = True,
     progress: Progress | None = None,
+    jobs: int | None = None,
 ) -> PartsReport:
     """Joints, assembly ids, flat parts, nesting and cut plans from ``design.json``.
 
     ``keep_grain`` (default: the material profile's ``keep_grain``) nests every part
-    with its x axis along the sheet's x axis, turned by 0° or 180° only.
+    with its x axis along the sheet's x axis, turned by 0° or 180° only. The default
+    nesting packs its candidates in ``jobs`` processes (default: one per core); the
+    layout does not depend on how many.
 
     Writes ``parts.json`` and ``sheets/sheet-NN.dxf``, ``.svg`` and ``.png``. The old
     ``parts.json``, ``sheets/``, booklet and ``report.md`` stay until everything new
@@ -1001,7 +1004,7 @@ def parts(
     from fabkit.export.sheets import render_sheet_png, write_sheet_dxf, write_sheet_svg
     from fabkit.fab.layout import SheetSpec
     from fabkit.fab.material import load_material
-    from fabkit.fab.nest import lower_bound, nest, utilisation
+    from fabkit.fab.nest import CANDIDATES, lower_bound, nest, utilisation
     from fabkit.fab.parts import beam_clashes_of, make_parts, part_checks
     from fabkit.geometry.joints import joint_checks
     from fabkit.geometry.mesh import parse_axis
@@ -1060,6 +1063,7 @@ def parts(
         method=nesting,
         effort=nesting_effort,
         grain=grain,
+        workers=_workers(CANDIDATES, jobs) if nesting == "default" else 1,
     )
     by_id = {p.id: p for p in part_list}
     place = {pl.part: pl for pl in layout.placements}

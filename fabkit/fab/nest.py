@@ -58,7 +58,7 @@ import rectpack
 import shapely
 import shapely.affinity
 
-from fabkit.errors import InvalidInputError, NestingError
+from fabkit.errors import InvalidInputError, NestingError, SolverError
 from fabkit.fab.circles import pack_circles
 from fabkit.fab.layout import Layout, Placement, SheetSpec
 from fabkit.fab.part import signed_area
@@ -820,25 +820,22 @@ def _layout(
 def _candidates(
     levels: list[list[_Item]], bin_size: tuple[int, int], seed: int, turns: bool
 ):
-    """(level, packer) in the order ``default`` tries them.
+    """(level, spec) in the order ``default`` tries them.
 
-    The paper's heuristic and plain MaxRects on the single boxes first (these always
-    run), then every fixed configuration on every merged level, then randomised
-    orders, then Global, then the rest of :data:`_FULL_GRID`, then Global selection
-    with each MaxRects heuristic on the single boxes: at most 489 in all (five
-    levels), so ``effort`` 7 tries every one. ``nest`` takes the first
+    :func:`_pack_candidate` packs a spec (a plain tuple, so that it can go to
+    another process). The paper's heuristic and plain MaxRects on the single boxes
+    first (these always run), then every fixed configuration on every merged level,
+    then randomised orders, then Global, then the rest of :data:`_FULL_GRID`, then
+    Global selection with each MaxRects heuristic on the single boxes: at most 489
+    in all (five levels), so ``effort`` 7 tries every one. ``nest`` takes the first
     ``round(effort * CANDIDATES)``, so more effort only adds candidates. Boxes are
-    turned by 90° only if ``turns``.
+    turned by 90° only if ``turns`` (:func:`_pack_candidate` is told).
     """
 
     def fixed(pack_algo, bin_algo, sort_algo):
-        return lambda sizes: _pack_rectpack(
-            sizes, bin_size, pack_algo, bin_algo, sort_algo, turns=turns
-        )
+        return ("rect", pack_algo, bin_algo, _SORT_NAMES[sort_algo])
 
-    def paper(sizes):
-        return _pack_paper(sizes, bin_size, turns)
-
+    paper = ("paper",)
     yield 0, paper
     yield 0, fixed(*_RECT_CONFIGS[0])
     merged = range(1, len(levels))
@@ -851,14 +848,7 @@ def _candidates(
         level = int(rng.integers(1, len(levels)))
         noise = rng.uniform(0.6, 1.4, len(levels[level]))
         pack_algo = (rectpack.MaxRectsBssf, rectpack.MaxRectsBaf)[int(rng.integers(2))]
-
-        def packer(sizes, noise=noise, pack_algo=pack_algo):
-            order = np.argsort(-(sizes[:, 0] * sizes[:, 1]) * noise, kind="stable")
-            return _pack_rectpack(
-                sizes, bin_size, pack_algo, rectpack.PackingBin.BFF, None, order, turns
-            )
-
-        yield level, packer
+        yield level, ("order", pack_algo, noise)
     for level in merged:
         yield (
             level,
@@ -877,6 +867,32 @@ def _candidates(
     # and rectpack's Global selection (one sheet at a time) on the single parts
     for pack_algo in _PACK_ALGOS:
         yield 0, fixed(pack_algo, rectpack.PackingBin.Global, rectpack.SORT_AREA)
+
+
+def _pack_candidate(
+    spec: tuple, sizes: np.ndarray, bin_size: tuple[int, int], turns: bool
+) -> _Packing | None:
+    """Pack ``sizes`` as the candidate ``spec`` of :func:`_candidates` says.
+
+    ``("paper",)``: :func:`_pack_paper`; ``("rect", pack, select, sort name)``:
+    rectpack with that configuration; ``("order", pack, noise)``: rectpack in order
+    of decreasing box area times ``noise``. A module-level function of plain
+    arguments, so that a process pool can run it.
+    """
+    kind = spec[0]
+    if kind == "paper":
+        return _pack_paper(sizes, bin_size, turns)
+    if kind == "rect":
+        _, pack_algo, bin_algo, sort_name = spec
+        sort_algo = getattr(rectpack, sort_name)
+        return _pack_rectpack(
+            sizes, bin_size, pack_algo, bin_algo, sort_algo, turns=turns
+        )
+    _, pack_algo, noise = spec
+    order = np.argsort(-(sizes[:, 0] * sizes[:, 1]) * noise, kind="stable")
+    return _pack_rectpack(
+        sizes, bin_size, pack_algo, rectpack.PackingBin.BFF, None, order, turns
+    )
 
 
 _PACK_ALGOS = (
@@ -907,6 +923,21 @@ _FULL_GRID = tuple(
 """Every MaxRects heuristic x bin selection x sort: the last candidates ``default``
 tries, so that with ``effort`` >= 7 it is never worse than the best of them."""
 
+_SORT_NAMES = {
+    getattr(rectpack, name): name
+    for name in (
+        "SORT_AREA",
+        "SORT_PERI",
+        "SORT_DIFF",
+        "SORT_SSIDE",
+        "SORT_LSIDE",
+        "SORT_RATIO",
+        "SORT_NONE",
+    )
+}
+"""rectpack's sort functions by name: a candidate names its sort, since rectpack's
+are lambdas, which cannot be sent to another process."""
+
 
 def nest(
     outlines: Mapping[str, np.ndarray],
@@ -917,6 +948,7 @@ def nest(
     effort: float = 1.0,
     seed: int = 0,
     grain: bool = False,
+    workers: int = 1,
 ) -> Layout:
     """Place every part once on as few sheets as possible.
 
@@ -949,6 +981,10 @@ def nest(
         grain of a sheet whose grain runs along its width). Without it, parts are
         turned by any multiple of 90°, and ``default`` first turns each one to its
         flattest box.
+    workers : int
+        Processes that pack ``default``'s candidates (1: none but this one). The
+        layout is the same for any number: every candidate is packed and they are
+        compared in the same order.
 
     Returns
     -------
@@ -1028,7 +1064,9 @@ def nest(
         best = (singles, single_sizes, packing)
     else:
         n_candidates = max(2, round(effort * CANDIDATES))
-        best = _best_default(singles, bin_size, spacing, seed, n_candidates, turns)
+        best = _best_default(
+            singles, bin_size, spacing, seed, n_candidates, turns, workers
+        )
     items, sizes, packing = best
     if packing is None:  # every part fits a sheet, so the packers never drop one
         raise AssertionError("nest: the packer left parts out")
@@ -1496,8 +1534,12 @@ _SPOT_BATCH = 512
 """Candidate spots :func:`_find_spot` tests with one vectorised shapely call."""
 
 
-def _best_default(singles, bin_size, spacing, seed, n_candidates, turns):
-    """The best (items, sizes, packing) of the first ``n_candidates`` candidates."""
+def _best_default(singles, bin_size, spacing, seed, n_candidates, turns, workers=1):
+    """The best (items, sizes, packing) of the first ``n_candidates`` candidates.
+
+    With ``workers`` > 1 the candidates are packed in that many processes; they are
+    scored in their own order all the same, so the winner does not depend on it.
+    """
     bw, bh = bin_size
 
     def fits(w: float, h: float) -> bool:
@@ -1520,9 +1562,12 @@ def _best_default(singles, bin_size, spacing, seed, n_candidates, turns):
     ]
     areas = [np.array([i.area for i in it]) for it in levels]
     best, best_score = None, None
-    candidates = _candidates(levels, bin_size, seed, turns)
-    for count, (level, packer) in enumerate(itertools.islice(candidates, n_candidates)):
-        packing = packer(sizes[level])
+    chosen = list(
+        itertools.islice(_candidates(levels, bin_size, seed, turns), n_candidates)
+    )
+    for count, ((level, _), packing) in enumerate(
+        zip(chosen, _packed(chosen, sizes, bin_size, turns, workers), strict=True)
+    ):
         if packing is None:
             continue
         score = _score(packing, areas[level])
@@ -1530,6 +1575,36 @@ def _best_default(singles, bin_size, spacing, seed, n_candidates, turns):
             best, best_score = (levels[level], sizes[level], packing), score
         log.debug("nest candidate %d (level %d): %s", count, level, score)
     return best
+
+
+def _packed(chosen, sizes, bin_size, turns, workers):
+    """The packing of every candidate ``(level, spec)`` in ``chosen``, in order."""
+    specs = [spec for _, spec in chosen]
+    boxes = [sizes[level] for level, _ in chosen]
+    if workers <= 1 or len(chosen) < 2:
+        return [
+            _pack_candidate(sp, b, bin_size, turns)
+            for sp, b in zip(specs, boxes, strict=True)
+        ]
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    try:
+        with ProcessPoolExecutor(min(workers, len(chosen))) as pool:
+            return list(
+                pool.map(
+                    _pack_candidate,
+                    specs,
+                    boxes,
+                    itertools.repeat(bin_size),
+                    itertools.repeat(turns),
+                )
+            )
+    except BrokenProcessPool:
+        raise SolverError(
+            "a process packing the nesting candidates was stopped by the system (out "
+            "of memory?); run fabkit parts with --jobs 1"
+        ) from None
 
 
 # --- round parts: support disks packed staggered --------------------------------------

@@ -172,6 +172,14 @@ def test_deterministic_for_a_seed(parts):
     assert first.placements == again.placements
 
 
+def test_the_number_of_processes_decides_nothing(parts):
+    # the candidates are packed in a pool but scored in their own order
+    alone = nest(parts, SHEET, 6.0, seed=3, effort=1.5)
+    pooled = nest(parts, SHEET, 6.0, seed=3, effort=1.5, workers=2)
+    assert pooled.placements == alone.placements
+    assert pooled.n_sheets == alone.n_sheets
+
+
 def test_the_clock_decides_nothing(monkeypatch):
     # the packers leave a third sheet under 30 % full: the gap filler empties it
     parts = beams_and_disks(36, 6, seed=1)
