@@ -36,7 +36,9 @@ board answers on its USB serial port, so any sender (pyserial, ``fabkit stream
   other word: error:16; no F: error:22), from Idle or Jog only (else error:8;
   ``$J`` without ``=``: error:3). The jog runs at F in state Jog and leaves the
   parser's modes as they were; a target outside the travel with ``$20=1`` is
-  refused with error:15 instead of an alarm. G-code lines during a jog get error:9.
+  refused with error:15 instead of an alarm. G-code lines during a jog, and in
+  Alarm, get error:9 before they are parsed (so a line GRBL could not parse gets
+  error:9 too); only an empty line (ok) and one too long for its reader pass.
   The jog-cancel byte 0x85, a feed hold or the safety door stop a jog and drop what
   is left of it (at once: the deceleration is not modelled) and it is Idle again.
 - ``$`` commands in the states GRBL takes them: ``$G``, ``$`` and ``$X`` always; ``$$``
@@ -711,15 +713,19 @@ class VirtualGrbl:
         squeezed = "".join(text.split()).upper()
         if squeezed.startswith("$"):
             return self._system(squeezed, text, number)
+        # GRBL locks G-code out in Alarm and while a jog runs (jogs only), before it
+        # parses the line: only an overlong line (its reader) or an empty one (ok)
+        # is answered otherwise
+        locked = self._alarm or self._jogging()
         try:
             block = parse_line(text, number)
         except GCodeError as err:
-            self._reply(number, f"error:{err.code}")
+            passed = not locked or err.code == codes.LINE_OVERFLOW
+            self._reply(number, f"error:{err.code if passed else codes.SYSTEM_GC_LOCK}")
             return None
         if not (block.g or block.m or block.words):
             return _Job(text, number, [])  # empty or comment: ok, for syncing
-        if self._alarm or self._jogging():
-            # GRBL locks G-code out in Alarm and while a jog runs (jogs only)
+        if locked:
             self._reply(number, f"error:{codes.SYSTEM_GC_LOCK}")
             return None
         it = self._interpreter

@@ -202,7 +202,12 @@ def test_soft_limit_alarm_locks_until_reset_then_unlock(connect):
     port.write(b"\x18")
     assert wait_for(port, lambda line: line == "[MSG:'$H'|'$X' to unlock]")
     assert command(port, "G0 X1") == ["error:9"]  # still locked after the reset
+    # locked out before it is parsed: a line with a bad word is error:9 too, an
+    # empty one or a comment gets its ok
+    assert command(port, "G0 Q1") == ["error:9"]
+    assert command(port, "(nothing)") == ["ok"]
     assert command(port, "$X") == ["[MSG:Caution: Unlocked]", "ok"]
+    assert command(port, "G0 Q1") == ["error:20"]  # unlocked, the parser answers
     assert command(port, "G0 X1") == ["ok"]
     assert [text for text, _ in grbl.executed] == ["G0 X1"]
 
