@@ -644,7 +644,8 @@ def given_up_note(beams_report: Mapping[str, Any], name: str) -> str:
     """
     held = beams_report.get("hold_apart")
     n = held.get("height_ends_given_up", 0) if isinstance(held, Mapping) else 0
-    if name != "height" or not n:
+    # a hand-edited report may hold anything here: a count or nothing said
+    if name != "height" or isinstance(n, bool) or not isinstance(n, int) or n <= 0:
         return ""
     return (
         f" ({counted(n, 'beam end')} given up to hold beams apart; --no-hold-apart "

@@ -105,3 +105,18 @@ def test_separation_never_exceeds_the_true_distance(
     assert sep <= true.distance_mm + 1e-9
     if true.distance_mm > 1e-6:  # apart: some axis shows a gap
         assert sep > 0
+
+
+def test_the_given_up_note_counts_what_the_report_says_and_nothing_else():
+    from fabkit.pipeline import given_up_note
+
+    report = {"hold_apart": {"on": True, "height_ends_given_up": 3}}
+    assert given_up_note(report, "height").startswith(" (3 beam ends given up")
+    assert given_up_note(report, "end_angle") == ""  # heights only
+    # an old or hand-edited report: no note rather than a wrong one or a traceback
+    for odd in (0, -2, 2.5, "3", True, None, [1]):
+        assert (
+            given_up_note({"hold_apart": {"height_ends_given_up": odd}}, "height") == ""
+        )
+    assert given_up_note({"hold_apart": "yes"}, "height") == ""
+    assert given_up_note({}, "height") == ""
