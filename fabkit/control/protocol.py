@@ -90,6 +90,7 @@ __all__ = [
     "format_version",
     "is_realtime",
     "parse_response",
+    "tool_length_offset",
 ]
 
 # --- Buffers -------------------------------------------------------------------------
@@ -368,7 +369,8 @@ class Offsets:
     name : str
         One of :data:`OFFSET_NAMES`.
     xyz : tuple of float
-        One value per axis (one value for ``TLO``), mm (inch with ``$13=1``).
+        One value per axis, mm (inch with ``$13=1``). ``TLO`` has one value, along Z,
+        on GRBL and one per axis on grblHAL (:func:`tool_length_offset` reads both).
     is_probe_ok : bool or None
         For ``PRB``, whether the last probe touched; None for the others.
     """
@@ -530,6 +532,23 @@ def _axes(text: str | None) -> tuple[float, ...] | None:
     return values
 
 
+def tool_length_offset(tlo: Offsets) -> tuple[float, float, float]:
+    """The tool length offset along X, Y, Z from a ``[TLO:...]`` report.
+
+    GRBL 1.1 reports the Z value alone (``[TLO:0.000]``); grblHAL, unless built for
+    one axis, one value per axis (``[TLO:0.000,0.000,0.000]``).
+
+    >>> tool_length_offset(Offsets("TLO", (1.5,)))
+    (0.0, 0.0, 1.5)
+    >>> tool_length_offset(Offsets("TLO", (0.0, 0.0, 2.0, 0.0)))
+    (0.0, 0.0, 2.0)
+    """
+    if len(tlo.xyz) == 1:
+        return (0.0, 0.0, tlo.xyz[0])
+    x, y, z = (*tlo.xyz[:3], 0.0, 0.0, 0.0)[:3]
+    return (x, y, z)
+
+
 def _parse_bracket(inner: str) -> Response:
     key, _, rest = inner.partition(":")
     if key == "MSG":
@@ -549,8 +568,8 @@ def _parse_bracket(inner: str) -> Response:
         if flag not in ("0", "1"):
             raise _MalformedError(rest)
         return Offsets(key, _floats(xyz), is_probe_ok=flag == "1")
-    if key == "TLO":
-        return Offsets(key, _floats(rest, 1))
+    if key == "TLO":  # GRBL: Z only; grblHAL's default build: one value per axis
+        return Offsets(key, _floats(rest))
     if key in OFFSET_NAMES:
         return Offsets(key, _floats(rest))
     return Feedback(inner)

@@ -44,6 +44,7 @@ from fabkit.control.protocol import (
     Unknown,
     clean_block,
     parse_response,
+    tool_length_offset,
 )
 from fabkit.control.protocol import RESUME as CYCLE_START
 from fabkit.errors import ConnectionLostError, MachineError
@@ -388,7 +389,14 @@ class GrblClient:
         found = {r.name: r for r in replies if isinstance(r, Offsets)}
         missing = [name for name in OFFSETS_EXPECTED if name not in found]
         if missing:
-            unread = [r.text for r in replies if isinstance(r, Feedback | Unknown)]
+            # a line that could be one of those missing, not one of another
+            # firmware's extra systems (grblHAL's G59.1-G59.3, HOME)
+            unread = [
+                r.text
+                for r in replies
+                if isinstance(r, Feedback | Unknown)
+                and any(r.text.startswith(name) for name in missing)
+            ] or [r.text for r in replies if isinstance(r, Unknown)]
             raise MachineError(
                 f"the controller's $# reply lacks {', '.join(missing)}"
                 + (f" (unreadable: {unread[0]!r})" if unread else "")
@@ -830,7 +838,7 @@ def _machine_position(
         if (found := offsets.get(name)) is not None:
             wco = [a + b for a, b in zip(wco, found.xyz[:3], strict=False)]
     if (tlo := offsets.get("TLO")) is not None and tlo.xyz:
-        wco[2] += tlo.xyz[0]
+        wco = [a + b for a, b in zip(wco, tool_length_offset(tlo), strict=True)]
     return tuple((w + c) * scale for w, c in zip(status.wpos[:3], wco, strict=True))
 
 
@@ -869,7 +877,10 @@ def _offset_check(
         return None if found is None else tuple(v * scale for v in found.xyz)
 
     problems = []
-    g92, tlo = xyz("G92"), xyz("TLO")
+    g92 = xyz("G92")
+    tlo = None
+    if (found_tlo := offsets.get("TLO")) is not None and found_tlo.xyz:
+        tlo = tuple(v * scale for v in tool_length_offset(found_tlo))
     if g92 is not None and any(abs(v) > OFFSET_TOLERANCE_MM for v in g92):
         problems.append(
             "the controller has a G92 offset of "
@@ -877,8 +888,13 @@ def _offset_check(
             + " mm: clear it with G92.1 (the program's coordinates would be shifted)"
         )
     if tlo is not None and any(abs(v) > OFFSET_TOLERANCE_MM for v in tlo):
+        shown = (
+            f"{tlo[2]:g} mm"
+            if max(abs(tlo[0]), abs(tlo[1])) <= OFFSET_TOLERANCE_MM
+            else " ".join(f"{a}{v:g}" for a, v in zip("XYZ", tlo, strict=True)) + " mm"
+        )
         problems.append(
-            f"the controller has a tool length offset of {tlo[0]:g} mm: clear it "
+            f"the controller has a tool length offset of {shown}: clear it "
             "with G49 (the program's Z would be shifted)"
         )
     systems = {}

@@ -458,6 +458,30 @@ def test_preflight_refuses_a_g92_or_tool_length_offset(connect, machine):
     ]
 
 
+def test_a_tool_length_offset_per_axis_is_read_along_z(machine):
+    # grblHAL reports [TLO:x,y,z]: the Z value is the offset, as GRBL's one value
+    from fabkit.control.protocol import Offsets, Status
+    from fabkit.control.stream import _machine_position, _offset_check
+
+    text = program(segments(5))
+    for tlo in ((2.5,), (0.0, 0.0, 2.5)):
+        problems, _, _ = _offset_check(
+            {"TLO": Offsets("TLO", tlo)}, machine, text, False
+        )
+        assert any("tool length offset of 2.5 mm" in p for p in problems), problems
+        got = _machine_position(
+            Status(state=MachineState.IDLE, wpos=(1.0, 2.0, 3.0)),
+            {"G54": Offsets("G54", (0.0, 0.0, 0.0)), "TLO": Offsets("TLO", tlo)},
+            False,
+            ModalState.from_words(()),
+        )
+        assert np.allclose(got, (1.0, 2.0, 5.5))
+    problems, _, _ = _offset_check(
+        {"TLO": Offsets("TLO", (0.0, 0.0, 0.0))}, machine, text, False
+    )
+    assert not any("tool length" in p for p in problems)
+
+
 def test_preflight_uses_the_controllers_g55(connect, machine):
     _grbl, client = connect()
     text = "G21 G90 G94\nG55\nG0 Z5\n" + "\n".join(segments(5)) + "\n"

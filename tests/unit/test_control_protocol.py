@@ -112,6 +112,8 @@ REPLIES = [
     ("[G54:0.000,0.000,0.000]", p.Offsets("G54", ZERO), True),
     ("[G92:-10.000,2.500,0.000]", p.Offsets("G92", (-10.0, 2.5, 0.0)), True),
     ("[TLO:0.000]", p.Offsets("TLO", (0.0,)), True),
+    # grblHAL's default build: one value per axis
+    ("[TLO:0.000,0.000,1.500]", p.Offsets("TLO", (0.0, 0.0, 1.5)), True),
     ("[PRB:0.000,0.000,0.000:0]", p.Offsets("PRB", ZERO, is_probe_ok=False), True),
     ("[PRB:1.000,2.000,-7.125:1]", p.Offsets("PRB", (1.0, 2.0, -7.125), True), True),
     (
