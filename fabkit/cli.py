@@ -1008,7 +1008,14 @@ def _warning_lines(simulation) -> list[str]:
 
 
 def _stop_hint(
-    machine, simulation, last_line, status, work_position, seen_line=None, refused=None
+    machine,
+    simulation,
+    last_line,
+    status,
+    work_position,
+    seen_line=None,
+    planner_blocks=0,
+    refused=None,
 ) -> str:
     """Where the tool stopped, from the last status report: the line to resume from.
 
@@ -1021,10 +1028,14 @@ def _stop_hint(
     ends the stream with a report that old. When it is older than ``last_line``,
     the hint says where the tool was last seen (it may have gone on: resuming there
     cuts some moves again rather than skip any).
+    ``planner_blocks``: the planner size the controller's reports showed (``Bf``);
+    the moves searched are those a planner that size holds, or the profile's, if
+    larger (grblHAL often holds 35 where GRBL holds 15).
     ``refused``: the line the controller answered with an error. GRBL runs no part
     of it and goes on with the next, so the resume is never after it (unless the
     tool stopped before it), and the lines after it that ran started from
-    somewhere the dry run did not.
+    somewhere the dry run did not. A tool seen on none of the moves searched is not
+    taken to have reached it: the line is then not named.
     """
     from fabkit.gcode.resume import line_at
 
@@ -1032,6 +1043,7 @@ def _stop_hint(
         return ""
     seen = last_line if seen_line is None else min(seen_line, last_line)
     stale = seen < last_line
+    planner = max(machine.planner_blocks, int(planner_blocks or 0))
     position = work_position
     if position is None and status.mpos is not None:  # no WCO reported
         origin = machine.work_origin_mm
@@ -1046,13 +1058,13 @@ def _stop_hint(
             # once it has run, and an arc once its last chord is in the planner
             last_line=seen + 1,
             # what the planner holds, the move it runs and the one being read
-            window=machine.planner_blocks + 2,
+            window=planner + 2,
         )
     # unless the tool stopped before it came to the refused line (resume there)
     if (
         refused is not None
         and refused <= last_line
-        and (stopped_at is None or stopped_at >= refused)
+        and (stopped_at >= refused if stopped_at is not None else position is None)
     ):
         after = (
             f"; lines {refused + 1} to {last_line} were answered after it and "
@@ -1087,10 +1099,15 @@ def _stop_hint(
             f"--resume-from {stopped_at}"
         )
     where = " ".join(f"{a}{v:.3f}" for a, v in zip("XYZ", position, strict=False))
+    before = (
+        f" (line {refused}, which the controller refused, or one before it)"
+        if refused is not None and refused <= last_line
+        else ""
+    )
     return (
         f"; the tool {'was last seen' if stale else 'stopped'} at work {where}, on "
-        f"none of the last {machine.planner_blocks + 1} moves up to line {seen}: "
-        "find the line to resume from in the program"
+        f"none of the last {planner + 1} moves up to line {seen}: find the line to "
+        f"resume from in the program{before}"
     )
 
 
@@ -1221,6 +1238,7 @@ def _cmd_send(args: argparse.Namespace) -> int:
         result.status,
         result.work_position,
         result.status_line,
+        result.planner_blocks,
         refused=result.error.line if result.error is not None else None,
     )
     if result.error is not None:

@@ -77,7 +77,7 @@ class ConnectionLostError(MachineError):
 
     ``stop``: where a stream stood when it was lost, for the hint on where to resume
     (last answered program line, last status report, tool in work coordinates, last
-    answered line when that report came), or None.
+    answered line when that report came, planner size seen), or None.
     """
 
     def __init__(self, message: str, *, stop: tuple | None = None) -> None:

@@ -1061,6 +1061,10 @@ class StreamResult:
     status_line : int or None
         The last acknowledged program line when that report came: a dense program
         may have had many more lines answered after it.
+    planner_blocks : int
+        The most free planner blocks a status report showed (``Bf``, with ``$10``
+        asking for it): the controller's planner size, 0 if none was seen. grblHAL
+        boards often hold 35 or more where GRBL holds 15.
     work_position : tuple of float or None
         Where the tool was then, work coordinates (see :class:`Progress`).
     elapsed_s : float
@@ -1080,6 +1084,7 @@ class StreamResult:
     in_controller: tuple[int, ...] = ()
     status: Status | None = None
     status_line: int | None = None
+    planner_blocks: int = 0
     work_position: tuple[float, ...] | None = None
     elapsed_s: float = 0.0
 
@@ -1353,6 +1358,7 @@ class Streamer:
             or tuple(b.number for _, b in self._in_flight if b.number is not None),
             status=self._status,
             status_line=self._status_line,
+            planner_blocks=self._planner_blocks,
             work_position=self._work_position(),
             elapsed_s=time.monotonic() - self._start,
         )
@@ -1414,6 +1420,7 @@ class Streamer:
                 self._status,
                 self._work_position(),
                 self._status_line,
+                self._planner_blocks,
             ),
         )
 

@@ -65,3 +65,32 @@ def test_a_position_off_every_near_move_is_said_as_last_seen_when_stale():
     assert "moves up to line 250" in hint
     fresh = _stop_hint(MACHINE, sim, 300, status, (200.0, 200.0, 5.0), 300)
     assert "the tool stopped at work X200.000" in fresh
+
+
+def test_a_deeper_planner_than_the_profiles_is_searched_as_reported():
+    # grblHAL boards hold 35 blocks: the tool may be 30 answered lines behind
+    sim = simulate(_dense(), MACHINE)
+    status = Status(state=MachineState.HOLD)
+    on = _line_of_x(30.0)
+    at, last = (29.9, 10.0, -1.0), on + 30
+    hint = _stop_hint(MACHINE, sim, last, status, at, last, 35)
+    assert f"the tool stopped on line {on} " in hint, hint
+    assert f"--resume-from {on}" in hint
+    # with the profile's 15 blocks alone it is on none of the moves searched
+    assert "on none of the last 16 moves" in _stop_hint(MACHINE, sim, last, status, at)
+
+
+def test_a_refused_line_is_not_named_when_the_tool_is_seen_far_before_it():
+    # error on line `last`: the reset threw away what the planner held; the tool, 30
+    # lines back, is beyond the 17 moves searched, so no line may be named, least
+    # of all the refused one (resuming there would skip 30 moves never cut)
+    sim = simulate(_dense(), MACHINE)
+    status = Status(state=MachineState.IDLE)
+    on = _line_of_x(30.0)
+    at, last = (29.9, 10.0, -1.0), on + 30
+    hint = _stop_hint(MACHINE, sim, last, status, at, last, refused=last)
+    assert "--resume-from" not in hint, hint
+    assert f"(line {last}, which the controller refused, or one before it)" in hint
+    # seen as deep as the controller's planner goes, the tool's own line is named
+    deep = _stop_hint(MACHINE, sim, last, status, at, last, 35, refused=last)
+    assert f"--resume-from {on}" in deep, deep
