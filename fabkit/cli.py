@@ -922,8 +922,9 @@ class _StreamDisplay:
                 text += f" X{x:.2f} Y{y:.2f} Z{z:.2f}"
             elif s.mpos is not None:
                 text += " MPos " + ",".join(f"{v:.2f}" for v in s.mpos)
-            if s.feed is not None:
-                text += f" F{s.feed:g}"
+            feed = p.feed_mm_min if p.feed_mm_min is not None else s.feed
+            if feed is not None:
+                text += f" F{feed:.0f}"
             if s.spindle is not None:
                 text += f" S{s.spindle:g}"
         return text
@@ -1217,6 +1218,7 @@ def _cmd_send(args: argparse.Namespace) -> int:
             on_notice=lambda text: print(f"\nfabkit: {text}", file=sys.stderr),
             simulation=simulation,
             resume=resume,
+            report_inches=checked.report_inches,
         )
         previous = signal.signal(signal.SIGINT, lambda *_: streamer.request_hold())
         try:

@@ -425,6 +425,9 @@ class Preflight:
     position and modes where they differ from the profile's."""
     notes: tuple[str, ...] = ()
     """What the operator should know but does not stop the job (homing off)."""
+    report_inches: bool = False
+    """The controller reports positions and feeds in inches (``$13=1``): the
+    :class:`Streamer` is to be told (``report_inches``)."""
 
 
 FLUSH_TRIES = 5
@@ -612,7 +615,7 @@ def preflight_job(
         after = ModalState.from_words(client.parser_state(), report_inches=inch)
         if after != modal:
             problems += _mode_check(text, machine, setup or {}, simulation, after)
-    return Preflight(problems, simulation, tuple(notes))
+    return Preflight(problems, simulation, tuple(notes), report_inches=inch)
 
 
 def _scale_problems(
@@ -1002,8 +1005,10 @@ class Progress:
     status : Status or None
         The latest status report (state, position, feed, spindle or laser power).
     work_position : tuple of float or None
-        The tool in work coordinates: the report's WPos, or its MPos less the last
-        WCO the controller sent; None before either is known.
+        The tool in work coordinates, mm: the report's WPos, or its MPos less the
+        last WCO the controller sent; None before either is known.
+    feed_mm_min : float or None
+        The report's feed, mm/min (GRBL reports inch/min with ``$13=1``).
     """
 
     acked: int
@@ -1018,6 +1023,7 @@ class Progress:
     the program paused itself rather than the operator."""
     note: str | None = None
     """Why the operator is asked again (a cycle start that did not take)."""
+    feed_mm_min: float | None = None
 
     @property
     def fraction(self) -> float:
@@ -1203,6 +1209,10 @@ class Streamer:
     stop_on_error : bool, optional
         Hold and stop at the first ``error:N`` (a job); False goes on and collects
         every error (a check-mode pass, where nothing moves).
+    report_inches : bool, optional
+        The controller reports in inches (``$13=1``, :attr:`Preflight.report_inches`):
+        work positions and feeds are turned into mm for :class:`Progress`, the
+        result and the stop hints.
 
     Raises
     ------
@@ -1223,8 +1233,10 @@ class Streamer:
         simulation: Simulation | None = None,
         resume: Resume | None = None,
         stop_on_error: bool = True,
+        report_inches: bool = False,
     ) -> None:
         self.client = client
+        self._unit_mm = 25.4 if report_inches else 1.0
         self.rx_buffer = rx_buffer
         self._emit = log if log is not None else (lambda event: None)
         self._on_progress = on_progress
@@ -1545,6 +1557,11 @@ class Streamer:
             remaining_s=remaining,
             status=self._status,
             work_position=self._work_position(),
+            feed_mm_min=(
+                self._status.feed * self._unit_mm
+                if self._status is not None and self._status.feed is not None
+                else None
+            ),
         )
 
     def _queued_estimate(self) -> float:
@@ -1565,12 +1582,13 @@ class Streamer:
         return float(sum(itertools.islice(reversed(self._answered_moves), queued)))
 
     def _work_position(self) -> tuple[float, ...] | None:
-        """The tool in work coordinates, from the last report and the last WCO."""
-        s = self._status
+        """The tool in work coordinates, mm, from the last report and the last WCO."""
+        s, unit = self._status, self._unit_mm
         if s is not None and s.wpos is not None:
-            return s.wpos
+            return tuple(v * unit for v in s.wpos)
         if s is not None and s.mpos is not None and self._wco is not None:
-            return tuple(m - o for m, o in zip(s.mpos, self._wco, strict=False))
+            pairs = zip(s.mpos, self._wco, strict=False)
+            return tuple((m - o) * unit for m, o in pairs)
         return None
 
     def _handle(self, response: Response) -> None:

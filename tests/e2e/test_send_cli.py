@@ -427,6 +427,26 @@ def test_a_stop_mid_job_names_the_line_the_tool_was_on(tmp_path, capsys, fault):
         assert np.linalg.norm(a + t * (b - a) - where) < 0.05, (stopped, where)
 
 
+def test_a_controller_reporting_inches_is_followed_in_mm(tmp_path, capsys):
+    # $13=1: GRBL reports positions in inches and feeds in inch/min; the display
+    # and the stop hint read them as such (17.4 "mm" found no line to resume from)
+    from fabkit.control.stream import GrblClient
+
+    text = program(200)
+    nc = tmp_path / "job.nc"
+    nc.write_text(text)
+    with VirtualGrbl(MACHINE, speed=10.0, faults=Faults(alarm_at_line=60)) as vg:
+        with GrblClient(vg.port) as client:
+            client.command("$13=1")
+        assert main(["send", str(nc), "--port", vg.port, "--yes"]) == 1
+    err = capsys.readouterr().err
+    # the program's F600 mm/min (as reported to 0.1 inch/min), not 23.6 inch/min
+    assert re.search(r" F(59[5-9]|60[0-5]) ", err), err
+    found = re.search(r"the tool stopped on line (\d+)", err)
+    assert found, err
+    assert f"--resume-from {found[1]}" in err
+
+
 def test_homing_off_is_said_before_the_job_goes(grbl, tmp_path, capsys):
     from fabkit.control.stream import GrblClient
 
