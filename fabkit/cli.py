@@ -894,8 +894,25 @@ def _add_send(sub: argparse._SubParsersAction) -> None:
         metavar="S",
         help="seconds of silence that count as a lost connection (default: 5)",
     )
+    p.add_argument(
+        "--home",
+        action="store_true",
+        help="home the machine ($H) before the pre-flight, asking first unless --yes: "
+        "for a controller that comes up locked in Alarm (homing on, $22=1; an "
+        "Arduino resets when the port is opened)",
+    )
     p.add_argument("--yes", action="store_true", help="do not ask before motion")
     p.set_defaults(func=_cmd_send)
+
+
+def _confirmed(question: str) -> bool:
+    """Ask ``question [y/N]`` on the terminal; no answer (stdin closed) is no."""
+    try:
+        answer = input(f"{question} [y/N] ")
+    except EOFError:  # no one at the terminal (stdin closed or /dev/null)
+        answer = ""
+        print()
+    return answer.strip().lower() in ("y", "yes")
 
 
 class _StreamDisplay:
@@ -1117,6 +1134,7 @@ def _cmd_send(args: argparse.Namespace) -> int:
     import signal
     import time as _time
 
+    from fabkit.control.protocol import Alarm, Error, Ok
     from fabkit.control.stream import GrblClient, Streamer, preflight_job
     from fabkit.gcode.machine import load_machine
     from fabkit.gcode.resume import resume_plan
@@ -1167,6 +1185,34 @@ def _cmd_send(args: argparse.Namespace) -> int:
             }
         )
 
+        if args.home:
+            question = f"Home {machine.name} now ($H moves every axis to its switch)?"
+            if not args.yes and not _confirmed(question):
+                print("not homed, not sent")
+                return EXIT_REFUSED
+            final = client.home()
+            reply = (
+                f"{'error' if isinstance(final, Error) else 'ALARM'}:{final.code} "
+                f"({final.meaning})"
+                if isinstance(final, Error | Alarm)
+                else "ok"
+            )
+            log({"t": _time.time(), "event": "home", "reply": reply})
+            if not isinstance(final, Ok):
+                why = (
+                    "homing is off on the controller ($22=0): home it by hand, or "
+                    "unlock it with $X once you know where the tool is"
+                    if isinstance(final, Error) and final.code == 5
+                    else "check the limit switches and their wiring, and the homing "
+                    "settings ($23-$27)"
+                    if isinstance(final, Alarm)
+                    else "it must be Idle or in Alarm to home"
+                )
+                print(
+                    f"fabkit: refused: --home: $H got {reply}: {why}", file=sys.stderr
+                )
+                return EXIT_REFUSED
+            print(f"homed {machine.name}")
         checked = preflight_job(
             client, machine, text, check=args.check, simulation=simulation
         )
@@ -1196,17 +1242,11 @@ def _cmd_send(args: argparse.Namespace) -> int:
         # cutting, a laser power above $30) is the operator's to weigh before it goes
         for line in [*checked.notes, *_warning_lines(simulation)]:
             print(f"fabkit: warning: {args.program}: {line}", file=sys.stderr)
-        if not args.yes:
-            try:
-                answer = input(
-                    f"Send {args.program} to {args.port} ({machine.name})? [y/N] "
-                )
-            except EOFError:  # no one at the terminal (stdin closed or /dev/null)
-                answer = ""
-                print()
-            if answer.strip().lower() not in ("y", "yes"):
-                print("not sent")
-                return EXIT_REFUSED
+        if not args.yes and not _confirmed(
+            f"Send {args.program} to {args.port} ({machine.name})?"
+        ):
+            print("not sent")
+            return EXIT_REFUSED
         display = _StreamDisplay()
         streamer = Streamer(
             client,
@@ -1297,6 +1337,12 @@ def _add_virtual(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--baud", type=_positive_int, default=None, help="throttle to this baud rate"
     )
+    p.add_argument(
+        "--homing-lock",
+        action="store_true",
+        help="come up locked in Alarm until $H or $X, as GRBL with homing on does "
+        "after power-up (rehearses fabkit send --home)",
+    )
     p.set_defaults(func=_cmd_virtual)
 
 
@@ -1307,7 +1353,9 @@ def _cmd_virtual(args: argparse.Namespace) -> int:
     from fabkit.gcode.machine import load_machine
 
     machine = load_machine(args.machine)
-    with VirtualGrbl(machine, speed=args.speed, baud=args.baud) as vg:
+    with VirtualGrbl(
+        machine, speed=args.speed, baud=args.baud, homing_lock=args.homing_lock
+    ) as vg:
         print(
             f"virtual GRBL 1.1 ({args.machine}) on {vg.port}; Ctrl-C stops it",
             flush=True,

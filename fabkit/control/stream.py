@@ -57,6 +57,7 @@ from fabkit.gcode.simulate import Simulation, made_for, simulate
 
 __all__ = [
     "ABORT",
+    "HOMING_TIMEOUT_S",
     "RESUME",
     "STATUS_PERIOD_S",
     "GrblClient",
@@ -305,6 +306,20 @@ class GrblClient:
         self.write(block.encode("ascii") + b"\n")
         return self.wait_for((Ok, Error, Alarm), f"reply to {block!r}")
 
+    def home(self, within: float | None = None) -> Response:
+        """Run the controller's homing cycle (``$H``); its final reply.
+
+        ``Ok`` once homed (and unlocked), ``error:5`` with homing off (``$22=0``),
+        ``ALARM:N`` (6-9) when a switch was not found. Homing takes as long as the
+        slowest axis needs to reach its switch: the reply is waited for ``within``
+        seconds (default :data:`HOMING_TIMEOUT_S`).
+        """
+        self.write(b"$H\n")
+        wait = HOMING_TIMEOUT_S if within is None else within
+        return self.wait_for((Ok, Error, Alarm), "reply to $H (homing)", within=wait)[
+            -1
+        ]
+
     def status(self) -> Status:
         """Ask for a status report (``?``) and return it.
 
@@ -517,8 +532,10 @@ def preflight_job(
         # so the settings are read on the next try, once it is unlocked
         problems.append(
             "controller is in Alarm: if it reported ALARM:1 or ALARM:2 (a limit), "
-            "reset it first (Ctrl-X); then home it with $H (or unlock it with $X once "
-            "you know where the tool is), and check the position"
+            "reset it first (Ctrl-X); then home it with $H (fabkit send --home does, "
+            "for a board that comes up locked: homing on, and an Arduino resets when "
+            "the port opens), or unlock it with $X once you know where the tool is, "
+            "and check the position"
         )
         return Preflight(dry_run + problems, simulation)
     if (
@@ -954,6 +971,11 @@ OFFSET_TOLERANCE_MM = 0.001
 BANNER_WAIT_S = 3.0
 """How long :class:`GrblClient` waits for the banner before it asks for a status
 report instead (a board that does not reset when the port opens sends none)."""
+HOMING_TIMEOUT_S = 180.0
+"""How long :meth:`GrblClient.home` waits for ``$H`` to end: GRBL answers once every
+axis has found its switch and pulled off, at the homing seek rate ($25) over up to
+the whole travel."""
+
 STATUS_PERIOD_S = 0.2
 """Status polling period while streaming (GRBL's docs suggest at most 5 Hz)."""
 RESUME, ABORT = "resume", "abort"

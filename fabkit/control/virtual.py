@@ -57,9 +57,10 @@ board answers on its USB serial port, so any sender (pyserial, ``fabkit stream
   after. With ``$13=1`` positions, WCO and the ``$#`` offsets are in inches (four
   decimals) and feeds (FS, F of ``$G``) in inch/min.
 
-Not modelled: homing itself (``$H`` puts the machine at machine zero at once, and the
-power-on homing lock GRBL has with ``$22=1`` is left out so a session starts Idle),
-``$N`` and ``$I`` writes, ``$SLP``, ``$RST``, overrides and hard limits.
+Not modelled: homing itself (``$H`` puts the machine at machine zero at once; the
+power-on homing lock GRBL has with ``$22=1`` only with ``homing_lock``, so that a
+session starts Idle), ``$N`` and ``$I`` writes, ``$SLP``, ``$RST``, overrides and hard
+limits.
 
 Nothing here imports :mod:`fabkit.control`'s other modules: the replies are formatted
 locally. Used by ``tests/e2e`` and by rehearsals of a job without a machine.
@@ -321,6 +322,10 @@ class VirtualGrbl:
         UART; None reads as fast as the pty delivers.
     faults : Faults or mapping, optional
         Misbehaviour to inject (see :class:`Faults`).
+    homing_lock : bool, optional
+        Come up in Alarm when homing is on (``$22=1``), as GRBL built with its
+        power-up homing lock does (an Arduino also resets when the port is opened):
+        locked until ``$H`` or ``$X``.
 
     Attributes
     ----------
@@ -350,8 +355,10 @@ class VirtualGrbl:
         speed: str | float = "instant",
         baud: int | None = None,
         faults: Faults | Mapping[str, int] | None = None,
+        homing_lock: bool = False,
     ) -> None:
         self.machine = machine
+        self.homing_lock = bool(homing_lock)
         self.multiplier = _speed_multiplier(speed)
         if baud is not None and not (isinstance(baud, int) and baud > 0):
             raise InvalidInputError(f"VirtualGrbl baud = {baud!r}: expected an int > 0")
@@ -417,6 +424,9 @@ class VirtualGrbl:
         if self._thread is not None:
             return self
         self._write(BANNER)
+        if self.homing_lock and self.settings.get(22):
+            self._alarm = True
+            self._write(UNLOCK_HINT + "\r\n")
         self._thread = threading.Thread(
             target=self._run, name=f"virtual-grbl {self.port}", daemon=True
         )

@@ -447,6 +447,52 @@ def test_a_controller_reporting_inches_is_followed_in_mm(tmp_path, capsys):
     assert f"--resume-from {found[1]}" in err
 
 
+def test_a_board_that_comes_up_locked_is_homed_with_home(tmp_path, capsys, monkeypatch):
+    # homing on ($22=1) and GRBL's power-up lock: Alarm until $H; an Arduino resets
+    # when the port opens, so homing it with another program first cannot help
+    import io
+    import json
+
+    nc = tmp_path / "job.nc"
+    nc.write_text(program(10))
+    with VirtualGrbl(MACHINE, homing_lock=True) as vg:
+        assert main(["send", str(nc), "--port", vg.port, "--yes"]) == 3
+        err = capsys.readouterr().err
+        assert "controller is in Alarm" in err
+        assert "fabkit send --home" in err
+        assert vg.executed == []
+        # --home without --yes asks first; no answer homes nothing
+        monkeypatch.setattr("sys.stdin", io.StringIO(""))
+        assert main(["send", str(nc), "--port", vg.port, "--home"]) == 3
+        assert "not homed, not sent" in capsys.readouterr().out
+        assert "$H" not in vg.received
+        assert main(["send", str(nc), "--port", vg.port, "--home", "--yes"]) == 0
+        out = capsys.readouterr().out
+        assert "homed generic-router-800" in out
+        assert "blocks acknowledged" in out
+        assert vg.received.count("$H") == 1
+        assert vg.executed
+    events = [json.loads(x) for x in nc.with_suffix(".log.jsonl").open()]
+    (home,) = [e for e in events if e["event"] == "home"]
+    assert home["reply"] == "ok"
+
+
+def test_home_with_homing_off_is_refused_in_one_line(tmp_path, capsys):
+    from fabkit.control.stream import GrblClient
+
+    nc = tmp_path / "job.nc"
+    nc.write_text(program(10))
+    with VirtualGrbl(MACHINE) as vg:
+        with GrblClient(vg.port) as client:
+            client.command("$22=0")
+        assert main(["send", str(nc), "--port", vg.port, "--home", "--yes"]) == 3
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1, err
+        assert "--home: $H got error:5" in err[0]
+        assert "homing is off on the controller ($22=0)" in err[0]
+        assert vg.executed == []
+
+
 def test_homing_off_is_said_before_the_job_goes(grbl, tmp_path, capsys):
     from fabkit.control.stream import GrblClient
 
