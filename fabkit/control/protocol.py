@@ -382,9 +382,15 @@ class Offsets:
 
 @dataclass(frozen=True, slots=True)
 class Banner:
-    """``Grbl 1.1h ['$' for help]``: the controller (re)started and lost its state."""
+    """``Grbl 1.1h ['$' for help]``: the controller (re)started and lost its state.
+
+    ``firmware`` is ``"GRBL"``, or ``"grblHAL"`` (``GrblHAL 1.1f ...``) or
+    ``"FluidNC"`` (``Grbl 3.7 [FluidNC v3.7.12 ...]``), which speak GRBL 1.1's
+    protocol with differences of their own.
+    """
 
     version: str
+    firmware: str = "GRBL"
 
 
 @dataclass(frozen=True, slots=True)
@@ -429,7 +435,7 @@ _WORDED_RE = re.compile(r"(error|ALARM):\s*(\D.*)", re.ASCII | re.IGNORECASE)
 _CONTROL_RE = re.compile(r"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]")
 _ALARM_RE = re.compile(r"ALARM:(\d{1,9})", re.ASCII)
 _SETTING_RE = re.compile(rf"\$(\d{{1,9}})=({_FLOAT_RE.pattern})", re.ASCII)
-_BANNER_RE = re.compile(r"Grbl(?:HAL)? (\S+)(?: \[.*\])?", re.ASCII)
+_BANNER_RE = re.compile(r"Grbl(HAL)? (\S+)(?: \[(.*)\])?", re.ASCII)
 
 
 class _MalformedError(Exception):
@@ -628,7 +634,14 @@ def parse_response(line: str) -> Response:
     if match := _SETTING_RE.fullmatch(text):
         return Setting(int(match[1]), float(match[2]))
     if match := _BANNER_RE.fullmatch(text):
-        return Banner(match[1])
+        firmware = (
+            "grblHAL"
+            if match[1]
+            else "FluidNC"
+            if "FluidNC" in (match[3] or "")
+            else "GRBL"
+        )
+        return Banner(match[2], firmware)
     return Unknown(text)
 
 

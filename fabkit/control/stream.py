@@ -118,6 +118,7 @@ class GrblClient:
         self.port = port
         self.timeout_s = float(timeout_s)
         self.banner: Banner | None = None
+        self._heard: list[str] = []  # the last lines read (why a connect failed)
         self._buffer = bytearray()
         self._serial_errors: tuple[type[BaseException], ...] = (
             serial.SerialException,
@@ -161,6 +162,16 @@ class GrblClient:
             except ConnectionLostError:
                 self.close()
                 waited = min(BANNER_WAIT_S, self.timeout_s) + self.timeout_s
+                readable = [t for t in self._heard if t.isprintable()]
+                if readable:  # the port and baud are right: it is still starting
+                    raise ConnectionLostError(
+                        f"{port}: no GRBL banner and no status report within "
+                        f"{waited:g} s, though the controller sent "
+                        f"{len(readable)} readable lines (the last: "
+                        f"{readable[-1][:60]!r}): it may still be starting up (an "
+                        "ESP32 board joining WiFi takes longer); try again, or give a "
+                        "longer --timeout"
+                    ) from None
                 raise ConnectionLostError(
                     f"{port}: no GRBL banner and no status report within "
                     f"{waited:g} s; expected a line like \"Grbl 1.1h ['$' "
@@ -243,6 +254,8 @@ class GrblClient:
                 if text:
                     response = parse_response(text)
                     log.debug("%s <- %s", self.port, text)
+                    if self.banner is None and len(self._heard) < 64:
+                        self._heard.append(text)
                     return response
                 continue
             try:
@@ -554,6 +567,23 @@ def preflight_job(
         )
     expected = machine.grbl_settings()
     actual = client.settings()
+    notes: list[str] = []
+    firmware = client.banner.firmware if client.banner is not None else "GRBL"
+    if firmware == "FluidNC":
+        # FluidNC lists only the numbered settings it derives from its config.yaml:
+        # for the others the profile's values stand, and the operator is told
+        unread = [n for n in FLUIDNC_UNREPORTED if n not in actual and n in expected]
+        actual = {**{n: expected[n] for n in unread}, **actual}
+        if unread:
+            notes.append(
+                "FluidNC does not report "
+                + ", ".join(f"${n}" for n in unread)
+                + " in $$: the profile's values are taken ("
+                + ", ".join(f"${n}={expected[n]:g}" for n in unread)
+                + "); check its config.yaml says the same (the spindle's speed_map "
+                "and laser mode, arc_tolerance_mm, junction_deviation_mm, "
+                "report_inches)"
+            )
 
     def setting(number: int) -> float | None:
         value = actual.get(number)
@@ -583,8 +613,9 @@ def preflight_job(
                 f"${number} {name} max rate = {rate:g} mm/min on the controller; "
                 f"the profile (and the simulated time) uses {want:g} mm/min"
             )
-    scale_problems, notes = _scale_problems(setting, actual, expected, machine)
+    scale_problems, scale_notes = _scale_problems(setting, actual, expected, machine)
     problems += scale_problems
+    notes += scale_notes
     if actual.get(22) == 0:
         # without homing the machine position counts from where the machine was
         # switched on: the travel check below is only as good as that spot
@@ -971,6 +1002,10 @@ OFFSET_TOLERANCE_MM = 0.001
 BANNER_WAIT_S = 3.0
 """How long :class:`GrblClient` waits for the banner before it asks for a status
 report instead (a board that does not reset when the port opens sends none)."""
+FLUIDNC_UNREPORTED = (11, 12, 13, 30, 31, 32)
+"""GRBL settings the pre-flight reads that FluidNC may leave out of ``$$`` (3.7
+lists $30 and $32 but not $11, $12, $13 or $31; older releases fewer still)."""
+
 HOMING_TIMEOUT_S = 180.0
 """How long :meth:`GrblClient.home` waits for ``$H`` to end: GRBL answers once every
 axis has found its switch and pulled off, at the homing seek rate ($25) over up to

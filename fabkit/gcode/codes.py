@@ -11,7 +11,7 @@ Examples
 >>> ERROR_CODES[22]
 'feed rate undefined: no F given yet, or none in this block in G93'
 >>> describe_error(99)
-'unknown GRBL error 99'
+"not a GRBL 1.1 error (grblHAL and FluidNC add their own: $EE lists grblHAL's)"
 """
 
 from __future__ import annotations
@@ -148,7 +148,10 @@ def describe_error(code: int) -> str:
     >>> describe_error(25)
     'the same word letter appears twice in the block'
     """
-    return ERROR_CODES.get(code, f"unknown GRBL error {code}")
+    return ERROR_CODES.get(
+        code,
+        "not a GRBL 1.1 error (grblHAL and FluidNC add their own: $EE lists grblHAL's)",
+    )
 
 
 def describe_alarm(code: int) -> str:

@@ -208,6 +208,38 @@ def test_no_banner_names_the_port():
         GrblClient("loop://", timeout_s=0.3)
 
 
+def test_a_controller_still_booting_is_not_called_a_wrong_port(tmp_path):
+    # an ESP32 (FluidNC) printing its boot lines, slower than the waits: the port and
+    # baud are right, so the message says what else to try
+    import os
+    import threading
+    import tty
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    done = threading.Event()
+
+    def chatter():
+        while not done.wait(0.05):
+            os.write(master, b"[MSG:INFO: Connecting to STA SSID:workshop]\r\n")
+
+    talker = threading.Thread(target=chatter, daemon=True)
+    talker.start()
+    try:
+        with pytest.raises(ConnectionLostError) as info:
+            GrblClient(os.ttyname(slave), timeout_s=0.4)
+    finally:
+        done.set()
+        talker.join()
+        os.close(master)
+        os.close(slave)
+    message = str(info.value)
+    assert "readable lines" in message
+    assert "Connecting to STA" in message
+    assert "--timeout" in message
+    assert "wrong port" not in message
+
+
 def test_a_second_connection_without_a_banner_still_connects(connect, machine):
     # a board that does not reset on open (here: the virtual GRBL, still running
     # after the first client left) sends no banner; a status query finds it
@@ -480,6 +512,35 @@ def test_a_tool_length_offset_per_axis_is_read_along_z(machine):
         {"TLO": Offsets("TLO", (0.0, 0.0, 0.0))}, machine, text, False
     )
     assert not any("tool length" in p for p in problems)
+
+
+@pytest.mark.parametrize("firmware", ["GRBL", "FluidNC"])
+def test_settings_fluidnc_does_not_report_are_noted_not_refused(
+    connect, machine, monkeypatch, firmware
+):
+    # FluidNC's $$ lists only what it derives from config.yaml ($31, $12, $13, $11
+    # are not among them): there the profile's values stand, with a note; a GRBL
+    # reply without them is garbled, and refused
+    from fabkit.control.protocol import Banner
+    from fabkit.control.stream import preflight_job
+
+    _grbl, client = connect()
+    full = client.settings
+    monkeypatch.setattr(
+        client,
+        "settings",
+        lambda: {n: v for n, v in full().items() if n not in (11, 12, 13, 31)},
+    )
+    client.banner = Banner("3.7" if firmware == "FluidNC" else "1.1h", firmware)
+    checked = preflight_job(client, machine, program(segments(5)))
+    unreported = [p for p in checked.problems if "did not report it" in p]
+    if firmware == "FluidNC":
+        assert checked.problems == []
+        (note,) = [n for n in checked.notes if n.startswith("FluidNC does not report")]
+        assert "$11, $12, $31 in $$" in note  # $13: reports in mm, as GRBL's default
+        assert "config.yaml" in note
+    else:
+        assert sorted(p.split(":")[0] for p in unreported) == ["$12", "$31"]
 
 
 def test_preflight_uses_the_controllers_g55(connect, machine):

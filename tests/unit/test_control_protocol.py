@@ -19,6 +19,12 @@ REPLIES = [
     ("error:20", p.Error(20, ERROR_CODES[20]), True),
     ("ALARM:2", p.Alarm(2, ALARM_CODES[2]), True),
     ("Grbl 1.1h ['$' for help]", p.Banner("1.1h"), True),
+    ("GrblHAL 1.1f ['$' or '$HELP' for help]", p.Banner("1.1f", "grblHAL"), False),
+    (
+        "Grbl 3.7 [FluidNC v3.7.12 (wifi) '$' for help]",
+        p.Banner("3.7", "FluidNC"),
+        False,
+    ),
     (
         "<Idle|MPos:0.000,0.000,0.000|FS:0,0|WCO:0.000,0.000,0.000>",
         p.Status(state=S.IDLE, mpos=ZERO, feed=0.0, spindle=0.0, wco=ZERO),
@@ -180,7 +186,7 @@ def test_error_and_alarm_meanings_come_from_codes_and_raise_machine_error():
     error, alarm = p.parse_response("error:22"), p.parse_response("ALARM:1")
     assert error.meaning == ERROR_CODES[22]
     assert alarm.meaning == ALARM_CODES[1]
-    assert p.parse_response("error:99").meaning == "unknown GRBL error 99"
+    assert p.parse_response("error:99").meaning.startswith("not a GRBL 1.1 error (")
     assert isinstance(error.to_exception(), MachineError)
     assert "error:22" in str(error.to_exception())
     assert "ALARM:1" in str(alarm.to_exception())
