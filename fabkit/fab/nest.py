@@ -1500,13 +1500,19 @@ def _minkowski_sum(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     of both taken in the order of their direction (both polygons' edges turn once
     around, counter-clockwise). Where each polygon starts is decided from the same
     angles as the order, so that an edge that falls by a denormal's worth, whose
-    angle rounds to 0, does not start a turn that its lowest vertex ends.
+    angle rounds to 0, does not start a turn that its lowest vertex ends. Each
+    vertex is the sum of the two vertices the walk has reached, not a running sum
+    of edges: the rounding of a running sum can end a turn a hair beyond its start
+    and fold the last edge back over the first (hypothesis found one, 4e-15 mm off).
     """
     a, angles_a = _from_first_edge(a)
     b, angles_b = _from_first_edge(b)
-    edges = np.concatenate([np.roll(a, -1, axis=0) - a, np.roll(b, -1, axis=0) - b])
-    steps = edges[np.argsort(np.r_[angles_a, angles_b], kind="stable")]
-    return a[0] + b[0] + np.vstack([np.zeros(2), np.cumsum(steps, axis=0)[:-1]])
+    order = np.argsort(np.r_[angles_a, angles_b], kind="stable")
+    from_a = order < len(a)
+    # before step k, the walk has taken this many edges of each polygon
+    taken_a = np.r_[0, np.cumsum(from_a)[:-1]]
+    taken_b = np.r_[0, np.cumsum(~from_a)[:-1]]
+    return a[taken_a % len(a)] + b[taken_b % len(b)]
 
 
 def _from_first_edge(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -557,6 +557,21 @@ def test_minkowski_sum_with_an_edge_that_falls_by_a_denormal():
     assert got.symmetric_difference(want).area <= 1e-9
 
 
+def test_minkowski_sum_whose_running_sum_would_overshoot_its_start():
+    """Found by hypothesis: adding up the sorted edges ended the turn 3.6e-15 right
+    of where it began, and the last edge folded back over the first (invalid)."""
+    import shapely
+
+    from fabkit.fab.nest import _ccw, _minkowski_sum
+
+    a = np.array([[0.0, 0.0], [0.0, 1.0], [25.721733868485057, 0.0]])
+    b = np.array([[0.0, 0.0], [0.0, 1.175494351e-38], [1.0, 1.0], [7.0, 0.0]])
+    got = shapely.Polygon(_minkowski_sum(_ccw(a), _ccw(b)))
+    want = shapely.MultiPoint((a[:, None] + b[None]).reshape(-1, 2)).convex_hull
+    assert got.is_valid, shapely.is_valid_reason(got)
+    assert got.symmetric_difference(want).area <= 1e-9 * want.area
+
+
 def test_a_disk_finds_the_pocket_that_no_corner_fits():
     import shapely
 
