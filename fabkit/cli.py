@@ -745,7 +745,57 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
         "--no-pictures", "--no-picture", action="store_true", help="skip every PNG"
     )
     _jobs_option(p, "processes for the nesting and the sheets' programs")
-    p.set_defaults(func=_cmd_run)
+    p.set_defaults(
+        func=_cmd_run,
+        option_defaults={a.dest: a.default for a in p._actions},
+        option_flags={
+            a.dest: a.option_strings[0] for a in p._actions if a.option_strings
+        },
+    )
+
+
+_RUN_STAGE_OPTIONS = {
+    "tessellate": ("sites", "isotropy", "seed", "size"),
+    "beams": (
+        "height",
+        "height_tol",
+        "heights",
+        "min_length",
+        "min_joint_angle",
+        "parallel",
+        "normals",
+        "keep_clear",
+        "hold_apart",
+    ),
+    "parts": ("radius_policy", "nesting", "no_disks", "nesting_effort", "keep_grain"),
+}
+"""The options of ``fabkit run`` that only the stage named changes; with ``--from`` a
+later stage they would change nothing, and are refused rather than dropped."""
+
+
+def _unused_run_options(args: argparse.Namespace) -> None:
+    """Refuse options of stages that ``--from`` reuses: they would change nothing."""
+    from fabkit.job import STAGES
+
+    reused = STAGES[: STAGES.index(args.from_stage)]
+    defaults, flags = args.option_defaults, args.option_flags
+    given = [
+        (stage, flags[dest])
+        for stage in reused
+        for dest in _RUN_STAGE_OPTIONS.get(stage, ())
+        if getattr(args, dest) != defaults[dest]
+    ]
+    if "parts" in reused and args.up is not None:  # the assembly order's up
+        given.append(("parts", "--up"))
+    if given:
+        first = given[0][0]
+        raise InvalidInputError(
+            f"{', '.join(flag for _, flag in given)}: "
+            f"{'an option' if len(given) == 1 else 'options'} of the {first} stage, "
+            f"which --from {args.from_stage} reuses, so "
+            f"{'it' if len(given) == 1 else 'they'} would change nothing; drop "
+            f"{'it' if len(given) == 1 else 'them'}, or run --from {first}"
+        )
 
 
 _STAGE_UNITS = {
@@ -765,6 +815,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     job = args.output
     if job is None:
         job = Path("out") / (args.mesh.stem if args.mesh is not None else "spot")
+    _unused_run_options(args)
+    # the tessellation reused, --up is the assembly order's (the parts stage's own)
+    reuses_tessellation = args.from_stage in ("beams", "parts")
 
     def progress_for(stage: str):
         return _progress(f"{stage}: {_STAGE_UNITS[stage]}")
@@ -793,6 +846,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             "disks": not args.no_disks,
             "nesting_effort": args.nesting_effort,
             "keep_grain": args.keep_grain,
+            **({"up": args.up} if reuses_tessellation and args.up is not None else {}),
         },
         paper=args.paper,
         pictures=not args.no_pictures,

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fabkit.errors import DesignError, InvalidInputError
+from fabkit.errors import DesignError
 from fabkit.fab.labels import place_label
 from fabkit.fab.material import Material, engrave_width
 from fabkit.fab.part import Hole, Part, signed_area
@@ -335,11 +335,28 @@ def _label(text, name, outline, holes, m: Material, *, alone=True, fail=True):
         if is_bundled(m.path, "profiles")
         else str(m.path)
     )
-    raise InvalidInputError(
-        f"{name} ({size[0]:.1f} x {size[1]:.1f} mm) has no room for its label "
-        f"{name!r} at {m.label_min_cap_height:g} mm cap height beside its tie holes; "
-        f"use higher beams (--height), or lower label_min_cap_height_mm in {where}"
+    # a design error: another tessellation (fabkit run tries other seeds) may give
+    # no such sliver
+    raise DesignError(
+        f"{name} ({size[0]:.1f} x {size[1]:.1f} mm, {_narrowest(outline):.1f} mm "
+        f"across at its narrowest) has no room for its label {name!r} at "
+        f"{m.label_min_cap_height:g} mm cap height beside its tie holes; use higher "
+        f"beams (--height), another --seed, or lower label_min_cap_height_mm in {where}"
     )
+
+
+def _narrowest(outline: np.ndarray) -> float:
+    """The least width of a polygon over all directions (of its convex hull), mm."""
+    from scipy.spatial import ConvexHull
+
+    try:
+        hull = outline[ConvexHull(outline).vertices]
+    except Exception:  # degenerate (flat) outlines: no width at all
+        return 0.0
+    edges = np.roll(hull, -1, axis=0) - hull
+    normals = np.column_stack([-edges[:, 1], edges[:, 0]])
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
+    return float(np.ptp(hull @ normals.T, axis=0).min())
 
 
 def _turned(angle, outline, keep, place):

@@ -276,35 +276,16 @@ def structure(
     t = options.thickness_mm
     ends = end_geometry(v_minus, v_plus, edges, t)
     centre, axis, direction = ends.centre, ends.axis, ends.direction
-    needed, smallest = ends.radius_needed, ends.smallest_deg
+    needed = ends.radius_needed
     i, j = edges[:, 0], edges[:, 1]
+    # the design's own cylinders first: beams in line need an endless one, which no
+    # stock radius (nor a global one) could be
+    _refuse_swallowed(ends, needed, edges, jn, bn)
     radius = _apply_policy(needed, options, jn)
+    _refuse_swallowed(ends, radius, edges, jn, bn)
     height = np.linalg.norm(v_plus - v_minus, axis=1)  # Eq. 26: the three are equal
     untrimmed = np.stack([v_minus[i], v_plus[i], v_plus[j], v_minus[j]], axis=1)
     trimmed = untrimmed + trim_offsets(edges, direction, radius)
-    with np.errstate(invalid="ignore"):  # an endless cylinder at both ends: inf - inf
-        gone = np.flatnonzero(~(_left_along(centre, direction, radius, edges) > 0))
-    if len(gone):
-        e = int(gone[0])
-        v = int(i[e]) if radius[i[e]] >= radius[j[e]] else int(j[e])
-
-        def shown(r: float) -> str:  # two beams in line need a cylinder without end
-            return f"{r:.3g}" if r < 1e4 else "unbounded"
-
-        in_line = (
-            f"two beams at {jn[v]} lie in line (seen along its normal edge they make "
-            f"{smallest[v]:.1f} degrees)"
-            if max(radius[i[e]], radius[j[e]]) >= 1e4
-            else f"seen along its normal edge, two beams at {jn[v]} make "
-            f"{smallest[v]:.1f} degrees"
-        )
-        raise DesignError(
-            f"{bn[e]} ({jn[int(i[e])]}-{jn[int(j[e])]}): the joint cylinders at its "
-            f"ends (r = {shown(radius[i[e]])} and {shown(radius[j[e]])} mm) leave "
-            f"nothing of it ({len(gone)} beams in all); {in_line} - run fabkit beams "
-            "with a larger --min-joint-angle or --min-length, or use fewer --sites, a "
-            "larger --size, lower beams (--height) or a thinner material"
-        )
     return Structure(
         edges=edges,
         centre=centre,
@@ -315,6 +296,39 @@ def structure(
         direction=direction,
         trimmed=trimmed,
         thickness=t,
+    )
+
+
+def _refuse_swallowed(
+    ends: EndGeometry, radius: np.ndarray, edges: np.ndarray, jn: dict, bn: dict
+) -> None:
+    """DesignError when the cylinders of ``radius`` at a beam's two ends leave nothing."""
+    i, j = edges[:, 0], edges[:, 1]
+    with np.errstate(invalid="ignore"):  # endless cylinders at both ends: inf - inf
+        left = _left_along(ends.centre, ends.direction, radius, edges)
+    gone = np.flatnonzero(~(left > 0))
+    if not len(gone):
+        return
+    e = int(gone[0])
+    v = int(i[e]) if radius[i[e]] >= radius[j[e]] else int(j[e])
+    smallest = ends.smallest_deg
+
+    def shown(r: float) -> str:  # two beams in line need a cylinder without end
+        return f"{r:.3g} mm" if r < 1e4 else "unbounded"
+
+    in_line = (
+        f"two beams at {jn[v]} lie in line (seen along its normal edge they make "
+        f"{smallest[v]:.1f} degrees)"
+        if max(radius[i[e]], radius[j[e]]) >= 1e4
+        else f"seen along its normal edge, two beams at {jn[v]} make "
+        f"{smallest[v]:.1f} degrees"
+    )
+    raise DesignError(
+        f"{bn[e]} ({jn[int(i[e])]}-{jn[int(j[e])]}): the joint cylinders at its "
+        f"ends (r = {shown(radius[i[e]])} and {shown(radius[j[e]])}) leave "
+        f"nothing of it ({len(gone)} beams in all); {in_line} - run fabkit beams "
+        "with a larger --min-joint-angle or --min-length, or use fewer --sites, a "
+        "larger --size, lower beams (--height) or a thinner material"
     )
 
 

@@ -427,3 +427,45 @@ def test_run_hands_the_parts_options_to_the_parts_stage(job, monkeypatch, tmp_pa
     assert seen["disks"] is False
     assert seen["keep_grain"] is True
     assert seen["nesting_effort"] == 3.0
+
+
+def test_run_from_a_later_stage_hands_up_on_and_refuses_what_it_would_drop(
+    job, monkeypatch, tmp_path, capsys
+):
+    # --from parts --up +X kept the old assembly order, and --sites, --seed or
+    # --height with --from parts changed nothing, without a word
+    import shutil
+
+    from fabkit import pipeline
+
+    copy = tmp_path / "copy"
+    shutil.copytree(job, copy)
+    seen = {}
+
+    class StopHereError(Exception):
+        pass
+
+    def parts(out_dir, **kwargs):
+        seen.update(kwargs)
+        raise StopHereError
+
+    monkeypatch.setattr(pipeline, "parts", parts)
+    before = (copy / "report.md").read_text()
+    for extra, named in (
+        (
+            ["--sites", "80", "--seed", "3"],
+            "--sites, --seed: options of the tessellate",
+        ),
+        (["--height", "30"], "--height: an option of the beams stage"),
+    ):
+        assert main(["run", "-o", str(copy), "--from", "parts", *extra]) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1, err
+        assert named in err[0]
+        assert "which --from parts reuses" in err[0]
+        assert (copy / "report.md").read_text() == before  # nothing of it went
+    assert main(["run", "-o", str(copy), "--from", "gcode", "--no-disks"]) == 1
+    assert "--no-disks: an option of the parts stage" in capsys.readouterr().err
+    with pytest.raises(StopHereError):
+        main(["run", "-o", str(copy), "--from", "parts", "--up", "+X"])
+    assert seen["up"] == "+X"

@@ -223,7 +223,7 @@ def test_the_tie_hole_summary_counts_the_moved_beams_and_warns_past_half():
 @pytest.mark.parametrize("bundled", [True, False])
 def test_no_room_for_a_label_says_what_to_change_and_where(tmp_path, bundled):
     from fabkit.config import bundled_dir
-    from fabkit.errors import InvalidInputError
+    from fabkit.errors import DesignError, InvalidInputError
     from fabkit.fab.parts import _label
 
     m = load_material("plywood-6mm")
@@ -235,8 +235,10 @@ def test_no_room_for_a_label_says_what_to_change_and_where(tmp_path, bundled):
     with pytest.raises(InvalidInputError) as err:
         _label("B62 J1 J2", "B62", strip, [], m)
     text = str(err.value)
-    assert "B62 (40.0 x 2.0 mm) has no room for its label 'B62'" in text
-    assert "higher beams (--height)" in text
+    assert "B62 (40.0 x 2.0 mm, 2.0 mm across at its narrowest) has no room" in text
+    assert "has no room for its label 'B62'" in text
+    assert "higher beams (--height), another --seed" in text
+    assert isinstance(err.value, DesignError)  # fabkit run tries other seeds for it
     if bundled:  # not the bundled file: a copy of it, given with --material
         assert f"in a copy of {m.path}" in text
         assert "--material FILE.toml" in text

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from fabkit.errors import InvalidInputError
+from fabkit.errors import DesignError, InvalidInputError
 from fabkit.geometry.joints import (
     JointOptions,
     joint_checks,
@@ -97,6 +97,15 @@ def test_stock_too_small_and_beams_eaten_are_clear_errors():
     vm, vp, edges = _star((0, 5, 180), length=30.0)  # 5 degrees: r = 68.7 mm > 30 mm
     with pytest.raises(InvalidInputError, match="leave nothing of it"):
         structure(vm, vp, edges, JointOptions(thickness_mm=6))
+    # two beams in line need an endless cylinder: said so, whatever the policy (the
+    # stock policy asked for a stock radius of 2.6e12 mm), and as a design error,
+    # which fabkit run meets with another seed
+    vm, vp, edges = _star((0, 0, 90))
+    stock = JointOptions(thickness_mm=6, radius_policy="stock", stock_radii_mm=(4, 8))
+    for options in (JointOptions(thickness_mm=6), stock):
+        with pytest.raises(DesignError, match="lie in line") as info:
+            structure(vm, vp, edges, options)
+        assert "r = unbounded and " in str(info.value)
     with pytest.raises(InvalidInputError, match="radius-policy"):
         JointOptions(radius_policy="biggest")
 
