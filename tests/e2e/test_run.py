@@ -398,9 +398,13 @@ def test_no_bundled_material_that_fits_is_one_line(monkeypatch, tmp_path, capsys
     assert "--material" in err[0]
 
 
-def test_run_hands_the_parts_options_to_the_parts_stage(job, monkeypatch, tmp_path):
-    # they were dropped on the way (a local of run_job shadowed them), so a run with
-    # --no-disks cut every disk and --keep-grain turned parts across the grain
+class _StopHereError(Exception):
+    pass
+
+
+@pytest.fixture
+def parts_stage(job, monkeypatch, tmp_path):
+    """A copy of the job whose parts stage records its options, then stops the run."""
     import shutil
 
     from fabkit import pipeline
@@ -409,18 +413,22 @@ def test_run_hands_the_parts_options_to_the_parts_stage(job, monkeypatch, tmp_pa
     shutil.copytree(job, copy)
     seen = {}
 
-    class StopHereError(Exception):
-        pass
-
     def parts(out_dir, **kwargs):
         seen.update(kwargs)
-        raise StopHereError
+        raise _StopHereError
 
     monkeypatch.setattr(pipeline, "parts", parts)
+    return copy, seen
+
+
+def test_run_hands_the_parts_options_to_the_parts_stage(parts_stage):
+    # they were dropped on the way (a local of run_job shadowed them), so a run with
+    # --no-disks cut every disk and --keep-grain turned parts across the grain
+    copy, seen = parts_stage
     argv = ["run", "-o", str(copy), "--from", "parts", "--radius-policy", "stock"]
     argv += ["--nesting", "paper", "--no-disks", "--keep-grain"]
     argv += ["--nesting-effort", "3"]
-    with pytest.raises(StopHereError):
+    with pytest.raises(_StopHereError):
         main(argv)
     assert seen["radius_policy"] == "stock"
     assert seen["nesting"] == "paper"
@@ -430,26 +438,11 @@ def test_run_hands_the_parts_options_to_the_parts_stage(job, monkeypatch, tmp_pa
 
 
 def test_run_from_a_later_stage_hands_up_on_and_refuses_what_it_would_drop(
-    job, monkeypatch, tmp_path, capsys
+    parts_stage, capsys
 ):
     # --from parts --up +X kept the old assembly order, and --sites, --seed or
     # --height with --from parts changed nothing, without a word
-    import shutil
-
-    from fabkit import pipeline
-
-    copy = tmp_path / "copy"
-    shutil.copytree(job, copy)
-    seen = {}
-
-    class StopHereError(Exception):
-        pass
-
-    def parts(out_dir, **kwargs):
-        seen.update(kwargs)
-        raise StopHereError
-
-    monkeypatch.setattr(pipeline, "parts", parts)
+    copy, seen = parts_stage
     before = (copy / "report.md").read_text()
     for extra, named in (
         (
@@ -466,6 +459,6 @@ def test_run_from_a_later_stage_hands_up_on_and_refuses_what_it_would_drop(
         assert (copy / "report.md").read_text() == before  # nothing of it went
     assert main(["run", "-o", str(copy), "--from", "gcode", "--no-disks"]) == 1
     assert "--no-disks: an option of the parts stage" in capsys.readouterr().err
-    with pytest.raises(StopHereError):
+    with pytest.raises(_StopHereError):
         main(["run", "-o", str(copy), "--from", "parts", "--up", "+X"])
     assert seen["up"] == "+X"
