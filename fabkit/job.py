@@ -557,6 +557,7 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
             "height_max_mm": beams_report["height_mm"]["max"],
             "height_target_mm": beams_report["height_mm"]["target"],
             "height_tolerance_mm": beams_report["height_mm"]["tolerance"],
+            "height_stock_mm": list(beams_report["height_mm"].get("stock") or []),
             "shortest_offset_edge_mm": beams_report["shortest_offset_edge_mm"],
             "surface_distance_max_mm": beams_report["surface_distance_mm"]["max"],
             "surface_distance_rms_mm": beams_report["surface_distance_mm"]["rms"],
@@ -683,9 +684,15 @@ def write_report(
         "",
         f"- Planarity of the beam quads: max {g['planarity_max_mm']:.1e} mm "
         f"({g['planarity_max_rel_height']:.1e} of the beam height).",
-        f"- Beam heights {g['height_min_mm']:.2f} .. {g['height_max_mm']:.2f} mm (target "
-        f"{g['height_target_mm']:g} +- {g['height_tolerance_mm']:g} mm); shortest offset "
-        f"edge {g['shortest_offset_edge_mm']:.1f} mm.",
+        f"- Beam heights {g['height_min_mm']:.2f} .. {g['height_max_mm']:.2f} mm ("
+        + (
+            "stock heights "
+            + ", ".join(f"{h:g}" for h in g["height_stock_mm"])
+            + f", each +- {g['height_tolerance_mm']:g} mm"
+            if g.get("height_stock_mm")
+            else f"target {g['height_target_mm']:g} +- {g['height_tolerance_mm']:g} mm"
+        )
+        + f"); shortest offset edge {g['shortest_offset_edge_mm']:.1f} mm.",
         f"- Approximation: the beams' mid-surface (at the joints, along the beams "
         f"and at the cells' centres) is at most "
         f"{g['surface_distance_max_mm']:.2f} mm from the input surface "

@@ -633,7 +633,10 @@ def clearance_line(clear: Mapping[str, Any]) -> str:
             f"{clear['lowest_lowered_end_mm']:.1f} mm)"
         )
     if clear["pairs_left"]:
-        text += f"; {clear['pairs_left']} pairs left (beams-report.json: clearance)"
+        text += (
+            f"; {counted(clear['pairs_left'], 'pair')} left (beams-report.json: "
+            "clearance)"
+        )
     return text
 
 

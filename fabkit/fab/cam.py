@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fabkit.errors import InvalidInputError
+from fabkit.errors import InvalidInputError, counted
 from fabkit.fab.offset import circle_path_radius, oriented, tool_path
 from fabkit.fab.order import visit_order
 
@@ -575,7 +575,8 @@ def laser_program(
     k = 0.5 * cut.kerf_mm
     w = _Writer()
     w.comment(f"fabkit sheet {sheet} of {sheets}: {len(parts)} parts, {material.name}")
-    w.comment(f"laser {machine.name}: kerf {cut.kerf_mm:g} mm, {cut.cut_passes} passes")
+    passes = counted(cut.cut_passes, "pass", "passes")
+    w.comment(f"laser {machine.name}: kerf {cut.kerf_mm:g} mm, {passes}")
     w("G21 G90 G17 G94 G54")  # every mode it relies on: GRBL keeps them between jobs
     w("M4 S0")
     # M8 only where the machine's air pump is on the coolant output; a pump with a

@@ -177,6 +177,12 @@ def test_report_has_the_figures_of_the_files(job, tmp_path):
         assert "| assembly | no two beams pass through each other" in other
     else:
         assert "| assembly | **3 pairs of beams pass through each other**" in other
+    # the height target is the stock heights' when beams were made to them
+    assert "(target 40 +- 2 mm)" in report
+    summary["geometry"]["height_stock_mm"] = [35.0, 45.0]
+    stocked = write_report(tmp_path, summary, seconds={}).read_text()
+    assert "(stock heights 35, 45, each +- 2 mm)" in stocked
+    assert "target 40" not in stocked
     rows = [line for line in report.splitlines() if re.match(r"\| \d+ \|", line)]
     assert len(rows) == n
     for row, sheet in zip(rows, programs["sheets"], strict=True):
