@@ -303,6 +303,19 @@ def run_job(
         attempts = attempts[:1]
     tess.pop("isotropy", None)
     notes: list[str] = []
+    made_for = ((design or {}).get("beams") or {}).get("thickness_mm")
+    if (
+        "beams" in reused
+        and isinstance(made_for, int | float)
+        and abs(float(made_for) - mat.thickness) > 1e-9
+    ):
+        # the beams were held apart (and beams.glb drawn) for another material
+        notes.append(
+            f"the beams in design.json were made for {made_for:g} mm material (held "
+            f"apart by that much); the parts are cut from {mat.thickness:g} mm "
+            f"{mat.name}: run --from beams to make the beams for it"
+        )
+        log.warning(notes[-1])
     for attempt, (seed, isotropy) in enumerate(attempts):
         try:
             stage(

@@ -468,3 +468,20 @@ def test_run_from_a_later_stage_hands_up_on_and_refuses_what_it_would_drop(
     with pytest.raises(_StopHereError):
         main(["run", "-o", str(copy), "--from", "parts", "--up", "+X"])
     assert seen["up"] == "+X"
+
+
+def test_parts_again_from_another_thickness_says_the_beams_were_made_for_the_old(
+    parts_stage, caplog
+):
+    # the beams were held apart by 6 mm and beams.glb drawn with 6 mm slabs: a run
+    # --from parts with 4 mm plywood keeps them, and is to say so
+    copy, _seen = parts_stage
+    argv = ["run", "-o", str(copy), "--from", "parts", "--material", "plywood-4mm"]
+    with pytest.raises(_StopHereError):
+        main(argv)
+    assert "the beams in design.json were made for 6 mm material" in caplog.text
+    assert "cut from 4 mm plywood-4mm: run --from beams" in caplog.text
+    caplog.clear()
+    with pytest.raises(_StopHereError):
+        main(["run", "-o", str(copy), "--from", "parts"])
+    assert "were made for" not in caplog.text
