@@ -748,8 +748,12 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(
         func=_cmd_run,
         option_defaults={a.dest: a.default for a in p._actions},
-        option_flags={
-            a.dest: a.option_strings[0] for a in p._actions if a.option_strings
+        option_flags={  # --hold-apart/--no-hold-apart: either may have been given
+            a.dest: "/".join(a.option_strings)
+            if isinstance(a, argparse.BooleanOptionalAction)
+            else a.option_strings[0]
+            for a in p._actions
+            if a.option_strings
         },
     )
 
