@@ -793,12 +793,17 @@ def _unused_run_options(args: argparse.Namespace) -> None:
         given.append(("parts", "--up"))
     if given:
         first = given[0][0]
+        one = len(given) == 1
+        if len({stage for stage, _ in given}) == 1:
+            named = ", ".join(flag for _, flag in given)
+            whose = f"{'an option' if one else 'options'} of the {first} stage, which"
+        else:
+            named = ", ".join(f"{flag} ({stage})" for stage, flag in given)
+            whose = "options of stages that"
         raise InvalidInputError(
-            f"{', '.join(flag for _, flag in given)}: "
-            f"{'an option' if len(given) == 1 else 'options'} of the {first} stage, "
-            f"which --from {args.from_stage} reuses, so "
-            f"{'it' if len(given) == 1 else 'they'} would change nothing; drop "
-            f"{'it' if len(given) == 1 else 'them'}, or run --from {first}"
+            f"{named}: {whose} --from {args.from_stage} reuses, so "
+            f"{'it' if one else 'they'} would change nothing; drop "
+            f"{'it' if one else 'them'}, or run --from {first}"
         )
 
 
