@@ -522,11 +522,12 @@ def _cutting(
 ) -> np.ndarray:
     """(n,) bool: moves that remove material.
 
-    The laser on at a power above 0, or the spindle turning (on at S > 0: GRBL
-    takes S0 for off) below the surface, on a feed move; on a laser machine out of
-    laser mode ($32=0) GRBL leaves the laser on during G0 too, so rapids burn as well.
+    The laser on at a power above 0, or the spindle on (M3 or M4, whatever the S word:
+    a relay-switched spindle runs at S0 too) below the surface, on a feed move; on a
+    laser machine out of laser mode ($32=0) GRBL leaves the laser on during G0 too,
+    so rapids burn as well.
     """
-    spinning = np.isin(table.spindles, (3, 4)) & (table.powers > 0)
+    spinning = np.isin(table.spindles, (3, 4))
     beam = _beams(table, laser_machine)
     fires = beam & (table.powers > 0)
     below = ~beam & (lowest_work_z < -SURFACE_TOL_MM)
@@ -687,8 +688,8 @@ def _check(
             "rapids should stay above Z 0"
         ),
     )
-    # GRBL takes S0 for "off" (its PWM goes to 0 even with M3): a bit at S0 stands
-    # still in the stock as surely as one after M5
+    # GRBL takes S0 for "off" on a PWM spindle (its PWM goes to 0 even with M3): a
+    # bit at S0 may stand still in the stock as surely as one after M5
     still = (table.spindles == 0) | (table.powers <= 0)
     note(
         warnings,
@@ -699,8 +700,9 @@ def _check(
             + (
                 "with the spindle off: add M3 S... before cutting"
                 if table.spindles[k] == 0
-                else f"with the spindle at S{table.powers[k]:g}, which GRBL does not "
-                "turn: give the cutting speed with M3 (S... rpm) before cutting"
+                else f"with the spindle at S{table.powers[k]:g}, which GRBL turns off "
+                "on a PWM spindle (a relay-switched one runs): give the cutting speed "
+                "with M3 S... before cutting"
             )
         ),
     )

@@ -156,14 +156,15 @@ def test_each_warning(body, machine, kw, first_word):
     assert first_word in kinds(sim), [str(w) for w in sim.warnings]
 
 
-def test_a_spindle_at_s0_cuts_nothing_and_is_named_as_standing_still():
-    # M3 S0 (or M3 before any S) is off in GRBL: the bit would stand in the stock
+def test_a_spindle_at_s0_is_named_as_maybe_standing_still():
+    # M3 S0 (or M3 before any S) is off in GRBL on a PWM spindle: the bit would
+    # stand in the stock (a relay-switched spindle runs, so the cut still counts)
     for body in ("M3 S0\nG1 Z-2 F200\nG1 X50\nG0 Z5\n", "S0\nG1 Z-2 F200\nG0 Z5\n"):
         sim = run(body)
         (w,) = sim.warnings
         assert w.message.startswith("feed move below the stock surface")
-        assert "at S0, which GRBL does not turn" in w.message
-        assert sim.cut_mm == 0.0
+        assert "at S0, which GRBL turns off on a PWM spindle" in w.message
+        assert sim.cut_mm > 0
     sim = run("S1\nG1 Z-2 F200\nG0 Z5\n")  # below $31's minimum GRBL runs at it
     assert not sim.warnings
     assert sim.cut_mm == pytest.approx(2.0)
@@ -381,7 +382,7 @@ def _reference(sim, machine, text):
                 below_length += math.dist(a, b) * -min(za, zb) / abs(za - zb)
         lowest = min(p[2] for p in points) - z0
         is_below = lowest < -1e-6
-        spinning = m.spindle in (3, 4) and m.power > 0  # GRBL: S0 is off
+        spinning = m.spindle in (3, 4)
         if m.kind == RAPID:
             rapid += length
         else:
