@@ -1097,6 +1097,7 @@ def _stop_hint(
     seen_line=None,
     planner_blocks=0,
     refused=None,
+    unit_mm=1.0,
 ) -> str:
     """Where the tool stopped, from the last status report: the line to resume from.
 
@@ -1117,6 +1118,8 @@ def _stop_hint(
     tool stopped before it), and the lines after it that ran started from
     somewhere the dry run did not. A tool seen on none of the moves searched is not
     taken to have reached it: the line is then not named.
+    ``unit_mm``: the report's length unit (25.4 with ``$13=1``), for the machine
+    position a report carries when no work offset came before the stop.
     """
     from fabkit.gcode.resume import line_at
 
@@ -1128,7 +1131,8 @@ def _stop_hint(
     position = work_position
     if position is None and status.mpos is not None:  # no WCO reported
         origin = machine.work_origin_mm
-        position = tuple(m - o for m, o in zip(status.mpos, origin, strict=False))
+        pairs = zip(status.mpos, origin, strict=False)
+        position = tuple(m * unit_mm - o for m, o in pairs)
     stopped_at = None
     if position is not None:
         stopped_at = line_at(
@@ -1330,7 +1334,9 @@ def _cmd_send(args: argparse.Namespace) -> int:
             # the last answered line may be up to a planner ahead of the tool (a
             # board that lost power never ran those): where the last status put it
             display.close()
-            hint = _stop_hint(machine, simulation, *(err.stop or (None, None, None)))
+            unit = 25.4 if checked.report_inches else 1.0
+            stop = err.stop or (None, None, None)
+            hint = _stop_hint(machine, simulation, *stop, unit_mm=unit)
             print(f"fabkit: error: {err}{hint}", file=sys.stderr)
             return EXIT_ERROR
         finally:
@@ -1345,6 +1351,7 @@ def _cmd_send(args: argparse.Namespace) -> int:
         result.status_line,
         result.planner_blocks,
         refused=result.error.line if result.error is not None else None,
+        unit_mm=25.4 if checked.report_inches else 1.0,
     )
     if result.error is not None:
         print(

@@ -94,3 +94,15 @@ def test_a_refused_line_is_not_named_when_the_tool_is_seen_far_before_it():
     # seen as deep as the controller's planner goes, the tool's own line is named
     deep = _stop_hint(MACHINE, sim, last, status, at, last, 35, refused=last)
     assert f"--resume-from {on}" in deep, deep
+
+
+def test_a_machine_position_in_inches_is_read_as_inches():
+    # no WCO before the stop: the hint takes the report's MPos less the profile's
+    # origin, and with $13=1 that MPos is in inches
+    sim = simulate(_dense(), MACHINE)
+    on = _line_of_x(30.0)
+    origin = MACHINE.work_origin_mm
+    mpos_mm = (29.9 + origin[0], 10.0 + origin[1], -1.0 + origin[2])
+    status = Status(state=MachineState.HOLD, mpos=tuple(v / 25.4 for v in mpos_mm))
+    hint = _stop_hint(MACHINE, sim, on + 5, status, None, on + 5, unit_mm=25.4)
+    assert f"the tool stopped on line {on} " in hint, hint
