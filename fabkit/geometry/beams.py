@@ -608,10 +608,18 @@ def keep_clear(
         for v in ends:
             at_vertex.setdefault(v, []).append(e)
 
-    def clashes():  # as the parts stage cuts the beams: trimmed at their joints
-        quads = beam_quads(x[0::2], x[1::2], edges, twisted)
-        trimmed = trimmed_quads(quads, x[0::2], x[1::2], edges, options.thickness_mm)
-        return beam_clashes(trimmed, edges, options.clearance_mm)
+    # as the parts stage cuts the beams: trimmed at their joints. Lowering a joint
+    # keeps its normal edge's mid-point and line, so the beam directions, the radii
+    # and with them the trim stay as they are: found once
+    untrimmed = beam_quads(x[0::2], x[1::2], edges, twisted)
+    trim = (
+        trimmed_quads(untrimmed, x[0::2], x[1::2], edges, options.thickness_mm)
+        - untrimmed
+    )
+
+    def clashes():
+        quads = beam_quads(x[0::2], x[1::2], edges, twisted) + trim
+        return beam_clashes(quads, edges, options.clearance_mm)
 
     def offset_edges(v):
         beams = at_vertex[v]
