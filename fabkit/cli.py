@@ -1088,34 +1088,25 @@ def _warning_lines(simulation) -> list[str]:
     return shown
 
 
-def _stop_hint(
-    machine,
-    simulation,
-    last_line,
-    status,
-    work_position,
-    seen_line=None,
-    planner_blocks=0,
-    refused=None,
-    unit_mm=1.0,
-) -> str:
+def _stop_hint(machine, simulation, stop, *, unit_mm: float = 1.0) -> str:
     """Where the tool stopped, from the last status report: the line to resume from.
 
-    GRBL answers a block when it takes it into its planner, so up to a planner's
-    worth of answered lines may not have run; the tool's position names the move it
-    was on (:func:`~fabkit.gcode.resume.line_at`), or, on none of them, the position.
-    ``seen_line``: the last answered line when that report came. The moves around
-    the tool then are those up to it: on a dense program (0.2 mm moves at 2500
-    mm/min) forty more lines may be answered between two reports, and a lost link
-    ends the stream with a report that old. When it is older than ``last_line``,
-    the hint says where the tool was last seen (it may have gone on: resuming there
-    cuts some moves again rather than skip any).
-    ``planner_blocks``: the planner size the controller's reports showed (``Bf``);
-    the moves searched are those a planner that size holds, or the profile's, if
-    larger (grblHAL often holds 35 where GRBL holds 15).
-    ``refused``: the line the controller answered with an error. GRBL runs no part
-    of it and goes on with the next, so the resume is never after it (unless the
-    tool stopped before it), and the lines after it that ran started from
+    ``stop``: a :class:`~fabkit.control.stream.StopPoint`. GRBL answers a block when
+    it takes it into its planner, so up to a planner's worth of answered lines may
+    not have run; the tool's position names the move it was on
+    (:func:`~fabkit.gcode.resume.line_at`), or, on none of them, the position.
+    The moves around the tool are those up to the last line answered when the
+    status report came (``stop.status_line``): on a dense program (0.2 mm moves at
+    2500 mm/min) forty more lines may be answered between two reports, and a lost
+    link ends the stream with a report that old. When it is older than
+    ``stop.last_line``, the hint says where the tool was last seen (it may have
+    gone on: resuming there cuts some moves again rather than skip any).
+    The moves searched are those a planner of the size the controller's reports
+    showed holds (``stop.planner_blocks``), or the profile's, if larger (grblHAL
+    often holds 35 where GRBL holds 15).
+    ``stop.refused``: the line the controller answered with an error. GRBL runs no
+    part of it and goes on with the next, so the resume is never after it (unless
+    the tool stopped before it), and the lines after it that ran started from
     somewhere the dry run did not. A tool seen on none of the moves searched is not
     taken to have reached it: the line is then not named.
     ``unit_mm``: the report's length unit (25.4 with ``$13=1``), for the machine
@@ -1123,12 +1114,13 @@ def _stop_hint(
     """
     from fabkit.gcode.resume import line_at
 
+    last_line, status, refused = stop.last_line, stop.status, stop.refused
     if last_line is None or status is None:
         return ""
-    seen = last_line if seen_line is None else min(seen_line, last_line)
+    seen = last_line if stop.status_line is None else min(stop.status_line, last_line)
     stale = seen < last_line
-    planner = max(machine.planner_blocks, int(planner_blocks or 0))
-    position = work_position
+    planner = max(machine.planner_blocks, int(stop.planner_blocks or 0))
+    position = stop.work_position
     if position is None and status.mpos is not None:  # no WCO reported
         origin = machine.work_origin_mm
         pairs = zip(status.mpos, origin, strict=False)
@@ -1335,23 +1327,16 @@ def _cmd_send(args: argparse.Namespace) -> int:
             # board that lost power never ran those): where the last status put it
             display.close()
             unit = 25.4 if checked.report_inches else 1.0
-            stop = err.stop or (None, None, None)
-            hint = _stop_hint(machine, simulation, *stop, unit_mm=unit)
+            hint = ""
+            if err.stop is not None:
+                hint = _stop_hint(machine, simulation, err.stop, unit_mm=unit)
             print(f"fabkit: error: {err}{hint}", file=sys.stderr)
             return EXIT_ERROR
         finally:
             signal.signal(signal.SIGINT, previous)
             display.close()
     hint = _stop_hint(
-        machine,
-        simulation,
-        result.last_acked_line,
-        result.status,
-        result.work_position,
-        result.status_line,
-        result.planner_blocks,
-        refused=result.error.line if result.error is not None else None,
-        unit_mm=25.4 if checked.report_inches else 1.0,
+        machine, simulation, result.stop, unit_mm=25.4 if checked.report_inches else 1.0
     )
     if result.error is not None:
         print(

@@ -6,6 +6,13 @@ prints such an error as one line and exits with status 1. The builtin mixins kee
 Messages name where the problem is, then what is wrong, then what was expected.
 """
 
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from fabkit.control.stream import StopPoint
+
 __all__ = [
     "ConnectionLostError",
     "FabkitError",
@@ -76,11 +83,10 @@ class ConnectionLostError(MachineError):
     """The connection to the controller was lost.
 
     ``stop``: where a stream stood when it was lost, for the hint on where to resume
-    (last answered program line, last status report, tool in work coordinates, last
-    answered line when that report came, planner size seen), or None.
+    (a :class:`fabkit.control.stream.StopPoint`), or None.
     """
 
-    def __init__(self, message: str, *, stop: tuple | None = None) -> None:
+    def __init__(self, message: str, *, stop: StopPoint | None = None) -> None:
         super().__init__(message)
         self.stop = stop
 

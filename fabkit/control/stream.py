@@ -64,6 +64,7 @@ __all__ = [
     "LineError",
     "Preflight",
     "Progress",
+    "StopPoint",
     "StreamResult",
     "Streamer",
     "check_program",
@@ -1089,6 +1090,39 @@ class Progress:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class StopPoint:
+    """Where a stream stood when it stopped: what the hint on where to resume reads.
+
+    GRBL answers a block when it takes it into its planner, so the answered lines run
+    ahead of the tool; the status report says where the tool was, and when.
+
+    Attributes
+    ----------
+    last_line : int or None
+        Program line of the last acknowledged block.
+    status : Status or None
+        The last status report.
+    work_position : tuple of float or None
+        The tool in work coordinates then (see :class:`Progress`).
+    status_line : int or None
+        The last acknowledged line when that report came (a dense program may have
+        had many more answered after it); None: as new as ``last_line``.
+    planner_blocks : int
+        The planner size the reports showed (the most free blocks in ``Bf``), 0 if
+        none was seen.
+    refused : int or None
+        The line the controller answered with an error, if that stopped the stream.
+    """
+
+    last_line: int | None
+    status: Status | None = None
+    work_position: tuple[float, ...] | None = None
+    status_line: int | None = None
+    planner_blocks: int = 0
+    refused: int | None = None
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class StreamResult:
     """What happened to a streamed job.
 
@@ -1159,6 +1193,18 @@ class StreamResult:
             and self.alarm is None
             and not self.aborted
             and self.lines_acked == self.lines_total
+        )
+
+    @property
+    def stop(self) -> StopPoint:
+        """Where the stream stood at its end, for the hint on where to resume."""
+        return StopPoint(
+            last_line=self.last_acked_line,
+            status=self.status,
+            work_position=self.work_position,
+            status_line=self.status_line,
+            planner_blocks=self.planner_blocks,
+            refused=self.error.line if self.error is not None else None,
         )
 
 
@@ -1482,16 +1528,14 @@ class Streamer:
                 "stop_sent": stopped,
             }
         )
-        return ConnectionLostError(
-            message,
-            stop=(
-                self._last_line,
-                self._status,
-                self._work_position(),
-                self._status_line,
-                self._planner_blocks,
-            ),
+        stop = StopPoint(
+            last_line=self._last_line,
+            status=self._status,
+            work_position=self._work_position(),
+            status_line=self._status_line,
+            planner_blocks=self._planner_blocks,
         )
+        return ConnectionLostError(message, stop=stop)
 
     def _write(self, data: bytes) -> None:
         try:
