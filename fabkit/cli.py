@@ -819,7 +819,7 @@ _STAGE_UNITS = {
 def _cmd_run(args: argparse.Namespace) -> int:
     import shlex
 
-    from fabkit.job import run_job
+    from fabkit.job import STAGES, run_job
 
     job = args.output
     if job is None:
@@ -827,6 +827,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     _unused_run_options(args)
     # the tessellation reused, --up is the assembly order's (the parts stage's own)
     reuses_tessellation = args.from_stage in ("beams", "parts")
+    runs = STAGES[STAGES.index(args.from_stage) :]
 
     def progress_for(stage: str):
         return _progress(f"{stage}: {_STAGE_UNITS[stage]}")
@@ -841,14 +842,17 @@ def _cmd_run(args: argparse.Namespace) -> int:
         machine=args.machine,
         material=args.material,
         from_stage=args.from_stage,
+        # only the stages that run take options (the others' were refused above)
         tessellate={
             "sites": args.sites,
             "isotropy": args.isotropy,
             "seed": args.seed,
             "size_mm": args.size,
             "up": args.up,
-        },
-        beams=_beams_kwargs(args),
+        }
+        if "tessellate" in runs
+        else None,
+        beams=_beams_kwargs(args) if "beams" in runs else None,
         parts={
             "radius_policy": args.radius_policy,
             "nesting": args.nesting,
@@ -856,7 +860,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
             "nesting_effort": args.nesting_effort,
             "keep_grain": args.keep_grain,
             **({"up": args.up} if reuses_tessellation and args.up is not None else {}),
-        },
+        }
+        if "parts" in runs
+        else None,
         paper=args.paper,
         pictures=not args.no_pictures,
         jobs=args.jobs,

@@ -185,7 +185,9 @@ def run_job(
         The first stage to run, one of :data:`STAGES`; earlier ones are reused.
     tessellate, beams, parts : mapping, optional
         Keyword options of :func:`fabkit.pipeline.tessellate`, ``beams`` and
-        ``parts`` (the material's thickness is the beams' slab thickness).
+        ``parts`` (the material's thickness is the beams' slab thickness). Options
+        of a stage ``from_stage`` reuses are refused (None values aside): they
+        would change nothing. The parts stage's ``up`` turns the assembly order.
     paper : str, optional
         The booklet's paper size.
     pictures : bool, optional
@@ -208,8 +210,9 @@ def run_job(
     Raises
     ------
     InvalidInputError
-        If ``from_stage`` is unknown, the machine and material do not fit each other,
-        or a reused stage's output is missing or was made for another material.
+        If ``from_stage`` is unknown, options are given for a stage it reuses, the
+        machine and material do not fit each other, or a reused stage's output is
+        missing or was made for another material.
     """
     from fabkit.fab.material import load_material
     from fabkit.gcode.machine import load_machine
@@ -223,6 +226,18 @@ def run_job(
     if job.exists() and not job.is_dir():
         raise InvalidInputError(f"-o {job}: exists and is not a folder")
     reused = STAGES[: STAGES.index(from_stage)]
+    for name, options in (
+        ("tessellate", tessellate),
+        ("beams", beams),
+        ("parts", parts),
+    ):
+        given = sorted(k for k, v in (options or {}).items() if v is not None)
+        if name in reused and given:
+            raise InvalidInputError(
+                f"{name} options {', '.join(given)}: from_stage={from_stage!r} reuses "
+                f"the {name} stage, so they would change nothing; drop them, or start "
+                f"from_stage={name!r}"
+            )
     # each read once, where the stage that made it is reused (not ``parts``: the
     # parts stage's options)
     design, parts_doc = None, None

@@ -470,6 +470,31 @@ def test_run_from_a_later_stage_hands_up_on_and_refuses_what_it_would_drop(
     assert seen["up"] == "+X"
 
 
+def test_run_job_refuses_options_of_the_stages_it_reuses(parts_stage):
+    # a library caller gets the refusal the command line gives, not options dropped
+    from fabkit.errors import InvalidInputError
+    from fabkit.job import run_job
+
+    copy, seen = parts_stage
+    before = (copy / "report.md").read_text()
+    for stage, options in (("tessellate", {"sites": 80}), ("beams", {"height_mm": 30})):
+        with pytest.raises(InvalidInputError, match=f"reuses the {stage} stage"):
+            run_job(None, copy, from_stage="parts", **{stage: options})
+    with pytest.raises(InvalidInputError, match="parts options disks"):
+        run_job(None, copy, from_stage="gcode", parts={"disks": False})
+    assert (copy / "report.md").read_text() == before  # refused before anything went
+    # None stands for "not given"; the parts stage's own up is taken
+    with pytest.raises(_StopHereError):
+        run_job(
+            None,
+            copy,
+            from_stage="parts",
+            tessellate={"sites": None},
+            parts={"up": "+X"},
+        )
+    assert seen["up"] == "+X"
+
+
 def test_parts_again_from_another_thickness_says_the_beams_were_made_for_the_old(
     parts_stage, caplog
 ):
