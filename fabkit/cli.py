@@ -918,7 +918,9 @@ def _add_send(sub: argparse._SubParsersAction) -> None:
             "controller's own work offsets ($#), the controller's settings and state, "
             "and with --check the controller's own check mode) "
             "before any motion line is sent, ask for confirmation, then stream it by "
-            "character counting, showing progress. Ctrl-C holds the machine and asks "
+            "character counting, showing progress; on a terminal, keys override the "
+            "feed (+ - f), spindle or laser power (> < s) and rapids (r), 0 puts all "
+            "back to 100 %. Ctrl-C holds the machine and asks "
             "whether to resume or abort. On error:N the machine is held and reset, "
             "the spindle switched off and the line named; on an alarm or a lost "
             "connection the last acknowledged line is named. Each stop names the line "
@@ -1013,6 +1015,10 @@ class _StreamDisplay:
                 text += f" F{feed:.0f}"
             if s.spindle is not None:
                 text += f" S{s.spindle:g}"
+        overrides = getattr(p, "overrides", None)
+        if overrides is not None and tuple(overrides) != (100, 100, 100):
+            f, r, sp = overrides
+            text += f", overrides feed {f} % rapids {r} % spindle {sp} %"
         return text
 
     def __call__(self, p) -> None:
@@ -1046,32 +1052,40 @@ class _StreamDisplay:
             self._bar.close()
 
 
-def _ask_hold(display: _StreamDisplay):
-    """The on_hold callback: ask the operator to resume or abort (abort on EOF, ^C)."""
+def _ask_hold(display: _StreamDisplay, keys=None):
+    """The on_hold callback: ask the operator to resume or abort (abort on EOF, ^C).
+
+    ``keys``: the :class:`~fabkit.control.keys.KeyReader` of the stream, paused
+    while the question waits for a line.
+    """
     import signal
 
     from fabkit.control.stream import ABORT, RESUME
 
+    def question(p) -> str:
+        if p.note is not None:  # asked again: the cycle start did not take
+            what = p.note
+        elif p.paused_at is not None:  # the program's own M0 (a tool change)
+            what = f"program paused by M0 on line {p.paused_at}"
+        else:
+            what = f"machine held after line {p.line}"
+        print(f"\nfabkit: {what} ({display.describe(p)})", file=sys.stderr)
+        while True:
+            print("[r]esume or [a]bort? ", end="", file=sys.stderr, flush=True)
+            answer = sys.stdin.readline()
+            if not answer:
+                return ABORT  # no operator to answer: the safe choice
+            answer = answer.strip().lower()
+            if answer in ("r", "resume"):
+                return RESUME
+            if answer in ("a", "abort"):
+                return ABORT
+
     def ask(p) -> str:
         previous = signal.signal(signal.SIGINT, signal.default_int_handler)
         try:
-            if p.note is not None:  # asked again: the cycle start did not take
-                what = p.note
-            elif p.paused_at is not None:  # the program's own M0 (a tool change)
-                what = f"program paused by M0 on line {p.paused_at}"
-            else:
-                what = f"machine held after line {p.line}"
-            print(f"\nfabkit: {what} ({display.describe(p)})", file=sys.stderr)
-            while True:
-                print("[r]esume or [a]bort? ", end="", file=sys.stderr, flush=True)
-                answer = sys.stdin.readline()
-                if not answer:
-                    return ABORT  # no operator to answer: the safe choice
-                answer = answer.strip().lower()
-                if answer in ("r", "resume"):
-                    return RESUME
-                if answer in ("a", "abort"):
-                    return ABORT
+            with keys.paused() if keys is not None else contextlib.nullcontext():
+                return question(p)
         except KeyboardInterrupt:
             return ABORT
         finally:
@@ -1199,6 +1213,7 @@ def _cmd_send(args: argparse.Namespace) -> int:
     import signal
     import time as _time
 
+    from fabkit.control.keys import KEY_HELP, KeyReader, override_commands
     from fabkit.control.protocol import Alarm, Error, Ok
     from fabkit.control.stream import GrblClient, Streamer, preflight_job
     from fabkit.gcode.machine import load_machine
@@ -1313,13 +1328,19 @@ def _cmd_send(args: argparse.Namespace) -> int:
             print("not sent")
             return EXIT_REFUSED
         display = _StreamDisplay()
+
+        def on_key(key: str) -> None:
+            for command in override_commands(key, streamer.overrides):
+                streamer.request_override(command)
+
+        keys = KeyReader(on_key)
         streamer = Streamer(
             client,
             text,
             rx_buffer=machine.rx_buffer_bytes,
             log=log,
             on_progress=display,
-            on_hold=_ask_hold(display),
+            on_hold=_ask_hold(display, keys),
             on_notice=lambda text: print(f"\nfabkit: {text}", file=sys.stderr),
             simulation=simulation,
             resume=resume,
@@ -1327,7 +1348,10 @@ def _cmd_send(args: argparse.Namespace) -> int:
         )
         previous = signal.signal(signal.SIGINT, lambda *_: streamer.request_hold())
         try:
-            result = streamer.run()
+            with keys:
+                if keys.active:
+                    print(KEY_HELP, file=sys.stderr)
+                result = streamer.run()
         except ConnectionLostError as err:
             # the last answered line may be up to a planner ahead of the tool (a
             # board that lost power never ran those): where the last status put it

@@ -6,13 +6,6 @@ prints such an error as one line and exits with status 1. The builtin mixins kee
 Messages name where the problem is, then what is wrong, then what was expected.
 """
 
-from __future__ import annotations
-
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:
-    from fabkit.control.stream import StopPoint
-
 __all__ = [
     "ConnectionLostError",
     "FabkitError",
@@ -83,10 +76,11 @@ class ConnectionLostError(MachineError):
     """The connection to the controller was lost.
 
     ``stop``: where a stream stood when it was lost, for the hint on where to resume
-    (a :class:`fabkit.control.stream.StopPoint`), or None.
+    (a :class:`fabkit.control.stream.StopPoint`, which this module, below every
+    other, does not import), or None.
     """
 
-    def __init__(self, message: str, *, stop: StopPoint | None = None) -> None:
+    def __init__(self, message: str, *, stop: object | None = None) -> None:
         super().__init__(message)
         self.stop = stop
 

@@ -45,6 +45,8 @@ __all__ = [
     "JOG_CANCEL",
     "MAX_BLOCK_CHARS",
     "OFFSET_NAMES",
+    "OVERRIDE_COMMANDS",
+    "OVERRIDE_RANGE_PERCENT",
     "RAPID_OVERRIDE_25",
     "RAPID_OVERRIDE_50",
     "RAPID_OVERRIDE_RESET",
@@ -156,6 +158,28 @@ REALTIME_COMMANDS: frozenset[bytes] = frozenset(
     }
 )
 """Every real-time command byte GRBL 1.1 acts on, each as a one-byte ``bytes``."""
+
+OVERRIDE_COMMANDS: dict[bytes, str] = {
+    FEED_OVERRIDE_RESET: "feed 100 %",
+    FEED_OVERRIDE_PLUS_10: "feed +10 %",
+    FEED_OVERRIDE_MINUS_10: "feed -10 %",
+    FEED_OVERRIDE_PLUS_1: "feed +1 %",
+    FEED_OVERRIDE_MINUS_1: "feed -1 %",
+    RAPID_OVERRIDE_RESET: "rapids 100 %",
+    RAPID_OVERRIDE_50: "rapids 50 %",
+    RAPID_OVERRIDE_25: "rapids 25 %",
+    SPINDLE_OVERRIDE_RESET: "spindle 100 %",
+    SPINDLE_OVERRIDE_PLUS_10: "spindle +10 %",
+    SPINDLE_OVERRIDE_MINUS_10: "spindle -10 %",
+    SPINDLE_OVERRIDE_PLUS_1: "spindle +1 %",
+    SPINDLE_OVERRIDE_MINUS_1: "spindle -1 %",
+}
+"""The override commands, each with what it does. GRBL 1.1 keeps the feed and spindle
+overrides within 10-200 % (the spindle one scales a laser's power too), sets rapids to
+100, 50 or 25 %, and puts all three back to 100 % on a reset."""
+
+OVERRIDE_RANGE_PERCENT = (10, 200)
+"""The feed and spindle overrides GRBL 1.1 allows (config.h MIN/MAX_..._OVERRIDE)."""
 
 _PRINTABLE_REALTIME = frozenset(b"?!~\x18")
 

@@ -27,6 +27,7 @@ from dataclasses import dataclass, replace
 from fabkit.control.protocol import (
     HOLD,
     OFFSET_NAMES,
+    OVERRIDE_COMMANDS,
     RESET,
     RX_BUFFER_BYTES,
     STATUS,
@@ -501,7 +502,7 @@ def preflight_job(
     ``$12`` arc tolerance coarser than the profile's, ``$130``-``$132`` travel smaller
     than the profile's; ``$120``-``$122`` accelerations and ``$11`` junction deviation
     that differ are notes, since they change only the time), and that the controller
-    is Idle. Where the
+    is Idle; overrides other than 100 % in its report are a note. Where the
     controller's work offsets (``$#``), tool position or modes (``$G``) differ from
     what the dry run assumed, the dry run from the controller's state is what counts;
     leftover modes that the program does not set itself are a problem (it would run
@@ -633,6 +634,15 @@ def preflight_job(
             "soft limits are off on the controller ($20=0): nothing but fabkit's "
             "check against the travel stops a move beyond it; turn them on ($20=1, "
             "with homing) so the controller guards the travel too"
+        )
+    if status.overrides is not None and tuple(status.overrides) != (100, 100, 100):
+        # overrides outlive a job (a board that does not reset when the port opens)
+        feed, rapid, spindle = status.overrides
+        notes.append(
+            f"the controller's overrides stand at feed {feed} %, rapids {rapid} %, "
+            f"spindle {spindle} % (left from before): the job runs at those, not at "
+            "the program's feeds and speeds; press 0 once it runs to put them back "
+            "to 100 %, or reset the controller first"
         )
     if state is not MachineState.IDLE:
         problems.append(
@@ -1067,6 +1077,9 @@ class Progress:
         last WCO the controller sent; None before either is known.
     feed_mm_min : float or None
         The report's feed, mm/min (GRBL reports inch/min with ``$13=1``).
+    overrides : tuple of int or None
+        Feed, rapid and spindle override, percent, as the last report that carried
+        them (``Ov``) said; None before one did.
     """
 
     acked: int
@@ -1082,6 +1095,7 @@ class Progress:
     note: str | None = None
     """Why the operator is asked again (a cycle start that did not take)."""
     feed_mm_min: float | None = None
+    overrides: tuple[int, int, int] | None = None
 
     @property
     def fraction(self) -> float:
@@ -1283,6 +1297,10 @@ class Streamer:
     A hold is asked for with :meth:`request_hold` (safe from a signal handler or
     another thread): the streamer sends a feed hold, stops sending, waits for the
     controller to report the hold complete (``Hold:0``), then asks ``on_hold``.
+    An override (feed, rapids, spindle or laser power) is asked for with
+    :meth:`request_override` (safe from another thread) and sent at once, outside
+    the character count; the controller's reports say what it took
+    (:attr:`overrides`).
     :data:`RESUME` sends cycle start and carries on; :data:`ABORT` stops as after an
     error: reset, then spindle or laser and coolant off.
 
@@ -1297,7 +1315,7 @@ class Streamer:
     log : callable, optional
         Receives one dict per event, for the JSON job log: ``event`` is ``sent``,
         ``ack``, ``error``, ``alarm``, ``status``, ``message``, ``hold``, ``resume``,
-        ``abort`` or ``reset``; ``t`` is a Unix time, s.
+        ``abort``, ``reset`` or ``override``; ``t`` is a Unix time, s.
     on_progress : callable, optional
         Called with a :class:`Progress` after each acknowledgement and status report.
     on_hold : callable, optional
@@ -1348,6 +1366,8 @@ class Streamer:
         self._held_by: str | None = None  # a hold fabkit did not ask for, told once
         self._stop_on_error = stop_on_error
         self._hold_requested = False
+        self._realtime: collections.deque[bytes] = collections.deque()  # overrides
+        self._overrides: tuple[int, int, int] | None = None  # as last reported
         first = resume.line if resume is not None else 1
         blocks: list[_Block] = []
         if resume is not None:
@@ -1418,6 +1438,39 @@ class Streamer:
     def request_hold(self) -> None:
         """Ask for a feed hold at the next opportunity (signal- and thread-safe)."""
         self._hold_requested = True
+
+    def request_override(self, command: bytes) -> None:
+        """Send the override ``command`` (one of :data:`OVERRIDE_COMMANDS`) next.
+
+        Thread-safe; the streamer writes it when it next waits for a reply (at least
+        every :data:`STATUS_PERIOD_S`), and asks for a status report with it.
+
+        Raises
+        ------
+        ValueError
+            If ``command`` is no override.
+        """
+        if command not in OVERRIDE_COMMANDS:
+            raise ValueError(f"{command!r} is not a GRBL 1.1 override command")
+        self._realtime.append(command)
+
+    @property
+    def overrides(self) -> tuple[int, int, int] | None:
+        """Feed, rapid and spindle override, percent, as last reported (``Ov``)."""
+        return self._overrides
+
+    def _send_overrides(self) -> None:
+        while self._realtime:
+            command = self._realtime.popleft()
+            self._write(command)
+            self._emit(
+                {
+                    "event": "override",
+                    "t": time.time(),
+                    "command": OVERRIDE_COMMANDS[command],
+                }
+            )
+            self._next_poll = time.monotonic()  # GRBL reports Ov in the next report
 
     # ---------------------------------------------------------------- run
 
@@ -1602,6 +1655,7 @@ class Streamer:
         """Wait for one reply (or the next poll) and handle it."""
         if self._hold_requested:
             self._hold()
+        self._send_overrides()
         self._poll_if_due()
         timeout = self.client.timeout_s
         try:
@@ -1663,6 +1717,7 @@ class Streamer:
                 if self._status is not None and self._status.feed is not None
                 else None
             ),
+            overrides=self._overrides,
         )
 
     def _queued_estimate(self) -> float:
@@ -1707,6 +1762,8 @@ class Streamer:
             self._status_line = self._last_line
             if response.wco is not None:
                 self._wco = response.wco
+            if response.overrides is not None:
+                self._overrides = response.overrides
             if response.buffer_blocks is not None:
                 self._planner_blocks = max(self._planner_blocks, response.buffer_blocks)
             self._check_count(response)

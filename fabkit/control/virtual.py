@@ -12,7 +12,15 @@ board answers on its USB serial port, so any sender (pyserial, ``fabkit stream
   line waits for planner room or for the planner to empty.
 - Real-time bytes ``?`` ``!`` ``~`` and 0x18 are taken out of the stream at once and
   never occupy the buffer, nor do the 1.1 extended real-time bytes 0x80-0xFF: 0x84
-  (safety door) and 0x85 (jog cancel) act, the others are ignored.
+  (safety door), 0x85 (jog cancel) and the overrides 0x90-0x9D act, the others are
+  ignored.
+- Overrides: feed (0x90-0x94) and spindle (0x99-0x9D) within 10-200 %, rapids
+  (0x95-0x97) 100, 50 or 25 %, all back to 100 % on a soft reset. The block running
+  and those after it go at the new rate from the moment the byte arrives (a feed
+  move's time over the feed override, a rapid's over the rapid one; jogs and dwells
+  keep theirs; acceleration is not re-planned), the report's feed is the nominal
+  feed times the override, and its spindle speed the programmed one times the
+  spindle override, at most ``$30``.
 - A line ends at ``\n`` or ``\r`` (``\r\n`` is two lines, the empty one acked).
   Every G-code line is checked with :func:`fabkit.gcode.parser.parse_line` and
   :class:`fabkit.gcode.interpreter.Interpreter`; a rejected line gets ``error:N`` and
@@ -52,15 +60,15 @@ board answers on its USB serial port, so any sender (pyserial, ``fabkit stream
   value error:4, ``$0`` under 3 error:6, ``$20=1`` without homing error:10, and
   ``$22=0`` turns soft limits off too; masks and switches are kept as integers.
 - Status reports carry MPos (``$10`` bit 0 set) or WPos (clear), Bf (bit 1) and FS,
-  WCO every tenth report and whenever the work offset changes, and Ov (always
-  100 %: overrides are not modelled) with the A field of accessories on the report
-  after. With ``$13=1`` positions, WCO and the ``$#`` offsets are in inches (four
+  WCO every tenth report and whenever the work offset changes, and Ov with the A
+  field of accessories on the report after, and on the first report after an
+  override changed. With ``$13=1`` positions, WCO and the ``$#`` offsets are in inches (four
   decimals) and feeds (FS, F of ``$G``) in inch/min.
 
 Not modelled: homing itself (``$H`` puts the machine at machine zero at once; the
 power-on homing lock GRBL has with ``$22=1`` only with ``homing_lock``, so that a
-session starts Idle), ``$N`` and ``$I`` writes, ``$SLP``, ``$RST``, overrides and hard
-limits.
+session starts Idle), ``$N`` and ``$I`` writes, ``$SLP``, ``$RST``, the spindle stop
+and coolant toggles (0x9E-0xA1) and hard limits.
 
 Nothing here imports :mod:`fabkit.control`'s other modules: the replies are formatted
 locally. Used by ``tests/e2e`` and by rehearsals of a job without a machine.
@@ -85,6 +93,21 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields
 
 from fabkit.control.protocol import (
+    FEED_OVERRIDE_MINUS_1,
+    FEED_OVERRIDE_MINUS_10,
+    FEED_OVERRIDE_PLUS_1,
+    FEED_OVERRIDE_PLUS_10,
+    FEED_OVERRIDE_RESET,
+    OVERRIDE_COMMANDS,
+    OVERRIDE_RANGE_PERCENT,
+    RAPID_OVERRIDE_25,
+    RAPID_OVERRIDE_50,
+    RAPID_OVERRIDE_RESET,
+    SPINDLE_OVERRIDE_MINUS_1,
+    SPINDLE_OVERRIDE_MINUS_10,
+    SPINDLE_OVERRIDE_PLUS_1,
+    SPINDLE_OVERRIDE_PLUS_10,
+    SPINDLE_OVERRIDE_RESET,
     MachineState,
     Offsets,
     Options,
@@ -105,7 +128,7 @@ from fabkit.gcode.interpreter import Interpreter
 from fabkit.gcode.machine import Machine
 from fabkit.gcode.parser import parse_line
 from fabkit.gcode.planner import plan
-from fabkit.gcode.program import ARC, DWELL, LINEAR, Kinematics, Motion, g_name
+from fabkit.gcode.program import ARC, DWELL, LINEAR, RAPID, Kinematics, Motion, g_name
 from fabkit.gcode.verify import arc_points
 
 __all__ = [
@@ -138,6 +161,23 @@ POLL_S = 0.02
 SOFT_LIMIT_TOL_MM = 1e-6
 REPORT_WCO_EVERY = 10
 """A status report carries WCO every this many reports (GRBL: 10 busy, 30 idle)."""
+_FEED_STEPS = {
+    FEED_OVERRIDE_PLUS_10: 10,
+    FEED_OVERRIDE_MINUS_10: -10,
+    FEED_OVERRIDE_PLUS_1: 1,
+    FEED_OVERRIDE_MINUS_1: -1,
+}
+_SPINDLE_STEPS = {
+    SPINDLE_OVERRIDE_PLUS_10: 10,
+    SPINDLE_OVERRIDE_MINUS_10: -10,
+    SPINDLE_OVERRIDE_PLUS_1: 1,
+    SPINDLE_OVERRIDE_MINUS_1: -1,
+}
+_RAPID_LEVELS = {
+    RAPID_OVERRIDE_RESET: 100,
+    RAPID_OVERRIDE_50: 50,
+    RAPID_OVERRIDE_25: 25,
+}
 
 ALARM_SOFT_LIMIT = 2
 ALARM_RESET_IN_MOTION = 3
@@ -380,6 +420,8 @@ class VirtualGrbl:
         }
         self.received: list[str] = []
         self.resets = 0  # soft resets (Ctrl-X) received
+        self.overrides = (100, 100, 100)  # feed, rapid, spindle, percent
+        self._overrides_changed = False  # the next report carries Ov
         self._door: str | None = None  # the safety door: None, "open" or "closed"
         self.executed: list[tuple[str, list[Motion]]] = []
         self.overflows = 0
@@ -499,7 +541,8 @@ class VirtualGrbl:
         wait = POLL_S
         if self._queue and not self._hold:
             head = self._queue[0]
-            wait = min(wait, max(head.duration_s - head.elapsed_s, 0.0))
+            left = (head.duration_s - head.elapsed_s) / self._rate(head)
+            wait = min(wait, max(left, 0.0))
         return wait
 
     def _read(self) -> None:
@@ -544,6 +587,8 @@ class VirtualGrbl:
             self._open_door()
         elif byte == RT_JOG_CANCEL:
             self._cancel_jog()
+        elif bytes([byte]) in OVERRIDE_COMMANDS:
+            self._override(bytes([byte]))
         elif byte >= 0x80:
             log.debug("virtual GRBL: extended real-time byte 0x%02x ignored", byte)
         elif len(self._rx) >= RX_BUFFER_BYTES:
@@ -580,6 +625,32 @@ class VirtualGrbl:
 
     # ------------------------------------------------------------ execution
 
+    def _override(self, command: bytes) -> None:
+        """An override byte: the rates from now on (the time so far ran at the old)."""
+        self._advance(time.monotonic())
+        low, high = OVERRIDE_RANGE_PERCENT
+        feed, rapid, spindle = self.overrides
+        if command == FEED_OVERRIDE_RESET:
+            feed = 100
+        elif command in _FEED_STEPS:
+            feed = min(max(feed + _FEED_STEPS[command], low), high)
+        elif command in _RAPID_LEVELS:
+            rapid = _RAPID_LEVELS[command]
+        elif command == SPINDLE_OVERRIDE_RESET:
+            spindle = 100
+        elif command in _SPINDLE_STEPS:
+            spindle = min(max(spindle + _SPINDLE_STEPS[command], low), high)
+        if (feed, rapid, spindle) != self.overrides:
+            self.overrides = (feed, rapid, spindle)
+            self._overrides_changed = True
+
+    def _rate(self, segment: _Segment) -> float:
+        """How much faster than planned ``segment`` runs under the overrides."""
+        kind = segment.motion.kind
+        if segment.job.jog or kind == DWELL:  # GRBL: no override on jogs
+            return 1.0
+        return (self.overrides[1] if kind == RAPID else self.overrides[0]) / 100.0
+
     def _advance(self, now: float) -> None:
         dt = max(now - self._tick, 0.0)
         self._tick = now
@@ -587,9 +658,10 @@ class VirtualGrbl:
             return
         while self._queue:
             head = self._queue[0]
-            left = head.duration_s - head.elapsed_s
+            rate = self._rate(head)
+            left = (head.duration_s - head.elapsed_s) / rate  # in real seconds
             if dt < left:
-                head.elapsed_s += dt
+                head.elapsed_s += dt * rate
                 return
             dt -= max(left, 0.0)
             self._queue.popleft()
@@ -1007,7 +1079,9 @@ class VirtualGrbl:
     def _status(self) -> str:
         now = time.monotonic()
         self._advance(now)
-        feed = self._queue[0].feed_mm_min if self._queue and not self._hold else 0.0
+        feed = 0.0
+        if self._queue and not self._hold:
+            feed = self._queue[0].feed_mm_min * self._rate(self._queue[0])
         # the speed the spindle runs at (GRBL's sys.spindle_speed): 0 once M5 ran
         if self._queue:
             running = self._queue[0].motion
@@ -1015,6 +1089,10 @@ class VirtualGrbl:
         else:
             modal = self._interpreter.modal
             speed = modal.spindle_speed if modal.spindle != 5 else 0.0
+        if speed > 0:  # the spindle override, within $30
+            speed = min(
+                speed * self.overrides[2] / 100.0, self.settings.get(30, math.inf)
+            )
         blocks = PLANNER_BLOCKS - len(self._queue)
         free = RX_BUFFER_BYTES - len(self._rx)
         state, _, sub = self._state(now).partition(":")
@@ -1028,7 +1106,11 @@ class VirtualGrbl:
         send_wco = wco != self._reported_wco or self._reports % REPORT_WCO_EVERY == 0
         if send_wco:
             self._reported_wco = wco
-        send_ov = not send_wco and self._reports % REPORT_WCO_EVERY == 1
+        send_ov = self._overrides_changed or (
+            not send_wco and self._reports % REPORT_WCO_EVERY == 1
+        )
+        if send_ov:
+            self._overrides_changed = False
         accessories = "".join(
             letter
             for letter, on in (
@@ -1057,7 +1139,7 @@ class VirtualGrbl:
                 buffer_blocks=blocks if mask & 2 else None,
                 buffer_bytes=free if mask & 2 else None,
                 wco=self._in_report_units(wco) if send_wco else None,
-                overrides=(100, 100, 100) if send_ov else None,
+                overrides=self.overrides if send_ov else None,
                 accessories=(accessories or None) if send_ov else None,
             ),
             decimals=self._report_decimals,
@@ -1212,6 +1294,9 @@ class VirtualGrbl:
             self._hold and time.monotonic() >= self._hold_done_at
         )
         self._flush()
+        if self.overrides != (100, 100, 100):  # GRBL starts every session at 100 %
+            self.overrides = (100, 100, 100)
+            self._overrides_changed = True
         self._check = False
         self._critical = False
         if moving:

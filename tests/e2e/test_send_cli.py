@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 
@@ -169,8 +170,13 @@ def long_program(n: int) -> str:
     return "\n".join([*lines, "G0 Z5", "M5", "M30"]) + "\n"
 
 
-def _interrupted_send(tmp_path, answer: str):
-    import signal
+@contextlib.contextmanager
+def _sending(tmp_path, stdin):
+    """``fabkit send`` of a 160-move job in a child process, at 20 times real speed.
+
+    Yields (virtual GRBL, program path, child, its stderr as a :class:`_Reader`); the
+    child's stdout is read to its end on leaving, into ``child.out``.
+    """
     import subprocess
     import sys
 
@@ -179,12 +185,27 @@ def _interrupted_send(tmp_path, answer: str):
     nc.write_text(long_program(160))
     child = subprocess.Popen(
         [sys.executable, "-m", "fabkit", "send", str(nc), "--port", vg.port, "--yes"],
-        stdin=subprocess.PIPE,
+        stdin=stdin,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
     )
     try:
         err = _Reader(child.stderr)
+        yield vg, nc, child, err
+        child.out = child.stdout.read().decode()  # until the child exits
+        child.wait(timeout=30)
+        err.join()
+    finally:
+        if child.poll() is None:
+            child.kill()
+        vg.stop()
+
+
+def _interrupted_send(tmp_path, answer: str):
+    import signal
+    import subprocess
+
+    with _sending(tmp_path, subprocess.PIPE) as (vg, nc, child, err):
         err.wait_for(lambda t: "send:  10." in t or "send:  2" in t)
         child.send_signal(signal.SIGINT)
         err.wait_for(lambda t: "[a]bort? " in t)
@@ -193,18 +214,11 @@ def _interrupted_send(tmp_path, answer: str):
         child.stdin.write(answer.encode() + b"\n")
         child.stdin.flush()
         child.stdin.close()
-        out = child.stdout.read()  # until the child exits
-        child.wait(timeout=30)
-        err.join()
-    finally:
-        if child.poll() is None:
-            child.kill()
-        vg.stop()
     return (
         vg,
         nc,
         child.returncode,
-        out.decode(),
+        child.out,
         err.text,
         held_state,
         executed_at_hold,
@@ -251,6 +265,35 @@ def test_ctrl_c_then_abort_resets_and_names_the_line_to_resume_from(tmp_path):
     a, b = np.array(motions[0].start), np.array(motions[-1].end)
     t = np.clip(np.dot(p - a, b - a) / max(np.dot(b - a, b - a), 1e-12), 0, 1)
     assert np.linalg.norm(a + t * (b - a) - p) < 0.01
+
+
+def test_keys_on_the_terminal_override_the_feed_and_a_hold_still_asks(tmp_path):
+    # stdin a terminal: keys act at once (no Enter), the hold question takes a line
+    import os
+    import signal
+
+    keyboard, side = os.openpty()
+    try:
+        with _sending(tmp_path, side) as (vg, nc, child, err):
+            os.close(side)
+            err.wait_for(lambda t: "keys while it runs" in t and "send:  10." in t)
+            os.write(keyboard, b"+++r")
+            err.wait_for(lambda t: "overrides feed 130 % rapids 50 %" in t)
+            child.send_signal(signal.SIGINT)
+            err.wait_for(lambda t: "[a]bort? " in t)
+            os.write(keyboard, b"r\n")
+    finally:
+        os.close(keyboard)
+    assert child.returncode == 0, err.text
+    assert vg.overrides == (130, 50, 100)
+    events = [json.loads(x) for x in nc.with_suffix(".log.jsonl").open()]
+    names = [e["command"] for e in events if e["event"] == "override"]
+    assert names == ["feed +10 %"] * 3 + ["rapids 50 %"]  # the "r" answer is no key
+    kinds = [e["event"] for e in events]
+    assert kinds.index("hold") < kinds.index("resume")
+    sent = [b for b in (clean_block(line) for line in nc.read_text().splitlines()) if b]
+    assert [r for r in vg.received if not r.startswith("$")] == sent
+    assert "blocks acknowledged" in child.out
 
 
 def test_check_runs_the_program_in_check_mode_before_sending_it(grbl, tmp_path, capsys):

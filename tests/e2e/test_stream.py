@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from fabkit.control.protocol import Alarm, MachineState, Ok, clean_block, parse_response
-from fabkit.control.stream import GrblClient, preflight, stream
+from fabkit.control.stream import GrblClient, Streamer, preflight, preflight_job, stream
 from fabkit.control.virtual import Faults, VirtualGrbl
 from fabkit.errors import ConnectionLostError, MachineError
 from fabkit.gcode.interpreter import ModalState
@@ -95,6 +95,40 @@ def test_long_job_executes_every_block_once_in_order(connect):
     assert max(e["bytes_in_flight"] for e in events if e["event"] == "sent") <= 127
     assert sum(e["event"] == "ack" for e in events) == n_blocks
     assert progress[-1] == (n_blocks, n_blocks)
+
+
+def test_overrides_asked_for_mid_job_reach_the_controller_outside_the_count(connect):
+    grbl, client = connect(speed=20.0)
+    moves = segments(300)
+    events = []
+    seen = []
+    asked = []
+
+    def on_progress(p):
+        seen.append(p.overrides)
+        if p.acked >= 20 and not asked:  # the operator presses keys once it runs
+            asked.append(p.acked)
+            for command in (b"\x91", b"\x91", b"\x91", b"\x96", b"\x9b"):
+                streamer.request_override(command)
+
+    streamer = Streamer(
+        client, program(moves), log=events.append, on_progress=on_progress
+    )
+    with pytest.raises(ValueError, match="is not a GRBL"):
+        streamer.request_override(b"!")  # a hold is request_hold's
+    result = streamer.run()
+    assert result.ok, result
+    assert grbl.overrides == (130, 50, 90)
+    assert (130, 50, 90) in seen  # the controller's reports said what it took
+    assert streamer.overrides == (130, 50, 90)
+    names = [e["command"] for e in events if e["event"] == "override"]
+    assert names == ["feed +10 %"] * 3 + ["rapids 50 %", "spindle -10 %"]
+    # every line still arrived once and in order, and the count never overflowed
+    wait_idle(client)
+    executed = [text for text, _ in grbl.executed]
+    assert executed == [clean_block("G0 Z5")] + [clean_block(m) for m in moves]
+    assert grbl.overflows == 0
+    assert grbl.dropped_bytes == 0
 
 
 def test_setting_line_is_sent_alone(connect):
@@ -281,6 +315,20 @@ def test_a_banner_that_comes_late_is_taken(monkeypatch):
 def test_preflight_passes_a_good_job(connect, machine):
     _grbl, client = connect()
     assert preflight(client, machine, program(segments(50))) == []
+
+
+def test_preflight_notes_overrides_left_from_before(connect, machine):
+    grbl, client = connect()
+    client.write(b"\x91\x91\x97")  # an earlier session's feed +20 %, rapids 25 %
+    deadline = time.monotonic() + DEADLINE_S
+    while grbl.overrides != (120, 25, 100):
+        assert time.monotonic() < deadline
+    checked = preflight_job(client, machine, program(segments(5)))
+    assert checked.problems == [], checked.problems
+    assert any(
+        "overrides stand at feed 120 %, rapids 25 %, spindle 100 %" in n
+        for n in checked.notes
+    ), checked.notes
 
 
 def test_preflight_reports_g41_and_alarm(connect, machine):

@@ -564,3 +564,44 @@ def test_dollar_commands_during_a_move_are_error_8(connect):
     for line in ("$#", "$I", "$10=0"):  # check mode is not Idle either
         assert command(port, line) == ["error:8"], line
     assert command(port, "$$")[-1] == "ok"
+
+
+def overrides_of(port) -> tuple[int, int, int]:
+    """The Ov field of the next report that carries one (GRBL: right after a change)."""
+    deadline = time.monotonic() + DEADLINE_S
+    while time.monotonic() < deadline:
+        report = parse_response(status(port))
+        if report.overrides is not None:
+            return report.overrides
+    pytest.fail("no report carried Ov")
+
+
+def test_overrides_scale_the_reported_feed_and_spindle_within_grbls_limits(connect):
+    grbl, port = connect(speed=4.0)
+    assert command(port, "M3 S10000") == ["ok"]
+    assert command(port, "G91 G1 X-40 F600") == ["ok"]  # 4 s of motion, 1 s here
+    port.write(b"\x91" * 5 + b"\x9a\x9a" + b"\x97")  # feed +50, spindle +20, rapids 25
+    assert overrides_of(port) == (150, 25, 120)
+    report = parse_response(status(port))
+    assert report.state is MachineState.RUN, report
+    assert (report.feed, report.spindle) == (900, 12000)  # 600 x 1.5, 10000 x 1.2
+    port.write(b"\x91" * 20 + b"\x9b" * 30)  # GRBL keeps both within 10-200 %
+    assert overrides_of(port) == (200, 25, 10)
+    port.write(b"\x90\x95\x99\x98\x9f")  # all back to 100 %; 0x98 and 0x9f do nothing
+    assert overrides_of(port) == (100, 100, 100)
+    assert grbl.dropped_bytes == 0  # real-time bytes never take buffer room
+    port.write(b"\x92\x96")
+    assert overrides_of(port) == (90, 50, 100)
+    port.write(b"\x18")  # a soft reset starts again at 100 %
+    assert wait_for(port, lambda line: line == BANNER_LINE)
+    assert overrides_of(port) == (100, 100, 100)
+
+
+def test_a_jog_keeps_its_feed_under_the_feed_override(connect):
+    _grbl, port = connect(speed=4.0)
+    port.write(b"\x92" * 5)  # feed 50 %
+    assert overrides_of(port) == (50, 100, 100)
+    assert command(port, "$J=G91 X-20 F600") == ["ok"]
+    report = parse_response(status(port))
+    assert report.state is MachineState.JOG, report
+    assert report.feed == 600
