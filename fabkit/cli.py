@@ -972,6 +972,13 @@ def _add_send(sub: argparse._SubParsersAction) -> None:
         "for a controller that comes up locked in Alarm (homing on, $22=1; an "
         "Arduino resets when the port is opened)",
     )
+    p.add_argument(
+        "--frame",
+        action="store_true",
+        help="after the pre-flight, trace the box of the job's feed moves once at "
+        "its safe height, spindle or laser off, to check where it goes on the "
+        "sheet; then ask again before the job",
+    )
     p.add_argument("--yes", action="store_true", help="do not ask before motion")
     p.set_defaults(func=_cmd_send)
 
@@ -1233,6 +1240,7 @@ def _cmd_send(args: argparse.Namespace) -> int:
     if args.baud is None:
         args.baud = machine.baud_rate
     simulation = simulate(text, machine)
+    on_profile = simulation  # the dry run on the profile alone, for a pre-flight again
     resume = None
     if args.resume_from is not None:
         if simulation.errors:
@@ -1293,16 +1301,22 @@ def _cmd_send(args: argparse.Namespace) -> int:
                 )
                 return EXIT_REFUSED
             print(f"homed {machine.name}")
-        checked = preflight_job(
-            client, machine, text, check=args.check, simulation=simulation
-        )
-        # the dry run from the controller's own offsets, tool position and modes
-        simulation, problems = checked.simulation, checked.problems
-        log({"t": _time.time(), "event": "preflight", "problems": problems})
-        if problems:
-            for line in problems:
+
+        def preflighted(check: bool):
+            """The job's pre-flight from where the tool stands; None (said) if refused."""
+            found = preflight_job(
+                client, machine, text, check=check, simulation=on_profile
+            )
+            log({"t": _time.time(), "event": "preflight", "problems": found.problems})
+            for line in found.problems:
                 print(f"fabkit: refused: {args.program}: {line}", file=sys.stderr)
+            return None if found.problems else found
+
+        checked = preflighted(args.check)
+        if checked is None:
             return EXIT_REFUSED
+        # the dry run from the controller's own offsets, tool position and modes
+        simulation = checked.simulation
         if args.check:
             print(f"{args.program}: the controller's check mode found no error")
         if resume is not None:
@@ -1322,6 +1336,15 @@ def _cmd_send(args: argparse.Namespace) -> int:
         # cutting, a laser power above $30) is the operator's to weigh before it goes
         for line in [*checked.notes, *_warning_lines(simulation)]:
             print(f"fabkit: warning: {args.program}: {line}", file=sys.stderr)
+        if args.frame:
+            code = _send_frame(client, machine, args, simulation, log)
+            if code is not None:
+                return code
+            # the frame moved the tool: the job's pre-flight again from there
+            checked = preflighted(False)
+            if checked is None:
+                return EXIT_REFUSED
+            simulation = checked.simulation
         if not args.yes and not _confirmed(
             f"Send {args.program} to {args.port} ({machine.name})?"
         ):
@@ -1398,6 +1421,78 @@ def _cmd_send(args: argparse.Namespace) -> int:
         f"acknowledged in {result.elapsed_s:.1f} s; job log {log_path}"
     )
     return EXIT_OK
+
+
+def _send_frame(client, machine, args, simulation, log) -> int | None:
+    """Trace the job's box (``send --frame``); an exit status, or None to go on.
+
+    The frame program is pre-flighted like any job, then streamed with the same
+    hold and abort; any stop ends ``send`` before the job.
+    """
+    import signal
+    import time as _time
+
+    from fabkit.control.stream import Streamer, preflight_job
+    from fabkit.gcode.frame import frame_program
+
+    frame = frame_program(simulation, machine)
+    height = (
+        f"at machine Z{frame.z_mm:.1f} (the job's safe height)"
+        if frame.z_mm is not None
+        else "at the tool's height"
+    )
+    where = f"{frame.describe()}, {height}, spindle or laser off"
+    if not args.yes and not _confirmed(f"Trace the job's outline first ({where})?"):
+        print("not framed, not sent")
+        return EXIT_REFUSED
+    checked = preflight_job(client, machine, frame.text)
+    if checked.problems:
+        for line in checked.problems:
+            print(f"fabkit: refused: --frame: {line}", file=sys.stderr)
+        return EXIT_REFUSED
+    display = _StreamDisplay()
+    streamer = Streamer(
+        client,
+        frame.text,
+        rx_buffer=machine.rx_buffer_bytes,
+        on_progress=display,
+        on_hold=_ask_hold(display),
+        simulation=checked.simulation,
+        report_inches=checked.report_inches,
+    )
+    previous = signal.signal(signal.SIGINT, lambda *_: streamer.request_hold())
+    try:
+        result = streamer.run()
+    except ConnectionLostError as err:
+        print(f"fabkit: error: --frame: {err}; the job was not sent", file=sys.stderr)
+        return EXIT_ERROR
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        display.close()
+    log(
+        {
+            "t": _time.time(),
+            "event": "frame",
+            "low": frame.low,
+            "high": frame.high,
+            "z": frame.z_mm,
+            "ok": result.ok,
+        }
+    )
+    if not result.ok:
+        why = (
+            "aborted"
+            if result.aborted
+            else f"{result.error}"
+            if result.error is not None
+            else f"ALARM:{result.alarm.code} ({result.alarm.meaning})"
+            if result.alarm is not None
+            else "stopped"
+        )
+        print(f"fabkit: --frame: {why}; the job was not sent", file=sys.stderr)
+        return EXIT_INTERRUPTED if result.aborted else EXIT_ERROR
+    print(f"framed {args.program}: {frame.describe()}")
+    return None
 
 
 def _add_virtual(sub: argparse._SubParsersAction) -> None:

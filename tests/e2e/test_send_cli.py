@@ -296,6 +296,52 @@ def test_keys_on_the_terminal_override_the_feed_and_a_hold_still_asks(tmp_path):
     assert "blocks acknowledged" in child.out
 
 
+def test_frame_traces_the_jobs_box_spindle_off_then_sends_the_job(
+    grbl, tmp_path, capsys
+):
+    nc = tmp_path / "job.nc"
+    text = program(200).replace("G0 Z5\n", "G0 Z5\nG0 X10 Y10\n", 1)
+    nc.write_text(text)
+    assert main(["send", str(nc), "--port", grbl.port, "--frame", "--yes"]) == 0
+    out = capsys.readouterr().out
+    assert "framed" in out
+    assert "blocks acknowledged" in out
+    job = [b for b in (clean_block(line) for line in text.splitlines()) if b]
+    received = [r for r in grbl.received if not r.startswith("$")]
+    frame, sent = received[: -len(job)], received[-len(job) :]
+    assert sent == job  # the whole job after the frame, once, in order
+    assert frame[0] == "G21G90G94"
+    assert frame[-1] == "G0"
+    # the frame's moves go round the box of the job's feed moves, nothing switched on
+    origin = np.array(MACHINE.work_origin_mm)
+    traced = [m for line, ms in grbl.executed if line in frame for m in ms]
+    assert all(m.spindle == 0 for m in traced)
+    corners = {
+        tuple(np.round(np.array(m.end[:2]) - origin[:2], 3)) for m in traced[-4:]
+    }
+    xs = [10 + (k % 50) * 2 for k in range(200)]
+    ys = [10 + (k // 50) * 0.5 for k in range(200)]
+    box = {(x, y) for x in (min(xs), max(xs)) for y in (min(ys), max(ys))}
+    assert corners == box
+    # at the job's safe height, or the tool's if higher: homed, it is at the top
+    assert {m.end[2] for m in traced} == {0.0}
+    events = [json.loads(x) for x in nc.with_suffix(".log.jsonl").open()]
+    kinds = [e["event"] for e in events]
+    # pre-flighted again from where the frame left the tool, before the job
+    assert kinds.index("frame") < len(kinds) - 1 - kinds[::-1].index("preflight")
+    assert kinds.count("preflight") == 2
+
+
+def test_frame_of_a_job_without_feed_moves_is_one_line(grbl, tmp_path, capsys):
+    nc = tmp_path / "job.nc"
+    nc.write_text("G21 G90\nG0 X10 Y10\nG0 X20\n")
+    assert main(["send", str(nc), "--port", grbl.port, "--frame", "--yes"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert "--frame: the program has no feed move" in err[0]
+    assert not [r for r in grbl.received if not r.startswith("$")]  # nothing moved
+
+
 def test_check_runs_the_program_in_check_mode_before_sending_it(grbl, tmp_path, capsys):
     nc = tmp_path / "job.nc"
     text = program(100)
