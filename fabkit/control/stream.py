@@ -1988,17 +1988,31 @@ class Streamer:
             }
         )
         progress = replace(self._progress(), paused_at=block.number)
-        self._decide(self._on_hold(progress) if self._on_hold else ABORT)
+        self._decide(self._ask(progress))
 
     def _hold(self) -> None:
         self._hold_requested = False
         self._in_hold = True  # the reports of this hold are not a program pause
         try:
             self._hold_complete()
-            choice = self._on_hold(self._progress()) if self._on_hold else ABORT
+            choice = self._ask(self._progress())
         finally:
             self._in_hold = False
         self._decide(choice)
+
+    def _ask(self, progress: Progress) -> str:
+        """The operator's choice for the held machine (:data:`ABORT` without ``on_hold``).
+
+        The controller says nothing while held and nobody asks it, so however long
+        the operator takes is no silence: the clocks of the lost-link checks start
+        again when the answer comes (a hold answered after ``timeout_s`` was taken
+        for a lost connection, and a resume or an abort then ended in one).
+        """
+        choice = self._on_hold(progress) if self._on_hold else ABORT
+        now = time.monotonic()
+        self._heard_at = self._acked_at = self._moved_at = self._next_poll = now
+        self._idle_since = None
+        return choice
 
     def _decide(self, choice: str) -> None:
         """Carry out what ``on_hold`` chose for a machine in Hold:0."""
@@ -2012,7 +2026,7 @@ class Streamer:
             # silently on a machine that will not move
             self._emit({"event": "resume-refused", "t": time.time(), "note": note})
             progress = replace(self._progress(), note=note)
-            self._decide(self._on_hold(progress) if self._on_hold else ABORT)
+            self._decide(self._ask(progress))
             return
         if choice != ABORT:
             raise ValueError(

@@ -682,6 +682,41 @@ def test_a_program_pause_asks_the_operator_and_waits(connect, choice):
         assert len(grbl.executed) == 1 + len(before)  # nothing after the M0 ran
 
 
+@pytest.mark.parametrize("choice", ["resume", "abort"])
+def test_an_operator_slower_than_the_timeout_is_no_lost_connection(machine, choice):
+    # the controller is silent while held and nobody asks it: an answer after more
+    # than timeout_s ended every hold and every M0 pause as "no reply", reset
+    from fabkit.control.stream import Streamer
+
+    grbl = VirtualGrbl(machine, speed=50).start()
+    client = GrblClient(grbl.port, timeout_s=0.5)
+    try:
+        moves = long_moves(12)
+        text = program([*moves[:6], "M0 (clamp the sheet)", *moves[6:], "M5"])
+        asked = []
+
+        def on_hold(p):
+            asked.append(p.paused_at)
+            time.sleep(1.5)  # three timeouts at the prompt
+            return choice
+
+        events = []
+        result = Streamer(client, text, log=events.append, on_hold=on_hold).run()
+        assert len(asked) == 1
+        assert "lost" not in [e["event"] for e in events]
+        if choice == "resume":
+            assert result.ok, result
+            wait_idle(client)
+            assert len(grbl.executed) == 1 + len(moves)
+        else:
+            assert result.aborted
+            assert result.switched_off  # M5 M9 after the reset, as on a quick abort
+    finally:
+        client.close()
+        grbl.stop()
+    assert grbl.failure is None
+
+
 def test_hold_then_resume_runs_every_block_once_in_order(connect):
     grbl, client, moves, result, seen, events = held_job(connect, "resume")
     assert result.ok, result
