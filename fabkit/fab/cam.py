@@ -569,9 +569,9 @@ def laser_program(
             f"material {material.name}: no [laser] section; it is a "
             f"{material.process} profile, choose a laser material for {machine.name}"
         )
-    s_max = float(machine.s_max)
-    s_cut = round(s_max * cut.cut_power_pct / 100.0)
-    s_engrave = round(s_max * cut.engrave_power_pct / 100.0)
+    # GRBL maps S from $31 (its lowest output) to $30 (full power)
+    s_cut = round(machine.laser.s_for_power(cut.cut_power_pct / 100.0))
+    s_engrave = round(machine.laser.s_for_power(cut.engrave_power_pct / 100.0))
     k = 0.5 * cut.kerf_mm
     w = _Writer()
     w.comment(f"fabkit sheet {sheet} of {sheets}: {len(parts)} parts, {material.name}")

@@ -140,6 +140,23 @@ def test_laser_program_powers_and_no_z():
     assert "air assist: switch the pump on by hand" in program.text
 
 
+@pytest.mark.parametrize("s_min", [0.0, 100.0, 250.0])
+def test_laser_power_is_the_share_of_grbls_s_range_from_31_to_30(s_min):
+    # GRBL gives (S - $31) / ($30 - $31) of full power: with $31 = 100 the old S300
+    # for 30 % ran the laser at 22 %
+    material = load_material("plywood-3mm")
+    cut = material.laser
+    machine = _with(LASER, "laser", s_min=s_min)
+    ms = motions(
+        laser_program([PART], material, machine, sheet=1, sheets=1), laser=True
+    )
+    firing = sorted({m.power for m in ms if m.kind != "rapid" and m.power > 0})
+    span = machine.laser.s_max - s_min
+    shares = [100 * (s - s_min) / span for s in firing]
+    expected = [cut.engrave_power_pct, cut.cut_power_pct]
+    assert shares == pytest.approx(expected, abs=100 * 0.5 / span)  # S is whole
+
+
 @pytest.mark.parametrize(
     ("machine_air", "material_air"),
     [("M8", True), ("M8", False), ("none", True), ("none", False)],
