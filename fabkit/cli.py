@@ -691,6 +691,8 @@ def _cmd_gcode(args: argparse.Namespace) -> int:
         )
         for w in r.warnings:
             print(f"    warning: {w}")
+    for note in dict.fromkeys(n for r in results for n in r.operator_notes):
+        print(f"  before you cut: {note}")
     if results:
         print(f"  wrote {results[0].path.parent}/sheet-NN.nc")
     return EXIT_OK
@@ -897,6 +899,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         if t["worst_deviation_mm"] is not None
         else f"  machine time {_duration(t['time_s'])} in all"
     )
+    for note in s.get("operator_notes", []):
+        print(f"  before you cut: {note}")
     for warning in s["warnings"]:
         print(f"  warning: {warning}")
     print(
@@ -1225,7 +1229,7 @@ def _cmd_send(args: argparse.Namespace) -> int:
     from fabkit.control.stream import GrblClient, Streamer, preflight_job
     from fabkit.gcode.machine import load_machine
     from fabkit.gcode.resume import resume_plan
-    from fabkit.gcode.simulate import simulate
+    from fabkit.gcode.simulate import operator_notes, simulate
     from fabkit.gcode.source import read_program
 
     text = read_program(args.program)
@@ -1336,6 +1340,8 @@ def _cmd_send(args: argparse.Namespace) -> int:
         # cutting, a laser power above $30) is the operator's to weigh before it goes
         for line in [*checked.notes, *_warning_lines(simulation)]:
             print(f"fabkit: warning: {args.program}: {line}", file=sys.stderr)
+        for note in operator_notes(text):  # asked by the program's own header
+            print(f"fabkit: before it goes: {note}", file=sys.stderr)
         if args.frame:
             code = _send_frame(client, machine, args, simulation, log)
             if code is not None:
@@ -1760,6 +1766,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         )
     for w in sim.warnings:
         print(f"  warning: {w}")
+    for note in sim.operator_notes:
+        print(f"  before it runs: {note}")
     if args.preview:
         print(f"  wrote {args.preview}")
     if check is not None:

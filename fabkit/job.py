@@ -53,10 +53,11 @@ log = logging.getLogger(__name__)
 
 DEFAULT_MATERIALS = {
     "router": ("plywood-6mm", "plywood-4mm-desktop"),
-    "laser": ("plywood-3mm", "acrylic-3mm"),
+    "laser": ("plywood-3mm", "plywood-3mm-co2", "acrylic-3mm"),
 }
 """The materials tried, in order, for a machine of each kind when none is given: the
-first whose sheet fits the machine's work area is used."""
+first that fits the machine is used (its sheet in the work area, its laser power
+near the machine's)."""
 
 ProgressFor = Callable[[str], contextlib.AbstractContextManager]
 """``progress_for(stage)``: a context giving that stage's progress callback or None."""
@@ -628,6 +629,12 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
             "clashes": len(parts_doc.get("clashes", [])),
         },
         "warnings": warnings,
+        # what the programs ask of the operator (air on by hand), each said once
+        "operator_notes": list(
+            dict.fromkeys(
+                note for p in programs["sheets"] for note in p.get("operator_notes", [])
+            )
+        ),
         "files": files,
     }
 
@@ -694,6 +701,11 @@ def write_report(
         "the spacing |",
         f"| machine | {summary['machine']}, {duration(t['time_s'])} estimated in all, "
         f"{t['cut_mm'] / 1000:.1f} m of cuts |",
+        *(
+            [f"| before you cut | {'; '.join(summary['operator_notes'])} |"]
+            if summary.get("operator_notes")
+            else []
+        ),
         f"| cut check | every program passes the dry run; worst deviation of a cut part "
         f"from its design {_mm(t['worst_deviation_mm'])} |",
         f"| booklet | assembly.pdf, {t['booklet_pages']} pages |",

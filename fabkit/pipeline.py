@@ -1356,6 +1356,8 @@ class SheetProgram:
     material engraves with a tool of its own (``[router] engrave_tool_diameter_mm``)."""
     engrave_lines: int = 0
     engrave_time_s: float = 0.0
+    operator_notes: tuple[str, ...] = ()
+    """What the programs ask the operator to do before they run (air on by hand)."""
 
 
 def sheet_parts_of(doc: dict) -> dict[int, list]:
@@ -1409,8 +1411,10 @@ def check_machine_material(m, mat, nested: Path | None = None) -> None:
     Raises
     ------
     InvalidInputError
-        If a laser material meets a router (or the other way round), or the
-        material's sheet does not fit the machine's work area.
+        If a laser material meets a router (or the other way round), a laser
+        material tuned for a laser more than :data:`LASER_POWER_RATIO` times
+        stronger or weaker than the machine's (both profiles giving the power), or
+        the material's sheet does not fit the machine's work area.
     """
     if m.is_laser != (mat.process == "laser"):
         kind = "laser" if m.is_laser else "router"
@@ -1425,6 +1429,7 @@ def check_machine_material(m, mat, nested: Path | None = None) -> None:
             f"--material {mat.name} is a {mat.process} profile but {m.name} is a "
             f"{m.kind}; choose a {kind} material"
         )
+    _check_laser_power(m, mat)
     low, high = (np.asarray(b, float) for b in m.work_bounds)
     if (
         low[0] > 1e-9
@@ -1438,6 +1443,63 @@ def check_machine_material(m, mat, nested: Path | None = None) -> None:
             f"{high[1]:g} mm (from its G54 origin); use a smaller sheet or another machine"
         )
     _check_reach(m, mat)
+
+
+LASER_POWER_RATIO = 2.0
+"""How much stronger or weaker than the one a material was tuned for a laser may be:
+power is a share of the machine's full power, so a 10 W diode's 100 % at 5 mm/s is
+six times too much on a 60 W tube (charring, flare-ups), and a tube's 65 % too little
+on a diode (nothing cut through)."""
+
+
+def _check_laser_power(m, mat) -> None:
+    """A laser material tuned for another laser's power is refused."""
+    from fabkit.fab.material import key_at
+
+    tuned = mat.laser.laser_power_w if mat.laser is not None else None
+    has = m.laser.power_w if m.laser is not None else None
+    if tuned is None or has is None:
+        return
+    if max(tuned, has) <= LASER_POWER_RATIO * min(tuned, has):
+        return
+    stronger = "more" if has > tuned else "less"
+    fitting = _bundled_for_power(has)
+    choose = (
+        f"choose one tuned for it ({', '.join(fitting)})"
+        if fitting
+        else "choose a material tuned for this laser"
+    )
+    raise InvalidInputError(
+        f"{key_at(mat, 'laser', 'laser_power_w')} = {tuned:g}: {mat.name}'s power and "
+        f"speeds are for a {tuned:g} W laser, and {m.name} has {has:g} W, "
+        f"{max(tuned, has) / min(tuned, has):.1f} times {stronger} ("
+        + (
+            "overburnt edges, flare-ups"
+            if has > tuned
+            else "cuts that do not go through"
+        )
+        + f"): {choose}, or a copy of this profile with its [laser] power and speeds "
+        f"set for {has:g} W"
+    )
+
+
+def _bundled_for_power(power_w: float) -> list[str]:
+    """The bundled laser materials tuned near ``power_w``."""
+    from fabkit.config import bundled_dir
+    from fabkit.errors import ProfileError
+    from fabkit.fab.material import load_material
+
+    names = []
+    for path in sorted(bundled_dir("profiles").glob("*.toml")):
+        try:
+            tuned = getattr(load_material(path).laser, "laser_power_w", None)
+        except ProfileError:
+            continue
+        if tuned is not None and max(tuned, power_w) <= LASER_POWER_RATIO * min(
+            tuned, power_w
+        ):
+            names.append(path.stem)
+    return names
 
 
 def _check_reach(m, mat) -> None:
@@ -1521,7 +1583,7 @@ def _sheet_program(
     """
     from fabkit.errors import SolverError
     from fabkit.fab.cam import laser_program, router_programs
-    from fabkit.gcode.simulate import simulate
+    from fabkit.gcode.simulate import operator_notes, simulate
 
     if m.is_laser:
         programs = {"": laser_program(sheet_parts, mat, m, sheet=k, sheets=n_sheets)}
@@ -1602,6 +1664,12 @@ def _sheet_program(
             else ()
         ),
         engrave_path=engrave_path,
+        operator_notes=tuple(
+            dict.fromkeys(
+                operator_notes(program.text)
+                + (operator_notes(engraving.text) if engraving is not None else ())
+            )
+        ),
         engrave_lines=engraving.lines if engraving is not None else 0,
         engrave_time_s=engrave_sim.time_s if engrave_sim is not None else 0.0,
     )
@@ -1730,6 +1798,7 @@ def gcode(
                             "plain_travel_mm": round(r.plain_travel_mm, 3),
                             "worst_deviation_mm": r.worst_mm,
                             "warnings": list(r.warnings),
+                            "operator_notes": list(r.operator_notes),
                         }
                         | (
                             {

@@ -43,6 +43,7 @@ import numpy as np
 from fabkit.errors import InvalidInputError, counted
 from fabkit.fab.offset import circle_path_radius, oriented, tool_path
 from fabkit.fab.order import visit_order
+from fabkit.gcode.simulate import NO_AIR_NOTE
 
 __all__ = [
     "CamProgram",
@@ -100,7 +101,7 @@ class _Writer:
         self.lines.append(line)
 
     def comment(self, text: str) -> None:
-        clean = "".join(ch for ch in text if ch not in "()\n\r")[:60]
+        clean = "".join(ch for ch in text if ch not in "()\n\r")[:76]  # lines < 80
         self.lines.append(f"({clean})")
 
     @property
@@ -584,8 +585,12 @@ def laser_program(
     air = cut.air_assist and machine.laser.air_assist == "M8"
     if air:
         w("M8")
+    elif machine.laser.air_assist == "M8":  # the dry run then does not ask for M8
+        w.comment(f"{NO_AIR_NOTE[1:]} {material.name} asks for none")
     elif cut.air_assist:
-        w.comment(f"{material.name} wants air assist: switch the pump on by hand")
+        # an operator note (fabkit.gcode.simulate.operator_notes): send, simulate and
+        # report.md say it before the job, not only in a comment
+        w.comment("operator: switch the air pump on by hand")
     here = np.zeros(2)
     travel = plain = 0.0
     min_cut = cut.cut_speed_mm_min / 60.0 * STREAM_S

@@ -175,6 +175,7 @@ LASER_KEYS: Mapping[str, Key] = {
     "engrave_speed_mm_min": Key(float, check=positive),
     "kerf_mm": Key(float, check=_between(0.0, 1.0, lo_open=True)),
     "air_assist": Key(bool),
+    "laser_power_w": Key(float, check=positive, required=False),
 }
 
 SCHEMA = {
@@ -273,6 +274,7 @@ class LaserCut:
     engrave_speed_mm_min: float
     kerf_mm: float  # width of the cut; parts are cut on their outline + kerf / 2
     air_assist: bool  # air assist on while cutting
+    laser_power_w: float | None = None  # the laser these settings are for, W
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -135,6 +135,7 @@ _LASER = Section(
         "s_max": Key(float, check=positive),
         "laser_mode": Key(bool),
         "air_assist": Key(str, required=False, default="none", choices=("M8", "none")),
+        "power_w": Key(float, check=positive, required=False),
     },
     doc="a laser needs its S range and laser_mode = true",
 )
@@ -256,11 +257,14 @@ class Laser:
     A laser always runs in GRBL's laser mode ($32=1, the profile's ``laser_mode``):
     G0 never fires, power changes need no stop, and M4 scales the power with the actual
     speed. ``air_assist`` is the M-code that switches the air on ("M8"), or "none".
+    ``power_w``: the laser's optical power, W, when the profile gives it; a material
+    tuned for another power is refused (:func:`fabkit.pipeline.check_machine_material`).
     """
 
     s_min: float
     s_max: float
     air_assist: str = "none"
+    power_w: float | None = None
 
     def s_for_power(self, fraction: float) -> float:
         """The S word for ``fraction`` of full power.
@@ -597,7 +601,10 @@ def load_machine(name_or_path: str | Path = DEFAULT_MACHINE) -> Machine:
             )
         _check_range("laser", table, "s_min", "s_max", check)
         laser = Laser(
-            s_min=table["s_min"], s_max=table["s_max"], air_assist=table["air_assist"]
+            s_min=table["s_min"],
+            s_max=table["s_max"],
+            air_assist=table["air_assist"],
+            power_w=table["power_w"],
         )
     motion, conn = v["motion"], v["connection"]
     log.info("machine profile %s", path)

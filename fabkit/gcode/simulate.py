@@ -41,7 +41,14 @@ from fabkit.gcode.parser import outside_comments, parse_program, program_lines
 from fabkit.gcode.planner import Plan, plan
 from fabkit.gcode.program import ARC, DWELL, LINEAR, PROBE, RAPID, Block, Motion
 
-__all__ = ["Finding", "Simulation", "made_for", "simulate"]
+__all__ = [
+    "NO_AIR_NOTE",
+    "Finding",
+    "Simulation",
+    "made_for",
+    "operator_notes",
+    "simulate",
+]
 
 SURFACE_TOL_MM = 1e-6
 """How far below work Z = 0 a point must be to count as below the stock surface."""
@@ -87,6 +94,8 @@ class Simulation:
     work_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
     start: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """Machine position the program started from (machine zero: home)."""
+    operator_notes: tuple[str, ...] = ()
+    """What the program's header asks of the operator (:func:`operator_notes`)."""
 
     @cached_property
     def errors(self) -> tuple[Finding, ...]:
@@ -132,6 +141,7 @@ class Simulation:
             "machine_extents_mm": box(self.machine_extents),
             "errors": findings(self.all_errors),  # none left out
             "warnings": findings(self.warnings),
+            "operator_notes": list(self.operator_notes),
             "ok": self.ok,
         }
 
@@ -420,6 +430,10 @@ def simulate(
             start is not None,
             unset,
             np.all(zeros == 0.0, axis=1),
+            no_air=any(
+                line.lstrip().startswith(NO_AIR_NOTE)
+                for line in program_lines(text[:8192])[:NOTE_LINES]
+            ),
         )
         machine_box, work_box = _extents(paths, zeros)
     found = sorted(listed + list(errors.findings()), key=lambda f: f.line)
@@ -440,6 +454,7 @@ def simulate(
         plan=timing,
         work_offset=origin,
         start=at.get("machine_position", (0.0, 0.0, 0.0)),
+        operator_notes=operator_notes(text),
     )
 
 
@@ -549,6 +564,33 @@ mistake, and GRBL reads seconds."""
 _MADE_FOR = re.compile(r"^\((?:router|laser) ([^\s,:()]+)[,:]")
 
 
+_OPERATOR_NOTE = re.compile(r"^\(operator:\s*(.+?)\s*\)$")
+NO_AIR_NOTE = "(no air assist:"
+"""The start of a header comment that says the laser cuts without air on purpose
+(its material asks for none): the dry run then does not warn of the missing M8."""
+NOTE_LINES = 10
+"""The program lines :func:`operator_notes` reads: the header."""
+
+
+def operator_notes(text: str) -> tuple[str, ...]:
+    r"""What the program's header asks of the operator before it runs.
+
+    fabkit's CAM writes such a note as a comment ``(operator: ...)`` in the first
+    :data:`NOTE_LINES` lines (air assist to switch on by hand, say); ``fabkit send``
+    and ``simulate`` say them before anything moves.
+
+    Examples
+    --------
+    >>> operator_notes("(laser x: kerf 0.2 mm)\nG21\n(operator: switch the pump on)\n")
+    ('switch the pump on',)
+    """
+    notes = []
+    for line in program_lines(text[:8192])[:NOTE_LINES]:
+        if found := _OPERATOR_NOTE.match(line.strip()):
+            notes.append(found.group(1))
+    return tuple(notes)
+
+
 def made_for(text: str) -> tuple[int, str] | None:
     """(line, machine name) from the header fabkit's CAM writes, or None.
 
@@ -572,8 +614,12 @@ def _check(
     started_at_given: bool = False,
     unset_systems: Sequence[int] = (),
     at_machine_zero: np.ndarray | None = None,
+    no_air: bool = False,
 ) -> None:
     """Add the travel errors and the warnings of all motions to the collectors.
+
+    ``no_air``: the header says the laser cuts without air on purpose
+    (:data:`NO_AIR_NOTE`), so a missing M8 is not named.
 
     ``unset_systems``: the G55-G59 (550 .. 590) the program selects whose zero was
     not given (taken at machine zero); the travel errors of motions whose work zero
@@ -734,7 +780,7 @@ def _check(
             f"({limits[k]:.0f} mm/min); GRBL will run at {limits[k]:.0f}"
         ),
     )
-    if machine.is_laser and machine.laser.air_assist == "M8":
+    if machine.is_laser and machine.laser.air_assist == "M8" and not no_air:
         note(
             warnings,
             "laser-no-air",

@@ -337,3 +337,22 @@ def test_a_machine_too_shallow_for_the_cuts_is_a_profile_mismatch_not_a_bug(
     assert f"shallow ({machine}) reaches 5 mm below its work zero" in err
     assert "bug" not in err
     assert not list((out / "sheets").glob("*.nc"))
+
+
+def test_what_the_operator_must_do_is_said_in_programs_json_and_by_simulate(
+    job, capsys
+):
+    # the diode's air pump has its own switch: only a comment in the G-code said so
+    out, material, machine = job
+    doc = json.loads((out / "sheets" / "programs.json").read_text())
+    _, files = programs(out)
+    hand = (
+        machine.is_laser
+        and machine.laser.air_assist != "M8"
+        and material.laser.air_assist
+    )
+    expected = ["switch the air pump on by hand"] if hand else []
+    assert all(s["operator_notes"] == expected for s in doc["sheets"])
+    assert main(["simulate", str(files[0]), "--machine", machine.name]) == 0
+    said = "before it runs: switch the air pump on by hand" in capsys.readouterr().out
+    assert said == hand

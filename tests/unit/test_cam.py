@@ -21,6 +21,7 @@ from fabkit.fab.part import signed_area
 from fabkit.gcode.interpreter import interpret
 from fabkit.gcode.machine import load_machine
 from fabkit.gcode.parser import parse_program
+from fabkit.gcode.simulate import NO_AIR_NOTE, operator_notes, simulate
 from fabkit.gcode.verify import compare, freed_pieces, swept_region
 
 ROUTER = load_machine("generic-router-800")
@@ -137,7 +138,7 @@ def test_laser_program_powers_and_no_z():
     # LASER (diode-laser-400) has no air pump on M8: the operator is told instead
     assert LASER.laser.air_assist == "none"
     assert "M8" not in program.text
-    assert "air assist: switch the pump on by hand" in program.text
+    assert operator_notes(program.text) == ("switch the air pump on by hand",)
 
 
 @pytest.mark.parametrize("s_min", [0.0, 100.0, 250.0])
@@ -170,6 +171,15 @@ def test_air_assist_is_switched_only_where_the_machine_can(machine_air, material
     on = machine_air == "M8" and material_air
     assert ("M8" in lines) == on
     assert ("M9" in lines) == on
+    # the dry run asks for M8 only where the material wanted air and did not get it
+    # (it warned on every cut of a material that asks for none)
+    text = "\n".join(lines) + "\n"
+    asks = [w for w in simulate(text, machine).warnings if "air assist" in w.message]
+    assert not asks, asks
+    if machine_air == "M8" and not material_air:  # a program without the note does
+        bare = "\n".join(x for x in lines if not x.startswith(NO_AIR_NOTE)) + "\n"
+        asks = [w for w in simulate(bare, machine).warnings if "M8" in w.message]
+        assert asks
     if on:
         assert lines.index("M8") < next(
             k for k, x in enumerate(lines) if x.startswith("G1")

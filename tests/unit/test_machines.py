@@ -183,11 +183,13 @@ def test_the_bundled_values():
     assert diode.is_laser
     assert diode.machine_zero == "min"
     assert diode.machine_bounds == ((0.0, 0.0, 0.0), (400.0, 400.0, 1.0))
-    assert diode.laser == Laser(s_min=0.0, s_max=1000.0, air_assist="none")
+    assert diode.laser == Laser(
+        s_min=0.0, s_max=1000.0, air_assist="none", power_w=10.0
+    )
     assert diode.grbl_settings()[30] == 1000.0
 
     co2 = load_machine("co2-laser-600")
-    assert co2.laser.air_assist == "M8"
+    assert (co2.laser.air_assist, co2.laser.power_w) == ("M8", 60.0)
     assert co2.work_bounds == ((0.0, 0.0, -1.0), (600.0, 400.0, 0.0))
     assert co2.max_rate_mm_min[0] > diode.max_rate_mm_min[0]
 

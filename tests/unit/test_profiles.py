@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from fabkit.config import find_profile, list_profiles
-from fabkit.errors import ProfileError
+from fabkit.errors import InvalidInputError, ProfileError
 from fabkit.fab.material import (
     LASER_KEYS,
     MIN_CLEARANCE_MM,
@@ -17,6 +17,7 @@ from fabkit.fab.material import (
     RouterCut,
     load_material,
 )
+from fabkit.gcode.machine import load_machine
 
 GOOD = """\
 schema = 1
@@ -79,6 +80,35 @@ GOOD_LASER = (
 )
 
 
+def test_a_laser_material_tuned_for_another_power_is_refused_naming_the_fitting():
+    import dataclasses
+
+    from fabkit.job import default_material
+    from fabkit.pipeline import check_machine_material
+
+    co2, diode = load_machine("co2-laser-600"), load_machine("diode-laser-400")
+    with pytest.raises(InvalidInputError) as err:
+        check_machine_material(co2, load_material("plywood-3mm"))
+    message = str(err.value)
+    assert "plywood-3mm.toml:" in message  # the file and line of laser_power_w
+    assert "for a 10 W laser, and co2-laser-600 has 60 W, 6.0 times more" in message
+    assert "plywood-3mm-co2" in message  # the bundled one that fits
+    with pytest.raises(InvalidInputError, match=r"6\.0 times less"):
+        check_machine_material(diode, load_material("plywood-3mm-co2"))
+    # a machine that does not say its power is not checked
+    unknown = dataclasses.replace(
+        co2, laser=dataclasses.replace(co2.laser, power_w=None)
+    )
+    check_machine_material(unknown, load_material("plywood-3mm"))
+    # without --material each laser gets the plywood tuned for it
+    assert default_material(co2).name == "plywood-3mm-co2"
+    assert default_material(diode).name == "plywood-3mm"
+    for name in list_profiles("profiles"):
+        mat = load_material(name)
+        if mat.laser is not None:  # every bundled laser material says its laser
+            assert mat.laser.laser_power_w is not None, name
+
+
 def test_the_bundled_materials_load():
     names = list_profiles("profiles")
     assert {
@@ -86,6 +116,7 @@ def test_the_bundled_materials_load():
         "plywood-4mm",
         "plywood-4mm-desktop",
         "plywood-3mm",
+        "plywood-3mm-co2",
         "acrylic-3mm",
     } <= set(names)
     for name in names:
