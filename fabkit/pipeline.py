@@ -1912,6 +1912,8 @@ def verify_program(
             tool_diameter_mm,
             sz - (thickness_mm or 0.0) + 1e-6,
             laser=sim.laser_mode or None,
+            # the chords GRBL cuts, at the machine's $12
+            grbl_arc_tolerance_mm=sim.arc_tolerance_mm,
         ),
         -sx,
         -sy,

@@ -91,6 +91,22 @@ def _line_fits(value: int) -> str | None:
     )
 
 
+MAX_ARC_TOLERANCE_MM = 0.02
+"""The coarsest $12 a profile may give: GRBL cuts each arc as chords up to $12 inside
+it, and fabkit's cuts are checked to 0.05 mm."""
+
+
+def _arc_tolerance(value: float) -> str | None:
+    """A check: GRBL's $12, fine enough for fabkit's tie holes."""
+    if 0 < value <= MAX_ARC_TOLERANCE_MM:
+        return None
+    return (
+        f"a number > 0 and at most {MAX_ARC_TOLERANCE_MM:g} mm (GRBL's default is "
+        "0.002): GRBL cuts every arc as chords up to this far inside it, and at 0.5 "
+        "a 2.3 mm tie hole comes out a rounded triangle"
+    )
+
+
 _TOP = Section(
     {
         "schema": Key(int),
@@ -115,7 +131,9 @@ _MOTION = Section(
         "junction_deviation_mm": Key(
             float, check=positive, required=False, default=0.01
         ),
-        "arc_tolerance_mm": Key(float, check=positive, required=False, default=0.002),
+        "arc_tolerance_mm": Key(
+            float, check=_arc_tolerance, required=False, default=0.002
+        ),
     },
     doc="max_rate_mm_min and acceleration_mm_s2 per axis",
 )

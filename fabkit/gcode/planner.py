@@ -57,7 +57,7 @@ from fabkit.errors import InvalidInputError
 from fabkit.gcode.program import ARC, DWELL, LINEAR, PROBE, RAPID, Kinematics, Motion
 from fabkit.tolerances import TOL
 
-__all__ = ["Plan", "PlannedSegments", "plan"]
+__all__ = ["Plan", "PlannedSegments", "arc_segment_counts", "plan"]
 
 log = logging.getLogger(__name__)
 
@@ -416,7 +416,7 @@ def _expand(motions, kinds, starts, ends, tolerance_mm: float):
     """Straight segments of every motion: starts, ends (k, 3) and motion indices (k,).
 
     Lines, rapids and probes give one segment, dwells none, arcs the chords of
-    :func:`_arc_segment_counts`.
+    :func:`arc_segment_counts`.
     """
     n = kinds.size
     arc_index = np.flatnonzero(kinds == _ARC)
@@ -446,7 +446,7 @@ def _expand(motions, kinds, starts, ends, tolerance_mm: float):
     tx, ty = e[rows, a0] - centre[rows, a0], e[rows, a1] - centre[rows, a1]
     sweep = _arc_sweep_rad(rx, ry, tx, ty, clockwise, turns)
     radius = np.hypot(rx, ry)
-    n_chords = _arc_segment_counts(sweep, radius, tolerance_mm)
+    n_chords = arc_segment_counts(sweep, radius, tolerance_mm)
 
     counts = (kinds != _DWELL).astype(np.int64)
     counts[arc_index] = n_chords
@@ -496,7 +496,7 @@ def _arc_sweep_rad(rx, ry, tx, ty, clockwise, turns):
     return sweep + np.where(clockwise, -2 * np.pi, 2 * np.pi) * turns
 
 
-def _arc_segment_counts(sweep_rad, radius_mm, tolerance_mm: float) -> np.ndarray:
+def arc_segment_counts(sweep_rad, radius_mm, tolerance_mm: float) -> np.ndarray:
     """Number of chords for arcs of ``sweep_rad`` at ``radius_mm``: GRBL's $12 rule.
 
     A chord whose sagitta is the tolerance has half-length ``sqrt(tol (2 r - tol))``;

@@ -96,6 +96,8 @@ class Simulation:
     """Machine position the program started from (machine zero: home)."""
     operator_notes: tuple[str, ...] = ()
     """What the program's header asks of the operator (:func:`operator_notes`)."""
+    arc_tolerance_mm: float = 0.002
+    """The machine's $12: GRBL cuts arcs as chords this close to them."""
 
     @cached_property
     def errors(self) -> tuple[Finding, ...]:
@@ -453,6 +455,7 @@ def simulate(
         motion_list=motions,
         plan=timing,
         work_offset=origin,
+        arc_tolerance_mm=machine.arc_tolerance_mm,
         start=at.get("machine_position", (0.0, 0.0, 0.0)),
         operator_notes=operator_notes(text),
     )

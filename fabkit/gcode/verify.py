@@ -23,8 +23,10 @@ it within the other half. So the swept region's boundary lies within
 ``arc_tolerance_mm`` of the exact one (plus GEOS's own offset heuristics, at most
 4e-6 of the tool radius where we measured them), and a correctly offset cut frees a piece whose
 Hausdorff distance from the design is within ``arc_tolerance_mm``, sharp corners
-included. The model is of exact arcs: GRBL cuts chords within its $12 (0.002 mm by
-default), which gouge a sharp corner at an arc's centre by $12 / sin(corner angle).
+included. Given the controller's $12 (``grbl_arc_tolerance_mm``), arcs are swept as
+the chords GRBL cuts (their count by GRBL's rule, their ends on the arc, so inside
+it by up to $12): a coarse $12 cuts a tie hole as a rounded polygon, and the check
+measures that. Without it the model is of exact arcs.
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from shapely.geometry import Polygon
 from shapely.geometry.base import BaseGeometry
 
 from fabkit.errors import InvalidInputError
+from fabkit.gcode.planner import arc_segment_counts
 from fabkit.gcode.program import ARC, LINEAR, Motion
 
 __all__ = [
@@ -81,7 +84,9 @@ the smaller of the two areas."""
 # swept region
 
 
-def arc_points(motion: Motion, error_mm: float) -> np.ndarray:
+def arc_points(
+    motion: Motion, error_mm: float, *, chords_mm: float | None = None
+) -> np.ndarray:
     """The points of an arc (or helix) motion, start and end included, (k, 3) mm.
 
     Follows GRBL's conventions: the angle is measured in the plane's two axes
@@ -96,6 +101,9 @@ def arc_points(motion: Motion, error_mm: float) -> np.ndarray:
     arc and at most ``error_mm`` from it. Chords (GRBL's own way) would pass inside
     the arc, and the tool would gouge a sharp corner at the arc's centre by
     chord error / sin(corner angle).
+
+    ``chords_mm``: GRBL's arc tolerance ($12); the points are then the ends of the
+    chords GRBL cuts the arc into (on the arc), and ``error_mm`` is not used.
     """
     a, b, linear = motion.plane
     start = np.asarray(motion.start, dtype=np.float64)
@@ -121,13 +129,18 @@ def arc_points(motion: Motion, error_mm: float) -> np.ndarray:
             travel += 2.0 * math.pi
         travel += 2.0 * math.pi * motion.turns
     radius = max(r0, r1)
-    step = min(_MAX_STEP_RAD, 2.0 * math.acos(radius / (radius + error_mm)))
-    n = max(1, math.ceil(abs(travel) / step))
-    f = np.concatenate([[0.0], (np.arange(n, dtype=np.float64) + 0.5) / n, [1.0]])
+    if chords_mm is not None:  # GRBL's chords: their ends on the arc
+        n = int(arc_segment_counts(np.array([travel]), np.array([r0]), chords_mm)[0])
+        f = np.arange(n + 1, dtype=np.float64) / n
+        rho = np.full(f.size, r0)  # GRBL turns the start's radius; the end is exact
+    else:
+        step = min(_MAX_STEP_RAD, 2.0 * math.acos(radius / (radius + error_mm)))
+        n = max(1, math.ceil(abs(travel) / step))
+        f = np.concatenate([[0.0], (np.arange(n, dtype=np.float64) + 0.5) / n, [1.0]])
+        rho = r0 + (r1 - r0) * f
+        rho[1:-1] /= math.cos(0.5 * travel / n)
     angle = math.atan2(v0, u0) + travel * f
-    rho = r0 + (r1 - r0) * f
-    rho[1:-1] /= math.cos(0.5 * travel / n)
-    points = np.zeros((n + 2, 3), dtype=np.float64)
+    points = np.zeros((f.size, 3), dtype=np.float64)
     points[:, a] = centre[a] + rho * np.cos(angle)
     points[:, b] = centre[b] + rho * np.sin(angle)
     points[:, linear] = start[linear] + (end[linear] - start[linear]) * f
@@ -265,6 +278,7 @@ def swept_region(
     *,
     laser: bool | None = None,
     arc_tolerance_mm: float = 0.01,
+    grbl_arc_tolerance_mm: float | None = None,
 ) -> BaseGeometry:
     """The area the tool cuts through the material, as a shapely geometry (mm).
 
@@ -296,6 +310,9 @@ def swept_region(
         polylines that stand for arcs (tangent segments, never inside the arc), half
         to the polygon that stands for the tool disk (inscribed, so straight cuts are
         exact).
+    grbl_arc_tolerance_mm : float or None
+        The controller's $12: arcs are then swept as the chords GRBL cuts them into
+        (see :func:`arc_points`), not as exact arcs.
 
     Returns
     -------
@@ -360,7 +377,7 @@ def swept_region(
             and min(motion.start[2], motion.end[2]) > level
         ):
             continue  # a G17 arc or helix entirely above the level
-        points = arc_points(motion, arc_error).tolist()
+        points = arc_points(motion, arc_error, chords_mm=grbl_arc_tolerance_mm).tolist()
         for run in [points] if is_laser else _below(points, level):
             paths += _pieces_of(np.asarray(run, dtype=np.float64)[:, :2])
     if slots:

@@ -469,6 +469,13 @@ MISTAKES = [
     ),
     (
         ROUTER,
+        "arc_tolerance_mm = 0.002",
+        "arc_tolerance_mm = 0.5",  # GRBL would cut a tie hole as a triangle
+        "arc_tolerance_mm",
+        r"\[motion\] arc_tolerance_mm = 0.5: expected a number > 0 and at most 0.02 mm",
+    ),
+    (
+        ROUTER,
         "baud_rate = 115200",
         "baud_rate = 115200.0",
         "baud_rate",

@@ -19,7 +19,7 @@ from shapely.geometry.polygon import orient
 
 from fabkit.errors import InvalidInputError
 from fabkit.gcode.program import ARC, LINEAR, RAPID, Motion
-from fabkit.gcode.verify import compare, freed_pieces, swept_region
+from fabkit.gcode.verify import arc_points, compare, freed_pieces, swept_region
 
 TOOL_MM = 6.35
 R = TOOL_MM / 2
@@ -616,3 +616,40 @@ def test_linear_motions_are_cut_as_below_and_pieces_of_say():
         if want:
             [expected] = want
             assert shapely.equals_exact(piece, expected, 0.0)
+
+
+@pytest.mark.parametrize("tolerance", [0.002, 0.01, 0.5])
+def test_chords_are_the_ones_grbl_cuts_as_the_planner_plans_them(tolerance):
+    # the cut check swept exact arcs while GRBL cuts chords within $12: at 0.5 a
+    # tie hole of radius 1.16 is a triangle, and the check said 0.005 mm
+    import dataclasses
+
+    from fabkit.gcode.machine import load_machine
+    from fabkit.gcode.simulate import simulate
+
+    machine = load_machine("generic-router-800")
+    machine = dataclasses.replace(machine, arc_tolerance_mm=tolerance)
+    text = (
+        "G21 G90 G17\nG0 X51.163 Y50\nM3 S10000\nG1 Z-1 F300\nG2 X51.163 Y50 I-1.163\n"
+    )
+    sim = simulate(text, machine)
+    assert sim.arc_tolerance_mm == tolerance
+    arc = next(m for m in sim.motion_list if m.kind == "arc")
+    points = arc_points(arc, 0.005, chords_mm=tolerance)
+    index = sim.motion_list.index(arc)
+    seg = sim.plan.segments
+    planned = seg.ends_mm[seg.motion_indices == index]
+    np.testing.assert_allclose(points[1:], planned, atol=1e-9)  # the same chords
+    centre = np.array(arc.centre[:2])
+    assert np.allclose(np.hypot(*(points[:, :2] - centre).T), 1.163)  # on the arc
+    if tolerance == 0.5:
+        assert len(points) == 4  # three chords: a triangle
+    # the swept hole of a 1 mm tool: a polygon inside the exact circle by the sagitta
+    exact = swept_region([arc], 0.5, -0.5)
+    chorded = swept_region([arc], 0.5, -0.5, grbl_arc_tolerance_mm=tolerance)
+    n = len(points) - 1
+    sagitta = 1.163 * (1 - math.cos(math.pi / n))
+    assert exact.area > chorded.area
+    assert shapely.hausdorff_distance(
+        exact.exterior, chorded.exterior
+    ) == pytest.approx(sagitta, rel=0.05, abs=0.01)
