@@ -14,8 +14,9 @@ engraved on the parts), the booklet holds, in this order:
    id, so that parts can be found and sorted after cutting;
 4. the **steps** in assembly order, :data:`GRID` per page: a line drawing from one
    fixed viewpoint with the beams already placed in grey, the new beam highlighted,
-   later beams faint, the joint ids at both of its ends, its outer edge drawn thick,
-   and one line of text ("Step 12 of 294: beam B12 joins J5 to J9 - 2 cable ties");
+   later beams as faint outlines under them, the joint ids at both of its ends, its
+   outer edge drawn thick, and one line of text ("Step 12 of 294: beam B12 joins J5
+   to J9 - 2 cable ties");
 5. the **assembly list**: every step in one table.
 
 Every drawing is vector graphics. The pages are numbered; :func:`page_plan` says how
@@ -86,7 +87,6 @@ _FOOTER = 18.0  # page number band, points
 
 _INK = HexColor("#222222")
 _PLACED_EDGE = HexColor("#4d4d4d")
-_LATER_FILL = HexColor("#f4f4f4")
 _LATER_EDGE = HexColor("#d9d9d9")
 _NEW_FILL = HexColor("#f08c00")
 _NEW_EDGE = HexColor("#7a3d00")
@@ -515,6 +515,8 @@ class _Structure:
     def draw(self, c: Canvas, box, placed: int, highlight: bool = True) -> _Frame:
         """Steps 1..placed built; step ``placed`` highlighted; later beams faint.
 
+        The later beams are outlines under the built ones, so they never hide them.
+
         A structure of more than :data:`FULL_VIEW_MAX` beams is drawn around the new
         beam only (its :data:`CONTEXT_BEAMS` nearest beams, same viewpoint), with the
         whole structure in a thumbnail that marks where the new beam goes.
@@ -527,15 +529,20 @@ class _Structure:
         points = np.vstack([self.flat[b] for b in shown])
         frame = _Frame.fit(points.min(axis=0), points.max(axis=0), box)
         keep = set(shown)
-        ops = ["q 1 j"]
+        # the later beams first, as faint outlines only: filled, the ones nearer the
+        # eye hid what was built behind them (on fandisk at 150 cells 94 % of the
+        # placed beams in steps 2-10); then the placed ones, back to front
+        later = [f"{_rgb(_LATER_EDGE)} RG 0.25 w"]
+        built = []
         for b in self.back_to_front:
             if b == current or b not in keep:
                 continue
             if self.number[b] <= placed:
                 style = f"{_rgb(self.shade[b])} rg {_rgb(_PLACED_EDGE)} RG 0.35 w"
+                built.append(f"{style} {_path(frame(self.flat[b]))} h B")
             else:
-                style = f"{_rgb(_LATER_FILL)} rg {_rgb(_LATER_EDGE)} RG 0.25 w"
-            ops.append(f"{style} {_path(frame(self.flat[b]))} h B")
+                later.append(f"{_path(frame(self.flat[b]))} h S")
+        ops = ["q 1 j", *later, *built]
         if current is not None:
             pts = frame(self.flat[current])
             ops.append(

@@ -344,3 +344,30 @@ def test_step_texts_fit_their_cells(job, tmp_path, monkeypatch):
         under = [d[2] for d in notes if (d[0], d[5]) == (x, page) and y - 20 < d[1] < y]
         assert len(under) == 2
         assert " ".join(under).split() == long_note.split()
+
+
+def test_later_beams_are_outlines_under_the_placed_ones(job, monkeypatch):
+    # filled, the later beams nearer the eye hid what was built behind them: on
+    # fandisk at 150 cells 94 % of the placed beams in steps 2-10
+    import io
+
+    from reportlab.pdfgen.canvas import Canvas
+
+    from fabkit.export import booklet
+    from fabkit.export.design import read_design, read_parts
+
+    parts = read_parts(job / "parts.json")
+    structure = booklet._Structure(
+        booklet.load_job(parts, read_design(job / "design.json"))
+    )
+    drawn = []
+    canvas = Canvas(io.BytesIO())
+    monkeypatch.setattr(canvas, "addLiteral", drawn.append)
+    placed = 5
+    structure.draw(canvas, (0, 0, 300, 300), placed)
+    ops = drawn[0].splitlines()
+    fills = [k for k, op in enumerate(ops) if op.endswith(" h B")]
+    strokes = [k for k, op in enumerate(ops) if op.endswith(" h S")]
+    assert len(fills) == placed  # the placed beams and the new one are filled
+    assert len(strokes) == len(structure.ids) - placed  # the later ones are not
+    assert max(strokes) < min(fills)  # and lie under every one of them
