@@ -453,7 +453,25 @@ def _one_of(value: Any, ids: set[str]) -> bool:
 
 
 def _check_assembly(doc: Mapping, path: Path, part_ids: set[str], fix: str) -> None:
-    """Sheets, joints, beams and steps of a parts file, and what they name."""
+    """Sheets, joints, beams and steps of a parts file, and that they agree.
+
+    Every part is on the one sheet it says, every beam in one step that joins its own
+    joints and touches what the steps before built, and the up vector is a direction.
+    """
+    up = doc.get("up")
+    if not (
+        isinstance(up, list)
+        and len(up) == 3
+        and all(isinstance(v, int | float) and not isinstance(v, bool) for v in up)
+        and all(math.isfinite(v) for v in up)
+        and any(v != 0 for v in up)
+    ):
+        raise InvalidInputError(
+            f"{path}: up = {up!r}: expected three numbers, not all 0 (the assembly "
+            f"order's up direction); {fix}"
+        )
+    sheet_of = {p["id"]: p.get("sheet") for p in doc["parts"]}
+    on_sheets: dict[str, int] = {}
     for n, sheet in enumerate(doc["sheets"]):
         where = f"{path}: sheets[{n}]"
         if not isinstance(sheet, dict) or sheet.get("number") != n + 1:
@@ -466,15 +484,33 @@ def _check_assembly(doc: Mapping, path: Path, part_ids: set[str], fix: str) -> N
                 f"{where}: parts: expected a list of the file's part ids; {fix}"
             )
         _finite(sheet.get("utilisation", 0.0), f"{where}: utilisation", fix)
+        for q in listed:
+            if q in on_sheets or sheet_of[q] != n + 1:
+                raise InvalidInputError(
+                    f"{where}: parts: {q} is listed here, but the part says sheet "
+                    f"{sheet_of[q]!r}"
+                    + (
+                        f" and sheet {on_sheets[q]} lists it too"
+                        if q in on_sheets
+                        else ""
+                    )
+                    + f"; {fix}"
+                )
+            on_sheets[q] = n + 1
+    if missing := sorted(set(part_ids) - on_sheets.keys()):
+        raise InvalidInputError(
+            f"{path}: sheets: no sheet lists {', '.join(missing[:5])}; {fix}"
+        )
+    kinds = {p["id"]: p.get("kind") for p in doc["parts"]}
     joints = _entries(doc, "joints", path, fix)
     joint_ids = {j["id"] for j in joints}
     for j in joints:
         where = f"{path}: joint {j['id']}"
         checked_array([j.get("centre_mm")], 3, f"{where}: centre_mm", fix=fix)
         disk = j.get("disk")
-        if disk is not None and not _one_of(disk, part_ids):
+        if disk is not None and not (_one_of(disk, part_ids) and kinds[disk] == "disk"):
             raise InvalidInputError(
-                f"{where}: disk = {disk!r}: not a part of the file; {fix}"
+                f"{where}: disk = {disk!r}: not a disk part of the file; {fix}"
             )
     beams = _entries(doc, "beams", path, fix)
     beam_ids = {b["id"] for b in beams}
@@ -489,6 +525,12 @@ def _check_assembly(doc: Mapping, path: Path, part_ids: set[str], fix: str) -> N
                 f"{path}: beam {b['id']}: expected a part of that id and joints = "
                 f"[two joint ids of the file], got {ends!r}; {fix}"
             )
+        if not isinstance(b.get("twisted", False), bool):
+            raise InvalidInputError(
+                f"{path}: beam {b['id']}: twisted = {b['twisted']!r}: expected true or "
+                f"false; {fix}"
+            )
+    joints_of = {b["id"]: set(b["joints"]) for b in beams}
     steps = doc.get("steps")
     if not isinstance(steps, list):
         raise InvalidInputError(f"{path}: steps: expected a list; {fix}")
@@ -505,6 +547,26 @@ def _check_assembly(doc: Mapping, path: Path, part_ids: set[str], fix: str) -> N
                 f"{path}: steps[{n}] = {step!r}: expected step {n + 1} with a beam "
                 f"and two joints of the file; {fix}"
             )
+    built: set[str] = set()
+    reached: set[str] = set()
+    for n, step in enumerate(steps):
+        beam, ends = step["beam"], {step["from"], step["to"]}
+        why = None
+        if beam in built:
+            why = f"{beam} is put on twice"
+        elif ends != joints_of[beam]:
+            why = f"{beam} joins {' and '.join(sorted(joints_of[beam]))}"
+        elif n and step["from"] not in reached:
+            why = f"{step['from']} is not reached by the steps before"
+        if why is not None:
+            raise InvalidInputError(f"{path}: steps[{n}] = {step!r}: {why}; {fix}")
+        built.add(beam)
+        reached |= ends
+    if missing := sorted(set(beam_ids) - built):
+        raise InvalidInputError(
+            f"{path}: steps: no step puts on {', '.join(missing[:5])}"
+            f"{' and more' if len(missing) > 5 else ''}; {fix}"
+        )
     if not isinstance(doc.get("summary"), dict):
         raise InvalidInputError(f"{path}: summary: expected an object; {fix}")
 

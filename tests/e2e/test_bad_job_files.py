@@ -106,6 +106,31 @@ PARTS_DAMAGE = {
         _set("clashes", value=[{"beams": ["B1", "B2"], "distance_mm": 1.0}]),
         "clashes[0]: at_mm",
     ),
+    # each of these crashed the booklet, or gave one that contradicts itself
+    "no steps": (_set("steps", value=[]), "no step puts on B1"),
+    "steps leaving beams out": (
+        lambda doc: doc.update(steps=doc["steps"][:3]),
+        "no step puts on",
+    ),
+    "up of zeros": (_set("up", value=[0, 0, 0]), "up = [0, 0, 0]"),
+    "up as text": (_set("up", value="+Z"), "up = '+Z'"),
+    "step with another beam's joints": (
+        _set("steps", 4, "from", value="J1"),
+        "steps[4]",
+    ),
+    "beam put on twice": (
+        lambda doc: doc["steps"][6].update(beam=doc["steps"][2]["beam"]),
+        "put on twice",
+    ),
+    "part on a sheet that does not list it": (
+        lambda doc: (
+            doc["sheets"][0]["parts"].remove(doc["parts"][0]["id"]),
+            doc["sheets"][1]["parts"].append(doc["parts"][0]["id"]),
+        ),
+        "the part says sheet 1",
+    ),
+    "disk that is a beam": (_set("joints", 0, "disk", value="B5"), "not a disk part"),
+    "twisted as text": (_set("beams", 0, "twisted", value="no"), "twisted = 'no'"),
     "twice the same id": (
         lambda doc: doc["parts"].append(copy.deepcopy(doc["parts"][0])),
         "twice",
