@@ -9,6 +9,7 @@ written last, so a later stage never trusts the output of a failed one.
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import math
 import time
@@ -555,16 +556,44 @@ def beams(
 
 STAGE_OUTPUTS = {
     "beams": ("beams.obj", "beams.glb", "beams.png", "beams-report.json"),
-    "parts": ("parts.json", "sheets"),
+    "parts": (
+        "parts.json",
+        "sheets/sheet-*.dxf",
+        "sheets/sheet-*.svg",
+        "sheets/sheet-*.png",
+    ),
     "gcode": ("sheets/sheet-*.nc", "sheets/*-toolpath.png", "sheets/programs.json"),
     "booklet": ("assembly.pdf",),
 }
 """What each stage writes into a job folder (glob patterns); tessellate's files are
-never removed by another stage."""
+never removed by another stage, nor is anything else (``fabkit send``'s logs
+``sheets/sheet-NN.log.jsonl``, an operator's notes)."""
 READS = {"beams": "tessellate", "parts": "beams", "gcode": "parts", "booklet": "parts"}
 """The stage whose output each stage is made from."""
 FINISHED_MARK = "report.md"
 """Written last by ``fabkit run``: removed whenever any stage changes the folder."""
+
+
+def _replace_keeping_the_rest(new: Path, folder: Path) -> None:
+    """Put the folder ``new`` in the place of ``folder``, with what else ``folder`` held.
+
+    The stages' own old files are gone by then (:func:`_drop_downstream`); what is
+    left (``fabkit send``'s job logs, an operator's notes) moves into the new folder.
+    """
+    if folder.is_dir() and not folder.is_symlink():
+        for entry in list(folder.iterdir()):
+            target = new / entry.name
+            if not target.exists():
+                entry.replace(target)
+            elif entry.is_file() or entry.is_symlink():  # the new one of that name wins
+                entry.unlink()
+            else:
+                raise InvalidInputError(
+                    f"{entry}: a folder where fabkit writes a file of the job; move it "
+                    "out of the way (fabkit deletes no folder)"
+                )
+        folder.rmdir()
+    new.replace(folder)
 
 
 def later_stages(stage: str) -> list[str]:
@@ -580,20 +609,29 @@ def _drop_downstream(out_dir: Path, stage: str, *, own: bool = False) -> None:
     """Remove what later stages made from ``stage``'s old output, so none outlives it.
 
     With ``own`` the stage's own old output goes too (a stage that writes its files
-    afresh rather than over the old ones). The finished-job mark always goes.
+    afresh rather than over the old ones). The finished-job mark always goes. Only
+    files go: a folder where fabkit writes a file (a folder named ``assembly.pdf``)
+    is refused rather than deleted with what it holds.
     """
-    import shutil
-
     out_dir = Path(out_dir)
-    (out_dir / FINISHED_MARK).unlink(missing_ok=True)
     stages = ([stage] if own else []) + later_stages(stage)
-    for name in stages:
-        for pattern in STAGE_OUTPUTS.get(name, ()):
-            for path in out_dir.glob(pattern):
-                if path.is_dir():
-                    shutil.rmtree(path)
-                else:
-                    path.unlink(missing_ok=True)
+    found = [
+        path
+        for name in stages
+        for pattern in STAGE_OUTPUTS.get(name, ())
+        for path in out_dir.glob(pattern)
+    ]
+    if folders := [p for p in found if p.is_dir() and not p.is_symlink()]:
+        raise InvalidInputError(
+            f"{folders[0]}: a folder where fabkit writes a file of the job; move it "
+            "out of the way (fabkit deletes no folder)"
+        )
+    (out_dir / FINISHED_MARK).unlink(missing_ok=True)
+    for path in found:
+        path.unlink(missing_ok=True)
+    for folder in {p.parent for p in found} - {out_dir}:  # sheets/, if nothing is left
+        with contextlib.suppress(OSError):
+            folder.rmdir()
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -1099,7 +1137,7 @@ def parts(
         # only now, with every part made, checked and nested, do the old parts,
         # sheets and booklet go: a design that cannot be cut keeps the last good run
         _drop_downstream(out_dir, "parts", own=True)
-        tmp.replace(sheets_dir)
+        _replace_keeping_the_rest(tmp, sheets_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

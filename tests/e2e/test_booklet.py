@@ -371,3 +371,32 @@ def test_later_beams_are_outlines_under_the_placed_ones(job, monkeypatch):
     assert len(fills) == placed  # the placed beams and the new one are filled
     assert len(strokes) == len(structure.ids) - placed  # the later ones are not
     assert max(strokes) < min(fills)  # and lie under every one of them
+
+
+def test_a_stage_run_again_keeps_what_fabkit_did_not_make(job, tmp_path, capsys):
+    # the parts stage replaced the whole sheets/ folder: fabkit send's job logs
+    # (sheet-NN.log.jsonl) and an operator's notes went with it
+    copy = tmp_path / "keep"
+    shutil.copytree(job, copy)
+    log = copy / "sheets" / "sheet-01.log.jsonl"
+    log.write_text('{"event": "start"}\n')
+    notes = copy / "sheets" / "notes.txt"
+    notes.write_text("sheet 1 cut on Monday\n")
+    assert main(["parts", str(copy), "--no-picture"]) == 0
+    assert log.read_text() == '{"event": "start"}\n'
+    assert notes.is_file()
+    assert sorted((copy / "sheets").glob("sheet-*.dxf"))  # the new sheets are there
+    assert main(["beams", str(copy), "--no-picture"]) == 0
+    assert log.is_file()
+    assert notes.is_file()
+    assert not list((copy / "sheets").glob("sheet-*.dxf"))
+    # a folder where a file of the job goes is refused, not deleted with its contents
+    capsys.readouterr()
+    assert main(["parts", str(copy), "--no-picture"]) == 0
+    (copy / "assembly.pdf").mkdir()
+    (copy / "assembly.pdf" / "mine.txt").write_text("x")
+    assert main(["booklet", str(copy)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert "fabkit deletes no folder" in err[0]
+    assert (copy / "assembly.pdf" / "mine.txt").is_file()
