@@ -15,6 +15,7 @@ from __future__ import annotations
 import difflib
 import json
 import math
+import os
 import re
 import tomllib
 from collections.abc import Callable, Mapping
@@ -92,7 +93,10 @@ def toml_text(value: Any, *, short: bool = False) -> str:
         return "[" + ", ".join(toml_text(v, short=short) for v in value) + "]"
     if isinstance(value, str):
         return json.dumps(value)
-    return repr(value)
+    text = repr(value)
+    if isinstance(value, int) and len(text) > 24:  # TOML integers have no size limit
+        return f"{text[:8]}...({len(text)} digits)"
+    return text
 
 
 _AT = re.compile(r"\s*\(at line (\d+), column (\d+)\)\s*$")
@@ -148,17 +152,27 @@ def line_of(text: str, section: str, key: str | None) -> int | None:
     return None
 
 
+def _finite(value: int | float) -> bool:
+    """Whether ``value`` is a finite float (TOML integers have no size limit)."""
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an integer of hundreds of digits
+        return False
+
+
 def _convert(kind: Any, value: Any) -> tuple[Any, str | None]:
     """The value as ``kind``, or an error text saying what was expected."""
     if kind is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             return None, "a number"
-        if not math.isfinite(value):
+        if not _finite(value):
             return None, "a finite number"
         return float(value), None
     if kind is int:
         if isinstance(value, bool) or not isinstance(value, int):
             return None, "a whole number"
+        if not _finite(value):
+            return None, "a whole number of a sensible size"
         return value, None
     if kind is str:
         return (value, None) if isinstance(value, str) else (None, "a string in quotes")
@@ -166,9 +180,7 @@ def _convert(kind: Any, value: Any) -> tuple[Any, str | None]:
         return (value, None) if isinstance(value, bool) else (None, "true or false")
     if kind == "floats":
         if not isinstance(value, list) or any(
-            isinstance(v, bool)
-            or not isinstance(v, int | float)
-            or not math.isfinite(v)
+            isinstance(v, bool) or not isinstance(v, int | float) or not _finite(v)
             for v in value
         ):
             return None, "a list of finite numbers, e.g. [10, 15, 20]"
@@ -348,6 +360,9 @@ def list_profiles(kind: str) -> list[str]:
 def find_profile(name: str, kind: str) -> Path:
     """A profile by path (``my.toml``) or by bundled name (``plywood-6mm``).
 
+    A bare name (no folder, no ``.toml``) is the bundled profile when there is one;
+    ``./name`` reads a file of that name instead.
+
     Raises
     ------
     ProfileError
@@ -356,7 +371,12 @@ def find_profile(name: str, kind: str) -> Path:
     path = Path(name)
     # a name with a folder in it is a path: never looked up among the bundled ones
     # (``../profiles/x`` would otherwise resolve inside the bundled folder)
-    as_path = len(path.parts) > 1 or path.is_absolute() or name.endswith("/")
+    as_path = len(path.parts) > 1 or path.is_absolute() or "/" in name or os.sep in name
+    # a bare name is the bundled profile of that name: a file of that name in the
+    # current folder (a note, a copy being edited) silently replaced it
+    bundled = bundled_dir(kind) / f"{name}.toml"
+    if not as_path and path.suffix != ".toml" and bundled.is_file():
+        return bundled
     if path.suffix == ".toml" or path.is_file() or as_path:
         if path.is_dir():
             raise ProfileError(f"{path}: a folder, not a profile file")
@@ -365,9 +385,6 @@ def find_profile(name: str, kind: str) -> Path:
             hint = f"; did you mean {toml}?" if toml.is_file() else ""
             raise ProfileError(f"{path}: no such profile file{hint}")
         return path
-    candidate = bundled_dir(kind) / f"{name}.toml"
-    if candidate.is_file():
-        return candidate
     if path.is_dir():
         raise ProfileError(f"{path}: a folder, not a profile file")
     names = list_profiles(kind)

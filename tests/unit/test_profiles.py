@@ -588,6 +588,20 @@ def test_a_name_with_a_folder_is_a_path_never_a_bundled_profile(tmp_path, monkey
     assert find_profile("plywood-6mm", "profiles").name == "plywood-6mm.toml"
 
 
+def test_a_file_named_like_a_bundled_profile_does_not_replace_it(tmp_path, monkeypatch):
+    # a note or a copy being edited in the current folder, named desktop-router-300,
+    # silently became that machine (800 mm of travel), or made the name unusable
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "plywood-6mm").write_text("notes\n")
+    found = find_profile("plywood-6mm", "profiles")
+    assert found.parent.name == "profiles"
+    assert found.read_text().startswith("schema")
+    assert load_material("plywood-6mm").thickness == 6.0
+    assert find_profile("./plywood-6mm", "profiles") == Path("plywood-6mm")  # asked for
+    (tmp_path / "birch").write_text(GOOD)  # no bundled one of the name: the file
+    assert find_profile("birch", "profiles") == Path("birch")
+
+
 @pytest.mark.parametrize(
     "encode",
     [lambda t: t.encode("utf-16"), lambda t: b"\x89PNG\r\n\x1a\n" + t.encode()],
