@@ -1561,30 +1561,34 @@ def _check_reach(m, mat) -> None:
             raise InvalidInputError(
                 f"{key_at(mat, section, key)} = {value:g}: expected at most {most:g} "
                 f"mm/min ({m.name}'s {axes} max rate): GRBL would run slower than "
-                "the program and its times say (mm/min, not mm/s?)"
+                f"the program and its times say (mm/min, not mm/s?){_copy_hint(mat)}"
             )
     cut = mat.router
     if cut is None or m.spindle is None:
         return
-    top = float(m.work_bounds[1][2])  # highest work Z: from the G54 origin up
-    bottom = float(m.work_bounds[0][2])  # lowest: Z0 is the stock's top
-    depth = mat.thickness + cut.breakthrough_mm
-    if -depth < bottom - 1e-9:
+    # the profile's work zero is the spoilboard's top; the stock lies on it, and
+    # the programs' Z0 is the stock's top, thickness higher
+    top = float(m.work_bounds[1][2])  # highest Z above the spoilboard
+    bottom = float(m.work_bounds[0][2])  # lowest (below it: negative)
+    named = _profile_named(m.name, m.path, "machines")
+    t = mat.thickness
+    if cut.breakthrough_mm > -bottom + 1e-9:
         # else every program fails its own dry run, which reads as a bug of ours
         raise InvalidInputError(
-            f"{key_at(mat, 'router', 'breakthrough_mm')}: the cuts go "
-            f"{mat.thickness:g} + {cut.breakthrough_mm:g} = {depth:g} mm below the "
-            f"stock's top, and {_profile_named(m.name, m.path, 'machines')} reaches "
-            f"{-bottom:g} mm below its work zero; "
-            "a machine with more Z travel, or its work_origin_mm Z lower in its "
-            "profile (the stock's top nearer the bed)"
+            f"{key_at(mat, 'router', 'breakthrough_mm')} = {cut.breakthrough_mm:g}: "
+            f"the last pass goes that far through the stock into the spoilboard, and "
+            f"{named} reaches {-bottom:g} mm below its work zero (the spoilboard's "
+            "top, work_origin_mm); a smaller breakthrough_mm, a machine with more Z "
+            f"travel, or its work_origin_mm Z higher{_copy_hint(mat)}"
         )
     for key in ("safe_z_mm", "retract_z_mm"):
         value = getattr(cut, key)
-        if value > top + 1e-9:
+        if value + t > top + 1e-9:
             raise InvalidInputError(
-                f"{key_at(mat, 'router', key)} = {value:g}: expected at most {top:g} "
-                f"mm ({m.name} reaches Z {top:g} above its work zero)"
+                f"{key_at(mat, 'router', key)} = {value:g}: the tool goes that far "
+                f"above the {t:g} mm stock, {value + t:g} mm above the spoilboard, "
+                f"and {named} reaches {top:g} mm above its work zero (the "
+                f"spoilboard's top); expected at most {top - t:g}{_copy_hint(mat)}"
             )
     for key in ("spindle_rpm", "engrave_spindle_rpm"):
         rpm = getattr(cut, key)
@@ -1594,8 +1598,27 @@ def _check_reach(m, mat) -> None:
             raise InvalidInputError(
                 f"{key_at(mat, 'router', key)} = {rpm:g}: expected "
                 f"{m.spindle.rpm_min:g} .. {m.spindle.rpm_max:g} rpm ({m.name}'s "
-                "[spindle] range)"
+                f"[spindle] range){_copy_hint(mat)}"
             )
+
+
+def _copy_hint(mat) -> str:
+    """For a bundled material: change a copy, not the file fabkit ships."""
+    from fabkit.config import is_bundled
+
+    if not is_bundled(mat.path, "profiles"):
+        return ""
+    return " (a bundled profile: change a copy of it, given as --material FILE.toml)"
+
+
+def stock_zero(m, mat) -> tuple[float, float, float]:
+    """The machine position of the programs' work zero in a dry run on the profile.
+
+    A router's profile puts its work zero on the spoilboard's top; the programs'
+    Z0 is the stock's top, the material's thickness higher. A laser's is its bed.
+    """
+    x, y, z = m.work_origin_mm
+    return (x, y, z + mat.thickness) if mat.router is not None else (x, y, z)
 
 
 def _profile_named(name: str, path: Path | None, kind: str) -> str:
@@ -1632,7 +1655,7 @@ def _sheet_program(
     if engraving is not None:
         engrave_name = f"sheet-{k:02d}-engrave.nc"
         (tmp / engrave_name).write_text(engraving.text, encoding="ascii")
-        engrave_sim = simulate(engraving.text, m)
+        engrave_sim = simulate(engraving.text, m, work_offset=stock_zero(m, mat))
         deepest = engrave_sim.work_extents[0][2] if engrave_sim.work_extents else 0.0
         if engrave_sim.errors or deepest < engraving.through_z_mm - 1e-6:
             raise SolverError(
@@ -1644,7 +1667,7 @@ def _sheet_program(
     program = programs[""]
     name = f"sheet-{k:02d}.nc"
     (tmp / name).write_text(program.text, encoding="ascii")
-    sim = simulate(program.text, m)
+    sim = simulate(program.text, m, work_offset=stock_zero(m, mat))
     if sim.errors:
         raise SolverError(
             f"{name}: the generated program fails the dry run on {m.name}: "

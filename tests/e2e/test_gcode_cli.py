@@ -302,17 +302,25 @@ def test_a_tool_too_wide_for_the_nests_spacing_is_one_line(tmp_path, capsys):
     assert "this is a bug" not in err[0]
 
 
+@pytest.mark.parametrize(
+    ("origin_z", "safe_z", "needle"),
+    [
+        # the work zero 0.1 mm above the bottom of the Z travel: the last pass's
+        # 0.3 mm into the spoilboard cannot be reached
+        (-9.9, 3.0, "breakthrough_mm = 0.3: the last pass goes that far through"),
+        # 5 mm of Z above the spoilboard: 4 mm above 6 mm stock is 10 mm above it
+        (-5.0, 4.0, "safe_z_mm = 4: the tool goes that far above the 6 mm stock, 10"),
+    ],
+)
 def test_a_machine_too_shallow_for_the_cuts_is_a_profile_mismatch_not_a_bug(
-    tmp_path, capsys
+    tmp_path, capsys, origin_z, safe_z, needle
 ):
-    # 10 mm of Z travel with the work zero 5 mm above its bottom: 6 mm plywood cut
-    # 0.3 mm through cannot be reached. Every program failed its own dry run, and
-    # fabkit called that a bug of its own
+    # every program failed its own dry run, and fabkit called that a bug of its own
     from pathlib import Path
 
     base = Path("machines/generic-router-800.toml").read_text()
     shallow = base.replace("[800.0, 800.0, 100.0]", "[800.0, 800.0, 10.0]").replace(
-        "[-795.0, -795.0, -80.0]", "[-795.0, -795.0, -5.0]"
+        "[-795.0, -795.0, -80.0]", f"[-795.0, -795.0, {origin_z}]"
     )
     assert shallow != base
     machine = tmp_path / "shallow.toml"
@@ -323,7 +331,8 @@ def test_a_machine_too_shallow_for_the_cuts_is_a_profile_mismatch_not_a_bug(
     material.write_text(
         Path("profiles/plywood-6mm.toml")
         .read_text()
-        .replace("safe_z_mm = 10.0", "safe_z_mm = 4.0")
+        .replace("safe_z_mm = 10.0", f"safe_z_mm = {safe_z}")
+        .replace("retract_z_mm = 2.0", "retract_z_mm = 1.0")
     )
     out = tmp_path / "job"
     argv = ["design", "--sites", "24", "--size", "400", "--no-picture", "-o", str(out)]
@@ -333,10 +342,37 @@ def test_a_machine_too_shallow_for_the_cuts_is_a_profile_mismatch_not_a_bug(
     assert main(["gcode", str(out), "--machine", str(machine)]) == 1
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1, err
-    assert "the cuts go 6 + 0.3 = 6.3 mm below the stock's top" in err
-    assert f"shallow ({machine}) reaches 5 mm below its work zero" in err
+    assert needle in err
+    assert f"shallow ({machine}) reaches" in err
     assert "bug" not in err
     assert not list((out / "sheets").glob("*.nc"))
+
+
+def test_the_stock_lies_on_the_spoilboard_the_profiles_work_zero(tmp_path, capsys):
+    # the dry run took the stock's top for the spoilboard's: 6 mm plywood on the
+    # 3018 (5 mm of Z below its bed top) was refused, and safe Z was trusted by 6 mm
+    out = tmp_path / "job"
+    argv = ["design", "--sites", "24", "--size", "250", "--no-picture", "-o", str(out)]
+    assert main(argv) == 0
+    from pathlib import Path
+
+    desk6 = tmp_path / "desk6.toml"
+    desk6.write_text(
+        Path("profiles/plywood-4mm-desktop.toml")
+        .read_text()
+        .replace('name = "plywood-4mm-desktop"', 'name = "desk6"')
+        .replace("thickness_mm = 4.0", "thickness_mm = 6.0")
+    )
+    assert main(["parts", str(out), "--material", str(desk6), "--no-picture"]) == 0
+    assert main(["gcode", str(out), "--machine", "desktop-router-300"]) == 0
+    machine = load_machine("desktop-router-300")
+    origin = np.array(machine.work_origin_mm)
+    for nc in sorted((out / "sheets").glob("sheet-*.nc")):
+        zero = (origin[0], origin[1], origin[2] + 6.0)
+        sim = simulate(nc.read_text(), machine, work_offset=zero)
+        assert sim.ok, sim.errors
+        lo, _ = sim.machine_extents
+        assert lo[2] >= origin[2] - 0.2 - 1e-9  # at most the breakthrough into the bed
 
 
 def test_what_the_operator_must_do_is_said_in_programs_json_and_by_simulate(
