@@ -415,6 +415,24 @@ def load_material(name: str | Path) -> Material:
     else:
         width, width_key = cut["kerf_mm"], "kerf_mm"
     clearance = MIN_CLEARANCE_MM[process]
+    if sheet["margin_mm"] < width - 1e-9:
+        raise fail(
+            "sheet",
+            "margin_mm",
+            f"margin_mm = {sheet['margin_mm']:g}: expected at least [{process}] "
+            f"{width_key} ({width:g} mm): the cut around a part at the margin takes "
+            "that much of it, and a narrower margin cuts the sheet's edge off in "
+            "loose strips (or leaves the machine's travel where the sheet's edge is "
+            "the travel's)",
+        )
+    if parts["spacing_mm"] > usable:
+        raise fail(
+            "parts",
+            "spacing_mm",
+            f"spacing_mm = {parts['spacing_mm']:g}: expected at most the sheet's "
+            f"usable side ({usable:g} mm): a gap wider than the sheet puts every "
+            "part on a sheet of its own",
+        )
     if parts["spacing_mm"] < least_spacing(process, width) - 1e-9:
         raise fail(
             "parts",

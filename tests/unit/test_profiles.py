@@ -495,6 +495,20 @@ def test_every_router_key_is_required(tmp_path, key):
             r"expected a number >= 0",
         ),
         (
+            # the cut around a part at the margin went off the sheet: loose strips
+            # of its edge, or a laser outside its travel
+            "margin_mm = 10",
+            "margin_mm = 3",
+            r":11: \[sheet\] margin_mm = 3: expected at least \[router\] "
+            r"tool_diameter_mm \(3.175 mm\)",
+        ),
+        (
+            "spacing_mm = 8",
+            "spacing_mm = 1e9",
+            r":\d+: \[parts\] spacing_mm = 1e\+09: expected at most the sheet's "
+            r"usable side",
+        ),
+        (
             'process = "router"',
             'process = "plasma"',
             r':3: process = "plasma": '
@@ -625,7 +639,7 @@ def test_a_profile_saved_with_a_byte_order_mark_loads(tmp_path):
 @pytest.mark.parametrize(
     ("old", "new", "key", "expected"),
     [
-        ("safe_z_mm = 10", "safe_z_mm = 500", "safe_z_mm", "expected at most 80 mm"),
+        ("safe_z_mm = 10", "safe_z_mm = 500", "safe_z_mm", "expected at most 74"),
         (
             "spindle_rpm = 18000",
             "spindle_rpm = 90000",
