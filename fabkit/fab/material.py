@@ -42,6 +42,7 @@ parameters for the CAM stage that writes the G-code.
 
 from __future__ import annotations
 
+import math
 import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
@@ -119,6 +120,34 @@ def _at_least_one(value: int) -> str | None:
     return None if value >= 1 else "a whole number >= 1"
 
 
+MAX_PASSES = 40
+"""The most passes through a sheet (router step-downs, laser passes): each pass is a
+copy of the sheet's paths, and 0.1 mm step-downs made 63 passes, 10 h a sheet."""
+MAX_TABS = 24
+"""The most holding tabs per outline."""
+MAX_SPIN_UP_S = 120.0
+"""The longest spindle spin-up dwell: a VFD ramps up in seconds."""
+
+
+def _up_to(most: float, unit: str, why: str) -> Callable[[Any], str | None]:
+    """A check: ``0 <= value <= most``."""
+
+    def check(value: float) -> str | None:
+        if 0 <= value <= most:
+            return None
+        return f"a number >= 0 and at most {most:g}{unit} ({why})"
+
+    return check
+
+
+def _passes(value: int) -> str | None:
+    if 1 <= value <= MAX_PASSES:
+        return None
+    return (
+        f"a whole number 1 .. {MAX_PASSES} (each pass is the whole sheet's paths again)"
+    )
+
+
 MIN_SHEET_MM = 20.0
 """No sheet side is shorter: a 0.6 mm one is metres written as millimetres."""
 
@@ -153,14 +182,16 @@ ROUTER_KEYS: Mapping[str, Key] = {
     "safe_z_mm": Key(float, check=positive),
     "retract_z_mm": Key(float, check=positive),
     "ramp_angle_deg": Key(float, check=_straight_or_ramp),
-    "tab_count": Key(int, check=non_negative),
+    "tab_count": Key(int, check=_up_to(MAX_TABS, "", "per outline")),
     "tab_width_mm": Key(float, check=positive),
     "tab_height_mm": Key(float, check=positive),
     "climb": Key(bool),
     "engrave_depth_mm": Key(float, check=positive),
     "engrave_feed_mm_min": Key(float, check=positive),
     "engrave_plunge_mm_min": Key(float, check=positive),
-    "spin_up_s": Key(float, check=non_negative),
+    "spin_up_s": Key(
+        float, check=_up_to(MAX_SPIN_UP_S, " s", "a VFD ramps up in seconds")
+    ),
     "engrave_tool_diameter_mm": Key(
         float, check=non_negative, required=False, default=0.0
     ),
@@ -170,7 +201,7 @@ ROUTER_KEYS: Mapping[str, Key] = {
 LASER_KEYS: Mapping[str, Key] = {
     "cut_power_pct": Key(float, check=_between(0.0, 100.0, lo_open=True)),
     "cut_speed_mm_min": Key(float, check=positive),
-    "cut_passes": Key(int, check=_at_least_one),
+    "cut_passes": Key(int, check=_passes),
     "engrave_power_pct": Key(float, check=_between(0.0, 100.0, lo_open=True)),
     "engrave_speed_mm_min": Key(float, check=positive),
     "kerf_mm": Key(float, check=_between(0.0, 1.0, lo_open=True)),
@@ -489,6 +520,18 @@ def _check_router(
             "step_down_mm",
             f"step_down_mm = {cut['step_down_mm']:g}: expected a number > 0 "
             f"and at most {t}",
+        )
+    passes = math.ceil(
+        (thickness + cut["breakthrough_mm"]) / cut["step_down_mm"] - 1e-9
+    )
+    if passes > MAX_PASSES:
+        least = (thickness + cut["breakthrough_mm"]) / MAX_PASSES
+        raise fail(
+            "router",
+            "step_down_mm",
+            f"step_down_mm = {cut['step_down_mm']:g}: {passes} passes through the "
+            f"sheet; expected at least {least:.3g} mm (at most {MAX_PASSES} passes: "
+            "each is the whole sheet's paths again, and 0.1 mm made a 10 h sheet)",
         )
     for key in ("tab_height_mm", "engrave_depth_mm"):
         if cut[key] >= thickness:
