@@ -62,6 +62,21 @@ class Section:
     """Sub-sections allowed inside it (checked by their own schema entries)."""
 
 
+_NAME = re.compile(r"[^\s,:()]{1,64}")
+
+
+def profile_name(value: str) -> str | None:
+    """A check: a profile's ``name``, which programs, reports and jobs carry."""
+    # the programs' header names it as (router NAME, ...): a space, comma, colon or
+    # parenthesis would end it there
+    if _NAME.fullmatch(value):
+        return None
+    return (
+        "a name of 1 to 64 characters without spaces, commas, colons or parentheses, "
+        'e.g. "my-router"'
+    )
+
+
 def positive(value: float) -> str | None:
     """A check: the value must be > 0."""
     return None if value > 0 else "a number > 0"

@@ -605,7 +605,8 @@ def preflight_job(
             problems.append(
                 f"${number} {name} max travel = {travel:g} mm on the controller, "
                 f"less than the profile's {expected[number]:g} mm: soft limits "
-                "would stop the job"
+                f"would stop the job; set ${number}={expected[number]:g} if the "
+                f"machine reaches that far, or fix {machine.name}'s travel_mm"
             )
         number = 110 + axis
         rate = setting(number)
@@ -613,7 +614,8 @@ def preflight_job(
         if rate is not None and abs(rate - want) > RATE_TOLERANCE * want:
             problems.append(
                 f"${number} {name} max rate = {rate:g} mm/min on the controller; "
-                f"the profile (and the simulated time) uses {want:g} mm/min"
+                f"the profile (and the simulated time) uses {want:g} mm/min: set "
+                f"${number}={want:g}, or fix {machine.name}'s max_rate_mm_min"
             )
     scale_problems, scale_notes = _scale_problems(setting, actual, expected, machine)
     problems += scale_problems

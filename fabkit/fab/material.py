@@ -57,6 +57,7 @@ from fabkit.config import (
     load_profile,
     non_negative,
     positive,
+    profile_name,
     toml_text,
 )
 from fabkit.errors import ProfileError
@@ -213,7 +214,7 @@ SCHEMA = {
     "": Section(
         {
             "schema": Key(int),
-            "name": Key(str),
+            "name": Key(str, check=profile_name),
             "description": Key(str, required=False, default=""),
             "process": Key(str, choices=("router", "laser")),
         }
@@ -386,7 +387,12 @@ def load_material(name: str | Path) -> Material:
         line = line_of(text, "", "schema")
         raise ProfileError(
             f"{path}{f':{line}' if line else ''}: schema = {version}: this fabkit reads "
-            f"schema {SCHEMA_VERSION} material profiles; a newer fabkit reads this one"
+            f"schema {SCHEMA_VERSION} material profiles; "
+            + (
+                "a newer fabkit reads this one"
+                if version > SCHEMA_VERSION
+                else f"write it as schema {SCHEMA_VERSION} (profiles/README.md)"
+            )
         )
     if {"work_area", "connection"} & raw.keys() and "process" not in raw:
         raise ProfileError(

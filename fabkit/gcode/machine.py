@@ -58,6 +58,7 @@ from fabkit.config import (
     load_profile,
     non_negative,
     positive,
+    profile_name,
     toml_text,
 )
 from fabkit.errors import InvalidInputError, ProfileError
@@ -110,7 +111,7 @@ def _arc_tolerance(value: float) -> str | None:
 _TOP = Section(
     {
         "schema": Key(int),
-        "name": Key(str),
+        "name": Key(str, check=profile_name),
         "description": Key(str, required=False, default=""),
         "kind": Key(str, choices=("router", "laser")),
         "controller": Key(str, choices=("grbl",)),

@@ -525,6 +525,17 @@ def test_every_router_key_is_required(tmp_path, key):
             r"usable side",
         ),
         (
+            'name = "test"',
+            'name = ""',
+            r':2: name = "": expected a name of 1 to 64 characters',
+        ),
+        (
+            # the programs' header (router NAME, ...) would end the name at the space
+            'name = "test"',
+            'name = "my birch (shop)"',
+            r":2: name = \"my birch \(shop\)\": expected a name .* without spaces",
+        ),
+        (
             'process = "router"',
             'process = "plasma"',
             r':3: process = "plasma": '
