@@ -946,9 +946,10 @@ def _add_send(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--machine",
-        default=DEFAULT_MACHINE,
+        default=None,
         metavar="NAME|FILE.toml",
-        help=f"machine profile (default: {DEFAULT_MACHINE})",
+        help="machine profile (default: the bundled one the program's fabkit header "
+        f"names, else {DEFAULT_MACHINE})",
     )
     p.add_argument(
         "--check",
@@ -985,6 +986,36 @@ def _add_send(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--yes", action="store_true", help="do not ask before motion")
     p.set_defaults(func=_cmd_send)
+
+
+def _machine_of(program: Path, given: str | None) -> str:
+    """``--machine`` of send and simulate: given, else the program's header's.
+
+    fabkit's programs name the machine they were made for; a bundled one of that
+    name is taken (and said), a profile of one's own must be given as a file.
+    """
+    from fabkit.config import list_profiles
+    from fabkit.gcode.machine import DEFAULT_MACHINE
+    from fabkit.gcode.simulate import made_for
+    from fabkit.gcode.source import read_program
+
+    if given is not None:
+        return given
+    made = made_for(read_program(program)[:4096])
+    if made is None:
+        return DEFAULT_MACHINE
+    line, name = made
+    if name not in list_profiles("machines"):
+        raise InvalidInputError(
+            f"{program}: line {line}: made for {name}, which is no bundled machine: "
+            f"give its profile with --machine FILE.toml"
+        )
+    if name != DEFAULT_MACHINE:
+        print(
+            f"{program}: for {name}, as its header says (--machine to change)",
+            file=sys.stderr,
+        )
+    return name
 
 
 def _confirmed(question: str) -> bool:
@@ -1233,6 +1264,7 @@ def _cmd_send(args: argparse.Namespace) -> int:
     from fabkit.gcode.source import read_program
 
     text = read_program(args.program)
+    args.machine = _machine_of(args.program, args.machine)
     machine = load_machine(args.machine)
     if args.port is None:
         if not machine.port:
@@ -1567,10 +1599,11 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("program", type=Path, metavar="FILE.nc", help="the G-code program")
     p.add_argument(
         "--machine",
-        default=DEFAULT_MACHINE,
+        default=None,
         metavar="NAME|FILE.toml",
         help=f"machine profile: {', '.join(list_machines())} or a .toml file "
-        f"(default: {DEFAULT_MACHINE})",
+        f"(default: the bundled one the program's fabkit header names, else "
+        f"{DEFAULT_MACHINE})",
     )
     p.add_argument(
         "--laser-mode",
@@ -1707,6 +1740,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     laser = None if args.laser_mode is None else args.laser_mode == "on"
     if args.preview is not None:
         _check_picture_path(args.preview, "--preview")
+    args.machine = _machine_of(args.program, args.machine)
     sim = simulate_program(
         args.program,
         machine=args.machine,

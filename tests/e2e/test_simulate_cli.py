@@ -252,3 +252,29 @@ def test_json_lists_every_error_where_the_text_lists_the_first_ones(tmp_path, ca
     assert main(["simulate", str(nc)]) == 1
     err = capsys.readouterr().err
     assert f"(and {bad - MAX_LISTED} more lines)" in err
+
+
+def test_without_machine_the_programs_header_names_it(tmp_path, capsys):
+    # a laser program dry-run as the default router said "no errors", cut 0.00 m
+    nc = tmp_path / "laser.nc"
+    body = "G21 G90 G17 G94 G54\nM4 S0\nG0 X10 Y10\nG1 X50 S800 F3000\nM5\n"
+    nc.write_text(
+        "(fabkit sheet 1 of 1: 1 parts, plywood-3mm)\n(laser diode-laser-400: "
+        "kerf 0.2 mm, 2 passes)\n" + body
+    )
+    assert main(["simulate", str(nc)]) == 0
+    captured = capsys.readouterr()
+    assert "on diode-laser-400 (laser mode)" in captured.out
+    assert "as its header says" in captured.err
+    assert "cut 0.04 m" in captured.out  # the 40 mm cut, burnt by the laser
+    mine = tmp_path / "mine.nc"
+    mine.write_text("(router my-router, tool 3.175 mm)\n" + body)
+    assert main(["simulate", str(mine)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert "made for my-router, which is no bundled machine" in err[0]
+    assert "--machine FILE.toml" in err[0]
+    plain = tmp_path / "plain.nc"
+    plain.write_text(body.replace("M4", "M3"))  # no header: the default machine
+    assert main(["simulate", str(plain)]) == 0
+    assert "on generic-router-800" in capsys.readouterr().out
