@@ -121,6 +121,10 @@ def _at_least_one(value: int) -> str | None:
     return None if value >= 1 else "a whole number >= 1"
 
 
+LEGIBLE_CAP_STROKES = 3.0
+"""The least cap height of an engraved id, in stroke widths: a "B" or an "8" has three
+strokes across it, which run together into a blob below that (3 mm letters cut with
+a 3.175 mm end mill)."""
 MAX_PASSES = 40
 """The most passes through a sheet (router step-downs, laser passes): each pass is a
 copy of the sheet's paths, and 0.1 mm step-downs made 63 passes, 10 h a sheet."""
@@ -452,6 +456,25 @@ def load_material(name: str | Path) -> Material:
     else:
         width, width_key = cut["kerf_mm"], "kerf_mm"
     clearance = MIN_CLEARANCE_MM[process]
+    if process == "router" and cut["engrave_tool_diameter_mm"] > 0:
+        stroke, stroke_key = cut["engrave_tool_diameter_mm"], "engrave_tool_diameter_mm"
+    else:
+        stroke, stroke_key = width, width_key
+    if parts["label_min_cap_height_mm"] < LEGIBLE_CAP_STROKES * stroke - 1e-9:
+        raise fail(
+            "parts",
+            "label_min_cap_height_mm",
+            f"label_min_cap_height_mm = {parts['label_min_cap_height_mm']:g}: expected "
+            f"at least {LEGIBLE_CAP_STROKES:g} x the engraved stroke's width "
+            f"([{process}] {stroke_key}, {stroke:g} mm) = "
+            f"{LEGIBLE_CAP_STROKES * stroke:.3g} mm: narrower, the strokes of a letter "
+            "run together and the ids cannot be read"
+            + (
+                "; engrave with a V-bit of its own ([router] engrave_tool_diameter_mm)"
+                if stroke_key == "tool_diameter_mm"
+                else ""
+            ),
+        )
     if sheet["margin_mm"] < width - 1e-9:
         raise fail(
             "sheet",

@@ -138,11 +138,19 @@ def test_every_label_stroke_is_engraved_inside_its_part(job):
             for o, _ in designed_parts_of_dxf(f.with_suffix(".dxf")).values()
         ]
         union = shapely.union_all(outlines)
-        program = interpret(
-            parse_program(f.read_text())[0], laser_mode=machine.is_laser
-        )
+        # a material with an engraving tool of its own engraves in a program of its own
+        texts = [f.read_text()]
+        if (vbit := f.with_name(f"{f.stem}-engrave.nc")).is_file():
+            texts.append(vbit.read_text())
+        moves = [
+            m
+            for text in texts
+            for m in interpret(
+                parse_program(text)[0], laser_mode=machine.is_laser
+            ).motions
+        ]
         engraved = []
-        for m in program.motions:
+        for m in moves:
             if m.kind != "linear":
                 continue
             if machine.is_laser:
@@ -210,12 +218,12 @@ def test_an_engraving_tool_of_its_own_gets_a_program_per_sheet_run_first(
     from pathlib import Path
 
     base = Path("profiles/plywood-6mm.toml").read_text()
-    assert "spin_up_s = 5.0" in base
+    assert "engrave_tool_diameter_mm = 0.7" in base
     profile = tmp_path / "ply6-vbit.toml"
     profile.write_text(
         base.replace('name = "plywood-6mm"', 'name = "ply6-vbit"').replace(
-            "spin_up_s = 5.0",
-            "spin_up_s = 5.0\nengrave_tool_diameter_mm = 0.6\nengrave_spindle_rpm = 16000",
+            "engrave_tool_diameter_mm = 0.7",
+            "engrave_tool_diameter_mm = 0.6\nengrave_spindle_rpm = 16000",
         )
     )
     out = tmp_path / "job"

@@ -66,11 +66,11 @@ def test_a_job_is_sent_once_in_order_and_logged(grbl, tmp_path, capsys):
     assert [e["event"] for e in again].count("start") == 2
 
 
-def _refused(grbl, tmp_path, capsys, text: str) -> str:
+def _refused(grbl, tmp_path, capsys, text: str, *extra: str) -> str:
     """Send ``text``: it must be refused (exit 3) with nothing moved; the message."""
     nc = tmp_path / "job.nc"
     nc.write_text(text)
-    assert main(["send", str(nc), "--port", grbl.port, "--yes"]) == 3
+    assert main(["send", str(nc), "--port", grbl.port, "--yes", *extra]) == 3
     assert grbl.executed == []  # nothing moved
     return capsys.readouterr().err
 
@@ -117,8 +117,13 @@ def test_a_program_made_for_another_machine_is_refused(
         with GrblClient(grbl.port) as client:
             client.command(work_zero)
     header = "(router desktop-router-300, tool 3.175 mm)\n"
-    err = _refused(grbl, tmp_path, capsys, header + program(10))
+    text = header + program(10)
+    err = _refused(grbl, tmp_path, capsys, text, "--machine", "generic-router-800")
     assert "made for desktop-router-300, not generic-router-800" in err
+    # without --machine the header's is taken, and this controller is not one
+    err = _refused(grbl, tmp_path, capsys, text)
+    assert "for desktop-router-300, as its header says" in err
+    assert "desktop-router-300 expects" in err
 
 
 def test_an_alarm_mid_job_names_the_last_acknowledged_line(tmp_path, capsys):

@@ -103,6 +103,9 @@ def test_label_grooves_keep_the_clearance_with_their_edges(material):
 
 def test_a_label_that_only_fits_by_its_centre_line_is_still_made():
     m = load_material("plywood-6mm")
+    # engraved with the 3.175 mm cutting tool, not the profile's V-bit
+    same = dataclasses.replace(m.router, engrave_tool_diameter_mm=0.0)
+    m = dataclasses.replace(m, router=same)
     # 8 mm high: the groove's edge cannot keep 1.5 mm at 3 mm cap height, the
     # centre line can
     s = _structure([(10, -4), (10, 4), (90, 4), (90, -4)])

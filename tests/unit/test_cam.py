@@ -244,6 +244,8 @@ def test_a_separate_engraving_tool_splits_the_sheet_into_two_programs():
     from fabkit.gcode.simulate import simulate
 
     material = load_material("plywood-6mm")
+    same = dataclasses.replace(material.router, engrave_tool_diameter_mm=0.0)
+    material = dataclasses.replace(material, router=same)
     one = router_programs([PART], material, ROUTER, sheet=1, sheets=1)
     assert list(one) == [""]  # the cutting tool engraves, in the one program
     vbit = dataclasses.replace(

@@ -59,6 +59,7 @@ engrave_depth_mm = 0.5
 engrave_feed_mm_min = 1000
 engrave_plunge_mm_min = 300
 spin_up_s = 3
+engrave_tool_diameter_mm = 0.7
 """
 
 LASER = """\
@@ -187,8 +188,22 @@ def test_a_profile_by_path(tmp_path):
     assert m.router.climb is False
     assert m.laser is None
     assert m.keep_grain is False  # optional, off unless the profile says so
-    assert m.router.engrave_tool_diameter_mm == 0.0  # optional: the cutting tool
+    assert m.router.engrave_tool_diameter_mm == 0.7
+    assert m.router.engraves_separately
+    # optional: without it the cutting tool engraves, and its ids are then that big
+    text = GOOD.replace("engrave_tool_diameter_mm = 0.7\n", "")
+    path.write_text(
+        text.replace("label_min_cap_height_mm = 3", "label_min_cap_height_mm = 9.6")
+    )
+    path.write_text(
+        path.read_text().replace("label_cap_height_mm = 6", "label_cap_height_mm = 10")
+    )
+    m = load_material(path)
+    assert m.router.engrave_tool_diameter_mm == 0.0
     assert not m.router.engraves_separately
+    path.write_text(text)  # 3 mm letters with a 3.175 mm end mill: blobs
+    with pytest.raises(ProfileError, match=r"at least 3 x the engraved stroke's width"):
+        load_material(path)
     path.write_text(
         GOOD.replace("spacing_mm = 8\n", "spacing_mm = 8\nkeep_grain = true\n")
     )
