@@ -360,13 +360,18 @@ def _step_note(job: BookletJob, step: Step) -> str:
     note = f'Engraved "{beam.label}"; the thick edge faces out.'
     if job.beams[step.beam].get("twisted"):
         note = f'Engraved "{beam.label}"; twisted: the thick edge faces out at {step.start}.'
+    # a disk is engraved with its joint's id; its part id is the parts table's
     disks = [
-        f"{job.joints[j]['disk']} at {j}"
+        f'"{job.parts[d].label}" ({d})' if d in job.parts else d
         for j in step.new_joints
-        if job.joints[j].get("disk")
+        if (d := job.joints[j].get("disk"))
     ]
     if disks:
-        note += " New disk " + ", ".join(disks) + "."
+        note += (
+            f" New disk{'s' if len(disks) > 1 else ''} engraved "
+            + ", ".join(disks)
+            + "."
+        )
     return note
 
 
@@ -744,8 +749,7 @@ class _Writer:
                     p.id,
                     p.label,
                     f"{a} - {b}",
-                    f"{p.length:.1f}",
-                    f"{p.height:.1f}",
+                    f"{p.length:.1f} x {p.height:.1f}",
                     str(p.sheet),
                     str(s.number),
                 ]
@@ -757,16 +761,17 @@ class _Writer:
                         p.id,
                         p.label,
                         disk_joint.get(p.id, "-"),
-                        f"{p.length:.1f}",
-                        f"{p.height:.1f}",
+                        f"{p.length:.1f} x {p.height:.1f}",
                         str(p.sheet),
                         str(job.step_of.get(p.id, "-")),
                     ]
                 )
         self._table_pages(
             "Parts",
-            ["Part", "Engraved", "Joints", "Length mm", "Height mm", "Sheet", "Step"],
-            [45, 120, 75, 65, 65, 45, 45],
+            # the part's overall size, as a ruler measures it (parts.json's beam
+            # length_mm is the mid-line's, between the trimmed ends' mid-points)
+            ["Part", "Engraved", "Joints", "Overall size mm", "Sheet", "Step"],
+            [45, 120, 75, 130, 45, 45],
             rows,
         )
 
@@ -822,11 +827,16 @@ class _Writer:
                 for hx, hy, d in p.holes:
                     cx, cy = frame(p.on_sheet(np.array([[hx, hy]])))[0]
                     c.circle(cx, cy, max(0.5 * d * frame.scale, 0.4), fill=0, stroke=1)
-                centre = shapely.Polygon(outline).representative_point()
-                size = _id_font(c, p.id, outline)
+                # what is engraved on it: a beam's id, a disk's joint
+                text = p.id if p.kind == "beam" else p.label
+                cx, cy, angle, size = _id_placement(c, text, outline)
+                c.saveState()
+                c.translate(cx, cy)
+                c.rotate(angle)
                 c.setFillColor(_INK)
                 c.setFont("Helvetica-Bold", size)
-                c.drawCentredString(centre.x, centre.y - 0.35 * size, p.id)
+                c.drawCentredString(0.0, -0.35 * size, text)
+                c.restoreState()
             c.setFillColor(_INK)
             c.setFont("Helvetica-Bold", 8)
             c.drawString(x, y + text_h - _ROW, f"On sheet {k} ({sw:g} x {sh:g} mm):")
@@ -966,15 +976,42 @@ def _fitted(
         size -= 0.1
 
 
-def _id_font(c: Canvas, text: str, outline: np.ndarray) -> float:
-    """The largest size up to 7 pt at which ``text`` fits across the part."""
-    w, h = np.ptp(outline, axis=0)
+def _id_placement(
+    c: Canvas, text: str, outline: np.ndarray
+) -> tuple[float, float, float, float]:
+    """Where a part's id goes on a sheet map: centre, angle (degrees), size (pt).
+
+    Along the part's long side (the nester turns parts: written level, an id stuck
+    out of a narrow slanted beam), never upside down, at the largest size up to 7 pt
+    (at least 3) whose box fits inside the part, centred on its widest stretch.
+    """
+    shape = shapely.Polygon(outline)
+    box = np.asarray(shape.minimum_rotated_rectangle.exterior.coords)[:4]
+    sides = np.diff(np.vstack([box, box[:1]]), axis=0)
+    k = int(np.argmax(np.hypot(sides[:, 0], sides[:, 1])))
+    angle = math.degrees(math.atan2(sides[k, 1], sides[k, 0]))
+    angle = (angle + 90.0) % 180.0 - 90.0  # reads left to right, or bottom to top
+    centre = (
+        shape.centroid
+        if shape.contains(shape.centroid)
+        else shape.representative_point()
+    )
+    u = np.array([math.cos(math.radians(angle)), math.sin(math.radians(angle))])
+    v = np.array([-u[1], u[0]])
+
+    def fits(size: float) -> bool:
+        half_w = 0.5 * c.stringWidth(text, "Helvetica-Bold", size)
+        half_h = 0.5 * size
+        corners = [
+            (centre.x, centre.y) + a * half_w * u + b * half_h * v
+            for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1))
+        ]
+        return shape.contains(shapely.Polygon(corners))
+
     size = 7.0
-    while size > 3.0 and (
-        c.stringWidth(text, "Helvetica-Bold", size) > 0.9 * w or size > 0.8 * h
-    ):
+    while size > 3.0 and not fits(size):
         size -= 0.5
-    return size
+    return float(centre.x), float(centre.y), angle, size
 
 
 def write_booklet(

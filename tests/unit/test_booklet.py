@@ -146,3 +146,30 @@ def test_the_finished_size_is_the_boxs_whatever_its_turn(dims, turn, up):
     axis = to_up @ np.array([0, 0, 1.0])
     size = footprint_size(points, axis)
     assert size == pytest.approx((max(w, d), min(w, d), h), rel=1e-6, abs=1e-6)
+
+
+@pytest.mark.parametrize("turn_deg", [0.0, 25.0, 70.0, 95.0, 160.0])
+def test_a_map_id_runs_along_its_part_and_fits_inside(turn_deg):
+    # written level, "B252" stuck out of a thin slanted beam (24 % of its box)
+    import io
+
+    from fabkit.export.booklet import _id_placement
+
+    c = Canvas(io.BytesIO())
+    a = math.radians(turn_deg)
+    u, v = np.array([math.cos(a), math.sin(a)]), np.array([-math.sin(a), math.cos(a)])
+    # a trapezoid 60 pt long, 9 pt high: a beam on a sheet map
+    corners = [(0, 0), (60, 0), (56, 9), (4, 9)]
+    outline = np.array([100 + x * u + y * v for x, y in corners])
+    cx, cy, angle, size = _id_placement(c, "B252", outline)
+    assert -90 < angle <= 90  # never upside down
+    assert abs((angle - turn_deg + 90) % 180 - 90) < 1e-6  # along the long side
+    assert size >= 5.0
+    w = c.stringWidth("B252", "Helvetica-Bold", size)
+    r = math.radians(angle)
+    du, dv = np.array([math.cos(r), math.sin(r)]), np.array([-math.sin(r), math.cos(r)])
+    box = [
+        (cx, cy) + p * w / 2 * du + q * size / 2 * dv
+        for p, q in ((-1, -1), (1, -1), (1, 1), (-1, 1))
+    ]
+    assert shapely.Polygon(outline).contains(shapely.Polygon(box))
