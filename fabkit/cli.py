@@ -741,7 +741,13 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     )
     _beams_options(p, thickness=False)
     _parts_options(p, [], None, METHODS, RADIUS_POLICIES, job=True)
-    p.add_argument("--paper", choices=sorted(PAPERS), default="a4")
+    p.add_argument(
+        "--paper",
+        choices=sorted(PAPERS),
+        default="a4",
+        help="the booklet's paper size (default: a4; --from gcode or booklet does "
+        "not remember an earlier run's)",
+    )
     # both spellings on every command: --no-picture on the stages, --no-pictures here
     p.add_argument(
         "--no-pictures", "--no-picture", action="store_true", help="skip every PNG"

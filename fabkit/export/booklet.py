@@ -172,6 +172,8 @@ class BookletJob:
     steps: tuple[Step, ...]
     sheets: tuple[Mapping, ...]
     summary: Mapping
+    clashes: tuple[tuple[str, str], ...] = ()
+    """Pairs of beams that pass through each other away from their joints."""
 
     @cached_property
     def beam_polygons(self) -> dict[str, np.ndarray]:
@@ -279,6 +281,10 @@ def load_job(
         steps=tuple(steps),
         sheets=tuple(_field(parts_doc, "sheets", where)),
         summary=_field(parts_doc, "summary", where),
+        clashes=tuple(
+            (str(c["beams"][0]), str(c["beams"][1]))
+            for c in parts_doc.get("clashes", [])
+        ),
     )
 
 
@@ -371,6 +377,19 @@ def _step_note(job: BookletJob, step: Step) -> str:
             f" New disk{'s' if len(disks) > 1 else ''} engraved "
             + ", ".join(disks)
             + "."
+        )
+    # the beams put on before this one that it passes through: said where it happens
+    number = {s.beam: s.number for s in job.steps}
+    before = sorted(
+        {a if b == step.beam else b for a, b in job.clashes if step.beam in (a, b)}
+        - {step.beam},
+        key=lambda other: number.get(other, 0),
+    )
+    before = [b for b in before if number.get(b, 0) < step.number]
+    if before:
+        note += (
+            f" It passes through {', '.join(before)} as designed: shift or trim "
+            "where they meet (report.md)."
         )
     return note
 

@@ -400,3 +400,26 @@ def test_a_stage_run_again_keeps_what_fabkit_did_not_make(job, tmp_path, capsys)
     assert len(err) == 1, err
     assert "fabkit deletes no folder" in err[0]
     assert (copy / "assembly.pdf" / "mine.txt").is_file()
+
+
+def test_a_step_whose_beam_passes_through_an_earlier_one_says_so(job, tmp_path):
+    # report.md named the pairs; at the step itself the booklet said nothing, and
+    # the worker found out with the beam in hand
+    copy = tmp_path / "clash"
+    shutil.copytree(job, copy)
+    doc = json.loads((copy / "parts.json").read_text())
+    first, later = doc["steps"][1]["beam"], doc["steps"][4]["beam"]
+    clash = {"beams": [later, first], "distance_mm": 0.0, "at_mm": [0.0, 0.0, 0.0]}
+    doc["clashes"] = [clash]
+    (copy / "parts.json").write_text(json.dumps(doc))
+    assert main(["booklet", str(copy)]) == 0
+    reader = pypdf.PdfReader(copy / "assembly.pdf")
+    text = " ".join(" ".join(p.extract_text().split()) for p in reader.pages)
+    assert f"It passes through {first} as designed" in text
+    assert text.count("It passes through") == 1  # at the later beam's step only
+    at = text.index(f"Step 5 of {len(doc['steps'])}")
+    assert (
+        at
+        < text.index("It passes through")
+        < text.index(f"Step 6 of {len(doc['steps'])}")
+    )
