@@ -656,14 +656,18 @@ class _Writer:
         c = self.c
         c.setPageSize(self.current)
         c.setFillColor(_INK)
-        c.setFont("Helvetica-Bold", 13)
-        c.drawString(MARGIN, h - MARGIN - 13, title)
+        _draw_fitted(
+            c, MARGIN, h - MARGIN - 13, title, "Helvetica-Bold", 13, w - 2 * MARGIN
+        )
         c.setStrokeColor(_INK)
         c.setLineWidth(0.5)
         c.line(MARGIN, h - MARGIN - _HEADER + 8, w - MARGIN, h - MARGIN - _HEADER + 8)
+        page = f"page {self.page} of {self.plan.total}"
         c.setFont("Helvetica", 7.5)
-        c.drawString(MARGIN, MARGIN, f"fabkit assembly booklet - {self.job.model}")
-        c.drawRightString(w - MARGIN, MARGIN, f"page {self.page} of {self.plan.total}")
+        c.drawRightString(w - MARGIN, MARGIN, page)
+        room = w - 2 * MARGIN - c.stringWidth(page, "Helvetica", 7.5) - 20
+        footer = f"fabkit assembly booklet - {self.job.model}"
+        _draw_fitted(c, MARGIN, MARGIN, footer, "Helvetica", 7.5, room)
 
     def _end(self) -> None:
         self.c.showPage()
@@ -698,8 +702,9 @@ class _Writer:
         c.drawString(x, top, "Bill of materials")
         c.setFont("Helvetica", 8.5)
         for n, (name, value) in enumerate(table, 1):
+            c.setFont("Helvetica", 8.5)
             c.drawString(x, top - n * _ROW, name)
-            c.drawString(x + 170, top - n * _ROW, value)
+            _draw_fitted(c, x + 170, top - n * _ROW, value, "Helvetica", 8.5, w - 170)
         self._end()
 
     def _bill_of_materials(self, size) -> list[tuple[str, str]]:
@@ -752,8 +757,8 @@ class _Writer:
                     c.setFillColor(HexColor("#f0f0f0"))
                     c.rect(x, top - r * _ROW - 2.5, sum(widths), _ROW, fill=1, stroke=0)
                     c.setFillColor(_INK)
-                for cx, cell in zip(xs, row, strict=True):
-                    c.drawString(cx, top - r * _ROW, cell)
+                for cx, cell, room in zip(xs, row, widths, strict=True):
+                    _draw_fitted(c, cx, top - r * _ROW, cell, "Helvetica", 8, room - 4)
             self._end()
 
     def parts_table(self) -> None:
@@ -934,6 +939,72 @@ class _Writer:
                 f"booklet: wrote {self.page} pages, planned {self.plan.total}"
             )
         self.c.save()
+
+
+_UNICODE_FONTS = {
+    "Helvetica": ("fabkit-sans", "DejaVuSans.ttf"),
+    "Helvetica-Bold": ("fabkit-sans-bold", "DejaVuSans-Bold.ttf"),
+}
+"""A font for text beyond the PDF base fonts' Latin-1 (a model named in Cyrillic or
+Chinese printed as black boxes), where the system has one."""
+_FONT_DIRS = (
+    Path("/usr/share/fonts/truetype/dejavu"),
+    Path("/usr/share/fonts/dejavu"),
+    Path("/Library/Fonts"),
+    Path("C:/Windows/Fonts"),
+)
+
+
+def _unicode_font(font: str) -> str | None:
+    """The registered Unicode stand-in for ``font``, or None where there is none."""
+    from reportlab.pdfbase import pdfmetrics
+    from reportlab.pdfbase.ttfonts import TTFont
+
+    name, file = _UNICODE_FONTS.get(font, (None, None))
+    if name is None:
+        return None
+    if name in pdfmetrics.getRegisteredFontNames():
+        return name
+    for folder in _FONT_DIRS:
+        if (folder / file).is_file():
+            try:
+                pdfmetrics.registerFont(TTFont(name, str(folder / file)))
+            except Exception:  # a broken font file: the base font, with ?s
+                return None
+            return name
+    return None
+
+
+def _fitted_text(
+    c: Canvas, text: str, font: str, size: float, width: float
+) -> tuple[str, str]:
+    """(text, font) to draw ``text`` within ``width`` points.
+
+    Text the base font cannot show takes a Unicode font where the system has one,
+    else its characters beyond Latin-1 become "?"; text too wide ends in "...".
+    """
+    try:
+        text.encode("cp1252")
+    except UnicodeEncodeError:
+        other = _unicode_font(font)
+        if other is not None:
+            font = other
+        else:
+            text = text.encode("cp1252", "replace").decode("cp1252")
+    if c.stringWidth(text, font, size) > width:
+        while text and c.stringWidth(text + "...", font, size) > width:
+            text = text[:-1]
+        text = text.rstrip() + "..."
+    return text, font
+
+
+def _draw_fitted(
+    c: Canvas, x: float, y: float, text: str, font: str, size: float, width: float
+) -> None:
+    """Draw ``text`` from (x, y), fitted within ``width`` (:func:`_fitted_text`)."""
+    shown, face = _fitted_text(c, text, font, size, width)
+    c.setFont(face, size)
+    c.drawString(x, y, shown)
 
 
 def _natural(part: PartDoc) -> tuple:

@@ -173,3 +173,36 @@ def test_a_map_id_runs_along_its_part_and_fits_inside(turn_deg):
         for p, q in ((-1, -1), (1, -1), (1, 1), (-1, 1))
     ]
     assert shapely.Polygon(outline).contains(shapely.Polygon(box))
+
+
+def test_text_beyond_latin_1_and_too_wide_is_fitted(monkeypatch):
+    # a model named in Cyrillic and Chinese printed as black boxes, and a long name
+    # ran off the cover and into every footer's page number
+    import io
+
+    from fabkit.export import booklet
+
+    c = Canvas(io.BytesIO())
+    name = "Кролик_兔子_workshop_model_with_a_rather_long_descriptive_name.obj"
+    monkeypatch.setattr(booklet, "_FONT_DIRS", ())  # no Unicode font on the system
+    monkeypatch.setattr(booklet, "_unicode_font", lambda font: None)
+    text, font = booklet._fitted_text(c, name, "Helvetica", 10, 200)
+    assert font == "Helvetica"
+    assert "?" in text
+    assert text.endswith("...")
+    assert c.stringWidth(text, font, 10) <= 200
+    text.encode("cp1252")  # all of it shows in the base font
+    short, font = booklet._fitted_text(c, "spot.obj", "Helvetica", 10, 200)
+    assert (short, font) == ("spot.obj", "Helvetica")  # what fits is left alone
+
+
+def test_a_unicode_font_is_taken_where_the_system_has_one():
+    import io
+
+    from fabkit.export import booklet
+
+    if booklet._unicode_font("Helvetica") is None:
+        pytest.skip("no DejaVu Sans on this system")
+    c = Canvas(io.BytesIO())
+    text, font = booklet._fitted_text(c, "Кролик.obj", "Helvetica", 10, 200)
+    assert (text, font) == ("Кролик.obj", "fabkit-sans")
