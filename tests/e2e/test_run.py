@@ -111,8 +111,18 @@ def test_every_program_passes_the_dry_run_and_cuts_its_plan(job):
     tool = cut.tool_diameter_mm
     # parts count as cut free where only the holding tabs hold them (snapped by hand)
     through = mat.thickness - cut.tab_height_mm if cut.tab_count else mat.thickness
-    programs = sorted((job / "sheets").glob("sheet-*.nc"))
-    assert len(programs) == len(json.loads((job / "parts.json").read_text())["sheets"])
+    programs = sorted((job / "sheets").glob("sheet-[0-9][0-9].nc"))
+    n_sheets = len(json.loads((job / "parts.json").read_text())["sheets"])
+    assert len(programs) == n_sheets
+    # the material engraves with a V-bit of its own: a program per sheet, run first,
+    # never deeper than its strokes
+    engraving = sorted((job / "sheets").glob("sheet-[0-9][0-9]-engrave.nc"))
+    assert len(engraving) == (n_sheets if cut.engrave_tool_diameter_mm else 0)
+    for nc in engraving:
+        sim = simulate_program(nc, machine=MACHINE)
+        assert sim.errors == (), (nc.name, sim.errors[:3])
+        lowest = sim.work_extents[0][2]
+        assert lowest == pytest.approx(-cut.engrave_depth_mm)
     for nc in programs:
         sim = simulate_program(nc, machine=MACHINE)
         assert sim.errors == (), (nc.name, sim.errors[:3])

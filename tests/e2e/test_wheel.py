@@ -116,4 +116,5 @@ def test_fabkit_run_works_from_the_wheel_in_a_new_environment(wheel, tmp_path):
     assert (job / "assembly.pdf").is_file()
     doc = json.loads((job / "parts.json").read_text())
     assert doc["material"]["name"] == "plywood-6mm"
-    assert len(list((job / "sheets").glob("sheet-*.nc"))) == len(doc["sheets"])
+    cuts = list((job / "sheets").glob("sheet-[0-9][0-9].nc"))
+    assert len(cuts) == len(doc["sheets"])
