@@ -134,10 +134,16 @@ def toml_error(path: Path, err: Exception) -> str:
     if (found := _AT.search(message)) is not None:
         where += f":{found.group(1)}:{found.group(2)}"
         message = message[: found.start()]
-    return (
-        f"{where}: not valid TOML: {message} (text values need both quotes; a key, "
-        "an =, a value per line; [section] headers in brackets)"
-    )
+    if message.startswith("Cannot overwrite a value") or message.startswith(
+        "Cannot declare"
+    ):  # tomllib's words for a key or a section given twice
+        hint = "a key or a [section] given twice in the file: keep one"
+    else:
+        hint = (
+            "text values need both quotes; a key, an =, a value per line; [section] "
+            "headers in brackets"
+        )
+    return f"{where}: not valid TOML: {message} ({hint})"
 
 
 def line_of(text: str, section: str, key: str | None) -> int | None:
@@ -201,6 +207,35 @@ def _convert(kind: Any, value: Any) -> tuple[Any, str | None]:
             return None, "a list of finite numbers, e.g. [10, 15, 20]"
         return tuple(float(v) for v in value), None
     raise TypeError(f"unknown kind {kind!r}")
+
+
+def _key_hint(
+    key: str,
+    name: str,
+    sec: Section,
+    sections: Mapping[str, Section],
+    top_keys: Mapping[str, Key],
+) -> str:
+    """What an unknown ``key`` of section ``name`` may have meant.
+
+    The key of another section (``margin_mm`` under ``[parts]`` belongs in
+    ``[sheet]``), one written in other capitals (``SPINDLE_RPM``), or a close spelling.
+    """
+    homes = [
+        other
+        for other, s in {"": Section(top_keys), **sections}.items()
+        if other != name and key in s.keys
+    ]
+    if homes:
+        where = f"[{homes[0]}]" if homes[0] else "the top, before any [section]"
+        return f"; it belongs in {where}"
+    folded = {k.lower(): k for k in sec.keys}
+    if key.lower() in folded:
+        return f"; did you mean {folded[key.lower()]!r}? (keys are lower case)"
+    hint = difflib.get_close_matches(key, list(sec.keys), n=1)
+    if hint:
+        return f"; did you mean {hint[0]!r}?"
+    return f"; known keys: {', '.join(sec.keys)}"
 
 
 def load_profile(path: Path, schema: Mapping[str, Section]) -> dict[str, dict]:
@@ -271,12 +306,11 @@ def load_profile(path: Path, schema: Mapping[str, Section]) -> dict[str, dict]:
                 else f"{where}: unknown array of tables [[{name}]]"
             )
         elif name not in top_keys:
-            hint = difflib.get_close_matches(name, list(top_keys), n=1)
             raise fail(
                 "",
                 name,
                 f"unknown key {name!r}"
-                + (f"; did you mean {hint[0]!r}?" if hint else ""),
+                + _key_hint(name, "", Section(top_keys), sections, top_keys),
             )
     for name, sec in {"": Section(top_keys), **sections}.items():
         table = doc if not name else doc.get(name)
@@ -293,16 +327,10 @@ def load_profile(path: Path, schema: Mapping[str, Section]) -> dict[str, dict]:
             if isinstance(value, dict) and not name:
                 continue  # a section, checked on its own
             if key not in sec.keys:
-                hint = difflib.get_close_matches(key, list(sec.keys), n=1)
                 raise fail(
                     name,
                     key,
-                    f"unknown key {key!r}"
-                    + (
-                        f"; did you mean {hint[0]!r}?"
-                        if hint
-                        else f"; known keys: {', '.join(sec.keys)}"
-                    ),
+                    f"unknown key {key!r}{_key_hint(key, name, sec, sections, top_keys)}",
                 )
             spec = sec.keys[key]
             converted, expected = _convert(spec.kind, value)

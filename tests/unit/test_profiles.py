@@ -540,6 +540,24 @@ def test_every_router_key_is_required(tmp_path, key):
             r"usable side",
         ),
         (
+            # a key of another section, or in capitals: "did you mean" missed both
+            "spacing_mm = 8",
+            "spacing_mm = 8\nmargin_mm = 10",
+            r":\d+: \[parts\] unknown key 'margin_mm'; it belongs in \[sheet\]",
+        ),
+        (
+            "spindle_rpm = 18000",
+            "SPINDLE_RPM = 18000",
+            r":\d+: \[router\] unknown key 'SPINDLE_RPM'; did you mean 'spindle_rpm'\? "
+            r"\(keys are lower case\)",
+        ),
+        (
+            'name = "test"',
+            'name = "test"\nname = "again"',
+            r":3:\d+: not valid TOML: Cannot overwrite a value \(a key or a \[section\] "
+            r"given twice",
+        ),
+        (
             'name = "test"',
             'name = ""',
             r':2: name = "": expected a name of 1 to 64 characters',
