@@ -1037,14 +1037,14 @@ def _confirmed(question: str) -> bool:
 class _StreamDisplay:
     """Live progress of a stream on stderr: a bar on a terminal, else a line per 10 %."""
 
-    def __init__(self) -> None:
+    def __init__(self, *, laser: bool = False) -> None:
         self._bar = None
         self._drawn = 0.0
         self._shown = -1
         self._tty = sys.stderr.isatty()
+        self.laser = laser  # a held laser is off, whatever S the report carries
 
-    @staticmethod
-    def describe(p) -> str:
+    def describe(self, p) -> str:
         text = f"{_duration(p.elapsed_s)} elapsed"
         if p.remaining_s is not None:
             text += f", {_duration(p.remaining_s)} left"
@@ -1063,6 +1063,8 @@ class _StreamDisplay:
                 text += f" F{feed:.0f}"
             if s.spindle is not None:
                 text += f" S{s.spindle:g}"
+                if self.laser and s.state.value in ("Hold", "Door"):
+                    text += " (laser off while held)"
         overrides = getattr(p, "overrides", None)
         if overrides is not None and tuple(overrides) != (100, 100, 100):
             f, r, sp = overrides
@@ -1094,6 +1096,19 @@ class _StreamDisplay:
                 file=sys.stderr,
                 flush=True,
             )
+
+    def finish(self, p) -> None:
+        """The last state, once the job is done.
+
+        The 100 % line comes at the last answer, while the machine still runs what
+        its planner holds: its position and spindle were not where the job ended.
+        """
+        if self._bar is not None:
+            self._bar.n = p.acked
+            self._bar.set_postfix_str(self.describe(p), refresh=False)
+            self._bar.refresh()
+        elif not self._tty:
+            print(f"send: done, {self.describe(p)}", file=sys.stderr, flush=True)
 
     def close(self) -> None:
         if self._bar is not None:
@@ -1394,7 +1409,7 @@ def _cmd_send(args: argparse.Namespace) -> int:
         ):
             print("not sent")
             return EXIT_REFUSED
-        display = _StreamDisplay()
+        display = _StreamDisplay(laser=machine.is_laser)
 
         def on_key(key: str) -> None:
             for command in override_commands(key, streamer.overrides):
@@ -1419,6 +1434,7 @@ def _cmd_send(args: argparse.Namespace) -> int:
                 if keys.active:
                     print(KEY_HELP, file=sys.stderr)
                 result = streamer.run()
+            display.finish(streamer.progress())
         except ConnectionLostError as err:
             # the last answered line may be up to a planner ahead of the tool (a
             # board that lost power never ran those): where the last status put it
@@ -1435,11 +1451,12 @@ def _cmd_send(args: argparse.Namespace) -> int:
     hint = _stop_hint(
         machine, simulation, result.stop, unit_mm=25.4 if checked.report_inches else 1.0
     )
+    tool = "laser" if machine.is_laser else "spindle"
     if result.error is not None:
         print(
             f"fabkit: error: {args.program}: {result.error}; the machine was held "
             f"and reset, {len(result.in_controller)} lines sent after it discarded"
-            f"{', spindle and coolant off' if result.switched_off else ''}{hint}",
+            f"{f', {tool} and coolant off' if result.switched_off else ''}{hint}",
             file=sys.stderr,
         )
         return EXIT_ERROR
@@ -1454,7 +1471,7 @@ def _cmd_send(args: argparse.Namespace) -> int:
     if result.aborted:
         print(
             f"fabkit: aborted: {args.program}: the controller was reset"
-            f"{' and the spindle switched off' if result.switched_off else ''}; last "
+            f"{f' and the {tool} switched off' if result.switched_off else ''}; last "
             f"acknowledged line {result.last_acked_line}, "
             f"{len(result.in_controller)} lines sent after it discarded{hint}",
             file=sys.stderr,
@@ -1494,7 +1511,7 @@ def _send_frame(client, machine, args, simulation, log) -> int | None:
         for line in checked.problems:
             print(f"fabkit: refused: --frame: {line}", file=sys.stderr)
         return EXIT_REFUSED
-    display = _StreamDisplay()
+    display = _StreamDisplay(laser=machine.is_laser)
     streamer = Streamer(
         client,
         frame.text,

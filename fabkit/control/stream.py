@@ -1456,6 +1456,10 @@ class Streamer:
             raise ValueError(f"{command!r} is not a GRBL 1.1 override command")
         self._realtime.append(command)
 
+    def progress(self) -> Progress:
+        """Where the stream is now (as ``on_progress`` gets it)."""
+        return self._progress()
+
     @property
     def overrides(self) -> tuple[int, int, int] | None:
         """Feed, rapid and spindle override, percent, as last reported (``Ov``)."""
