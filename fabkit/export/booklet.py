@@ -614,16 +614,49 @@ class _Structure:
         c.circle(float(at[0]), float(at[1]), 4.0, fill=1, stroke=1)
         c.restoreState()
 
-    def joint_tags(self, c: Canvas, frame: _Frame, step: Step) -> None:
-        """The ids of the new beam's joints, in white boxes, pushed off the beam."""
-        mid = frame(self.flat[step.beam]).mean(axis=0)
+    def joint_tags(self, c: Canvas, frame: _Frame, step: Step, box=None) -> None:
+        """The ids of the new beam's joints, in white boxes, pushed off the beam.
+
+        Each tag takes the first place, going out from its joint (away from the
+        beam's middle first, then turned further and further round), where it
+        covers neither the new beam nor the other tag and stays inside ``box`` (the
+        drawing's cell): pushed a fixed 9 pt, the tags hid a short beam, each other,
+        or crossed into the next cell.
+        """
+        beam = shapely.Polygon(frame(self.flat[step.beam])).buffer(0.5)
+        mid = np.asarray(beam.centroid.coords[0])
+        cell = (
+            shapely.box(box[0], box[1], box[0] + box[2], box[1] + box[3])
+            if box
+            else None
+        )
+        taken: list[shapely.Polygon] = []
         c.setFont("Helvetica-Bold", 7)
         for j in (step.start, step.end):
             at = frame(self.joint_xy[j][None])[0]
-            away = at - mid
-            away = away / max(float(np.linalg.norm(away)), 1e-9)
-            x, y = at + 9.0 * away
             w = c.stringWidth(j, "Helvetica-Bold", 7) + 3.0
+            away = at - mid
+            base = math.atan2(away[1], away[0]) if np.hypot(*away) > 1e-9 else 0.0
+            best = None
+            for distance in (9.0, 13.0, 18.0, 25.0):
+                for turn in (0.0, 35.0, -35.0, 70.0, -70.0, 110.0, -110.0, 180.0):
+                    a = base + math.radians(turn)
+                    x, y = at + distance * np.array([math.cos(a), math.sin(a)])
+                    tag = shapely.box(x - w / 2, y - 4.0, x + w / 2, y + 5.5)
+                    if best is None:
+                        best = (x, y, tag)
+                    if (
+                        not tag.intersects(beam)
+                        and not any(tag.intersects(t) for t in taken)
+                        and (cell is None or cell.contains(tag))
+                    ):
+                        best = (x, y, tag)
+                        break
+                else:
+                    continue
+                break
+            x, y, tag = best
+            taken.append(tag)
             c.setFillColor(white)
             c.setStrokeColor(_NEW_EDGE)
             c.setLineWidth(0.5)
@@ -890,7 +923,7 @@ class _Writer:
                 c.rect(bx + 2, by + 2, cw - 4, ch - 4, fill=0, stroke=1)
                 box = (bx + 8, by + 34, cw - 16, ch - 44)
                 frame = self.structure.draw(c, box, step.number)
-                self.structure.joint_tags(c, frame, step)
+                self.structure.joint_tags(c, frame, step, box)
                 c.setFillColor(_INK)
                 room = cw - 16
                 caption = step_caption(job, step)

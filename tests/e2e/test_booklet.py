@@ -423,3 +423,40 @@ def test_a_step_whose_beam_passes_through_an_earlier_one_says_so(job, tmp_path):
         < text.index("It passes through")
         < text.index(f"Step 6 of {len(doc['steps'])}")
     )
+
+
+def test_joint_tags_cover_neither_their_beam_nor_each_other(job, monkeypatch):
+    # pushed a fixed 9 pt from their joints, the tags hid short beams whole (127
+    # steps of a 2094-beam job), covered each other and crossed into the next cell
+    import io
+
+    from reportlab.pdfgen.canvas import Canvas
+
+    from fabkit.export import booklet
+    from fabkit.export.design import read_design, read_parts
+
+    parts = read_parts(job / "parts.json")
+    structure = booklet._Structure(
+        booklet.load_job(parts, read_design(job / "design.json"))
+    )
+    canvas = Canvas(io.BytesIO())
+    drawn = []
+    monkeypatch.setattr(canvas, "addLiteral", lambda ops: None)
+    monkeypatch.setattr(
+        canvas, "roundRect", lambda x, y, w, h, r, **kw: drawn.append((x, y, w, h))
+    )
+    box = (0.0, 0.0, 170.0, 120.0)  # a step's cell on A4, about
+    cell = shapely.box(0, 0, 170, 120)
+    covered = 0
+    steps = structure.job.steps
+    for step in steps:
+        frame = structure.draw(canvas, box, step.number)
+        drawn.clear()
+        structure.joint_tags(canvas, frame, step, box)
+        a, b = (shapely.box(x, y, x + w, y + h) for x, y, w, h in drawn)
+        beam = shapely.Polygon(frame(structure.flat[step.beam]))
+        assert cell.contains(a), step.number
+        assert cell.contains(b), step.number
+        if a.intersects(b) or a.intersects(beam) or b.intersects(beam):
+            covered += 1
+    assert covered <= 0.02 * len(steps), covered
