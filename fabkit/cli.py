@@ -1584,6 +1584,14 @@ def _add_virtual(sub: argparse._SubParsersAction) -> None:
         help="come up locked in Alarm until $H or $X, as GRBL with homing on does "
         "after power-up (rehearses fabkit send --home)",
     )
+    p.add_argument(
+        "--stock",
+        type=_non_negative_float,
+        default=0.0,
+        metavar="MM",
+        help="the stock's thickness: G54's Z on its top, as you zero it for fabkit's "
+        "router programs (default: 0, the profile's work origin on the spoilboard)",
+    )
     p.set_defaults(func=_cmd_virtual)
 
 
@@ -1595,7 +1603,11 @@ def _cmd_virtual(args: argparse.Namespace) -> int:
 
     machine = load_machine(args.machine)
     with VirtualGrbl(
-        machine, speed=args.speed, baud=args.baud, homing_lock=args.homing_lock
+        machine,
+        speed=args.speed,
+        baud=args.baud,
+        homing_lock=args.homing_lock,
+        stock_mm=args.stock,
     ) as vg:
         print(
             f"virtual GRBL 1.1 ({args.machine}) on {vg.port}; Ctrl-C stops it",
@@ -1692,14 +1704,25 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd_simulate)
 
 
-def _positive_float(text: str) -> float:
+def _float_from(text: str, *, zero: bool) -> float:
+    """An option's number: finite, > 0 (or >= 0 with ``zero``)."""
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (value > 0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number > 0")
+    if not ((value >= 0 if zero else value > 0) and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected a finite number {'>=' if zero else '>'} 0"
+        )
     return value
+
+
+def _positive_float(text: str) -> float:
+    return _float_from(text, zero=False)
+
+
+def _non_negative_float(text: str) -> float:
+    return _float_from(text, zero=True)
 
 
 MAX_SIZE_MM = 1e6

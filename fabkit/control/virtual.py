@@ -366,6 +366,10 @@ class VirtualGrbl:
         Come up in Alarm when homing is on (``$22=1``), as GRBL built with its
         power-up homing lock does (an Arduino also resets when the port is opened):
         locked until ``$H`` or ``$X``.
+    stock_mm : float, optional
+        The stock's thickness on the spoilboard: G54's Z comes up that far above
+        the profile's work origin, on the stock's top, where an operator zeroes it
+        for fabkit's programs (0: on the spoilboard, the profile's own).
 
     Attributes
     ----------
@@ -396,6 +400,7 @@ class VirtualGrbl:
         baud: int | None = None,
         faults: Faults | Mapping[str, int] | None = None,
         homing_lock: bool = False,
+        stock_mm: float = 0.0,
     ) -> None:
         self.machine = machine
         self.homing_lock = bool(homing_lock)
@@ -452,7 +457,12 @@ class VirtualGrbl:
         self._tick = time.monotonic()
         self._credit = 0.0
         self._credit_tick = time.monotonic()
-        self._wcs = {540: tuple(machine.work_origin_mm)}
+        if not (isinstance(stock_mm, int | float) and 0 <= stock_mm < 1000):
+            raise InvalidInputError(
+                f"VirtualGrbl stock_mm = {stock_mm!r}: expected a thickness in mm, >= 0"
+            )
+        x, y, z = machine.work_origin_mm
+        self._wcs = {540: (x, y, z + float(stock_mm))}
         self._g28 = (0.0, 0.0, 0.0)
         self._g30 = (0.0, 0.0, 0.0)
         self._reports = 0

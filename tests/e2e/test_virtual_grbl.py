@@ -605,3 +605,12 @@ def test_a_jog_keeps_its_feed_under_the_feed_override(connect):
     report = parse_response(status(port))
     assert report.state is MachineState.JOG, report
     assert report.feed == 600
+
+
+def test_stock_puts_g54_on_the_stocks_top(connect, machine):
+    # fabkit's router programs have Z0 on the stock, which lies on the spoilboard
+    # (the profile's work origin): a rehearsal with G54 there cut into the bed
+    _grbl, port = connect(stock_mm=6.0)
+    g54 = next(line for line in command(port, "$#") if line.startswith("[G54:"))
+    z = float(g54[len("[G54:") : -1].split(",")[2])
+    assert z == pytest.approx(machine.work_origin_mm[2] + 6.0)
