@@ -199,6 +199,17 @@ def _convert(kind: Any, value: Any) -> tuple[Any, str | None]:
         return (value, None) if isinstance(value, str) else (None, "a string in quotes")
     if kind is bool:
         return (value, None) if isinstance(value, bool) else (None, "true or false")
+    if kind == "ends":  # which end of each axis is machine zero
+        ends = ("max", "min")
+        if isinstance(value, str) and value in ends:
+            return value, None
+        if (
+            isinstance(value, list)
+            and len(value) == 3
+            and all(isinstance(v, str) and v in ends for v in value)
+        ):
+            return tuple(value), None
+        return None, '"max", "min", or one per axis, e.g. ["min", "min", "max"]'
     if kind == "floats":
         if not isinstance(value, list) or any(
             isinstance(v, bool) or not isinstance(v, int | float) or not _finite(v)

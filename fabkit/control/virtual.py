@@ -125,7 +125,7 @@ from fabkit.control.protocol import (
 from fabkit.errors import GCodeError, InvalidInputError
 from fabkit.gcode import codes
 from fabkit.gcode.interpreter import Interpreter
-from fabkit.gcode.machine import Machine
+from fabkit.gcode.machine import Machine, machine_space
 from fabkit.gcode.parser import parse_line
 from fabkit.gcode.planner import plan
 from fabkit.gcode.program import ARC, DWELL, LINEAR, RAPID, Kinematics, Motion, g_name
@@ -1363,9 +1363,7 @@ class VirtualGrbl:
 
     def _bounds(self):
         travel = (self.settings[130], self.settings[131], self.settings[132])
-        if self.machine.machine_zero == "min":
-            return (0.0, 0.0, 0.0), travel
-        return tuple(-t for t in travel), (0.0, 0.0, 0.0)
+        return machine_space(travel, self.machine.machine_zero)
 
     def _write(self, text: str) -> None:
         if self._closed:

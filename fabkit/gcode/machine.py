@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import logging
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -72,6 +72,8 @@ __all__ = [
     "Spindle",
     "list_machines",
     "load_machine",
+    "machine_space",
+    "zero_ends",
 ]
 
 log = logging.getLogger(__name__)
@@ -120,7 +122,7 @@ _TOP = Section(
 _WORK_AREA = Section(
     {
         "travel_mm": Key("floats", check=positive),
-        "machine_zero": Key(str, required=False, default="max", choices=("max", "min")),
+        "machine_zero": Key("ends", required=False, default="max"),
         "work_origin_mm": Key("floats"),
     },
     doc="travel_mm, machine_zero and work_origin_mm",
@@ -214,12 +216,22 @@ def _minus(a: Triple, b: Triple) -> Triple:
     return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
 
 
-def _space(travel: Triple, machine_zero: str) -> tuple[Triple, Triple]:
+def zero_ends(machine_zero: str | Sequence[str]) -> tuple[str, str, str]:
+    """Which end ("max" or "min") of X, Y and Z is machine zero."""
+    if isinstance(machine_zero, str):
+        return (machine_zero, machine_zero, machine_zero)
+    x, y, z = machine_zero
+    return (x, y, z)
+
+
+def machine_space(
+    travel: Triple, machine_zero: str | Sequence[str]
+) -> tuple[Triple, Triple]:
     """(low, high) machine coordinates of the travel, given which end is zero."""
-    zero = (0.0, 0.0, 0.0)
-    if machine_zero == "min":
-        return zero, travel
-    return _minus(zero, travel), zero
+    ends = zero_ends(machine_zero)
+    low = tuple(0.0 if e == "min" else -t for e, t in zip(ends, travel, strict=True))
+    high = tuple(t if e == "min" else 0.0 for e, t in zip(ends, travel, strict=True))
+    return low, high
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -326,10 +338,11 @@ class Machine:
     ----------
     travel_mm : (3,) float
         Travel of each axis, mm ($130-$132).
-    machine_zero : str
+    machine_zero : str or (3,) str
         "max": GRBL's default, machine zero is the homed maximum end of each axis and
         the machine space is -travel .. 0; "min": zero at the minimum end, space
-        0 .. travel.
+        0 .. travel; or one per axis (X and Y homed to the front-left corner with
+        ``HOMING_FORCE_SET_ORIGIN``, Z up: ``("min", "min", "max")``).
     work_origin_mm : (3,) float
         Machine position of the usual G54 work zero, mm.
     max_rate_mm_min, acceleration_mm_s2 : (3,) float
@@ -352,7 +365,7 @@ class Machine:
     description: str = ""
     controller: str = "grbl"
     path: Path | None = None
-    machine_zero: str = "max"
+    machine_zero: str | tuple[str, str, str] = "max"
     junction_deviation_mm: float = 0.01
     arc_tolerance_mm: float = 0.002
     spindle: Spindle | None = None
@@ -409,7 +422,7 @@ class Machine:
         >>> load_machine("desktop-router-300").machine_bounds
         ((-300.0, -180.0, -45.0), (0.0, 0.0, 0.0))
         """
-        return _space(self.travel_mm, self.machine_zero)
+        return machine_space(self.travel_mm, self.machine_zero)
 
     @property
     def work_bounds(self) -> tuple[Triple, Triple]:
@@ -525,7 +538,7 @@ def _check_triples(v: Mapping[str, dict], check: _Checker) -> None:
 
 def _check_origin(area: Mapping[str, Any], check: _Checker) -> None:
     origin, zero = area["work_origin_mm"], area["machine_zero"]
-    lows, highs = _space(area["travel_mm"], zero)
+    lows, highs = machine_space(area["travel_mm"], zero)
     for axis, (low, o, high) in enumerate(zip(lows, origin, highs, strict=True)):
         if not low <= o <= high:
             raise check.value(
@@ -533,7 +546,7 @@ def _check_origin(area: Mapping[str, Any], check: _Checker) -> None:
                 "work_origin_mm",
                 origin,
                 f"a machine position inside the travel; {_AXES[axis]} = {o:g} is "
-                f"outside {low:g} .. {high:g} (machine_zero = {zero!r})",
+                f"outside {low:g} .. {high:g} (machine_zero = {toml_text(zero)})",
             )
 
 

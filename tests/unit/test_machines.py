@@ -246,6 +246,26 @@ def test_profiles_by_path(tmp_path):
     assert (laser.rx_buffer_bytes, laser.planner_blocks) == (128, 15)
 
 
+def test_machine_zero_per_axis_describes_xy_homed_low_and_z_homed_up(tmp_path):
+    # GRBL with HOMING_FORCE_SET_ORIGIN homing X and Y to the front-left corner and Z
+    # up: X, Y run 0 .. travel and Z -travel .. 0, which neither "min" nor "max" said
+    text = ROUTER.replace(
+        'machine_zero = "max"', 'machine_zero = ["min", "min", "max"]'
+    )
+    text = text.replace(
+        "work_origin_mm = [-790, -590, -80]", "work_origin_mm = [5, 5, -80]"
+    )
+    path = _write(tmp_path, text)
+    m = load_machine(path)
+    assert m.machine_zero == ("min", "min", "max")
+    assert m.machine_bounds == ((0.0, 0.0, -100.0), (800.0, 600.0, 0.0))
+    bad = _write(
+        tmp_path, ROUTER.replace('machine_zero = "max"', 'machine_zero = ["min"]')
+    )
+    with pytest.raises(ProfileError, match="one per axis"):
+        load_machine(bad)
+
+
 def test_machine_zero_defaults_to_grbls_negative_space(tmp_path):
     text = ROUTER.replace('machine_zero = "max"\n', "")
     m = load_machine(_write(tmp_path, text))
@@ -327,7 +347,7 @@ MISTAKES = [
         'machine_zero = "max"',
         'machine_zero = "top"',
         "machine_zero",
-        r'\[work_area\] machine_zero = "top": expected one of "max", "min"',
+        r'\[work_area\] machine_zero = "top": expected "max", "min", or one per axis',
     ),
     (
         ROUTER,
@@ -336,7 +356,7 @@ MISTAKES = [
         "work_origin_mm",
         r"\[work_area\] work_origin_mm = \[-790, 10, -80\]: expected a machine "
         r"position inside the travel; Y = 10 is outside -600 \.\. 0 "
-        r"\(machine_zero = 'max'\)",
+        r'\(machine_zero = "max"\)',
     ),
     (
         LASER,
@@ -345,7 +365,7 @@ MISTAKES = [
         "work_origin_mm",
         r"\[work_area\] work_origin_mm = \[10, -20, 0\]: expected a machine "
         r"position inside the travel; Y = -20 is outside 0 \.\. 300 "
-        r"\(machine_zero = 'min'\)",
+        r'\(machine_zero = "min"\)',
     ),
     (
         ROUTER,
