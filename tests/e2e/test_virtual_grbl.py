@@ -579,7 +579,7 @@ def overrides_of(port) -> tuple[int, int, int]:
 def test_overrides_scale_the_reported_feed_and_spindle_within_grbls_limits(connect):
     grbl, port = connect(speed=4.0)
     assert command(port, "M3 S10000") == ["ok"]
-    assert command(port, "G91 G1 X-40 F600") == ["ok"]  # 4 s of motion, 1 s here
+    assert command(port, "G91 G1 X-400 F600") == ["ok"]  # 40 s of motion, 10 s here
     port.write(b"\x91" * 5 + b"\x9a\x9a" + b"\x97")  # feed +50, spindle +20, rapids 25
     assert overrides_of(port) == (150, 25, 120)
     report = parse_response(status(port))
@@ -601,7 +601,7 @@ def test_a_jog_keeps_its_feed_under_the_feed_override(connect):
     _grbl, port = connect(speed=4.0)
     port.write(b"\x92" * 5)  # feed 50 %
     assert overrides_of(port) == (50, 100, 100)
-    assert command(port, "$J=G91 X-20 F600") == ["ok"]
+    assert command(port, "$J=G91 X-200 F600") == ["ok"]  # 5 s here
     report = parse_response(status(port))
     assert report.state is MachineState.JOG, report
     assert report.feed == 600
