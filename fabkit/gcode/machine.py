@@ -94,6 +94,27 @@ def _line_fits(value: int) -> str | None:
     )
 
 
+def _junction(value: float) -> str | None:
+    """A check: GRBL's $11, a corner's allowed deviation from the path."""
+    if 0 < value <= 1.0:
+        return None
+    return "a number > 0 and at most 1 mm (GRBL's default is 0.01)"
+
+
+def _baud(value: int) -> str | None:
+    """A check: a serial speed a USB-serial bridge runs (GRBL: 115200)."""
+    if 1200 <= value <= 4_000_000:
+        return None
+    return "a whole number 1200 .. 4000000 (GRBL 1.1 talks at 115200)"
+
+
+def _planner(value: int) -> str | None:
+    """A check: a planner size as firmware builds have it (GRBL 15, grblHAL 35+)."""
+    if 1 <= value <= 1024:
+        return None
+    return "a whole number 1 .. 1024 (GRBL's planner holds 15 blocks, grblHAL's 35 or more)"
+
+
 MAX_ARC_TOLERANCE_MM = 0.02
 """The coarsest $12 a profile may give: GRBL cuts each arc as chords up to $12 inside
 it, and fabkit's cuts are checked to 0.05 mm."""
@@ -132,7 +153,7 @@ _MOTION = Section(
         "max_rate_mm_min": Key("floats", check=positive),
         "acceleration_mm_s2": Key("floats", check=positive),
         "junction_deviation_mm": Key(
-            float, check=positive, required=False, default=0.01
+            float, check=_junction, required=False, default=0.01
         ),
         "arc_tolerance_mm": Key(
             float, check=_arc_tolerance, required=False, default=0.002
@@ -163,9 +184,9 @@ _LASER = Section(
 _CONNECTION = Section(
     {
         "port": Key(str, required=False, default=""),
-        "baud_rate": Key(int, check=positive, required=False, default=115200),
+        "baud_rate": Key(int, check=_baud, required=False, default=115200),
         "rx_buffer_bytes": Key(int, check=_line_fits, required=False, default=128),
-        "planner_blocks": Key(int, check=positive, required=False, default=15),
+        "planner_blocks": Key(int, check=_planner, required=False, default=15),
     },
     required=False,
 )

@@ -485,7 +485,7 @@ MISTAKES = [
         "planner_blocks = 15",
         "planner_blocks = 0",
         "planner_blocks",
-        r"\[connection\] planner_blocks = 0: expected a number > 0",
+        r"\[connection\] planner_blocks = 0: expected a whole number 1 \.\. 1024",
     ),
     (
         ROUTER,
@@ -493,6 +493,21 @@ MISTAKES = [
         "arc_tolerance_mm = 0.5",  # GRBL would cut a tie hole as a triangle
         "arc_tolerance_mm",
         r"\[motion\] arc_tolerance_mm = 0.5: expected a number > 0 and at most 0.02 mm",
+    ),
+    (
+        ROUTER,
+        "baud_rate = 115200",
+        "baud_rate = 3",
+        "baud_rate",
+        r"\[connection\] baud_rate = 3: expected a whole number 1200 \.\. 4000000",
+    ),
+    (
+        ROUTER,
+        "junction_deviation_mm = 0.01",
+        "junction_deviation_mm = 1e6",
+        "junction_deviation_mm",
+        r"\[motion\] junction_deviation_mm = 1000000.0: expected a number > 0 and at "
+        r"most 1 mm",
     ),
     (
         ROUTER,
