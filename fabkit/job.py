@@ -700,7 +700,7 @@ def write_report(
         f"{t['lower_bound_with_spacing']} counting "
         "the spacing |",
         f"| machine | {summary['machine']}, {duration(t['time_s'])} estimated in all, "
-        f"{t['cut_mm'] / 1000:.1f} m of cuts |",
+        f"{t['cut_mm'] / 1000:.1f} m of tool path in the stock (every pass) |",
         *(
             [f"| before you cut | {'; '.join(summary['operator_notes'])} |"]
             if summary.get("operator_notes")
