@@ -1727,8 +1727,9 @@ def _sheet_program(
         engrave_path=engrave_path,
         operator_notes=tuple(
             dict.fromkeys(
-                operator_notes(program.text)
-                + (operator_notes(engraving.text) if engraving is not None else ())
+                # in the order they are run: the engraving program first
+                (operator_notes(engraving.text) if engraving is not None else ())
+                + operator_notes(program.text)
             )
         ),
         engrave_lines=engraving.lines if engraving is not None else 0,

@@ -265,6 +265,11 @@ def router_program(
     what = {"all": "", "engrave": " engraving only, run first", "cut": " cut"}[part]
     w.comment(f"router {machine.name}, tool {tool:g} mm{what}")
     w.comment(f"{'climb' if cut.climb else 'conventional'} milling, Z0 = stock top")
+    # operator notes (fabkit.gcode.simulate.operator_notes): send says them first
+    if engrave_only:
+        w.comment(f"operator: the {tool:g} mm engraving tool in, Z0 on the stock top")
+    elif part == "cut":
+        w.comment(f"operator: the {tool:g} mm end mill in, Z0 on the stock top again")
     w("G21 G90 G17 G94 G54")  # every mode it relies on: GRBL keeps them between jobs
     w(f"G0 Z{cut.safe_z_mm:.3f}")
     w(f"M3 S{round(machine.spindle.s_for_rpm(rpm))}")

@@ -390,13 +390,19 @@ def test_what_the_operator_must_do_is_said_in_programs_json_and_by_simulate(
     out, material, machine = job
     doc = json.loads((out / "sheets" / "programs.json").read_text())
     _, files = programs(out)
-    hand = (
-        machine.is_laser
-        and machine.laser.air_assist != "M8"
-        and material.laser.air_assist
-    )
-    expected = ["switch the air pump on by hand"] if hand else []
+    if machine.is_laser:
+        hand = machine.laser.air_assist != "M8" and material.laser.air_assist
+        expected = ["switch the air pump on by hand"] if hand else []
+    else:  # a V-bit of its own: the tool to put in before each program
+        cut = material.router
+        assert cut.engrave_tool_diameter_mm > 0
+        expected = [  # in the order the two programs run
+            f"the {cut.engrave_tool_diameter_mm:g} mm engraving tool in, Z0 on the "
+            "stock top",
+            f"the {cut.tool_diameter_mm:g} mm end mill in, Z0 on the stock top again",
+        ]
     assert all(s["operator_notes"] == expected for s in doc["sheets"])
     assert main(["simulate", str(files[0]), "--machine", machine.name]) == 0
-    said = "before it runs: switch the air pump on by hand" in capsys.readouterr().out
-    assert said == hand
+    out = capsys.readouterr().out
+    # the cut program's own note (the engraving program's is in its own file)
+    assert all(f"before it runs: {note}" in out for note in expected[-1:])
