@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from fabkit import __version__, pipeline
-from fabkit.errors import DesignError, InvalidInputError, counted
+from fabkit.errors import DesignError, FabkitError, InvalidInputError, counted
 
 __all__ = [
     "DEFAULT_MATERIALS",
@@ -539,6 +539,12 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
     clear = beams_report.get("clearance")
     if clear and clear["joints_lowered"]:
         warnings.append(pipeline.clearance_line(clear))
+    with contextlib.suppress(FabkitError):  # a profile gone: nothing to say
+        from fabkit.fab.material import legibility_note
+
+        profile = pipeline.nested_material(parts_doc, job / "parts.json")
+        if (note := legibility_note(profile)) is not None:
+            warnings.append(note)
     gap = design.get("polymesh", {}).get("surface_gap_mm")
     if isinstance(gap, dict) and (warning := pipeline.gap_warning(gap)) is not None:
         warnings.append(warning)

@@ -347,6 +347,33 @@ def least_spacing(process: str, cut_width: float) -> float:
     return 2 * cut_width + MIN_CLEARANCE_MM[process]
 
 
+def legibility_note(m: Material) -> str | None:
+    """A warning for labels too small for their strokes, or None.
+
+    Under :data:`LEGIBLE_CAP_STROKES` stroke widths high, a letter's strokes run
+    together (3 mm letters cut with a 3.175 mm end mill are blobs).
+    """
+    stroke = engrave_width(m)
+    if stroke <= 0 or m.label_min_cap_height >= LEGIBLE_CAP_STROKES * stroke - 1e-9:
+        return None
+    tool = (
+        "the cutting tool engraves them"
+        if m.router is not None and not m.router.engraves_separately
+        else "the engraving tool"
+    )
+    fix = (
+        "a V-bit of its own ([router] engrave_tool_diameter_mm, as plywood-6mm-vbit "
+        "has) makes them legible"
+        if m.router is not None and not m.router.engraves_separately
+        else "larger labels or a finer tool make them legible"
+    )
+    return (
+        f"labels down to {m.label_min_cap_height:g} mm high with {stroke:g} mm strokes "
+        f"({tool}): under {LEGIBLE_CAP_STROKES:g} stroke widths the strokes of a "
+        f"letter run together; {fix}"
+    )
+
+
 def cut_width(m: Material) -> float:
     """Width (mm) of the cut: the router's end mill or the laser's kerf."""
     return m.router.tool_diameter_mm if m.router is not None else m.laser.kerf_mm
@@ -460,15 +487,13 @@ def load_material(name: str | Path) -> Material:
         stroke, stroke_key = cut["engrave_tool_diameter_mm"], "engrave_tool_diameter_mm"
     else:
         stroke, stroke_key = width, width_key
-    if parts["label_min_cap_height_mm"] < LEGIBLE_CAP_STROKES * stroke - 1e-9:
+    if parts["label_min_cap_height_mm"] < 0.5 * stroke - 1e-9:
         raise fail(
             "parts",
             "label_min_cap_height_mm",
             f"label_min_cap_height_mm = {parts['label_min_cap_height_mm']:g}: expected "
-            f"at least {LEGIBLE_CAP_STROKES:g} x the engraved stroke's width "
-            f"([{process}] {stroke_key}, {stroke:g} mm) = "
-            f"{LEGIBLE_CAP_STROKES * stroke:.3g} mm: narrower, the strokes of a letter "
-            "run together and the ids cannot be read"
+            f"at least half the engraved stroke's width ([{process}] {stroke_key}, "
+            f"{stroke:g} mm): smaller, a label is one pit"
             + (
                 "; engrave with a V-bit of its own ([router] engrave_tool_diameter_mm)"
                 if stroke_key == "tool_diameter_mm"

@@ -218,12 +218,12 @@ def test_an_engraving_tool_of_its_own_gets_a_program_per_sheet_run_first(
     from pathlib import Path
 
     base = Path("profiles/plywood-6mm.toml").read_text()
-    assert "engrave_tool_diameter_mm = 0.7" in base
+    assert "spin_up_s = 5.0" in base
     profile = tmp_path / "ply6-vbit.toml"
     profile.write_text(
         base.replace('name = "plywood-6mm"', 'name = "ply6-vbit"').replace(
-            "engrave_tool_diameter_mm = 0.7",
-            "engrave_tool_diameter_mm = 0.6\nengrave_spindle_rpm = 16000",
+            "spin_up_s = 5.0",
+            "spin_up_s = 5.0\nengrave_tool_diameter_mm = 0.6\nengrave_spindle_rpm = 16000",
         )
     )
     out = tmp_path / "job"
@@ -393,9 +393,10 @@ def test_what_the_operator_must_do_is_said_in_programs_json_and_by_simulate(
     if machine.is_laser:
         hand = machine.laser.air_assist != "M8" and material.laser.air_assist
         expected = ["switch the air pump on by hand"] if hand else []
+    elif not material.router.engraves_separately:  # one tool, one program
+        expected = []
     else:  # a V-bit of its own: the tool to put in before each program
         cut = material.router
-        assert cut.engrave_tool_diameter_mm > 0
         expected = [  # in the order the two programs run
             f"the {cut.engrave_tool_diameter_mm:g} mm engraving tool in, Z0 on the "
             "stock top",

@@ -15,6 +15,7 @@ from fabkit.fab.material import (
     ROUTER_KEYS,
     LaserCut,
     RouterCut,
+    legibility_note,
     load_material,
 )
 from fabkit.gcode.machine import load_machine
@@ -114,6 +115,7 @@ def test_the_bundled_materials_load():
     names = list_profiles("profiles")
     assert {
         "plywood-6mm",
+        "plywood-6mm-vbit",
         "plywood-4mm",
         "plywood-4mm-desktop",
         "plywood-3mm",
@@ -190,19 +192,25 @@ def test_a_profile_by_path(tmp_path):
     assert m.keep_grain is False  # optional, off unless the profile says so
     assert m.router.engrave_tool_diameter_mm == 0.7
     assert m.router.engraves_separately
-    # optional: without it the cutting tool engraves, and its ids are then that big
+    assert legibility_note(m) is None  # 3 mm letters of 0.7 mm strokes
+    # optional: without it the cutting tool engraves, and 3 mm letters of 3.175 mm
+    # strokes run together: said, not refused (the bundled plywood-6mm does so)
     text = GOOD.replace("engrave_tool_diameter_mm = 0.7\n", "")
-    path.write_text(
-        text.replace("label_min_cap_height_mm = 3", "label_min_cap_height_mm = 9.6")
-    )
-    path.write_text(
-        path.read_text().replace("label_cap_height_mm = 6", "label_cap_height_mm = 10")
-    )
+    path.write_text(text)
     m = load_material(path)
     assert m.router.engrave_tool_diameter_mm == 0.0
     assert not m.router.engraves_separately
-    path.write_text(text)  # 3 mm letters with a 3.175 mm end mill: blobs
-    with pytest.raises(ProfileError, match=r"at least 3 x the engraved stroke's width"):
+    note = legibility_note(m)
+    assert note is not None
+    assert "3 mm high with 3.175 mm strokes" in note
+    assert "engrave_tool_diameter_mm" in note
+    # under half a stroke a label is one pit: refused
+    path.write_text(
+        text.replace("label_min_cap_height_mm = 3", "label_min_cap_height_mm = 1")
+    )
+    with pytest.raises(
+        ProfileError, match=r"at least half the engraved stroke's width"
+    ):
         load_material(path)
     path.write_text(
         GOOD.replace("spacing_mm = 8\n", "spacing_mm = 8\nkeep_grain = true\n")
