@@ -102,7 +102,8 @@ class KeyReader:
 
     Used as a context manager: on entry the terminal goes to cbreak mode (a key is
     read when pressed, without Enter or echo; Ctrl-C still interrupts), on exit it
-    is put back as it was. On anything that is not a terminal it reads nothing.
+    is put back as it was. On anything that is not a terminal, or from a process
+    in the background, it reads nothing.
     :meth:`paused` gives the terminal back to line input for a question.
 
     Parameters
@@ -138,6 +139,11 @@ class KeyReader:
             return self
         if not os.isatty(fd):
             return self
+        # in the background (`fabkit send ... --yes &`) changing or reading the
+        # terminal would stop the process (SIGTTOU, SIGTTIN): no keys then
+        with contextlib.suppress(OSError):  # not our controlling terminal: no such rule
+            if os.tcgetpgrp(fd) != os.getpgrp():
+                return self
         self._fd = fd
         self._saved = termios.tcgetattr(fd)
         tty.setcbreak(fd)
