@@ -157,6 +157,7 @@ def resume_plan(
     highest = -float("inf")
     plunge_mm_min = 0.0
     moved_z = False
+    moved = [False, False, False]  # the axes a move before the line took somewhere
     spin_dwell_s = 0.0  # the program's own wait after it starts the spindle
     spun_up = False  # the block before switched the spindle on or changed its speed
     state = it.state
@@ -178,6 +179,10 @@ def resume_plan(
                 before.spindle != after.spindle
                 or before.spindle_speed != after.spindle_speed
             )
+        if block.line < start:
+            for m in motions:
+                for axis in range(3):
+                    moved[axis] |= abs(m.end[axis] - m.start[axis]) > _TOL_MM
         for m in motions:
             highest = max(highest, m.end[2])  # where the program goes, not the start
             moved_z |= abs(m.end[2] - m.start[2]) > _TOL_MM
@@ -207,9 +212,20 @@ def resume_plan(
     x, y, z = state.work_position
     safe_z = max(highest - offset[2], z) if moved_z else z
     preamble = [f"G21 G90 G94 {g_name(modal.plane)} {g_name(modal.coord_system)}"]
-    if safe_z > z + _TOL_MM or moved_z:
+    # an axis no move before the line took anywhere is where the operator left it,
+    # and the program's own moves take it on from there: going to the dry run's
+    # start on it (machine zero) was a soft-limit alarm with G54 on the stock
+    if not moved[2]:
+        safe_z = z
+    elif safe_z > z + _TOL_MM or moved_z:
         preamble.append(f"G0 Z{safe_z:.3f}")
-    preamble.append(f"G0 X{x:.3f} Y{y:.3f}")
+    across = " ".join(
+        f"{a}{v:.3f}"
+        for a, v, done in zip("XY", (x, y), moved[:2], strict=True)
+        if done
+    )
+    if across:
+        preamble.append(f"G0 {across}")
     if modal.spindle in (3, 4):
         preamble.append(f"M{modal.spindle} S{modal.spindle_speed:g}")
         # the machine's spin-up, or the program's own dwell after its M3 (a material

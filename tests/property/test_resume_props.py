@@ -62,8 +62,11 @@ def programs(draw) -> list[str]:
     return lines
 
 
-def run(lines: list[str]) -> tuple[Interpreter, list]:
-    it = Interpreter(work_offsets={540: MACHINE.work_origin_mm})
+def run(lines: list[str], at=None) -> tuple[Interpreter, list]:
+    it = Interpreter(
+        work_offsets={540: MACHINE.work_origin_mm},
+        **({"machine_position": at} if at is not None else {}),
+    )
     executed = []
     for number, line in enumerate(lines, start=1):
         executed.append((number, it.execute(parse_line(line, number))))
@@ -87,10 +90,17 @@ def test_resumed_program_moves_as_the_whole_one(lines, data):
     except GCodeError:  # an arc that ends where it starts, say
         assume(False)
     resume = resume_plan(text, start, MACHINE)
+    here = (0.0, -10.0, 0.0)  # where the machine stands when the resume starts
+    before = [m for n, ms in whole_moves if n < resume.line for m in ms]
+    still = [all(abs(m.end[k] - m.start[k]) <= 1e-6 for m in before) for k in range(3)]
+    if any(s and h != 0.0 for s, h in zip(still, here, strict=True)):
+        # an axis nothing moved before the line: the job goes on from where the
+        # tool is on it, as the whole program would from there
+        whole, whole_moves = run(
+            lines, tuple(h if s else 0.0 for h, s in zip(here, still, strict=True))
+        )
     # the resumed job: the preamble from wherever the machine is, then the rest
-    it = Interpreter(
-        work_offsets={540: MACHINE.work_origin_mm}, machine_position=(0.0, -10.0, 0.0)
-    )
+    it = Interpreter(work_offsets={540: MACHINE.work_origin_mm}, machine_position=here)
     for line in resume.preamble:
         it.execute(parse_line(line))
     resumed = []
@@ -195,3 +205,18 @@ def test_the_tool_goes_down_no_faster_than_the_program_went_down(entry, feed):
     down = [b for b in r.preamble if b.startswith("G1 Z")]
     assert len(down) == 1
     assert float(down[0].split("F")[1]) == pytest.approx(feed, rel=1e-3)
+
+
+def test_a_resume_before_the_first_move_moves_nothing_itself():
+    # the preamble went to the dry run's start, machine zero: with G54 zeroed on the
+    # stock that was Z above the travel, and the controller stopped in ALARM:2
+    text = "(router x)\nG21 G90 G17 G94 G54\nG0 Z10\nM3 S18000\nG4 P5\nG0 X20 Y20\n"
+    for line in (1, 2, 3):
+        r = resume_plan(text, line, MACHINE)
+        assert not any(p.startswith(("G0", "G1")) for p in r.preamble), r.preamble
+    # after the G0 Z10 only Z has gone anywhere: up there, X and Y left as they are
+    after = resume_plan(text, 4, MACHINE)
+    assert after.preamble[1] == "G0 Z10.000"
+    assert not any(p.startswith("G0 X") for p in after.preamble), after.preamble
+    moved = resume_plan(text + "G1 Z-1 F300\nX40\n", 8, MACHINE)
+    assert "G0 X20.000 Y20.000" in moved.preamble
