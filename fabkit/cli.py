@@ -1115,11 +1115,50 @@ class _StreamDisplay:
             self._bar.close()
 
 
-def _ask_hold(display: _StreamDisplay, keys=None):
+class _Hangup:
+    """SIGHUP and SIGTERM while a job streams: hold, then abort without asking.
+
+    The terminal closed (or the process was told to end) while the machine ran, or
+    sat held at the question: it was left held with the spindle on and a buffer
+    full of moves. Now the hold completes and the abort resets it and switches the
+    spindle or laser off, as the operator's ``a`` would.
+    """
+
+    def __init__(self) -> None:
+        import threading
+
+        self.gone = threading.Event()
+        self.streamer = None
+        self.prompting = False
+        self._previous: dict = {}
+
+    def _handle(self, signum, frame) -> None:
+        self.gone.set()
+        if self.streamer is not None:
+            self.streamer.request_hold()
+        if self.prompting:  # out of the question's readline: ask() aborts
+            raise KeyboardInterrupt
+
+    def __enter__(self) -> _Hangup:
+        import signal
+
+        for sig in (signal.SIGHUP, signal.SIGTERM):
+            self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import signal
+
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+def _ask_hold(display: _StreamDisplay, keys=None, hangup: _Hangup | None = None):
     """The on_hold callback: ask the operator to resume or abort (abort on EOF, ^C).
 
     ``keys``: the :class:`~fabkit.control.keys.KeyReader` of the stream, paused
-    while the question waits for a line.
+    while the question waits for a line. ``hangup``: once it has caught SIGHUP or
+    SIGTERM, the answer is abort, unasked.
     """
     import signal
 
@@ -1134,7 +1173,9 @@ def _ask_hold(display: _StreamDisplay, keys=None):
             what = f"machine held after line {p.line}"
         print(f"\nfabkit: {what} ({display.describe(p)})", file=sys.stderr)
         while True:
-            print("[r]esume or [a]bort? ", end="", file=sys.stderr, flush=True)
+            print(
+                "[r]esume or [a]bort, then Enter: ", end="", file=sys.stderr, flush=True
+            )
             answer = sys.stdin.readline()
             if not answer:
                 return ABORT  # no operator to answer: the safe choice
@@ -1145,13 +1186,19 @@ def _ask_hold(display: _StreamDisplay, keys=None):
                 return ABORT
 
     def ask(p) -> str:
+        if hangup is not None and hangup.gone.is_set():
+            return ABORT  # nobody at the terminal any more
         previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+        if hangup is not None:
+            hangup.prompting = True
         try:
             with keys.paused() if keys is not None else contextlib.nullcontext():
                 return question(p)
         except KeyboardInterrupt:
             return ABORT
         finally:
+            if hangup is not None:
+                hangup.prompting = False
             signal.signal(signal.SIGINT, previous)
 
     return ask
@@ -1416,21 +1463,23 @@ def _cmd_send(args: argparse.Namespace) -> int:
                 streamer.request_override(command)
 
         keys = KeyReader(on_key)
+        hangup = _Hangup()
         streamer = Streamer(
             client,
             text,
             rx_buffer=machine.rx_buffer_bytes,
             log=log,
             on_progress=display,
-            on_hold=_ask_hold(display, keys),
+            on_hold=_ask_hold(display, keys, hangup),
             on_notice=lambda text: print(f"\nfabkit: {text}", file=sys.stderr),
             simulation=simulation,
             resume=resume,
             report_inches=checked.report_inches,
         )
         previous = signal.signal(signal.SIGINT, lambda *_: streamer.request_hold())
+        hangup.streamer = streamer
         try:
-            with keys:
+            with keys, hangup:
                 if keys.active:
                     print(KEY_HELP, file=sys.stderr)
                 result = streamer.run()

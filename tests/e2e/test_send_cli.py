@@ -213,7 +213,7 @@ def _interrupted_send(tmp_path, answer: str):
     with _sending(tmp_path, subprocess.PIPE) as (vg, nc, child, err):
         err.wait_for(lambda t: "send:  10." in t or "send:  2" in t)
         child.send_signal(signal.SIGINT)
-        err.wait_for(lambda t: "[a]bort? " in t)
+        err.wait_for(lambda t: "[a]bort, then Enter: " in t)
         held_state = vg.state
         executed_at_hold = len(vg.executed)
         child.stdin.write(answer.encode() + b"\n")
@@ -243,6 +243,29 @@ def test_ctrl_c_holds_and_resume_finishes_the_job(tmp_path):
     events = [json.loads(x)["event"] for x in nc.with_suffix(".log.jsonl").open()]
     assert events.index("hold") < events.index("resume")
     assert "blocks acknowledged" in out
+
+
+@pytest.mark.parametrize("at_question", [True, False])
+def test_a_closed_terminal_aborts_with_the_spindle_off(tmp_path, at_question):
+    # killed at the hold question (the terminal closed), send left the machine held,
+    # spindle on, a buffer full of moves; now SIGHUP or SIGTERM holds and aborts
+    import signal
+    import subprocess
+
+    with _sending(tmp_path, subprocess.PIPE) as (vg, nc, child, err):
+        err.wait_for(lambda t: "send:  10." in t or "send:  2" in t)
+        if at_question:
+            child.send_signal(signal.SIGINT)
+            err.wait_for(lambda t: "[a]bort, then Enter: " in t)
+        child.send_signal(signal.SIGHUP if at_question else signal.SIGTERM)
+        child.stdin.close()
+    assert child.returncode == 130, err.text
+    assert "aborted" in err.text
+    assert "spindle switched off" in err.text
+    assert vg.resets >= 1
+    events = [json.loads(x)["event"] for x in nc.with_suffix(".log.jsonl").open()]
+    assert "abort" in events
+    assert "switch-off" in events
 
 
 def test_ctrl_c_then_abort_resets_and_names_the_line_to_resume_from(tmp_path):
@@ -285,7 +308,7 @@ def test_keys_on_the_terminal_override_the_feed_and_a_hold_still_asks(tmp_path):
             os.write(keyboard, b"+++r")
             err.wait_for(lambda t: "overrides feed 130 % rapids 50 %" in t)
             child.send_signal(signal.SIGINT)
-            err.wait_for(lambda t: "[a]bort? " in t)
+            err.wait_for(lambda t: "[a]bort, then Enter: " in t)
             os.write(keyboard, b"r\n")
     finally:
         os.close(keyboard)
