@@ -1034,6 +1034,14 @@ def _confirmed(question: str) -> bool:
     return answer.strip().lower() in ("y", "yes")
 
 
+def _columns(stream) -> int:
+    """The width of the terminal ``stream`` writes to; 0 where it says none."""
+    try:
+        return os.get_terminal_size(stream.fileno()).columns
+    except (AttributeError, OSError, ValueError):
+        return 0
+
+
 class _StreamDisplay:
     """Live progress of a stream on stderr: a bar on a terminal, else a line per 10 %."""
 
@@ -1041,7 +1049,9 @@ class _StreamDisplay:
         self._bar = None
         self._drawn = 0.0
         self._shown = -1
-        self._tty = sys.stderr.isatty()
+        # a terminal that says it has no columns (some serial consoles, a bare pty)
+        # draws an empty bar all job long: lines then, as to a file
+        self._tty = sys.stderr.isatty() and _columns(sys.stderr) > 0
         self.laser = laser  # a held laser is off, whatever S the report carries
 
     def describe(self, p) -> str:
@@ -1483,7 +1493,8 @@ def _cmd_send(args: argparse.Namespace) -> int:
                 if keys.active:
                     print(KEY_HELP, file=sys.stderr)
                 result = streamer.run()
-            display.finish(streamer.progress())
+            if result.ok:  # an alarm or an abort says its own last word
+                display.finish(streamer.progress())
         except ConnectionLostError as err:
             # the last answered line may be up to a planner ahead of the tool (a
             # board that lost power never ran those): where the last status put it

@@ -1708,7 +1708,9 @@ class Streamer:
             left = max(self._estimate_total - done, 0.0)
             ratio = 1.0
             if done > 0.05 * self._estimate_total:
-                ratio = min(max(elapsed / done, 0.2), 5.0)
+                # within what a machine and a rehearsal do: a feed override of
+                # 10-200 %, or the virtual GRBL at up to 100 times real time
+                ratio = min(max(elapsed / done, 0.01), 10.0)
             remaining = left * ratio
         return Progress(
             acked=self._acked,
@@ -1783,6 +1785,7 @@ class Streamer:
                     "wpos": response.wpos,
                     "feed": response.feed,
                     "spindle": response.spindle,
+                    "overrides": response.overrides,
                 }
             )
             if self._on_progress is not None:
