@@ -1520,20 +1520,23 @@ def _cmd_send(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return EXIT_ERROR
+    last = (
+        f"last acknowledged line {result.last_acked_line}"
+        if result.last_acked_line is not None
+        else "no program line was acknowledged"  # the resume preamble, say
+    )
     if result.alarm is not None:
         print(
             f"fabkit: error: {args.program}: ALARM:{result.alarm.code} "
-            f"({result.alarm.meaning}); last acknowledged line "
-            f"{result.last_acked_line}{hint}",
+            f"({result.alarm.meaning}); {last}{hint}",
             file=sys.stderr,
         )
         return EXIT_ERROR
     if result.aborted:
         print(
             f"fabkit: aborted: {args.program}: the controller was reset"
-            f"{f' and the {tool} switched off' if result.switched_off else ''}; last "
-            f"acknowledged line {result.last_acked_line}, "
-            f"{len(result.in_controller)} lines sent after it discarded{hint}",
+            f"{f' and the {tool} switched off' if result.switched_off else ''}; "
+            f"{last}, {len(result.in_controller)} lines sent after it discarded{hint}",
             file=sys.stderr,
         )
         return EXIT_INTERRUPTED

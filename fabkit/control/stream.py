@@ -553,6 +553,21 @@ def preflight_job(
             "and check the position"
         )
         return Preflight(dry_run + problems, simulation)
+    if state is not MachineState.IDLE:
+        # held, running, jogging or in check mode (an earlier session or a console
+        # left it so): GRBL does not list its settings in a cycle, so say it now
+        problems.append(
+            f"controller is in state {state.value}"
+            + (f":{status.sub_state}" if status.sub_state is not None else "")
+            + "; expected Idle before a job: "
+            + (
+                "it is held from before; resume it (~, cycle start) and let it finish, "
+                "or reset it (Ctrl-X), then send again"
+                if state in (MachineState.HOLD, MachineState.DOOR)
+                else "wait for it to finish, or reset it (Ctrl-X), then send again"
+            )
+        )
+        return Preflight(dry_run + problems, simulation)
     if (
         state is MachineState.IDLE
         and status.buffer_bytes is not None
@@ -645,10 +660,6 @@ def preflight_job(
             f"spindle {spindle} % (left from before): the job runs at those, not at "
             "the program's feeds and speeds; press 0 once it runs to put them back "
             "to 100 %, or reset the controller first"
-        )
-    if state is not MachineState.IDLE:
-        problems.append(
-            f"controller is in state {state.value}; expected Idle before a job"
         )
     inch = bool(actual.get(13, 0))
     offsets = client.offsets()

@@ -1234,3 +1234,21 @@ def test_a_signal_during_the_wait_for_a_write_to_leave_is_not_a_lost_connection(
     client._serial.flush = lambda: (_ for _ in ()).throw(termios.error(5, "I/O error"))
     with pytest.raises(ConnectionLostError, match="write failed"):
         client.write(b"G1 X2\n")  # any other failure is a lost port still
+
+
+def test_a_controller_held_from_before_is_refused_before_its_settings_are_asked(
+    connect, machine
+):
+    # GRBL lists no settings in a hold: the pre-flight waited 5 s for $$ and said
+    # "no reply", where the controller was held with a job of an earlier session
+    grbl, client = connect(speed=4.0)
+    client.command("G91 G1 X-200 F600")
+    client.write(b"!")
+    deadline = time.monotonic() + DEADLINE_S
+    while not grbl.state.startswith("Hold"):
+        assert time.monotonic() < deadline
+    started = time.monotonic()
+    checked = preflight_job(client, machine, program(segments(5)))
+    assert time.monotonic() - started < 2.0  # no wait for a $$ that never comes
+    assert any("controller is in state Hold" in p for p in checked.problems)
+    assert any("resume it (~, cycle start)" in p for p in checked.problems)
