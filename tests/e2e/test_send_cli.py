@@ -531,7 +531,9 @@ def test_a_stop_mid_job_names_the_line_the_tool_was_on(tmp_path, capsys, fault):
     assert found, err
     stopped = int(found[1])
     assert f"--resume-from {stopped}" in err
-    if fault.disconnect_after is not None:
+    if fault.disconnect_after is not None and "had the tool on line" in err:
+        # a report older than the last answer: where the tool was seen, and that it
+        # may have gone on (when the last report came after it, it stopped there)
         assert "it may have gone on with what the controller held" in err
     last = int(re.search(r"last acknowledged line (\d+)", err)[1])
     assert stopped <= last
