@@ -683,11 +683,21 @@ class _Writer:
         self.structure = _Structure(job)
 
     # page furniture
-    def _start(self, title: str, landscape: bool = False) -> None:
+    def _start(
+        self,
+        title: str,
+        landscape: bool = False,
+        outline: tuple[str, int] | None = None,
+    ) -> None:
+        """A new page; ``outline``: its entry (title, level) in the PDF's outline."""
         self.page += 1
         w, h = self.current = self.size[::-1] if landscape else self.size
         c = self.c
         c.setPageSize(self.current)
+        if outline is not None:  # a 500-page booklet wants its bookmarks
+            key = f"page-{self.page}"
+            c.bookmarkPage(key)
+            c.addOutlineEntry(outline[0], key, level=outline[1])
         c.setFillColor(_INK)
         _draw_fitted(
             c, MARGIN, h - MARGIN - 13, title, "Helvetica-Bold", 13, w - 2 * MARGIN
@@ -721,7 +731,7 @@ class _Writer:
     # sections
     def cover(self) -> None:
         job, c = self.job, self.c
-        self._start(f"Assembly booklet: {job.model}")
+        self._start(f"Assembly booklet: {job.model}", outline=("Cover", 0))
         x, y, w, h = self._content
         points = np.vstack(list(job.beam_polygons.values()))
         table = self._bill_of_materials(footprint_size(points, job.up))
@@ -773,7 +783,10 @@ class _Writer:
         per_page = _rows_per_page(self.size)
         chunks = [rows[k : k + per_page] for k in range(0, len(rows), per_page)] or [[]]
         for n, chunk in enumerate(chunks, 1):
-            self._start(f"{title} ({n} of {len(chunks)})" if len(chunks) > 1 else title)
+            self._start(
+                f"{title} ({n} of {len(chunks)})" if len(chunks) > 1 else title,
+                outline=(title, 0) if n == 1 else None,
+            )
             x, y, _, h = self._content
             top = y + h - _ROW
             c = self.c
@@ -844,6 +857,7 @@ class _Writer:
                 f"Sheet {k} of {len(job.sheets)}: {len(on)} parts on {util:.0f} % "
                 "of the area inside the margins",
                 landscape=sw > sh,
+                outline=(f"Sheet {k}", 0),
             )
             x, y, w, h = self._content
             listing = " ".join(p.id for p in sorted(on, key=_natural))
@@ -909,10 +923,14 @@ class _Writer:
         pages = [
             job.steps[k : k + per_page] for k in range(0, len(job.steps), per_page)
         ]
-        for chunk in pages:
-            self._start(
-                f"Steps {chunk[0].number}-{chunk[-1].number} of {len(job.steps)}"
-            )
+        for n, chunk in enumerate(pages):
+            span = f"Steps {chunk[0].number}-{chunk[-1].number}"
+            if n == 0:  # "Steps", then its first span: two entries, two names
+                self._start(f"{span} of {len(job.steps)}", outline=("Steps", 0))
+                self.c.bookmarkPage(f"page-{self.page}-first")
+                self.c.addOutlineEntry(span, f"page-{self.page}-first", level=1)
+            else:
+                self._start(f"{span} of {len(job.steps)}", outline=(span, 1))
             x0, y0, w, h = self._content
             cw, ch = w / cols, h / rows
             for k, step in enumerate(chunk):

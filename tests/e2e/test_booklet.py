@@ -460,3 +460,25 @@ def test_joint_tags_cover_neither_their_beam_nor_each_other(job, monkeypatch):
         if a.intersects(b) or a.intersects(beam) or b.intersects(beam):
             covered += 1
     assert covered <= 0.02 * len(steps), covered
+
+
+def test_the_outline_leads_to_every_part_of_the_booklet(job, doc, pages):
+    # a 506-page booklet had no bookmarks: the 300th step was a long scroll away
+    reader = pypdf.PdfReader(job / "assembly.pdf")
+    top, steps = [], []
+    for entry in reader.outline:
+        if isinstance(entry, list):  # the children of the entry before
+            steps += [(e.title, reader.get_destination_page_number(e)) for e in entry]
+        else:
+            top.append((entry.title, reader.get_destination_page_number(entry)))
+    names = [t for t, _ in top]
+    sheets = [f"Sheet {k}" for k in range(1, len(doc["sheets"]) + 1)]
+    assert names == ["Cover", "Parts", *sheets, "Steps", "Assembly list"]
+    for title, page in top:
+        start = {"Cover": "Assembly booklet", "Steps": "Steps 1-"}.get(title, title)
+        assert pages[page].startswith(start), (title, pages[page][:40])
+    assert steps[0][0].startswith("Steps 1-")
+    for title, page in steps:  # each page of steps, by its span
+        assert pages[page].startswith(title), (title, pages[page][:40])
+    last = int(steps[-1][0].rsplit("-", 1)[1])
+    assert last == len(doc["steps"])
