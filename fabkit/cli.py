@@ -994,20 +994,27 @@ def _add_send(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd_send)
 
 
-def _machine_of(program: Path, given: str | None) -> str:
+def _machine_of(program: Path, given: str | None, text: str | None = None) -> str:
     """``--machine`` of send and simulate: given, else the program's header's.
 
     fabkit's programs name the machine they were made for; a bundled one of that
     name is taken (and said), a profile of one's own must be given as a file.
+    ``text``: the program, where it is read already; else only its head is read
+    (a file that cannot be read is the dry run's to report).
     """
     from fabkit.config import list_profiles
     from fabkit.gcode.machine import DEFAULT_MACHINE
     from fabkit.gcode.simulate import made_for
-    from fabkit.gcode.source import read_program
 
     if given is not None:
         return given
-    made = made_for(read_program(program)[:4096])
+    if text is None:
+        try:
+            with program.open("rb") as f:
+                text = f.read(4096).decode("utf-8", "replace").lstrip("\ufeff")
+        except OSError:
+            return DEFAULT_MACHINE
+    made = made_for(text[:4096])
     if made is None:
         return DEFAULT_MACHINE
     line, name = made
@@ -1338,11 +1345,11 @@ def _cmd_send(args: argparse.Namespace) -> int:
     from fabkit.control.stream import GrblClient, Streamer, preflight_job
     from fabkit.gcode.machine import load_machine
     from fabkit.gcode.resume import resume_plan
-    from fabkit.gcode.simulate import operator_notes, simulate
+    from fabkit.gcode.simulate import simulate
     from fabkit.gcode.source import read_program
 
     text = read_program(args.program)
-    args.machine = _machine_of(args.program, args.machine)
+    args.machine = _machine_of(args.program, args.machine, text)
     machine = load_machine(args.machine)
     if args.port is None:
         if not machine.port:
@@ -1450,7 +1457,7 @@ def _cmd_send(args: argparse.Namespace) -> int:
         # cutting, a laser power above $30) is the operator's to weigh before it goes
         for line in [*checked.notes, *_warning_lines(simulation)]:
             print(f"fabkit: warning: {args.program}: {line}", file=sys.stderr)
-        for note in operator_notes(text):  # asked by the program's own header
+        for note in simulation.operator_notes:  # asked by the program's own header
             print(f"fabkit: before it goes: {note}", file=sys.stderr)
         if args.frame:
             code = _send_frame(client, machine, args, simulation, log)
@@ -1575,18 +1582,21 @@ def _send_frame(client, machine, args, simulation, log) -> int | None:
             print(f"fabkit: refused: --frame: {line}", file=sys.stderr)
         return EXIT_REFUSED
     display = _StreamDisplay(laser=machine.is_laser)
+    hangup = _Hangup()  # the frame moves the machine too: a closed terminal aborts it
     streamer = Streamer(
         client,
         frame.text,
         rx_buffer=machine.rx_buffer_bytes,
         on_progress=display,
-        on_hold=_ask_hold(display),
+        on_hold=_ask_hold(display, hangup=hangup),
         simulation=checked.simulation,
         report_inches=checked.report_inches,
     )
+    hangup.streamer = streamer
     previous = signal.signal(signal.SIGINT, lambda *_: streamer.request_hold())
     try:
-        result = streamer.run()
+        with hangup:
+            result = streamer.run()
     except ConnectionLostError as err:
         print(f"fabkit: error: --frame: {err}; the job was not sent", file=sys.stderr)
         return EXIT_ERROR

@@ -1644,7 +1644,7 @@ def _sheet_program(
     """
     from fabkit.errors import SolverError
     from fabkit.fab.cam import laser_program, router_programs
-    from fabkit.gcode.simulate import operator_notes, simulate
+    from fabkit.gcode.simulate import simulate
 
     if m.is_laser:
         programs = {"": laser_program(sheet_parts, mat, m, sheet=k, sheets=n_sheets)}
@@ -1728,8 +1728,8 @@ def _sheet_program(
         operator_notes=tuple(
             dict.fromkeys(
                 # in the order they are run: the engraving program first
-                (operator_notes(engraving.text) if engraving is not None else ())
-                + operator_notes(program.text)
+                (engrave_sim.operator_notes if engrave_sim is not None else ())
+                + sim.operator_notes
             )
         ),
         engrave_lines=engraving.lines if engraving is not None else 0,

@@ -1423,7 +1423,6 @@ class Streamer:
         self._expect_banner = False
         self._start = time.monotonic()
         self._heard_at = self._start
-        self._acked_at = self._start
         self._idle_since: float | None = None  # Idle with blocks unanswered, since
         self._moved_at = self._start  # when the reported position last changed
         self._next_poll = self._start
@@ -1506,7 +1505,7 @@ class Streamer:
             ``client.timeout_s``, or sits Idle while a reply never comes; the
             message names the last acknowledged line.
         """
-        self._start = self._heard_at = self._acked_at = time.monotonic()
+        self._start = self._heard_at = time.monotonic()
         try:
             for index, block in enumerate(self._blocks):
                 if self._hold_requested:
@@ -1933,7 +1932,6 @@ class Streamer:
         index, block = self._in_flight.popleft()
         self._bytes -= block.size
         self._acked += 1
-        self._acked_at = time.monotonic()
         estimate = self._estimate[index] if index >= 0 else 0.0
         self._estimate_done += estimate
         if estimate > 0:
@@ -2030,7 +2028,7 @@ class Streamer:
         """
         choice = self._on_hold(progress) if self._on_hold else ABORT
         now = time.monotonic()
-        self._heard_at = self._acked_at = self._moved_at = self._next_poll = now
+        self._heard_at = self._moved_at = self._next_poll = now
         self._idle_since = None
         return choice
 

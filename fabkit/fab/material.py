@@ -483,23 +483,6 @@ def load_material(name: str | Path) -> Material:
     else:
         width, width_key = cut["kerf_mm"], "kerf_mm"
     clearance = MIN_CLEARANCE_MM[process]
-    if process == "router" and cut["engrave_tool_diameter_mm"] > 0:
-        stroke, stroke_key = cut["engrave_tool_diameter_mm"], "engrave_tool_diameter_mm"
-    else:
-        stroke, stroke_key = width, width_key
-    if parts["label_min_cap_height_mm"] < 0.5 * stroke - 1e-9:
-        raise fail(
-            "parts",
-            "label_min_cap_height_mm",
-            f"label_min_cap_height_mm = {parts['label_min_cap_height_mm']:g}: expected "
-            f"at least half the engraved stroke's width ([{process}] {stroke_key}, "
-            f"{stroke:g} mm): smaller, a label is one pit"
-            + (
-                "; engrave with a V-bit of its own ([router] engrave_tool_diameter_mm)"
-                if stroke_key == "tool_diameter_mm"
-                else ""
-            ),
-        )
     if sheet["margin_mm"] < width - 1e-9:
         raise fail(
             "sheet",
@@ -538,7 +521,7 @@ def load_material(name: str | Path) -> Material:
         )
     router = RouterCut(**cut) if process == "router" else None
     laser = LaserCut(**cut) if process == "laser" else None
-    return Material(
+    material = Material(
         name=top["name"],
         description=top["description"],
         process=top["process"],
@@ -559,6 +542,23 @@ def load_material(name: str | Path) -> Material:
         router=router,
         laser=laser,
     )
+    stroke = engrave_width(material)
+    if material.label_min_cap_height < 0.5 * stroke - 1e-9:
+        own = router is not None and router.engraves_separately
+        stroke_key = "engrave_tool_diameter_mm" if own else width_key
+        raise fail(
+            "parts",
+            "label_min_cap_height_mm",
+            f"label_min_cap_height_mm = {material.label_min_cap_height:g}: expected "
+            f"at least half the engraved stroke's width ([{process}] {stroke_key}, "
+            f"{stroke:g} mm): smaller, a label is one pit"
+            + (
+                "; engrave with a V-bit of its own ([router] engrave_tool_diameter_mm)"
+                if stroke_key == "tool_diameter_mm"
+                else ""
+            ),
+        )
+    return material
 
 
 def _check_router(

@@ -39,7 +39,6 @@ G0
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,6 +48,7 @@ from fabkit.gcode.machine import Machine
 from fabkit.gcode.program import ARC, DWELL, RAPID
 from fabkit.gcode.simulate import Simulation
 from fabkit.gcode.verify import arc_points
+from fabkit.gcode.writer import format_number
 
 __all__ = ["FRAME_FEED_MM_MIN", "Frame", "frame_program"]
 
@@ -150,7 +150,7 @@ def frame_program(
     lines.append(f"G53 G0 X{x0:.3f} Y{y0:.3f}")
     for k, (x, y) in enumerate(corners):
         lines.append(
-            f"G53 G1 X{x:.3f} Y{y:.3f}" + (f" F{_number(feed)}" if k == 0 else "")
+            f"G53 G1 X{x:.3f} Y{y:.3f}" + (f" F{format_number(feed)}" if k == 0 else "")
         )
     lines.append("G0")  # the power-up motion mode again
     return Frame(
@@ -161,8 +161,3 @@ def frame_program(
         work_low=(float(work_low[0]), float(work_low[1])),
         work_high=(float(work_high[0]), float(work_high[1])),
     )
-
-
-def _number(value: float) -> str:
-    """A feed written without needless decimals: 3000, 1234.5."""
-    return f"{value:.0f}" if math.isclose(value, round(value)) else f"{value:.1f}"

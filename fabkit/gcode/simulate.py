@@ -375,6 +375,7 @@ def simulate(
             f"the program says it was made for {made[1]}, not {machine.name}: make "
             f"it again for {machine.name}, or dry-run it on {made[1]}",
         )
+    header = _header(text)  # its operator notes, and whether it asks for no air
     blocks, parse_errors = parse_program(text, strict=False)
     _program_flow_warnings(blocks, warnings)
     listed: list[Finding] = []
@@ -432,10 +433,7 @@ def simulate(
             start is not None,
             unset,
             np.all(zeros == 0.0, axis=1),
-            no_air=any(
-                line.lstrip().startswith(NO_AIR_NOTE)
-                for line in program_lines(text[:8192])[:NOTE_LINES]
-            ),
+            no_air=any(line.lstrip().startswith(NO_AIR_NOTE) for line in header),
         )
         machine_box, work_box = _extents(paths, zeros)
     found = sorted(listed + list(errors.findings()), key=lambda f: f.line)
@@ -457,7 +455,7 @@ def simulate(
         work_offset=origin,
         arc_tolerance_mm=machine.arc_tolerance_mm,
         start=at.get("machine_position", (0.0, 0.0, 0.0)),
-        operator_notes=operator_notes(text),
+        operator_notes=_notes_in(header),
     )
 
 
@@ -587,11 +585,20 @@ def operator_notes(text: str) -> tuple[str, ...]:
     >>> operator_notes("(laser x: kerf 0.2 mm)\nG21\n(operator: switch the pump on)\n")
     ('switch the pump on',)
     """
-    notes = []
-    for line in program_lines(text[:8192])[:NOTE_LINES]:
-        if found := _OPERATOR_NOTE.match(line.strip()):
-            notes.append(found.group(1))
-    return tuple(notes)
+    return _notes_in(_header(text))
+
+
+def _header(text: str) -> list[str]:
+    """The first :data:`NOTE_LINES` lines of a program, where fabkit writes its notes."""
+    return program_lines(text[:8192])[:NOTE_LINES]
+
+
+def _notes_in(header: Sequence[str]) -> tuple[str, ...]:
+    return tuple(
+        found.group(1)
+        for line in header
+        if (found := _OPERATOR_NOTE.match(line.strip())) is not None
+    )
 
 
 def made_for(text: str) -> tuple[int, str] | None:
