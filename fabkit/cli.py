@@ -1337,12 +1337,10 @@ def _stop_hint(machine, simulation, stop, *, unit_mm: float = 1.0) -> str:
 
 def _cmd_send(args: argparse.Namespace) -> int:
     import json
-    import signal
     import time as _time
 
-    from fabkit.control.keys import KEY_HELP, KeyReader, override_commands
     from fabkit.control.protocol import Alarm, Error, Ok
-    from fabkit.control.stream import GrblClient, Streamer, preflight_job
+    from fabkit.control.stream import GrblClient, preflight_job
     from fabkit.gcode.machine import load_machine
     from fabkit.gcode.resume import resume_plan
     from fabkit.gcode.simulate import simulate
@@ -1473,48 +1471,25 @@ def _cmd_send(args: argparse.Namespace) -> int:
         ):
             print("not sent")
             return EXIT_REFUSED
-        display = _StreamDisplay(laser=machine.is_laser)
-
-        def on_key(key: str) -> None:
-            for command in override_commands(key, streamer.overrides):
-                streamer.request_override(command)
-
-        keys = KeyReader(on_key)
-        hangup = _Hangup()
-        streamer = Streamer(
-            client,
-            text,
-            rx_buffer=machine.rx_buffer_bytes,
-            log=log,
-            on_progress=display,
-            on_hold=_ask_hold(display, keys, hangup),
-            on_notice=lambda text: print(f"\nfabkit: {text}", file=sys.stderr),
-            simulation=simulation,
-            resume=resume,
-            report_inches=checked.report_inches,
-        )
-        previous = signal.signal(signal.SIGINT, lambda *_: streamer.request_hold())
-        hangup.streamer = streamer
         try:
-            with keys, hangup:
-                if keys.active:
-                    print(KEY_HELP, file=sys.stderr)
-                result = streamer.run()
-            if result.ok:  # an alarm or an abort says its own last word
-                display.finish(streamer.progress())
+            result = _stream_job(
+                client,
+                machine,
+                text,
+                simulation=simulation,
+                report_inches=checked.report_inches,
+                log=log,
+                resume=resume,
+            )
         except ConnectionLostError as err:
             # the last answered line may be up to a planner ahead of the tool (a
             # board that lost power never ran those): where the last status put it
-            display.close()
             unit = 25.4 if checked.report_inches else 1.0
             hint = ""
             if err.stop is not None:
                 hint = _stop_hint(machine, simulation, err.stop, unit_mm=unit)
             print(f"fabkit: error: {err}{hint}", file=sys.stderr)
             return EXIT_ERROR
-        finally:
-            signal.signal(signal.SIGINT, previous)
-            display.close()
     hint = _stop_hint(
         machine, simulation, result.stop, unit_mm=25.4 if checked.report_inches else 1.0
     )
@@ -1554,16 +1529,73 @@ def _cmd_send(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _stream_job(
+    client,
+    machine,
+    text: str,
+    *,
+    simulation,
+    report_inches: bool,
+    log=None,
+    resume=None,
+):
+    """Stream ``text`` with the operator's controls; the :class:`StreamResult`.
+
+    The one way ``send`` streams, the job and its ``--frame`` alike: a live display,
+    Ctrl-C to hold and the question to resume or abort, override keys on a terminal,
+    and SIGHUP / SIGTERM to hold and abort. A job that ends well shows the state it
+    ended in (the last answer comes while the planner still runs its moves).
+    :class:`~fabkit.errors.ConnectionLostError` is raised with the display closed.
+    """
+    import signal
+
+    from fabkit.control.keys import KEY_HELP, KeyReader, override_commands
+    from fabkit.control.stream import Streamer
+
+    display = _StreamDisplay(laser=machine.is_laser)
+
+    def on_key(key: str) -> None:
+        for command in override_commands(key, streamer.overrides):
+            streamer.request_override(command)
+
+    keys = KeyReader(on_key)
+    hangup = _Hangup()
+    streamer = Streamer(
+        client,
+        text,
+        rx_buffer=machine.rx_buffer_bytes,
+        log=log,
+        on_progress=display,
+        on_hold=_ask_hold(display, keys, hangup),
+        on_notice=lambda text: print(f"\nfabkit: {text}", file=sys.stderr),
+        simulation=simulation,
+        resume=resume,
+        report_inches=report_inches,
+    )
+    previous = signal.signal(signal.SIGINT, lambda *_: streamer.request_hold())
+    hangup.streamer = streamer
+    try:
+        with keys, hangup:
+            if keys.active:
+                print(KEY_HELP, file=sys.stderr)
+            result = streamer.run()
+        if result.ok:  # an alarm or an abort says its own last word
+            display.finish(streamer.progress())
+        return result
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        display.close()
+
+
 def _send_frame(client, machine, args, simulation, log) -> int | None:
     """Trace the job's box (``send --frame``); an exit status, or None to go on.
 
     The frame program is pre-flighted like any job, then streamed with the same
     hold and abort; any stop ends ``send`` before the job.
     """
-    import signal
     import time as _time
 
-    from fabkit.control.stream import Streamer, preflight_job
+    from fabkit.control.stream import preflight_job
     from fabkit.gcode.frame import frame_program
 
     frame = frame_program(simulation, machine)
@@ -1581,28 +1613,17 @@ def _send_frame(client, machine, args, simulation, log) -> int | None:
         for line in checked.problems:
             print(f"fabkit: refused: --frame: {line}", file=sys.stderr)
         return EXIT_REFUSED
-    display = _StreamDisplay(laser=machine.is_laser)
-    hangup = _Hangup()  # the frame moves the machine too: a closed terminal aborts it
-    streamer = Streamer(
-        client,
-        frame.text,
-        rx_buffer=machine.rx_buffer_bytes,
-        on_progress=display,
-        on_hold=_ask_hold(display, hangup=hangup),
-        simulation=checked.simulation,
-        report_inches=checked.report_inches,
-    )
-    hangup.streamer = streamer
-    previous = signal.signal(signal.SIGINT, lambda *_: streamer.request_hold())
     try:
-        with hangup:
-            result = streamer.run()
+        result = _stream_job(
+            client,
+            machine,
+            frame.text,
+            simulation=checked.simulation,
+            report_inches=checked.report_inches,
+        )
     except ConnectionLostError as err:
         print(f"fabkit: error: --frame: {err}; the job was not sent", file=sys.stderr)
         return EXIT_ERROR
-    finally:
-        signal.signal(signal.SIGINT, previous)
-        display.close()
     log(
         {
             "t": _time.time(),

@@ -331,7 +331,7 @@ def test_frame_traces_the_jobs_box_spindle_off_then_sends_the_job(
     text = program(200).replace("G0 Z5\n", "G0 Z5\nG0 X10 Y10\n", 1)
     nc.write_text(text)
     assert main(["send", str(nc), "--port", grbl.port, "--frame", "--yes"]) == 0
-    out = capsys.readouterr().out
+    out, err = capsys.readouterr()
     assert "framed" in out
     assert "blocks acknowledged" in out
     job = [b for b in (clean_block(line) for line in text.splitlines()) if b]
@@ -353,6 +353,11 @@ def test_frame_traces_the_jobs_box_spindle_off_then_sends_the_job(
     assert corners == box
     # at the job's safe height, or the tool's if higher: homed, it is at the top
     assert {m.end[2] for m in traced} == {0.0}
+    # the frame's display ends where the frame left the tool, not at its last answer
+    done = [line for line in err.splitlines() if line.startswith("send: done")]
+    assert len(done) == 2, err  # the frame's, then the job's
+    x, y, z = traced[-1].end
+    assert f"MPos {x:.2f},{y:.2f},{z:.2f}" in done[0]
     events = [json.loads(x) for x in nc.with_suffix(".log.jsonl").open()]
     kinds = [e["event"] for e in events]
     # pre-flighted again from where the frame left the tool, before the job
