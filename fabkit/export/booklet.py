@@ -895,12 +895,18 @@ class _Writer:
                 _polygon(c, outline, fill=True)
                 c.setStrokeColor(_HOLE)
                 c.setLineWidth(0.3)
-                for hx, hy, d in p.holes:
-                    cx, cy = frame(p.on_sheet(np.array([[hx, hy]])))[0]
-                    c.circle(cx, cy, max(0.5 * d * frame.scale, 0.4), fill=0, stroke=1)
+                circles = [
+                    (
+                        *frame(p.on_sheet(np.array([[hx, hy]])))[0],
+                        max(0.5 * d * frame.scale, 0.4),
+                    )
+                    for hx, hy, d in p.holes
+                ]
+                for cx, cy, r in circles:
+                    c.circle(cx, cy, r, fill=0, stroke=1)
                 # what is engraved on it: a beam's id, a disk's joint
                 text = p.id if p.kind == "beam" else p.label
-                cx, cy, angle, size = _id_placement(c, text, outline)
+                cx, cy, angle, size = _id_placement(c, text, outline, circles)
                 c.saveState()
                 c.translate(cx, cy)
                 c.rotate(angle)
@@ -1118,13 +1124,17 @@ def _fitted(
 
 
 def _id_placement(
-    c: Canvas, text: str, outline: np.ndarray
+    c: Canvas, text: str, outline: np.ndarray, holes: Sequence = ()
 ) -> tuple[float, float, float, float]:
     """Where a part's id goes on a sheet map: centre, angle (degrees), size (pt).
 
     Along the part's long side (the nester turns parts: written level, an id stuck
     out of a narrow slanted beam), never upside down, at the largest size up to 7 pt
-    (at least 3) whose box fits inside the part, centred on its widest stretch.
+    (at least 3) whose box fits inside the part clear of its ``holes`` (circles
+    ``(x, y, r)`` on the page, as drawn): on a short beam the tie holes take most
+    of the middle, and an id centred there had the holes' circles drawn across it.
+    Of the places along the long side where the largest size fits, the one nearest
+    the middle.
     """
     shape = shapely.Polygon(outline)
     box = np.asarray(shape.minimum_rotated_rectangle.exterior.coords)[:4]
@@ -1132,27 +1142,41 @@ def _id_placement(
     k = int(np.argmax(np.hypot(sides[:, 0], sides[:, 1])))
     angle = math.degrees(math.atan2(sides[k, 1], sides[k, 0]))
     angle = (angle + 90.0) % 180.0 - 90.0  # reads left to right, or bottom to top
-    centre = (
+    middle = (
         shape.centroid
         if shape.contains(shape.centroid)
         else shape.representative_point()
     )
     u = np.array([math.cos(math.radians(angle)), math.sin(math.radians(angle))])
     v = np.array([-u[1], u[0]])
+    room = shape
+    if len(holes):
+        room = shape.difference(
+            shapely.union_all(
+                [shapely.Point(x, y).buffer(r + 0.3) for x, y, r in holes]
+            )
+        )
+    length = float(np.hypot(*sides[k]))
+    centres = [np.array([middle.x, middle.y]) + t * u for t in _ALONG * length]
 
-    def fits(size: float) -> bool:
+    def fits(centre: np.ndarray, size: float) -> bool:
         half_w = 0.5 * c.stringWidth(text, "Helvetica-Bold", size)
         half_h = 0.5 * size
         corners = [
-            (centre.x, centre.y) + a * half_w * u + b * half_h * v
+            centre + a * half_w * u + b * half_h * v
             for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1))
         ]
-        return shape.contains(shapely.Polygon(corners))
+        return room.contains(shapely.Polygon(corners))
 
-    size = 7.0
-    while size > 3.0 and not fits(size):
-        size -= 0.5
-    return float(centre.x), float(centre.y), angle, size
+    for size in np.arange(7.0, 2.9, -0.5):
+        for centre in centres:  # the middle first, then further out by turns
+            if fits(centre, size):
+                return float(centre[0]), float(centre[1]), angle, float(size)
+    return float(middle.x), float(middle.y), angle, 3.0
+
+
+_ALONG = np.array([0.0, *(t * s for t in np.linspace(0.03, 0.45, 15) for s in (1, -1))])
+"""Where along a part's long side (a fraction of it, from its middle) an id is tried."""
 
 
 def write_booklet(

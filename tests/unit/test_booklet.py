@@ -149,7 +149,19 @@ def test_the_finished_size_is_the_boxs_whatever_its_turn(dims, turn, up):
 
 
 @pytest.mark.parametrize("turn_deg", [0.0, 25.0, 70.0, 95.0, 160.0])
-def test_a_map_id_runs_along_its_part_and_fits_inside(turn_deg):
+@pytest.mark.parametrize(
+    ("long", "holes"),
+    [
+        (60.0, []),
+        # a short beam whose tie holes take the middle: the id goes between them
+        # or beside them, never under a hole's circle
+        (36.0, [(13.0, 4.5, 3.0), (23.0, 4.5, 3.0)]),
+        (30.0, [(15.0, 4.5, 2.5)]),
+    ],
+)
+def test_a_map_id_runs_along_its_part_and_fits_inside_clear_of_holes(
+    turn_deg, long, holes
+):
     # written level, "B252" stuck out of a thin slanted beam (24 % of its box)
     import io
 
@@ -158,21 +170,27 @@ def test_a_map_id_runs_along_its_part_and_fits_inside(turn_deg):
     c = Canvas(io.BytesIO())
     a = math.radians(turn_deg)
     u, v = np.array([math.cos(a), math.sin(a)]), np.array([-math.sin(a), math.cos(a)])
-    # a trapezoid 60 pt long, 9 pt high: a beam on a sheet map
-    corners = [(0, 0), (60, 0), (56, 9), (4, 9)]
+    # a trapezoid `long` pt long, 9 pt high: a beam on a sheet map
+    corners = [(0, 0), (long, 0), (long - 4, 9), (4, 9)]
     outline = np.array([100 + x * u + y * v for x, y in corners])
-    cx, cy, angle, size = _id_placement(c, "B252", outline)
+    circles = [(*(100 + x * u + y * v), r) for x, y, r in holes]
+    text = "B252" if not holes else "B7"
+    cx, cy, angle, size = _id_placement(c, text, outline, circles)
     assert -90 < angle <= 90  # never upside down
     assert abs((angle - turn_deg + 90) % 180 - 90) < 1e-6  # along the long side
-    assert size >= 5.0
-    w = c.stringWidth("B252", "Helvetica-Bold", size)
+    assert size >= (5.0 if not holes else 3.0)
+    w = c.stringWidth(text, "Helvetica-Bold", size)
     r = math.radians(angle)
     du, dv = np.array([math.cos(r), math.sin(r)]), np.array([-math.sin(r), math.cos(r)])
-    box = [
-        (cx, cy) + p * w / 2 * du + q * size / 2 * dv
-        for p, q in ((-1, -1), (1, -1), (1, 1), (-1, 1))
-    ]
-    assert shapely.Polygon(outline).contains(shapely.Polygon(box))
+    box = shapely.Polygon(
+        [
+            (cx, cy) + p * w / 2 * du + q * size / 2 * dv
+            for p, q in ((-1, -1), (1, -1), (1, 1), (-1, 1))
+        ]
+    )
+    assert shapely.Polygon(outline).contains(box)
+    for x, y, radius in circles:
+        assert box.distance(shapely.Point(x, y)) >= radius
 
 
 def test_text_beyond_latin_1_and_too_wide_is_fitted(monkeypatch):
