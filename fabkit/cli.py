@@ -300,7 +300,7 @@ def _beams_options(p: argparse.ArgumentParser, *, thickness: bool = True) -> Non
     )
     p.add_argument(
         "--height-tol",
-        type=_number,
+        type=_non_negative_float,
         default=2.0,
         metavar="MM",
         help="allowed deviation from --height or from a beam's stock height, mm "
@@ -317,7 +317,7 @@ def _beams_options(p: argparse.ArgumentParser, *, thickness: bool = True) -> Non
     )
     p.add_argument(
         "--min-length",
-        type=_number,
+        type=_non_negative_float,
         default=35.0,
         metavar="MM",
         help="shortest offset edge, mm (default 35; shorter beams may leave too "
@@ -325,7 +325,7 @@ def _beams_options(p: argparse.ArgumentParser, *, thickness: bool = True) -> Non
     )
     p.add_argument(
         "--min-joint-angle",
-        type=_number,
+        type=_joint_angle,
         default=40.0,
         metavar="DEG",
         help="smallest angle between two beams at a joint, seen along its normal "
@@ -1424,7 +1424,12 @@ def _cmd_send(args: argparse.Namespace) -> int:
         def preflighted(check: bool):
             """The job's pre-flight from where the tool stands; None (said) if refused."""
             found = preflight_job(
-                client, machine, text, check=check, simulation=on_profile
+                client,
+                machine,
+                text,
+                check=check,
+                simulation=on_profile,
+                resume_from=None if resume is None else args.resume_from,
             )
             log({"t": _time.time(), "event": "preflight", "problems": found.problems})
             for line in found.problems:
@@ -1436,6 +1441,8 @@ def _cmd_send(args: argparse.Namespace) -> int:
             return EXIT_REFUSED
         # the dry run from the controller's own offsets, tool position and modes
         simulation = checked.simulation
+        if checked.resume is not None:  # made for the controller's own frames
+            resume = checked.resume
         if args.check:
             print(f"{args.program}: the controller's check mode found no error")
         if resume is not None:
@@ -1466,6 +1473,7 @@ def _cmd_send(args: argparse.Namespace) -> int:
             if checked is None:
                 return EXIT_REFUSED
             simulation = checked.simulation
+            resume = checked.resume or resume
         if not args.yes and not _confirmed(
             f"Send {args.program} to {args.port} ({machine.name})?"
         ):
@@ -1817,6 +1825,15 @@ def _positive_float(text: str) -> float:
 
 def _non_negative_float(text: str) -> float:
     return _float_from(text, zero=True)
+
+
+def _joint_angle(text: str) -> float:
+    value = _non_negative_float(text)
+    if value >= 110:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected an angle in [0, 110) degrees (three beams share 360)"
+        )
+    return value
 
 
 MAX_SIZE_MM = 1e6

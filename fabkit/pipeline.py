@@ -78,9 +78,10 @@ def tessellate(
     from fabkit.export.design import write_design
     from fabkit.export.obj import format_obj
     from fabkit.geometry.cvt import CVTOptions
-    from fabkit.geometry.mesh import load_surface
+    from fabkit.geometry.mesh import load_surface, mesh_digest
     from fabkit.geometry.polymesh import build_base_mesh
 
+    _check_not_a_job_file(mesh, Path(out_dir))
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()
     surface = load_surface(mesh, size_mm=size_mm, up=up)
@@ -143,6 +144,8 @@ def tessellate(
         "source": {
             "file": surface.name,
             "path": None if mesh is None else str(Path(mesh).resolve()),
+            # the later stages read the mesh again: a changed one is refused
+            "blake2b": None if mesh is None else mesh_digest(mesh),
             "bundled": mesh is None,
             "size_mm": size_mm,
             "up": up,
@@ -357,6 +360,31 @@ def check_cell_size(
         )
 
 
+def check_thickness(surface, options, size_mm: float) -> None:
+    """Refuse beams higher than the model is thick, before anything is made.
+
+    Beams stand inwards from the surface by their height; where the model's
+    bounding box is thinner than that along one axis (a plate, a relief), the beams
+    of its two faces pass through each other all over it, and no tessellation
+    helps (a 100 x 100 x 0.5 plate: 193 pairs, and ``run`` went on to cut them).
+    """
+    lo, hi = surface.bounds
+    extent = hi - lo
+    thinnest = float(extent.min())
+    tallest = max(options.heights_mm or (options.height_mm,))
+    if tallest >= thinnest:
+        flag = "--heights" if options.heights_mm else "--height"
+        larger = math.ceil(size_mm * tallest / thinnest / 10.0 + 1) * 10.0
+        box = " x ".join(f"{v:.4g}" for v in extent)
+        raise InvalidInputError(
+            f"{flag} {tallest:g}: beams higher than the model is thick ({thinnest:.1f} "
+            f"mm at its thinnest, a box of {box} mm at --size {size_mm:g}): the beams "
+            "of its two faces would pass through each other everywhere; use lower "
+            f"beams (well under {thinnest / 2:.1f} mm) or a larger --size (more than "
+            f"{larger:g} mm)"
+        )
+
+
 def design_options(
     mesh: Path | None, *, sites: int, size_mm: float, up: str | None, **beam_kw: Any
 ):
@@ -365,7 +393,10 @@ def design_options(
     The beam options (:func:`beam_options`) and the cell count against the least
     beam length (:func:`check_cell_size`); returns the checked BeamOptions.
     """
+    from fabkit.geometry.mesh import load_surface
+
     options = beam_options(size_mm, **beam_kw)
+    check_thickness(load_surface(mesh, size_mm=size_mm, up=up), options, size_mm)
     check_cell_size(
         mesh,
         sites=sites,
@@ -448,8 +479,9 @@ def beams(
         hold_apart=hold_apart,
         thickness_mm=thickness_mm,
     )
-    _drop_downstream(out_dir, "beams")  # parts, sheets and booklet of old beams
     surface = load_surface(src_path, size_mm=size_mm, up=design["source"].get("up"))
+    check_thickness(surface, options, size_mm)
+    _drop_downstream(out_dir, "beams")  # parts, sheets and booklet of old beams
     poly = PolyMesh.from_faces(vertices, faces)
     problems = polymesh_problems(poly, euler=surface.euler_characteristic)
     if problems:
@@ -572,6 +604,33 @@ READS = {"beams": "tessellate", "parts": "beams", "gcode": "parts", "booklet": "
 """The stage whose output each stage is made from."""
 FINISHED_MARK = "report.md"
 """Written last by ``fabkit run``: removed whenever any stage changes the folder."""
+
+
+TESSELLATE_OUTPUTS = ("polymesh.obj", "tessellation.png", "design.json")
+"""What the tessellate stage writes into a job folder."""
+
+
+def _check_not_a_job_file(mesh: Path | None, out_dir: Path) -> None:
+    """Refuse a mesh that is one of the files the job in ``out_dir`` writes or removes.
+
+    ``fabkit tessellate JOB/polymesh.obj -o JOB`` replaced the very file it read, and
+    the design then named the new one as its source.
+    """
+    if mesh is None:
+        return
+    import fnmatch
+
+    try:
+        inside = Path(mesh).resolve().relative_to(out_dir.resolve()).as_posix()
+    except ValueError:
+        return  # not in the job folder
+    patterns = [*TESSELLATE_OUTPUTS, *(p for ps in STAGE_OUTPUTS.values() for p in ps)]
+    if any(fnmatch.fnmatchcase(inside, pattern) for pattern in patterns):
+        raise InvalidInputError(
+            f"{mesh}: the mesh is the job's own {inside}, which the stages write "
+            f"over or remove; copy it out of {out_dir} first, or write the job "
+            "elsewhere (-o)"
+        )
 
 
 def _replace_keeping_the_rest(new: Path, folder: Path) -> None:
@@ -987,6 +1046,16 @@ def design_source(design: dict, path: Path) -> tuple[Path | None, float]:
             f"{path}: source.path {mesh}: the mesh this design was tessellated from is "
             "not there; put it back, or tessellate again"
         )
+    digest = src.get("blake2b")
+    if digest is not None:
+        from fabkit.geometry.mesh import mesh_digest
+
+        if mesh_digest(mesh) != digest:
+            raise InvalidInputError(
+                f"{path}: source.path {mesh}: the mesh has changed since this design "
+                "was tessellated from it (its contents differ); tessellate again, or "
+                "put back the mesh it was made from"
+            )
     return Path(mesh), float(size)
 
 

@@ -53,7 +53,7 @@ from fabkit.gcode.interpreter import COORDINATE_SYSTEMS, ModalState, plane_name
 from fabkit.gcode.machine import Machine
 from fabkit.gcode.parser import program_lines
 from fabkit.gcode.program import Motion, g_name
-from fabkit.gcode.resume import Resume
+from fabkit.gcode.resume import Resume, resume_plan
 from fabkit.gcode.simulate import Simulation, made_for, simulate
 
 __all__ = [
@@ -458,6 +458,9 @@ class Preflight:
     report_inches: bool = False
     """The controller reports positions and feeds in inches (``$13=1``): the
     :class:`Streamer` is to be told (``report_inches``)."""
+    resume: Resume | None = None
+    """With ``resume_from``: the preamble made for the controller's own offsets,
+    G28 / G30 positions and laser mode, which the stream is to send."""
 
 
 FLUSH_TRIES = 5
@@ -493,6 +496,7 @@ def preflight_job(
     *,
     check: bool = False,
     simulation: Simulation | None = None,
+    resume_from: int | None = None,
 ) -> Preflight:
     """What would make ``text`` go wrong on the controller behind ``client``.
 
@@ -523,6 +527,11 @@ def preflight_job(
         Also run the controller's check mode (``$C``).
     simulation : Simulation, optional
         ``simulate(text, machine)`` if the caller has it already.
+    resume_from : int, optional
+        The job starts at this program line (``send --resume-from``): its preamble
+        is made for the controller's frames (:func:`~fabkit.gcode.resume.
+        resume_plan`), and what is sent (the preamble, then the program from that
+        line) is dry-run from the controller's state, tool position included.
 
     Returns
     -------
@@ -673,6 +682,19 @@ def preflight_job(
         dry_run = _dry_run_problems(simulation, f"from the controller's {where}: ")
     problems = dry_run + problems + offset_problems
     problems += _mode_check(text, machine, setup or {}, simulation, modal)
+    resume = None
+    if resume_from is not None:
+        frames = _controller_frames(offsets, machine, inch)
+        resume = resume_plan(
+            text,
+            resume_from,
+            machine,
+            laser_mode=bool(actual.get(32, machine.is_laser)),
+            work_offsets=frames["work_offsets"],
+            g28=frames["g28"],
+            g30=frames["g30"],
+        )
+        problems += _resume_problems(text, resume, machine, frames, position, modal)
     if check and not problems:
         result = check_program(client, text, rx_buffer=machine.rx_buffer_bytes)
         problems += [f"controller check ($C): {e}" for e in result.errors]
@@ -687,7 +709,76 @@ def preflight_job(
         after = ModalState.from_words(client.parser_state(), report_inches=inch)
         if after != modal:
             problems += _mode_check(text, machine, setup or {}, simulation, after)
-    return Preflight(problems, simulation, tuple(notes), report_inches=inch)
+    return Preflight(
+        problems, simulation, tuple(notes), report_inches=inch, resume=resume
+    )
+
+
+def _controller_frames(
+    offsets: dict[str, Offsets], machine: Machine, inch: bool
+) -> dict:
+    """The controller's G54-G59 zeros and G28 / G30 positions (``$#``), machine mm.
+
+    Keys ``work_offsets`` ({540: xyz, ...}; G54 the profile's where ``$#`` lacks it),
+    ``g28`` and ``g30`` (None where not reported).
+    """
+    scale = 25.4 if inch else 1.0
+
+    def xyz(name: str) -> tuple[float, float, float] | None:
+        found = offsets.get(name)
+        if found is None or len(found.xyz) < 3:
+            return None
+        return tuple(v * scale for v in found.xyz[:3])
+
+    systems = {
+        code: found
+        for n, code in enumerate(COORDINATE_SYSTEMS)
+        if (found := xyz(f"G{54 + n}")) is not None
+    }
+    systems.setdefault(540, tuple(machine.work_origin_mm))
+    return {"work_offsets": systems, "g28": xyz("G28"), "g30": xyz("G30")}
+
+
+def _resume_problems(
+    text: str,
+    resume: Resume,
+    machine: Machine,
+    frames: dict,
+    position: Sequence[float] | None,
+    modal: ModalState,
+) -> list[str]:
+    """What the resumed stream (preamble, then the program from its line) does wrong.
+
+    Dry-run from where the tool stands, in the controller's frames and modes, as
+    it will be sent: the preamble's rise and move across are checked against the
+    travel like any move (the whole program's dry run never sees them).
+    """
+    sent = resume.sent(text)
+    resumed = simulate(
+        "\n".join(line for _, line in sent),
+        machine,
+        work_offsets=frames["work_offsets"],
+        start=position,
+        g28=frames["g28"],
+        g30=frames["g30"],
+        modal=modal,
+    )
+    problems = []
+    for found in resumed.errors:
+        number = sent[found.line - 1][0] if 1 <= found.line <= len(sent) else None
+        where = (
+            f"program line {number}"
+            if number is not None
+            else f"the resume preamble's {sent[found.line - 1][1]!r}"
+            if 1 <= found.line <= len(sent)
+            else "the resumed program"
+        )
+        problems.append(
+            f"--resume-from {resume.line}: {where}: "
+            + (f"error:{found.code}: " if found.code is not None else "")
+            + found.message
+        )
+    return problems
 
 
 def _scale_problems(
@@ -817,20 +908,23 @@ def _mode_check(
         if restore
         else "set F (and S) in the program before the first move that needs them"
     )
+    # whichever comes first in the program: a line that fails in the left modes
+    # (GRBL refuses it) shifts every move after it, which then differs too
+    new_errors = [f for f in there.errors if (f.line, f.code) not in errors]
+    moved_line = None
     if first is not None:
         here = moves[first] if first < len(moves) else None
         then = theirs[first] if first < len(theirs) else None
+        moved_line = (then or here).line
+    if new_errors and (moved_line is None or new_errors[0].line < moved_line):
+        what = f"line {new_errors[0].line} would fail ({new_errors[0].message})"
+    elif moved_line is not None:
         what = (
-            f"line {(then or here).line} would run differently ({_motion_text(then)} "
+            f"line {moved_line} would run differently ({_motion_text(then)} "
             f"instead of {_motion_text(here)})"
         )
     else:
-        new_errors = [f for f in there.errors if (f.line, f.code) not in errors]
-        what = (
-            f"line {new_errors[0].line} would fail ({new_errors[0].message})"
-            if new_errors
-            else "errors of the dry run would not happen"
-        )
+        what = "errors of the dry run would not happen"
     return [
         f"the controller is in {' '.join(left)} (left by an earlier job or a "
         "console; GRBL keeps modes between jobs"
@@ -1381,15 +1475,15 @@ class Streamer:
         self._hold_requested = False
         self._realtime: collections.deque[bytes] = collections.deque()  # overrides
         self._overrides: tuple[int, int, int] | None = None  # as last reported
-        first = resume.line if resume is not None else 1
         blocks: list[_Block] = []
-        if resume is not None:
-            for line in resume.preamble:
-                blocks += self._block(None, line)
-        for number, line in enumerate(program_lines(text), start=1):
-            if number >= first:
-                sent = resume.text_of(number, line) if resume is not None else line
-                blocks += self._block(number, sent, line)
+        lines = program_lines(text)
+        if resume is None:
+            for number, line in enumerate(lines, start=1):
+                blocks += self._block(number, line)
+        else:
+            for number, sent in resume.sent(text):
+                written = sent if number is None else lines[number - 1]
+                blocks += self._block(number, sent, written)
         self._blocks = blocks
         estimates = _estimates(simulation)
         self._estimate = [estimates.get(b.number, 0.0) for b in blocks]

@@ -255,6 +255,8 @@ _HINTS = {
     "the number after it",
 }
 """What to do about a character that other controllers' programs carry."""
+_REALTIME = {"!": "feed hold", "~": "cycle start", "?": "status request"}
+"""GRBL's printable real-time commands, which a program must not carry."""
 
 
 _EXPONENT = re.compile(r"[0-9.][eE][-+]?[0-9]")
@@ -495,6 +497,18 @@ def _parse_words(s: str, text: str, line: int, message: str | None) -> Block | N
     groups = 0
     axis_command = ""
     for letter, num, bad in _TOKEN.findall(s):
+        if bad and bad[0] in _REALTIME:
+            # GRBL takes these out of the stream as they arrive, lines ahead of the
+            # tool, and runs the rest of the line: no error, but a hold or a cycle
+            # start the program's author never meant at that point
+            raise GCodeError(
+                f"line {line}: {bad[0]!r} is GRBL's real-time {_REALTIME[bad[0]]}: "
+                "it acts the moment it arrives, while the machine is still lines "
+                "behind, and is taken out of the line; remove it (or put it in a "
+                "comment)",
+                line,
+                None,
+            )
         if bad:
             raise _fail(
                 line,

@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fabkit.errors import GCodeError, InvalidInputError
-from fabkit.gcode.interpreter import Interpreter
+from fabkit.gcode.interpreter import COORDINATE_SYSTEMS, Interpreter
 from fabkit.gcode.machine import Machine
 from fabkit.gcode.parser import parse_line, program_lines
 from fabkit.gcode.program import ARC, Block, Motion, g_name
@@ -94,6 +94,18 @@ class Resume:
         """Program line ``number`` as it is to be sent (``line`` as written)."""
         return self.replaced.get(number, line)
 
+    def sent(self, text: str) -> list[tuple[int | None, str]]:
+        """What goes to the controller, in order: (program line or None, text).
+
+        The preamble's lines (None), then the program's from :attr:`line` on, each
+        as :meth:`text_of` gives it: the stream and its dry run read this one list.
+        """
+        out: list[tuple[int | None, str]] = [(None, b) for b in self.preamble]
+        for number, line in enumerate(program_lines(text), start=1):
+            if number >= self.line:
+                out.append((number, self.text_of(number, line)))
+        return out
+
 
 def _not_run(number: int, err: GCodeError) -> InvalidInputError:
     return InvalidInputError(
@@ -113,7 +125,14 @@ def _is_empty(block: Block) -> bool:
 
 
 def resume_plan(
-    text: str, line: int, machine: Machine, *, laser_mode: bool | None = None
+    text: str,
+    line: int,
+    machine: Machine,
+    *,
+    laser_mode: bool | None = None,
+    work_offsets: Mapping[int, Sequence[float]] | None = None,
+    g28: Sequence[float] | None = None,
+    g30: Sequence[float] | None = None,
 ) -> Resume:
     """The preamble and the line to continue ``text`` from line ``line``.
 
@@ -127,6 +146,13 @@ def resume_plan(
         The profile (its work origin, spindle spin-up and laser mode).
     laser_mode : bool, optional
         The controller's $32; by default the profile's.
+    work_offsets, g28, g30 : optional
+        The controller's G54-G59 zeros (keys 540 ... 590, machine mm) and its stored
+        G28 and G30 positions; by default the profile's G54 and machine zero. The
+        safe height is the highest machine Z the program reaches, so the preamble's
+        rise is right only in the frame the controller really has: from the
+        profile's G54 on a controller zeroed on the stock, a program whose G28
+        goes to the top rose past it (ALARM:2, or the end stop without soft limits).
 
     Returns
     -------
@@ -151,9 +177,19 @@ def resume_plan(
             "lines); nothing is left to run"
         )
     laser = machine.is_laser if laser_mode is None else bool(laser_mode)
+    initial = {540: tuple(machine.work_origin_mm)} if work_offsets is None else {}
+    initial.update(work_offsets or {})
+    homes = {
+        key: tuple(map(float, value))
+        for key, value in (("g28_position", g28), ("g30_position", g30))
+        if value is not None
+    }
     it = Interpreter(
-        laser_mode=laser, work_offsets={540: tuple(machine.work_origin_mm)}
+        laser_mode=laser,
+        work_offsets=initial,
+        **homes,
     )
+    first = it.state.work_offsets
     highest = -float("inf")
     plunge_mm_min = 0.0
     moved_z = False
@@ -179,6 +215,19 @@ def resume_plan(
                 before.spindle != after.spindle
                 or before.spindle_speed != after.spindle_speed
             )
+        if block.line < start and 100 in block.g and block.word("L") == 20:
+            unknown = [
+                a
+                for k, a in enumerate("XYZ")
+                if block.word(a) is not None and not moved[k]
+            ]
+            if unknown:
+                raise InvalidInputError(
+                    f"resume from line {start}: line {block.line} sets a work zero "
+                    f"with G10 L20 from where the tool stood on {', '.join(unknown)}, "
+                    "which no move before it set and a resume cannot know; resume "
+                    "from a line before it"
+                )
         if block.line < start:
             for m in motions:
                 for axis in range(3):
@@ -212,6 +261,13 @@ def resume_plan(
     x, y, z = state.work_position
     safe_z = max(highest - offset[2], z) if moved_z else z
     preamble = [f"G21 G90 G94 {g_name(modal.plane)} {g_name(modal.coord_system)}"]
+    # work zeros the lines before set (G10 L2 / L20): set again, as the lines before
+    # left them (G10 L2 takes machine mm, after the G21 above)
+    for code, zero in state.work_offsets.items():
+        if any(abs(a - b) > _TOL_MM for a, b in zip(zero, first[code], strict=True)):
+            number = COORDINATE_SYSTEMS.index(code) + 1
+            axes = " ".join(f"{a}{v:.3f}" for a, v in zip("XYZ", zero, strict=True))
+            preamble.append(f"G10 L2 P{number} {axes}")
     # an axis no move before the line took anywhere is where the operator left it,
     # and the program's own moves take it on from there: going to the dry run's
     # start on it (machine zero) was a soft-limit alarm with G54 on the stock

@@ -772,6 +772,25 @@ def _check(
             "mode ($32=0): set $32=1 or turn the laser off (M5) before rapids"
         ),
     )
+    feeding = np.isin(kinds, (LINEAR, ARC))
+    if machine.is_laser and not (feeding & fires).any():
+        # a router cutting with its spindle off is warned of above; a laser that never
+        # fires cuts nothing at all, and its figures say so only as "cut 0.00 m"
+        note(
+            warnings,
+            "laser-never-fires",
+            feeding,
+            lambda k: (
+                "no feed move fires the laser "
+                + (
+                    "(it is never switched on: M3 or M4 is missing)"
+                    if not np.isin(table.spindles, (3, 4)).any()
+                    else "(it is on only at S0)"
+                )
+                + ": the job would trace its paths and cut nothing; give M4 S... "
+                "(or M3 S...) before the cuts"
+            ),
+        )
     # GRBL limits each planned segment by its own direction: an arc's chords turn
     # with it (a full-circle helix is no Z move), so the slowest piece counts
     limits = np.full(kinds.size, np.inf)

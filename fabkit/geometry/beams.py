@@ -631,6 +631,7 @@ def keep_clear(
 
     found = clashes()
     before = len(found)
+    best = (x.copy(), found)  # lowering one pair apart can bring another closer
     steps = 0
     # each joint takes at most (1 - floor) / step steps; a clash may move from one
     # joint's end to the other's, so allow four times that many
@@ -660,6 +661,11 @@ def keep_clear(
         if not moved:
             break
         found = clashes()
+        if len(found) <= len(best[1]):
+            best = (x.copy(), found)
+    # the state with the fewest pairs left: never more than before (two coincident
+    # joints, say, where lowering both beams opened a third pair)
+    x, found = best
     length = np.linalg.norm(x[1::2] - x[0::2], axis=1)
     lowered = {
         int(v): (float(length0[v]), float(length[v]))

@@ -11,6 +11,7 @@ it returns.
 from __future__ import annotations
 
 import codecs
+import contextlib
 import io
 import logging
 import re
@@ -21,13 +22,15 @@ from pathlib import Path
 import numpy as np
 
 from fabkit.errors import InvalidInputError, TopologyError
-from fabkit.geometry.surface import Surface, check_closed_manifold
+from fabkit.geometry import polygons
+from fabkit.geometry.surface import Surface, check_closed_manifold, describe_topology
 
 __all__ = [
     "DEFAULT_MODEL_UP",
     "SUPPORTED_SUFFIXES",
     "default_model_path",
     "load_surface",
+    "mesh_digest",
     "parse_axis",
     "subdivide",
 ]
@@ -102,9 +105,21 @@ def _read(path: Path) -> tuple[np.ndarray, np.ndarray]:
         raise InvalidInputError(
             f"{path.name}: cannot read the file ({err.strerror}); check its permissions"
         ) from None
+    kind = path.suffix.lower()
+    if data[:2] == b"\x1f\x8b":  # gzip: model.stl.gz, as repositories keep scans
+        import gzip
+        import zlib
+
+        try:
+            data = gzip.decompress(data)
+        except (OSError, EOFError, zlib.error) as err:
+            raise InvalidInputError(
+                f"{path.name}: a gzip file that does not unpack ({err}); download or "
+                "copy it again"
+            ) from None
+        kind = Path(path.stem).suffix.lower() if kind == ".gz" else kind
     if data.startswith(codecs.BOM_UTF8):  # Windows tools mark UTF-8 text with it
         data = data[len(codecs.BOM_UTF8) :]
-    kind = path.suffix.lower()
     found = _content_type(data)
     if found is not None and found != kind:
         log.info(
@@ -126,7 +141,25 @@ def _read(path: Path) -> tuple[np.ndarray, np.ndarray]:
     ascii_stl = data[:4096].lstrip().startswith(b"solid") and b"facet" in data[:65536]
     if kind == ".stl" and found is None and len(data) >= 84:
         (count,) = struct.unpack_from("<I", data, 80)
-        if not ascii_stl and 84 + 50 * count > len(data):
+        held = (len(data) - 84) // 50
+        if not ascii_stl and count == 0 < held and (len(data) - 84) % 50 == 0:
+            # some exporters leave the count at 0: the facets are all there
+            log.info(
+                "%s: a binary STL whose header counts no triangles; read "
+                "the %d its bytes hold",
+                path.name,
+                held,
+            )
+            data = data[:80] + struct.pack("<I", held) + data[84:]
+        elif not ascii_stl and 0 < 84 + 50 * count < len(data):
+            log.info(
+                "%s: %d bytes after the %d triangles of a binary STL; left unread",
+                path.name,
+                len(data) - 84 - 50 * count,
+                count,
+            )
+            data = data[: 84 + 50 * count]
+        elif not ascii_stl and 84 + 50 * count > len(data):
             raise InvalidInputError(
                 f"{path.name}: a binary STL whose header promises {count} triangles "
                 f"but whose {len(data)} bytes hold {max(len(data) - 84, 0) // 50}: the "
@@ -149,14 +182,36 @@ def _read(path: Path) -> tuple[np.ndarray, np.ndarray]:
             io.BytesIO(data), file_type=kind[1:], force="mesh", process=False
         )
     except Exception as err:  # trimesh raises many kinds; all mean "cannot read"
-        where = _obj_face_problem(data) if obj else None
-        reason = where or " ".join(str(err).split()) or type(err).__name__
-        raise InvalidInputError(
-            f"{path.name}: cannot read the file ({reason}); "
-            "export it again as STL, OBJ, PLY or OFF"
-        ) from err
-    vertices = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))), np.float64)
-    faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))), np.int64)
+        # trimesh refuses OFF and binary PLY files whose faces are of mixed sizes,
+        # in words of its own: read them here (an OFF's errors here say more)
+        loaded = found = None
+        if kind == ".off":
+            found = polygons.off_polygons(data, path.name)
+        elif kind == ".ply":
+            with contextlib.suppress(InvalidInputError):
+                found = polygons.ply_polygons(data, path.name)
+        if found is not None:
+            vertices, faces = found
+        else:
+            where = _obj_face_problem(data) if obj else None
+            if obj and where is None:
+                where = polygons.obj_vertex_problem(data)
+            reason = where or " ".join(str(err).split()) or type(err).__name__
+            raise InvalidInputError(
+                f"{path.name}: cannot read the file ({reason}); "
+                "export it again as STL, OBJ, PLY or OFF"
+            ) from err
+    if loaded is not None:
+        vertices = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))), np.float64)
+        faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))), np.int64)
+        # trimesh splits polygons as fans from their first corner: wrong on a
+        # concave face; read the polygons and split them here (fabkit.geometry.
+        # polygons)
+        found = _polygon_faces(data, kind, path.name, len(faces))
+        if found is not None:
+            vertices, faces = found
+    else:
+        faces = polygons.triangulate(vertices, faces, path.name)
     if (len(faces) == 0 or len(vertices) == 0) and kind == ".stl" and ascii_stl:
         ends = data.rstrip().rsplit(b"\n", 1)[-1].strip().startswith(b"endsolid")
         raise InvalidInputError(
@@ -183,8 +238,53 @@ def _read(path: Path) -> tuple[np.ndarray, np.ndarray]:
             f"{path.name}: {bad} vertices have NaN or infinite coordinates; "
             "remove or repair them in the modelling program"
         )
+    largest = float(np.abs(vertices).max())
+    if largest > MAX_COORDINATE:
+        # far beyond any model in any unit: the volume and the cell sizes overflow
+        raise InvalidInputError(
+            f"{path.name}: coordinates up to {largest:.3g}, beyond {MAX_COORDINATE:.0e} "
+            "in any unit (a billion km in mm): the file is damaged, or its numbers "
+            "are not coordinates; export it again"
+        )
     return vertices, faces
 
+
+MAX_COORDINATE = 1e15
+"""A coordinate beyond this size, in the file's units, is refused as damage."""
+
+
+def _polygon_faces(
+    data: bytes, kind: str, name: str, triangles: int
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The file's own polygons split into triangles, if it has any; else None.
+
+    ``triangles``: how many trimesh read. An OFF or PLY file has polygons when that
+    is more than the faces its header counts (or trimesh read none).
+    """
+    if kind == ".obj":
+        found = polygons.obj_polygons(data, name)
+    elif kind in (".off", ".ply"):
+        header = _OFF_COUNTS if kind == ".off" else _PLY_FACES
+        match = header.search(data[:65536])
+        # none read at all: the readers here say what is wrong, with its line
+        if match is None or 0 < triangles <= int(match.group(1)):
+            return None
+        read = polygons.off_polygons if kind == ".off" else polygons.ply_polygons
+        found = read(data, name)
+    else:
+        return None
+    if found is None:
+        return None
+    vertices, faces = found
+    return vertices, polygons.triangulate(vertices, faces, name)
+
+
+_OFF_COUNTS = re.compile(
+    rb"\A(?:\s*#[^\n]*\n)*\s*[A-Z]*OFF\s+(?:#[^\n]*\n\s*)*\d+\s+(\d+)"
+)
+"""The face count in an ASCII OFF header."""
+_PLY_FACES = re.compile(rb"(?m)^element[ \t]+face[ \t]+(\d+)")
+"""The face count in a PLY header."""
 
 _UNUSUAL_OBJ_INDEX = re.compile(rb"(?m)^f[^\n]*?[ \t](?:-|0+(?:[/ \t\r]|$))")
 """An OBJ face index 0 or a negative one (a quick scan before the full one)."""
@@ -397,11 +497,16 @@ checks its cell size, tessellates and builds beams from one file (three reads, 1
 each for a 269k-face model, now one)."""
 
 
-def _prepared(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """The closed, outward-oriented mesh in ``path``, in the file's units (read-only)."""
+def mesh_digest(path: str | Path) -> str:
+    """A digest of the file's bytes (BLAKE2b, 128 bits, hex): whether it changed."""
     import hashlib
 
-    key = (path.name, hashlib.blake2b(path.read_bytes(), digest_size=16).digest())
+    return hashlib.blake2b(Path(path).read_bytes(), digest_size=16).hexdigest()
+
+
+def _prepared(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The closed, outward-oriented mesh in ``path``, in the file's units (read-only)."""
+    key = (path.name, bytes.fromhex(mesh_digest(path)))
     if key in _PREPARED:
         return _PREPARED[key]
     vertices, faces = _read(path)
@@ -422,6 +527,7 @@ def _prepared(path: Path) -> tuple[np.ndarray, np.ndarray]:
             f"closer than 1e-9 of the model's size are merged: the surface is "
             "degenerate (collapsed to a point, a line or a plane); export it again"
         )
+    faces = _mend_duplicates_and_winding(vertices, faces, path.name)
     check_closed_manifold(vertices, faces, path.name)
     _check_bounds_a_solid(vertices, faces, path.name)
 
@@ -448,6 +554,83 @@ def _prepared(path: Path) -> tuple[np.ndarray, np.ndarray]:
     _PREPARED.clear()
     _PREPARED[key] = (vertices, faces)
     return vertices, faces
+
+
+def _mend_duplicates_and_winding(
+    vertices: np.ndarray, faces: np.ndarray, name: str
+) -> np.ndarray:
+    """Drop faces given twice; turn faces that disagree with their neighbours.
+
+    Both are safe repairs of a surface that is otherwise one closed manifold: a
+    face listed twice (a careless merge) made its three edges look shared by four
+    faces, refused as "touching sheets"; a face wound against its neighbours (some
+    CAD exports, a hand edit) was refused, though only one way round closes the
+    surface. The inside-out test afterwards turns the whole surface outward.
+    """
+    key = np.sort(faces, axis=1)
+    _, first = np.unique(key, axis=0, return_index=True)
+    if len(first) < len(faces):
+        log.info(
+            "%s: dropped %d faces given twice (the same three corners)",
+            name,
+            len(faces) - len(first),
+        )
+        faces = faces[np.sort(first)]
+    t = describe_topology(vertices, faces)
+    others = ("nonmanifold_edges", "boundary_edges", "nonmanifold_vertices")
+    if not t["flipped_edges"] or any(t[k] for k in others) or t["components"] != 1:
+        return faces  # nothing to turn, or refused for what else is wrong
+    turned = _wound_alike(faces)
+    changed = int((turned != faces).any(axis=1).sum())
+    if describe_topology(vertices, turned)["flipped_edges"]:
+        return faces  # not orientable this way: the check says what is wrong
+    log.warning(
+        "%s: %d faces were wound against their neighbours; turned them to agree",
+        name,
+        changed,
+    )
+    return turned
+
+
+def _wound_alike(faces: np.ndarray) -> np.ndarray:
+    """The faces of a closed manifold, wound alike: the fewer turned to agree.
+
+    Two faces across an edge agree when they run it in opposite directions. A
+    breadth-first walk over the faces from face 0 turns each face whose edge with
+    the face it was reached from runs the same way in both (which face is turned
+    where the surface cannot be oriented, the check after this finds).
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import breadth_first_order
+
+    m = len(faces)
+    tail = faces.reshape(-1)
+    head = np.roll(faces, -1, axis=1).reshape(-1)
+    owner = np.repeat(np.arange(m), 3)
+    key = np.minimum(tail, head).astype(np.int64) * (int(faces.max()) + 1) + np.maximum(
+        tail, head
+    )
+    order = np.argsort(key, kind="stable")
+    pairs = order.reshape(-1, 2)  # closed 2-manifold: every edge in exactly two faces
+    a, b = owner[pairs[:, 0]], owner[pairs[:, 1]]
+    same = tail[pairs[:, 0]] == tail[pairs[:, 1]]  # run the same way: disagree
+    weight = np.where(same, 2, 1)
+    graph = coo_matrix(
+        (
+            np.concatenate([weight, weight]),
+            (np.concatenate([a, b]), np.concatenate([b, a])),
+        ),
+        shape=(m, m),
+    ).tocsr()
+    visit, parent = breadth_first_order(graph, 0, directed=False)
+    flip = np.zeros(m, bool)
+    for f in visit[1:]:
+        flip[f] = flip[parent[f]] ^ (graph[parent[f], f] == 2)
+    if flip.sum() > m / 2:  # turn the fewer: face 0 was one of those wound wrong
+        flip = ~flip
+    turned = faces.copy()
+    turned[flip] = turned[flip][:, ::-1]
+    return turned
 
 
 FLAT_VOLUME = 1e-6

@@ -182,6 +182,13 @@ def test_user_errors_are_one_line_and_write_nothing(
             "--thickness: '0': expected a finite number > 0",
         ),
         (["parts", "x", "--nesting-effort", "0"], "--nesting-effort: '0': expected"),
+        # these three exited 1 from the beams stage, their neighbours 2 from here
+        (["beams", "x", "--height-tol", "-1"], "--height-tol: '-1': expected a finite"),
+        (["beams", "x", "--min-length", "-5"], "--min-length: '-5': expected a finite"),
+        (
+            ["design", "--min-joint-angle", "120", "-o", "x"],
+            "--min-joint-angle: '120': expected an angle in [0, 110)",
+        ),
         (
             ["tessellate", "--up", "sideways", "-o", "x"],
             "argument --up: up axis 'sideways' is not one of +X, -X, +Y, -Y, +Z, -Z",

@@ -413,6 +413,82 @@ def test_resume_from_sends_the_preamble_then_the_rest(grbl, tmp_path, capsys):
     assert any(p.startswith("G4P") for p in preamble)  # the spindle spins up first
 
 
+@pytest.mark.parametrize("soft_limits", [True, False])
+def test_a_resume_rises_only_as_high_as_the_job_in_the_controllers_own_frame(
+    tmp_path, capsys, soft_limits
+):
+    # a program that goes home in Z first (G28 G91 Z0, as CAM posts write it), G54
+    # zeroed on 6 mm stock: the preamble rose to the program's top in the profile's
+    # G54, 6 mm above the machine's travel (ALARM:2; without soft limits, the end stop)
+    text = "G21 G90 G17 G94\nG28 G91 Z0\nG90\nG0 X10 Y10\nG0 Z5\nM3 S10000\n"
+    text += "G1 Z-1 F300\nG1 X50 F1000\nG1 Y50\nG0 Z5\nM5\nM30\n"
+    nc = tmp_path / "job.nc"
+    nc.write_text(text)
+    with VirtualGrbl(MACHINE, speed="instant", stock_mm=6.0) as vg:
+        if not soft_limits:
+            from fabkit.control.stream import GrblClient
+
+            with GrblClient(vg.port) as client:
+                client.command("$20=0")
+        argv = ["send", str(nc), "--port", vg.port, "--yes", "--resume-from", "9"]
+        assert main(argv) == 0, capsys.readouterr().err
+        moves = [m for _, ms in vg.executed for m in ms]
+    low, high = MACHINE.machine_bounds
+    assert moves
+    for m in moves:
+        inside = zip(m.end, low, high, strict=True)
+        assert all(lo - 1e-6 <= v <= hi + 1e-6 for v, lo, hi in inside), m
+    # up to the program's own top (its G28: machine Z 0), across, down, then line 9
+    assert max(m.end[2] for m in moves) == pytest.approx(0.0, abs=1e-6)
+    assert "G0 Z74.000" in capsys.readouterr().out  # work Z, G54 on the stock
+
+
+def test_a_resume_sets_again_the_work_zeros_the_lines_before_it_set(grbl, tmp_path):
+    # G10 L2 P2 before the line: the preamble selected G55 and trusted whatever zero
+    # the controller held for it (machine zero on a fresh one: ALARM:2)
+    from fabkit.gcode.resume import resume_plan
+
+    text = "G21 G90\nG0 Z5\nG10 L2 P2 X-700 Y-700 Z-80\nG55\nG0 X10 Y10\n"
+    text += "M3 S9000\nG1 Z-1 F300\nG1 X20\nM5\nM30\n"
+    plan = resume_plan(text, 8, MACHINE)
+    assert "G10 L2 P2 X-700.000 Y-700.000 Z-80.000" in plan.preamble
+    assert plan.preamble.index("G10 L2 P2 X-700.000 Y-700.000 Z-80.000") == 1
+    nc = tmp_path / "job.nc"
+    nc.write_text(text)
+    argv = ["send", str(nc), "--port", grbl.port, "--yes", "--resume-from", "8"]
+    assert main(argv) == 0
+    moves = [m for _, ms in grbl.executed for m in ms]
+    assert moves[-1].end[:2] == pytest.approx((-680.0, -690.0))  # X20 Y10 in G55
+
+
+def test_a_resume_after_a_g10_l20_from_an_unknown_position_is_refused():
+    from fabkit.errors import InvalidInputError
+    from fabkit.gcode.resume import resume_plan
+
+    text = "G21 G90\nG10 L20 P1 X0 Y0\nG0 Z5\nG0 X10 Y10\nM3 S9000\nG1 Z-1 F300\n"
+    text += "G1 X20\nM30\n"
+    with pytest.raises(InvalidInputError, match="line 2 sets a work zero with G10 L20"):
+        resume_plan(text, 7, MACHINE)
+    moved_first = text.replace(
+        "G10 L20 P1 X0 Y0\nG0 Z5\nG0 X10 Y10\n", "G0 X10 Y10 Z5\nG10 L20 P1 X0 Y0\n"
+    )
+    assert resume_plan(moved_first, 6, MACHINE).line == 6
+
+
+def test_a_resumed_dry_run_names_the_preamble_block_that_fails():
+    from fabkit.control.stream import _controller_frames, _resume_problems
+    from fabkit.gcode.interpreter import ModalState
+    from fabkit.gcode.resume import Resume
+
+    text = "G21 G90\nG0 Z5\nG1 X10 F300\nM30\n"
+    bad = Resume(line=3, preamble=("G21 G90 G94 G17 G54", "G0 X900"))
+    frames = _controller_frames({}, MACHINE, False)
+    found = _resume_problems(text, bad, MACHINE, frames, (0.0, 0.0, 0.0), ModalState())
+    assert found
+    assert found[0].startswith("--resume-from 3: the resume preamble's 'G0 X900': ")
+    assert "outside the travel" in found[0]
+
+
 def test_resume_from_past_the_end_is_one_line(grbl, tmp_path, capsys):
     nc = tmp_path / "job.nc"
     nc.write_text(program(10))

@@ -476,6 +476,18 @@ def test_preflight_names_an_arc_that_would_turn_in_the_leftover_plane(connect, m
     assert "put G17 at the top" in problems[0]
 
 
+def test_preflight_names_the_first_line_a_leftover_mode_breaks(connect, machine):
+    # G80 left: the bare "Z5" on line 2 fails (axis words, no motion mode); the
+    # message named line 5, the first move whose place in the list differed
+    _grbl, client = connect()
+    text = "G21 G90 G17 G94\nZ5\nX50 Y50\nM3 S10000\nG1 Z-1 F300\nG1 X60\nM5\nM30\n"
+    assert isinstance(client.command("G80")[-1], Ok)
+    problems = preflight(client, machine, text)
+    assert len(problems) == 1, problems
+    assert "controller is in G80" in problems[0]
+    assert "line 2 would fail" in problems[0]
+
+
 def test_preflight_lets_harmless_leftovers_be(connect, machine):
     _grbl, client = connect()
     # what any finished job leaves: the last F, and G1 as the motion mode

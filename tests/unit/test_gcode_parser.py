@@ -587,6 +587,24 @@ def test_an_exponent_is_told_from_an_e_word(text, hint):
     assert str(err.value).startswith("line 4: E")
 
 
+@pytest.mark.parametrize(
+    ("char", "name"),
+    [("!", "feed hold"), ("~", "cycle start"), ("?", "status request")],
+)
+def test_a_printable_real_time_command_in_a_line_is_refused_as_what_it_is(char, name):
+    # GRBL picks it out of the stream and runs the rest of the line: it was called
+    # GRBL error 1, which GRBL never sends for it
+    with pytest.raises(GCodeError) as err:
+        parse_line(f"G1 X20 {char}F100", 7)
+    assert err.value.code is None
+    assert str(err.value).startswith(f"line 7: {char!r} is GRBL's real-time {name}")
+    assert "(GRBL error" not in str(err.value)
+    assert parse_line(f"G1 X20 F100 (wait{char})", 7).words == (
+        ("X", 20.0),
+        ("F", 100.0),
+    )
+
+
 @pytest.mark.parametrize("char", ["\x85", "\x84", "é", "…"])
 def test_a_byte_above_127_outside_a_comment_is_refused_as_a_real_time_byte(char):
     # GRBL takes it as a real-time command (0x84 opens the safety door), not as a

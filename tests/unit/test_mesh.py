@@ -460,6 +460,24 @@ def _one_face_flipped(tmp_path: Path) -> Path:
     return _write(tmp_path / "flipped.obj", SPHERE_V, faces)
 
 
+def _projective_plane(tmp_path: Path) -> Path:
+    # the six-vertex projective plane: closed, one piece, every edge in two faces,
+    # and no winding of its faces agrees across every edge
+    rng = np.random.default_rng(3)
+    faces = np.array(
+        [[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 5], [0, 5, 1],
+         [1, 2, 4], [2, 3, 5], [3, 4, 1], [4, 5, 2], [5, 1, 3]]
+    )  # fmt: skip
+    return _write_raw(tmp_path / "rp2.obj", rng.normal(size=(6, 3)), faces)
+
+
+def _write_raw(path: Path, vertices: np.ndarray, faces: np.ndarray) -> Path:
+    lines = [f"v {x:.17g} {y:.17g} {z:.17g}" for x, y, z in vertices]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
 def _pushed_through(tmp_path: Path) -> Path:
     # the sphere's top cap pushed down through its bottom: closed and consistently
     # oriented, but it crosses itself and bounds no single solid
@@ -507,9 +525,9 @@ TOPOLOGY_ERRORS = [
         id="nonmanifold-vertex",
     ),
     pytest.param(
-        _one_face_flipped,
-        ["not consistently oriented (3 edges", "re-orient the faces consistently"],
-        id="flipped-face",
+        _projective_plane,
+        ["not consistently oriented (", "re-orient the faces consistently"],
+        id="not-orientable",
     ),
 ]
 
@@ -643,6 +661,27 @@ def test_truncated_binary_files(tmp_path: Path) -> None:
         _assert_one_line(err, name, "STL, OBJ, PLY or OFF")
 
 
+@pytest.mark.parametrize(
+    "damage",
+    [
+        lambda b: b + bytes(10),  # padding after the last facet
+        lambda b: b[:80] + bytes(4) + b[84:],  # the header's count left at 0
+    ],
+    ids=["trailing-bytes", "count-zero"],
+)
+def test_a_binary_stl_with_a_wrong_count_or_padding_reads_its_facets(
+    tmp_path: Path, damage
+) -> None:
+    # both were "the file holds no triangles": trimesh fell back to ASCII
+    full = _write(tmp_path / "full.stl", SPHERE_V, SPHERE_F).read_bytes()
+    path = tmp_path / "odd.stl"
+    path.write_bytes(damage(full))
+    expected = load_surface(tmp_path / "full.stl")
+    surface = load_surface(path)
+    assert len(surface.faces) == len(SPHERE_F)
+    np.testing.assert_allclose(surface.vertices, expected.vertices)
+
+
 @pytest.mark.parametrize("suffix", [".obj", ".ply", ".off", ".stl"])
 @pytest.mark.parametrize("bad", [np.nan, np.inf])
 def test_nan_coordinates(tmp_path: Path, suffix: str, bad: float) -> None:
@@ -653,6 +692,25 @@ def test_nan_coordinates(tmp_path: Path, suffix: str, bad: float) -> None:
     with pytest.raises(InvalidInputError) as err:
         load_surface(path)
     _assert_one_line(err, path.name, "NaN or infinite", "repair")
+
+
+@pytest.mark.parametrize("scale", [1e16, 1e300])
+def test_coordinates_beyond_any_model_are_refused_in_one_line(
+    tmp_path: Path, scale: float, capfd
+) -> None:
+    # at 1e300 the volume test overflowed: numpy warnings, then a bare OverflowError
+    path = _write(tmp_path / "huge.obj", SPHERE_V * scale, SPHERE_F)
+    with pytest.raises(InvalidInputError) as err:
+        load_surface(path)
+    _assert_one_line(err, path.name, "coordinates up to", "damaged")
+    assert "Warning" not in capfd.readouterr().err
+
+
+def test_a_large_model_in_range_still_reads(tmp_path: Path) -> None:
+    path = _write(tmp_path / "large.obj", SPHERE_V * 1e9, SPHERE_F)
+    assert np.ptp(load_surface(path, size_mm=100.0).vertices, axis=0).max() == (
+        pytest.approx(100.0)
+    )
 
 
 @pytest.mark.parametrize("size_mm", [0.0, -1.0, -0.0, float("nan"), float("inf")])
@@ -773,6 +831,54 @@ def test_two_missing_triangles_sharing_one_vertex() -> None:
     assert t["nonmanifold_vertices"] == 1
     assert t["components"] == 1
     assert t["nonmanifold_edges"] == t["flipped_edges"] == 0
+
+
+@pytest.mark.parametrize("flipped", [[7], [0, 3, 50, 51, 52], list(range(0, 80, 2))])
+def test_faces_wound_against_their_neighbours_are_turned_to_agree(
+    tmp_path: Path, flipped, sphere_surface: Surface, caplog
+) -> None:
+    # some CAD exports and hand edits: refused before, though only one way round
+    # closes the surface
+    faces = SPHERE_F.copy()
+    faces[flipped] = faces[flipped][:, ::-1]
+    with caplog.at_level("WARNING"):
+        surface = load_surface(
+            _write_raw(tmp_path / "mixed.obj", SPHERE_V, faces), size_mm=100.0
+        )
+    assert f"{len(flipped)} faces were wound against their neighbours" in caplog.text
+    assert describe_topology(surface.vertices, surface.faces)["flipped_edges"] == 0
+    expected = _signed_volume(sphere_surface.vertices, sphere_surface.faces)
+    assert _signed_volume(surface.vertices, surface.faces) == pytest.approx(expected)
+    assert expected > 0
+
+
+@pytest.mark.parametrize("suffix", [".stl", ".obj", ".ply"])
+def test_a_gzip_mesh_is_read_unpacked(
+    tmp_path: Path, suffix: str, sphere_surface
+) -> None:
+    import gzip
+
+    plain = _write(tmp_path / f"sphere{suffix}", SPHERE_V, SPHERE_F)
+    packed = tmp_path / f"sphere{suffix}.gz"
+    packed.write_bytes(gzip.compress(plain.read_bytes()))
+    surface = load_surface(packed, size_mm=100.0)
+    np.testing.assert_allclose(surface.vertices, sphere_surface.vertices, atol=1e-9)
+    damaged = tmp_path / f"cut{suffix}.gz"
+    damaged.write_bytes(packed.read_bytes()[:40])
+    with pytest.raises(InvalidInputError) as err:
+        load_surface(damaged)
+    _assert_one_line(err, damaged.name, "a gzip file that does not unpack")
+
+
+def test_a_face_given_twice_is_dropped(tmp_path: Path, sphere_surface: Surface) -> None:
+    # its edges looked shared by four faces: refused as "touching sheets"
+    faces = np.vstack([SPHERE_F, SPHERE_F[[5, 9, 9]], SPHERE_F[[2]][:, [1, 2, 0]]])
+    surface = load_surface(
+        _write_raw(tmp_path / "twice.obj", SPHERE_V, faces), size_mm=100.0
+    )
+    assert len(surface.faces) == len(SPHERE_F)
+    expected = _signed_volume(sphere_surface.vertices, sphere_surface.faces)
+    assert _signed_volume(surface.vertices, surface.faces) == pytest.approx(expected)
 
 
 def test_flipped_face_counts_its_three_edges() -> None:

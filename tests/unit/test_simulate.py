@@ -293,6 +293,7 @@ _WARNING_KINDS = {
     "rapid (G0) below": "rapid-below",
     "feed move below": "cut-spindle-off",
     "the laser is on during G0": "laser-g0",
+    "no feed move fires the laser": "laser-never-fires",
     "mm/min is above what the moving axes allow": "feed-above-max",
     "is above S max": "power-above-max",
 }
@@ -361,6 +362,10 @@ def _reference(sim, machine, text):
         first, more = found.get(kind, (line, -1))
         found[kind] = (first, more + 1)
 
+    feeds = [m for m in sim.motion_list if m.kind in (LINEAR, ARC)]
+    never_fires = machine.is_laser and not any(
+        m.spindle in (3, 4) and m.power > 0 for m in feeds
+    )
     for k, m in enumerate(sim.motion_list):
         mine = [i for i in range(len(seg)) if seg.motion_indices[i] == k]
         if m.kind == DWELL:
@@ -419,6 +424,8 @@ def _reference(sim, machine, text):
             and m.power > 0
         ):
             note("laser-g0", m.line)
+        if never_fires and m.kind in (LINEAR, ARC):
+            note("laser-never-fires", m.line)
         if m.kind != RAPID and m.kind != DWELL:
             # each planned piece in its own direction (an arc's chords turn with it)
             rates = machine.kinematics.max_rate_mm_min

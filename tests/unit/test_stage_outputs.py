@@ -81,3 +81,74 @@ def test_parts_up_is_an_axis_of_the_model_file(tmp_path):
     for broken in ("x", [[0] * 4] * 4, [[1, 2]]):
         with pytest.raises(InvalidInputError, match=r"source\.transform is not"):
             model_axis({"source": {"transform": broken}}, "+Y", path)
+
+
+@pytest.mark.parametrize(
+    "name", [n for names in FILES.values() for n in names if n.endswith(".obj")]
+)
+def test_tessellate_refuses_a_mesh_that_is_a_file_of_the_job(tmp_path, name):
+    # tessellate JOB/polymesh.obj -o JOB replaced the very file it read
+    from fabkit.errors import InvalidInputError
+    from fabkit.pipeline import tessellate
+
+    _job(tmp_path)
+    before = _kept(tmp_path)
+    with pytest.raises(InvalidInputError) as err:
+        tessellate(tmp_path / name, tmp_path, sites=20)
+    assert f"the mesh is the job's own {name}" in str(err.value)
+    assert _kept(tmp_path) == before
+    assert (tmp_path / name).read_text() == "x"  # untouched
+
+
+def test_a_mesh_beside_the_job_files_is_no_job_file(tmp_path):
+    from fabkit.pipeline import _check_not_a_job_file
+
+    _job(tmp_path)
+    _check_not_a_job_file(tmp_path / "model.obj", tmp_path)  # the user's own file
+    _check_not_a_job_file(tmp_path / "sheets" / "scan.obj", tmp_path)
+
+
+def test_a_design_whose_mesh_changed_since_it_was_tessellated_is_refused(tmp_path):
+    # beams read the changed mesh as the model and measured the beams against it
+    from fabkit.errors import InvalidInputError
+    from fabkit.geometry.mesh import mesh_digest
+    from fabkit.pipeline import design_source
+
+    mesh = tmp_path / "model.obj"
+    mesh.write_text("v 0 0 0\n")
+    design = {
+        "source": {"path": str(mesh), "size_mm": 500, "blake2b": mesh_digest(mesh)}
+    }
+    assert design_source(design, tmp_path / "design.json") == (mesh, 500.0)
+    mesh.write_text("v 0 0 1\n")
+    with pytest.raises(InvalidInputError) as err:
+        design_source(design, tmp_path / "design.json")
+    assert "the mesh has changed since this design was tessellated" in str(err.value)
+    del design["source"]["blake2b"]  # a design from before the digest: taken as it is
+    assert design_source(design, tmp_path / "design.json") == (mesh, 500.0)
+
+
+@pytest.mark.parametrize(
+    ("thick", "refused"), [(0.5, True), (7.9, True), (10.0, False)]
+)
+def test_beams_higher_than_the_model_is_thick_are_refused_first(
+    tmp_path, thick, refused
+):
+    # a 100 x 100 x 0.5 plate at --size 500: 193 pairs of beams through each other,
+    # and run went on to cut them
+    import trimesh
+
+    from fabkit.errors import InvalidInputError
+    from fabkit.pipeline import design_options
+
+    plate = tmp_path / "plate.stl"
+    trimesh.creation.box(extents=[100, 100, thick]).export(plate)
+    kw = {"sites": 20, "size_mm": 500.0, "up": None, "height_mm": 40.0}
+    if not refused:  # 50 mm thick at 500 mm: beams 40 mm high may stand in it
+        assert design_options(plate, **kw).height_mm == 40.0
+        return
+    with pytest.raises(InvalidInputError) as err:
+        design_options(plate, **kw)
+    message = str(err.value)
+    assert message.startswith("--height 40: beams higher than the model is thick")
+    assert f"({thick * 5:.1f} mm at its thinnest" in message
