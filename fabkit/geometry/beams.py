@@ -1271,7 +1271,10 @@ def _lower_tall(x, edges, high, l_min) -> np.ndarray:
     bound: the offset points stay on their normal edges (every quad stays exactly
     planar), every beam direction and angle stays, every quad shrinks into itself (no
     two beams come closer), and the other two ends there go down in the same ratio.
-    A joint where that would take an offset edge below l_min is left as it is.
+    A joint where that would take an offset edge below l_min is lowered as far as
+    it can be without: its lowering is halved until no offset edge it shortens is
+    below l_min (on fertility at 80 cells one end stayed 42.37 mm high, all of its
+    lowering undone for 0.035 mm of offset edge).
     """
     i, j = edges[:, 0], edges[:, 1]
     V = len(x) // 2
@@ -1294,14 +1297,19 @@ def _lower_tall(x, edges, high, l_min) -> np.ndarray:
         )
 
     was_long = shortest_advance(x) >= l_min
-    for _ in range(5):  # undo the joints whose offset edges would now fall short
+    for _ in range(LOWER_HALVINGS):  # less lowering where offset edges fall short
         y = x.copy()
         y[0::2], y[1::2] = mids - ratio[:, None] * half, mids + ratio[:, None] * half
         short = was_long & (shortest_advance(y) < l_min) if l_min > 0 else []
         if not np.any(short):
             return y
-        ratio[i[short]] = ratio[j[short]] = 1.0
+        for v in (i[short], j[short]):
+            ratio[v] = 0.5 * (ratio[v] + 1.0)
     return x
+
+
+LOWER_HALVINGS = 30
+"""How often :func:`_lower_tall` halves a joint's lowering (2**-30: none left)."""
 
 
 def _ends_within(x, edges, low, high) -> np.ndarray:
@@ -1994,6 +2002,15 @@ def _why_unmet(
                 "given up to hold beams apart: the polish lets a height miss its "
                 "bounds before it lets two beams pass through each other "
                 "(--no-hold-apart keeps the heights)"
+            )
+        elif heights[b] > high[b] and np.any(
+            offset_len[np.tile((edges == v).any(axis=1), 2)]
+            <= options.min_length_mm * (1 + 1e-2)
+        ):
+            entry["why"] = (
+                f"lowering vertex {v} further would take an offset edge there below "
+                f"--min-length {options.min_length_mm:g} mm (a smaller --min-length "
+                "lets it go down)"
             )
         elif l_lo[v] > l_hi[v] * (1 + 1e-9):
             entry["why"] = (

@@ -360,3 +360,49 @@ def test_holding_apart_keeps_the_polish_from_folding_beams_into_each_other(
     assert held <= plain / 6, runs
     assert held_moved <= plain_moved / 10, runs
     assert heights <= 0.3 * 444  # the price: some ends off 38-42 mm, each one named
+
+
+@pytest.mark.slow
+def test_an_end_left_above_its_bound_is_held_up_by_the_least_length(
+    meshes_dir, tmp_path
+):
+    # fertility at 80 cells, 600 mm: one end stood at 42.37 mm, all of its lowering
+    # undone for 0.035 mm of offset edge, and the report blamed the joint's angles
+    out = tmp_path / "job"
+    mesh = str(meshes_dir / "fertility.obj")
+    argv = ["design", mesh, "--sites", "80", "--size", "600", "--no-picture"]
+    assert main([*argv, "-o", str(out)]) == 0
+    design = json.loads((out / "design.json").read_text())["beams"]
+    report = json.loads((out / "beams-report.json").read_text())
+    edges = np.array(design["edges"])
+    lo, hi = np.array(design["v_minus_mm"]), np.array(design["v_plus_mm"])
+    twisted = np.zeros(len(edges), bool)
+    twisted[np.array(design["twisted"], int)] = True  # listed by edge index
+    l_min, high = 35.0, 42.0
+    ends = np.array(report["heights_at_ends_mm"]).T.reshape(-1)  # i ends, then j ends
+    E = len(edges)
+    above = np.flatnonzero(ends > high + 1e-6)
+    reasons = {(r["beam"], r["vertex"]): r["why"] for r in report["unmet_reasons"]}
+
+    def shortest_advance(a, b):  # of the beams at a joint, along their mid-edges
+        mid = 0.5 * (a + b)
+        i, j = edges[:, 0], edges[:, 1]
+        e = mid[j] - mid[i]
+        e /= np.linalg.norm(e, axis=1)[:, None]
+        top_j = np.where(twisted[:, None], a[j], b[j])
+        low_j = np.where(twisted[:, None], b[j], a[j])
+        return np.minimum(
+            np.sum((low_j - a[i]) * e, axis=1), np.sum((top_j - b[i]) * e, axis=1)
+        )
+
+    for k in above:
+        beam, v = int(k % E), int(edges[k % E, k // E])
+        assert "--min-length" in reasons[(beam, v)]
+        # brought down to its bound, the joint's beams would fall short
+        ratio = high / ends[k]
+        mid, half = 0.5 * (lo[v] + hi[v]), 0.5 * (hi[v] - lo[v]) * ratio
+        a, b = lo.copy(), hi.copy()
+        a[v], b[v] = mid - half, mid + half
+        at_v = (edges == v).any(axis=1)
+        assert shortest_advance(a, b)[at_v].min() < l_min
+        assert ends[k] < high + 0.3  # lowered as far as the least length allows

@@ -311,7 +311,9 @@ def test_a_model_too_thin_for_any_cells_is_told_to_grow_not_to_use_fewer(
     # of it; so few cells follow no shape, and only a larger model helps
     rod = tmp_path / "rod.stl"
     trimesh.creation.cylinder(radius=5.0, height=1000.0, sections=24).export(rod)
-    assert main(["design", str(rod), "-o", str(tmp_path / "job")]) == 1
+    # beams lower than the 5 mm rod is thick: 40 mm ones are refused for that first
+    argv = ["design", str(rod), "--height", "4", "-o", str(tmp_path / "job")]
+    assert main(argv) == 1
     err = capsys.readouterr().err
     assert "use at most" not in err
     assert re.search(r"a larger --size \(at least \d+ mm for 100 sites\)", err), err
