@@ -1268,7 +1268,8 @@ def parts(
                 "outline_mm": rounded(p.outline),
                 "holes_mm": [[h.x, h.y, h.diameter] for h in p.holes],
                 "engraving_mm": [rounded(st) for st in p.engraving],
-                "to_3d": rounded(p.to_3d),
+                # its rotation is unitless: 1e-6 there was 1.2e-4 mm at a beam's end
+                "to_3d": np.round(np.asarray(p.to_3d, float), 12).tolist(),
                 "area_mm2": p.area,
                 "sheet": pl.sheet + 1,
                 "placement": {"angle_deg": pl.angle_deg, "x_mm": pl.x, "y_mm": pl.y},

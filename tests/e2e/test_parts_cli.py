@@ -120,6 +120,27 @@ def test_labels_carry_the_ids_of_the_assembly(job):
     }
 
 
+def test_parts_json_puts_every_beam_part_back_onto_its_beam_within_1e6_mm(job):
+    # to_3d was written to 6 decimals: its rotation's rounding put the far end of a
+    # beam 1.2e-4 mm off, where the README promises 1e-6 mm
+    doc = json.loads((job / "parts.json").read_text())
+    design = json.loads((job / "design.json").read_text())["beams"]
+    lo, hi = np.array(design["v_minus_mm"]), np.array(design["v_plus_mm"])
+    edges = np.array(design["edges"])
+    worst = 0.0
+    for beam in doc["beams"]:
+        part = next(p for p in doc["parts"] if p["id"] == beam["id"])
+        i, j = edges[beam["edge"]]
+        corners = np.array([lo[i], hi[i], lo[j], hi[j]])  # one plane: the beam's quad
+        centre = corners.mean(axis=0)
+        normal = np.linalg.svd(corners - centre)[2][-1]
+        outline = np.asarray(part["outline_mm"], float)
+        h = np.column_stack([outline, np.zeros(len(outline)), np.ones(len(outline))])
+        placed = (h @ np.asarray(part["to_3d"], float).T)[:, :3]
+        worst = max(worst, float(np.abs((placed - centre) @ normal).max()))
+    assert worst < 1e-6
+
+
 def test_summary_and_sheet_files(job, capsys):
     doc = json.loads((job / "parts.json").read_text())
     s = doc["summary"]
