@@ -1343,7 +1343,7 @@ def _cmd_send(args: argparse.Namespace) -> int:
     from fabkit.control.stream import GrblClient, preflight_job
     from fabkit.gcode.machine import load_machine
     from fabkit.gcode.resume import resume_plan
-    from fabkit.gcode.simulate import simulate
+    from fabkit.gcode.simulate import simulate, stock_work_zero
     from fabkit.gcode.source import read_program
 
     text = read_program(args.program)
@@ -1358,7 +1358,8 @@ def _cmd_send(args: argparse.Namespace) -> int:
         args.port = machine.port
     if args.baud is None:
         args.baud = machine.baud_rate
-    simulation = simulate(text, machine)
+    # on the profile, with a router program's Z0 on the stock its header names
+    simulation = simulate(text, machine, work_offset=stock_work_zero(text, machine))
     on_profile = simulation  # the dry run on the profile alone, for a pre-flight again
     resume = None
     if args.resume_from is not None:

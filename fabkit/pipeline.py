@@ -1410,12 +1410,14 @@ def simulate_program(
     when asked, also when the program has errors (the picture helps find them).
     """
     from fabkit.gcode.machine import load_machine
-    from fabkit.gcode.simulate import simulate
+    from fabkit.gcode.simulate import simulate, stock_work_zero
     from fabkit.gcode.source import read_program
 
     program = Path(program)
     text = read_program(program)
     m = load_machine(machine)
+    if work_origin is None:  # a router program's Z0 is on its stock, if it says so
+        work_origin = stock_work_zero(text, m)
     if start is not None:
         low, high = m.machine_bounds
         outside = [

@@ -54,7 +54,13 @@ from fabkit.gcode.machine import Machine
 from fabkit.gcode.parser import program_lines
 from fabkit.gcode.program import Motion, g_name
 from fabkit.gcode.resume import Resume, resume_plan
-from fabkit.gcode.simulate import Simulation, made_for, simulate
+from fabkit.gcode.simulate import (
+    Simulation,
+    made_for,
+    simulate,
+    stock_of,
+    stock_work_zero,
+)
 
 __all__ = [
     "ABORT",
@@ -539,7 +545,7 @@ def preflight_job(
         The problems and the dry run that stands for the job.
     """
     if simulation is None:
-        simulation = simulate(text, machine)
+        simulation = simulate(text, machine, work_offset=stock_work_zero(text, machine))
     dry_run = _dry_run_problems(simulation)
     problems: list[str] = []  # the dry run's come first, whichever dry run counts
     made = made_for(text)
@@ -677,11 +683,13 @@ def preflight_job(
     offset_problems, setup, where = _offset_check(
         offsets, machine, text, inch, position
     )
+    # the frame of the dry run on the profile: a router program's Z0 on its stock
+    on_profile = {"work_offset": stock_work_zero(text, machine)}
     if setup is not None:  # the dry run from the controller's state counts instead
         simulation = simulate(text, machine, **setup)
         dry_run = _dry_run_problems(simulation, f"from the controller's {where}: ")
     problems = dry_run + problems + offset_problems
-    problems += _mode_check(text, machine, setup or {}, simulation, modal)
+    problems += _mode_check(text, machine, setup or on_profile, simulation, modal)
     resume = None
     if resume_from is not None:
         frames = _controller_frames(offsets, machine, inch)
@@ -708,7 +716,9 @@ def preflight_job(
         # controller's $N startup lines: what the job meets may differ again
         after = ModalState.from_words(client.parser_state(), report_inches=inch)
         if after != modal:
-            problems += _mode_check(text, machine, setup or {}, simulation, after)
+            problems += _mode_check(
+                text, machine, setup or on_profile, simulation, after
+            )
     return Preflight(
         problems, simulation, tuple(notes), report_inches=inch, resume=resume
     )
@@ -1071,8 +1081,20 @@ def _offset_check(
         found = xyz(f"G{54 + n}")
         if found is not None and len(found) >= 3:
             systems[code] = found[:3]
-    profile = tuple(machine.work_origin_mm)
+    profile = stock_work_zero(text, machine)  # Z0 on the stock a program names
     g54 = systems.get(540, profile)
+    stock = stock_of(text) if not machine.is_laser else None
+    spoilboard = machine.work_origin_mm[2]
+    if stock and 540 in systems and abs(g54[2] - spoilboard) <= OFFSET_TOLERANCE_MM:
+        # G54 Z still where the profile puts the spoilboard: Z was not zeroed on the
+        # stock, and every through cut would go the stock's thickness deeper
+        problems.append(
+            f"the program's Z0 is the top of {stock:g} mm stock (its header), but the "
+            f"controller's G54 Z is at machine Z {g54[2]:g}, where {machine.name}'s "
+            "profile puts the spoilboard: the cuts would go "
+            f"{stock:g} mm into it; zero Z on the stock's top (touch it off, then "
+            "G10 L20 P1 Z0)"
+        )
     differs = any(
         abs(a - b) > OFFSET_TOLERANCE_MM for a, b in zip(g54, profile, strict=False)
     )

@@ -264,7 +264,12 @@ def router_program(
     )
     what = {"all": "", "engrave": " engraving only, run first", "cut": " cut"}[part]
     w.comment(f"router {machine.name}, tool {tool:g} mm{what}")
-    w.comment(f"{'climb' if cut.climb else 'conventional'} milling, Z0 = stock top")
+    # the stock's thickness: simulate and send put the dry run's Z0 on its top
+    # (fabkit.gcode.simulate.stock_of)
+    w.comment(
+        f"{'climb' if cut.climb else 'conventional'} milling, Z0 = stock top, "
+        f"stock {t:g} mm"
+    )
     # operator notes (fabkit.gcode.simulate.operator_notes): send says them first
     if engrave_only:
         w.comment(f"operator: the {tool:g} mm engraving tool in, Z0 on the stock top")

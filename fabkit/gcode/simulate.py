@@ -48,6 +48,8 @@ __all__ = [
     "made_for",
     "operator_notes",
     "simulate",
+    "stock_of",
+    "stock_work_zero",
 ]
 
 SURFACE_TOL_MM = 1e-6
@@ -599,6 +601,35 @@ def _notes_in(header: Sequence[str]) -> tuple[str, ...]:
         for line in header
         if (found := _OPERATOR_NOTE.match(line.strip())) is not None
     )
+
+
+_STOCK = re.compile(r"\(.*Z0 = stock top, stock ([0-9]+(?:\.[0-9]*)?) mm\)")
+
+
+def stock_of(text: str) -> float | None:
+    """The stock thickness a router program's header says its Z0 is on top of, mm.
+
+    fabkit's CAM writes ``(... Z0 = stock top, stock 6 mm)``; the profile's work
+    origin is the spoilboard's top, so the dry run's Z0 belongs that much higher
+    (:func:`stock_work_zero`). None for a program without it.
+    """
+    for line in program_lines(text[:4096])[:8]:
+        if found := _STOCK.search(line):
+            return float(found.group(1))
+    return None
+
+
+def stock_work_zero(text: str, machine: Machine) -> tuple[float, float, float]:
+    """The machine position of ``text``'s G54 zero for a dry run on the profile.
+
+    The profile's ``work_origin_mm``, raised by the stock its header names (a
+    router's Z0 on the stock's top, the origin on the spoilboard's): without it,
+    ``simulate`` put Z0 6 mm low on 6 mm plywood, its travel check and rapid
+    lengths 6 mm off the gcode stage's own.
+    """
+    x, y, z = machine.work_origin_mm
+    stock = stock_of(text) if not machine.is_laser else None
+    return (x, y, z + (stock or 0.0))
 
 
 def made_for(text: str) -> tuple[int, str] | None:

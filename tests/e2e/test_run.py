@@ -284,7 +284,8 @@ def test_a_failed_stage_leaves_no_report(job, monkeypatch, tmp_path, capsys):
 def test_sheet_1_streams_to_the_virtual_grbl_once_in_order(job, capsys):
     nc = job / "sheets" / "sheet-01.nc"
     text = nc.read_text()
-    with VirtualGrbl(load_machine(MACHINE), speed="instant") as grbl:
+    # G54 on the stock's top, as the operator zeroes it (the header names 6 mm)
+    with VirtualGrbl(load_machine(MACHINE), speed="instant", stock_mm=6.0) as grbl:
         assert main(["send", str(nc), "--port", grbl.port, "--yes"]) == 0
         sent = [b for b in (clean_block(line) for line in text.splitlines()) if b]
         assert [r for r in grbl.received if not r.startswith("$")] == sent

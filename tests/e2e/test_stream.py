@@ -1171,10 +1171,40 @@ def test_fabkits_own_programs_set_every_mode_they_rely_on(connect, machine):
     text = router_program(
         [part], load_material("plywood-6mm"), machine, sheet=1, sheets=1
     ).text
-    _grbl, client = connect()
+    _grbl, client = connect(stock_mm=6.0)  # G54 zeroed on the stock's top
     # what an inch job, a lathe-plane arc, a fixture offset and a G91 jog leave
     assert isinstance(client.command("G20 G18 G55 G91 G93")[-1], Ok)
     assert preflight(client, machine, text) == []
+
+
+def test_a_router_program_sent_with_z_zeroed_on_the_spoilboard_is_refused(
+    connect, machine
+):
+    # G54 Z left where the profile puts the spoilboard: every through cut would go
+    # the stock's thickness into it; the header names the stock, so it is refused
+    import numpy as np
+
+    from fabkit.fab.cam import SheetPart, router_program
+    from fabkit.fab.material import load_material
+
+    square = np.array([[50.0, 50.0], [150.0, 50.0], [150.0, 110.0], [50.0, 110.0]])
+    text = router_program(
+        [SheetPart("B1", square, (), ())],
+        load_material("plywood-6mm"),
+        machine,
+        sheet=1,
+        sheets=1,
+    ).text
+    assert "Z0 = stock top, stock 6 mm" in text
+    _grbl, client = connect()
+    problems = preflight(client, machine, text)
+    assert any("the cuts would go 6 mm into it" in p for p in problems), problems
+    _grbl, client = connect(stock_mm=6.0)
+    assert preflight(client, machine, text) == []
+    # a program from elsewhere says nothing of its stock: not judged
+    other = text.replace(", stock 6 mm", "")
+    _grbl, client = connect()
+    assert not any("into it" in p for p in preflight(client, machine, other))
 
 
 def test_a_resume_with_the_door_still_open_asks_again(connect):
