@@ -319,6 +319,7 @@ def run_job(
         attempts = attempts[:1]
     tess.pop("isotropy", None)
     notes: list[str] = []
+    retries: list[str] = []  # the designs tried first, in design.json once one is made
     made_for = ((design or {}).get("beams") or {}).get("thickness_mm")
     if (
         "beams" in reused
@@ -367,6 +368,8 @@ def run_job(
                     **dict(parts or {}),
                 ),
             )
+            if retries:  # kept with the design: a later --from run reports them too
+                _keep_retries(job, retries)
             break
         except DesignError as err:
             if fixed_seed:
@@ -400,7 +403,7 @@ def run_job(
                 )
             )
             log.warning(note)
-            notes.append(note)
+            retries.append(note)
     stage(
         "gcode",
         lambda p: pipeline.gcode(
@@ -431,6 +434,16 @@ def run_job(
         report=report,
         summary=summary,
     )
+
+
+def _keep_retries(job: Path, retries: list[str]) -> None:
+    """Note in design.json's tessellation the designs tried before this one."""
+    from fabkit.export.design import read_design, write_design
+
+    path = job / "design.json"
+    tessellation = dict(read_design(path).get("tessellation") or {})
+    tessellation["tried_before"] = list(retries)
+    write_design(path, {"tessellation": tessellation})
 
 
 def default_material(machine):
@@ -518,7 +531,11 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
                 "warnings": program["warnings"],
             }
         )
-    warnings = [f"sheet {sh['number']}: {w}" for sh in sheets for w in sh["warnings"]]
+    # the designs run tried before this one (kept in design.json, so a --from run
+    # that reuses the design says them too)
+    tried = (design.get("tessellation") or {}).get("tried_before") or []
+    warnings = [str(note) for note in tried if isinstance(note, str)]
+    warnings += [f"sheet {sh['number']}: {w}" for sh in sheets for w in sh["warnings"]]
     for name, ids in beams_report["unmet"].items():
         # pairs too close: the trimmed beams' clash check below says it for the parts
         if ids and name != "clearance":

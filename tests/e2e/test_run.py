@@ -354,6 +354,14 @@ def test_a_design_that_cannot_be_cut_is_tessellated_again(
     assert "seed 0 could not be made into parts" in captured.out  # summary warning
     report = (out / "report.md").read_text()
     assert "tessellated again with seed 1" in report
+    assert report.count("tessellated again with seed 1") == 1
+    # a later run that reuses the design says it too: the report forgot it
+    assert main(["run", "-o", str(out), "--from", "gcode", "--no-pictures"]) == 0
+    assert "tessellated again with seed 1" in (out / "report.md").read_text()
+    # and a new tessellation is a new design, with no such past
+    monkeypatch.setattr(pipeline, "parts", real_parts)
+    assert main(["run", "-o", str(out), "--sites", "30", "--no-pictures"]) == 0
+    assert "tessellated again" not in (out / "report.md").read_text()
 
 
 def test_a_design_that_never_can_be_cut_names_the_seeds_tried(
