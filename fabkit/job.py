@@ -524,9 +524,10 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
                     else None
                 ),
                 "lines": program["lines"],
+                # both programs of a sheet with an engraving tool of its own
                 "time_s": program["time_s"] + program.get("engrave_time_s", 0.0),
-                "cut_mm": program["cut_mm"],
-                "rapid_mm": program["rapid_mm"],
+                "cut_mm": program["cut_mm"] + program.get("engrave_cut_mm", 0.0),
+                "rapid_mm": program["rapid_mm"] + program.get("engrave_rapid_mm", 0.0),
                 "worst_deviation_mm": program["worst_deviation_mm"],
                 "warnings": program["warnings"],
             }
@@ -737,8 +738,10 @@ def write_report(
         "| assembly | "
         + (
             f"**{counted(t['clashes'], 'pair')} of beams "
-            f"{'passes' if t['clashes'] == 1 else 'pass'} through each other**: the "
-            "structure cannot be put together as designed there (see Warnings) |"
+            f"{'passes' if t['clashes'] == 1 else 'pass'} through each other or "
+            f"{'comes' if t['clashes'] == 1 else 'come'} closer than the material's "
+            "thickness**: the structure cannot be put together as designed there "
+            "(see Warnings) |"
             if t.get("clashes")
             else "no two beams pass through each other away from their joints |"
         ),

@@ -1466,6 +1466,8 @@ class SheetProgram:
     material engraves with a tool of its own (``[router] engrave_tool_diameter_mm``)."""
     engrave_lines: int = 0
     engrave_time_s: float = 0.0
+    engrave_cut_mm: float = 0.0
+    engrave_rapid_mm: float = 0.0
     operator_notes: tuple[str, ...] = ()
     """What the programs ask the operator to do before they run (air on by hand)."""
 
@@ -1806,6 +1808,8 @@ def _sheet_program(
         ),
         engrave_lines=engraving.lines if engraving is not None else 0,
         engrave_time_s=engrave_sim.time_s if engrave_sim is not None else 0.0,
+        engrave_cut_mm=engrave_sim.cut_mm if engrave_sim is not None else 0.0,
+        engrave_rapid_mm=engrave_sim.rapid_mm if engrave_sim is not None else 0.0,
     )
 
 
@@ -1939,6 +1943,8 @@ def gcode(
                                 "engrave_file": r.engrave_path.name,
                                 "engrave_lines": r.engrave_lines,
                                 "engrave_time_s": round(r.engrave_time_s, 3),
+                                "engrave_cut_mm": round(r.engrave_cut_mm, 3),
+                                "engrave_rapid_mm": round(r.engrave_rapid_mm, 3),
                             }
                             if r.engrave_path is not None
                             else {}

@@ -173,7 +173,8 @@ class BookletJob:
     sheets: tuple[Mapping, ...]
     summary: Mapping
     clashes: tuple[tuple[str, str], ...] = ()
-    """Pairs of beams that pass through each other away from their joints."""
+    """Pairs of beams that pass through each other away from their joints, or come
+    closer than the material's thickness there (parts.json's ``clashes``)."""
 
     @cached_property
     def beam_polygons(self) -> dict[str, np.ndarray]:
@@ -388,8 +389,9 @@ def _step_note(job: BookletJob, step: Step) -> str:
     before = [b for b in before if number.get(b, 0) < step.number]
     if before:
         note += (
-            f" It passes through {', '.join(before)} as designed: shift or trim "
-            "where they meet (report.md)."
+            f" It passes through or comes within a sheet thickness of "
+            f"{', '.join(before)} as designed: shift or trim where they meet "
+            "(report.md)."
         )
     return note
 

@@ -415,7 +415,7 @@ def test_a_step_whose_beam_passes_through_an_earlier_one_says_so(job, tmp_path):
     assert main(["booklet", str(copy)]) == 0
     reader = pypdf.PdfReader(copy / "assembly.pdf")
     text = " ".join(" ".join(p.extract_text().split()) for p in reader.pages)
-    assert f"It passes through {first} as designed" in text
+    assert f"It passes through or comes within a sheet thickness of {first} as" in text
     assert text.count("It passes through") == 1  # at the later beam's step only
     at = text.index(f"Step 5 of {len(doc['steps'])}")
     assert (

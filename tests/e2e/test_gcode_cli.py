@@ -254,6 +254,9 @@ def test_an_engraving_tool_of_its_own_gets_a_program_per_sheet_run_first(
         assert sim.errors == ()
         assert sim.work_extents[0][2] == pytest.approx(-depth)  # never deeper
         assert sheet["engrave_time_s"] == pytest.approx(sim.time_s, rel=1e-3)
+        # its tool path too: report.md's totals left the engraving's out
+        assert sheet["engrave_cut_mm"] == pytest.approx(sim.cut_mm, abs=1e-3)
+        assert sheet["engrave_rapid_mm"] == pytest.approx(sim.rapid_mm, rel=1e-3)
         cut = (out / "sheets" / sheet["file"]).read_text()
         assert "(label" not in cut
         assert "(label" in engrave.read_text()

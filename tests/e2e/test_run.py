@@ -186,7 +186,9 @@ def test_report_has_the_figures_of_the_files(job, tmp_path):
     if clashes:
         assert "| assembly | no two beams pass through each other" in other
     else:
-        assert "| assembly | **3 pairs of beams pass through each other**" in other
+        assert (
+            "| assembly | **3 pairs of beams pass through each other or come" in other
+        )
     # the height target is the stock heights' when beams were made to them
     assert "(target 40 +- 2 mm)" in report
     summary["geometry"]["height_stock_mm"] = [35.0, 45.0]
