@@ -58,6 +58,9 @@ PATH_TOLERANCE_MM = 0.005
 
 STREAM_S = 0.005
 """GRBL streams a segment in about this long; shorter segments starve its planner."""
+ENGRAVE_TOLERANCE_MM = 0.02
+"""How far the engraving may stray from a label's strokes where short segments are
+dropped: as far as the cut check lets a cut stray from its arcs (arc_tolerance_mm)."""
 
 
 @dataclass(frozen=True)
@@ -113,16 +116,43 @@ def _xy(p) -> str:
     return f"X{p[0]:.3f} Y{p[1]:.3f}"
 
 
-def _thinned(points: np.ndarray, min_len: float) -> np.ndarray:
-    """Drop interior points closer than ``min_len`` to the last kept one."""
+def _thinned(
+    points: np.ndarray, min_len: float, tolerance: float = ENGRAVE_TOLERANCE_MM
+) -> np.ndarray:
+    """Drop interior points closer than ``min_len`` to the last kept one.
+
+    A dropped point stays within ``tolerance`` of the path kept: where it would not
+    (a tight curve of a small letter), the dropped point farthest from its chord is
+    kept after all, until none strays. Without that bound the laser's engraving ran
+    0.08-0.19 mm off the strokes of 2-4 mm letters.
+    """
     if len(points) <= 2 or min_len <= 0:
         return points
-    kept = [points[0]]
-    for p in points[1:-1]:
-        if np.hypot(*(p - kept[-1])) >= min_len:
-            kept.append(p)
-    kept.append(points[-1])
-    return np.asarray(kept)
+    kept = [0]
+    for k in range(1, len(points) - 1):
+        if np.hypot(*(points[k] - points[kept[-1]])) >= min_len:
+            kept.append(k)
+    kept.append(len(points) - 1)
+    out = [kept[0]]
+    for a, b in itertools.pairwise(kept):
+        out += _within(points, a, b, tolerance)
+    return points[out]
+
+
+def _within(points: np.ndarray, a: int, b: int, tolerance: float) -> list[int]:
+    """Indices after ``a`` up to ``b`` to keep so points a..b stay near the chords."""
+    if b - a < 2:
+        return [b]
+    inner = points[a + 1 : b]
+    start, chord = points[a], points[b] - points[a]
+    length2 = float(chord @ chord)
+    t = np.clip((inner - start) @ chord / length2, 0.0, 1.0) if length2 else 0.0
+    off = np.linalg.norm(inner - (start + np.outer(t, chord)), axis=1)
+    worst = int(np.argmax(off))
+    if off[worst] <= tolerance:
+        return [b]
+    k = a + 1 + worst
+    return _within(points, a, k, tolerance) + _within(points, k, b, tolerance)
 
 
 def _walk(path: np.ndarray, s0: float, s1: float) -> tuple[np.ndarray, np.ndarray]:

@@ -6,6 +6,8 @@ import dataclasses
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from fabkit.errors import InvalidInputError
 from fabkit.fab.cam import (
@@ -342,3 +344,33 @@ def test_a_part_too_short_for_its_tabs_gets_what_fits_and_is_named(
         assert got == expected
     else:  # as many as fit: each tab and the tool, with some path between them
         assert got * (width + cut.tool_diameter_mm) < 2 * (100 + 60) + 20
+
+
+@settings(deadline=None)
+@given(
+    cap=st.floats(1.5, 8.0),
+    text=st.text(alphabet="BJD0123456789", min_size=1, max_size=5),
+    min_len=st.floats(0.05, 1.5),
+)
+def test_thinned_label_strokes_stay_within_the_tolerance_of_the_strokes(
+    cap, text, min_len
+):
+    # dropping points closer than feed x 5 ms ran a laser's engraving 0.08-0.19 mm
+    # off the strokes of 2-4 mm letters
+    import shapely
+
+    from fabkit.fab.cam import ENGRAVE_TOLERANCE_MM, _thinned
+    from fabkit.fab.labels import text_strokes
+
+    for stroke in text_strokes(text, cap):
+        stroke = np.asarray(stroke, float)
+        thin = _thinned(stroke, min_len)
+        assert np.array_equal(thin[[0, -1]], stroke[[0, -1]])
+        assert {tuple(p) for p in thin} <= {tuple(p) for p in stroke}  # no new point
+        if len(thin) >= 2:
+            kept = shapely.LineString(thin)
+            far = max(kept.distance(shapely.Point(p)) for p in stroke)
+            assert far <= ENGRAVE_TOLERANCE_MM + 1e-9
+    # on a straight stroke nothing strays: one point every min_len, as before
+    line = np.column_stack([np.linspace(0, 10, 101), np.zeros(101)])
+    assert len(_thinned(line, 2.0)) == 6
