@@ -735,7 +735,11 @@ class _Writer:
         job, c = self.job, self.c
         self._start(f"Assembly booklet: {job.model}", outline=("Cover", 0))
         x, y, w, h = self._content
-        points = np.vstack(list(job.beam_polygons.values()))
+        # the support disks too: on a torus they reach 22 mm below the beams
+        points = np.vstack(
+            [*job.beam_polygons.values()]
+            + [p.in_space(p.outline) for p in job.parts.values() if p.kind != "beam"]
+        )
         table = self._bill_of_materials(footprint_size(points, job.up))
         table_h = _ROW * (len(table) + 2)
         self.structure.draw(

@@ -153,7 +153,8 @@ def test_cover_bill_of_materials_matches_the_parts(doc, pages):
         for p in doc["parts"]
     )
     assert value("Cut length (outlines and holes)") == f"{cut / 1000:.2f} m"
-    # the finished size: the extent of the beams in space, largest side within 1 mm
+    # the finished size: the extent of the parts in space (the support disks too:
+    # on a torus they reach 22 mm below the beams), largest side within 1 mm
     corners = np.vstack(
         [
             (
@@ -165,7 +166,6 @@ def test_cover_bill_of_materials_matches_the_parts(doc, pages):
                 @ np.array(p["to_3d"]).T
             )[:, :3]
             for p in doc["parts"]
-            if p["kind"] == "beam"
         ]
     )
     sides = [
