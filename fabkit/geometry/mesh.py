@@ -528,6 +528,11 @@ def _prepared(path: Path) -> tuple[np.ndarray, np.ndarray]:
             "degenerate (collapsed to a point, a line or a plane); export it again"
         )
     faces = _mend_duplicates_and_winding(vertices, faces, path.name)
+    used = np.unique(faces)  # a stray piece dropped leaves its vertices unused
+    if len(used) < len(vertices):
+        remap = np.full(len(vertices), -1, np.int64)
+        remap[used] = np.arange(len(used))
+        vertices, faces = vertices[used], remap[faces]
     check_closed_manifold(vertices, faces, path.name)
     _check_bounds_a_solid(vertices, faces, path.name)
 
@@ -567,6 +572,7 @@ def _mend_duplicates_and_winding(
     CAD exports, a hand edit) was refused, though only one way round closes the
     surface. The inside-out test afterwards turns the whole surface outward.
     """
+    faces = _without_debris(vertices, faces, name)
     key = np.sort(faces, axis=1)
     _, first = np.unique(key, axis=0, return_index=True)
     if len(first) < len(faces):
@@ -590,6 +596,58 @@ def _mend_duplicates_and_winding(
         changed,
     )
     return turned
+
+
+DEBRIS_SHARE = 0.01
+"""A piece apart from the surface with less than this share of its area is debris (a
+scan's floating speck) and is dropped."""
+
+
+def _without_debris(vertices: np.ndarray, faces: np.ndarray, name: str) -> np.ndarray:
+    """The faces without stray pieces apart from the surface (scan debris).
+
+    Pieces joined through shared edges; every piece but the largest, when each has
+    less than :data:`DEBRIS_SHARE` of the area, goes, with a warning. A
+    stray triangle was refused as "a hole: fill it", which no hole-filler mends.
+    Two real parts (neither that small) are left for the check to refuse.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    m = len(faces)
+    if m < 2:
+        return faces
+    edges = np.sort(np.stack([faces, np.roll(faces, -1, axis=1)], axis=2), axis=2)
+    key = edges[..., 0].astype(np.int64) * (int(faces.max()) + 1) + edges[..., 1]
+    key = key.reshape(-1)
+    owner = np.repeat(np.arange(m), 3)
+    order = np.argsort(key, kind="stable")
+    same = key[order][1:] == key[order][:-1]
+    a, b = owner[order][:-1][same], owner[order][1:][same]
+    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(m, m))
+    count, label = connected_components(graph, directed=False)
+    if count == 1:
+        return faces
+    c = vertices[faces]
+    area = 0.5 * np.linalg.norm(np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]), axis=1)
+    piece_faces = np.bincount(label, minlength=count)
+    piece_area = np.bincount(label, weights=area, minlength=count)
+    main = int(np.argmax(piece_area))
+    small = piece_area < DEBRIS_SHARE * area.sum()  # by area: a dense speck too
+    small[main] = False
+    others = np.flatnonzero(np.arange(count) != main)
+    if not len(others) or not small[others].all():
+        return faces  # a part of its own among them: refused as several components
+    dropped = int(piece_faces[others].sum())
+    log.warning(
+        "%s: dropped %d stray pieces apart from the surface (%d faces, %.2g %% of "
+        "its area)",
+        name,
+        len(others),
+        dropped,
+        100.0 * piece_area[others].sum() / area.sum(),
+    )
+    return faces[label == main]
 
 
 def _wound_alike(faces: np.ndarray) -> np.ndarray:

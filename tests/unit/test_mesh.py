@@ -870,6 +870,32 @@ def test_a_gzip_mesh_is_read_unpacked(
     _assert_one_line(err, damaged.name, "a gzip file that does not unpack")
 
 
+@pytest.mark.parametrize("speck", ["triangle", "closed"])
+def test_a_stray_speck_apart_from_the_surface_is_dropped(
+    tmp_path: Path, speck: str, sphere_surface: Surface, caplog
+) -> None:
+    # a scan's floating speck: a lone triangle was refused as "a hole: fill it"
+    far = SPHERE_V.max(axis=0) * 3
+    if speck == "triangle":
+        extra_v = far + np.array([[0, 0, 0], [0.01, 0, 0], [0, 0.01, 0]])
+        extra_f = np.array([[0, 1, 2]])
+    else:  # a closed tetrahedron, far smaller than the model
+        extra_v, extra_f = _tetra(far)
+        extra_v = far + 0.01 * (extra_v - far)
+    vertices = np.vstack([SPHERE_V, extra_v])
+    faces = np.vstack([SPHERE_F, extra_f + len(SPHERE_V)])
+    with caplog.at_level("WARNING"):
+        surface = load_surface(
+            _write_raw(tmp_path / "speck.obj", vertices, faces), size_mm=100.0
+        )
+    assert "dropped 1 stray pieces apart from the surface" in caplog.text
+    assert len(surface.faces) == len(SPHERE_F)
+    assert surface.genus == 0  # its corners went with it
+    np.testing.assert_allclose(
+        np.ptp(surface.vertices, axis=0), np.ptp(sphere_surface.vertices, axis=0)
+    )
+
+
 def test_a_face_given_twice_is_dropped(tmp_path: Path, sphere_surface: Surface) -> None:
     # its edges looked shared by four faces: refused as "touching sheets"
     faces = np.vstack([SPHERE_F, SPHERE_F[[5, 9, 9]], SPHERE_F[[2]][:, [1, 2, 0]]])
