@@ -601,14 +601,16 @@ def _cmd_booklet(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _machine_option(p: argparse.ArgumentParser) -> None:
+def _machine_option(p: argparse.ArgumentParser, *, run: bool = False) -> None:
     from fabkit.gcode.machine import DEFAULT_MACHINE, list_machines
 
     p.add_argument(
         "--machine",
-        default=DEFAULT_MACHINE,
+        # run: None until resolved, so --from booklet can tell it was not given
+        default=None if run else DEFAULT_MACHINE,
         metavar="NAME|FILE.toml",
-        help=f"{', '.join(list_machines())} or a .toml file (default: {DEFAULT_MACHINE})",
+        help=f"{', '.join(list_machines())} or a .toml file (default: {DEFAULT_MACHINE}"
+        + ("; --from booklet: the one the programs were made for)" if run else ")"),
     )
 
 
@@ -637,6 +639,19 @@ def _material_option(p: argparse.ArgumentParser, default: str) -> None:
     )
 
 
+def _programs_machine(job: Path) -> str | None:
+    """The bundled machine ``job``'s programs.json names, if it names one."""
+    import json
+
+    from fabkit.gcode.machine import list_machines
+
+    try:
+        name = json.loads((job / "sheets" / "programs.json").read_text()).get("machine")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return name if isinstance(name, str) and name in list_machines() else None
+
+
 def _add_gcode(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
@@ -654,6 +669,12 @@ def _add_gcode(sub: argparse._SubParsersAction) -> None:
     _machine_option(p)
     _material_option(p, "the material parts.json was nested for")
     _jobs_option(p)
+    p.add_argument(
+        "--no-picture",
+        "--no-pictures",
+        action="store_true",
+        help="skip the sheets' toolpath pictures (sheet-NN-toolpath.png)",
+    )
     p.set_defaults(func=_cmd_gcode)
 
 
@@ -667,6 +688,7 @@ def _cmd_gcode(args: argparse.Namespace) -> int:
             material=args.material,
             jobs=args.jobs,
             progress=progress,
+            picture=not args.no_picture,
         )
     # the engraving programs (a tool of the material's own) run too: counted in
     total = sum(r.time_s + r.engrave_time_s for r in results)
@@ -724,7 +746,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
         metavar="JOB",
         help="job folder (default: out/<model name>)",
     )
-    _machine_option(p)
+    _machine_option(p, run=True)
     _material_option(
         p,
         "; ".join(
@@ -827,6 +849,7 @@ _STAGE_UNITS = {
 def _cmd_run(args: argparse.Namespace) -> int:
     import shlex
 
+    from fabkit.gcode.machine import DEFAULT_MACHINE
     from fabkit.job import STAGES, run_job
 
     job = args.output
@@ -843,6 +866,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     def on_stage(stage: str, seconds: float) -> None:
         print(f"  {stage:<10} done in {seconds:.1f} s", flush=True)
 
+    if args.machine is None:
+        # --from booklet reuses the programs: the machine they were made for
+        made = _programs_machine(job) if args.from_stage == "booklet" else None
+        args.machine = made or DEFAULT_MACHINE
     print(f"fabkit run: {job} ({args.machine})", flush=True)
     r = run_job(
         args.mesh,

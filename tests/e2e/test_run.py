@@ -531,3 +531,19 @@ def test_parts_again_from_another_thickness_says_the_beams_were_made_for_the_old
     with pytest.raises(_StopHereError):
         main(["run", "-o", str(copy), "--from", "parts"])
     assert "were made for" not in caplog.text
+
+
+@pytest.mark.slow
+def test_a_booklet_again_takes_the_machine_the_programs_were_made_for(tmp_path, capsys):
+    # --from booklet on a laser job refused without --machine again: "nested for a
+    # laser material, but generic-router-800 is a router"
+    out = tmp_path / "laser"
+    argv = ["run", "-o", str(out), "--machine", "diode-laser-400", "--no-pictures"]
+    assert main([*argv, "--sites", "24", "--size", "300"]) == 0
+    capsys.readouterr()
+    assert main(["run", "-o", str(out), "--from", "booklet"]) == 0
+    assert f"fabkit run: {out} (diode-laser-400)" in capsys.readouterr().out
+    assert (out / "report.md").is_file()
+    # given, the machine is the one given: a router refuses the laser's material
+    assert main(["run", "-o", str(out), "--from", "booklet", "--machine",
+                 "generic-router-800"]) == 1  # fmt: skip
