@@ -725,12 +725,12 @@ def preflight_job(
 
 
 def _controller_frames(
-    offsets: dict[str, Offsets], machine: Machine, inch: bool
+    offsets: dict[str, Offsets], machine: Machine, inch: bool, *, fill_g54: bool = True
 ) -> dict:
     """The controller's G54-G59 zeros and G28 / G30 positions (``$#``), machine mm.
 
-    Keys ``work_offsets`` ({540: xyz, ...}; G54 the profile's where ``$#`` lacks it),
-    ``g28`` and ``g30`` (None where not reported).
+    Keys ``work_offsets`` ({540: xyz, ...}; with ``fill_g54``, G54 the profile's
+    where ``$#`` lacks it), ``g28`` and ``g30`` (None where not reported).
     """
     scale = 25.4 if inch else 1.0
 
@@ -745,7 +745,8 @@ def _controller_frames(
         for n, code in enumerate(COORDINATE_SYSTEMS)
         if (found := xyz(f"G{54 + n}")) is not None
     }
-    systems.setdefault(540, tuple(machine.work_origin_mm))
+    if fill_g54:
+        systems.setdefault(540, tuple(machine.work_origin_mm))
     return {"work_offsets": systems, "g28": xyz("G28"), "g30": xyz("G30")}
 
 
@@ -1076,11 +1077,8 @@ def _offset_check(
             f"the controller has a tool length offset of {shown}: clear it "
             "with G49 (the program's Z would be shifted)"
         )
-    systems = {}
-    for n, code in enumerate(COORDINATE_SYSTEMS):
-        found = xyz(f"G{54 + n}")
-        if found is not None and len(found) >= 3:
-            systems[code] = found[:3]
+    frames = _controller_frames(offsets, machine, inch, fill_g54=False)
+    systems = frames["work_offsets"]
     profile = stock_work_zero(text, machine)  # Z0 on the stock a program names
     g54 = systems.get(540, profile)
     stock = stock_of(text) if not machine.is_laser else None
@@ -1100,11 +1098,10 @@ def _offset_check(
     )
     upper = text.upper()
     used = [n for n in range(55, 60) if f"G{n}" in upper]
-    stored = {name: xyz(name) for name in ("G28", "G30")}
     homes = {
-        name.lower(): tuple(found[:3])
-        for name, found in stored.items()
-        if found is not None and len(found) >= 3 and name in upper
+        name: frames[name]
+        for name in ("g28", "g30")
+        if frames[name] is not None and name.upper() in upper
     }
     moved = position is not None and any(abs(v) > OFFSET_TOLERANCE_MM for v in position)
     away = {
