@@ -16,6 +16,7 @@ import io
 import logging
 import re
 import struct
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
@@ -23,7 +24,7 @@ import numpy as np
 
 from fabkit.errors import InvalidInputError, TopologyError
 from fabkit.geometry import polygons
-from fabkit.geometry.surface import Surface, check_closed_manifold, describe_topology
+from fabkit.geometry.surface import Surface, check_closed_manifold
 
 __all__ = [
     "DEFAULT_MODEL_UP",
@@ -564,17 +565,23 @@ def _prepared(path: Path) -> tuple[np.ndarray, np.ndarray]:
 def _mend_duplicates_and_winding(
     vertices: np.ndarray, faces: np.ndarray, name: str
 ) -> np.ndarray:
-    """Drop faces given twice; turn faces that disagree with their neighbours.
+    """Drop stray pieces and faces given twice; turn faces wound against the rest.
 
-    Both are safe repairs of a surface that is otherwise one closed manifold: a
-    face listed twice (a careless merge) made its three edges look shared by four
-    faces, refused as "touching sheets"; a face wound against its neighbours (some
-    CAD exports, a hand edit) was refused, though only one way round closes the
-    surface. The inside-out test afterwards turns the whole surface outward.
+    Safe repairs of a surface that is otherwise one closed manifold: a speck apart
+    from it (:func:`_without_debris`); a face listed twice (a careless merge) made
+    its three edges look shared by four faces, refused as "touching sheets"; a face
+    wound against its neighbours (some CAD exports, a hand edit) was refused, though
+    only one way round closes the surface. The inside-out test afterwards turns the
+    whole surface outward. Every edge is paired once (:func:`_edge_pairs`), and
+    again only where faces were dropped: this runs on every mesh read.
     """
-    faces = _without_debris(vertices, faces, name)
-    key = np.sort(faces, axis=1)
-    _, first = np.unique(key, axis=0, return_index=True)
+    corners = np.sort(faces, axis=1).astype(np.int64)
+    n = int(faces.max()) + 1 if len(faces) else 1
+    if n < 2_000_000:  # one int64 a face: 10x faster than unique rows
+        _, first = np.unique((corners[:, 0] * n + corners[:, 1]) * n + corners[:, 2],
+                             return_index=True)  # fmt: skip
+    else:
+        _, first = np.unique(corners, axis=0, return_index=True)
     if len(first) < len(faces):
         log.info(
             "%s: dropped %d faces given twice (the same three corners)",
@@ -582,20 +589,52 @@ def _mend_duplicates_and_winding(
             len(faces) - len(first),
         )
         faces = faces[np.sort(first)]
-    t = describe_topology(vertices, faces)
-    others = ("nonmanifold_edges", "boundary_edges", "nonmanifold_vertices")
-    if not t["flipped_edges"] or any(t[k] for k in others) or t["components"] != 1:
+    pairs = _edge_pairs(faces)
+    kept = _without_debris(vertices, faces, name, pairs)
+    if kept is not None:
+        faces, pairs = kept, _edge_pairs(kept)
+    if not pairs.same.any() or not pairs.closed:
         return faces  # nothing to turn, or refused for what else is wrong
-    turned = _wound_alike(faces)
-    changed = int((turned != faces).any(axis=1).sum())
-    if describe_topology(vertices, turned)["flipped_edges"]:
+    turned = _wound_alike(faces, pairs)
+    if _edge_pairs(turned).same.any():
         return faces  # not orientable this way: the check says what is wrong
     log.warning(
         "%s: %d faces were wound against their neighbours; turned them to agree",
         name,
-        changed,
+        int((turned != faces).any(axis=1).sum()),
     )
     return turned
+
+
+@dataclass(frozen=True)
+class _EdgePairs:
+    """Faces that share an edge: ``a[k]`` and ``b[k]``, the edge's first two faces."""
+
+    a: np.ndarray
+    b: np.ndarray
+    same: np.ndarray
+    """(k,) bool: both faces run the edge the same way (they disagree in winding)."""
+    closed: bool
+    """Every edge in exactly two faces."""
+
+
+def _edge_pairs(faces: np.ndarray) -> _EdgePairs:
+    """The pairs of faces across each edge (an edge in three faces gives two pairs)."""
+    m = len(faces)
+    tail = faces.reshape(-1)
+    head = np.roll(faces, -1, axis=1).reshape(-1)
+    span = int(faces.max()) + 1 if m else 1
+    key = np.minimum(tail, head).astype(np.int64) * span + np.maximum(tail, head)
+    order = np.argsort(key, kind="stable")
+    key, owner, tail = key[order], np.repeat(np.arange(m), 3)[order], tail[order]
+    shared = key[1:] == key[:-1]
+    _, counts = np.unique(key, return_counts=True)
+    return _EdgePairs(
+        a=owner[:-1][shared],
+        b=owner[1:][shared],
+        same=tail[:-1][shared] == tail[1:][shared],
+        closed=bool(len(counts)) and bool((counts == 2).all()),
+    )
 
 
 DEBRIS_SHARE = 0.01
@@ -603,8 +642,10 @@ DEBRIS_SHARE = 0.01
 scan's floating speck) and is dropped."""
 
 
-def _without_debris(vertices: np.ndarray, faces: np.ndarray, name: str) -> np.ndarray:
-    """The faces without stray pieces apart from the surface (scan debris).
+def _without_debris(
+    vertices: np.ndarray, faces: np.ndarray, name: str, pairs: _EdgePairs
+) -> np.ndarray | None:
+    """The faces without stray pieces apart from the surface, or None if none goes.
 
     Pieces joined through shared edges; every piece but the largest, when each has
     less than :data:`DEBRIS_SHARE` of the area, goes, with a warning. A
@@ -616,41 +657,30 @@ def _without_debris(vertices: np.ndarray, faces: np.ndarray, name: str) -> np.nd
 
     m = len(faces)
     if m < 2:
-        return faces
-    edges = np.sort(np.stack([faces, np.roll(faces, -1, axis=1)], axis=2), axis=2)
-    key = edges[..., 0].astype(np.int64) * (int(faces.max()) + 1) + edges[..., 1]
-    key = key.reshape(-1)
-    owner = np.repeat(np.arange(m), 3)
-    order = np.argsort(key, kind="stable")
-    same = key[order][1:] == key[order][:-1]
-    a, b = owner[order][:-1][same], owner[order][1:][same]
-    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(m, m))
+        return None
+    graph = coo_matrix((np.ones(len(pairs.a)), (pairs.a, pairs.b)), shape=(m, m))
     count, label = connected_components(graph, directed=False)
     if count == 1:
-        return faces
+        return None
     c = vertices[faces]
     area = 0.5 * np.linalg.norm(np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]), axis=1)
-    piece_faces = np.bincount(label, minlength=count)
     piece_area = np.bincount(label, weights=area, minlength=count)
     main = int(np.argmax(piece_area))
-    small = piece_area < DEBRIS_SHARE * area.sum()  # by area: a dense speck too
-    small[main] = False
     others = np.flatnonzero(np.arange(count) != main)
-    if not len(others) or not small[others].all():
-        return faces  # a part of its own among them: refused as several components
-    dropped = int(piece_faces[others].sum())
+    if not (piece_area[others] < DEBRIS_SHARE * area.sum()).all():  # by area
+        return None  # a part of its own among them: refused as several components
     log.warning(
         "%s: dropped %d stray pieces apart from the surface (%d faces, %.2g %% of "
         "its area)",
         name,
         len(others),
-        dropped,
+        int((label != main).sum()),
         100.0 * piece_area[others].sum() / area.sum(),
     )
     return faces[label == main]
 
 
-def _wound_alike(faces: np.ndarray) -> np.ndarray:
+def _wound_alike(faces: np.ndarray, pairs: _EdgePairs) -> np.ndarray:
     """The faces of a closed manifold, wound alike: the fewer turned to agree.
 
     Two faces across an edge agree when they run it in opposite directions. A
@@ -662,28 +692,21 @@ def _wound_alike(faces: np.ndarray) -> np.ndarray:
     from scipy.sparse.csgraph import breadth_first_order
 
     m = len(faces)
-    tail = faces.reshape(-1)
-    head = np.roll(faces, -1, axis=1).reshape(-1)
-    owner = np.repeat(np.arange(m), 3)
-    key = np.minimum(tail, head).astype(np.int64) * (int(faces.max()) + 1) + np.maximum(
-        tail, head
-    )
-    order = np.argsort(key, kind="stable")
-    pairs = order.reshape(-1, 2)  # closed 2-manifold: every edge in exactly two faces
-    a, b = owner[pairs[:, 0]], owner[pairs[:, 1]]
-    same = tail[pairs[:, 0]] == tail[pairs[:, 1]]  # run the same way: disagree
-    weight = np.where(same, 2, 1)
-    graph = coo_matrix(
-        (
-            np.concatenate([weight, weight]),
-            (np.concatenate([a, b]), np.concatenate([b, a])),
-        ),
-        shape=(m, m),
-    ).tocsr()
+    a, b = np.concatenate([pairs.a, pairs.b]), np.concatenate([pairs.b, pairs.a])
+    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(m, m)).tocsr()
     visit, parent = breadth_first_order(graph, 0, directed=False)
+    # whether each face's tree edge to its parent disagrees: looked up by pair key
+    pair_key = a.astype(np.int64) * m + b
+    order = np.argsort(pair_key)
+    child = visit[1:]
+    at = order[
+        np.searchsorted(pair_key[order], parent[child].astype(np.int64) * m + child)
+    ]
+    disagrees = np.zeros(m, bool)
+    disagrees[child] = np.concatenate([pairs.same, pairs.same])[at]
     flip = np.zeros(m, bool)
-    for f in visit[1:]:
-        flip[f] = flip[parent[f]] ^ (graph[parent[f], f] == 2)
+    for f in child.tolist():  # parents come first in a breadth-first order
+        flip[f] = flip[parent[f]] ^ disagrees[f]
     if flip.sum() > m / 2:  # turn the fewer: face 0 was one of those wound wrong
         flip = ~flip
     turned = faces.copy()
