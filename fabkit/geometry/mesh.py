@@ -178,40 +178,39 @@ def _read(path: Path) -> tuple[np.ndarray, np.ndarray]:
             raise InvalidInputError(
                 f"{path.name}: {where}; export it again as STL, OBJ, PLY or OFF"
             )
-    try:
-        loaded = trimesh.load(
-            io.BytesIO(data), file_type=kind[1:], force="mesh", process=False
-        )
-    except Exception as err:  # trimesh raises many kinds; all mean "cannot read"
-        # trimesh refuses OFF and binary PLY files whose faces are of mixed sizes,
-        # in words of its own: read them here (an OFF's errors here say more)
-        loaded = found = None
-        if kind == ".off":
-            found = polygons.off_polygons(data, path.name)
-        elif kind == ".ply":
-            with contextlib.suppress(InvalidInputError):
-                found = polygons.ply_polygons(data, path.name)
-        if found is not None:
-            vertices, faces = found
+    # trimesh splits polygons as fans from their first corner, wrong on a concave
+    # face: an OBJ with polygons is read here (fabkit.geometry.polygons), not twice
+    found = polygons.obj_polygons(data, path.name) if obj else None
+    if found is None:
+        try:
+            loaded = trimesh.load(
+                io.BytesIO(data), file_type=kind[1:], force="mesh", process=False
+            )
+        except Exception as err:  # trimesh raises many kinds; all mean "cannot read"
+            # trimesh refuses OFF and binary PLY files whose faces are of mixed
+            # sizes, in words of its own: read them here (an OFF's errors say more)
+            if kind == ".off":
+                found = polygons.off_polygons(data, path.name)
+            elif kind == ".ply":
+                with contextlib.suppress(InvalidInputError):
+                    found = polygons.ply_polygons(data, path.name)
+            if found is None:
+                where = _obj_face_problem(data) if obj else None
+                if obj and where is None:
+                    where = polygons.obj_vertex_problem(data)
+                reason = where or " ".join(str(err).split()) or type(err).__name__
+                raise InvalidInputError(
+                    f"{path.name}: cannot read the file ({reason}); "
+                    "export it again as STL, OBJ, PLY or OFF"
+                ) from err
         else:
-            where = _obj_face_problem(data) if obj else None
-            if obj and where is None:
-                where = polygons.obj_vertex_problem(data)
-            reason = where or " ".join(str(err).split()) or type(err).__name__
-            raise InvalidInputError(
-                f"{path.name}: cannot read the file ({reason}); "
-                "export it again as STL, OBJ, PLY or OFF"
-            ) from err
-    if loaded is not None:
-        vertices = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))), np.float64)
-        faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))), np.int64)
-        # trimesh splits polygons as fans from their first corner: wrong on a
-        # concave face; read the polygons and split them here (fabkit.geometry.
-        # polygons)
-        found = _polygon_faces(data, kind, path.name, len(faces))
-        if found is not None:
-            vertices, faces = found
-    else:
+            vertices = np.asarray(
+                getattr(loaded, "vertices", np.zeros((0, 3))), np.float64
+            )
+            faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))), np.int64)
+            found = _polygon_file(data, kind, path.name, len(faces))
+    if found is not None:
+        vertices, faces = found
         faces = polygons.triangulate(vertices, faces, path.name)
     if (len(faces) == 0 or len(vertices) == 0) and kind == ".stl" and ascii_stl:
         ends = data.rstrip().rsplit(b"\n", 1)[-1].strip().startswith(b"endsolid")
@@ -254,30 +253,22 @@ MAX_COORDINATE = 1e15
 """A coordinate beyond this size, in the file's units, is refused as damage."""
 
 
-def _polygon_faces(
+def _polygon_file(
     data: bytes, kind: str, name: str, triangles: int
-) -> tuple[np.ndarray, np.ndarray] | None:
-    """The file's own polygons split into triangles, if it has any; else None.
+) -> tuple[np.ndarray, list] | None:
+    """An OFF or PLY file's own vertices and polygons, if it has polygons; else None.
 
-    ``triangles``: how many trimesh read. An OFF or PLY file has polygons when that
-    is more than the faces its header counts (or trimesh read none).
+    ``triangles``: how many trimesh read. The file has polygons when that is more
+    than the faces its header counts (or trimesh read none: the readers here then
+    say what is wrong, with its line).
     """
-    if kind == ".obj":
-        found = polygons.obj_polygons(data, name)
-    elif kind in (".off", ".ply"):
-        header = _OFF_COUNTS if kind == ".off" else _PLY_FACES
-        match = header.search(data[:65536])
-        # none read at all: the readers here say what is wrong, with its line
-        if match is None or 0 < triangles <= int(match.group(1)):
-            return None
-        read = polygons.off_polygons if kind == ".off" else polygons.ply_polygons
-        found = read(data, name)
-    else:
+    if kind not in (".off", ".ply"):
         return None
-    if found is None:
+    match = (_OFF_COUNTS if kind == ".off" else _PLY_FACES).search(data[:65536])
+    if match is None or 0 < triangles <= int(match.group(1)):
         return None
-    vertices, faces = found
-    return vertices, polygons.triangulate(vertices, faces, name)
+    read = polygons.off_polygons if kind == ".off" else polygons.ply_polygons
+    return read(data, name)
 
 
 _OFF_COUNTS = re.compile(

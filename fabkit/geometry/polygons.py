@@ -50,14 +50,16 @@ def triangulate(
     vertices = np.asarray(vertices, np.float64)
     out: list[np.ndarray] = []
     sizes = np.array([len(p) for p in polygons], np.int64)
-    for k, face in enumerate(polygons):
-        if min(face, default=0) < 0 or max(face, default=0) >= len(vertices):
-            bad = next(i for i in face if not 0 <= i < len(vertices))
-            raise InvalidInputError(
-                f"{name}: {what} {k + 1} of {len(polygons)} uses vertex {bad}, but "
-                f"the file has {len(vertices)} vertices; export it again as STL, OBJ, "
-                "PLY or OFF"
-            )
+    corners = np.concatenate([np.asarray(p, np.int64) for p in polygons] or [[]])
+    outside = np.flatnonzero((corners < 0) | (corners >= len(vertices)))
+    if len(outside):  # which face: the one whose corners hold the first bad one
+        k = int(np.searchsorted(np.cumsum(sizes), outside[0], side="right"))
+        bad = int(corners[outside[0]])
+        raise InvalidInputError(
+            f"{name}: {what} {k + 1} of {len(polygons)} uses vertex {bad}, but "
+            f"the file has {len(vertices)} vertices; export it again as STL, OBJ, "
+            "PLY or OFF"
+        )
     for n in np.unique(sizes):
         which = np.flatnonzero(sizes == n)
         faces = np.array([polygons[k] for k in which], np.int64).reshape(len(which), n)
