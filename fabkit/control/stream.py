@@ -54,13 +54,7 @@ from fabkit.gcode.machine import Machine
 from fabkit.gcode.parser import program_lines
 from fabkit.gcode.program import Motion, g_name
 from fabkit.gcode.resume import Resume, resume_plan
-from fabkit.gcode.simulate import (
-    Simulation,
-    made_for,
-    simulate,
-    stock_of,
-    stock_work_zero,
-)
+from fabkit.gcode.simulate import Simulation, made_for, simulate, stock_work_zero
 
 __all__ = [
     "ABORT",
@@ -1081,8 +1075,8 @@ def _offset_check(
     systems = frames["work_offsets"]
     profile = stock_work_zero(text, machine)  # Z0 on the stock a program names
     g54 = systems.get(540, profile)
-    stock = stock_of(text) if not machine.is_laser else None
     spoilboard = machine.work_origin_mm[2]
+    stock = profile[2] - spoilboard  # 0 for a laser, or a program that names none
     if stock and 540 in systems and abs(g54[2] - spoilboard) <= OFFSET_TOLERANCE_MM:
         # G54 Z still where the profile puts the spoilboard: Z was not zeroed on the
         # stock, and every through cut would go the stock's thickness deeper

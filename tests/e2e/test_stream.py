@@ -1160,17 +1160,22 @@ def test_grbl_0_9_is_named_and_refused(machine, monkeypatch):
         grbl.stop()
 
 
-def test_fabkits_own_programs_set_every_mode_they_rely_on(connect, machine):
+def _square_program(machine, holes=((80.0, 80.0, 5.0),)) -> str:
+    """fabkit's router program of one 100 x 60 mm square on 6 mm plywood."""
     import numpy as np
 
     from fabkit.fab.cam import SheetPart, router_program
     from fabkit.fab.material import load_material
 
     square = np.array([[50.0, 50.0], [150.0, 50.0], [150.0, 110.0], [50.0, 110.0]])
-    part = SheetPart("B1", square, ((80.0, 80.0, 5.0),), ())
-    text = router_program(
+    part = SheetPart("B1", square, holes, ())
+    return router_program(
         [part], load_material("plywood-6mm"), machine, sheet=1, sheets=1
     ).text
+
+
+def test_fabkits_own_programs_set_every_mode_they_rely_on(connect, machine):
+    text = _square_program(machine)
     _grbl, client = connect(stock_mm=6.0)  # G54 zeroed on the stock's top
     # what an inch job, a lathe-plane arc, a fixture offset and a G91 jog leave
     assert isinstance(client.command("G20 G18 G55 G91 G93")[-1], Ok)
@@ -1182,19 +1187,7 @@ def test_a_router_program_sent_with_z_zeroed_on_the_spoilboard_is_refused(
 ):
     # G54 Z left where the profile puts the spoilboard: every through cut would go
     # the stock's thickness into it; the header names the stock, so it is refused
-    import numpy as np
-
-    from fabkit.fab.cam import SheetPart, router_program
-    from fabkit.fab.material import load_material
-
-    square = np.array([[50.0, 50.0], [150.0, 50.0], [150.0, 110.0], [50.0, 110.0]])
-    text = router_program(
-        [SheetPart("B1", square, (), ())],
-        load_material("plywood-6mm"),
-        machine,
-        sheet=1,
-        sheets=1,
-    ).text
+    text = _square_program(machine, holes=())
     assert "Z0 = stock top, stock 6 mm" in text
     _grbl, client = connect()
     problems = preflight(client, machine, text)
