@@ -758,7 +758,7 @@ def _resume_problems(
     it will be sent: the preamble's rise and move across are checked against the
     travel like any move (the whole program's dry run never sees them).
     """
-    sent = resume.sent(text)
+    sent = resume.sent(program_lines(text))
     resumed = simulate(
         "\n".join(line for _, line in sent),
         machine,
@@ -1494,7 +1494,7 @@ class Streamer:
             for number, line in enumerate(lines, start=1):
                 blocks += self._block(number, line)
         else:
-            for number, sent in resume.sent(text):
+            for number, sent in resume.sent(lines):
                 written = sent if number is None else lines[number - 1]
                 blocks += self._block(number, sent, written)
         self._blocks = blocks

@@ -94,16 +94,16 @@ class Resume:
         """Program line ``number`` as it is to be sent (``line`` as written)."""
         return self.replaced.get(number, line)
 
-    def sent(self, text: str) -> list[tuple[int | None, str]]:
+    def sent(self, lines: Sequence[str]) -> list[tuple[int | None, str]]:
         """What goes to the controller, in order: (program line or None, text).
 
+        ``lines`` are the program's (:func:`~fabkit.gcode.parser.program_lines`).
         The preamble's lines (None), then the program's from :attr:`line` on, each
         as :meth:`text_of` gives it: the stream and its dry run read this one list.
         """
         out: list[tuple[int | None, str]] = [(None, b) for b in self.preamble]
-        for number, line in enumerate(program_lines(text), start=1):
-            if number >= self.line:
-                out.append((number, self.text_of(number, line)))
+        for number in range(self.line, len(lines) + 1):
+            out.append((number, self.text_of(number, lines[number - 1])))
         return out
 
 
