@@ -81,6 +81,13 @@ FULL_VIEW_MAX = 600
 CONTEXT_BEAMS = 250
 """Beams drawn around the new one in a step of a larger structure."""
 
+SANS = "fabkit-sans"
+SANS_BOLD = "fabkit-sans-bold"
+"""The booklet's two faces: DejaVu Sans, embedded, so the booklet prints the same on
+every printer and RIP and shows names beyond Latin-1 (a model named in Cyrillic had
+printed as black boxes). Where no copy loads they stand for the PDF base fonts
+Helvetica and Helvetica-Bold, which are not embedded."""
+
 _ROW = 11.0  # table row height, points
 _HEADER = 28.0  # page title band, points
 _FOOTER = 18.0  # page number band, points
@@ -633,10 +640,10 @@ class _Structure:
             else None
         )
         taken: list[shapely.Polygon] = []
-        c.setFont("Helvetica-Bold", 7)
+        c.setFont(SANS_BOLD, 7)
         for j in (step.start, step.end):
             at = frame(self.joint_xy[j][None])[0]
-            w = c.stringWidth(j, "Helvetica-Bold", 7) + 3.0
+            w = c.stringWidth(j, SANS_BOLD, 7) + 3.0
             away = at - mid
             base = math.atan2(away[1], away[0]) if np.hypot(*away) > 1e-9 else 0.0
             best = None
@@ -674,7 +681,14 @@ class _Writer:
         self.job = job
         self.size = _paper(paper)
         self.plan = page_plan(job, paper)
-        self.c = Canvas(str(path), pagesize=self.size, invariant=1, pageCompression=1)
+        register_fonts()
+        self.c = Canvas(
+            str(path),
+            pagesize=self.size,
+            invariant=1,
+            pageCompression=1,
+            initialFontName=SANS,  # else every page names Helvetica, unembedded
+        )
         self.c.setTitle(f"Assembly booklet: {job.model}")
         self.c.setAuthor("fabkit")
         self.c.setCreator("fabkit")
@@ -701,18 +715,16 @@ class _Writer:
             c.bookmarkPage(key)
             c.addOutlineEntry(outline[0], key, level=outline[1])
         c.setFillColor(_INK)
-        _draw_fitted(
-            c, MARGIN, h - MARGIN - 13, title, "Helvetica-Bold", 13, w - 2 * MARGIN
-        )
+        _draw_fitted(c, MARGIN, h - MARGIN - 13, title, SANS_BOLD, 13, w - 2 * MARGIN)
         c.setStrokeColor(_INK)
         c.setLineWidth(0.5)
         c.line(MARGIN, h - MARGIN - _HEADER + 8, w - MARGIN, h - MARGIN - _HEADER + 8)
         page = f"page {self.page} of {self.plan.total}"
-        c.setFont("Helvetica", 7.5)
+        c.setFont(SANS, 7.5)
         c.drawRightString(w - MARGIN, MARGIN, page)
-        room = w - 2 * MARGIN - c.stringWidth(page, "Helvetica", 7.5) - 20
+        room = w - 2 * MARGIN - c.stringWidth(page, SANS, 7.5) - 20
         footer = f"fabkit assembly booklet - {self.job.model}"
-        _draw_fitted(c, MARGIN, MARGIN, footer, "Helvetica", 7.5, room)
+        _draw_fitted(c, MARGIN, MARGIN, footer, SANS, 7.5, room)
 
     def _end(self) -> None:
         self.c.showPage()
@@ -746,14 +758,14 @@ class _Writer:
             c, (x, y + table_h + 10, w, h - table_h - 10), len(job.steps), False
         )
         c.setFillColor(_INK)
-        c.setFont("Helvetica-Bold", 9)
+        c.setFont(SANS_BOLD, 9)
         top = y + table_h
         c.drawString(x, top, "Bill of materials")
-        c.setFont("Helvetica", 8.5)
+        c.setFont(SANS, 8.5)
         for n, (name, value) in enumerate(table, 1):
-            c.setFont("Helvetica", 8.5)
+            c.setFont(SANS, 8.5)
             c.drawString(x, top - n * _ROW, name)
-            _draw_fitted(c, x + 170, top - n * _ROW, value, "Helvetica", 8.5, w - 170)
+            _draw_fitted(c, x + 170, top - n * _ROW, value, SANS, 8.5, w - 170)
         self._end()
 
     def _bill_of_materials(self, size) -> list[tuple[str, str]]:
@@ -797,20 +809,20 @@ class _Writer:
             top = y + h - _ROW
             c = self.c
             xs = np.concatenate([[x], x + np.cumsum(widths)[:-1]])
-            c.setFont("Helvetica-Bold", 8)
+            c.setFont(SANS_BOLD, 8)
             c.setFillColor(_INK)
             for cx, head in zip(xs, heads, strict=True):
                 c.drawString(cx, top, head)
             c.setLineWidth(0.4)
             c.line(x, top - 3, x + sum(widths), top - 3)
-            c.setFont("Helvetica", 8)
+            c.setFont(SANS, 8)
             for r, row in enumerate(chunk, 1):
                 if r % 2 == 0:
                     c.setFillColor(HexColor("#f0f0f0"))
                     c.rect(x, top - r * _ROW - 2.5, sum(widths), _ROW, fill=1, stroke=0)
                     c.setFillColor(_INK)
                 for cx, cell, room in zip(xs, row, widths, strict=True):
-                    _draw_fitted(c, cx, top - r * _ROW, cell, "Helvetica", 8, room - 4)
+                    _draw_fitted(c, cx, top - r * _ROW, cell, SANS, 8, room - 4)
             self._end()
 
     def parts_table(self) -> None:
@@ -867,7 +879,7 @@ class _Writer:
             )
             x, y, w, h = self._content
             listing = " ".join(p.id for p in sorted(on, key=_natural))
-            lines = _wrap(c, listing, "Helvetica", 7.5, w)
+            lines = _wrap(c, listing, SANS, 7.5, w)
             text_h = _ROW * (len(lines) + 1)
             frame = _Frame.fit(
                 np.zeros(2), np.array([sw, sh]), (x, y + text_h, w, h - text_h)
@@ -917,13 +929,13 @@ class _Writer:
                 c.translate(cx, cy)
                 c.rotate(angle)
                 c.setFillColor(_INK)
-                c.setFont("Helvetica-Bold", size)
+                c.setFont(SANS_BOLD, size)
                 c.drawCentredString(0.0, -0.35 * size, text)
                 c.restoreState()
             c.setFillColor(_INK)
-            c.setFont("Helvetica-Bold", 8)
+            c.setFont(SANS_BOLD, 8)
             c.drawString(x, y + text_h - _ROW, f"On sheet {k} ({sw:g} x {sh:g} mm):")
-            c.setFont("Helvetica", 7.5)
+            c.setFont(SANS, 7.5)
             for n, line in enumerate(lines, 2):
                 c.drawString(x, y + text_h - n * _ROW, line)
             self._end()
@@ -957,14 +969,12 @@ class _Writer:
                 c.setFillColor(_INK)
                 room = cw - 16
                 caption = step_caption(job, step)
-                size, _ = _fitted(c, caption, "Helvetica-Bold", 7.6, room, 1)
-                c.setFont("Helvetica-Bold", size)
+                size, _ = _fitted(c, caption, SANS_BOLD, 7.6, room, 1)
+                c.setFont(SANS_BOLD, size)
                 c.drawString(bx + 8, by + 20, caption)
                 # a twisted beam's note with a new disk or two takes two lines
-                size, lines = _fitted(
-                    c, _step_note(job, step), "Helvetica", 6.8, room, 2
-                )
-                c.setFont("Helvetica", size)
+                size, lines = _fitted(c, _step_note(job, step), SANS, 6.8, room, 2)
+                c.setFont(SANS, size)
                 top = by + (10 if len(lines) == 1 else 12)
                 for n, line in enumerate(lines):
                     c.drawString(bx + 8, top - n * 1.05 * size, line)
@@ -1004,13 +1014,11 @@ class _Writer:
         self.c.save()
 
 
-_UNICODE_FONTS = {
-    "Helvetica": ("fabkit-sans", "DejaVuSans.ttf"),
-    "Helvetica-Bold": ("fabkit-sans-bold", "DejaVuSans-Bold.ttf"),
+_FACES = {
+    SANS: ("DejaVuSans.ttf", "Helvetica"),
+    SANS_BOLD: ("DejaVuSans-Bold.ttf", "Helvetica-Bold"),
 }
-"""A font for text beyond the PDF base fonts' Latin-1 (a model named in Cyrillic or
-Chinese printed as black boxes), where the system has one."""
-_FONT_DIRS = (
+_SYSTEM_FONT_DIRS = (
     Path("/usr/share/fonts/truetype/dejavu"),
     Path("/usr/share/fonts/dejavu"),
     Path("/Library/Fonts"),
@@ -1018,24 +1026,53 @@ _FONT_DIRS = (
 )
 
 
-def _unicode_font(font: str) -> str | None:
-    """The registered Unicode stand-in for ``font``, or None where there is none."""
+def _font_dirs() -> tuple[Path, ...]:
+    """Where DejaVu Sans is looked for: matplotlib's copy (always there), the system's."""
+    import matplotlib
+
+    return (Path(matplotlib.get_data_path()) / "fonts" / "ttf", *_SYSTEM_FONT_DIRS)
+
+
+def register_fonts() -> bool:
+    """Register :data:`SANS` and :data:`SANS_BOLD`; True where both are TrueType.
+
+    Once per process: reportlab's font registry is global.
+    """
     from reportlab.pdfbase import pdfmetrics
     from reportlab.pdfbase.ttfonts import TTFont
 
-    name, file = _UNICODE_FONTS.get(font, (None, None))
-    if name is None:
-        return None
-    if name in pdfmetrics.getRegisteredFontNames():
-        return name
-    for folder in _FONT_DIRS:
-        if (folder / file).is_file():
-            try:
-                pdfmetrics.registerFont(TTFont(name, str(folder / file)))
-            except Exception:  # a broken font file: the base font, with ?s
-                return None
-            return name
-    return None
+    for name, (file, base) in _FACES.items():
+        if name in pdfmetrics.getRegisteredFontNames():
+            continue
+        font = None
+        for folder in _font_dirs():
+            if (folder / file).is_file():
+                try:
+                    font = TTFont(name, str(folder / file))
+                except Exception:  # a broken copy: try the next one
+                    continue
+                break
+        if font is None:
+            font = pdfmetrics.Font(name, base, "WinAnsiEncoding")
+        pdfmetrics.registerFont(font)
+    return all(_glyphs(name) is not None for name in _FACES)
+
+
+def _glyphs(font: str) -> dict | None:
+    """The code points ``font`` has glyphs for; None for a base font (cp1252)."""
+    from reportlab.pdfbase import pdfmetrics
+    from reportlab.pdfbase.ttfonts import TTFont
+
+    face = pdfmetrics.getFont(font)
+    return face.face.charToGlyph if isinstance(face, TTFont) else None
+
+
+def _showable(text: str, font: str) -> str:
+    """``text`` with each character ``font`` has no glyph for as "?"."""
+    glyphs = _glyphs(font)
+    if glyphs is None:
+        return text.encode("cp1252", "replace").decode("cp1252")
+    return "".join(ch if ord(ch) in glyphs or ch.isspace() else "?" for ch in text)
 
 
 def _fitted_text(
@@ -1043,17 +1080,9 @@ def _fitted_text(
 ) -> tuple[str, str]:
     """(text, font) to draw ``text`` within ``width`` points.
 
-    Text the base font cannot show takes a Unicode font where the system has one,
-    else its characters beyond Latin-1 become "?"; text too wide ends in "...".
+    Characters the font has no glyph for become "?"; text too wide ends in "...".
     """
-    try:
-        text.encode("cp1252")
-    except UnicodeEncodeError:
-        other = _unicode_font(font)
-        if other is not None:
-            font = other
-        else:
-            text = text.encode("cp1252", "replace").decode("cp1252")
+    text = _showable(text, font)
     if c.stringWidth(text, font, size) > width:
         while text and c.stringWidth(text + "...", font, size) > width:
             text = text[:-1]
@@ -1166,7 +1195,7 @@ def _id_placement(
     centres = [np.array([middle.x, middle.y]) + t * u for t in _ALONG * length]
 
     def fits(centre: np.ndarray, size: float) -> bool:
-        half_w = 0.5 * c.stringWidth(text, "Helvetica-Bold", size)
+        half_w = 0.5 * c.stringWidth(text, SANS_BOLD, size)
         half_h = 0.5 * size
         corners = [
             centre + a * half_w * u + b * half_h * v

@@ -207,6 +207,22 @@ def test_same_input_gives_the_same_bytes_and_letter_is_letter(job, tmp_path):
     }
 
 
+def test_every_font_is_embedded(job):
+    # a print shop's RIP substitutes fonts that are not embedded (and PDF/X refuses
+    # them); the booklet had used the base fonts Helvetica and Helvetica-Bold
+    reader = pypdf.PdfReader(job / "assembly.pdf")
+    fonts = {}
+    for page in reader.pages:
+        for font in page["/Resources"]["/Font"].values():
+            font = font.get_object()
+            fonts[font["/BaseFont"]] = font
+    assert len(fonts) == 2, sorted(fonts)  # DejaVu Sans and DejaVu Sans Bold
+    for name, font in fonts.items():
+        descriptor = font["/FontDescriptor"].get_object()
+        assert "/FontFile2" in descriptor, f"{name} is not embedded"
+        assert "DejaVuSans" in name
+
+
 def test_every_page_renders(job, tmp_path):
     tool = shutil.which("pdftoppm")
     if tool is None:

@@ -165,8 +165,9 @@ def test_a_map_id_runs_along_its_part_and_fits_inside_clear_of_holes(
     # written level, "B252" stuck out of a thin slanted beam (24 % of its box)
     import io
 
-    from fabkit.export.booklet import _id_placement
+    from fabkit.export.booklet import SANS_BOLD, _id_placement, register_fonts
 
+    register_fonts()
     c = Canvas(io.BytesIO())
     a = math.radians(turn_deg)
     u, v = np.array([math.cos(a), math.sin(a)]), np.array([-math.sin(a), math.cos(a)])
@@ -179,7 +180,7 @@ def test_a_map_id_runs_along_its_part_and_fits_inside_clear_of_holes(
     assert -90 < angle <= 90  # never upside down
     assert abs((angle - turn_deg + 90) % 180 - 90) < 1e-6  # along the long side
     assert size >= (5.0 if not holes else 3.0)
-    w = c.stringWidth(text, "Helvetica-Bold", size)
+    w = c.stringWidth(text, SANS_BOLD, size)  # the face the map draws it in
     r = math.radians(angle)
     du, dv = np.array([math.cos(r), math.sin(r)]), np.array([-math.sin(r), math.cos(r)])
     box = shapely.Polygon(
@@ -193,7 +194,7 @@ def test_a_map_id_runs_along_its_part_and_fits_inside_clear_of_holes(
         assert box.distance(shapely.Point(x, y)) >= radius
 
 
-def test_text_beyond_latin_1_and_too_wide_is_fitted(monkeypatch):
+def test_text_beyond_latin_1_and_too_wide_is_fitted():
     # a model named in Cyrillic and Chinese printed as black boxes, and a long name
     # ran off the cover and into every footer's page number
     import io
@@ -202,8 +203,7 @@ def test_text_beyond_latin_1_and_too_wide_is_fitted(monkeypatch):
 
     c = Canvas(io.BytesIO())
     name = "Кролик_兔子_workshop_model_with_a_rather_long_descriptive_name.obj"
-    monkeypatch.setattr(booklet, "_FONT_DIRS", ())  # no Unicode font on the system
-    monkeypatch.setattr(booklet, "_unicode_font", lambda font: None)
+    # a base font (no TrueType copy loaded): what is beyond cp1252 becomes "?"
     text, font = booklet._fitted_text(c, name, "Helvetica", 10, 200)
     assert font == "Helvetica"
     assert "?" in text
@@ -214,13 +214,14 @@ def test_text_beyond_latin_1_and_too_wide_is_fitted(monkeypatch):
     assert (short, font) == ("spot.obj", "Helvetica")  # what fits is left alone
 
 
-def test_a_unicode_font_is_taken_where_the_system_has_one():
+def test_the_booklet_face_shows_cyrillic_and_marks_what_it_has_no_glyph_for():
     import io
 
     from fabkit.export import booklet
 
-    if booklet._unicode_font("Helvetica") is None:
-        pytest.skip("no DejaVu Sans on this system")
+    # matplotlib, a dependency, ships DejaVu Sans: the booklet never lacks it
+    assert booklet.register_fonts()
     c = Canvas(io.BytesIO())
-    text, font = booklet._fitted_text(c, "Кролик.obj", "Helvetica", 10, 200)
-    assert (text, font) == ("Кролик.obj", "fabkit-sans")
+    text, font = booklet._fitted_text(c, "Кролик_兔子.obj", booklet.SANS, 10, 200)
+    # DejaVu Sans has Cyrillic but no CJK: a "?" each, not an empty box
+    assert (text, font) == ("Кролик_??.obj", booklet.SANS)
