@@ -585,8 +585,9 @@ def _add_booklet(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--paper",
         choices=sorted(PAPERS),
-        default="a4",
-        help="paper size (default: a4)",
+        default=None,
+        help="paper size (default: the one this job's booklet was last made on, "
+        "else a4)",
     )
     p.set_defaults(func=_cmd_booklet)
 
@@ -766,9 +767,9 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--paper",
         choices=sorted(PAPERS),
-        default="a4",
-        help="the booklet's paper size (default: a4; --from gcode or booklet does "
-        "not remember an earlier run's)",
+        default=None,
+        help="the booklet's paper size (default: a4, or with --from, the one the "
+        "job's booklet was last made on)",
     )
     # both spellings on every command: --no-picture on the stages, --no-pictures here
     p.add_argument(

@@ -162,7 +162,7 @@ def run_job(
     tessellate: Mapping[str, Any] | None = None,
     beams: Mapping[str, Any] | None = None,
     parts: Mapping[str, Any] | None = None,
-    paper: str = "a4",
+    paper: str | None = None,
     pictures: bool = True,
     jobs: int | None = None,
     progress_for: ProgressFor | None = None,
@@ -190,7 +190,8 @@ def run_job(
         of a stage ``from_stage`` reuses are refused (None values aside): they
         would change nothing. The parts stage's ``up`` turns the assembly order.
     paper : str, optional
-        The booklet's paper size.
+        The booklet's paper size (default: the one its booklet was last made on, kept
+        in design.json, else A4).
     pictures : bool, optional
         Draw the PNG pictures of every stage.
     jobs : int, optional

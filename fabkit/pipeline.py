@@ -1357,15 +1357,17 @@ class BookletReport:
 
 
 def booklet(
-    out_dir: Path, *, paper: str = "a4", progress: Progress | None = None
+    out_dir: Path, *, paper: str | None = None, progress: Progress | None = None
 ) -> BookletReport:
     """The assembly booklet ``DIR/assembly.pdf`` from ``parts.json`` and ``design.json``.
 
-    The PDF is written beside its final name and renamed over it only when complete,
-    so a failed run leaves no partial booklet (and removes a stale one first).
+    ``paper`` None: the paper this job's booklet was last made on (design.json keeps
+    it under ``booklet``), else A4. The PDF is written beside its final name and
+    renamed over it only when complete, so a failed run leaves no partial booklet
+    (and removes a stale one first).
     """
-    from fabkit.export.booklet import load_job, write_booklet
-    from fabkit.export.design import read_design, read_parts
+    from fabkit.export.booklet import PAPERS, load_job, write_booklet
+    from fabkit.export.design import read_design, read_parts, write_design
 
     out_dir = Path(out_dir)
     target = out_dir / "assembly.pdf"
@@ -1374,6 +1376,9 @@ def booklet(
     _drop_downstream(out_dir, "booklet", own=True)
     parts_doc = read_parts(parts_path)
     design = read_design(out_dir / "design.json")
+    last = (design.get("booklet") or {}).get("paper")
+    if paper is None:
+        paper = last if last in PAPERS else "a4"
     job = load_job(parts_doc, design, str(parts_path))
     partial = out_dir / ".assembly.pdf.partial"
     try:
@@ -1381,6 +1386,8 @@ def booklet(
         partial.replace(target)
     finally:
         partial.unlink(missing_ok=True)
+    if last != paper.lower():  # remembered for the next run without --paper
+        write_design(out_dir / "design.json", {"booklet": {"paper": paper.lower()}})
     return BookletReport(
         path=target,
         pages=plan.total,

@@ -207,6 +207,28 @@ def test_same_input_gives_the_same_bytes_and_letter_is_letter(job, tmp_path):
     }
 
 
+def page_sizes(pdf):
+    return {
+        tuple(round(float(v)) for v in p.mediabox[2:])
+        for p in pypdf.PdfReader(pdf).pages
+    }
+
+
+def test_the_paper_is_remembered_until_another_is_asked_for(job, tmp_path):
+    # `fabkit run --from gcode` after a letter booklet had made it on A4 again
+    copy = tmp_path / "remembered"
+    shutil.copytree(job, copy)
+    assert main(["booklet", str(copy), "--paper", "letter"]) == 0
+    assert main(["booklet", str(copy)]) == 0  # no --paper: the last one
+    assert page_sizes(copy / "assembly.pdf") <= {(612, 792), (792, 612)}
+    assert json.loads((copy / "design.json").read_text())["booklet"] == {
+        "paper": "letter"
+    }
+    assert main(["booklet", str(copy), "--paper", "a4"]) == 0
+    assert main(["booklet", str(copy)]) == 0
+    assert page_sizes(copy / "assembly.pdf") <= {(595, 842), (842, 595)}
+
+
 def test_every_font_is_embedded(job):
     # a print shop's RIP substitutes fonts that are not embedded (and PDF/X refuses
     # them); the booklet had used the base fonts Helvetica and Helvetica-Bold
