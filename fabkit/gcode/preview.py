@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from fabkit.gcode.program import ARC, LINEAR, RAPID
-from fabkit.gcode.simulate import Simulation, _motion_points
+from fabkit.gcode.program import ARC, DWELL, LINEAR, RAPID
+from fabkit.gcode.simulate import Simulation, _MotionTable, _paths
 
 __all__ = ["render_preview"]
 
@@ -46,19 +46,19 @@ def render_preview(
 
     motions = sim.motion_list
     shift = np.asarray(sim.work_offset, float)
-    points = _motion_points(motions, sim.plan)
     top_power = max((m.power for m in motions if m.laser and m.spindle), default=0.0)
-    # every segment of every motion, with its motion's index, in one array
-    starts, ends, owner = [], [], []
-    for k in range(len(motions)):
-        pts = points[k]
-        if len(pts) >= 2:
-            starts.append(pts[:-1])
-            ends.append(pts[1:])
-            owner.append(np.full(len(pts) - 1, k))
-    a = np.concatenate(starts) - shift if starts else np.zeros((0, 3))
-    b = np.concatenate(ends) - shift if ends else np.zeros((0, 3))
-    k = np.concatenate(owner) if owner else np.zeros(0, int)
+    # every segment of every motion (a dwell has none), with its motion's index
+    if motions:
+        table = _MotionTable.of(motions)
+        paths = _paths(table, sim.plan)
+        k = paths.owners
+        moving = table.kinds[k] != DWELL
+        k = k[moving]
+        a = paths.previous[moving] - shift
+        b = paths.points[moving] - shift
+    else:
+        a = b = np.zeros((0, 3))
+        k = np.zeros(0, int)
     kind = np.array([m.kind for m in motions], dtype=object)[k]
     laser = np.array([m.laser for m in motions], bool)[k]
     spindle = np.array([m.spindle for m in motions], int)[k]

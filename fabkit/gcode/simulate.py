@@ -931,21 +931,3 @@ def _axis_limited_rates(moves: np.ndarray, machine: Machine) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         shares = np.abs(moves) / norms[:, None]
         return np.min(np.where(shares > 1e-12, rates / shares, np.inf), axis=1)
-
-
-def _motion_points(motions, timing: Plan | None) -> Mapping[int, np.ndarray]:
-    """Motion index -> (k, 3) machine points along it (arcs as planned segments)."""
-    if not motions:
-        return {}
-    table = _MotionTable.of(motions)
-    paths = _paths(table, timing)
-    out: dict[int, np.ndarray] = {}
-    for k, kind in enumerate(table.kinds):
-        start = paths.starts[k : k + 1]
-        if kind == DWELL:
-            out[k] = start
-        else:
-            out[k] = np.vstack(
-                [start, paths.points[paths.offsets[k] : paths.offsets[k + 1]]]
-            )
-    return out
