@@ -524,8 +524,8 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
                     if "engrave_file" in program
                     else None
                 ),
-                "lines": program["lines"],
                 # both programs of a sheet with an engraving tool of its own
+                "lines": program["lines"] + program.get("engrave_lines", 0),
                 "time_s": program["time_s"] + program.get("engrave_time_s", 0.0),
                 "cut_mm": program["cut_mm"] + program.get("engrave_cut_mm", 0.0),
                 "rapid_mm": program["rapid_mm"] + program.get("engrave_rapid_mm", 0.0),
@@ -692,7 +692,7 @@ def write_report(
     job: Path, summary: dict, *, seconds: Mapping[str, float], command: str = ""
 ) -> Path:
     """Write ``job/report.md`` from :func:`job_summary`'s figures; returns its path."""
-    from fabkit.export.design import write_atomic
+    from fabkit.files import write_atomic
 
     g, t, mat, model = (
         summary["geometry"],

@@ -116,22 +116,25 @@ def tessellate(
         from fabkit.export.pictures import render_tessellation
 
         t1 = time.perf_counter()
-        tmp_png = out_dir / ".tessellation.png.part"
-        render_tessellation(
-            tess.surface.vertices,
-            tess.surface.faces,
-            base.dual.face_cell,
-            tmp_png,
-            poly_vertices=poly.vertices,
-            poly_edges=poly.edges,
-            title=f"{surface.name}: {poly.n_faces} faces, valence 3",
+        from fabkit.files import write_atomically
+
+        write_atomically(
+            png_path,
+            lambda temporary: render_tessellation(
+                tess.surface.vertices,
+                tess.surface.faces,
+                base.dual.face_cell,
+                temporary,
+                poly_vertices=poly.vertices,
+                poly_edges=poly.edges,
+                title=f"{surface.name}: {poly.n_faces} faces, valence 3",
+            ),
         )
-        tmp_png.replace(png_path)
         seconds["picture"] = time.perf_counter() - t1
         files.append(png_path)
     else:  # an old mesh's picture would pass for this one's
         png_path.unlink(missing_ok=True)
-    from fabkit.export.design import write_atomic
+    from fabkit.files import write_atomic
 
     write_atomic(obj_path, obj_text.encode("utf-8"))
 
@@ -438,13 +441,9 @@ def beams(
     """
     import json
 
-    from fabkit.export.design import (
-        checked_polymesh,
-        read_design,
-        write_atomic,
-        write_design,
-    )
+    from fabkit.export.design import checked_polymesh, read_design, write_design
     from fabkit.export.obj import format_obj
+    from fabkit.files import write_atomic
     from fabkit.geometry.beams import optimize
     from fabkit.geometry.clearance import beam_clashes, clash_causes
     from fabkit.geometry.joints import trimmed_quads
@@ -1111,12 +1110,13 @@ def parts(
     import shutil
 
     from fabkit.errors import SolverError
-    from fabkit.export.design import temp_folder, write_atomic
+    from fabkit.export.design import temp_folder
     from fabkit.export.sheets import render_sheet_png, write_sheet_dxf, write_sheet_svg
     from fabkit.fab.layout import SheetSpec
     from fabkit.fab.material import load_material
     from fabkit.fab.nest import CANDIDATES, lower_bound, nest, utilisation
     from fabkit.fab.parts import beam_clashes_of, make_parts, part_checks
+    from fabkit.files import write_atomic
     from fabkit.geometry.joints import joint_checks
     from fabkit.geometry.mesh import parse_axis
 
@@ -1368,6 +1368,7 @@ def booklet(
     """
     from fabkit.export.booklet import PAPERS, load_job, write_booklet
     from fabkit.export.design import read_design, read_parts, write_design
+    from fabkit.files import write_atomically
 
     out_dir = Path(out_dir)
     target = out_dir / "assembly.pdf"
@@ -1380,12 +1381,12 @@ def booklet(
     if paper is None:
         paper = last if last in PAPERS else "a4"
     job = load_job(parts_doc, design, str(parts_path))
-    partial = out_dir / ".assembly.pdf.partial"
-    try:
-        plan = write_booklet(partial, job, paper, progress)
-        partial.replace(target)
-    finally:
-        partial.unlink(missing_ok=True)
+    plans = []
+    write_atomically(
+        target,
+        lambda temporary: plans.append(write_booklet(temporary, job, paper, progress)),
+    )
+    (plan,) = plans
     if last != paper.lower():  # remembered for the next run without --paper
         write_design(out_dir / "design.json", {"booklet": {"paper": paper.lower()}})
     return BookletReport(
@@ -1844,8 +1845,9 @@ def gcode(
     from concurrent.futures.process import BrokenProcessPool
 
     from fabkit.errors import SolverError
-    from fabkit.export.design import read_parts, temp_folder, write_atomic
+    from fabkit.export.design import read_parts, temp_folder
     from fabkit.fab.material import load_material
+    from fabkit.files import write_atomic
     from fabkit.gcode.machine import load_machine
 
     out_dir = Path(out_dir)

@@ -25,7 +25,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from fabkit.errors import InvalidInputError
-from fabkit.export.design import write_atomic
 from fabkit.export.pictures import (
     _AMBIENT,
     _BOUNDARY_TOLERANCE,
@@ -43,6 +42,7 @@ from fabkit.export.pictures import (
     _DepthImage,
     _Layout,
 )
+from fabkit.files import write_atomic
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes

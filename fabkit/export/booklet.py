@@ -39,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 import shapely
+import shapely.ops
 from reportlab.lib.colors import Color, HexColor, white
 from reportlab.lib.pagesizes import A4, LETTER
 from reportlab.lib.units import mm
@@ -369,7 +370,12 @@ def step_caption(job: BookletJob, step: Step) -> str:
     )
 
 
-def _step_note(job: BookletJob, step: Step) -> str:
+def _step_note(job: BookletJob, step: Step, named: int | None = None) -> str:
+    """What a step's drawing says under its caption.
+
+    ``named``: at most this many of the earlier beams it passes through by name, the
+    rest counted (a step that passed through six had its note shrunk to 4.5 pt).
+    """
     beam = job.parts[step.beam]
     note = f'Engraved "{beam.label}"; the thick edge faces out.'
     if job.beams[step.beam].get("twisted"):
@@ -387,20 +393,49 @@ def _step_note(job: BookletJob, step: Step) -> str:
             + "."
         )
     # the beams put on before this one that it passes through: said where it happens
-    number = {s.beam: s.number for s in job.steps}
-    before = sorted(
-        {a if b == step.beam else b for a, b in job.clashes if step.beam in (a, b)}
-        - {step.beam},
-        key=lambda other: number.get(other, 0),
-    )
-    before = [b for b in before if number.get(b, 0) < step.number]
+    before = _passed_before(job, step)
     if before:
+        shown = before if named is None or named >= len(before) else before[:named]
+        more = len(before) - len(shown)
+        which = ", ".join(shown) + (
+            f" and {more} more put on before it" if more else ""
+        )
         note += (
-            f" It passes through or comes within a sheet thickness of "
-            f"{', '.join(before)} as designed: shift or trim where they meet "
-            "(report.md)."
+            f" It passes through or comes within a sheet thickness of {which} as "
+            "designed: shift or trim where they meet."
         )
     return note
+
+
+def _passed_before(job: BookletJob, step: Step) -> list[str]:
+    """The beams put on before ``step``'s that it passes through, in step order."""
+    number = {s.beam: s.number for s in job.steps}
+    others = {a if b == step.beam else b for a, b in job.clashes if step.beam in (a, b)}
+    before = sorted(others - {step.beam}, key=lambda other: number.get(other, 0))
+    return [b for b in before if number.get(b, 0) < step.number]
+
+
+_NOTE_PT = (6.8, 5.5)
+"""A step note's type size: at most, and at least while beams it names can go."""
+
+
+def _step_note_fitted(
+    c: Canvas, job: BookletJob, step: Step, width: float
+) -> tuple[float, list[str]]:
+    """The step note ``width`` points wide: its size and lines.
+
+    Two lines; three where it names beams the step's beam passes through. Where it
+    would fall below :data:`_NOTE_PT`'s least size, it names fewer of them and counts
+    the rest.
+    """
+    named = len(_passed_before(job, step))
+    most = 3 if named else 2
+    while True:
+        note = _step_note(job, step, named)
+        size, lines = _fitted(c, note, SANS, _NOTE_PT[0], width, most)
+        if size >= _NOTE_PT[1] or named <= 1:
+            return size, lines
+        named -= 1
 
 
 # --- the fixed viewpoint ----------------------------------------------------------------
@@ -963,19 +998,22 @@ class _Writer:
                 c.setStrokeColor(HexColor("#bbbbbb"))
                 c.setLineWidth(0.3)
                 c.rect(bx + 2, by + 2, cw - 4, ch - 4, fill=0, stroke=1)
-                box = (bx + 8, by + 34, cw - 16, ch - 44)
+                room = cw - 16
+                # a twisted beam's note with a new disk or two takes two lines; one
+                # that also names beams it passes through, three: the drawing,
+                # the caption and the note's top go up by the third line
+                size, lines = _step_note_fitted(c, job, step, room)
+                lift = max(0, len(lines) - 2) * 1.05 * size
+                box = (bx + 8, by + 34 + lift, cw - 16, ch - 44 - lift)
                 frame = self.structure.draw(c, box, step.number)
                 self.structure.joint_tags(c, frame, step, box)
                 c.setFillColor(_INK)
-                room = cw - 16
                 caption = step_caption(job, step)
-                size, _ = _fitted(c, caption, SANS_BOLD, 7.6, room, 1)
-                c.setFont(SANS_BOLD, size)
-                c.drawString(bx + 8, by + 20, caption)
-                # a twisted beam's note with a new disk or two takes two lines
-                size, lines = _fitted(c, _step_note(job, step), SANS, 6.8, room, 2)
+                caption_size, _ = _fitted(c, caption, SANS_BOLD, 7.6, room, 1)
+                c.setFont(SANS_BOLD, caption_size)
+                c.drawString(bx + 8, by + 20 + lift, caption)
                 c.setFont(SANS, size)
-                top = by + (10 if len(lines) == 1 else 12)
+                top = by + (10 if len(lines) == 1 else 12) + lift
                 for n, line in enumerate(lines):
                     c.drawString(bx + 8, top - n * 1.05 * size, line)
             self._end()
@@ -1177,6 +1215,12 @@ def _id_placement(
     k = int(np.argmax(np.hypot(sides[:, 0], sides[:, 1])))
     angle = math.degrees(math.atan2(sides[k, 1], sides[k, 0]))
     angle = (angle + 90.0) % 180.0 - 90.0  # reads left to right, or bottom to top
+    if angle < -89.0:  # a vertical side at -90 or +90 by rounding: the ids of one
+        angle += 180.0  # sheet read up and down by turns; all read upwards
+    width = float(np.hypot(*sides[(k + 1) % 4]))
+    length = float(np.hypot(*sides[k]))
+    if width > 0.87 * length:
+        angle = 0.0  # a disk (or a squat part) has no long side: its id goes level
     middle = (
         shape.centroid
         if shape.contains(shape.centroid)
@@ -1191,8 +1235,15 @@ def _id_placement(
                 [shapely.Point(x, y).buffer(r + 0.3) for x, y, r in holes]
             )
         )
-    length = float(np.hypot(*sides[k]))
     centres = [np.array([middle.x, middle.y]) + t * u for t in _ALONG * length]
+    # then the middle of the largest room the holes leave, and across the long side:
+    # on a triangular beam the line through its centroid runs into the tie holes,
+    # and a 55 x 45 mm part had its id at 3 pt in a corner with room for 7 pt
+    pieces = [g for g in shapely.get_parts(room) if g.geom_type == "Polygon"]
+    if pieces:
+        pole = shapely.ops.polylabel(max(pieces, key=lambda g: g.area), tolerance=0.2)
+        centres.append(np.array([pole.x, pole.y]))
+    centres += [centres[0] + f * width * v for f in (0.15, -0.15, 0.3, -0.3)]
 
     def fits(centre: np.ndarray, size: float) -> bool:
         half_w = 0.5 * c.stringWidth(text, SANS_BOLD, size)

@@ -48,6 +48,7 @@ import numpy as np
 
 from fabkit.errors import InvalidInputError
 from fabkit.fab.layout import Placement
+from fabkit.files import write_atomic
 
 __all__ = [
     "DESIGN_FORMAT",
@@ -60,7 +61,6 @@ __all__ = [
     "read_design",
     "read_parts",
     "temp_folder",
-    "write_atomic",
     "write_design",
 ]
 
@@ -87,21 +87,6 @@ def temp_folder(prefix: str, parent: Path) -> Path:
     return folder
 
 
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        # mkstemp makes 0600; give the usual mode
-        Path(tmp).chmod(0o666 & ~_umask())
-        Path(tmp).replace(path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_design(path: Path, sections: dict[str, Any], *, extend: bool = True) -> None:
     """Write or extend a design file.
 
@@ -120,7 +105,7 @@ def write_design(path: Path, sections: dict[str, Any], *, extend: bool = True) -
     doc.update({"format": DESIGN_FORMAT, "version": DESIGN_VERSION})
     doc.update(sections)
     text = json.dumps(doc, indent=1, sort_keys=False, allow_nan=False) + "\n"
-    write_atomic(Path(path), text.encode("utf-8"))
+    write_atomic(path, text.encode("utf-8"))
 
 
 def read_design(path: Path) -> dict[str, Any]:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fabkit.export.design import write_atomic
+from fabkit.files import write_atomic
 
 __all__ = ["format_obj", "write_obj"]
 

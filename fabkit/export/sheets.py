@@ -22,12 +22,10 @@ never leaves a partial file under the final name.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
-import secrets
 import xml.etree.ElementTree as ET
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import cached_property
 from itertools import pairwise
@@ -41,6 +39,7 @@ from shapely.ops import polylabel
 from fabkit.errors import InvalidInputError
 from fabkit.fab.layout import Layout
 from fabkit.fab.part import Part
+from fabkit.files import write_atomically
 
 __all__ = [
     "LAYERS",
@@ -231,29 +230,6 @@ def _rectangle(x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
     return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=np.float64)
 
 
-def _write_atomically(
-    path: str | os.PathLike[str], write: Callable[[Path], None]
-) -> Path:
-    """Call ``write(temporary)`` for a new file beside ``path``, then rename it to ``path``.
-
-    The temporary file is flushed to disk before the rename and removed if ``write``
-    fails, so ``path`` is either the old file or the whole new one. ``write`` creates
-    the file itself, so it gets the usual permissions.
-    """
-    target = Path(path)
-    temporary = target.with_name(f".{target.name}.{secrets.token_hex(6)}.part")
-    try:
-        write(temporary)
-        with temporary.open("rb+") as f:
-            os.fsync(f.fileno())
-        temporary.replace(target)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            temporary.unlink()
-        raise
-    return target
-
-
 def write_sheet_dxf(
     path: str | os.PathLike[str],
     layout: Layout,
@@ -325,7 +301,7 @@ def write_sheet_dxf(
             (x, y), align=TextEntityAlignment.MIDDLE_CENTER
         )
 
-    return _write_atomically(path, lambda p: doc.saveas(p))
+    return write_atomically(path, lambda p: doc.saveas(p))
 
 
 def _number(value: float) -> str:
@@ -439,7 +415,7 @@ def write_sheet_svg(
 
     tree = ET.ElementTree(root)
     ET.indent(tree)
-    return _write_atomically(
+    return write_atomically(
         path, lambda p: tree.write(p, encoding="utf-8", xml_declaration=True)
     )
 
@@ -590,7 +566,7 @@ def render_sheet_png(
         va="top",
         fontsize=12,
     )
-    return _write_atomically(
+    return write_atomically(
         path,
         lambda p: fig.savefig(
             p,

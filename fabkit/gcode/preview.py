@@ -11,10 +11,10 @@ coordinates) bounds the picture; without one, the picture shows every move.
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import numpy as np
 
+from fabkit.files import write_atomically
 from fabkit.gcode.program import ARC, DWELL, LINEAR, RAPID
 from fabkit.gcode.simulate import Simulation, _MotionTable, _paths
 
@@ -148,10 +148,4 @@ def render_preview(
         f"rapid {sim.rapid_mm / 1000:.2f} m",
         fontsize=10,
     )
-    target = Path(path)
-    partial = target.with_name(target.name + ".partial")
-    try:
-        fig.savefig(partial, format="png")
-        partial.replace(target)
-    finally:
-        partial.unlink(missing_ok=True)
+    write_atomically(path, lambda temporary: fig.savefig(temporary, format="png"))

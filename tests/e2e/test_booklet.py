@@ -352,7 +352,7 @@ def test_step_texts_fit_their_cells(job, tmp_path, monkeypatch):
         'Engraved "J123 B190 J124"; twisted: the thick edge faces out at J123. '
         "New disk D186 at J186, D187 at J187."
     )
-    monkeypatch.setattr(booklet, "_step_note", lambda job, step: long_note)
+    monkeypatch.setattr(booklet, "_step_note", lambda job, step, named=None: long_note)
     drawn = []
     real = booklet.Canvas.drawString
 
@@ -461,6 +461,44 @@ def test_a_step_whose_beam_passes_through_an_earlier_one_says_so(job, tmp_path):
         < text.index("It passes through")
         < text.index(f"Step 6 of {len(doc['steps'])}")
     )
+
+
+def test_a_step_through_many_earlier_beams_names_some_and_counts_the_rest(
+    job, tmp_path
+):
+    # a beam through six earlier ones had its note shrunk to 4.5 pt, 1 mm in print
+    import io
+
+    from reportlab.pdfgen.canvas import Canvas
+
+    from fabkit.export import booklet
+    from fabkit.export.design import read_design, read_parts
+
+    doc = json.loads((job / "parts.json").read_text())
+    later = doc["steps"][40]["beam"]
+    earlier = [s["beam"] for s in doc["steps"][:40]]
+    doc["clashes"] = [
+        {"beams": [later, b], "distance_mm": 0.0, "at_mm": [0.0, 0.0, 0.0]}
+        for b in earlier
+    ]
+    path = tmp_path / "parts.json"
+    path.write_text(json.dumps(doc))
+    made = booklet.load_job(
+        read_parts(path), read_design(job / "design.json"), str(path)
+    )
+    booklet.register_fonts()
+    c = Canvas(io.BytesIO())
+    width = (booklet.A4[0] - 2 * booklet.MARGIN) / booklet.GRID[0] - 16  # a step cell
+    size, lines = booklet._step_note_fitted(c, made, made.steps[40], width)
+    assert size >= booklet._NOTE_PT[1]
+    assert len(lines) <= 3  # a third line where it names beams
+    assert all(c.stringWidth(line, booklet.SANS, size) <= width for line in lines)
+    text = " ".join(lines)
+    more = re.search(r"and (\d+) more put on before it", text)
+    assert more is not None, text
+    named = re.findall(r"\bB\d+\b", text.split("sheet thickness of")[1])
+    assert named == earlier[: len(named)]  # the first ones put on, in step order
+    assert len(named) + int(more[1]) == len(earlier)
 
 
 def test_joint_tags_cover_neither_their_beam_nor_each_other(job, monkeypatch):

@@ -261,6 +261,15 @@ def test_an_engraving_tool_of_its_own_gets_a_program_per_sheet_run_first(
         assert "(label" not in cut
         assert "(label" in engrave.read_text()
         assert sheet["worst_deviation_mm"] <= 0.02  # the cut still matches the plan
+    # report.md's per-sheet lines: both programs, like its time and cuts (it had
+    # counted the cutting program's only)
+    from fabkit.job import job_summary
+
+    rows = job_summary(out)["sheets"]
+    assert len(rows) == len(doc["sheets"])
+    for row, sheet in zip(rows, doc["sheets"], strict=True):
+        files = [out / "sheets" / sheet[key] for key in ("file", "engrave_file")]
+        assert row["lines"] == sum(len(f.read_text().splitlines()) for f in files)
 
 
 def test_the_programs_use_the_profile_file_the_parts_were_nested_with(tmp_path, capsys):

@@ -225,3 +225,35 @@ def test_the_booklet_face_shows_cyrillic_and_marks_what_it_has_no_glyph_for():
     text, font = booklet._fitted_text(c, "Кролик_兔子.obj", booklet.SANS, 10, 200)
     # DejaVu Sans has Cyrillic but no CJK: a "?" each, not an empty box
     assert (text, font) == ("Кролик_??.obj", booklet.SANS)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.floats(-1e-9, 1e-9),
+    st.floats(20.0, 80.0),
+    st.booleans(),
+)
+def test_map_ids_of_upright_parts_all_read_upwards_and_disks_level(wobble, long, flip):
+    # an upright beam's id read upwards or downwards by the rounding of its side's
+    # angle (-90 or +90), so ids on one sheet map faced both ways; disks' ids stood
+    # at whatever angle their polygon's box came out
+    import io
+
+    from fabkit.export.booklet import _id_placement, register_fonts
+
+    register_fonts()
+    c = Canvas(io.BytesIO())
+    beam = np.array([[0, 0], [10, wobble], [10 + wobble, long], [0, long]], float)
+    if flip:
+        beam = beam[::-1].copy()
+    *_, angle, _ = _id_placement(c, "B12", beam + 100.0)
+    assert angle == pytest.approx(90.0, abs=1e-3)
+    disk = np.array(
+        [
+            (100 + 20 * math.cos(t), 100 + 20 * math.sin(t))
+            for t in np.arange(0, 6.28, 0.3)
+        ]
+    )
+    *_, angle, size = _id_placement(c, "J7", disk + wobble)
+    assert angle == 0.0
+    assert size == 7.0

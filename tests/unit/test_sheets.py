@@ -18,6 +18,7 @@ from fabkit.export.sheets import (
 from fabkit.fab.labels import place_label
 from fabkit.fab.layout import Layout, Placement, SheetSpec
 from fabkit.fab.part import Hole, Part
+from fabkit.files import write_atomically
 
 SHEET = SheetSpec(width=600.0, height=400.0, margin=10.0)
 SVG = "{http://www.w3.org/2000/svg}"
@@ -240,7 +241,7 @@ def test_writes_replace_the_file_atomically(parts, layout, tmp_path):
 
     before = path.read_bytes()
     with pytest.raises(RuntimeError, match="disk on fire"):
-        sheets._write_atomically(path, crash)
+        write_atomically(path, crash)
     assert path.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ["sheet.dxf"]
 
