@@ -1387,7 +1387,16 @@ def _cmd_send(args: argparse.Namespace) -> int:
     if args.baud is None:
         args.baud = machine.baud_rate
     # on the profile, with a router program's Z0 on the stock its header names
-    simulation = simulate(text, machine, work_offset=stock_work_zero(text, machine))
+    # the tool at machine zero: the pre-flight runs it again from where the
+    # controller says the tool is, whenever that is elsewhere, so the start is
+    # always known here (a G91 program's travel message is not to ask for --start,
+    # which send does not have)
+    simulation = simulate(
+        text,
+        machine,
+        work_offset=stock_work_zero(text, machine),
+        start=(0.0, 0.0, 0.0),
+    )
     on_profile = simulation  # the dry run on the profile alone, for a pre-flight again
     resume = None
     if args.resume_from is not None:
@@ -1426,7 +1435,20 @@ def _cmd_send(args: argparse.Namespace) -> int:
             if not args.yes and not _confirmed(question):
                 print("not homed, not sent")
                 return EXIT_REFUSED
-            final = client.home()
+            try:
+                final = client.home()
+            except KeyboardInterrupt:
+                # the operator stops the machine: GRBL's homing cycle heeds no feed
+                # hold, only a soft reset (it then says ALARM:6 and stays locked)
+                client.write(b"\x18")
+                log({"t": _time.time(), "event": "home", "reply": "interrupted"})
+                print(
+                    "fabkit: interrupted: --home: fabkit sent a soft reset, which "
+                    "stops the homing cycle (the controller stays locked, ALARM:6); "
+                    "not sent",
+                    file=sys.stderr,
+                )
+                return EXIT_INTERRUPTED
             reply = (
                 f"{'error' if isinstance(final, Error) else 'ALARM'}:{final.code} "
                 f"({final.meaning})"
@@ -1739,6 +1761,8 @@ def _cmd_virtual(args: argparse.Namespace) -> int:
         baud=args.baud,
         homing_lock=args.homing_lock,
         stock_mm=args.stock,
+        rx_buffer_bytes=machine.rx_buffer_bytes,
+        planner_blocks=machine.planner_blocks,
     ) as vg:
         print(
             f"virtual GRBL 1.1 ({args.machine}) on {vg.port}; Ctrl-C stops it",

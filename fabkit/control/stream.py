@@ -594,6 +594,17 @@ def preflight_job(
     expected = machine.grbl_settings()
     actual = client.settings()
     notes: list[str] = []
+    if status.buffer_bytes is None:
+        # GRBL's own default ($10=1): without Bf the streamer cannot compare its
+        # count of the receive buffer with the controller's (_check_count), so a
+        # doubled ok goes unnoticed until the end, and two overrun the buffer
+        notes.append(
+            f"the controller's status reports carry no buffer state (Bf; $10="
+            f"{actual.get(10, float('nan')):g}): fabkit cannot check that its count "
+            "of the receive buffer agrees with the controller's (an ok doubled by "
+            "noise then goes unnoticed and can overrun the buffer); set $10=3 "
+            "(MPos and Bf) or $10=2 (WPos and Bf)"
+        )
     firmware = client.banner.firmware if client.banner is not None else "GRBL"
     if firmware == "FluidNC":
         # FluidNC lists only the numbered settings it derives from its config.yaml:
@@ -701,18 +712,28 @@ def preflight_job(
         result = check_program(client, text, rx_buffer=machine.rx_buffer_bytes)
         problems += [f"controller check ($C): {e}" for e in result.errors]
         if result.alarm is not None:
+            # after a limit alarm (a soft limit in check mode) GRBL answers nothing,
+            # not even $G, until a soft reset: the job is refused here, without
+            # asking the controller anything more
+            critical = result.alarm.code in (1, 2)
             problems.append(
                 f"controller check ($C): ALARM:{result.alarm.code} "
                 f"({result.alarm.meaning}) after line {result.last_acked_line}; "
-                "unlock with $X and check the position"
+                + (
+                    "reset the controller (Ctrl-X), then unlock it with $X"
+                    if critical
+                    else "unlock with $X"
+                )
+                + " and check the position"
             )
-        # the reset that ends check mode restores the power-on modes, then the
-        # controller's $N startup lines: what the job meets may differ again
-        after = ModalState.from_words(client.parser_state(), report_inches=inch)
-        if after != modal:
-            problems += _mode_check(
-                text, machine, setup or on_profile, simulation, after
-            )
+        else:
+            # the reset that ends check mode restores the power-on modes, then the
+            # controller's $N startup lines: what the job meets may differ again
+            after = ModalState.from_words(client.parser_state(), report_inches=inch)
+            if after != modal:
+                problems += _mode_check(
+                    text, machine, setup or on_profile, simulation, after
+                )
     return Preflight(
         problems, simulation, tuple(notes), report_inches=inch, resume=resume
     )
@@ -1141,6 +1162,10 @@ HOMING_TIMEOUT_S = 180.0
 """How long :meth:`GrblClient.home` waits for ``$H`` to end: GRBL answers once every
 axis has found its switch and pulled off, at the homing seek rate ($25) over up to
 the whole travel."""
+
+HOLD_SETTLE_S = 2.0
+"""How long a stream that gives up waits for its feed hold to complete before the
+soft reset (a machine's deceleration from its top rate takes up to about a second)."""
 
 STATUS_PERIOD_S = 0.2
 """Status polling period while streaming (GRBL's docs suggest at most 5 Hz)."""
@@ -1618,7 +1643,11 @@ class Streamer:
                 if self._hold_requested:
                     self._hold()
                 self._poll_if_due()
-                if block.block.startswith("$"):
+                # "$" lines wait alone (EEPROM writes); so does a resume preamble's
+                # line: after one it refuses (say the move to the resume point),
+                # the spindle start and plunge behind it must not be in the
+                # controller already
+                if block.block.startswith("$") or block.number is None:
                     self._drain()
                     self._send(index, block)
                     self._drain()
@@ -1685,7 +1714,10 @@ class Streamer:
             )
         try:
             self.client.write(HOLD)
-            time.sleep(0.2)  # let the hold start decelerating before the reset
+            # a reset while the axes still decelerate loses the position (ALARM:3):
+            # wait for the hold to complete while the controller still answers '?'
+            # (from 1000 mm/min at 30 mm/s^2 it takes over half a second)
+            self._settle_hold(HOLD_SETTLE_S)
             self.client.write(RESET)
             message += "; fabkit sent a feed hold and a soft reset"
             stopped = True
@@ -1712,6 +1744,31 @@ class Streamer:
             planner_blocks=self._planner_blocks,
         )
         return ConnectionLostError(message, stop=stop)
+
+    def _settle_hold(self, within: float) -> None:
+        """After a feed hold, wait until a status report shows the machine stopped.
+
+        At most ``within`` seconds (a controller that no longer answers gets the
+        whole wait); replies other than status reports are dropped, the stream
+        being over.
+        """
+        deadline = time.monotonic() + within
+        ask_at = 0.0
+        while (now := time.monotonic()) < deadline:
+            if now >= ask_at:
+                self.client.write(STATUS)
+                ask_at = now + 0.1
+            reply = self.client.read_response(min(deadline, ask_at))
+            if isinstance(reply, Status):  # where it stopped: the hint's report
+                self._status, self._status_line = reply, self._last_line
+                if reply.wco is not None:
+                    self._wco = reply.wco
+            if isinstance(reply, Status) and (
+                _stopped_in_hold(reply)
+                or reply.state
+                in (MachineState.IDLE, MachineState.ALARM, MachineState.CHECK)
+            ):
+                return
 
     def _write(self, data: bytes) -> None:
         try:

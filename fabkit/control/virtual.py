@@ -401,8 +401,19 @@ class VirtualGrbl:
         faults: Faults | Mapping[str, int] | None = None,
         homing_lock: bool = False,
         stock_mm: float = 0.0,
+        rx_buffer_bytes: int | None = None,
+        planner_blocks: int | None = None,
     ) -> None:
         self.machine = machine
+        # GRBL's 128 bytes and 15 blocks unless told otherwise (``virtual-grbl``
+        # passes the profile's: a grblHAL board's 1024 and 35 would otherwise fail
+        # its own pre-flight against the rehearsal)
+        self.rx_bytes = int(
+            RX_BUFFER_BYTES if rx_buffer_bytes is None else rx_buffer_bytes
+        )
+        self.planner_blocks = int(
+            PLANNER_BLOCKS if planner_blocks is None else planner_blocks
+        )
         self.homing_lock = bool(homing_lock)
         self.multiplier = _speed_multiplier(speed)
         if baud is not None and not (isinstance(baud, int) and baud > 0):
@@ -542,7 +553,7 @@ class VirtualGrbl:
         assert self.baud is not None
         self._credit = min(
             self._credit + (now - self._credit_tick) * self.baud / 10.0,
-            float(RX_BUFFER_BYTES),
+            float(self.rx_bytes),
         )
         self._credit_tick = now
         return self._credit
@@ -601,7 +612,7 @@ class VirtualGrbl:
             self._override(bytes([byte]))
         elif byte >= 0x80:
             log.debug("virtual GRBL: extended real-time byte 0x%02x ignored", byte)
-        elif len(self._rx) >= RX_BUFFER_BYTES:
+        elif len(self._rx) >= self.rx_bytes:
             self.dropped_bytes += 1
             if not self._overflowing:
                 self._overflowing = True
@@ -610,7 +621,7 @@ class VirtualGrbl:
                     "virtual GRBL on %s: serial receive buffer full (%d bytes); "
                     "bytes dropped: the sender sent more than GRBL can hold",
                     self.port,
-                    RX_BUFFER_BYTES,
+                    self.rx_bytes,
                 )
         else:
             self._overflowing = False
@@ -703,7 +714,7 @@ class VirtualGrbl:
             job.sync_before = False
             if job.apply is not None:
                 job.apply()
-        while job.segments and len(self._queue) < PLANNER_BLOCKS:
+        while job.segments and len(self._queue) < self.planner_blocks:
             self._queue.append(job.segments.popleft())
             job.queued += 1
             self._advance(time.monotonic())
@@ -937,7 +948,7 @@ class VirtualGrbl:
             self._write(
                 format_version(Version(VERSION))
                 + "\r\n"
-                + format_options(Options("V", PLANNER_BLOCKS, RX_BUFFER_BYTES))
+                + format_options(Options("V", self.planner_blocks, self.rx_bytes))
                 + "\r\n"
             )
         elif cmd == "$N":
@@ -1103,8 +1114,8 @@ class VirtualGrbl:
             speed = min(
                 speed * self.overrides[2] / 100.0, self.settings.get(30, math.inf)
             )
-        blocks = PLANNER_BLOCKS - len(self._queue)
-        free = RX_BUFFER_BYTES - len(self._rx)
+        blocks = self.planner_blocks - len(self._queue)
+        free = self.rx_bytes - len(self._rx)
         state, _, sub = self._state(now).partition(":")
         # GRBL adds WCO (and, between those, Ov) to every few reports, and at once
         # when the work offset changes; senders keep the last one they saw
@@ -1358,7 +1369,7 @@ class VirtualGrbl:
             acceleration_mm_s2=(s[120], s[121], s[122]),
             junction_deviation_mm=s.get(11, 0.01),
             arc_tolerance_mm=self._arc_tolerance_mm,
-            planner_blocks=PLANNER_BLOCKS,
+            planner_blocks=self.planner_blocks,
         )
 
     def _bounds(self):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 import re
+import time
 
 import numpy as np
 import pytest
@@ -759,3 +760,45 @@ def test_a_failed_probe_names_the_probe_line_to_resume_from(tmp_path, capsys):
     assert "ALARM:5" in err, err
     assert "last acknowledged line 2" in err, err
     assert "the tool stopped on line 3: continue with --resume-from 3" in err, err
+
+
+def test_an_interrupted_homing_cycle_is_stopped_by_a_soft_reset(
+    tmp_path, capsys, monkeypatch
+):
+    # Ctrl-C during --home printed "interrupted" and left the cycle running: GRBL's
+    # homing heeds no feed hold, only a soft reset
+    from fabkit.control.stream import GrblClient
+
+    nc = tmp_path / "job.nc"
+    nc.write_text(program(10))
+
+    def interrupted(self):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(GrblClient, "home", interrupted)
+    with VirtualGrbl(MACHINE, homing_lock=True) as vg:
+        before = vg.resets
+        assert main(["send", str(nc), "--port", vg.port, "--home", "--yes"]) == 130
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1, err
+        assert "soft reset" in err[0]
+        assert "not sent" in err[0]
+        deadline = time.monotonic() + 5.0
+        while vg.resets == before and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert vg.resets == before + 1
+        assert vg.executed == []
+
+
+def test_an_incremental_program_beyond_the_travel_asks_for_no_option_send_lacks(
+    grbl, tmp_path, capsys
+):
+    # the refusal told the user to "give the tool's position with --start", an
+    # option of simulate's that send does not have
+    nc = tmp_path / "g91.nc"
+    nc.write_text("G21 G91\nG0 X400\nG0 X400\nG0 X400\nM30\n")
+    assert main(["send", str(nc), "--port", grbl.port, "--yes"]) == 3
+    err = capsys.readouterr().err
+    assert "travel" in err
+    assert "--start" not in err
+    assert grbl.executed == []

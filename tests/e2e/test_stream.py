@@ -1288,3 +1288,88 @@ def test_a_controller_held_from_before_is_refused_before_its_settings_are_asked(
     assert time.monotonic() - started < 2.0  # no wait for a $$ that never comes
     assert any("controller is in state Hold" in p for p in checked.problems)
     assert any("resume it (~, cycle start)" in p for p in checked.problems)
+
+
+def test_status_reports_without_buffer_state_are_said_before_the_job(connect, machine):
+    # GRBL's own default $10=1 has no Bf: the streamer's count of the receive buffer
+    # cannot be checked, so a doubled ok went unnoticed until bytes were dropped
+    _grbl, client = connect()
+    assert isinstance(client.command("$10=1")[-1], Ok)
+    checked = preflight_job(client, machine, program(segments(5)))
+    assert checked.problems == []
+    (note,) = [n for n in checked.notes if "Bf" in n]
+    assert "$10=3" in note
+    assert isinstance(client.command("$10=3")[-1], Ok)
+    checked = preflight_job(client, machine, program(segments(5)))
+    assert not [n for n in checked.notes if "Bf" in n]
+
+
+def test_an_alarm_in_check_mode_asks_for_a_reset_before_the_unlock(connect, machine):
+    # after a limit alarm GRBL answers nothing, not even $G, until a soft reset: the
+    # pre-flight's $G after check mode timed out, hiding the alarm
+    _grbl, client = connect(faults=Faults(alarm_at_line=8, alarm_code=2))
+    checked = preflight_job(client, machine, program(segments(20)), check=True)
+    (problem,) = [p for p in checked.problems if "ALARM:2" in p]
+    assert "reset the controller (Ctrl-X), then unlock it with $X" in problem
+
+
+def test_the_virtual_grbl_has_the_buffers_its_profile_gives(machine):
+    # a grblHAL board's 1024 bytes and 35 blocks could not be rehearsed: the
+    # virtual kept GRBL's 128 and 15, and send refused the profile's values
+    with VirtualGrbl(machine, rx_buffer_bytes=1024, planner_blocks=35) as grbl:
+        client = GrblClient(grbl.port, timeout_s=DEADLINE_S)
+        try:
+            (options,) = [r for r in client.command("$I") if hasattr(r, "rx_bytes")]
+            status = client.status()
+        finally:
+            client.close()
+    assert (options.blocks, options.rx_bytes) == (35, 1024)
+    assert status.buffer_bytes == 1024
+    assert status.buffer_blocks == 35
+
+
+def test_a_refused_resume_move_has_nothing_queued_behind_it(connect, machine):
+    # the preamble was streamed by character counting: when the controller refused
+    # the move to the resume point, "M3 S12000" and the plunge were in its buffer
+    # already, and the spindle started where the tool stood
+    from fabkit.gcode.resume import resume_plan
+
+    text = "\n".join(RESUME_JOB) + "\n"
+    resume = resume_plan(text, 9, machine)
+    move = next(p for p in resume.preamble if p.startswith("G0 X"))
+    refused = clean_block(move)
+    grbl, client = connect(faults=Faults(error_on_block=refused))
+    result = stream(client, text, resume=resume)
+    assert not result.ok
+    assert "resume preamble" in str(result.error), result
+    received = [r for r in grbl.received if not r.startswith("$")]
+    after = received[received.index(refused) + 1 :]
+    assert after in ([], ["M5M9"])  # nothing of the preamble, only the safe stop
+    assert not any(r.startswith("M3") for r in received)
+
+
+def test_giving_up_waits_for_the_hold_to_stop_the_machine_before_the_reset():
+    # the reset came 0.2 s after the feed hold; from 1000 mm/min at 30 mm/s^2 the
+    # axes decelerate for 0.56 s, and a reset before they stop loses the position
+    from types import SimpleNamespace
+
+    replies = iter(
+        [
+            parse_response("<Hold:1|MPos:10.000,0.000,0.000|FS:900,0>"),
+            parse_response("ok"),  # a late reply: dropped, the stream being over
+            parse_response("<Hold:1|MPos:12.000,0.000,0.000|FS:300,0>"),
+            parse_response("<Hold:0|MPos:12.400,0.000,0.000|FS:0,0>"),
+        ]
+    )
+    written = []
+    client = SimpleNamespace(
+        write=written.append, read_response=lambda until: next(replies, None)
+    )
+    streamer = SimpleNamespace(client=client, _last_line=7, _status=None, _wco=None)
+    Streamer._settle_hold(streamer, 2.0)
+    assert streamer._status.state is MachineState.HOLD
+    assert streamer._status.sub_state == 0  # it returned on the machine stopped
+    assert streamer._status.mpos[0] == pytest.approx(12.4)
+    assert next(replies, None) is None  # and not before
+    assert written
+    assert set(written) == {b"?"}
