@@ -584,6 +584,7 @@ def _add_booklet(sub: argparse._SubParsersAction) -> None:
     p.add_argument("design", type=Path, metavar="DIR", help="folder of `fabkit parts`")
     p.add_argument(
         "--paper",
+        type=str.lower,  # A4 as well as a4
         choices=sorted(PAPERS),
         default=None,
         help="paper size (default: the one this job's booklet was last made on, "
@@ -766,6 +767,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     _parts_options(p, [], None, METHODS, RADIUS_POLICIES, job=True)
     p.add_argument(
         "--paper",
+        type=str.lower,  # A4 as well as a4
         choices=sorted(PAPERS),
         default=None,
         help="the booklet's paper size (default: a4, or with --from, the one the "

@@ -224,7 +224,7 @@ def test_the_paper_is_remembered_until_another_is_asked_for(job, tmp_path):
     assert json.loads((copy / "design.json").read_text())["booklet"] == {
         "paper": "letter"
     }
-    assert main(["booklet", str(copy), "--paper", "a4"]) == 0
+    assert main(["booklet", str(copy), "--paper", "A4"]) == 0  # as it is written
     assert main(["booklet", str(copy)]) == 0
     assert page_sizes(copy / "assembly.pdf") <= {(595, 842), (842, 595)}
 
