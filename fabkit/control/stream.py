@@ -187,8 +187,9 @@ class GrblClient:
             self.close()
             raise MachineError(
                 f"{port}: the controller is GRBL {self.banner.version}; fabkit speaks "
-                "GRBL 1.1 (0.9's status reports, settings and real-time commands "
-                "differ): flash GRBL 1.1 or a 1.1-compatible firmware such as grblHAL"
+                f"GRBL 1.1 ({self.banner.version}'s status reports, settings and "
+                "real-time commands differ): flash GRBL 1.1 or a 1.1-compatible "
+                "firmware such as grblHAL"
             )
 
     # ------------------------------------------------------------ low level
@@ -227,7 +228,9 @@ class GrblClient:
                     if _errno_of(err) != errno.EINTR:
                         raise
         except self._serial_errors as err:
-            raise ConnectionLostError(f"{self.port}: write failed: {err}") from err
+            # pyserial's own message may start with the same words
+            reason = str(err).removeprefix("write failed: ")
+            raise ConnectionLostError(f"{self.port}: write failed: {reason}") from err
 
     def read_response(self, deadline: float) -> Response | None:
         """The next non-empty line from the controller, parsed; None at ``deadline``.

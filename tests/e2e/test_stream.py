@@ -1146,18 +1146,23 @@ def test_ctrl_c_while_the_safety_door_holds_asks_the_operator(connect, choice):
         assert grbl.resets == 1
 
 
-def test_grbl_0_9_is_named_and_refused(machine, monkeypatch):
+@pytest.mark.parametrize("version", ["0.9j", "0.8c"])
+def test_grbl_before_1_1_is_named_and_refused(machine, monkeypatch, version):
+    import re
+
     import fabkit.control.virtual as virtual
 
-    monkeypatch.setattr(virtual, "BANNER", "\r\nGrbl 0.9j ['$' for help]\r\n")
+    monkeypatch.setattr(virtual, "BANNER", f"\r\nGrbl {version} ['$' for help]\r\n")
     grbl = VirtualGrbl(machine, speed="instant").start()
     try:
-        with pytest.raises(
-            MachineError, match=r"is GRBL 0\.9j; fabkit speaks GRBL 1\.1"
-        ):
+        with pytest.raises(MachineError) as refused:
             GrblClient(grbl.port, timeout_s=DEADLINE_S)
     finally:
         grbl.stop()
+    v = re.escape(version)
+    assert re.search(
+        rf"is GRBL {v}; fabkit speaks GRBL 1\.1 \({v}'s", str(refused.value)
+    )
 
 
 def _square_program(machine, holes=((80.0, 80.0, 5.0),)) -> str:
@@ -1373,3 +1378,20 @@ def test_giving_up_waits_for_the_hold_to_stop_the_machine_before_the_reset():
     assert next(replies, None) is None  # and not before
     assert written
     assert set(written) == {b"?"}
+
+
+def test_a_failed_write_says_so_once():
+    # pyserial's own message starts "write failed:": the error read "write failed:
+    # write failed: [Errno 5] ..."
+    import serial
+
+    class Port:
+        def write(self, data):
+            raise serial.SerialException("write failed: [Errno 5] Input/output error")
+
+    client = GrblClient.__new__(GrblClient)
+    client.port, client._serial = "/dev/ttyUSB0", Port()
+    client._serial_errors = (serial.SerialException, OSError)
+    with pytest.raises(ConnectionLostError) as lost:
+        client.write(b"G0 X1\n")
+    assert str(lost.value) == "/dev/ttyUSB0: write failed: [Errno 5] Input/output error"
