@@ -14,6 +14,7 @@ import logging
 import math
 import os
 import re
+import signal
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -26,6 +27,7 @@ from fabkit.job import duration as _duration
 __all__ = ["main"]
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_REFUSED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+EXIT_TERMINATED = 143  # 128 + SIGTERM, as a shell reports it
 
 
 @contextlib.contextmanager
@@ -2170,6 +2172,59 @@ def _os_error(err: OSError) -> str:
     return f"{where}: {reason}; {hint}"
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the process stands, so that cleanups run."""
+
+
+def _terminated(signum, frame) -> None:
+    raise _Terminated
+
+
+JOB_WRITERS = {
+    "tessellate": "output",
+    "design": "output",
+    "run": "output",
+    "beams": "design",
+    "parts": "design",
+    "gcode": "design",
+    "booklet": "design",
+}
+"""The commands that write a job folder, and the argument naming it."""
+
+
+@contextlib.contextmanager
+def _job_lock(args: argparse.Namespace):
+    """Hold a lock on the job folder while a command writes it.
+
+    A second fabkit on the same folder is refused in one line rather than mixing
+    two runs' files (two runs at once had made a design.json of one seed's mesh and
+    the other's beams, which the parts stage took).
+
+    The lock is flock(2) on the folder itself (no lock file is left behind; it goes
+    when the process ends, however it ends). A folder that does not exist yet is not
+    locked (the command makes it).
+    """
+    name = JOB_WRITERS.get(args.command)
+    job = getattr(args, name, None) if name else None
+    if job is None or not Path(job).is_dir():
+        yield
+        return
+    import fcntl
+
+    fd = os.open(job, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise InvalidInputError(
+                f"{job}: another fabkit command is writing this job; wait for it to "
+                "finish, or write to another folder (-o)"
+            ) from None
+        yield
+    finally:
+        os.close(fd)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status."""
     parser = _parser()
@@ -2179,8 +2234,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    # a SIGTERM (`timeout`, a service manager) ends a stage as Ctrl-C does: its
+    # temporary files go and no half-made output is left (it had no handler)
+    writes_a_job = args.command in JOB_WRITERS
+    before = signal.signal(signal.SIGTERM, _terminated) if writes_a_job else None
     try:
-        return args.func(args)
+        with _job_lock(args):
+            return args.func(args)
+    except _Terminated:
+        print("fabkit: terminated", file=sys.stderr)
+        return EXIT_TERMINATED
     except KeyboardInterrupt:
         print("fabkit: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
@@ -2202,3 +2265,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"fabkit: error: {_os_error(err)}", file=sys.stderr)
         return EXIT_ERROR
+    finally:
+        if writes_a_job:
+            signal.signal(signal.SIGTERM, before)

@@ -94,3 +94,17 @@ def counted(n: int, singular: str, plural: str | None = None) -> str:
     ('1 hole', '3 holes', '1 vertex')
     """
     return f"{n} {singular if n == 1 else (plural or singular + 's')}"
+
+
+def quiet_worker() -> None:
+    """A process pool's initializer: Ctrl-C ends the worker without a traceback.
+
+    Ctrl-C reaches every process of the terminal's group; a worker waiting for its
+    next task printed the KeyboardInterrupt's traceback from the multiprocessing
+    machinery. The main process says "interrupted" and exits 130 itself.
+    """
+    import os
+    import signal
+
+    signal.signal(signal.SIGINT, lambda *_: os._exit(130))
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the CLI's handler, forked

@@ -13,10 +13,12 @@ from __future__ import annotations
 import contextlib
 import os
 import secrets
-from collections.abc import Callable
+import shutil
+import tempfile
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
-__all__ = ["write_atomic", "write_atomically"]
+__all__ = ["move_in", "staging", "temp_folder", "write_atomic", "write_atomically"]
 
 
 def write_atomically(
@@ -52,3 +54,44 @@ def write_atomically(
 def write_atomic(path: str | os.PathLike[str], data: bytes) -> Path:
     """Write ``data`` to ``path`` whole or not at all (:func:`write_atomically`)."""
     return write_atomically(path, lambda temporary: temporary.write_bytes(data))
+
+
+def _umask() -> int:
+    umask = os.umask(0)
+    os.umask(umask)
+    return umask
+
+
+def temp_folder(prefix: str, parent: Path) -> Path:
+    """A new folder in ``parent`` to fill and rename into place, with the usual mode.
+
+    mkdtemp makes it 0700, which the folder keeps once renamed: on a shared workshop
+    computer no one else could open the cut files in it.
+    """
+    folder = Path(tempfile.mkdtemp(prefix=prefix, dir=parent))
+    folder.chmod(0o777 & ~_umask())
+    return folder
+
+
+@contextlib.contextmanager
+def staging(parent: Path, prefix: str) -> Iterator[Path]:
+    """A hidden folder in ``parent`` for a stage's files, removed on leaving.
+
+    A stage makes every file there, then :func:`move_in` moves them into place
+    together, just before the record that says they are there (``design.json``): an
+    interrupted stage then leaves the old files whole, not new ones beside an old
+    record that a later stage would trust.
+    """
+    folder = temp_folder(prefix, parent)
+    try:
+        yield folder
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def move_in(staged: Path, folder: Path) -> list[Path]:
+    """Move every file of ``staged`` into ``folder`` (renames: moments, not seconds)."""
+    moved = []
+    for made in sorted(staged.iterdir()):
+        moved.append(made.replace(folder / made.name))
+    return moved

@@ -130,7 +130,12 @@ def _check_same_mesh(mesh: Path, design: dict, path: Path, start: str) -> None:
 
 
 def _check_reuse(
-    job: Path, start: str, material_name: str, design: dict | None, parts: dict | None
+    job: Path,
+    start: str,
+    material_name: str,
+    design: dict | None,
+    parts: dict | None,
+    machine_name: str | None = None,
 ) -> None:
     """The outputs of the stages before ``start`` are there and fit this job.
 
@@ -148,8 +153,24 @@ def _check_reuse(
             f"{job / 'parts.json'} was nested for {parts['material']['name']}, "
             f"not {material_name}; run with --from parts to nest for it"
         )
+    if "beams" in before:  # the report reads it; an interrupted tessellate took it
+        report_file = str(design["beams"].get("report_file") or "beams-report.json")
+        _need(job / report_file, "the beams", "beams")
     if "gcode" in before:
         _need(job / "sheets" / "programs.json", "the G-code", "gcode")
+        # the programs of another material or machine (`fabkit gcode --material
+        # plywood-6mm-vbit`) would be reported as this run's
+        programs = _read(job / "sheets" / "programs.json", "gcode")
+        for what, made, asked in (
+            ("material", programs.get("material"), material_name),
+            ("machine", programs.get("machine"), machine_name),
+        ):
+            if made is not None and made != asked:
+                raise InvalidInputError(
+                    f"{job / 'sheets' / 'programs.json'}: the programs were made for "
+                    f"{what} {made}, not {asked}; run with --from gcode to make them "
+                    "for it"
+                )
 
 
 def run_job(
@@ -265,7 +286,7 @@ def run_job(
         mat = default_material(m)  # checked against the machine there
     if mesh is not None and "tessellate" in reused:
         _check_same_mesh(Path(mesh), design, job / "design.json", from_stage)
-    _check_reuse(job, from_stage, mat.name, design, parts_doc)
+    _check_reuse(job, from_stage, mat.name, design, parts_doc, m.name)
     # every option is checked before anything of the last run goes (report.md first)
     todo = STAGES[STAGES.index(from_stage) :]
     if from_stage == "tessellate":
@@ -590,7 +611,9 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
     files = sorted(
         str(p.relative_to(job))
         for p in job.rglob("*")
-        if p.is_file() and not p.name.startswith(".")
+        # nor what is in a hidden folder: a killed stage's .sheets-* or .gcode-*
+        if p.is_file()
+        and not any(part.startswith(".") for part in p.relative_to(job).parts)
     )
     return {
         "model": {

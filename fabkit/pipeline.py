@@ -101,7 +101,6 @@ def tessellate(
     tess = base.tessellation
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    _drop_downstream(out_dir, "tessellate")  # beams, parts, booklet of an old mesh
     obj_path = out_dir / "polymesh.obj"
     png_path = out_dir / "tessellation.png"
     design_path = out_dir / "design.json"
@@ -112,32 +111,6 @@ def tessellate(
     )
     obj_text = format_obj(poly.vertices, poly.faces, header)
     files = [obj_path]
-    if picture:  # written under a temporary name, renamed when complete
-        from fabkit.export.pictures import render_tessellation
-
-        t1 = time.perf_counter()
-        from fabkit.files import write_atomically
-
-        write_atomically(
-            png_path,
-            lambda temporary: render_tessellation(
-                tess.surface.vertices,
-                tess.surface.faces,
-                base.dual.face_cell,
-                temporary,
-                poly_vertices=poly.vertices,
-                poly_edges=poly.edges,
-                title=f"{surface.name}: {poly.n_faces} faces, valence 3",
-            ),
-        )
-        seconds["picture"] = time.perf_counter() - t1
-        files.append(png_path)
-    else:  # an old mesh's picture would pass for this one's
-        png_path.unlink(missing_ok=True)
-    from fabkit.files import write_atomic
-
-    write_atomic(obj_path, obj_text.encode("utf-8"))
-
     area, cell_sites = base.dual.cell_areas, base.dual.sites
     lo, hi = surface.bounds
     gap = surface_gap_stats(surface, poly)
@@ -193,7 +166,33 @@ def tessellate(
             "surface_gap_mm": gap,
         },
     }
-    write_design(design_path, design, extend=False)
+    from fabkit.files import move_in, staging, write_atomic
+
+    # the OBJ and the picture are made aside and moved in just before design.json:
+    # an interrupted run left the new mesh's files beside the old design.json,
+    # which the later stages read
+    with staging(out_dir, ".tessellate-") as staged:
+        write_atomic(staged / obj_path.name, obj_text.encode("utf-8"))
+        if picture:
+            from fabkit.export.pictures import render_tessellation
+
+            t1 = time.perf_counter()
+            render_tessellation(
+                tess.surface.vertices,
+                tess.surface.faces,
+                base.dual.face_cell,
+                staged / png_path.name,
+                poly_vertices=poly.vertices,
+                poly_edges=poly.edges,
+                title=f"{surface.name}: {poly.n_faces} faces, valence 3",
+            )
+            seconds["picture"] = time.perf_counter() - t1
+            files.append(png_path)
+        else:  # an old mesh's picture would pass for this one's
+            png_path.unlink(missing_ok=True)
+        _drop_downstream(out_dir, "tessellate")  # beams, parts, booklet of an old mesh
+        move_in(staged, out_dir)
+        write_design(design_path, design, extend=False)
     files.append(design_path)
     return TessellateReport(
         source=surface.name,
@@ -443,7 +442,7 @@ def beams(
 
     from fabkit.export.design import checked_polymesh, read_design, write_design
     from fabkit.export.obj import format_obj
-    from fabkit.files import write_atomic
+    from fabkit.files import move_in, staging, write_atomic
     from fabkit.geometry.beams import optimize
     from fabkit.geometry.clearance import beam_clashes, clash_causes
     from fabkit.geometry.joints import trimmed_quads
@@ -533,53 +532,63 @@ def beams(
             f"{design_path}: no beam came out as a simple quad (all {len(quads)} "
             "cross themselves); try lower beams (--height) or fewer sites"
         )
-    write_atomic(obj_path, format_obj(quads.reshape(-1, 3), obj_faces, header).encode())
     if len(cuttable) < len(quads):
         log.warning(
             "%d beams are not simple quads and are left out of beams.glb and "
             "beams.png (see beams-report.json)",
             len(quads) - len(cuttable),
         )
-    write_beams_glb(glb_path, quads[cuttable], thickness_mm)
     files = [obj_path, glb_path]
-    if picture:
-        render_beams(
-            png_path,
-            quads[cuttable],
-            thickness_mm,
-            surface_vertices=surface.vertices,
-            surface_faces=surface.faces,
-            title=f"{surface.name}: {len(quads)} beams, {height_mm:g} mm high",
+    # every file is made aside and moved in just before design.json: an interrupted
+    # run left the new beams.obj and beams.glb beside the old report and design,
+    # and the parts stage made parts of the old beams under the new files' names
+    with staging(out_dir, ".beams-") as staged:
+        write_atomic(
+            staged / obj_path.name,
+            format_obj(quads.reshape(-1, 3), obj_faces, header).encode(),
         )
-        files.append(png_path)
-    else:  # the old beams' picture would pass for these
-        png_path.unlink(missing_ok=True)
-    write_atomic(report_path, (json.dumps(report, indent=1) + "\n").encode())
-    write_design(
-        design_path,
-        {
-            "beams": {
-                "options": {
-                    "height_mm": height_mm,
-                    "height_tol_mm": height_tol_mm,
-                    "heights_mm": list(heights_mm),
-                    "min_length_mm": options.min_length_mm,
-                    "min_joint_angle_deg": min_joint_angle_deg,
-                    "parallel": parallel,
-                    "normals": normals,
-                    "clearance_mm": options.clearance_mm,
-                    "hold_apart": hold_apart,
-                },
-                "edges": result.edges.tolist(),
-                "twisted": np.flatnonzero(result.twisted).tolist(),
-                "v_minus_mm": np.round(result.v_minus, 9).tolist(),
-                "v_plus_mm": np.round(result.v_plus, 9).tolist(),
-                "thickness_mm": thickness_mm,
-                "report_file": report_path.name,
-                "file": obj_path.name,
-            }
-        },
-    )
+        write_beams_glb(staged / glb_path.name, quads[cuttable], thickness_mm)
+        if picture:
+            render_beams(
+                staged / png_path.name,
+                quads[cuttable],
+                thickness_mm,
+                surface_vertices=surface.vertices,
+                surface_faces=surface.faces,
+                title=f"{surface.name}: {len(quads)} beams, {height_mm:g} mm high",
+            )
+            files.append(png_path)
+        else:  # the old beams' picture would pass for these
+            png_path.unlink(missing_ok=True)
+        write_atomic(
+            staged / report_path.name, (json.dumps(report, indent=1) + "\n").encode()
+        )
+        move_in(staged, out_dir)
+        write_design(
+            design_path,
+            {
+                "beams": {
+                    "options": {
+                        "height_mm": height_mm,
+                        "height_tol_mm": height_tol_mm,
+                        "heights_mm": list(heights_mm),
+                        "min_length_mm": options.min_length_mm,
+                        "min_joint_angle_deg": min_joint_angle_deg,
+                        "parallel": parallel,
+                        "normals": normals,
+                        "clearance_mm": options.clearance_mm,
+                        "hold_apart": hold_apart,
+                    },
+                    "edges": result.edges.tolist(),
+                    "twisted": np.flatnonzero(result.twisted).tolist(),
+                    "v_minus_mm": np.round(result.v_minus, 9).tolist(),
+                    "v_plus_mm": np.round(result.v_plus, 9).tolist(),
+                    "thickness_mm": thickness_mm,
+                    "report_file": report_path.name,
+                    "file": obj_path.name,
+                }
+            },
+        )
     return BeamsReport(
         beams=len(quads), report=report, files=(*files, report_path, design_path)
     )
@@ -599,6 +608,15 @@ STAGE_OUTPUTS = {
 """What each stage writes into a job folder (glob patterns); tessellate's files are
 never removed by another stage, nor is anything else (``fabkit send``'s logs
 ``sheets/sheet-NN.log.jsonl``, an operator's notes)."""
+STAGE_NAMES = {
+    "beams": r"beams\.obj|beams\.glb|beams\.png|beams-report\.json",
+    "parts": r"parts\.json|sheets/sheet-\d{2,}\.(dxf|svg|png)",
+    "gcode": r"sheets/sheet-\d{2,}(-engrave)?\.nc|sheets/sheet-\d{2,}-toolpath\.png"
+    r"|sheets/programs\.json",
+    "booklet": r"assembly\.pdf",
+}
+"""The exact names each stage writes (``STAGE_OUTPUTS``' globs also match a user's
+``sheets/sheet-01-edited.nc``, which must not be removed)."""
 READS = {"beams": "tessellate", "parts": "beams", "gcode": "parts", "booklet": "parts"}
 """The stage whose output each stage is made from."""
 FINISHED_MARK = "report.md"
@@ -673,11 +691,14 @@ def _drop_downstream(out_dir: Path, stage: str, *, own: bool = False) -> None:
     """
     out_dir = Path(out_dir)
     stages = ([stage] if own else []) + later_stages(stage)
+    import re
+
     found = [
         path
         for name in stages
         for pattern in STAGE_OUTPUTS.get(name, ())
         for path in out_dir.glob(pattern)
+        if re.fullmatch(STAGE_NAMES[name], path.relative_to(out_dir).as_posix())
     ]
     if folders := [p for p in found if p.is_dir() and not p.is_symlink()]:
         raise InvalidInputError(
@@ -1110,13 +1131,12 @@ def parts(
     import shutil
 
     from fabkit.errors import SolverError
-    from fabkit.export.design import temp_folder
     from fabkit.export.sheets import render_sheet_png, write_sheet_dxf, write_sheet_svg
     from fabkit.fab.layout import SheetSpec
     from fabkit.fab.material import load_material
     from fabkit.fab.nest import CANDIDATES, lower_bound, nest, utilisation
     from fabkit.fab.parts import beam_clashes_of, make_parts, part_checks
-    from fabkit.files import write_atomic
+    from fabkit.files import temp_folder, write_atomic
     from fabkit.geometry.joints import joint_checks
     from fabkit.geometry.mesh import parse_axis
 
@@ -1128,6 +1148,13 @@ def parts(
     up_vec = parse_axis("+Z") if up is None else model_axis(design, up, design_path)
     parts_path = out_dir / "parts.json"
     sheets_dir = out_dir / "sheets"
+    if sheets_dir.is_symlink() or (sheets_dir.exists() and not sheets_dir.is_dir()):
+        # the new sheets/ is renamed into place, which a link or a file refuses only
+        # after the last run's parts, sheets and booklet are gone
+        raise InvalidInputError(
+            f"{sheets_dir}: not a folder of its own (a link or a file); the parts "
+            "stage replaces sheets/ as a whole: move it out of the way"
+        )
 
     order, s = _joints(v_minus, v_plus, edges, mat, radius_policy, up_vec)
     jc = joint_checks(s)
@@ -1845,9 +1872,9 @@ def gcode(
     from concurrent.futures.process import BrokenProcessPool
 
     from fabkit.errors import SolverError
-    from fabkit.export.design import read_parts, temp_folder
+    from fabkit.export.design import read_parts
     from fabkit.fab.material import load_material
-    from fabkit.files import write_atomic
+    from fabkit.files import temp_folder, write_atomic
     from fabkit.gcode.machine import load_machine
 
     out_dir = Path(out_dir)
@@ -1900,7 +1927,9 @@ def gcode(
                 if progress:
                     progress(len(results), n_sheets)
         else:
-            with ProcessPoolExecutor(workers) as pool:
+            from fabkit.errors import quiet_worker
+
+            with ProcessPoolExecutor(workers, initializer=quiet_worker) as pool:
                 futures = {pool.submit(_sheet_program, *t): t[0] for t in tasks}
                 for future in as_completed(futures):
                     try:

@@ -38,8 +38,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -60,7 +58,6 @@ __all__ = [
     "checked_polymesh",
     "read_design",
     "read_parts",
-    "temp_folder",
     "write_design",
 ]
 
@@ -68,23 +65,6 @@ DESIGN_FORMAT = "fabkit-design"
 DESIGN_VERSION = 1
 PARTS_FORMAT = "fabkit-parts"
 PARTS_VERSION = 1
-
-
-def _umask() -> int:
-    umask = os.umask(0)
-    os.umask(umask)
-    return umask
-
-
-def temp_folder(prefix: str, parent: Path) -> Path:
-    """A new folder in ``parent`` to fill and rename into place, with the usual mode.
-
-    mkdtemp makes it 0700, which the folder keeps once renamed: on a shared workshop
-    computer no one else could open the cut files in it.
-    """
-    folder = Path(tempfile.mkdtemp(prefix=prefix, dir=parent))
-    folder.chmod(0o777 & ~_umask())
-    return folder
 
 
 def write_design(path: Path, sections: dict[str, Any], *, extend: bool = True) -> None:

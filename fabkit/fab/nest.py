@@ -1596,7 +1596,11 @@ def _packed(chosen, sizes, bin_size, turns, workers):
     from concurrent.futures.process import BrokenProcessPool
 
     try:
-        with ProcessPoolExecutor(min(workers, len(chosen))) as pool:
+        from fabkit.errors import quiet_worker
+
+        with ProcessPoolExecutor(
+            min(workers, len(chosen)), initializer=quiet_worker
+        ) as pool:
             return list(
                 pool.map(
                     _pack_candidate,

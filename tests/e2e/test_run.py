@@ -547,3 +547,148 @@ def test_a_booklet_again_takes_the_machine_the_programs_were_made_for(tmp_path, 
     # given, the machine is the one given: a router refuses the laser's material
     assert main(["run", "-o", str(out), "--from", "booklet", "--machine",
                  "generic-router-800"]) == 1  # fmt: skip
+
+
+@pytest.fixture
+def copy(job, tmp_path):
+    import shutil
+
+    out = tmp_path / "copy"
+    shutil.copytree(job, out)
+    return out
+
+
+def test_a_booklet_again_refuses_programs_made_for_another_material(copy, capsys):
+    # `fabkit gcode --material plywood-6mm-vbit`, then `run --from booklet` with the
+    # nest's plywood-6mm: report.md named plywood-6mm over the V-bit programs
+    path = copy / "sheets" / "programs.json"
+    doc = json.loads(path.read_text())
+    doc["material"] = "plywood-6mm-vbit"
+    path.write_text(json.dumps(doc))
+    capsys.readouterr()
+    assert main(["run", "-o", str(copy), "--from", "booklet"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert "made for material plywood-6mm-vbit, not plywood-6mm" in err[0]
+    assert "--from gcode" in err[0]
+
+
+def test_the_report_lists_no_file_of_a_killed_stages_hidden_folder(copy):
+    # a killed parts stage leaves .sheets-*/ behind; report.md listed its cut plan
+    left = copy / ".sheets-x1y2" / "sheet-01.dxf"
+    left.parent.mkdir()
+    left.write_text("0\nEOF\n")
+    assert main(["run", "-o", str(copy), "--from", "booklet"]) == 0
+    report = (copy / "report.md").read_text()
+    assert ".sheets-x1y2" not in report
+    assert "sheets/sheet-01.dxf" in report
+
+
+def test_a_second_fabkit_on_the_same_job_is_refused_while_the_first_writes(
+    copy, capsys
+):
+    # two runs at once made a design.json of one seed's mesh and the other's beams
+    import fcntl
+    import os
+
+    before = (copy / "parts.json").read_bytes()
+    fd = os.open(copy, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a running fabkit holds it
+        for argv in (
+            ["parts", str(copy)],
+            ["run", "-o", str(copy), "--from", "booklet"],
+        ):
+            capsys.readouterr()
+            assert main(argv) == 1
+            err = capsys.readouterr().err.strip().splitlines()
+            assert len(err) == 1, err
+            assert "another fabkit command is writing this job" in err[0]
+    finally:
+        os.close(fd)
+    assert (copy / "parts.json").read_bytes() == before
+    assert main(["booklet", str(copy)]) == 0  # the lock went with its holder
+
+
+def test_an_interrupted_beams_stage_leaves_the_old_beams_whole(
+    copy, monkeypatch, capsys
+):
+    # Ctrl-C while beams.png was drawn left the new 30 mm beams.obj and beams.glb
+    # beside the old 40 mm report and design.json, and `run --from parts` made
+    # parts of the old beams under the new files' names
+    import fabkit.export.beams as beams_export
+
+    names = ("beams.obj", "beams.glb", "beams-report.json", "design.json")
+    before = {n: (copy / n).read_bytes() for n in names}
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(beams_export, "render_beams", interrupted)
+    assert main(["beams", str(copy), "--height", "30"]) == 130
+    assert {n: (copy / n).read_bytes() for n in names} == before
+    assert not [p for p in copy.iterdir() if p.name.startswith(".")]
+
+
+def test_a_rerun_removes_only_the_files_fabkit_makes(copy):
+    # the stages' glob patterns took a hand-edited sheet-01-edited.nc, a photo
+    # sheet-01-photo.png and a sheet-01-v2.dxf with the old programs and plans
+    mine = [
+        "sheets/sheet-01-edited.nc",
+        "sheets/sheet-01-photo.png",
+        "sheets/sheet-01-v2.dxf",
+        "sheets/clamp-toolpath.png",
+        "sheets/sheet-template.svg",
+    ]
+    for name in mine:
+        (copy / name).write_text("mine")
+    assert main(["gcode", str(copy), "--no-picture", "--jobs", "1"]) == 0
+    assert main(["beams", str(copy), "--no-picture"]) == 0
+    assert not (copy / "sheets" / "sheet-01.nc").exists()  # fabkit's own went
+    assert not (copy / "parts.json").exists()
+    for name in mine:
+        assert (copy / name).read_text() == "mine", name
+
+
+def test_a_linked_sheets_folder_is_refused_before_the_last_run_goes(
+    copy, tmp_path, capsys
+):
+    # the new sheets/ is renamed into place, which a link refused only after the
+    # last run's parts, sheets and booklet were deleted
+    elsewhere = tmp_path / "elsewhere"
+    (copy / "sheets").rename(elsewhere)
+    (copy / "sheets").symlink_to(elsewhere)
+    capsys.readouterr()
+    assert main(["parts", str(copy), "--no-picture"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert "a link or a file" in err[0]
+    assert (copy / "parts.json").is_file()
+    assert (copy / "assembly.pdf").is_file()
+
+
+def test_a_terminated_run_says_so_and_leaves_no_temporary_files(tmp_path):
+    # SIGTERM (`timeout`, a service manager) had no handler: no word, and the
+    # stages' temporary folders stayed
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "job"
+    run = subprocess.Popen(
+        [sys.executable, "-m", "fabkit", "run", "-o", str(out), "--no-pictures"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.monotonic() + 60
+    while not (out / "design.json").exists() and time.monotonic() < deadline:
+        time.sleep(0.05)  # into the beams stage
+    run.send_signal(signal.SIGTERM)
+    _, err = run.communicate(timeout=60)
+    assert run.returncode == 143, err
+    assert err.strip().splitlines()[-1] == "fabkit: terminated"
+    assert "Traceback" not in err
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]
+    assert not (out / "report.md").exists()
