@@ -22,6 +22,7 @@ never leaves a partial file under the final name.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import xml.etree.ElementTree as ET
@@ -269,7 +270,8 @@ def write_sheet_dxf(
     from ezdxf.enums import TextEntityAlignment
 
     sheet = _collect(layout, sheet_index, parts, "write_sheet_dxf")
-    doc = ezdxf.new("R2010", setup=False)
+    with _fixed_dxf_metadata():
+        doc = ezdxf.new("R2010", setup=False)
     doc.units = units.MM
     doc.header["$MEASUREMENT"] = 1  # metric
     for name in LAYERS:
@@ -301,7 +303,30 @@ def write_sheet_dxf(
             (x, y), align=TextEntityAlignment.MIDDLE_CENTER
         )
 
-    return write_atomically(path, lambda p: doc.saveas(p))
+    def save(temporary: Path) -> None:
+        with _fixed_dxf_metadata():
+            doc.saveas(temporary)
+
+    return write_atomically(path, save)
+
+
+@contextlib.contextmanager
+def _fixed_dxf_metadata():
+    """Fixed DXF metadata (ezdxf's test mode) while a cut plan is made and saved.
+
+    ezdxf stamps a file with the time and fresh GUIDs when it is made and saved
+    ($TDCREATE, $TDUPDATE, $VERSIONGUID, $FINGERPRINTGUID): the same layout gave
+    other bytes on every run, so a rerun looked like a change to anything that
+    compares files.
+    """
+    import ezdxf
+
+    before = ezdxf.options.write_fixed_meta_data_for_testing
+    ezdxf.options.write_fixed_meta_data_for_testing = True
+    try:
+        yield
+    finally:
+        ezdxf.options.write_fixed_meta_data_for_testing = before
 
 
 def _number(value: float) -> str:

@@ -756,7 +756,12 @@ def _misfits(items: Sequence[_Item], bin_size, sizes, turns: bool = True) -> np.
 
 
 def _check_fit(
-    items: Sequence[_Item], sheet: SheetSpec, bin_size, sizes, turns: bool = True
+    items: Sequence[_Item],
+    sheet: SheetSpec,
+    bin_size,
+    sizes,
+    turns: bool = True,
+    method: str = "default",
 ) -> None:
     """Raise NestingError naming every part that fits no sheet in any turn allowed."""
     bad = np.zeros(len(items), bool)
@@ -777,6 +782,13 @@ def _check_fit(
         if turns
         else "; a larger sheet or a material without keep_grain takes them"
     )
+    if turns and method != "default":
+        # the paper's heuristic and MaxRects take the parts as drawn, or turned by
+        # 90 degrees: the default lays each on its flattest side, or diagonally
+        fix = (
+            "; --nesting default turns each part to its flattest side (or across the "
+            f"sheet's diagonal) and may fit them{fix.replace(';', ', or', 1)}"
+        )
     raise NestingError(
         f"{len(ids)} part(s) fit no sheet {how}: {sizes_mm}{more}; the usable "
         f"sheet area is {usable_w:g} x {usable_h:g} mm ({sheet.width:g} x "
@@ -1046,8 +1058,15 @@ def nest(
             ):
                 pre_turn[pid] = angle
                 singles[n] = flat
+            if not _fits(singles[n], bin_size, sizes_of):
+                # a long part may still fit the sheet turned diagonally
+                for angle in np.arange(0.0, 180.0, 0.25):
+                    turned = _single(pid, _turned(outline, float(angle)))
+                    if _fits(turned, bin_size, sizes_of):
+                        pre_turn[pid], singles[n] = float(angle), turned
+                        break
     single_sizes = sizes_of(singles)
-    _check_fit(singles, sheet, bin_size, single_sizes, turns)
+    _check_fit(singles, sheet, bin_size, single_sizes, turns, method)
 
     if method == "paper":
         packing = _pack_paper(single_sizes, bin_size, turns)
@@ -1063,7 +1082,9 @@ def nest(
         )
         best = (singles, single_sizes, packing)
     else:
-        n_candidates = max(2, round(effort * CANDIDATES))
+        # there are at most a few hundred candidates: an effort of 1e300 must not
+        # overflow islice (round(7e301) is no index)
+        n_candidates = max(2, round(min(effort, 1e6) * CANDIDATES))
         best = _best_default(
             singles, bin_size, spacing, seed, n_candidates, turns, workers
         )

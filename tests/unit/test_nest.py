@@ -144,6 +144,30 @@ def test_part_bigger_than_the_sheet_is_named():
     assert "B1" not in message
 
 
+def test_a_bar_that_fits_only_across_the_diagonal_is_placed():
+    # a 145 x 36 mm beam on a sheet with 130 x 130 mm usable was refused as "too
+    # large": only its flattest side and 90 degrees were tried, while turned about
+    # 45 degrees its box is 128 mm a side
+    bar = np.array([[0.0, 0.0], [145.0, 0.0], [145.0, 36.0], [0.0, 36.0]])
+    sheet = SheetSpec(150.0, 150.0, 10.0)
+    parts = {"B1": bar, "B2": bar + 300.0}
+    layout = nest(parts, sheet, 6.0)
+    assert check_layout(layout, parts) == []
+    assert layout.n_sheets == 2
+    for p in layout.placements:
+        x, y = np.ptp(p.apply(bar), axis=0)
+        assert max(x, y) <= 130.0 + 1e-9
+    with pytest.raises(NestingError):  # the grain keeps it level: it fits no sheet
+        nest(parts, sheet, 6.0, grain=True)
+
+
+def test_an_enormous_effort_is_taken_as_the_most_there_is():
+    # --nesting-effort 1e300 overflowed the count of candidates: a traceback
+    parts = {f"B{k}": trapezoid(80.0 + k, 40.0, at=(0.0, 60.0 * k)) for k in range(6)}
+    layout = nest(parts, SHEET, 6.0, effort=1e300)
+    assert check_layout(layout, parts) == []
+
+
 @pytest.mark.parametrize("method", ["paper", "maxrects", "default"])
 def test_part_that_fits_only_turned_is_placed(method):
     sheet = SheetSpec(320.0, 600.0, 10.0)  # usable 300 x 580
@@ -621,3 +645,17 @@ def test_any_spot_the_no_fit_search_finds_is_inside_and_clear(data):
     moved = shapely.Polygon(part + np.array(spot))
     assert usable.buffer(1e-6).contains(moved)
     assert all(moved.distance(p) >= 3.0 for p in placed)
+
+
+@pytest.mark.parametrize("method", ["paper", "maxrects"])
+def test_a_part_only_the_default_fits_points_to_the_default(method):
+    # the paper's heuristic refused 14 parts the default nests and advised larger
+    # sheets
+    a = np.radians(25.0)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    bar = np.array([[0.0, 0.0], [300.0, 0.0], [300.0, 30.0], [0.0, 30.0]]) @ rot.T
+    sheet = SheetSpec(340.0, 60.0, 10.0)
+    with pytest.raises(NestingError) as err:
+        nest({"B1": bar}, sheet, 6.0, method=method)
+    assert "--nesting default turns each part to its flattest side" in str(err.value)
+    assert nest({"B1": bar}, sheet, 6.0).n_sheets == 1

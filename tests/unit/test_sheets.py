@@ -252,3 +252,13 @@ def test_bad_sheet_index_and_unreadable_dxf(parts, layout, tmp_path):
     (tmp_path / "bad.dxf").write_text("not a dxf")
     with pytest.raises(InvalidInputError, match=r"bad\.dxf"):
         read_dxf_parts(tmp_path / "bad.dxf")
+
+
+def test_the_same_sheet_gives_the_same_dxf_bytes(parts, layout, tmp_path):
+    # ezdxf stamped each file with fresh GUIDs and the time: a rerun of the same
+    # nest looked changed to anything that compares the files
+    first, second = tmp_path / "a.dxf", tmp_path / "b.dxf"
+    write_sheet_dxf(first, layout, 0, parts)
+    write_sheet_dxf(second, layout, 0, parts)
+    assert first.read_bytes() == second.read_bytes()
+    assert len(read_dxf_parts(first)["outlines"]) > 0
