@@ -550,7 +550,7 @@ def _cmd_parts(args: argparse.Namespace) -> int:
     print(
         f"{r.beams} beams and {r.disks} support disks of {r.material} on "
         f"{counted(r.sheets, 'sheet')}; utilisation {100 * r.utilisation:.1f} %; lower bound "
-        f"{r.lower_bound} (part area / sheet area), {r.lower_bound_spacing} counting "
+        f"{r.lower_bound} (part area / usable sheet area), {r.lower_bound_spacing} counting "
         "the spacing"
     )
     print("  per sheet: " + ", ".join(f"{100 * u:.0f} %" for u in r.per_sheet))
