@@ -1049,7 +1049,17 @@ class _Writer:
             raise AssertionError(
                 f"booklet: wrote {self.page} pages, planned {self.plan.total}"
             )
-        self.c.save()
+        from reportlab import rl_config
+
+        # the page streams as binary zlib, not also ASCII85-encoded: reportlab's
+        # pure-Python ASCII85 took 1.6 s of a 70-page booklet's 4 s and made the
+        # file a quarter larger; every PDF reader takes binary streams
+        ascii85 = rl_config.useA85
+        rl_config.useA85 = 0
+        try:
+            self.c.save()
+        finally:
+            rl_config.useA85 = ascii85
 
 
 _FACES = {
