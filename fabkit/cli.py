@@ -2206,6 +2206,17 @@ def _job_lock(args: argparse.Namespace):
     """
     name = JOB_WRITERS.get(args.command)
     job = getattr(args, name, None) if name else None
+    if job is not None and name == "design" and Path(job).exists():
+        if not Path(job).is_dir():  # it had been told to tessellate into the file
+            raise InvalidInputError(
+                f"{job}: a file, not a job folder; give the folder `fabkit run -o` "
+                "or `fabkit tessellate -o` made"
+            )
+        if not os.access(job, os.W_OK):  # before the work, not after it (25 s)
+            raise InvalidInputError(
+                f"{job}: the job folder is not writable; copy it to a place you may "
+                "write to, or change its permissions"
+            )
     if job is None or not Path(job).is_dir():
         yield
         return

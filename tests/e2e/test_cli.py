@@ -343,3 +343,37 @@ def test_both_spellings_of_no_pictures_are_taken_everywhere(argv, dest):
     from fabkit.cli import _parser
 
     assert getattr(_parser().parse_args(argv), dest) is True
+
+
+@pytest.mark.parametrize("command", ["beams", "parts", "gcode", "booklet"])
+def test_a_stage_given_a_file_for_its_job_folder_says_so(command, tmp_path, capsys):
+    # `fabkit parts FILE` suggested `fabkit tessellate -o FILE`, which is refused
+    file = tmp_path / "notes.txt"
+    file.write_text("mine")
+    assert main([command, str(file)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        f"fabkit: error: {file}: a file, not a job folder; give the folder "
+        "`fabkit run -o` or `fabkit tessellate -o` made"
+    ]
+    assert file.read_text() == "mine"
+
+
+def test_a_job_folder_that_cannot_be_written_is_refused_before_the_work(
+    tmp_path, capsys, monkeypatch
+):
+    # on a read-only folder the parts stage nested for 25 s before it failed
+    import os
+
+    import fabkit.pipeline
+
+    job = tmp_path / "job"
+    job.mkdir()
+    real = os.access
+    monkeypatch.setattr(
+        os, "access", lambda p, mode: False if mode == os.W_OK else real(p, mode)
+    )
+    monkeypatch.setattr(fabkit.pipeline, "parts", None)  # never reached
+    assert main(["parts", str(job)]) == 1
+    err = capsys.readouterr().err
+    assert "the job folder is not writable" in err
