@@ -2245,10 +2245,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
-    # a SIGTERM (`timeout`, a service manager) ends a stage as Ctrl-C does: its
-    # temporary files go and no half-made output is left (it had no handler)
-    writes_a_job = args.command in JOB_WRITERS
-    before = signal.signal(signal.SIGTERM, _terminated) if writes_a_job else None
+    # a SIGTERM (`timeout`, a service manager) ends a command as Ctrl-C does: a
+    # stage's temporary files go and no half-made output is left, a homing cycle
+    # gets its soft reset (it had no handler); `send` streaming has its own
+    before = signal.signal(signal.SIGTERM, _terminated)
     try:
         with _job_lock(args):
             return args.func(args)
@@ -2277,5 +2277,4 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"fabkit: error: {_os_error(err)}", file=sys.stderr)
         return EXIT_ERROR
     finally:
-        if writes_a_job:
-            signal.signal(signal.SIGTERM, before)
+        signal.signal(signal.SIGTERM, before)
