@@ -2231,6 +2231,8 @@ def _job_lock(args: argparse.Namespace):
                 f"{job}: another fabkit command is writing this job; wait for it to "
                 "finish, or write to another folder (-o)"
             ) from None
+        except OSError as err:  # a file system without locks (some network ones)
+            logging.getLogger(__name__).info("%s: not locked (%s)", job, err)
         yield
     finally:
         os.close(fd)

@@ -154,7 +154,8 @@ def _check_reuse(
             f"not {material_name}; run with --from parts to nest for it"
         )
     if "beams" in before:  # the report reads it; an interrupted tessellate took it
-        report_file = str(design["beams"].get("report_file") or "beams-report.json")
+        beams = design["beams"] if isinstance(design["beams"], dict) else {}
+        report_file = str(beams.get("report_file") or "beams-report.json")
         _need(job / report_file, "the beams", "beams")
     if "gcode" in before:
         _need(job / "sheets" / "programs.json", "the G-code", "gcode")
