@@ -1041,9 +1041,23 @@ def nest(
     if not singles:
         return Layout(sheet, spacing, (), 0, method)
 
+    # the bin on the packers' 0.01 mm grid, and as it is
+    exact_bin = (
+        np.array([sheet.width - 2 * sheet.margin, sheet.height - 2 * sheet.margin])
+        + spacing
+    )
+
+    def box_units(dims: np.ndarray) -> np.ndarray:
+        """Boxes (n, 2) of parts ``dims`` mm on the packers' grid, spacing added."""
+        dims = np.asarray(dims, float) + spacing
+        units = _units_up(dims)
+        # a part exactly as long as the usable side takes the whole bin: rounded up,
+        # with the sheet rounded down, it had been refused (100.004 mm on 100.004)
+        whole = (units > np.array(bin_size)) & (dims <= exact_bin + 1e-9)
+        return np.where(whole, np.array(bin_size), units)
+
     def sizes_of(items: Sequence[_Item]) -> np.ndarray:
-        dims = np.array([[it.width, it.height] for it in items])
-        return _units_up(dims + spacing)
+        return box_units(np.array([[it.width, it.height] for it in items]))
 
     # default: every part first turned to its lowest box, unless only the part as
     # given fits a sheet (or the grain forbids the turn)
@@ -1086,7 +1100,7 @@ def nest(
         # overflow islice (round(7e301) is no index)
         n_candidates = max(2, round(min(effort, 1e6) * CANDIDATES))
         best = _best_default(
-            singles, bin_size, spacing, seed, n_candidates, turns, workers
+            singles, bin_size, spacing, seed, n_candidates, turns, workers, box_units
         )
     items, sizes, packing = best
     if packing is None:  # every part fits a sheet, so the packers never drop one
@@ -1561,16 +1575,24 @@ _SPOT_BATCH = 512
 """Candidate spots :func:`_find_spot` tests with one vectorised shapely call."""
 
 
-def _best_default(singles, bin_size, spacing, seed, n_candidates, turns, workers=1):
+def _best_default(
+    singles, bin_size, spacing, seed, n_candidates, turns, workers=1, box_units=None
+):
     """The best (items, sizes, packing) of the first ``n_candidates`` candidates.
 
     With ``workers`` > 1 the candidates are packed in that many processes; they are
     scored in their own order all the same, so the winner does not depend on it.
+    ``box_units(dims)``: the packers' boxes of parts ``dims`` (n, 2) mm (default:
+    rounded up to the grid, spacing added).
     """
     bw, bh = bin_size
+    if box_units is None:
+
+        def box_units(dims):
+            return _units_up(np.asarray(dims, float) + spacing)
 
     def fits(w: float, h: float) -> bool:
-        a, b = _units_up(np.array([w, h]) + spacing)
+        a, b = box_units(np.array([[w, h]]))[0]
         return bool((a <= bw and b <= bh) or (turns and b <= bw and a <= bh))
 
     usable = (bw / _UNITS_PER_MM - spacing, bh / _UNITS_PER_MM - spacing)
@@ -1583,10 +1605,7 @@ def _best_default(singles, bin_size, spacing, seed, n_candidates, turns, workers
         if len(merged) == len(levels[-1]):
             break
         levels.append(merged)
-    sizes = [
-        _units_up(np.array([[i.width, i.height] for i in it]) + spacing)
-        for it in levels
-    ]
+    sizes = [box_units(np.array([[i.width, i.height] for i in it])) for it in levels]
     areas = [np.array([i.area for i in it]) for it in levels]
     best, best_score = None, None
     chosen = list(

@@ -659,3 +659,16 @@ def test_a_part_only_the_default_fits_points_to_the_default(method):
         nest({"B1": bar}, sheet, 6.0, method=method)
     assert "--nesting default turns each part to its flattest side" in str(err.value)
     assert nest({"B1": bar}, sheet, 6.0).n_sheets == 1
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(60.0, 300.0), st.sampled_from(["paper", "maxrects", "default"]))
+def test_a_part_exactly_as_long_as_the_usable_side_fits(width, method):
+    # boxes rounded up and the sheet rounded down on the packers' 0.01 mm grid
+    # refused a 100.004 mm part on a 100.004 mm usable width ("R (100.0 x 30.0 mm);
+    # the usable sheet area is 100.004 x 50 mm")
+    bar = np.array([[0.0, 0.0], [width, 0.0], [width, 30.0], [0.0, 30.0]])
+    parts = {"B1": bar, "B2": bar + 500.0}
+    layout = nest(parts, SheetSpec(width + 20.0, 70.0, 10.0), 8.0, method=method)
+    assert check_layout(layout, parts) == []
+    assert layout.n_sheets == 2
