@@ -628,7 +628,7 @@ def bench_site_count(site_counts, seeds: int, meshes_dir: Path, failures: list) 
                 _min([r.tess_s for r in runs]),
                 _median([r.cpu_s for r in runs]),
                 med / (k / 100),
-                _median([r.iterations for r in runs]),
+                f"{_median([r.iterations for r in runs]):g}",  # 45.5, not 45.500
                 _valid_count(runs),
                 max(r.attempts for r in runs),
                 *acvd_cells,
