@@ -1573,7 +1573,8 @@ def _cmd_send(args: argparse.Namespace) -> int:
     if result.alarm is not None:
         print(
             f"fabkit: error: {args.program}: ALARM:{result.alarm.code} "
-            f"({result.alarm.meaning}); {last}{hint}",
+            f"({result.alarm.meaning}); {last}; {_alarm_way_out(result.alarm.code)}"
+            f"{hint}",
             file=sys.stderr,
         )
         return EXIT_ERROR
@@ -2170,6 +2171,22 @@ def _os_error(err: OSError) -> str:
         if blocking is not None:
             hint = f"{blocking} is a file, not a folder: choose another place"
     return f"{where}: {reason}; {hint}"
+
+
+def _alarm_way_out(code: int) -> str:
+    """What to do after GRBL's ALARM:``code`` (it answers nothing more till reset)."""
+    if code == 2:  # soft limit: GRBL stopped before the move, the position is kept
+        return (
+            "the position is kept: reset the controller (Ctrl-X), unlock it ($X), and "
+            "find why the program goes past the travel"
+        )
+    if code in (4, 5):  # probe
+        return "check the probe and its wiring, then reset the controller and unlock"
+    # a hard limit, a reset while moving, a failed homing: steps may have been lost
+    return (
+        "the position may be lost: reset the controller (Ctrl-X) and home it again "
+        "(fabkit send --home) before the job goes again"
+    )
 
 
 class _Terminated(KeyboardInterrupt):

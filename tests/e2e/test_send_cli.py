@@ -127,14 +127,25 @@ def test_a_program_made_for_another_machine_is_refused(
     assert "desktop-router-300 expects" in err
 
 
-def test_an_alarm_mid_job_names_the_last_acknowledged_line(tmp_path, capsys):
-    with VirtualGrbl(MACHINE, speed="instant", faults=Faults(alarm_at_line=40)) as vg:
+@pytest.mark.parametrize(
+    ("code", "way_out"),
+    [(1, "home it again (fabkit send --home)"), (2, "unlock it ($X)")],
+)
+def test_an_alarm_mid_job_names_the_last_acknowledged_line(
+    tmp_path, capsys, code, way_out
+):
+    # and the way out: after a limit alarm GRBL answers nothing until a reset, and
+    # after a hard limit its position is no longer to be trusted
+    faults = Faults(alarm_at_line=40, alarm_code=code)
+    with VirtualGrbl(MACHINE, speed="instant", faults=faults) as vg:
         nc = tmp_path / "job.nc"
         nc.write_text(program(200))
         assert main(["send", str(nc), "--port", vg.port, "--yes"]) == 1
-    err = capsys.readouterr().err
-    assert "ALARM:" in err
+    err = capsys.readouterr().err.strip().splitlines()[-1]  # after the progress
+    assert err.startswith("fabkit: error: ")
+    assert f"ALARM:{code}" in err
     assert "last acknowledged line" in err
+    assert way_out in err
 
 
 # ------------------------------------------------- Ctrl-C: hold, then choose
