@@ -260,6 +260,9 @@ def test_a_later_stage_takes_the_material_the_parts_were_nested_for(
         name=four.name, thickness_mm=four.thickness, profile=str(four.path.resolve())
     )
     (copy / "parts.json").write_text(json.dumps(doc))
+    programs = json.loads((copy / "sheets" / "programs.json").read_text())
+    programs["material"] = four.name  # and its programs made for it
+    (copy / "sheets" / "programs.json").write_text(json.dumps(programs))
     assert main(["run", "-o", str(copy), "--from", "booklet", "--no-pictures"]) == 0
     assert "plywood-4mm" in capsys.readouterr().out
     assert (copy / "report.md").is_file()
