@@ -16,7 +16,9 @@ frame, mm) and a :class:`~fabkit.fab.layout.SheetSpec`, and returns a
     gets (:func:`_flattest_turn`; the long edges of a planar beam quad need not be
     parallel, so the beam's own frame is not always the flattest). Beams are then
     near-trapezoids: two of them side by side, one possibly turned by 180°,
-    interlock at their slanted ends. Parts are merged greedily into
+    interlock at their slanted ends. Parts are chained end to end into strips as
+    long as the sheet is wide or high (:func:`_chains`: the best interlocking ends
+    first, then :func:`_strips` fills each strip's end), and merged greedily into
     pairs, pairs of pairs and so on (:func:`_merge_round`) while that saves box area;
     then the boxes of every merge level are packed with several MaxRects heuristics
     and orderings, and the paper's and plain MaxRects' layouts are candidates too. The
@@ -87,6 +89,10 @@ _MIN_GAIN = 0.01
 
 _MERGE_ROUNDS = 2
 """Rounds of greedy pairing ``default`` tries (pairs, then pairs of pairs)."""
+
+_DISSOLVE_MM = 100.0
+"""A chain of :func:`_chains` shorter than the strip by more than this goes back to
+single items, which fill the ends of the longer chains' strips."""
 
 _RANDOM_ORDERS = 16
 """Randomised orderings ``default`` tries after its fixed candidates (effort allowing)."""
@@ -602,6 +608,121 @@ def _strips(
             last, last_x = b, t
         strips.append(strip)
     return strips
+
+
+def _chains(
+    items: list[_Item],
+    spacing: float,
+    length: float,
+    height_tol: float = 0.1,
+    dissolve: float = 0.0,
+) -> list[_Item]:
+    """Items chained end to end by their best interlocks first, chains <= ``length``.
+
+    Greedy on the ends: every ordered pair of (item, turn by 0° or 180°) that saves
+    length by interlocking is a candidate link, the largest saving first; a link is
+    taken when both its ends are still free ends of two different chains, the chains'
+    heights stay within ``height_tol`` of each other and the chain's estimated length
+    stays within ``length`` (a chain may be turned by 180° as a whole to bring the
+    end to its side). The chains are then laid out with exact offsets
+    (:func:`_exact_offset`; a chain that comes out longer than ``length`` is split)
+    and chained into strips by :func:`_strips`, which fills each strip's end; with
+    ``dissolve`` > 0, a chain shorter than ``length - dissolve`` first goes back to its
+    single items, which then fill the ends of the longer chains. Items that do not
+    interlock at all (rectangles) give :func:`_strips`' strips.
+    """
+    n = len(items)
+    if n < 2:
+        return items
+    offsets, widths, heights = _estimated_offsets(items, spacing)
+    save = widths[:, None] + spacing - np.maximum(offsets, 0.0)
+    save = np.where(np.isfinite(save), np.maximum(save, 0.0), 0.0)
+    index = np.arange(2 * n) % n
+    tall = np.maximum(heights[:, None], heights[None, :])
+    ok = (index[:, None] != index[None, :]) & (save > _MIN_GAIN)
+    ok &= np.abs(heights[:, None] - heights[None, :]) <= height_tol * tall
+    rows, cols = np.nonzero(ok)
+    order = np.argsort(-save[rows, cols], kind="stable")
+
+    def flip(a: int) -> int:
+        return (a + n) % (2 * n)
+
+    chain_of = list(range(n))  # item -> chain id
+    chains: dict[int, list[int]] = {i: [i] for i in range(n)}  # oriented, left to right
+    span = {i: float(widths[i] + spacing) for i in range(n)}  # est. length as listed
+    back = dict(span)  # est. length of the chain turned by 180°
+    low = {i: float(heights[i]) for i in range(n)}
+    high = dict(low)
+    # (item, turn) that can be a chain's right end / left end, the chain turned or not
+    free_right = [True] * (2 * n)
+    free_left = [True] * (2 * n)
+    for a, b in zip(rows[order].tolist(), cols[order].tolist(), strict=True):
+        if not (free_right[a] and free_left[b]):
+            continue
+        ca, cb = chain_of[a % n], chain_of[b % n]
+        if ca == cb:
+            continue
+        turn_left = chains[ca][-1] != a  # then flip(a) is its left end
+        turn_right = chains[cb][0] != b
+        l_fwd, l_back = (back[ca], span[ca]) if turn_left else (span[ca], back[ca])
+        r_fwd, r_back = (back[cb], span[cb]) if turn_right else (span[cb], back[cb])
+        fwd = l_fwd + r_fwd - save[a, b]
+        if fwd > length + spacing:
+            continue
+        lo, hi = min(low[ca], low[cb]), max(high[ca], high[cb])
+        if hi - lo > height_tol * hi:
+            continue
+        left, right = chains[ca], chains[cb]
+        for x in (left[0], left[-1], right[0], right[-1]):
+            free_right[x] = free_left[x] = False
+            free_right[flip(x)] = free_left[flip(x)] = False
+        if turn_left:
+            left = [flip(x) for x in reversed(left)]
+        if turn_right:
+            right = [flip(x) for x in reversed(right)]
+        joined = left + right
+        first, last = joined[0], joined[-1]
+        free_right[last] = free_right[flip(first)] = True
+        free_left[first] = free_left[flip(last)] = True
+        chains[ca] = joined
+        span[ca], back[ca] = fwd, l_back + r_back - save[flip(b), flip(a)]
+        low[ca], high[ca] = lo, hi
+        for x in right:
+            chain_of[x % n] = ca
+        del chains[cb], span[cb], back[cb], low[cb], high[cb]
+    clearance = max(spacing, 0.0) + _PAIR_SLACK_MM
+    laid: list[_Item] = []
+    for key in sorted(chains, key=lambda c: (-span[c], c)):
+        seq = chains[key]
+        strip, last_x = None, 0.0
+        for a in seq:
+            item = _transformed(items[a % n], 180 * (a // n), (0.0, 0.0))
+            if strip is None:
+                strip, last_x, prev = item, 0.0, a
+                continue
+            t = _exact_offset(
+                _tail(strip, last_x - spacing),
+                item,
+                float(last_x + max(offsets[prev, a], 0.0)),
+                clearance,
+            )
+            if t + item.width > length or t < 0.0:
+                laid.append(strip)
+                strip, last_x = item, 0.0
+            else:
+                strip = _combined(strip, _transformed(item, 0, (t, 0.0)))
+                last_x = t
+            prev = a
+        laid.append(strip)
+    if len(laid) == n:  # nothing interlocks (rectangles): as :func:`_strips` does
+        return _strips(items, spacing, length, height_tol)
+    if dissolve > 0.0:
+        # a chain well short of a strip leaves its strip's end empty: its items go
+        # back (in their given order), to fill the ends of the longer chains
+        kept = [it for it in laid if it.width >= length - dissolve]
+        taken = {m.part for it in kept for m in it.members}
+        laid = kept + [it for it in items if it.members[0].part not in taken]
+    return _strips(laid, spacing, length, height_tol)
 
 
 # --- packing boxes --------------------------------------------------------------------
@@ -1598,7 +1719,7 @@ def _best_default(
     usable = (bw / _UNITS_PER_MM - spacing, bh / _UNITS_PER_MM - spacing)
     levels = [singles]
     for length in sorted(set(usable), reverse=True):
-        levels.append(_strips(singles, spacing, length))
+        levels.append(_chains(singles, spacing, length, dissolve=_DISSOLVE_MM))
     merged = singles
     for _ in range(_MERGE_ROUNDS):
         merged = _merge_round(merged, spacing, fits)

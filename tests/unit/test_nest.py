@@ -672,3 +672,45 @@ def test_a_part_exactly_as_long_as_the_usable_side_fits(width, method):
     layout = nest(parts, SheetSpec(width + 20.0, 70.0, 10.0), 8.0, method=method)
     assert check_layout(layout, parts) == []
     assert layout.n_sheets == 2
+
+
+def test_chained_strips_hold_every_beam_once_within_the_strip_and_apart():
+    import itertools
+
+    import shapely
+
+    from fabkit.fab import nest as nest_module
+
+    rng = np.random.default_rng(7)
+    parts = {}
+    for i in range(120):
+        length, height = rng.uniform(50.0, 190.0), rng.uniform(36.0, 42.0)
+        left, right = height * np.tan(np.radians(rng.uniform(-40.0, 40.0, 2)))
+        parts[f"B{i}"] = np.array(
+            [[0.0, 0.0], [length, 0.0], [length + right, height], [-left, height]]
+        )
+    singles = [nest_module._single(pid, p) for pid, p in parts.items()]
+    strips = nest_module._chains(singles, 6.0, 580.0, dissolve=100.0)
+    members = [m.part for s in strips for m in s.members]
+    assert sorted(members) == sorted(parts)
+    assert all(s.width <= 580.0 + 1e-9 for s in strips)
+    for s in strips:
+        polys = [shapely.Polygon(p) for p in s.polygons]
+        for a, b in itertools.combinations(polys, 2):
+            assert a.distance(b) >= 6.0 - 1e-6
+    # chained by their best interlocks first: no longer in all than first fit
+    greedy = nest_module._strips(singles, 6.0, 580.0)
+    assert sum(s.width + 6.0 for s in strips) <= sum(s.width + 6.0 for s in greedy)
+
+
+def test_chained_strips_of_rectangles_are_the_first_fit_strips():
+    from fabkit.fab import nest as nest_module
+
+    rng = np.random.default_rng(3)
+    singles = [
+        nest_module._single(f"R{i}", np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]]))
+        for i, (w, h) in enumerate(rng.uniform([30.0, 20.0], [200.0, 60.0], (60, 2)))
+    ]
+    chained = nest_module._chains(singles, 0.0, 300.0, dissolve=100.0)
+    greedy = nest_module._strips(singles, 0.0, 300.0)
+    assert [s.members for s in chained] == [s.members for s in greedy]
