@@ -277,7 +277,7 @@ class RouterCut:
     retract_z_mm: float  # height of moves between passes and nearby features
     ramp_angle_deg: float  # descent angle of a ramped entry; 0 is a straight plunge
     tab_count: int  # tabs per outline, spaced evenly; 0 for none
-    tab_width_mm: float  # narrowest width of a tab (its web); the edge keeps it + the tool diameter
+    tab_width_mm: float  # a tab at its narrowest; the edge keeps it + the tool diameter
     tab_height_mm: float  # material left at the bottom under a tab; < thickness
     climb: bool  # climb milling (else conventional)
     engrave_depth_mm: float  # depth of label strokes; < thickness
