@@ -2211,7 +2211,7 @@ JOB_WRITERS = {
 
 @contextlib.contextmanager
 def _job_lock(args: argparse.Namespace):
-    """Hold a lock on the job folder while a command writes it.
+    """Hold a lock on the job folder while a command writes it (after checking it).
 
     A second fabkit on the same folder is refused in one line rather than mixing
     two runs' files (two runs at once had made a design.json of one seed's mesh and

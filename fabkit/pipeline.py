@@ -1128,7 +1128,6 @@ def parts(
     take for its result).
     """
     import json
-    import shutil
 
     from fabkit.errors import SolverError
     from fabkit.export.sheets import render_sheet_png, write_sheet_dxf, write_sheet_svg
@@ -1136,7 +1135,7 @@ def parts(
     from fabkit.fab.material import load_material
     from fabkit.fab.nest import CANDIDATES, lower_bound, nest, utilisation
     from fabkit.fab.parts import beam_clashes_of, make_parts, part_checks
-    from fabkit.files import temp_folder, write_atomic
+    from fabkit.files import staging, write_atomic
     from fabkit.geometry.joints import joint_checks
     from fabkit.geometry.mesh import parse_axis
 
@@ -1206,9 +1205,10 @@ def parts(
     by_id = {p.id: p for p in part_list}
     place = {pl.part: pl for pl in layout.placements}
 
-    tmp = temp_folder(".sheets-", out_dir)
     sheet_docs = []
-    try:
+    # made aside; on success the folder itself becomes sheets/ (with what else
+    # sheets/ held), else it goes
+    with staging(out_dir, ".sheets-") as tmp:
         for k in range(layout.n_sheets):
             stem = f"sheet-{k + 1:02d}"
             names = [f"{stem}.dxf", f"{stem}.svg"] + (
@@ -1234,9 +1234,6 @@ def parts(
         # sheets and booklet go: a design that cannot be cut keeps the last good run
         _drop_downstream(out_dir, "parts", own=True)
         _replace_keeping_the_rest(tmp, sheets_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     files = sorted(sheets_dir.iterdir())
 
     def rounded(a):
@@ -1867,14 +1864,13 @@ def gcode(
     first). Sheets are made in ``jobs`` processes (default: one per core).
     """
     import json
-    import shutil
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
 
     from fabkit.errors import SolverError
     from fabkit.export.design import read_parts
     from fabkit.fab.material import load_material
-    from fabkit.files import temp_folder, write_atomic
+    from fabkit.files import move_in, staging, write_atomic
     from fabkit.gcode.machine import load_machine
 
     out_dir = Path(out_dir)
@@ -1913,13 +1909,12 @@ def gcode(
     _drop_downstream(out_dir, "gcode", own=True)  # old programs; not finished now
     by_sheet = sheet_parts_of(doc)
     n_sheets = len(doc["sheets"])
-    tmp = temp_folder(".gcode-", out_dir)
-    tasks = [
-        (k, n_sheets, by_sheet.get(k, []), mat, m, sheets_dir, tmp, picture)
-        for k in range(1, n_sheets + 1)
-    ]
-    results: dict[int, SheetProgram] = {}
-    try:
+    with staging(out_dir, ".gcode-") as tmp:
+        tasks = [
+            (k, n_sheets, by_sheet.get(k, []), mat, m, sheets_dir, tmp, picture)
+            for k in range(1, n_sheets + 1)
+        ]
+        results: dict[int, SheetProgram] = {}
         workers = _workers(len(tasks), jobs)
         if workers == 1:
             for task in tasks:
@@ -1948,13 +1943,7 @@ def gcode(
                         progress(len(results), n_sheets)
         sheets_dir.mkdir(exist_ok=True)
         ordered = [results[k] for k in sorted(results)]
-        for r in ordered:
-            (tmp / r.path.name).replace(r.path)
-            if r.engrave_path is not None:
-                (tmp / r.engrave_path.name).replace(r.engrave_path)
-            preview = tmp / f"{r.path.stem}-toolpath.png"
-            if preview.is_file():
-                preview.replace(sheets_dir / preview.name)
+        move_in(tmp, sheets_dir)  # the programs and their pictures, together
         write_atomic(
             sheets_dir / "programs.json",
             json.dumps(
@@ -1994,8 +1983,6 @@ def gcode(
             ).encode("utf-8")
             + b"\n",
         )
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return ordered
 
 

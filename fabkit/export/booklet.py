@@ -409,7 +409,7 @@ def _step_note(job: BookletJob, step: Step, named: int | None = None) -> str:
 
 def _passed_before(job: BookletJob, step: Step) -> list[str]:
     """The beams put on before ``step``'s that it passes through, in step order."""
-    number = {s.beam: s.number for s in job.steps}
+    number = job.step_of
     others = {a if b == step.beam else b for a, b in job.clashes if step.beam in (a, b)}
     before = sorted(others - {step.beam}, key=lambda other: number.get(other, 0))
     return [b for b in before if number.get(b, 0) < step.number]
@@ -1123,10 +1123,8 @@ def _showable(text: str, font: str) -> str:
     return "".join(ch if ord(ch) in glyphs or ch.isspace() else "?" for ch in text)
 
 
-def _fitted_text(
-    c: Canvas, text: str, font: str, size: float, width: float
-) -> tuple[str, str]:
-    """(text, font) to draw ``text`` within ``width`` points.
+def _fitted_text(c: Canvas, text: str, font: str, size: float, width: float) -> str:
+    """``text`` as drawn in ``font`` within ``width`` points.
 
     Characters the font has no glyph for become "?"; text too wide ends in "...".
     """
@@ -1135,15 +1133,15 @@ def _fitted_text(
         while text and c.stringWidth(text + "...", font, size) > width:
             text = text[:-1]
         text = text.rstrip() + "..."
-    return text, font
+    return text
 
 
 def _draw_fitted(
     c: Canvas, x: float, y: float, text: str, font: str, size: float, width: float
 ) -> None:
     """Draw ``text`` from (x, y), fitted within ``width`` (:func:`_fitted_text`)."""
-    shown, face = _fitted_text(c, text, font, size, width)
-    c.setFont(face, size)
+    shown = _fitted_text(c, text, font, size, width)
+    c.setFont(font, size)
     c.drawString(x, y, shown)
 
 

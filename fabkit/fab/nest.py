@@ -1697,20 +1697,16 @@ _SPOT_BATCH = 512
 
 
 def _best_default(
-    singles, bin_size, spacing, seed, n_candidates, turns, workers=1, box_units=None
+    singles, bin_size, spacing, seed, n_candidates, turns, workers, box_units
 ):
     """The best (items, sizes, packing) of the first ``n_candidates`` candidates.
 
     With ``workers`` > 1 the candidates are packed in that many processes; they are
     scored in their own order all the same, so the winner does not depend on it.
-    ``box_units(dims)``: the packers' boxes of parts ``dims`` (n, 2) mm (default:
-    rounded up to the grid, spacing added).
+    ``box_units(dims)``: the packers' boxes of parts ``dims`` (n, 2) mm, as
+    :func:`nest` sizes them.
     """
     bw, bh = bin_size
-    if box_units is None:
-
-        def box_units(dims):
-            return _units_up(np.asarray(dims, float) + spacing)
 
     def fits(w: float, h: float) -> bool:
         a, b = box_units(np.array([[w, h]]))[0]

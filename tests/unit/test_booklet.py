@@ -204,14 +204,13 @@ def test_text_beyond_latin_1_and_too_wide_is_fitted():
     c = Canvas(io.BytesIO())
     name = "Кролик_兔子_workshop_model_with_a_rather_long_descriptive_name.obj"
     # a base font (no TrueType copy loaded): what is beyond cp1252 becomes "?"
-    text, font = booklet._fitted_text(c, name, "Helvetica", 10, 200)
-    assert font == "Helvetica"
+    text = booklet._fitted_text(c, name, "Helvetica", 10, 200)
     assert "?" in text
     assert text.endswith("...")
-    assert c.stringWidth(text, font, 10) <= 200
+    assert c.stringWidth(text, "Helvetica", 10) <= 200
     text.encode("cp1252")  # all of it shows in the base font
-    short, font = booklet._fitted_text(c, "spot.obj", "Helvetica", 10, 200)
-    assert (short, font) == ("spot.obj", "Helvetica")  # what fits is left alone
+    short = booklet._fitted_text(c, "spot.obj", "Helvetica", 10, 200)
+    assert short == "spot.obj"  # what fits is left alone
 
 
 def test_the_booklet_face_shows_cyrillic_and_marks_what_it_has_no_glyph_for():
@@ -222,9 +221,9 @@ def test_the_booklet_face_shows_cyrillic_and_marks_what_it_has_no_glyph_for():
     # matplotlib, a dependency, ships DejaVu Sans: the booklet never lacks it
     assert booklet.register_fonts()
     c = Canvas(io.BytesIO())
-    text, font = booklet._fitted_text(c, "Кролик_兔子.obj", booklet.SANS, 10, 200)
+    text = booklet._fitted_text(c, "Кролик_兔子.obj", booklet.SANS, 10, 200)
     # DejaVu Sans has Cyrillic but no CJK: a "?" each, not an empty box
-    assert (text, font) == ("Кролик_??.obj", booklet.SANS)
+    assert text == "Кролик_??.obj"
 
 
 @settings(max_examples=40, deadline=None)
