@@ -544,7 +544,13 @@ def _parts_options(p, materials, default, methods, policies, *, job=False) -> No
 
 
 def _cmd_parts(args: argparse.Namespace) -> int:
-    from fabkit.pipeline import clash_warning, parts, tie_hole_line, tie_holes_warn
+    from fabkit.pipeline import (
+        clash_warning,
+        disk_lines,
+        parts,
+        tie_hole_line,
+        tie_holes_warn,
+    )
 
     with _progress("sheets") as progress:
         r = parts(
@@ -574,6 +580,8 @@ def _cmd_parts(args: argparse.Namespace) -> int:
         )
     if (holes := tie_hole_line(r.tie_holes)) is not None:
         print(("  warning: " if tie_holes_warn(r.tie_holes) else "  note: ") + holes)
+    for line in disk_lines(r.disks_left_out, r.disk_clashes):
+        print("  warning: " + line)
     parts_json = r.files[-1]
     print(
         f"  wrote {parts_json} and {counted(r.sheets, 'cut plan')} "

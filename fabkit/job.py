@@ -621,17 +621,9 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
                 held_apart=pipeline.held_apart(design),
             )
         )
-    if parts_doc.get("disk_clashes"):
-        pairs = parts_doc["disk_clashes"]
-        hit = sorted({p[0] for p in pairs}, key=lambda d: int(d[1:]))
-        warnings.append(
-            f"{counted(len(hit), 'support disk')} cannot be put on as designed: another "
-            f"joint's beam or disk reaches into {'it' if len(hit) == 1 else 'them'} "
-            f"({', '.join(f'{a}-{b}' for a, b in pairs[:4])}"
-            f"{', ...' if len(pairs) > 4 else ''}; "
-            "parts.json lists every pair under disk_clashes): leave those disks off, or "
-            "use --no-disks"
-        )
+    warnings += pipeline.disk_lines(
+        parts_doc.get("disks_left_out", []), parts_doc.get("disk_clashes", [])
+    )
     holes = s.get("tie_holes")
     if holes and pipeline.tie_holes_warn(holes):
         warnings.append(pipeline.tie_hole_line(holes))

@@ -773,6 +773,10 @@ class PartsReport:
     """The beams were built with ``--hold-apart``."""
     tie_holes: Mapping[str, Any] | None = None
     """parts.json's summary of where the tie holes went (:func:`tie_hole_summary`)."""
+    disks_left_out: tuple[Mapping[str, Any], ...] = ()
+    """parts.json's ``disks_left_out``: disks with no place clear of other parts."""
+    disk_clashes: tuple[tuple[str, str], ...] = ()
+    """parts.json's ``disk_clashes``: (disk, part) pairs that overlap, in 3D."""
 
 
 def clearance_line(clear: Mapping[str, Any]) -> str:
@@ -898,6 +902,36 @@ def tie_hole_summary(beams_doc: list[dict], from_end: float) -> dict:
 def tie_holes_warn(holes: Mapping[str, Any]) -> bool:
     """More than half the beams have their tie holes elsewhere than the profile says."""
     return 2 * len(holes["moved"]) > holes["beams"]
+
+
+def disk_lines(left_out, clashes) -> list[str]:
+    """What to say of the disks left out and of any that overlap a part.
+
+    From parts.json's ``disks_left_out`` and ``disk_clashes``; nothing when all fit.
+    """
+    from fabkit.fab.disks import DISK_GAP_MAX
+
+    lines = []
+    if left_out:
+        first = left_out[0]
+        lines.append(
+            f"{counted(len(left_out), 'joint')} without a support disk "
+            f"({', '.join(d['joint'] for d in left_out[:6])}"
+            f"{', ...' if len(left_out) > 6 else ''}): within {DISK_GAP_MAX:g} mm of "
+            "its ends on either side, other joints' beams or disks fill the room "
+            f"(at {first['joint']}: {', '.join(first['in_the_way'][:4])}); they are "
+            "tied without one, as with --no-disks (parts.json: disks_left_out)"
+        )
+    if clashes:
+        hit = sorted({p[0] for p in clashes}, key=lambda d: int(d[1:]))
+        lines.append(
+            f"{counted(len(hit), 'support disk')} cannot be put on as designed: "
+            f"another joint's beam or disk reaches into {'it' if len(hit) == 1 else 'them'} "
+            f"({', '.join(f'{a}-{b}' for a, b in clashes[:4])}"
+            f"{', ...' if len(clashes) > 4 else ''}; parts.json lists every pair under "
+            "disk_clashes); this is a bug - please report it with design.json"
+        )
+    return lines
 
 
 def tie_hole_line(holes: Mapping[str, Any]) -> str | None:
@@ -1117,6 +1151,22 @@ def design_source(design: dict, path: Path) -> tuple[Path | None, float]:
     return Path(mesh), float(size)
 
 
+def _disk_place(disk, s, v: int) -> dict[str, Any]:
+    """Where joint v's support disk lies, for parts.json; nothing without one.
+
+    On which side of the joint (inside: under the v^- ends, outside: over the v^+
+    ends) and how far off its beams' ends, mm.
+    """
+    if disk is None:
+        return {}
+    off = float((disk.to_3d[:3, 3] - s.centre[v]) @ s.axis[v])
+    gap = abs(off) - 0.5 * float(s.height[v]) - 0.5 * s.thickness
+    return {
+        "disk_side": "outside" if off > 0 else "inside",
+        "disk_off_ends_mm": round(max(gap, 0.0), 3),
+    }
+
+
 def _joints(v_minus, v_plus, edges, mat, radius_policy="per-joint", up=None):
     """The assembly order (and so the ids) and the joint structure of a beam mesh."""
     from fabkit.geometry.assembly import assembly_order
@@ -1211,8 +1261,9 @@ def parts(
             f"cylinder ({len(broken)} such joints); this is a bug - please report it "
             "with design.json"
         )
-    part_list, info = make_parts(s, order, mat, disks=disks)
+    part_list, info, left_out = make_parts(s, order, mat, disks=disks)
     disk_joints = {f"D{n + 1}": int(v) for n, v in enumerate(order.joint_order)}
+    no_disk = {d.disk for d in left_out}
     pc = part_checks(
         part_list, s, info, mat.label_clearance, disk_joints if disks else None
     )
@@ -1302,7 +1353,8 @@ def parts(
                 "radius_mm": float(s.radius[v]),
                 "radius_needed_mm": float(s.radius_needed[v]),
                 "height_mm": float(s.height[v]),
-                "disk": f"D{n + 1}" if disks else None,
+                "disk": f"D{n + 1}" if disks and f"D{n + 1}" not in no_disk else None,
+                **_disk_place(by_id.get(f"D{n + 1}"), s, v),
             }
         )
     steps, beams_doc = [], []
@@ -1392,9 +1444,14 @@ def parts(
             "radius_mm": [float(s.radius.min()), float(s.radius.max())],
             "clashes": len(clashes),
             "disk_clashes": len(disk_clashes),
+            "disks_left_out": len(left_out),
         },
         "clashes": clashes,
         "disk_clashes": disk_clashes,
+        "disks_left_out": [
+            {"disk": d.disk, "joint": jid[d.joint], "in_the_way": list(d.blocked_by)}
+            for d in left_out
+        ],
         "checks": {
             "joints": {
                 "overlaps": len(jc["overlaps"]),
@@ -1419,6 +1476,8 @@ def parts(
         kept_clear=clear,
         held_apart=held_apart(design),
         tie_holes=doc["summary"]["tie_holes"],
+        disks_left_out=tuple(doc["disks_left_out"]),
+        disk_clashes=tuple(tuple(p) for p in disk_clashes),
     )
 
 
@@ -2164,5 +2223,5 @@ def part_outlines_for_benchmark(
     b = optimize(poly, surface, BeamOptions(height_mm=40.0))
     mat = load_material(material)
     order, s = _joints(b.v_minus, b.v_plus, b.edges, mat)
-    part_list, _ = make_parts(s, order, mat, disks=disks)
+    part_list, _, _ = make_parts(s, order, mat, disks=disks)
     return {p.id: p.outline for p in part_list}

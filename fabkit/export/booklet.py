@@ -370,6 +370,19 @@ def step_caption(job: BookletJob, step: Step) -> str:
     )
 
 
+def _disk_where(joint: Mapping) -> str:
+    """Where a joint's disk goes, for its step's note; nothing where parts.json is mute.
+
+    " on the inner ends" or " 6 mm off the outer ends" (inner: the v^- ends, on the
+    model's inside).
+    """
+    side = {"inside": "inner", "outside": "outer"}.get(joint.get("disk_side", ""))
+    if side is None:
+        return ""
+    off = joint.get("disk_off_ends_mm", 0.0)
+    return f" on the {side} ends" if off < 0.5 else f" {off:.0f} mm off the {side} ends"
+
+
 def _step_note(job: BookletJob, step: Step, named: int | None = None) -> str:
     """What a step's drawing says under its caption.
 
@@ -382,7 +395,8 @@ def _step_note(job: BookletJob, step: Step, named: int | None = None) -> str:
         note = f'Engraved "{beam.label}"; twisted: the thick edge faces out at {step.start}.'
     # a disk is engraved with its joint's id; its part id is the parts table's
     disks = [
-        f'"{job.parts[d].label}" ({d})' if d in job.parts else d
+        (f'"{job.parts[d].label}" ({d})' if d in job.parts else d)
+        + _disk_where(job.joints[j])
         for j in step.new_joints
         if (d := job.joints[j].get("disk"))
     ]
@@ -392,6 +406,10 @@ def _step_note(job: BookletJob, step: Step, named: int | None = None) -> str:
             + ", ".join(disks)
             + "."
         )
+    # a joint the parts stage found no room for a disk at, in a job with disks
+    bare = [j for j in step.new_joints if not job.joints[j].get("disk")]
+    if bare and any(j.get("disk") for j in job.joints.values()):
+        note += f" {', '.join(bare)}: no disk (no room for one)."
     # the beams put on before this one that it passes through: said where it happens
     before = _passed_before(job, step)
     if before:

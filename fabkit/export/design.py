@@ -477,6 +477,17 @@ def _check_assembly(doc: Mapping, path: Path, part_ids: set[str], fix: str) -> N
             raise InvalidInputError(
                 f"{where}: disk = {disk!r}: not a disk part of the file; {fix}"
             )
+        if j.get("disk_side", "inside") not in ("inside", "outside"):
+            raise InvalidInputError(
+                f'{where}: disk_side = {j["disk_side"]!r}: expected "inside" or '
+                f'"outside"; {fix}'
+            )
+        off = j.get("disk_off_ends_mm", 0.0)
+        _finite(off, f"{where}: disk_off_ends_mm", fix)
+        if off < 0:
+            raise InvalidInputError(
+                f"{where}: disk_off_ends_mm = {off!r}: expected 0 or more; {fix}"
+            )
     beams = _entries(doc, "beams", path, fix)
     beam_ids = {b["id"] for b in beams}
     for b in beams:

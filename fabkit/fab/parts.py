@@ -10,13 +10,14 @@ row gets both at its middle, one above the other). The label "J3 B12 J7" reads
 the joint at the left end, the beam, the joint at the right end, engraved on the +z
 face, sized down from the profile's cap height until it fits clear of edges and holes.
 
-A support disk (Fig. 9, right) lies against the v^- ends of a joint's beams, in the
-plane normal to the joint's axis; for each beam it has two holes, one to either side of
-the beam, in line (seen along the axis) with the beam's tie hole, so one cable tie goes
-down through the disk, through the beam and back up; a hole that would lie under a
-beam (seen along the axis) moves to the nearest point clear of every slab, no farther
-from the disk's centre where one is. Its id is
-``D<n>`` for joint J<n>; its mid-plane lies half its thickness below the v^- ends.
+A support disk (Fig. 9, right) lies in the plane normal to its joint's axis, beyond
+the v^- or the v^+ ends of its beams, where :func:`fabkit.fab.disks.place_disks` finds
+it room clear of its own beams, the other joints' beams and the other disks (or leaves
+it out); for each beam it has two holes, one to either side of the beam, in line
+(seen along the axis) with the beam's tie hole, so one cable tie goes down through
+the disk, through the beam and back up; a hole that would lie under a beam (seen
+along the axis) moves to the nearest point clear of every slab, no farther from the
+disk's centre where one is. Its id is ``D<n>`` for joint J<n>.
 
 Where the surface folds by more than 90 degrees between two joints, a beam's two normal
 edges point to opposite sides of it (a "twisted" beam, see the beams report); its flat
@@ -32,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fabkit.errors import DesignError
+from fabkit.fab.disks import DiskLeftOut, place_disks
 from fabkit.fab.labels import place_label
 from fabkit.fab.material import Material, engrave_width
 from fabkit.fab.part import Hole, Part, signed_area
@@ -63,8 +65,12 @@ class BeamInfo:
 
 def make_parts(
     s: Structure, order: AssemblyOrder, material: Material, *, disks: bool = True
-) -> tuple[list[Part], dict[str, BeamInfo]]:
+) -> tuple[list[Part], dict[str, BeamInfo], list[DiskLeftOut]]:
     """Every beam (in assembly order) and, optionally, every joint's support disk.
+
+    Returns the parts (beams, then disks, each in assembly order), what each beam
+    part stands for, and the disks left out for want of room (see
+    :func:`fabkit.fab.disks.place_disks`).
 
     Raises
     ------
@@ -86,10 +92,18 @@ def make_parts(
         info[part.id] = beam
         holes_3d[beam.left].append((e, holes[0]))
         holes_3d[beam.right].append((e, holes[1]))
+    left_out: list[DiskLeftOut] = []
     if disks:
-        for n, v in enumerate(order.joint_order):
-            parts.append(_disk_part(s, int(v), n + 1, holes_3d[int(v)], material))
-    return parts, info
+        blanks = [
+            (_disk_part(s, int(v), n + 1, holes_3d[int(v)], material), int(v))
+            for n, v in enumerate(order.joint_order)
+        ]
+        beams = [(p, (info[p.id].left, info[p.id].right)) for p in parts]
+        placed, left_out = place_disks(
+            blanks, beams, s.centre, s.axis, s.height, s.thickness
+        )
+        parts.extend(placed)
+    return parts, info, left_out
 
 
 def _beam_part(s: Structure, e: int, jid: dict, name: str, m: Material):
@@ -397,14 +411,11 @@ def _apart(words, outline, keep, place):
 
 
 def _disk_part(s: Structure, v: int, number: int, beam_holes, m: Material) -> Part:
-    """The support disk of joint v, against the v^- or the v^+ ends of its beams.
+    """The support disk of joint v, its mid-plane through the joint's centre.
 
-    Below the v^- ends where the beams rise from there within the disk's radius, else
-    above the v^+ ends where they fall from there (a convex part of the model: the
-    edges of its beams curve away from both ends' planes), else on the side where it
-    has to keep the shorter way off the ends to clear them (a saddle): a disk flat
-    against the v^- ends had passed through the beams whose lower edges fall away,
-    on Spot at 40 cells through every one of them by up to its thickness.
+    Its holes and outline, seen along the axis, are fixed here; where along the axis
+    it goes (beyond the v^- or the v^+ ends, clear of every part round it) is
+    :func:`fabkit.fab.disks.place_disks`'s to find, for all the disks at once.
     """
     n = s.axis[v]
     # the disk's mid-plane, half its thickness below the v^- ends (for the holes'
@@ -450,9 +461,7 @@ def _disk_part(s: Structure, v: int, number: int, beam_holes, m: Material) -> Pa
         centres[k] = _clear_of(c, d, footprints, others, r_hole)
     reach = max((np.linalg.norm(c) for c in centres), default=s.radius[v])
     radius = reach + r_hole + m.disk_margin
-    side, gap = _disk_side(s, v, [e for e, _ in beam_holes], radius)
-    end = s.centre[v] + side * 0.5 * s.height[v] * n  # the v^- or v^+ end's plane
-    to_3d[:3, 3] = end + side * (0.5 * s.thickness + gap) * n
+    to_3d[:3, 3] = s.centre[v]  # place_disks moves it along the axis to its place
     a = 2 * np.pi * np.arange(DISK_SEGMENTS) / DISK_SEGMENTS
     outline = radius * np.stack([np.cos(a), np.sin(a)], axis=1)
     holes = tuple(Hole(float(c[0]), float(c[1]), m.tie_hole_diameter) for c in centres)
@@ -468,43 +477,6 @@ def _disk_part(s: Structure, v: int, number: int, beam_holes, m: Material) -> Pa
         label=label,
     )
 
-
-def _disk_side(s: Structure, v: int, edges, radius: float) -> tuple[int, float]:
-    """Where joint v's disk goes (-1: under the v^- ends, +1: over the v^+ ends).
-
-    The second value: how far off those ends it keeps to clear the beams within
-    ``radius`` of the axis, mm. A trimmed quad lies in a plane that holds the joint's
-    axis, so it is a polygon in (distance along the beam, height along the axis); the
-    part of it within the disk's radius says how low and how high the beam reaches.
-    """
-    from shapely.geometry import Polygon, box
-
-    n = s.axis[v]
-    low = s.centre[v] - 0.5 * s.height[v] * n
-    within = box(-1.0, -1e9, radius, 1e9)
-    under = over = 0.0
-    for e in edges:
-        q = s.trimmed[e] - low
-        flat = np.column_stack(
-            [q @ s.direction[e, 0 if s.edges[e, 0] == v else 1], q @ n]
-        )
-        quad = Polygon(flat)
-        if not quad.is_valid:  # a twisted beam: v_ji^- and v_ji^+ change places
-            quad = Polygon(flat[[0, 1, 3, 2]])
-        near = quad.intersection(within)
-        if not near.is_empty:
-            _, z_low, _, z_high = near.bounds
-            under = max(under, -z_low)
-            over = max(over, z_high - s.height[v])
-    if under <= DISK_GAP_TOL:
-        return -1, 0.0
-    if over <= DISK_GAP_TOL:
-        return 1, 0.0
-    return (-1, under) if under <= over else (1, over)
-
-
-DISK_GAP_TOL = 1e-6
-"""A beam reaching less than this past a disk's face (mm) lies against it."""
 
 DISK_HOLE_CLEAR = 1.0
 """A support disk's tie holes keep this much of the disk between them and any beam's

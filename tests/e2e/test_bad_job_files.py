@@ -130,6 +130,14 @@ PARTS_DAMAGE = {
         "the part says sheet 1",
     ),
     "disk that is a beam": (_set("joints", 0, "disk", value="B5"), "not a disk part"),
+    "disk side of no side": (
+        _set("joints", 0, "disk_side", value="up"),
+        "J1: disk_side = 'up'",
+    ),
+    "disk off its ends by less than 0": (
+        _set("joints", 0, "disk_off_ends_mm", value=-2),
+        "J1: disk_off_ends_mm = -2",
+    ),
     "twisted as text": (_set("beams", 0, "twisted", value="no"), "twisted = 'no'"),
     "twice the same id": (
         lambda doc: doc["parts"].append(copy.deepcopy(doc["parts"][0])),

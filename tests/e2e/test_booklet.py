@@ -463,6 +463,38 @@ def test_a_step_whose_beam_passes_through_an_earlier_one_says_so(job, tmp_path):
     )
 
 
+def test_a_step_that_starts_a_joint_without_a_disk_says_so(job, tmp_path):
+    # a joint with no room for its disk (parts.json: disks_left_out) has none
+    copy = tmp_path / "bare"
+    shutil.copytree(job, copy)
+    doc = json.loads((copy / "parts.json").read_text())
+    step = next(s for s in doc["steps"][1:] if s["to"] != doc["steps"][0]["from"])
+    joint = next(j for j in doc["joints"] if j["id"] == step["to"])
+    disk, joint["disk"] = joint["disk"], None
+    doc["parts"] = [p for p in doc["parts"] if p["id"] != disk]
+    for sheet in doc["sheets"]:
+        sheet["parts"] = [p for p in sheet["parts"] if p != disk]
+    doc["disks_left_out"] = [{"disk": disk, "joint": joint["id"], "in_the_way": []}]
+    (copy / "parts.json").write_text(json.dumps(doc))
+    assert main(["booklet", str(copy)]) == 0
+    reader = pypdf.PdfReader(copy / "assembly.pdf")
+    text = " ".join(" ".join(p.extract_text().split()) for p in reader.pages)
+    assert text.count(f"{joint['id']}: no disk (no room for one).") == 1
+    assert text.count("no disk (no room") == 1  # the other joints have theirs
+
+
+def test_each_new_disk_is_said_where_it_goes(doc, pages):
+    # a disk goes on the inner or the outer ends, some of them off the ends
+    text = " ".join(" ".join(p.split()) for p in pages)
+    for j in (j for j in doc["joints"] if j["disk"]):
+        side = {"inside": "inner", "outside": "outer"}[j["disk_side"]]
+        off = j["disk_off_ends_mm"]
+        where = (
+            f"on the {side} ends" if off < 0.5 else f"{off:.0f} mm off the {side} ends"
+        )
+        assert re.search(rf'"{j["id"]}" \({j["disk"]}\),? {where}', text), j["id"]
+
+
 def test_a_step_through_many_earlier_beams_names_some_and_counts_the_rest(
     job, tmp_path
 ):

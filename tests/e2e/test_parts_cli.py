@@ -342,34 +342,52 @@ def test_a_model_thick_enough_has_no_clashes(tmp_path):
                 assert gap >= 6.0 - 1e-6, (a, b, gap)
 
 
-def test_disks_that_other_joints_beams_or_disks_reach_into_are_listed(job):
-    # a disk is held clear of its own joint's beams; one that a neighbouring joint's
-    # beam or disk reaches into cannot be put on as drawn: listed, counted, warned
+def test_no_disk_meets_another_joints_beam_or_disk(job):
+    # each disk is placed clear of every part round it, not only of its own beams
+    # (placed against its own beams only, 107 pairs had met on the default job)
     from fabkit.fab.part import Part
 
     doc = json.loads((job / "parts.json").read_text())
-    pairs = doc["disk_clashes"]
-    assert pairs, "this job's disks are all clear: the test shows nothing"
-    assert doc["summary"]["disk_clashes"] == len(pairs)
-    parts = {
-        p["id"]: Part(
-            p["id"],
-            p["kind"],
-            np.array(p["outline_mm"]),
-            to_3d=np.array(p["to_3d"]),
-        )
+    assert doc["disk_clashes"] == []
+    assert doc["summary"]["disk_clashes"] == 0
+    summary = doc["summary"]
+    assert summary["disks"] + summary["disks_left_out"] == summary["joints"]
+    parts = [
+        Part(p["id"], p["kind"], np.array(p["outline_mm"]), to_3d=np.array(p["to_3d"]))
         for p in doc["parts"]
+    ]
+    own = {b["id"]: set(b["joints"]) for b in doc["beams"]}
+    joint_of = {j["disk"]: j["id"] for j in doc["joints"] if j["disk"]}
+    middle = {p.id: p.in_model(p.outline).mean(axis=0) for p in parts}
+    size = {
+        p.id: np.linalg.norm(p.in_model(p.outline) - middle[p.id], axis=1).max()
+        for p in parts
     }
-    disks = [p for p in parts.values() if p.kind == "disk"]
-    t = 6.0
-    # each listed pair really overlaps, seen independently by sampling the other
-    # part's slab on a grid inside its outline
-    for disk_id, other_id in pairs[:10]:
-        assert _overlap_points(parts[disk_id], parts[other_id], t) > 0, (
-            disk_id,
-            other_id,
-        )
-    assert len({d for d, _ in pairs}) <= len(disks)
+    t = doc["material"]["thickness_mm"]
+    tried = 0
+    for disk in (p for p in parts if p.kind == "disk"):
+        for other in parts:
+            if other is disk or joint_of[disk.id] in own.get(other.id, ()):
+                continue
+            if np.linalg.norm(middle[disk.id] - middle[other.id]) > (
+                size[disk.id] + size[other.id] + t
+            ):
+                continue
+            tried += 1
+            # sampled independently: the other part's slab on a grid inside it
+            assert _overlap_points(disk, other, t) == 0, (disk.id, other.id)
+    assert tried > 50  # disks near other joints' parts: the test shows something
+    # parts.json says where each disk went, as its to_3d puts it
+    by_id = {p.id: p for p in parts}
+    sides = set()
+    for j in (j for j in doc["joints"] if j["disk"]):
+        disk = by_id[j["disk"]]
+        off = (disk.to_3d[:3, 3] - np.array(j["centre_mm"])) @ np.array(j["axis"])
+        assert j["disk_side"] == ("outside" if off > 0 else "inside")
+        gap = abs(off) - 0.5 * j["height_mm"] - 0.5 * t
+        assert j["disk_off_ends_mm"] == pytest.approx(max(gap, 0.0), abs=1e-3)
+        sides.add(j["disk_side"])
+    assert sides == {"inside", "outside"}
 
 
 def _overlap_points(disk, other, t, step=0.5):

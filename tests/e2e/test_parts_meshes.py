@@ -13,7 +13,7 @@ import pytest
 from shapely.geometry import LineString, Point, Polygon
 
 from fabkit.fab.material import load_material
-from fabkit.fab.parts import make_parts, part_checks
+from fabkit.fab.parts import disk_clashes_of, make_parts, part_checks
 from fabkit.geometry.assembly import assembly_order
 from fabkit.geometry.joints import JointOptions, joint_checks, structure
 from tests.e2e.test_beams_meshes import beams_of
@@ -43,8 +43,9 @@ def test_joint_and_part_checks_hold(meshes_dir, name, up):
     assert checks["overlaps"] == []
     assert checks["not_touching"] == []
     assert checks["off_cylinder"] == []
-    parts, info = make_parts(s, order, material)
-    assert len(parts) == len(beams.edges) + len(beams.v_minus)  # beams and disks
+    parts, info, left_out = make_parts(s, order, material)
+    # beams and disks, but for those with no room clear of the parts round them
+    assert len(parts) + len(left_out) == len(beams.edges) + len(beams.v_minus)
     assert [p.id for p in parts[: len(beams.edges)]] == [
         f"B{n + 1}" for n in range(len(beams.edges))
     ]
@@ -59,6 +60,7 @@ def test_joint_and_part_checks_hold(meshes_dir, name, up):
         "disks_through_beams": [],
     }
     _disk_holes_clear_of_the_beams(parts, info, disk_joints, s, material)
+    assert disk_clashes_of(parts, info, disk_joints, material.thickness) == []
     # and independently of part_checks: simple outlines, labels inside and clear
     clear = material.label_clearance - 1e-6
     for p in parts:
@@ -74,9 +76,13 @@ def test_joint_and_part_checks_hold(meshes_dir, name, up):
     n_twisted = sum(b.twisted for b in info.values())
     print(
         f"{name}: {len(parts)} parts, r {s.radius.min():.1f}-{s.radius.max():.1f} mm, "
-        f"{n_twisted} twisted beams, labels in full on "
+        f"{n_twisted} twisted beams, {len(left_out)} joints without a disk, "
+        "labels in full on "
         f"{sum(p.label.count(' ') == 2 for p in parts)} of {len(beams.edges)}"
     )
+    # measured (2026-12-25): 0-15 of 196-212 joints have no room for a disk within
+    # 30 mm of their ends (hand 15, kiss 10, fertility 8; 9 shared meshes 0-1)
+    assert len(left_out) <= 0.1 * len(beams.v_minus)
     assert np.all(s.radius <= 10.0)  # the joint angles keep the cylinders small
     # measured: the joint ids are engraved on 97-100 % of the beams (the rest, slanted
     # stubs, carry their own id only)
@@ -90,17 +96,31 @@ def _disk_holes_clear_of_the_beams(parts, info, disk_joints, s, material):
     lies beyond the v^- or the v^+ ends, against them or as near as it can be."""
     beams = [p for p in parts if p.kind == "beam"]
     t, r = material.thickness, material.tie_hole_diameter / 2
+    middle = {p.id: p.in_model(p.outline).mean(axis=0) for p in parts}
+    size = {
+        p.id: np.linalg.norm(p.in_model(p.outline) - middle[p.id], axis=1).max()
+        for p in parts
+    }
     for disk in (p for p in parts if p.kind == "disk"):
         v = disk_joints[disk.id]
         n = disk.to_3d[:3, 2]
         at = [b for b in beams if v in (info[b.id].left, info[b.id].right)]
+        near = [
+            p
+            for p in parts
+            if p is not disk
+            and p not in at
+            and np.linalg.norm(middle[p.id] - middle[disk.id])
+            < size[p.id] + size[disk.id] + t
+        ]
         # beyond one end: its mid-plane at least half a thickness off the end's plane
         off = (disk.to_3d[:3, 3] - s.centre[v]) @ n
         gap = abs(off) - 0.5 * s.height[v] - 0.5 * t
-        assert gap >= -1e-6, disk.id
-        assert _reach_into(disk, at, t, 0.0) <= 0.01, disk.id
-        if gap > 0.5:  # kept off its end only as far as its beams make it
-            assert _reach_into(disk, at, t, -np.sign(off) * 0.5) > 0.01, disk.id
+        assert -1e-6 <= gap <= 30.0 + 1e-6, disk.id
+        assert _reach_into(disk, at + near, t, 0.0) <= 0.01, disk.id
+        if gap > 0.5:  # kept off its end only as far as the parts round it make it
+            nearer = _reach_into(disk, at + near, t, -np.sign(off) * 0.5)
+            assert nearer > 0.01, disk.id
         for beam in at:
             corners = beam.in_model(beam.outline)
             half = 0.5 * t * beam.to_3d[:3, 2]
@@ -117,7 +137,8 @@ def _disk_holes_clear_of_the_beams(parts, info, disk_joints, s, material):
 def _reach_into(disk, beams, t, shift):
     """How far (mm) the beams' slabs reach into the disk's slab, moved ``shift`` mm
     along its axis: points of each slab face (on its edges 0.1 mm apart and inside
-    it on a 0.5 mm grid: a face can cross the disk with its edges outside it) inside
+    it on a 0.5 mm grid: a face can cross the disk with its edges outside it; on its
+    sides 0.1 mm apart along and 0.25 mm across) inside
     the disk's outline seen along its axis, between its faces."""
     from shapely import contains_xy
 
@@ -137,9 +158,14 @@ def _reach_into(disk, beams, t, shift):
             for a, b, k in zip(beam.outline, ends, steps, strict=True)
         ]
         flat = beam.in_model(np.vstack([grid, *rims]))
+        side = beam.in_model(np.vstack(rims))
+        normal = beam.to_3d[:3, 2]
         for face in (
-            flat + 0.5 * t * beam.to_3d[:3, 2],
-            flat - 0.5 * t * beam.to_3d[:3, 2],
+            flat + 0.5 * t * normal,
+            flat - 0.5 * t * normal,
+            # its sides, across the thickness: where a slab crosses the disk's rim,
+            # what reaches in deepest may be on one
+            *(side + w * normal for w in np.linspace(-0.5 * t, 0.5 * t, 25)[1:-1]),
         ):
             z = (face - origin) @ n
             within = np.abs(z) < 0.5 * t

@@ -150,6 +150,31 @@ def test_booklet_holds_every_id(job):
         assert f"J{k}" in words
 
 
+def test_joints_without_room_for_a_disk_have_none_in_every_file(job):
+    # measured on the default job: 6 of 196 joints, other joints' beams and disks
+    # within 30 mm of their ends on both sides
+    doc = json.loads((job / "parts.json").read_text())
+    out = doc["disks_left_out"]
+    assert out, "the default job has a disk for every joint: the test shows nothing"
+    assert doc["summary"]["disks_left_out"] == len(out)
+    ids = {p["id"] for p in doc["parts"]}
+    joints = {j["id"]: j for j in doc["joints"]}
+    for entry in out:
+        assert entry["disk"] not in ids
+        assert joints[entry["joint"]]["disk"] is None
+        assert entry["disk"] == "D" + entry["joint"][1:]  # ids from the joint
+        assert entry["in_the_way"]
+        assert set(entry["in_the_way"]) <= ids
+    disks = sum(1 for p in doc["parts"] if p["kind"] == "disk")
+    assert disks + len(out) == len(joints)
+    assert doc["summary"]["disks"] == disks
+    report = (job / "report.md").read_text()
+    assert f"{len(out)} joints without a support disk ({out[0]['joint']}," in report
+    # no sheet program cuts a disk that is not there
+    for sheet in doc["sheets"]:
+        assert not {e["disk"] for e in out} & set(sheet["parts"])
+
+
 def test_report_has_the_figures_of_the_files(job, tmp_path):
     report = (job / "report.md").read_text()
     doc = json.loads((job / "parts.json").read_text())
