@@ -621,7 +621,10 @@ def _cmd_booklet(args: argparse.Namespace) -> int:
 
     with _progress("pages") as progress:
         r = booklet(args.design, paper=args.paper, progress=progress)
-    print(f"{r.steps} assembly steps and {r.parts} parts on {r.pages} {r.paper} pages")
+    print(
+        f"{counted(r.steps, 'assembly step')} and {counted(r.parts, 'part')} on "
+        f"{counted(r.pages, f'{r.paper} page')}"
+    )
     print(f"  wrote {r.path}")
     return EXIT_OK
 
@@ -954,14 +957,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
     t, mat, g = s["totals"], s["material"], s["geometry"]
     w, h = mat["sheet_mm"]
     print(
-        f"{t['parts']} parts ({t['beams']} beams, {t['disks']} support disks) on "
+        f"{counted(t['parts'], 'part')} ({counted(t['beams'], 'beam')}, "
+        f"{counted(t['disks'], 'support disk')}) on "
         f"{counted(t['sheets'], 'sheet')} of {mat['name']} ({w:g} x {h:g} mm), "
         "material use "
         f"{100 * t['utilisation']:.1f} %; planarity max {g['planarity_max_mm']:.1e} mm"
     )
     for sh in s["sheets"]:
         print(
-            f"  sheet {sh['number']}: {sh['parts']} parts, "
+            f"  sheet {sh['number']}: {counted(sh['parts'], 'part')}, "
             f"{100 * sh['utilisation']:.0f} %, {_duration(sh['time_s'])} on "
             f"{s['machine']} -> "
             + (
@@ -2179,7 +2183,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         freed = sum(c.freed for c in check.parts)
         print(
             f"  cut verification against {args.verify_against}: {freed} of "
-            f"{len(check.parts)} parts freed; worst deviation "
+            f"{counted(len(check.parts), 'part')} freed; worst deviation "
             + (
                 "-"
                 if check.worst_mm is None

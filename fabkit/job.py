@@ -604,11 +604,12 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
     clear = beams_report.get("clearance")
     if clear and clear["joints_lowered"]:
         warnings.append(pipeline.clearance_line(clear))
+    cut_with = None  # the profile the programs were made with
     with contextlib.suppress(FabkitError):  # a profile gone: nothing to say
         from fabkit.fab.material import legibility_note
 
-        profile = pipeline.nested_material(parts_doc, job / "parts.json")
-        if (note := legibility_note(profile)) is not None:
+        cut_with = _programs_material(programs, parts_doc, job)
+        if (note := legibility_note(cut_with)) is not None:
             warnings.append(note)
     gap = design.get("polymesh", {}).get("surface_gap_mm")
     if isinstance(gap, dict) and (warning := pipeline.gap_warning(gap)) is not None:
@@ -674,8 +675,9 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
             "tie_holes": s.get("tie_holes"),
         },
         "material": {
-            "name": mat["name"],
-            "process": mat["process"],
+            # the programs' (another profile of the same stock may cut the parts)
+            "name": programs.get("material", mat["name"]),
+            "process": cut_with.process if cut_with else mat["process"],
             "thickness_mm": mat["thickness_mm"],
             "sheet_mm": mat["sheet_mm"],
         },
@@ -713,6 +715,24 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
         ),
         "files": files,
     }
+
+
+def _programs_material(programs: Mapping, parts_doc: dict, job: Path):
+    """The material profile the job's programs were made with.
+
+    The file programs.json names where it is there; else the profile of its name, or
+    the one the parts were nested for where that is the name (an older programs.json
+    names no file). ProfileError where none of these loads.
+    """
+    from fabkit.fab.material import load_material
+
+    profile = programs.get("material_profile")
+    if isinstance(profile, str) and profile and Path(profile).is_file():
+        return load_material(Path(profile))
+    name = programs.get("material")
+    if not isinstance(name, str) or name == parts_doc["material"]["name"]:
+        return pipeline.nested_material(parts_doc, job / "parts.json")
+    return load_material(name)
 
 
 def _tie_hole_bullet(holes: Mapping | None) -> list[str]:

@@ -2064,6 +2064,8 @@ def gcode(
                     "version": 1,
                     "machine": m.name,
                     "material": mat.name,
+                    # the file itself, as parts.json's: a copy may keep the name
+                    "material_profile": str(Path(mat.path).resolve()),
                     "sheets": [
                         {
                             "file": r.path.name,

@@ -285,7 +285,9 @@ def router_program(
     z_tab = -(t - cut.tab_height_mm)
     min_seg = cut.feed_mm_min / 60.0 * STREAM_S
     w = _Writer()
-    w.comment(f"fabkit sheet {sheet} of {sheets}: {len(parts)} parts, {material.name}")
+    w.comment(
+        f"fabkit sheet {sheet} of {sheets}: {counted(len(parts), 'part')}, {material.name}"
+    )
     tool = cut.engrave_tool_diameter_mm if engrave_only else cut.tool_diameter_mm
     rpm = (
         (cut.engrave_spindle_rpm or cut.spindle_rpm)
@@ -615,7 +617,9 @@ def laser_program(
     s_engrave = round(machine.laser.s_for_power(cut.engrave_power_pct / 100.0))
     k = 0.5 * cut.kerf_mm
     w = _Writer()
-    w.comment(f"fabkit sheet {sheet} of {sheets}: {len(parts)} parts, {material.name}")
+    w.comment(
+        f"fabkit sheet {sheet} of {sheets}: {counted(len(parts), 'part')}, {material.name}"
+    )
     passes = counted(cut.cut_passes, "pass", "passes")
     w.comment(f"laser {machine.name}: kerf {cut.kerf_mm:g} mm, {passes}")
     w("G21 G90 G17 G94 G54")  # every mode it relies on: GRBL keeps them between jobs

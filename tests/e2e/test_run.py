@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -743,3 +744,19 @@ def test_programs_for_another_profile_of_the_same_stock_reuse_the_nest(copy):
     four = load_material("plywood-4mm")
     with pytest.raises(InvalidInputError, match="--from parts"):
         _check_reuse(copy, "gcode", four.name, design, parts, None, four)
+
+
+def test_the_report_names_the_profile_the_programs_were_made_with(copy):
+    # after `run --from gcode --material plywood-6mm-vbit` report.md had named the
+    # nest's plywood-6mm and its note that the cutting tool engraves the labels
+    before = (copy / "report.md").read_text()
+    assert "| material | plywood-6mm (" in before
+    assert "the cutting tool engraves them" in before
+    argv = ["run", "-o", str(copy), "--from", "gcode", "--material", "plywood-6mm-vbit"]
+    assert main(argv) == 0
+    programs = json.loads((copy / "sheets" / "programs.json").read_text())
+    assert programs["material"] == "plywood-6mm-vbit"
+    assert Path(programs["material_profile"]).name == "plywood-6mm-vbit.toml"
+    report = (copy / "report.md").read_text()
+    assert "| material | plywood-6mm-vbit (" in report
+    assert "the cutting tool engraves them" not in report  # a V-bit of its own
