@@ -48,7 +48,7 @@ from fabkit.control.protocol import (
     tool_length_offset,
 )
 from fabkit.control.protocol import RESUME as CYCLE_START
-from fabkit.errors import ConnectionLostError, MachineError
+from fabkit.errors import ConnectionLostError, MachineError, counted
 from fabkit.gcode.interpreter import COORDINATE_SYSTEMS, ModalState, plane_name
 from fabkit.gcode.machine import Machine
 from fabkit.gcode.parser import program_lines
@@ -867,7 +867,7 @@ def _dry_run_problems(simulation: Simulation, prefix: str = "") -> list[str]:
         f"{prefix}program line {f.line}: "
         + (f"error:{f.code}: " if f.code is not None else "")
         + f.message
-        + (f" (and {f.more} more lines)" if f.more else "")
+        + (f" (and {counted(f.more, 'more line')})" if f.more else "")
         for f in simulation.errors
     ]
 

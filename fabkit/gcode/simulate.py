@@ -36,6 +36,7 @@ from operator import attrgetter
 
 import numpy as np
 
+from fabkit.errors import counted
 from fabkit.gcode.interpreter import ModalState, interpret
 from fabkit.gcode.machine import Machine
 from fabkit.gcode.parser import iter_blocks, outside_comments, program_lines
@@ -81,7 +82,7 @@ class Finding:
         return self.kind.startswith("travel-") or self.kind == "below-spoilboard"
 
     def __str__(self) -> str:
-        tail = f" (and {self.more} more lines)" if self.more else ""
+        tail = f" (and {counted(self.more, 'more line')})" if self.more else ""
         return f"line {self.line}: {self.message}{tail}"
 
 
@@ -1024,7 +1025,10 @@ def _check(
     note(
         warnings,
         "rapid-below",
-        is_rapid & ((last_z < -SURFACE_TOL_MM) | (sideways & below)),
+        # (a laser's Z is its focus, no tool in the stock: wherever it stands)
+        is_rapid
+        & (not machine.is_laser)
+        & ((last_z < -SURFACE_TOL_MM) | (sideways & below)),
         lambda k: (
             f"rapid (G0) below the stock surface (work Z {lowest[k]:.3f} mm): "
             "rapids should stay above Z 0"

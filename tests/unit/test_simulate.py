@@ -159,6 +159,18 @@ def test_each_warning(body, machine, kw, first_word):
     assert first_word in kinds(sim), [str(w) for w in sim.warnings]
 
 
+def test_a_laser_left_below_its_work_zero_is_no_rapid_in_the_stock():
+    # a laser's Z is its focus, not a tool in the stock: with G54 zeroed 3 mm up
+    # (virtual-grbl --stock 3) every G0 of a laser program had been "a rapid below
+    # the stock surface"; a router's still is
+    body = "M4 S0\nG0 X10 Y10\nG1 X50 S500 F3000\nG0 X60\n"
+    laser = run(body, LASER, work_offset=(0.0, 0.0, 3.0))
+    assert "rapid" not in kinds(laser), [str(w) for w in laser.warnings]
+    router = run("G1 Z-2 F200\nG0 X10\nG0 X50\n", ROUTER)  # sideways at depth
+    assert "rapid" in kinds(router), [str(w) for w in router.warnings]
+    assert "(and 1 more line)" in str(router.warnings[kinds(router).index("rapid")])
+
+
 def test_a_spindle_at_s0_is_named_as_maybe_standing_still():
     # M3 S0 (or M3 before any S) is off in GRBL on a PWM spindle: the bit would
     # stand in the stock (a relay-switched spindle runs, so the cut still counts)
@@ -412,7 +424,7 @@ def _reference(sim, machine, text):
         }
         for axis, side in sorted(out, key=lambda o: (o[0], o[1] == "high")):
             note(f"travel-{axis}-{side}", m.line)
-        if m.kind == RAPID:
+        if m.kind == RAPID and not machine.is_laser:  # a laser's Z is its focus
             sideways = math.hypot(m.end[0] - m.start[0], m.end[1] - m.start[1]) > 1e-9
             if points[-1][2] - z0 < -1e-6 or (sideways and is_below):
                 note("rapid-below", m.line)
