@@ -202,6 +202,7 @@ def place_disks(
         half = 0.5 * height[d.joint]
         # the mid-plane's least distance along each side: against the farthest end
         d.start = {-1: max(-low, half) + 0.5 * t, 1: max(high, half) + 0.5 * t}
+        d.own = [(*r, beams[k][0].id) for k, r in zip(own, reach, strict=True) if r]
         near = np.linalg.norm(b_mid - d.origin, axis=1) < b_reach + d.sweep
         for k in np.flatnonzero(near):
             if d.joint in beams[k][1]:
@@ -274,6 +275,7 @@ class _Disk:
         self.sweep = float(np.hypot(radius, half + thickness + gap_max))
         self.start: dict[int, float] = {}
         self.fixed: list[tuple[float, float, str]] = []  # other joints' beams
+        self.own: list[tuple[float, float, str]] = []  # its own beams
         self.neighbours: list[_Disk] = []
         self.at: float | None = None  # the mid-plane's height along the axis
         self.size = float(np.hypot(radius, 0.5 * thickness))  # its slab's reach
@@ -340,7 +342,10 @@ class _Disk:
         return best
 
     def blocking(self, around) -> tuple[str, ...]:
-        """The parts in the way on either side within ``gap_max``."""
+        """The parts in the way on either side within ``gap_max``.
+
+        Its own beams too, on a side where they alone reach past that.
+        """
         grow = 0.5 * self.t + DISK_CLEAR
         last = self.half + 0.5 * self.t + self.gap_max  # the farthest mid-plane
         out = []
@@ -350,6 +355,13 @@ class _Disk:
                 if lo - grow < last and hi + grow > self.start[side]:
                     out.append(who)
                     break
+        for side in (-1, 1):  # its own beams, where they alone reach past the limit
+            if self.start[side] > last + _EPS:
+                out += [
+                    who
+                    for a, b, who in self.own
+                    if (b if side > 0 else -a) + 0.5 * self.t > last + _EPS
+                ]
         return tuple(dict.fromkeys(out))
 
     def to_3d(self) -> np.ndarray:

@@ -110,3 +110,17 @@ def test_a_short_bar_sends_one_disk_over_and_leaves_its_neighbour_under():
     assert by["D1"] == 0.5 * H + 0.5 * T
     assert by["D2"] == -(0.5 * H + 0.5 * T)
     assert by["D3"] == -(0.5 * H + 0.5 * T)
+
+
+def test_own_beams_that_reach_past_the_limit_are_named_in_the_way():
+    # a joint whose own beams reach 40 mm past both ends (a deep saddle): no room
+    # within 30 mm, and nothing else to blame
+    tall = np.array([[0.0, -0.5 * H - 40], [60, -0.5 * H - 40], [60, 0.5 * H + 40]])
+    tall = np.vstack([tall, [[0.0, 0.5 * H + 40]]])
+    m = np.eye(4)
+    m[:3, :3] = [[1, 0, 0], [0, 0, -1], [0, 1, 0]]  # its plane holds the axis
+    beam = Part("B1", "beam", tall, to_3d=m)
+    placed, left = _place([(_disk("D1", 20, (0, 0, 0)), 0)], [(beam, (0, 1))])
+    assert placed == []
+    (out,) = left
+    assert out.blocked_by == ("B1",)
