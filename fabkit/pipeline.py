@@ -917,10 +917,11 @@ def disk_lines(left_out, clashes) -> list[str]:
         lines.append(
             f"{counted(len(left_out), 'joint')} without a support disk "
             f"({', '.join(d['joint'] for d in left_out[:6])}"
-            f"{', ...' if len(left_out) > 6 else ''}): within {DISK_GAP_MAX:g} mm of "
-            "its ends on either side, other joints' beams or disks fill the room "
-            f"(at {first['joint']}: {', '.join(first['in_the_way'][:4])}); they are "
-            "tied without one, as with --no-disks (parts.json: disks_left_out)"
+            f"{', ...' if len(left_out) > 6 else ''}): no room for one within "
+            f"{DISK_GAP_MAX:g} mm of the joint's ends on either side (at "
+            f"{first['joint']}, {', '.join(first['in_the_way'][:4])} in the way); "
+            "they are tied without one, as with --no-disks (parts.json: "
+            "disks_left_out)"
         )
     if clashes:
         hit = sorted({p[0] for p in clashes}, key=lambda d: int(d[1:]))
