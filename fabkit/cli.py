@@ -584,7 +584,8 @@ def _cmd_parts(args: argparse.Namespace) -> int:
         print("  warning: " + line)
     parts_json = r.files[-1]
     print(
-        f"  wrote {parts_json} and {counted(r.sheets, 'cut plan')} "
+        f"  wrote {parts_json}, {parts_json.parent / 'parts.glb'} (every part in place) "
+        f"and {counted(r.sheets, 'cut plan')} "
         f"({'.dxf, .svg' if args.no_picture else '.dxf, .svg, .png'}) in "
         f"{parts_json.parent / 'sheets'}"
     )
@@ -987,6 +988,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         print(f"  warning: {warning}")
     print(
         f"  wrote {job}/: design.json, polymesh.obj, beams.obj, beams.glb, parts.json, "
+        "parts.glb, "
         f"sheets/ (.dxf .svg {'' if args.no_pictures else '.png '}.nc per sheet), "
         "assembly.pdf, report.md"
     )

@@ -636,6 +636,7 @@ STAGE_OUTPUTS = {
     "beams": ("beams.obj", "beams.glb", "beams.png", "beams-report.json"),
     "parts": (
         "parts.json",
+        "parts.glb",
         "sheets/sheet-*.dxf",
         "sheets/sheet-*.svg",
         "sheets/sheet-*.png",
@@ -648,7 +649,7 @@ never removed by another stage, nor is anything else (``fabkit send``'s logs
 ``sheets/sheet-NN.log.jsonl``, an operator's notes)."""
 STAGE_NAMES = {
     "beams": r"beams\.obj|beams\.glb|beams\.png|beams-report\.json",
-    "parts": r"parts\.json|sheets/sheet-\d{2,}\.(dxf|svg|png)",
+    "parts": r"parts\.json|parts\.glb|sheets/sheet-\d{2,}\.(dxf|svg|png)",
     "gcode": r"sheets/sheet-\d{2,}(-engrave)?\.nc|sheets/sheet-\d{2,}-toolpath\.png"
     r"|sheets/programs\.json",
     "booklet": r"assembly\.pdf",
@@ -1219,6 +1220,7 @@ def parts(
     import json
 
     from fabkit.errors import SolverError
+    from fabkit.export.beams import write_parts_glb
     from fabkit.export.sheets import render_sheet_png, write_sheet_dxf, write_sheet_svg
     from fabkit.fab.layout import SheetSpec
     from fabkit.fab.material import load_material
@@ -1338,6 +1340,9 @@ def parts(
         _drop_downstream(out_dir, "parts", own=True)
         _replace_keeping_the_rest(tmp, sheets_dir)
     files = sorted(sheets_dir.iterdir())
+    # every part in place (the support disks where they go): for any glTF viewer
+    write_parts_glb(out_dir / "parts.glb", part_list, mat.thickness)
+    files.append(out_dir / "parts.glb")
 
     def rounded(a):
         return np.round(np.asarray(a, float), 6).tolist()

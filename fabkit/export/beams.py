@@ -47,7 +47,15 @@ from fabkit.files import write_atomic
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
 
-__all__ = ["BEAM_RGB", "beam_slabs", "render_beams", "write_beams_glb"]
+__all__ = [
+    "BEAM_RGB",
+    "DISK_RGB",
+    "beam_slabs",
+    "part_prisms",
+    "render_beams",
+    "write_beams_glb",
+    "write_parts_glb",
+]
 
 log = logging.getLogger(__name__)
 
@@ -315,39 +323,121 @@ def write_beams_glb(
         raise InvalidInputError(f"{where}: quads is empty; expected at least one beam")
     rgba = _as_colours(colors, n_beams, where)
 
+    _write_glb(
+        path,
+        [("beams", vertices, triangles, rgba, BEAM_RGB, 8)],
+        {"beams": int(n_beams), "thickness_mm": float(thickness_mm)},
+    )
+
+
+def part_prisms(parts, thickness_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Flat parts put back in place as closed prisms ``thickness_mm`` thick.
+
+    Each part's outline (counter-clockwise, simple) goes through its ``to_3d`` and is
+    moved by half the thickness to either side along the part's z: part p of k
+    corners owns ``2 k`` vertices (the -z face, then the +z face) and ``4 k - 4``
+    triangles (the faces split by a constrained Delaunay triangulation, the sides in
+    two each), counter-clockwise seen from outside. Returns (vertices mm, triangles).
+
+    >>> from fabkit.fab.part import Part
+    >>> square = np.array([[0.0, 0], [10, 0], [10, 20], [0, 20]])
+    >>> v, f = part_prisms([Part("B1", "beam", square)], 6.0)
+    >>> v.shape, f.shape, v[:, 2].min().item(), v[:, 2].max().item()
+    ((8, 3), (12, 3), -3.0, 3.0)
+    """
+    import shapely
+    from shapely.geometry import Polygon
+
+    vertices, triangles, first = [], [], 0
+    for part in parts:
+        outline = np.asarray(part.outline, float)
+        k = len(outline)
+        index = {tuple(q): n for n, q in enumerate(outline)}
+        caps = shapely.constrained_delaunay_triangles(Polygon(outline))
+        cap = np.array(
+            [[index[q] for q in g.exterior.coords[:3]] for g in caps.geoms], np.int64
+        )
+        # each cap triangle counter-clockwise seen from +z
+        a, b, c = (outline[cap[:, n]] for n in range(3))
+        turn = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (
+            c[:, 0] - a[:, 0]
+        )
+        cap[turn < 0] = cap[turn < 0][:, ::-1]
+        ring = np.arange(k)
+        nxt = (ring + 1) % k
+        sides = np.concatenate(
+            [np.c_[ring, nxt, nxt + k], np.c_[ring, nxt + k, ring + k]]
+        )
+        triangles.append(np.concatenate([cap[:, ::-1], cap + k, sides]) + first)
+        r, o = np.asarray(part.to_3d, float)[:3, :3], np.asarray(part.to_3d)[:3, 3]
+        flat = outline @ r[:, :2].T + o
+        half = 0.5 * thickness_mm * r[:, 2]
+        vertices.append(np.vstack([flat - half, flat + half]))
+        first += 2 * k
+    if not vertices:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    return np.vstack(vertices), np.vstack(triangles)
+
+
+DISK_RGB = (0.55, 0.66, 0.78)
+"""sRGB colour of the support disks in ``parts.glb``: apart from the beams at a look."""
+
+
+def write_parts_glb(path: str | os.PathLike[str], parts, thickness_mm: float) -> None:
+    """Every part in place, as :func:`part_prisms`, in a binary glTF 2.0 file.
+
+    Two meshes: ``beams`` (the trimmed beams, :data:`BEAM_RGB`) and ``disks`` (the
+    support disks, :data:`DISK_RGB`), in glTF's metres and +Y up as
+    :func:`write_beams_glb`'s. Written atomically.
+    """
+    meshes = []
+    for kind, rgb in (("beam", BEAM_RGB), ("disk", DISK_RGB)):
+        of_kind = [p for p in parts if p.kind == kind]
+        if of_kind:
+            v, f = part_prisms(of_kind, thickness_mm)
+            meshes.append((f"{kind}s", v, f, None, rgb, 0))
+    if not meshes:
+        raise InvalidInputError("write_parts_glb: no parts")
+    counts = {f"{k}s": sum(p.kind == k for p in parts) for k in ("beam", "disk")}
+    _write_glb(path, meshes, {**counts, "thickness_mm": float(thickness_mm)})
+
+
+def _write_glb(path, meshes, metadata: dict) -> None:
+    """Meshes in glTF's frame and metres, as one binary glTF file.
+
+    Each (name, vertices mm, triangles, per-item sRGBA or None, the sRGB without
+    them, vertices per item).
+    """
     import trimesh
 
-    linear = np.array([[*BEAM_RGB, 1.0]]) if rgba is None else rgba.copy()
-    linear[:, :3] = _srgb_to_linear(linear[:, :3])
-    per_beam = len(linear) > 1
-    material = trimesh.visual.material.PBRMaterial(
-        name="plywood" if rgba is None else "beams",
-        baseColorFactor=[1.0, 1.0, 1.0, 1.0] if per_beam else linear[0].tolist(),
-        metallicFactor=0.0,
-        roughnessFactor=0.9,
-        alphaMode="BLEND" if (linear[:, 3] < 1.0).any() else None,
-        doubleSided=False,
-    )
-    mesh = trimesh.Trimesh(
-        vertices=vertices @ _GLTF_FROM_FABKIT.T / _MM_PER_M,
-        faces=triangles,
-        visual=trimesh.visual.TextureVisuals(material=material),
-        process=False,
-        validate=False,
-    )
-    if per_beam:
-        colour_bytes = np.round(np.repeat(linear, 8, axis=0) * 255.0)
-        mesh.visual.vertex_attributes["color"] = colour_bytes.astype(np.uint8)
-    mesh.metadata["fabkit"] = {
-        "beams": int(n_beams),
-        "thickness_mm": float(thickness_mm),
-        "units": "m, +Y up (fabkit: mm, +Z up)",
-    }
     scene = trimesh.Scene()
-    scene.add_geometry(mesh, node_name="beams", geom_name="beams")
+    for name, vertices, triangles, rgba, rgb, corners in meshes:
+        linear = np.array([[*rgb, 1.0]]) if rgba is None else rgba.copy()
+        linear[:, :3] = _srgb_to_linear(linear[:, :3])
+        per_item = len(linear) > 1
+        material = trimesh.visual.material.PBRMaterial(
+            name="plywood" if rgba is None and name == "beams" else name,
+            baseColorFactor=[1.0, 1.0, 1.0, 1.0] if per_item else linear[0].tolist(),
+            metallicFactor=0.0,
+            roughnessFactor=0.9,
+            alphaMode="BLEND" if (linear[:, 3] < 1.0).any() else None,
+            doubleSided=False,
+        )
+        mesh = trimesh.Trimesh(
+            vertices=vertices @ _GLTF_FROM_FABKIT.T / _MM_PER_M,
+            faces=triangles,
+            visual=trimesh.visual.TextureVisuals(material=material),
+            process=False,
+            validate=False,
+        )
+        if per_item:
+            colour_bytes = np.round(np.repeat(linear, corners, axis=0) * 255.0)
+            mesh.visual.vertex_attributes["color"] = colour_bytes.astype(np.uint8)
+        mesh.metadata["fabkit"] = {**metadata, "units": "m, +Y up (fabkit: mm, +Z up)"}
+        scene.add_geometry(mesh, node_name=name, geom_name=name)
     data = scene.export(file_type="glb", include_normals=False)
     write_atomic(Path(path), data)
-    log.debug("%s: %d beams, %d bytes", os.fspath(path), n_beams, len(data))
+    log.debug("%s: %d bytes", os.fspath(path), len(data))
 
 
 # -- picture --------------------------------------------------------------------------

@@ -409,3 +409,43 @@ def _overlap_points(disk, other, t, step=0.5):
         seen = rel[band] @ disk.to_3d[:3, :2]
         count += int(contains_xy(rim, seen[:, 0], seen[:, 1]).sum())
     return count
+
+
+def test_parts_glb_holds_every_part_in_place_as_a_closed_slab(job):
+    # read back with trimesh: each part's corners where its to_3d puts them, moved
+    # half the thickness to either side; every slab closed, its volume the outline's
+    # area times the thickness
+    import trimesh
+
+    from fabkit.fab.part import Part
+
+    doc = json.loads((job / "parts.json").read_text())
+    t = doc["material"]["thickness_mm"]
+    scene = trimesh.load(job / "parts.glb", force="scene", process=False)
+    meshes = {}
+    for name, geom in scene.geometry.items():
+        # back from glTF's metres and +Y up: (x, z, -y) / 1000 -> (x, y, z) mm
+        v = np.asarray(geom.vertices) * 1000.0
+        v = v[:, [0, 2, 1]] * [1, -1, 1]
+        meshes[name] = trimesh.Trimesh(v, geom.faces, process=False)
+    for kind in ("beam", "disk"):
+        parts = [
+            Part(p["id"], kind, np.array(p["outline_mm"]), to_3d=np.array(p["to_3d"]))
+            for p in doc["parts"]
+            if p["kind"] == kind
+        ]
+        mesh = meshes[f"{kind}s"]
+        assert len(mesh.vertices) == sum(2 * len(p.outline) for p in parts)
+        first = 0
+        for p in parts:
+            k = len(p.outline)
+            mid = p.in_model(p.outline)
+            half = 0.5 * t * p.to_3d[:3, 2]
+            got = mesh.vertices[first : first + 2 * k]
+            assert np.allclose(got, np.vstack([mid - half, mid + half]), atol=1e-3)
+            first += 2 * k
+        pieces = mesh.split(only_watertight=False)
+        assert len(pieces) == len(parts)
+        assert all(piece.is_watertight for piece in pieces)
+        area = sum(abs(p.area) for p in parts)
+        assert mesh.volume == pytest.approx(area * t, rel=1e-4)

@@ -49,6 +49,7 @@ def test_every_file_of_the_job_is_there(job):
         "beams.glb",
         "beams.png",
         "parts.json",
+        "parts.glb",
         "assembly.pdf",
         "report.md",
         "sheets/programs.json",
