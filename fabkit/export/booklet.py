@@ -380,7 +380,12 @@ def _disk_where(joint: Mapping) -> str:
     if side is None:
         return ""
     off = joint.get("disk_off_ends_mm", 0.0)
-    return f" on the {side} ends" if off < 0.5 else f" {off:.0f} mm off the {side} ends"
+    # under 1 mm off is against them, as a hand puts it on; else whole mm, half up
+    return (
+        f" on the {side} ends"
+        if off < 1.0
+        else f" {int(off + 0.5)} mm off the {side} ends"
+    )
 
 
 def _step_note(job: BookletJob, step: Step, named: int | None = None) -> str:

@@ -9,6 +9,10 @@ choose is the side and how far off the ends it keeps. Four things decide it:
 - the beams of the other joints, which a disk as wide as its outermost holes reaches
   where beams are short or the surface curves tightly;
 - the other disks;
+- the cable ties: each goes from a hole of the disk straight to a beam's tie hole,
+  and no other part (beam or disk) may lie across that path, nor the disk across
+  another disk's (placed only clear of the parts, 43 ties of the default job went
+  through a neighbouring part);
 - :data:`DISK_GAP_MAX`: a disk farther off its ends than that holds nothing.
 
 Every part near a disk is a convex slab (a prism over its outline's hull, the material
@@ -19,10 +23,11 @@ crossings with its faces (:func:`axial_reach`). A disk is clear of that part whe
 own thickness misses the interval.
 
 The disks are placed one after another, in assembly order, each as near its ends as
-it can be on either side, clear of the beams and of the disks placed before it; a
-second pass moves each nearer where the ones after it left room. A disk with no room
-within :data:`DISK_GAP_MAX` on either side is left out and listed with what is in its
-way; its joint is tied as with ``--no-disks``.
+it can be on either side, clear of the beams and of the disks placed before it, its
+ties too (:meth:`_Disk.ties_free`); a second pass moves each nearer where the ones
+after it left room, and a disk without room moves those in its way elsewhere. A
+disk with no room within :data:`DISK_GAP_MAX` on either side is left out and listed
+with what is in its way; its joint is tied as with ``--no-disks``.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ from fabkit.fab.part import Part
 __all__ = [
     "DISK_CLEAR",
     "DISK_GAP_MAX",
+    "TIE_CLEAR",
     "DiskLeftOut",
     "Slab",
     "axial_reach",
@@ -48,8 +54,9 @@ hole to the beam's hole (at mid-height, ``tie_hole_from_end`` in) and back stays
 under 200 mm for beams up to 60 mm high."""
 
 DISK_CLEAR = 0.1
-"""The least room along the axis between a disk and another joint's beam or disk, mm
-(against its own beams it rests)."""
+"""The least room between a disk and another joint's beam or disk along the disk's
+own axis, mm (against its own beams it rests). Two disks at an angle may come nearer
+than that along the other's axis, never into each other."""
 
 _EPS = 1e-9
 
@@ -168,7 +175,7 @@ def axial_reach(
 
 
 def place_disks(
-    blanks: list[tuple[Part, int]],
+    blanks: list[tuple],
     beams: list[tuple[Part, tuple[int, int]]],
     centre: np.ndarray,
     axis: np.ndarray,
@@ -178,11 +185,13 @@ def place_disks(
 ) -> tuple[list[Part], list[DiskLeftOut]]:
     """Each disk moved along its axis to its place, or left out.
 
-    ``blanks``: (disk, joint vertex), in assembly order, each with its mid-plane
-    through the joint's centre (its ``to_3d`` origin there, its z the joint's axis);
-    ``beams``: (beam part, its two joints). ``centre``, ``axis``, ``height``: the
-    joints' centres, unit axes and heights (v^- to v^+), mm. Returns the placed disks
-    (in the order of ``blanks``) and those left out.
+    ``blanks``: (disk, joint vertex[, ties]), in assembly order, each disk with its
+    mid-plane through the joint's centre (its ``to_3d`` origin there, its z the
+    joint's axis); ties: (a beam's tie hole in model space, the disk's :class:`Hole`
+    a tie from it goes to), which no other part may cross either. ``beams``: (beam
+    part, its two joints). ``centre``, ``axis``, ``height``: the joints' centres, unit
+    axes and heights (v^- to v^+), mm. Returns the placed disks (in the order of
+    ``blanks``) and those left out.
     """
     t = thickness
     slabs = [Slab.of(b, t) for b, _ in beams]
@@ -193,9 +202,16 @@ def place_disks(
             for s, m in zip(slabs, b_mid, strict=True)
         ]
     )
-    disks = [_Disk.of(d, v, centre, axis, height, t, gap_max) for d, v in blanks]
+    disks = [
+        _Disk.of(d, v, centre, axis, height, t, gap_max, *ties)
+        for d, v, *ties in blanks
+    ]
+    own_of: dict[int, list[int]] = {}  # joint -> its beams
+    for k, (_, ends) in enumerate(beams):
+        for v in set(ends):
+            own_of.setdefault(v, []).append(k)
     for d in disks:
-        own = [k for k, (_, ends) in enumerate(beams) if d.joint in ends]
+        own = own_of.get(d.joint, [])
         reach = [axial_reach(slabs[k], d.origin, d.frame, d.rim) for k in own]
         low = min((r[0] for r in reach if r), default=0.0)
         high = max((r[1] for r in reach if r), default=0.0)
@@ -210,12 +226,13 @@ def place_disks(
             r = axial_reach(slabs[k], d.origin, d.frame, d.rim)
             if r is not None:
                 d.fixed.append((r[0], r[1], beams[k][0].id))
-    for d in disks:
-        d.neighbours = [
-            e
-            for e in disks
-            if e is not d and np.linalg.norm(e.origin - d.origin) < d.sweep + e.sweep
-        ]
+                d.fixed_slabs.append(slabs[k])
+    origins = np.array([d.origin for d in disks]).reshape(-1, 3)
+    sweeps = np.array([d.sweep for d in disks])
+    for i, d in enumerate(disks):
+        close = np.linalg.norm(origins - d.origin, axis=1) < d.sweep + sweeps
+        close[i] = False
+        d.neighbours = [disks[j] for j in np.flatnonzero(close)]
     for _ in range(4):  # until no disk moves: nearer its ends, or in at all
         moved = False
         for _ in range(4):
@@ -246,7 +263,11 @@ def _make_room(d: _Disk) -> bool:
     its way moved to the nearest place they have then; where one of them has none,
     they all go back.
     """
-    tries = [at for side in (-1, 1) if (at := d.best(d.fixed, only=side)) is not None]
+    tries = [
+        at
+        for side in (-1, 1)
+        if (at := d.best(d.fixed, only=side, disks=False)) is not None
+    ]
     for at in sorted(tries, key=d.gap):
         d.at = at
         in_way = [e for e in d.neighbours if e.at is not None and d.clashes(e)]
@@ -266,8 +287,13 @@ def _make_room(d: _Disk) -> bool:
 class _Disk:
     """One disk's search: its fixed frame, the room its own beams leave, its place."""
 
-    def __init__(self, part, joint, origin, frame, thickness, half, gap_max):
+    def __init__(self, part, joint, origin, frame, thickness, half, gap_max, ties=()):
         self.part, self.joint = part, joint
+        # each tie: from its hole in the disk (at the disk's mid-plane) to the
+        # beam's tie hole; no other part may lie across it
+        self.tie_holes = np.array([[h.x, h.y] for _, h in ties]).reshape(-1, 2)
+        self.tie_ends = np.array([p for p, _ in ties], float).reshape(-1, 3)
+        self.fixed_slabs: list[Slab] = []  # the other joints' beams in its reach
         self.origin, self.frame = origin, frame
         self.rim = np.asarray(part.outline, float)
         self.t, self.half, self.gap_max = thickness, half, gap_max
@@ -284,7 +310,7 @@ class _Disk:
         self._reach: dict[tuple[int, float], tuple[float, float] | None] = {}
 
     @classmethod
-    def of(cls, part, joint, centre, axis, height, thickness, gap_max):
+    def of(cls, part, joint, centre, axis, height, thickness, gap_max, ties=()):
         frame = np.asarray(part.to_3d, float)[:3, :3]
         return cls(
             part,
@@ -294,7 +320,49 @@ class _Disk:
             thickness,
             0.5 * float(height[joint]),
             gap_max,
+            ties,
         )
+
+    def ties_at(self, at: float) -> tuple[np.ndarray, np.ndarray]:
+        """The ties' segments with the disk at ``at``: (starts, ends), (m, 3) mm."""
+        start = (
+            self.origin + at * self.frame[:, 2] + self.tie_holes @ self.frame[:, :2].T
+        )
+        return start, self.tie_ends
+
+    def slab_at(self, at: float) -> Slab:
+        """The disk's slab with its mid-plane at ``at``."""
+        if self._blank is None:
+            self._blank = Slab.of(self.part, self.t)
+        shift = at * self.frame[:, 2]
+        planes = self._blank.planes.copy()
+        planes[:, 3] += planes[:, :3] @ shift
+        return Slab(self._blank.corners + shift, planes)
+
+    def ties_free(self, at: float, disks: bool = True) -> bool:
+        """Whether the ties are free with the disk at ``at``.
+
+        Its ties pass clear of the other joints' beams and (with ``disks``) of the
+        placed disks, and the placed disks' ties clear of it.
+        """
+        if len(self.tie_ends):
+            start, end = self.ties_at(at)
+            if any(_crosses(slab, start, end) for slab in self.fixed_slabs):
+                return False
+            if disks and any(
+                e.at is not None and _crosses(e.slab(), start, end)
+                for e in self.neighbours
+            ):
+                return False
+        if disks:
+            mine = None
+            for e in self.neighbours:
+                if e.at is None or not len(e.tie_ends):
+                    continue
+                mine = self.slab_at(at) if mine is None else mine
+                if _crosses(mine, *e.ties_at(e.at)):
+                    return False
+        return True
 
     def gap(self, at: float) -> float:
         """How far the disk at ``at`` keeps off its ends' plane, mm."""
@@ -312,33 +380,52 @@ class _Disk:
         ]
 
     def clashes(self, other: _Disk) -> bool:
-        """Whether ``other``, where it is now, comes nearer this disk than allowed."""
+        """Whether ``other``, where it is now, is in this disk's way.
+
+        Nearer this disk than allowed, across its ties, or this disk across its ties.
+        """
         r = self.reach_of(other)
         grow = 0.5 * self.t + DISK_CLEAR
-        return r is not None and r[0] - grow < self.at < r[1] + grow
+        if r is not None and r[0] - grow < self.at < r[1] + grow:
+            return True
+        if len(self.tie_ends) and _crosses(other.slab(), *self.ties_at(self.at)):
+            return True
+        return bool(len(other.tie_ends)) and _crosses(
+            self.slab(), *other.ties_at(other.at)
+        )
 
-    def best(self, around, only: int | None = None) -> float | None:
-        """The nearest place clear of ``around``, or None.
+    def best(self, around, only: int | None = None, disks: bool = True) -> float | None:
+        """The nearest place clear of ``around`` whose ties are free, or None.
 
         On either side (the v^- side first on a tie), or on side ``only``; None where
-        each is more than ``gap_max`` off the ends.
+        each is more than ``gap_max`` off the ends. The ties are checked against the
+        placed disks too with ``disks`` (see :meth:`ties_free`).
         """
         grow = 0.5 * self.t + DISK_CLEAR
+        last = self.half + 0.5 * self.t + self.gap_max + _EPS
         best = None
         for side in (-1, 1) if only is None else (only,):
             spans = sorted(
                 (a - grow, b + grow) if side > 0 else (-b - grow, -a + grow)
                 for a, b, _ in around
             )
-            pos = self.start[side]
+            # where the room clear of ``around`` begins: the start, and past each span
+            pos, starts = self.start[side], []
             for a, b in spans:
                 if a < pos < b:
                     pos = b
-            at = side * pos
-            if self.gap(at) <= self.gap_max + _EPS and (
-                best is None or self.gap(at) < self.gap(best) - _EPS
-            ):
-                best = at
+                elif a >= pos:
+                    starts.append(pos)
+                    pos = max(pos, b)
+            starts.append(pos)
+            for pos in sorted(set(starts)):
+                at = side * pos
+                if pos > last:
+                    break
+                if self.ties_free(at, disks):
+                    if best is None or self.gap(at) < self.gap(best) - _EPS:
+                        best = at
+                    break
         return best
 
     def blocking(self, around) -> tuple[str, ...]:
@@ -372,12 +459,7 @@ class _Disk:
     def slab(self) -> Slab:
         """The disk's slab where it is now."""
         if self._slab is None or self._slab[0] != self.at:
-            if self._blank is None:
-                self._blank = Slab.of(self.part, self.t)
-            shift = self.at * self.frame[:, 2]
-            planes = self._blank.planes.copy()
-            planes[:, 3] += planes[:, :3] @ shift
-            self._slab = (self.at, Slab(self._blank.corners + shift, planes))
+            self._slab = (self.at, self.slab_at(self.at))
         return self._slab[1]
 
     def reach_of(self, other: _Disk) -> tuple[float, float] | None:
@@ -398,6 +480,27 @@ class _Disk:
         from dataclasses import replace
 
         return replace(self.part, to_3d=self.to_3d())
+
+
+TIE_CLEAR = 0.5
+"""How far a cable tie's path (a segment, from a disk hole to a beam's tie hole) keeps
+from any other part's slab, mm: about half a tie's thickness and some play."""
+
+
+def _crosses(slab: Slab, start: np.ndarray, end: np.ndarray) -> bool:
+    """Whether a segment ``start`` -> ``end`` ((m, 3) each) passes near ``slab``.
+
+    Within :data:`TIE_CLEAR` of it: inside the slab with its faces moved out by that.
+    """
+    a, b = slab.planes[:, :3], slab.planes[:, 3] + TIE_CLEAR
+    room = b[None, :] - start @ a.T  # (m, planes): s * rate <= room
+    rate = (end - start) @ a.T
+    with np.errstate(all="ignore"):
+        bound = room / rate
+    high = np.where(rate > _EPS, bound, np.inf).min(axis=1, initial=1.0)
+    low = np.where(rate < -_EPS, bound, -np.inf).max(axis=1, initial=0.0)
+    level = np.where(np.abs(rate) <= _EPS, room >= 0, True).all(axis=1)
+    return bool((level & (low < high - 1e-9)).any())
 
 
 def _convex_hull(points: np.ndarray) -> np.ndarray:

@@ -95,9 +95,10 @@ def make_parts(
     left_out: list[DiskLeftOut] = []
     if disks:
         blanks = [
-            (_disk_part(s, int(v), n + 1, holes_3d[int(v)], material), int(v))
+            (*_disk_part(s, int(v), n + 1, holes_3d[int(v)], material), int(v))
             for n, v in enumerate(order.joint_order)
         ]
+        blanks = [(part, v, ties) for part, ties, v in blanks]
         beams = [(p, (info[p.id].left, info[p.id].right)) for p in parts]
         placed, left_out = place_disks(
             blanks, beams, s.centre, s.axis, s.height, s.thickness
@@ -410,12 +411,14 @@ def _apart(words, outline, keep, place):
     return None if ends is None else [*middle, *ends]
 
 
-def _disk_part(s: Structure, v: int, number: int, beam_holes, m: Material) -> Part:
-    """The support disk of joint v, its mid-plane through the joint's centre.
+def _disk_part(s: Structure, v: int, number: int, beam_holes, m: Material):
+    """The support disk of joint v (its mid-plane through the joint's centre), its ties.
 
-    Its holes and outline, seen along the axis, are fixed here; where along the axis
-    it goes (beyond the v^- or the v^+ ends, clear of every part round it) is
-    :func:`fabkit.fab.disks.place_disks`'s to find, for all the disks at once.
+    The ties: (a beam's tie hole in model space, the disk's hole a tie from it goes
+    to), two for each beam. Its holes and outline, seen along the axis, are fixed
+    here; where along the axis it goes (beyond the v^- or the v^+ ends, clear of every
+    part round it and of its ties' paths) is :func:`fabkit.fab.disks.place_disks`'s
+    to find, for all the disks at once.
     """
     n = s.axis[v]
     # the disk's mid-plane, half its thickness below the v^- ends (for the holes'
@@ -436,6 +439,7 @@ def _disk_part(s: Structure, v: int, number: int, beam_holes, m: Material) -> Pa
     side = 0.5 * s.thickness + r_hole + DISK_HOLE_CLEAR  # clear of the beam's face
     frame = np.stack([x, y], axis=1)  # model mm -> the disk's plane
     spots: list[list[np.ndarray]] = []  # [centre, the beams' outward direction]
+    ties: list[tuple[np.ndarray, int]] = []  # (a beam's tie hole, the disk hole)
     for e, p in beam_holes:
         q = (p - origin) @ frame
         u = _unit(s.direction[e, 0 if s.edges[e, 0] == v else 1] @ frame)
@@ -449,7 +453,9 @@ def _disk_part(s: Structure, v: int, number: int, beam_holes, m: Material) -> Pa
             if near:  # two beams' ties share one hole where they would crowd
                 o, d = spots[near[0]]
                 spots[near[0]] = [0.5 * (o + c), _unit(d + u)]
+                ties.append((p, near[0]))
             else:
+                ties.append((p, len(spots)))
                 spots.append([c, u])
     # every hole clear of every beam's slab (seen along the axis, a beam's slab is a
     # strip as wide as the material): a shared hole between two beams at a small angle,
@@ -467,7 +473,7 @@ def _disk_part(s: Structure, v: int, number: int, beam_holes, m: Material) -> Pa
     holes = tuple(Hole(float(c[0]), float(c[1]), m.tie_hole_diameter) for c in centres)
     name = f"D{number}"
     strokes, label = _label(f"J{number}", name, outline, holes, m)
-    return Part(
+    part = Part(
         id=name,
         kind="disk",
         outline=outline,
@@ -476,6 +482,7 @@ def _disk_part(s: Structure, v: int, number: int, beam_holes, m: Material) -> Pa
         to_3d=to_3d,
         label=label,
     )
+    return part, [(p, holes[k]) for p, k in ties]
 
 
 DISK_HOLE_CLEAR = 1.0

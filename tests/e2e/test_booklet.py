@@ -490,7 +490,9 @@ def test_each_new_disk_is_said_where_it_goes(doc, pages):
         side = {"inside": "inner", "outside": "outer"}[j["disk_side"]]
         off = j["disk_off_ends_mm"]
         where = (
-            f"on the {side} ends" if off < 0.5 else f"{off:.0f} mm off the {side} ends"
+            f"on the {side} ends"
+            if off < 1
+            else f"{int(off + 0.5)} mm off the {side} ends"
         )
         assert re.search(rf'"{j["id"]}" \({j["disk"]}\),? {where}', text), j["id"]
 

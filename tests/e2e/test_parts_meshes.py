@@ -80,9 +80,10 @@ def test_joint_and_part_checks_hold(meshes_dir, name, up):
         "labels in full on "
         f"{sum(p.label.count(' ') == 2 for p in parts)} of {len(beams.edges)}"
     )
-    # measured (2026-12-25): 0-15 of 196-212 joints have no room for a disk within
-    # 30 mm of their ends (hand 15, kiss 10, fertility 8; 9 shared meshes 0-1)
-    assert len(left_out) <= 0.1 * len(beams.v_minus)
+    # measured (2026-12-25): 0-32 of 196-212 joints have no room for a disk, clear
+    # of every part and with its ties' paths clear, within 30 mm of their ends (hand
+    # 32, fertility 13, kiss 11, armadillo 6, rocker-arm and teddy 5, the rest 0-2)
+    assert len(left_out) <= 0.2 * len(beams.v_minus)
     assert np.all(s.radius <= 10.0)  # the joint angles keep the cylinders small
     # measured: the joint ids are engraved on 97-100 % of the beams (the rest, slanted
     # stubs, carry their own id only)
@@ -132,6 +133,32 @@ def _disk_holes_clear_of_the_beams(parts, info, disk_joints, s, material):
             for h in disk.holes:
                 gap = slab.distance(Point(h.x, h.y))
                 assert gap >= r + 0.99, (disk.id, beam.id, round(gap - r, 2))
+            _ties_pass(disk, beam, near, t, s.centre[v])
+
+
+def _ties_pass(disk, beam, others, t, centre):
+    """A tie from each of the two disk holes nearest the beam's tie hole (seen along
+    the disk's axis) to that hole goes straight through no other part's slab:
+    sampled every 0.2 mm, each point tested against each slab, in its own frame."""
+    from shapely import contains_xy
+
+    holes = beam.in_model(np.array([[h.x, h.y] for h in beam.holes]))
+    hole = holes[np.argmin(np.linalg.norm(holes - centre, axis=1))]  # this joint's
+    origin, frame = disk.to_3d[:3, 3], disk.to_3d[:3, :3]
+    seen = ((hole - origin) @ frame)[:2]
+    mine = np.array([[h.x, h.y] for h in disk.holes])
+    nearest = mine[np.argsort(np.linalg.norm(mine - seen, axis=1))[:2]]
+    for start in nearest @ frame[:, :2].T + origin:
+        n = max(2, int(np.linalg.norm(hole - start) / 0.2))
+        path = start + np.linspace(0.0, 1.0, n)[:, None] * (hole - start)
+        for other in others:
+            local = (path - other.to_3d[:3, 3]) @ other.to_3d[:3, :3]
+            within = np.abs(local[:, 2]) < 0.5 * t
+            if within.any():
+                inside = contains_xy(
+                    Polygon(other.outline), local[within, 0], local[within, 1]
+                )
+                assert not inside.any(), (disk.id, beam.id, other.id)
 
 
 def _reach_into(disk, beams, t, shift):

@@ -153,8 +153,8 @@ def test_booklet_holds_every_id(job):
 
 
 def test_joints_without_room_for_a_disk_have_none_in_every_file(job):
-    # measured on the default job: 6 of 196 joints, other joints' beams and disks
-    # within 30 mm of their ends on both sides
+    # measured on the default job: 17 of 196 joints, other parts within 30 mm of
+    # their ends on both sides, or across the ties' paths
     doc = json.loads((job / "parts.json").read_text())
     out = doc["disks_left_out"]
     assert out, "the default job has a disk for every joint: the test shows nothing"

@@ -30,7 +30,7 @@ def _bar(name: str, height: float, across: float = 0.0) -> Part:
 
 def _place(blanks, beams, n_joints=7):
     centre = np.zeros((n_joints, 3))
-    for blank, k in blanks:
+    for blank, k, *_ in blanks:
         centre[k] = blank.to_3d[:3, 3]
     axis = np.tile([0.0, 0, 1], (n_joints, 1))
     return place_disks(blanks, beams, centre, axis, np.full(n_joints, H), T)
@@ -124,3 +124,37 @@ def test_own_beams_that_reach_past_the_limit_are_named_in_the_way():
     assert placed == []
     (out,) = left
     assert out.blocked_by == ("B1",)
+
+
+def test_a_disk_does_not_go_past_a_part_that_would_cross_its_ties():
+    # under the ends a bar leaves room 7.1 mm off them, but past it: the tie from
+    # the disk's hole up to the beam's hole would go through the bar; over them a
+    # bar beside the tie's path leaves room 8.1 mm off: the disk goes there
+    from fabkit.fab.part import Hole
+
+    ties = [(np.array([10.0, 0.0, -10.0]), Hole(10.0, 0.0, 4.0))]
+    beams = [(_bar("B1", -24.0), (2, 3)), (_bar("B2", 25.0, across=-16.0), (2, 3))]
+    blank = _disk("D1", 20, (0, 0, 0))
+    (disk,), _ = _place([(blank, 0, ties)], beams)
+    assert np.isclose(_height(disk), 28.0 + DISK_CLEAR + 0.5 * T)
+    (untied,), _ = _place([(blank, 0)], beams)  # without ties: the nearer room
+    assert np.isclose(_height(untied), -(27.0 + DISK_CLEAR + 0.5 * T))
+
+
+def test_a_disk_keeps_off_the_ties_of_a_disk_placed_before_it():
+    # D1 (placed first) ties to a hole 8 mm inside its v^- ends; D2 beside it, 8 mm
+    # higher, whose slab under its own ends would lie across that tie (clear of D1
+    # itself), goes over its ends
+    from fabkit.fab.part import Hole
+
+    ties = [(np.array([14.0, 0.0, -15.0]), Hole(14.0, 0.0, 4.0))]
+    blanks = [
+        (_disk("D1", 20, (0, 0, 0)), 0, ties),
+        (_disk("D2", 20, (30, 0, 8)), 1),
+    ]
+    (d1, d2), left = _place(blanks, [])
+    assert left == []
+    assert _height(d1) == -(0.5 * H + 0.5 * T)
+    assert _height(d2) == 8 + 0.5 * H + 0.5 * T
+    (_, under), _ = _place([blanks[0][:2], blanks[1]], [])  # D1 without its tie
+    assert _height(under) == 8 - 0.5 * H - 0.5 * T
