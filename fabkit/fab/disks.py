@@ -33,6 +33,7 @@ with what is in its way; its joint is tied as with ``--no-disks``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -82,6 +83,12 @@ class Slab:
 
     corners: np.ndarray
     planes: np.ndarray
+
+    @cached_property
+    def ball(self) -> tuple[np.ndarray, float]:
+        """A sphere round the slab: its corners' mean and their farthest distance."""
+        mid = self.corners.mean(axis=0)
+        return mid, float(np.linalg.norm(self.corners - mid, axis=1).max())
 
     @classmethod
     def of(cls, part: Part, thickness: float) -> Slab:
@@ -492,6 +499,13 @@ def _crosses(slab: Slab, start: np.ndarray, end: np.ndarray) -> bool:
 
     Within :data:`TIE_CLEAR` of it: inside the slab with its faces moved out by that.
     """
+    mid, radius = slab.ball
+    lo, hi = np.minimum(start, end).min(axis=0), np.maximum(start, end).max(axis=0)
+    if (
+        np.linalg.norm(0.5 * (lo + hi) - mid)
+        > radius + 0.5 * np.linalg.norm(hi - lo) + TIE_CLEAR
+    ):
+        return False  # the segments' box is out of the slab's reach
     a, b = slab.planes[:, :3], slab.planes[:, 3] + TIE_CLEAR
     room = b[None, :] - start @ a.T  # (m, planes): s * rate <= room
     rate = (end - start) @ a.T
