@@ -413,7 +413,10 @@ def _step_note(job: BookletJob, step: Step, named: int | None = None) -> str:
         )
     # a joint the parts stage found no room for a disk at, in a job with disks
     bare = [j for j in step.new_joints if not job.joints[j].get("disk")]
-    if bare and any(j.get("disk") for j in job.joints.values()):
+    if bare and (
+        job.summary.get("disks_left_out")  # every disk may be
+        or any(j.get("disk") for j in job.joints.values())
+    ):
         note += f" {', '.join(bare)}: no disk (no room for one)."
     # the beams put on before this one that it passes through: said where it happens
     before = _passed_before(job, step)

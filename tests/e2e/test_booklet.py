@@ -481,6 +481,22 @@ def test_a_step_that_starts_a_joint_without_a_disk_says_so(job, tmp_path):
     text = " ".join(" ".join(p.extract_text().split()) for p in reader.pages)
     assert text.count(f"{joint['id']}: no disk (no room for one).") == 1
     assert text.count("no disk (no room") == 1  # the other joints have theirs
+    # and where none had room: every step that starts a joint says so
+    for j in doc["joints"]:
+        j["disk"] = None
+    doc["parts"] = [p for p in doc["parts"] if p["kind"] != "disk"]
+    for sheet in doc["sheets"]:
+        sheet["parts"] = [p for p in sheet["parts"] if p[0] != "D"]
+    doc["summary"]["disks_left_out"] = len(doc["joints"])
+    (copy / "parts.json").write_text(json.dumps(doc))
+    assert main(["booklet", str(copy)]) == 0
+    reader = pypdf.PdfReader(copy / "assembly.pdf")
+    text = " ".join(" ".join(p.extract_text().split()) for p in reader.pages)
+    seen, starting = set(), 0  # the steps that reach a joint first
+    for s in doc["steps"]:
+        starting += bool({s["from"], s["to"]} - seen)
+        seen |= {s["from"], s["to"]}
+    assert text.count("no disk (no room for one).") == starting
 
 
 def test_each_new_disk_is_said_where_it_goes(doc, pages):
