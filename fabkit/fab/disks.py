@@ -438,7 +438,8 @@ class _Disk:
     def blocking(self, around) -> tuple[str, ...]:
         """The parts in the way on either side within ``gap_max``.
 
-        Its own beams too, on a side where they alone reach past that.
+        Those across its ties too, and its own beams on a side where they alone
+        reach past that.
         """
         grow = 0.5 * self.t + DISK_CLEAR
         last = self.half + 0.5 * self.t + self.gap_max  # the farthest mid-plane
@@ -449,6 +450,21 @@ class _Disk:
                 if lo - grow < last and hi + grow > self.start[side]:
                     out.append(who)
                     break
+        if len(self.tie_ends):  # across its ties, wherever it would go
+            for side in (-1, 1):
+                start, end = self.ties_at(side * min(self.start[side], last))
+                out += [
+                    who
+                    for (_, _, who), slab in zip(
+                        self.fixed, self.fixed_slabs, strict=True
+                    )
+                    if _crosses(slab, start, end)
+                ]
+                out += [
+                    e.part.id
+                    for e in self.neighbours
+                    if e.at is not None and _crosses(e.slab(), start, end)
+                ]
         for side in (-1, 1):  # its own beams, where they alone reach past the limit
             if self.start[side] > last + _EPS:
                 out += [

@@ -10,8 +10,8 @@ from hypothesis import strategies as st
 from scipy.optimize import linprog
 from scipy.spatial.transform import Rotation
 
-from fabkit.fab.disks import DISK_CLEAR, Slab, axial_reach, place_disks
-from fabkit.fab.part import Part
+from fabkit.fab.disks import DISK_CLEAR, TIE_CLEAR, Slab, axial_reach, place_disks
+from fabkit.fab.part import Hole, Part
 
 finite = st.floats(-40.0, 40.0, allow_nan=False)
 
@@ -146,11 +146,17 @@ def _sampled_overlap(
         max_size=5,
     ),
     radius=st.floats(8.0, 25.0),
+    tied=st.booleans(),
 )
-def test_a_placed_disk_meets_no_slab_and_one_left_out_has_no_room(bars, radius):
-    # one joint (axis +z, 40 mm high, no beams of its own) amid bars of other joints
+def test_a_placed_disk_meets_no_slab_and_one_left_out_has_no_room(bars, radius, tied):
+    # one joint (axis +z, 40 mm high, no beams of its own) amid bars of other joints;
+    # tied: a tie from a hole half-way out to the joint's mid-plane, which no bar may
+    # cross either
     t = 6.0
     blank, z = _disk(radius, np.zeros(3), [0, 0, 1])
+    hole = Hole(0.5 * radius, 0.0, 4.0)
+    end = blank.to_3d[:3, :2] @ [hole.x, hole.y]  # at the joint's mid-plane
+    ties = [(end, hole)] if tied else []
     others = []
     for k, (across, up, turn, tilt) in enumerate(bars):
         rot = Rotation.from_euler("zx", [turn, tilt]).as_matrix()
@@ -160,9 +166,18 @@ def test_a_placed_disk_meets_no_slab_and_one_left_out_has_no_room(bars, radius):
         m[:3, 3] = rot @ [0, across, 0] + [0, 0, up]
         others.append((Part(f"B{k + 1}", "beam", bar, to_3d=m), (1, 2)))
     placed, left_out = place_disks(
-        [(blank, 0)], others, np.zeros((3, 3)), np.tile(z, (3, 1)), np.full(3, 40.0), t
+        [(blank, 0, ties)],
+        others,
+        np.zeros((3, 3)),
+        np.tile(z, (3, 1)),
+        np.full(3, 40.0),
+        t,
     )
-    event("placed" if placed else "left out")
+    event(("placed" if placed else "left out") + (", tied" if tied else ""))
+
+    def tie_from(disk):
+        return disk.to_3d[:3, :2] @ [hole.x, hole.y] + disk.to_3d[:3, 3]
+
     if placed:
         (disk,) = placed
         off = disk.to_3d[:3, 3] @ z
@@ -170,6 +185,8 @@ def test_a_placed_disk_meets_no_slab_and_one_left_out_has_no_room(bars, radius):
         assert abs(off) <= 20.0 + 0.5 * t + 30.0 + 1e-9
         for part, _ in others:
             assert not _sampled_overlap(disk, part, t), part.id
+            if tied:
+                assert not _tie_hits(tie_from(disk), end, part, t), part.id
         return
     (out,) = left_out
     assert out.blocked_by
@@ -183,5 +200,20 @@ def test_a_placed_disk_meets_no_slab_and_one_left_out_has_no_room(bars, radius):
         thick = t + 2 * DISK_CLEAR + 0.6
         assert any(
             _sampled_overlap(moved, p, t, 0.4, disk_t=thick, grow=0.5)
+            or (tied and _tie_hits(tie_from(moved), end, p, t, TIE_CLEAR + 0.3))
             for p, _ in others
         ), at
+
+
+def _tie_hits(start, end, part: Part, t: float, grow: float = 0.0) -> bool:
+    """Points of the segment, 0.1 mm apart, inside ``part``'s slab (grown by
+    ``grow`` mm all round)."""
+    from shapely import contains_xy
+    from shapely.geometry import Polygon
+
+    n = max(2, int(np.linalg.norm(end - start) / 0.1))
+    path = start + np.linspace(0.0, 1.0, n)[:, None] * (end - start)
+    local = (path - part.to_3d[:3, 3]) @ part.to_3d[:3, :3]
+    within = np.abs(local[:, 2]) < 0.5 * t + grow
+    rim = Polygon(part.outline).buffer(grow)
+    return bool(contains_xy(rim, local[within, 0], local[within, 1]).any())
