@@ -205,3 +205,18 @@ def thin_capsule_args(folder) -> list[str]:
     path = folder / "capsule.stl"
     trimesh.creation.capsule(height=240, radius=30, count=[24, 24]).export(path)
     return [str(path), "--sites", "24", "--size", "500"]
+
+
+def segment_meets_slab(start, end, part, t: float, grow: float = 0.0) -> bool:
+    """Whether a point of the segment (sampled 0.1 mm apart) lies inside ``part``'s
+    slab, ``t`` thick, grown by ``grow`` mm all round: a cable tie's path, tested
+    against a part put back in place by its ``to_3d``."""
+    from shapely import contains_xy
+    from shapely.geometry import Polygon
+
+    n = max(2, int(np.linalg.norm(end - start) / 0.1))
+    path = start + np.linspace(0.0, 1.0, n)[:, None] * (end - start)
+    local = (path - part.to_3d[:3, 3]) @ part.to_3d[:3, :3]
+    within = np.abs(local[:, 2]) < 0.5 * t + grow
+    rim = Polygon(part.outline).buffer(grow)
+    return bool(contains_xy(rim, local[within, 0], local[within, 1]).any())

@@ -93,7 +93,10 @@ class Slab:
     @classmethod
     def of(cls, part: Part, thickness: float) -> Slab:
         """``part``'s slab, ``thickness`` mm, its mid-plane the part's z = 0."""
-        hull = _convex_hull(np.asarray(part.outline, float))
+        from scipy.spatial import ConvexHull
+
+        outline = np.asarray(part.outline, float)
+        hull = outline[ConvexHull(outline).vertices]  # counter-clockwise in 2D
         r, o = np.asarray(part.to_3d, float)[:3, :3], np.asarray(part.to_3d)[:3, 3]
         flat = hull @ r[:, :2].T + o
         half = 0.5 * thickness * r[:, 2]
@@ -202,13 +205,8 @@ def place_disks(
     """
     t = thickness
     slabs = [Slab.of(b, t) for b, _ in beams]
-    b_mid = np.array([s.corners.mean(axis=0) for s in slabs]).reshape(-1, 3)
-    b_reach = np.array(
-        [
-            np.linalg.norm(s.corners - m, axis=1).max()
-            for s, m in zip(slabs, b_mid, strict=True)
-        ]
-    )
+    b_mid = np.array([s.ball[0] for s in slabs]).reshape(-1, 3)
+    b_reach = np.array([s.ball[1] for s in slabs])
     disks = [
         _Disk.of(d, v, centre, axis, height, t, gap_max, *ties)
         for d, v, *ties in blanks
@@ -311,7 +309,6 @@ class _Disk:
         self.own: list[tuple[float, float, str]] = []  # its own beams
         self.neighbours: list[_Disk] = []
         self.at: float | None = None  # the mid-plane's height along the axis
-        self.size = float(np.hypot(radius, 0.5 * thickness))  # its slab's reach
         self._blank: Slab | None = None  # its slab with its mid-plane at the centre
         self._slab: tuple[float, Slab] | None = None
         self._reach: dict[tuple[int, float], tuple[float, float] | None] = {}
@@ -356,20 +353,22 @@ class _Disk:
             start, end = self.ties_at(at)
             if any(_crosses(slab, start, end) for slab in self.fixed_slabs):
                 return False
-            if disks and any(
-                e.at is not None and _crosses(e.slab(), start, end)
-                for e in self.neighbours
-            ):
-                return False
-        if disks:
-            mine = None
-            for e in self.neighbours:
-                if e.at is None or not len(e.tie_ends):
-                    continue
-                mine = self.slab_at(at) if mine is None else mine
-                if _crosses(mine, *e.ties_at(e.at)):
-                    return False
-        return True
+        if not disks:
+            return True
+        mine = self.slab_at(at)
+        return not any(
+            e.at is not None and self.ties_meet(at, mine, e) for e in self.neighbours
+        )
+
+    def ties_meet(self, at: float, mine: Slab, other: _Disk) -> bool:
+        """Whether the ties meet ``other``, where it is now, with the disk at ``at``.
+
+        ``other`` across this disk's ties, or this disk (its slab there ``mine``)
+        across ``other``'s.
+        """
+        if len(self.tie_ends) and _crosses(other.slab(), *self.ties_at(at)):
+            return True
+        return bool(len(other.tie_ends)) and _crosses(mine, *other.ties_at(other.at))
 
     def gap(self, at: float) -> float:
         """How far the disk at ``at`` keeps off its ends' plane, mm."""
@@ -395,11 +394,7 @@ class _Disk:
         grow = 0.5 * self.t + DISK_CLEAR
         if r is not None and r[0] - grow < self.at < r[1] + grow:
             return True
-        if len(self.tie_ends) and _crosses(other.slab(), *self.ties_at(self.at)):
-            return True
-        return bool(len(other.tie_ends)) and _crosses(
-            self.slab(), *other.ties_at(other.at)
-        )
+        return self.ties_meet(self.at, self.slab(), other)
 
     def best(self, around, only: int | None = None, disks: bool = True) -> float | None:
         """The nearest place clear of ``around`` whose ties are free, or None.
@@ -452,7 +447,8 @@ class _Disk:
                     break
         if len(self.tie_ends):  # across its ties, wherever it would go
             for side in (-1, 1):
-                start, end = self.ties_at(side * min(self.start[side], last))
+                at = side * min(self.start[side], last)
+                start, end = self.ties_at(at)
                 out += [
                     who
                     for (_, _, who), slab in zip(
@@ -460,10 +456,11 @@ class _Disk:
                     )
                     if _crosses(slab, start, end)
                 ]
+                mine = self.slab_at(at)
                 out += [
                     e.part.id
                     for e in self.neighbours
-                    if e.at is not None and _crosses(e.slab(), start, end)
+                    if e.at is not None and self.ties_meet(at, mine, e)
                 ]
         for side in (-1, 1):  # its own beams, where they alone reach past the limit
             if self.start[side] > last + _EPS:
@@ -491,10 +488,8 @@ class _Disk:
         if key not in self._reach:
             self._reach[key] = (
                 None
-                if np.linalg.norm(
-                    other.origin + other.at * other.frame[:, 2] - self.origin
-                )
-                > self.sweep + other.size
+                if np.linalg.norm(other.slab().ball[0] - self.origin)
+                > self.sweep + other.slab().ball[1]
                 else axial_reach(other.slab(), self.origin, self.frame, self.rim)
             )
         return self._reach[key]
@@ -531,24 +526,3 @@ def _crosses(slab: Slab, start: np.ndarray, end: np.ndarray) -> bool:
     low = np.where(rate < -_EPS, bound, -np.inf).max(axis=1, initial=0.0)
     level = np.where(np.abs(rate) <= _EPS, room >= 0, True).all(axis=1)
     return bool((level & (low < high - 1e-9)).any())
-
-
-def _convex_hull(points: np.ndarray) -> np.ndarray:
-    """The convex hull of 2D points, counter-clockwise, no point repeated."""
-    pts = np.unique(points, axis=0)
-    if len(pts) < 3:
-        return pts
-
-    def half(seq):
-        out: list[np.ndarray] = []
-        for p in seq:
-            while len(out) >= 2:
-                a, b = out[-2], out[-1]
-                if (b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0]) > 0:
-                    break
-                out.pop()
-            out.append(p)
-        return out
-
-    lower, upper = half(pts), half(pts[::-1])
-    return np.array(lower[:-1] + upper[:-1])

@@ -94,11 +94,10 @@ def make_parts(
         holes_3d[beam.right].append((e, holes[1]))
     left_out: list[DiskLeftOut] = []
     if disks:
-        blanks = [
-            (*_disk_part(s, int(v), n + 1, holes_3d[int(v)], material), int(v))
-            for n, v in enumerate(order.joint_order)
-        ]
-        blanks = [(part, v, ties) for part, ties, v in blanks]
+        blanks = []  # (disk, its joint, its ties)
+        for n, v in enumerate(order.joint_order):
+            disk, ties = _disk_part(s, int(v), n + 1, holes_3d[int(v)], material)
+            blanks.append((disk, int(v), ties))
         beams = [(p, (info[p.id].left, info[p.id].right)) for p in parts]
         placed, left_out = place_disks(
             blanks, beams, s.centre, s.axis, s.height, s.thickness

@@ -18,6 +18,7 @@ from fabkit.geometry.assembly import assembly_order
 from fabkit.geometry.joints import JointOptions, joint_checks, structure
 from tests.e2e.test_beams_meshes import beams_of
 from tests.e2e.test_tessellate_meshes import MESHES
+from tests.shapes import segment_meets_slab
 
 
 def _cases():
@@ -139,9 +140,7 @@ def _disk_holes_clear_of_the_beams(parts, info, disk_joints, s, material):
 def _ties_pass(disk, beam, others, t, centre):
     """A tie from each of the two disk holes nearest the beam's tie hole (seen along
     the disk's axis) to that hole goes straight through no other part's slab:
-    sampled every 0.2 mm, each point tested against each slab, in its own frame."""
-    from shapely import contains_xy
-
+    sampled every 0.1 mm, each point tested against each slab, in its own frame."""
     holes = beam.in_model(np.array([[h.x, h.y] for h in beam.holes]))
     hole = holes[np.argmin(np.linalg.norm(holes - centre, axis=1))]  # this joint's
     origin, frame = disk.to_3d[:3, 3], disk.to_3d[:3, :3]
@@ -149,16 +148,12 @@ def _ties_pass(disk, beam, others, t, centre):
     mine = np.array([[h.x, h.y] for h in disk.holes])
     nearest = mine[np.argsort(np.linalg.norm(mine - seen, axis=1))[:2]]
     for start in nearest @ frame[:, :2].T + origin:
-        n = max(2, int(np.linalg.norm(hole - start) / 0.2))
-        path = start + np.linspace(0.0, 1.0, n)[:, None] * (hole - start)
         for other in others:
-            local = (path - other.to_3d[:3, 3]) @ other.to_3d[:3, :3]
-            within = np.abs(local[:, 2]) < 0.5 * t
-            if within.any():
-                inside = contains_xy(
-                    Polygon(other.outline), local[within, 0], local[within, 1]
-                )
-                assert not inside.any(), (disk.id, beam.id, other.id)
+            assert not segment_meets_slab(start, hole, other, t), (
+                disk.id,
+                beam.id,
+                other.id,
+            )
 
 
 def _reach_into(disk, beams, t, shift):

@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from fabkit.fab.disks import DISK_CLEAR, TIE_CLEAR, Slab, axial_reach, place_disks
 from fabkit.fab.part import Hole, Part
+from tests.shapes import segment_meets_slab
 
 finite = st.floats(-40.0, 40.0, allow_nan=False)
 
@@ -186,7 +187,7 @@ def test_a_placed_disk_meets_no_slab_and_one_left_out_has_no_room(bars, radius, 
         for part, _ in others:
             assert not _sampled_overlap(disk, part, t), part.id
             if tied:
-                assert not _tie_hits(tie_from(disk), end, part, t), part.id
+                assert not segment_meets_slab(tie_from(disk), end, part, t), part.id
         return
     (out,) = left_out
     assert out.blocked_by
@@ -200,20 +201,8 @@ def test_a_placed_disk_meets_no_slab_and_one_left_out_has_no_room(bars, radius, 
         thick = t + 2 * DISK_CLEAR + 0.6
         assert any(
             _sampled_overlap(moved, p, t, 0.4, disk_t=thick, grow=0.5)
-            or (tied and _tie_hits(tie_from(moved), end, p, t, TIE_CLEAR + 0.3))
+            or (
+                tied and segment_meets_slab(tie_from(moved), end, p, t, TIE_CLEAR + 0.3)
+            )
             for p, _ in others
         ), at
-
-
-def _tie_hits(start, end, part: Part, t: float, grow: float = 0.0) -> bool:
-    """Points of the segment, 0.1 mm apart, inside ``part``'s slab (grown by
-    ``grow`` mm all round)."""
-    from shapely import contains_xy
-    from shapely.geometry import Polygon
-
-    n = max(2, int(np.linalg.norm(end - start) / 0.1))
-    path = start + np.linspace(0.0, 1.0, n)[:, None] * (end - start)
-    local = (path - part.to_3d[:3, 3]) @ part.to_3d[:3, :3]
-    within = np.abs(local[:, 2]) < 0.5 * t + grow
-    rim = Polygon(part.outline).buffer(grow)
-    return bool(contains_xy(rim, local[within, 0], local[within, 1]).any())
