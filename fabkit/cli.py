@@ -1895,6 +1895,16 @@ def _add_virtual(sub: argparse._SubParsersAction) -> None:
         help="the stock's thickness: G54's Z on its top, as you zero it for fabkit's "
         "router programs (default: 0, the profile's work origin on the spoilboard)",
     )
+    p.add_argument(
+        "--touch-plate",
+        type=_non_negative_float,
+        default=None,
+        metavar="MM",
+        help="a touch plate this thick on the stock's top, under the whole travel, "
+        "wired to the probe input: G38.2 Z- stops on it and reports [PRB:...:1] "
+        "(rehearses a touch-plate program; default: no plate, so G38.2 ends in "
+        "ALARM:5)",
+    )
     p.set_defaults(func=_cmd_virtual)
 
 
@@ -1911,6 +1921,7 @@ def _cmd_virtual(args: argparse.Namespace) -> int:
         baud=args.baud,
         homing_lock=args.homing_lock,
         stock_mm=args.stock,
+        touch_plate_mm=args.touch_plate,
         rx_buffer_bytes=machine.rx_buffer_bytes,
         planner_blocks=machine.planner_blocks,
     ) as vg:

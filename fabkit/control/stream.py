@@ -2016,8 +2016,36 @@ class Streamer:
                 raise self._lost("the controller reset (banner received)")
             self._expect_banner = False
             self._emit({"event": "reset", "t": time.time()})
+        elif isinstance(response, Offsets) and response.name == "PRB":
+            self._probe_result(response)
         else:  # [MSG:...] and the like acknowledge nothing
             self._emit({"event": "message", "t": time.time(), "text": str(response)})
+
+    def _probe_result(self, report: Offsets) -> None:
+        """Log and say where a probe cycle stopped (GRBL reports it before its ok).
+
+        The probe line is the oldest unanswered one: GRBL runs a probe only once the
+        planner is empty and answers it once the cycle is over.
+        """
+        point = tuple(v * self._unit_mm for v in report.xyz)
+        number = self._in_flight[0][1].number if self._in_flight else None
+        self._emit(
+            {
+                "event": "probe",
+                "t": time.time(),
+                "line": number,
+                "touched": bool(report.is_probe_ok),
+                "mpos": point,
+            }
+        )
+        where = " ".join(f"{a}{v:.3f}" for a, v in zip("XYZ", point, strict=False))
+        at = f"line {number}: " if number is not None else ""
+        if report.is_probe_ok:
+            text = f"{at}the probe touched at machine {where}"
+        else:
+            text = f"{at}the probe reached its end without a touch, machine {where}"
+        if self._on_notice is not None:
+            self._on_notice(text)
 
     def _notice_hold(self, report: Status) -> None:
         """Say so, once, when the machine holds without fabkit asking for it.

@@ -33,8 +33,20 @@ board answers on its USB serial port, so any sender (pyserial, ``fabkit stream
   the planner to empty first; G4 is acked after its dwell (Idle
   meanwhile, as GRBL reports it). M0 then
   holds (``Hold:0``) and is acked only after cycle start (``~``), as GRBL's program
-  pause does (not in check mode). The probe input never triggers: G38.2 and G38.4
-  end in ALARM:5 (probe fail), G38.3 and G38.5 end quietly.
+  pause does (not in check mode).
+- Probing (G38.2-G38.5), with ``touch_plate_mm``: a touch plate that thick lies on
+  the stock's top under the whole travel, wired to the probe input, which is on
+  while the tool's tip is at or below the plate's top (machine Z of the profile's
+  work origin plus ``stock_mm`` plus the plate). A probe toward it (G38.2, G38.3)
+  stops where its straight move first reaches the top; one away from it (G38.4,
+  G38.5) where it first leaves it. The machine and the parser are then at that
+  point (GRBL's overshoot while it decelerates is not modelled), ``[PRB:x,y,z:1]``
+  (machine coordinates) comes before the ``ok``, and ``$#`` reports it. A probe that
+  reaches its end without the change: ALARM:5 for G38.2 and G38.4, ``[PRB:...:0]``
+  and ``ok`` for G38.3 and G38.5. A probe whose input is already in the state it
+  waits for (G38.2 / G38.3 with the tip on the plate, G38.4 / G38.5 off it) does not
+  move: ALARM:4. Without a plate the input never comes on. Only the plate's top is
+  modelled: a probe along X or Y never touches, and the stock's sides are not there.
 - States Idle, Run, Jog, Hold:1 / Hold:0, Door:2 / Door:1 / Door:0 (the 0x84 safety
   door, resumed only once :meth:`VirtualGrbl.close_door` shut it), Alarm, Check.
   Soft limits, when ``$20=1``: ALARM:2 for a target outside the travel $130-$132.
@@ -89,7 +101,7 @@ import termios
 import threading
 import time
 import tty
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 
 from fabkit.control.protocol import (
@@ -128,7 +140,16 @@ from fabkit.gcode.interpreter import Interpreter
 from fabkit.gcode.machine import Machine, machine_space
 from fabkit.gcode.parser import parse_line
 from fabkit.gcode.planner import plan
-from fabkit.gcode.program import ARC, DWELL, LINEAR, RAPID, Kinematics, Motion, g_name
+from fabkit.gcode.program import (
+    ARC,
+    DWELL,
+    LINEAR,
+    PROBE,
+    RAPID,
+    Kinematics,
+    Motion,
+    g_name,
+)
 from fabkit.gcode.verify import arc_points
 
 __all__ = [
@@ -181,7 +202,14 @@ _RAPID_LEVELS = {
 
 ALARM_SOFT_LIMIT = 2
 ALARM_RESET_IN_MOTION = 3
+ALARM_PROBE_INITIAL = 4
+_PROBE_TOL_MM = 1e-6
+"""The tip within this of the plate's top is on it."""
 ALARM_PROBE_FAIL = 5
+_PROBE_TOWARD = frozenset({382, 383})
+"""G38.2 and G38.3 move until the probe input comes on; G38.4 and G38.5 until it goes off."""
+_PROBE_MUST = frozenset({382, 384})
+"""G38.2 and G38.4 raise ALARM:5 when they reach their end without the change."""
 ERROR_BAD_SYSTEM_COMMAND = 3
 ERROR_SETTING_DISABLED = 5
 ERROR_STEP_PULSE_MIN = 6
@@ -317,7 +345,14 @@ class _Job:
     pause: bool = False
     """M0: once the planner is empty, hold until cycle start, then ack."""
     probe_must_touch: bool = False
-    """G38.2 / G38.4: the virtual probe never touches, so its end is ALARM:5."""
+    """G38.2 / G38.4 that will reach its end without the change: ALARM:5 there."""
+    probe_result: tuple[tuple[float, float, float], bool] | None = None
+    """Where a probe cycle stops and whether it found the change: reported before
+    the ok."""
+    alarm: int | None = None
+    """An alarm to raise once the planner is empty, instead of running the line."""
+    failed: bool = False
+    """The line ran into an alarm (a probe that reached its end): it gets no ok."""
     paused: bool = False
     queued: int = 0
     done: int = 0
@@ -370,6 +405,10 @@ class VirtualGrbl:
         The stock's thickness on the spoilboard: G54's Z comes up that far above
         the profile's work origin, on the stock's top, where an operator zeroes it
         for fabkit's programs (0: on the spoilboard, the profile's own).
+    touch_plate_mm : float or None, optional
+        A touch plate this thick on the stock's top, under the whole travel, wired
+        to the probe input (see the module docstring); None: the probe input never
+        comes on, so G38.2 and G38.4 end in ALARM:5.
 
     Attributes
     ----------
@@ -401,6 +440,7 @@ class VirtualGrbl:
         faults: Faults | Mapping[str, int] | None = None,
         homing_lock: bool = False,
         stock_mm: float = 0.0,
+        touch_plate_mm: float | None = None,
         rx_buffer_bytes: int | None = None,
         planner_blocks: int | None = None,
     ) -> None:
@@ -474,6 +514,22 @@ class VirtualGrbl:
             )
         x, y, z = machine.work_origin_mm
         self._wcs = {540: (x, y, z + float(stock_mm))}
+        if touch_plate_mm is not None and not (
+            isinstance(touch_plate_mm, int | float)
+            and not isinstance(touch_plate_mm, bool)
+            and 0 <= touch_plate_mm < 1000
+        ):
+            raise InvalidInputError(
+                f"VirtualGrbl touch_plate_mm = {touch_plate_mm!r}: expected a "
+                "thickness in mm, >= 0, or None for no plate"
+            )
+        # machine Z of the plate's top: the probe input is on at or below it
+        self._contact_z = (
+            None
+            if touch_plate_mm is None
+            else z + float(stock_mm) + float(touch_plate_mm)
+        )
+        self._prb: tuple[tuple[float, float, float], bool] = ((0.0, 0.0, 0.0), False)
         self._g28 = (0.0, 0.0, 0.0)
         self._g30 = (0.0, 0.0, 0.0)
         self._reports = 0
@@ -699,7 +755,8 @@ class VirtualGrbl:
             job.done += 1
             if job.done == job.queued and not job.segments and job.motions:
                 self.executed.append((job.text, job.motions))
-                if job.probe_must_touch:  # no workpiece: the probe reached its end
+                if job.probe_must_touch:  # no change: the probe reached its end
+                    job.failed = True
                     break
         else:
             return
@@ -722,12 +779,17 @@ class VirtualGrbl:
             job.sync_before = False
             if job.apply is not None:
                 job.apply()
+        if job.alarm is not None:  # a probe whose input is on (or off) already
+            self._raise_alarm(job.alarm)
+            return True
         while job.segments and len(self._queue) < self.planner_blocks:
             self._queue.append(job.segments.popleft())
             job.queued += 1
             self._advance(time.monotonic())
         if job.segments:
             return False
+        if job.failed:  # a probe that found nothing: ALARM:5, no ok
+            return True
         if job.sync_after and self._queue:
             return False
         if job.pause:  # the planner is empty (M0 syncs first): hold until resumed
@@ -738,6 +800,9 @@ class VirtualGrbl:
                 return False
             if self._hold:
                 return False
+        if job.probe_result is not None:  # the cycle is over: GRBL reports it
+            self._prb = job.probe_result
+            self._write(self._prb_report() + "\r\n")
         self._reply(job.number, "ok")
         return True
 
@@ -881,6 +946,21 @@ class VirtualGrbl:
             )
             or any(m.sync_before for m in motions)
         )
+        probe = [m for m in motions if m.kind == PROBE]
+        result, alarm = None, None
+        if probe:
+            motion = probe[0]
+            toward = bool(_PROBE_TOWARD.intersection(block.g))
+            if self._probe_on(motion.start) == toward:
+                motions, alarm = [], ALARM_PROBE_INITIAL  # it does not move
+            else:
+                point = self._probe_stop(motion, toward)
+                if point is None:
+                    result = (motion.end, False)
+                else:
+                    motions = [dataclasses.replace(motion, end=point)]
+                    it.move_to(point)
+                    result = (point, True)
         job = _Job(
             text,
             number,
@@ -889,11 +969,38 @@ class VirtualGrbl:
             # GRBL answers a dwell, and a probe, only once it has run
             sync_after=bool({40, 382, 383, 384, 385}.intersection(block.g)),
             pause=0 in block.m,
-            probe_must_touch=bool({382, 384}.intersection(block.g)),
+            probe_must_touch=bool(
+                result and not result[1] and _PROBE_MUST.intersection(block.g)
+            ),
+            probe_result=result,
+            alarm=alarm,
         )
         if motions:
             self._segments(job)
         return job
+
+    def _probe_on(self, point: Sequence[float]) -> bool:
+        """Whether the probe input is on with the tool's tip at ``point`` (machine)."""
+        return (
+            self._contact_z is not None and point[2] <= self._contact_z + _PROBE_TOL_MM
+        )
+
+    def _probe_stop(self, motion: Motion, toward: bool) -> tuple[float, ...] | None:
+        """Where a probe move's input changes (onto the plate or off it), or None.
+
+        The move is straight; the input changes where its Z first crosses the
+        plate's top, going down toward it, up away from it.
+        """
+        top = self._contact_z
+        z0, end = motion.start[2], motion.end
+        if top is None or (end[2] > top if toward else end[2] <= top):
+            return None
+        if toward:
+            t = (z0 - top) / (z0 - end[2])
+        else:
+            t = 0.0 if z0 >= top else (top - z0) / (end[2] - z0)
+        t = min(max(t, 0.0), 1.0)
+        return tuple(a + (b - a) * t for a, b in zip(motion.start, end, strict=True))
 
     def _system(self, cmd: str, text: str, number: int) -> _Job | None:
         """A ``$`` line (``cmd``: without spaces, upper case), as GRBL's system.c.
@@ -1223,10 +1330,16 @@ class VirtualGrbl:
             Offsets("G30", units(st.g30_position)),
             Offsets("G92", units(st.g92_offset)),
             Offsets("TLO", units((st.tool_length_offset,))),
-            Offsets("PRB", (0.0, 0.0, 0.0), is_probe_ok=False),
         ]
         decimals = self._report_decimals
-        return "".join(format_offsets(o, decimals) + "\r\n" for o in found)
+        lines = [format_offsets(o, decimals) for o in found] + [self._prb_report()]
+        return "".join(line + "\r\n" for line in lines)
+
+    def _prb_report(self) -> str:
+        """``[PRB:x,y,z:ok]``: where the last probe cycle stopped, machine coordinates."""
+        point, touched = self._prb
+        found = Offsets("PRB", self._in_report_units(point), is_probe_ok=touched)
+        return format_offsets(found, self._report_decimals)
 
     def _reply(self, number: int, reply: str) -> None:
         if self.faults.drop_reply_at == number:

@@ -987,8 +987,40 @@ def _check(
 
         return message
 
+    # after a zero set where a probe stopped, the moves shift with the touch: those
+    # that fit the travel for some touch along the probe move are warned of, with
+    # that range; only a program that fits for none is refused
+    touch_fits = _touch_ranges(table, paths, probed, low, high)
+    shifted = np.zeros(kinds.size, bool)
+    if touch_fits:
+        shifted = np.isin(probed, np.fromiter(touch_fits, np.int64))
+
+    def touch_note(axis, values):
+        def message(k):
+            p = int(probed[k])
+            first, last = touch_fits[p]
+            where = ", ".join(
+                f"{'XYZ'[a]} {first[a]:.3f} .. {last[a]:.3f}"
+                for a in range(3)
+                if abs(first[a] - last[a]) > 1e-9
+            )
+            return (
+                f"{'XYZ'[axis]} = {values[k]:.3f} mm (machine) is outside the travel "
+                f"{low[axis]:.3f} .. {high[axis]:.3f} mm of {machine.name} with the "
+                f"zero set where the probe move on line {int(table.lines[p])} ends "
+                "(the dry run has no touch); the program fits the travel if the "
+                f"probe touches between machine {where}: check that the plate lies "
+                "there (with soft limits on, $20=1, GRBL stops with ALARM:2 before a "
+                "move out of the travel)"
+            )
+
+        return message
+
     for axis, side, mask, values in leaving:
-        note(errors, f"travel-{axis}-{side}", mask, travel(axis, side, values))
+        made = travel(axis, side, values)
+        note(errors, f"travel-{axis}-{side}", mask & ~shifted, made)
+        shift = touch_note(axis, values)
+        note(warnings, f"travel-{axis}-{side}-probed", mask & shifted, shift)
     if spoilboard_is_error and machine.spindle is not None and not machine.is_laser:
         # the profile's work origin is the spoilboard's top (machine Z): a feed move
         # far below it cuts the spoilboard, or the bed under it, whatever the travel
@@ -1164,6 +1196,47 @@ def _check(
     for k, into, kind, message, times, line in sorted(found, key=lambda f: f[0]):
         named = int(table.lines[k]) if line is None else line
         into.add(kind, named, message(k), times=times)
+
+
+def _touch_ranges(
+    table: _MotionTable, paths: _Paths, probed: np.ndarray | None, low, high
+) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Per probe move whose zero some motions use: where a touch fits them all.
+
+    The dry run takes the probe to its end; on the machine it stops where it
+    touches, anywhere along its move, and every motion after the zero it sets moves
+    by as much: by ``u * (start - end)`` for some ``u`` in [0, 1]. The motions of one
+    probe's zero share that ``u``; this finds the ``u`` for which all their paths lie
+    inside the travel [``low``, ``high``] (an interval, per axis a pair of linear
+    bounds). Returns, for each probe (motion index) with such a ``u``, the first and
+    the last touch point (machine mm) that fit; probes with none are left out.
+    """
+    if probed is None or not (probed >= 0).any():
+        return {}
+    bounds = paths.offsets[:-1]
+    lowest = np.minimum.reduceat(paths.points, bounds, axis=0)
+    highest = np.maximum.reduceat(paths.points, bounds, axis=0)
+    found = {}
+    for p in np.unique(probed[probed >= 0]).tolist():
+        group = probed == p
+        lo, hi = lowest[group].min(axis=0), highest[group].max(axis=0)
+        start, end = table.starts[p], table.ends[p]
+        step = start - end
+        u_min, u_max = 0.0, 1.0
+        for a in range(3):
+            # low <= lo + u * step and hi + u * step <= high, within 1e-6 mm
+            room_low, room_high = low[a] - 1e-6 - lo[a], high[a] + 1e-6 - hi[a]
+            if abs(step[a]) <= 1e-12:
+                if room_low > 0 or room_high < 0:
+                    u_min, u_max = 1.0, 0.0
+                continue
+            lower, upper = room_low / step[a], room_high / step[a]
+            if step[a] < 0:  # dividing by it turns the bounds round
+                lower, upper = upper, lower
+            u_min, u_max = max(u_min, lower), min(u_max, upper)
+        if u_min <= u_max:
+            found[p] = (end + u_min * step, end + u_max * step)
+    return found
 
 
 def _zero_after_probe(table: _MotionTable, work_zeros, set_lines=None) -> np.ndarray:

@@ -796,6 +796,38 @@ def test_a_failed_probe_names_the_probe_line_to_resume_from(tmp_path, capsys):
     assert "the tool stopped on line 3: continue with --resume-from 3" in err, err
 
 
+def test_a_touch_plate_program_runs_and_says_where_the_probe_touched(tmp_path, capsys):
+    # zeroing Z on a touch plate: probe down onto it, then G92 Z<its thickness>. The
+    # probe is told to go far (30 mm into the stock), so the dry run, which takes it
+    # to its end, has the cut out of the travel; it fits for a touch on the plate
+    stock, plate = 18.0, 19.05
+    lines = ["G21 G90", "G0 X50 Y50 Z30", "G38.2 Z-30 F300", f"G92 Z{plate}"]
+    lines += ["G0 Z5", "M3 S12000", "G1 Z-2 F300", "G1 X80 F600", "G0 Z5", "M5", "M30"]
+    nc = tmp_path / "plate.nc"
+    nc.write_text("\n".join(lines) + "\n")
+    top = -80.0 + stock + plate  # the plate's top, machine Z
+    with VirtualGrbl(
+        MACHINE, speed="instant", stock_mm=stock, touch_plate_mm=plate
+    ) as vg:
+        assert main(["send", str(nc), "--port", vg.port, "--yes"]) == 0
+        executed = vg.executed
+    err = capsys.readouterr().err
+    assert f"line 3: the probe touched at machine X-745.000 Y-745.000 Z{top:.3f}" in err
+    assert "fits the travel if the probe touches between machine Z" in err
+    moving = [x for x in lines if x.startswith(("G0", "G1", "G38"))]
+    # each once, in order (as sent: without spaces)
+    assert [text for text, _ in executed] == [clean_block(x) for x in moving]
+    (probe,) = executed[1][1]
+    assert probe.end[2] == pytest.approx(top)  # it stopped on the plate
+    cut = executed[3][1][0]  # G1 Z-2: 2 mm into the stock, under the plate
+    assert cut.end[2] == pytest.approx(-80.0 + stock - 2.0)
+    log = [json.loads(x) for x in nc.with_suffix(".log.jsonl").read_text().splitlines()]
+    (event,) = [e for e in log if e["event"] == "probe"]
+    assert event["line"] == 3
+    assert event["touched"]
+    assert event["mpos"][2] == pytest.approx(top)
+
+
 def test_an_interrupted_homing_cycle_is_stopped_by_a_soft_reset(
     tmp_path, capsys, monkeypatch
 ):

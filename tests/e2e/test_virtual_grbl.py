@@ -7,8 +7,11 @@ from __future__ import annotations
 
 import time
 
+import hypothesis
 import pytest
 import serial
+from hypothesis import given
+from hypothesis import strategies as st
 
 from fabkit.control.protocol import MachineState, parse_response
 from fabkit.control.virtual import BANNER, RX_BUFFER_BYTES, VirtualGrbl
@@ -389,15 +392,110 @@ def test_status_reports_carry_the_work_offset_now_and_then(connect, machine):
 
 def test_a_probe_that_must_touch_and_does_not_is_alarm_5(connect):
     # nothing is under the virtual probe: G38.2 runs to its end and fails, G38.3
-    # (no error on failure) ends quietly
+    # (no error on failure) reports its end as not touched
     _grbl, port = connect(speed="instant")
-    assert command(port, "G38.3 Z-5 F300") == ["ok"]
+    # (its end: work Z -5 is machine Z -85 here)
+    assert command(port, "G38.3 Z-5 F300") == ["[PRB:0.000,0.000,-85.000:0]", "ok"]
     assert wait_state(port, "Idle")
     port.write(b"G38.2 Z-10 F300\n")  # GRBL waits for a probe cycle to end
     assert wait_for(port, lambda line: line == "ALARM:5")
     assert wait_state(port, "Alarm")
     assert command(port, "$X")[-1] == "ok"
     assert wait_state(port, "Idle")
+    # G38.4 waits for the input to go off, but it was never on: it does not move
+    assert command(port, "G38.4 Z-20 F300") == ["ALARM:4"]
+    assert wait_state(port, "Alarm")
+
+
+# a touch plate 19.05 mm thick on 18 mm stock: generic-router-800's work origin is at
+# machine Z -80 (the spoilboard), so G54 Z is -62 and the plate's top -42.95
+STOCK_MM, PLATE_MM = 18.0, 19.05
+PLATE_TOP = -80.0 + STOCK_MM + PLATE_MM
+
+
+def prb(line: str) -> tuple[tuple[float, ...], bool]:
+    report = parse_response(line)
+    assert report.name == "PRB", line
+    return report.xyz, report.is_probe_ok
+
+
+def test_a_touch_plate_stops_the_probe_on_its_top_and_gives_the_zero(connect):
+    _grbl, port = connect(speed="instant", stock_mm=STOCK_MM, touch_plate_mm=PLATE_MM)
+    assert command(port, "G21 G90 G0 X10 Y20 Z30") == ["ok"]  # 30 mm above the stock
+    first, ok = command(port, "G38.2 Z-10 F200")  # would end 10 mm into the stock
+    assert ok == "ok"
+    (x, y, z), touched = prb(first)
+    assert touched
+    assert (x, y, z) == pytest.approx((-795.0 + 10, -795.0 + 20, PLATE_TOP), abs=1e-3)
+    assert mpos(port) == pytest.approx((x, y, z), abs=1e-3)
+    # the usual next line: the tip is a plate's thickness above the stock's top
+    assert command(port, f"G92 Z{PLATE_MM}") == ["ok"]
+    assert command(port, "G0 Z5") == ["ok"]
+    assert mpos(port)[2] == pytest.approx(PLATE_TOP - PLATE_MM + 5.0, abs=1e-3)
+    # $# keeps the last probe's result
+    listed = [line for line in command(port, "$#") if line.startswith("[PRB:")]
+    assert [prb(line) for line in listed] == [((x, y, z), True)]
+
+
+def test_a_probe_off_the_plate_stops_where_the_tip_leaves_it(connect):
+    _grbl, port = connect(speed="instant", stock_mm=STOCK_MM, touch_plate_mm=PLATE_MM)
+    assert command(port, "G90 G0 Z30")[-1] == "ok"
+    assert prb(command(port, "G38.2 Z-30 F300")[0])[1]  # onto the plate
+    # on it, a probe toward it cannot start (the input is on already): ALARM:4
+    assert command(port, "G38.2 Z-30 F300") == ["ALARM:4"]
+    assert mpos_any(port)[2] == pytest.approx(PLATE_TOP, abs=1e-3)  # did not move
+    assert command(port, "$X")[-1] == "ok"
+    # away from it: the input goes off at once, where the tip rests
+    first, ok = command(port, "G38.4 Z30 F100")
+    assert ok == "ok"
+    (x, y, z), touched = prb(first)
+    assert touched
+    assert (x, y, z) == pytest.approx((0.0, 0.0, PLATE_TOP), abs=1e-3)
+    # a probe toward it that ends above it: G38.3 reports no touch, at its end
+    assert command(port, "G0 Z30") == ["ok"]
+    first, ok = command(port, "G38.3 Z25 F300")
+    assert ok == "ok"
+    (_, _, z), touched = prb(first)
+    assert not touched
+    assert z == pytest.approx(-62.0 + 25.0, abs=1e-3)  # work Z 25 on G54 Z -62
+    # G38.4 off the plate: the input is off already, so it does not start
+    assert command(port, "G38.4 Z40 F300") == ["ALARM:4"]
+
+
+@hypothesis.settings(max_examples=25, deadline=None)
+@given(
+    plate=st.floats(0.0, 30.0),
+    above=st.floats(0.01, 45.0),  # the tip above the plate's top at the start
+    down=st.floats(0.01, 80.0),  # how far the probe is told to go down (at most
+    # to the travel's end, machine Z -100)
+)
+def test_a_probe_down_touches_exactly_when_it_reaches_the_plate(
+    machine, plate, above, down
+):
+    top = -80.0 + plate  # the plate on the spoilboard, the work origin's Z
+    start = top + above
+    target = max(start - down, -99.0)
+    with VirtualGrbl(machine, touch_plate_mm=plate) as grbl:
+        port = serial.Serial(grbl.port, 115200, timeout=0.05)
+        try:
+            assert wait_for(port, lambda line: line == BANNER_LINE)
+            # work Z is machine Z + 80 (G54 on the spoilboard)
+            assert command(port, f"G90 G0 Z{start + 80:.4f}") == ["ok"]
+            replies = command(port, f"G38.2 Z{target + 80:.4f} F500")
+            target = round(target + 80, 4) - 80  # as the line gives it
+            reached = target <= top
+            if reached:
+                assert replies[-1] == "ok"
+                (_, _, z), touched = prb(replies[0])
+                assert touched
+                assert z == pytest.approx(top, abs=2e-3)
+            else:
+                assert replies == ["ALARM:5"]
+            assert mpos_any(port)[2] == pytest.approx(
+                top if reached else target, abs=2e-3
+            )
+        finally:
+            port.close()
 
 
 # ------------------------------------------------------------------ jogging
@@ -405,6 +503,16 @@ def test_a_probe_that_must_touch_and_does_not_is_alarm_5(connect):
 
 def mpos(port) -> tuple[float, ...]:
     return parse_response(wait_state(port, "Idle")).mpos
+
+
+def mpos_any(port) -> tuple[float, ...]:
+    """The machine position once it is at rest, Idle or Alarm."""
+    deadline = time.monotonic() + DEADLINE_S
+    while time.monotonic() < deadline:
+        report = parse_response(status(port))
+        if report.state in (MachineState.IDLE, MachineState.ALARM):
+            return report.mpos
+    pytest.fail("the machine never came to rest")
 
 
 def test_a_jog_moves_at_its_feed_in_state_jog_and_leaves_the_modes(connect):

@@ -663,12 +663,28 @@ M30
 """
 
 
-def test_a_travel_error_after_a_probe_set_zero_names_the_probe():
+def test_moves_after_a_probe_set_zero_that_fit_some_touch_are_a_warning():
+    # the dry run takes the probe to its end, machine Z -100, so G92 Z20 puts the
+    # zero at -120 and the cut at Z-3 out of the travel; on the machine the probe
+    # stops on the plate. The cut fits for a touch at -77 or higher (-77 - 20 - 3 is
+    # the travel's end, -100), G0 Z25 for one at -5 or lower (-5 - 20 + 25 is its
+    # top, 0)
     sim = simulate(TOUCH_PLATE, ROUTER)
-    (error,) = sim.errors
-    assert error.line == 7
+    assert not sim.errors
+    (warning,) = [w for w in sim.warnings if "outside the travel" in w.message]
+    assert warning.line == 7  # the cut, with the zero at -120
+    assert "probe move on line 3" in warning.message
+    assert "touches between machine Z -77.000 .. -5.000" in warning.message
+
+
+def test_moves_after_a_probe_set_zero_that_fit_no_touch_are_refused():
+    # 0.1 above the travel's height apart: no touch puts both inside it
+    text = TOUCH_PLATE.replace("G1 X60 F800", "G1 X60 F800\nG1 Z-77.1")
+    sim = simulate(text, ROUTER)
+    (error, *_) = sim.errors
     assert "set after the probe move on line 3" in error.message
     assert "machine Z -100.000" in error.message
+    assert not [w for w in sim.warnings if "outside the travel" in w.message]
 
 
 def test_a_probe_whose_end_is_outside_the_travel_says_it_is_the_probe():
@@ -729,3 +745,48 @@ def test_the_probe_note_is_only_where_a_zero_was_set_from_the_probe():
     messages = {e.line: e.message for e in simulate(x_out, ROUTER).errors}
     assert "probe move on line 3" in messages[7]  # Z, set from the probe
     assert "probe move on line" not in messages[9]  # X: the probe moved Z only
+
+
+def _travel(sim, kind):
+    return [p for p in getattr(sim, kind) if "outside the travel" in p.message]
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    start=st.floats(-15.0, 75.0),
+    depth=st.floats(1.0, 60.0),
+    plate=st.floats(0.0, 40.0),
+    moves=st.lists(st.floats(-120.0, 120.0), min_size=1, max_size=4),
+)
+def test_the_touch_range_is_where_the_program_after_the_probe_fits(
+    start, depth, plate, moves
+):
+    # G54 on the spoilboard (machine Z -80): work Z = machine Z + 80, travel -100 .. 0
+    end = max(start - depth, -20.0)
+    assume(start - end > 0.5)
+    body = [f"G0 X10 Y10 Z{start:.3f}", "PROBE", f"G92 Z{plate:.3f}"]
+    body += [f"G1 Z{z:.3f} F500" for z in moves]
+    text = "G21 G90\n" + "\n".join(body) + "\nM30\n"
+
+    def touching(work_z: float):  # the program as the machine runs it: a touch there
+        return simulate(text.replace("PROBE", f"G1 Z{work_z:.4f} F100"), ROUTER)
+
+    sim = simulate(text.replace("PROBE", f"G38.2 Z{end:.3f} F100"), ROUTER)
+    warned = _travel(sim, "warnings")
+    if _travel(sim, "errors"):
+        assert not warned
+        for c in np.linspace(end, start, 41):  # no touch along the probe fits
+            assert _travel(touching(c), "errors")
+    elif warned:
+        low, high = map(
+            float,
+            re.search(
+                r"between machine Z (\S+) \.\. (\S+):", warned[0].message
+            ).groups(),
+        )
+        assert -100.0 - 1e-3 <= low <= high <= 0.0 + 1e-3
+        for c in (low, 0.5 * (low + high), high):
+            assert not _travel(touching(c + 80.0), "errors"), c
+        for c in (low - 0.01, high + 0.01):  # just outside, where the probe reaches
+            if end - 1e-9 <= c + 80.0 <= start + 1e-9:
+                assert _travel(touching(c + 80.0), "errors"), c
