@@ -23,6 +23,7 @@ A profile is a TOML file with a schema version and units in the key names::
     label_min_cap_height_mm = 3.0
     label_clearance_mm = 2.0
     disk_margin_mm = 5.0               # support disk beyond its outermost holes
+    disk_shape = "hull"                # or "round": a circle round the joint axis
     stock_radii_mm = [8, 10, 12, 15, 20, 25, 30, 40]
     keep_grain = false                 # true: beams run along the sheet's width only
 
@@ -153,6 +154,9 @@ def _passes(value: int) -> str | None:
     )
 
 
+DISK_SHAPES = ("hull", "round")
+"""``[parts] disk_shape``: the default first (see :attr:`Material.disk_shape`)."""
+
 MIN_SHEET_MM = 20.0
 """No sheet side is shorter: a 0.6 mm one is metres written as millimetres."""
 
@@ -241,6 +245,9 @@ SCHEMA = {
             "label_clearance_mm": Key(float, check=non_negative),
             "disk_margin_mm": Key(
                 float, check=non_negative, required=False, default=5.0
+            ),
+            "disk_shape": Key(
+                str, choices=DISK_SHAPES, required=False, default=DISK_SHAPES[0]
             ),
             "stock_radii_mm": Key("floats", check=positive, required=False, default=()),
             "keep_grain": Key(bool, required=False, default=False),
@@ -333,6 +340,10 @@ class Material:
     label_clearance: float
     disk_margin: float
     stock_radii: tuple[float, ...]
+    disk_shape: str = "hull"
+    """``hull``: a support disk is the convex hull of its holes, each with the margin
+    round it, and of the joint's cylinder; ``round``: the circle round the joint's
+    axis through the farthest of them (the paper's Fig. 9)."""
     keep_grain: bool = False
     """Parts keep their x axis (a beam's length) along the sheet's x axis: turned by
     0° or 180° only when nested."""
@@ -537,6 +548,7 @@ def load_material(name: str | Path) -> Material:
         label_min_cap_height=parts["label_min_cap_height_mm"],
         label_clearance=parts["label_clearance_mm"],
         disk_margin=parts["disk_margin_mm"],
+        disk_shape=parts["disk_shape"],
         stock_radii=tuple(sorted(parts["stock_radii_mm"])),
         keep_grain=parts["keep_grain"],
         router=router,

@@ -3,6 +3,8 @@ and the placement against slabs sampled point by point."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from hypothesis import event, given, settings
@@ -11,7 +13,7 @@ from scipy.optimize import linprog
 from scipy.spatial.transform import Rotation
 
 from fabkit.fab.disks import DISK_CLEAR, TIE_CLEAR, Slab, axial_reach, place_disks
-from fabkit.fab.part import Hole, Part
+from fabkit.fab.part import Hole, Part, signed_area
 from tests.shapes import segment_meets_slab
 
 finite = st.floats(-40.0, 40.0, allow_nan=False)
@@ -206,3 +208,40 @@ def test_a_placed_disk_meets_no_slab_and_one_left_out_has_no_room(bars, radius, 
             )
             for p, _ in others
         ), at
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    holes=st.lists(st.tuples(finite, finite), min_size=1, max_size=8),
+    core=st.floats(0.5, 30.0),
+    around=st.floats(2.0, 12.0),
+)
+def test_a_hull_disk_keeps_its_margin_round_every_hole_and_is_no_larger(
+    holes, core, around
+):
+    from shapely.geometry import Point, Polygon
+
+    from fabkit.fab.material import load_material
+    from fabkit.fab.parts import DISK_SEGMENTS, _disk_outline
+
+    m = load_material("plywood-6mm")
+    centres = [np.array(h) for h in holes]
+    hull = _disk_outline(centres, core, around, m)
+    rounded = _disk_outline(centres, core, around, replace(m, disk_shape="round"))
+    shape = Polygon(hull)
+    assert shape.is_valid
+    assert shape.convex_hull.area == pytest.approx(shape.area)  # convex
+    assert signed_area(hull) > 0  # counter-clockwise, as outlines are
+    # the sampled circles lie inside, so the true ones are short of the outline by
+    # at most their sagitta between two samples
+    reach = max(np.hypot(*c) for c in centres)
+    middle = min(max(core, around), reach + around)  # the cylinder, within the round
+    sag = max(middle, around) * (1 - np.cos(np.pi / DISK_SEGMENTS)) + 1e-6
+    inward = shape.buffer(sag)
+    for c in centres:
+        assert inward.contains(Point(c).buffer(around, 64).buffer(-1e-6))
+    assert inward.contains(Point(0, 0).buffer(middle, 64).buffer(-1e-6))
+    # everything it covers the round disk covers too (to the round one's sagitta)
+    round_sag = (reach + around) * (1 - np.cos(np.pi / DISK_SEGMENTS)) + 1e-6
+    assert Polygon(rounded).buffer(round_sag).contains(shape)
+    assert shape.area <= Polygon(rounded).area + 1e-6

@@ -841,3 +841,18 @@ def test_a_program_made_for_a_copy_that_kept_the_bundled_name_asks_which(
     nc.write_text("(router my-shop, tool 3.175 mm)\nG21 G90\nG0 X10\nM30\n")
     assert main(["simulate", str(nc)]) == 0, capsys.readouterr().err
     assert "shop.toml" in capsys.readouterr().err
+
+
+def test_a_disk_shape_is_hull_by_default_round_when_asked_and_else_refused(tmp_path):
+    assert load_material("plywood-6mm").disk_shape == "hull"
+    path = tmp_path / "m.toml"
+    path.write_text(GOOD.replace("[parts]\n", '[parts]\ndisk_shape = "round"\n', 1))
+    assert load_material(path).disk_shape == "round"
+    path.write_text(GOOD.replace("[parts]\n", '[parts]\ndisk_shape = "oval"\n', 1))
+    with pytest.raises(ProfileError) as info:
+        load_material(path)
+    message = str(info.value)
+    assert "\n" not in message
+    assert "disk_shape" in message
+    assert '"hull"' in message
+    assert '"round"' in message
