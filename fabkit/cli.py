@@ -1696,6 +1696,14 @@ def _cmd_send(args: argparse.Namespace) -> int:
         if result.last_acked_line is not None
         else "no program line was acknowledged"  # the resume preamble, say
     )
+    if result.probe_stop is not None:
+        print(
+            f"fabkit: error: {args.program}: {result.probe_stop}; nothing after it "
+            f"was sent, the machine is at rest where the probe stopped; {last}; "
+            "put the plate where the program expects it and send the job again",
+            file=sys.stderr,
+        )
+        return EXIT_ERROR
     if result.alarm is not None:
         print(
             f"fabkit: error: {args.program}: ALARM:{result.alarm.code} "

@@ -52,7 +52,7 @@ from fabkit.errors import ConnectionLostError, MachineError, counted
 from fabkit.gcode.interpreter import COORDINATE_SYSTEMS, ModalState, plane_name
 from fabkit.gcode.machine import Machine
 from fabkit.gcode.parser import program_lines
-from fabkit.gcode.program import Motion, g_name
+from fabkit.gcode.program import PROBE, Motion, g_name
 from fabkit.gcode.resume import Resume, resume_plan
 from fabkit.gcode.simulate import Simulation, made_for, simulate, stock_work_zero
 
@@ -465,6 +465,9 @@ class Preflight:
     """With ``resume_from``: the preamble made for the controller's own offsets,
     G28 / G30 positions and laser mode, which the stream is to send."""
 
+
+PROBE_TOUCH_TOL_MM = 0.01
+"""A touch this far outside the dry run's range still counts as in it."""
 
 FLUSH_TRIES = 5
 """How often a write's wait for its bytes to leave is begun again after a signal."""
@@ -1351,6 +1354,10 @@ class StreamResult:
     planner_blocks: int = 0
     work_position: tuple[float, ...] | None = None
     elapsed_s: float = 0.0
+    probe_stop: str | None = None
+    """Why streaming stopped after a probe line: it touched where the moves from the
+    zero set there leave the travel, or found nothing where a zero follows; nothing
+    after the probe was sent."""
 
     @property
     def ok(self) -> bool:
@@ -1359,6 +1366,7 @@ class StreamResult:
             not self.errors
             and self.alarm is None
             and not self.aborted
+            and self.probe_stop is None
             and self.lines_acked == self.lines_total
         )
 
@@ -1532,6 +1540,12 @@ class Streamer:
                 written = sent if number is None else lines[number - 1]
                 blocks += self._block(number, sent, written)
         self._blocks = blocks
+        # probe lines: nothing goes after one before its result is in (GRBL waits at
+        # a probe anyway), so that a touch where the program does not fit stops it
+        motions = simulation.motion_list if simulation is not None else ()
+        self._probe_lines = {m.line for m in motions if m.kind == PROBE}
+        self._touch = dict(simulation.touch_ranges) if simulation is not None else {}
+        self._probe_stop: str | None = None
         estimates = _estimates(simulation)
         self._estimate = [estimates.get(b.number, 0.0) for b in blocks]
         self._estimate_total = sum(self._estimate) if estimates else None
@@ -1661,6 +1675,10 @@ class Streamer:
                     self._send(index, block)
                     self._drain()
                     continue
+                while any(b.number in self._probe_lines for _, b in self._in_flight):
+                    self._step()
+                if self._probe_stop is not None:
+                    raise _StoppedError
                 while not _fits(self._bytes, block.size, self.rx_buffer):
                     self._step()
                 self._send(index, block)
@@ -1690,6 +1708,7 @@ class Streamer:
             planner_blocks=self._planner_blocks,
             work_position=self._work_position(),
             elapsed_s=time.monotonic() - self._start,
+            probe_stop=self._probe_stop,
         )
 
     # ------------------------------------------------------------ the loop
@@ -2046,6 +2065,34 @@ class Streamer:
             text = f"{at}the probe reached its end without a touch, machine {where}"
         if self._on_notice is not None:
             self._on_notice(text)
+        fits = self._touch.get(number) if number is not None else None
+        if fits is None:
+            return
+        first, last = fits
+        if not report.is_probe_ok:
+            self._probe_stop = (
+                f"the probe on line {number} found nothing, and the program sets its "
+                "work zero where the probe stopped: that zero would be wrong; check "
+                "the plate and its clip"
+            )
+        elif any(
+            not min(f, g) - PROBE_TOUCH_TOL_MM <= v <= max(f, g) + PROBE_TOUCH_TOL_MM
+            for f, g, v in zip(first, last, point, strict=False)
+        ):
+            span = ", ".join(
+                f"{a} {f:.3f} .. {g:.3f}"
+                for a, f, g in zip("XYZ", first, last, strict=False)
+                if abs(f - g) > 1e-9
+            )
+            self._probe_stop = (
+                f"the probe on line {number} touched at machine {where}, where the "
+                "moves from the zero the program sets there leave the travel (they "
+                f"fit for a touch between machine {span})"
+            )
+        if self._probe_stop is not None:
+            self._emit(
+                {"event": "probe-stop", "t": time.time(), "reason": self._probe_stop}
+            )
 
     def _notice_hold(self, report: Status) -> None:
         """Say so, once, when the machine holds without fabkit asking for it.

@@ -757,6 +757,7 @@ class VirtualGrbl:
                 self.executed.append((job.text, job.motions))
                 if job.probe_must_touch:  # no change: the probe reached its end
                     job.failed = True
+                    self._prb = (head.end, False)  # GRBL clears it at the start
                     break
         else:
             return

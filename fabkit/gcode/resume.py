@@ -52,7 +52,7 @@ from fabkit.errors import GCodeError, InvalidInputError
 from fabkit.gcode.interpreter import COORDINATE_SYSTEMS, Interpreter
 from fabkit.gcode.machine import Machine
 from fabkit.gcode.parser import parse_line, program_lines
-from fabkit.gcode.program import ARC, Block, Motion, g_name
+from fabkit.gcode.program import ARC, PROBE, Block, Motion, g_name
 from fabkit.gcode.verify import arc_points
 
 __all__ = ["LINE_AT_WITHIN_MM", "Resume", "line_at", "resume_plan"]
@@ -194,6 +194,7 @@ def resume_plan(
     plunge_mm_min = 0.0
     moved_z = False
     moved = [False, False, False]  # the axes a move before the line took somewhere
+    probed = [0, 0, 0]  # per axis, the last probe line before the line that moved it
     spin_dwell_s = 0.0  # the program's own wait after it starts the spindle
     spun_up = False  # the block before switched the spindle on or changed its speed
     state = it.state
@@ -221,6 +222,20 @@ def resume_plan(
                 for k, a in enumerate("XYZ")
                 if block.word(a) is not None and not moved[k]
             ]
+            touched = [
+                (a, probed[k])
+                for k, a in enumerate("XYZ")
+                if block.word(a) is not None and probed[k]
+            ]
+            if touched:
+                axis, at = touched[0]
+                raise InvalidInputError(
+                    f"resume from line {start}: line {block.line} sets a work zero "
+                    f"with G10 L20 where the probe on line {at} stopped on {axis}, "
+                    "which a resume cannot know (setting it again from the program "
+                    "would put it where the probe ends without a touch); resume from "
+                    f"line {at} or before, to probe again"
+                )
             if unknown:
                 raise InvalidInputError(
                     f"resume from line {start}: line {block.line} sets a work zero "
@@ -232,6 +247,8 @@ def resume_plan(
             for m in motions:
                 for axis in range(3):
                     moved[axis] |= abs(m.end[axis] - m.start[axis]) > _TOL_MM
+                    if m.kind == PROBE and abs(m.end[axis] - m.start[axis]) > _TOL_MM:
+                        probed[axis] = block.line
         for m in motions:
             highest = max(highest, m.end[2])  # where the program goes, not the start
             moved_z |= abs(m.end[2] - m.start[2]) > _TOL_MM

@@ -120,6 +120,13 @@ class Simulation:
     motion_times_s: np.ndarray | None = field(repr=False, default=None)
     """(motions,) s: each motion's time, the planner's or its lines' over the link,
     whichever is longer; they add up to ``time_s``."""
+    touch_ranges: Mapping[int, tuple[tuple[float, ...], tuple[float, ...]]] = field(
+        default_factory=dict
+    )
+    """Per probe line whose stop a later zero (G92, G10 L20) rests on: the first and
+    the last touch point along the probe move, machine mm, for which every move from
+    that zero lies inside the travel (the dry run takes the probe to its end; ``send``
+    checks where it really touched against this before it sends the next line)."""
 
     @cached_property
     def errors(self) -> tuple[Finding, ...]:
@@ -460,6 +467,7 @@ def simulate(
 
     machine_box = work_box = None
     cut = feed = rapid = 0.0
+    touch_ranges = {}
     if motions:
         table = _MotionTable.of(motions)
         # the work Z zero of each motion: where the stock surface is, as the program
@@ -474,7 +482,7 @@ def simulate(
         cut, feed, rapid = _lengths(table, paths, z_zero, machine.is_laser)
         # a program's own G10 may set them: then the dry run's zero is its
         unset = () if scan.g10 else sorted(scan.systems - set(systems))
-        _check(
+        touch_ranges = _check(
             table,
             paths,
             machine,
@@ -512,6 +520,7 @@ def simulate(
         arc_tolerance_mm=machine.arc_tolerance_mm,
         start=at.get("machine_position", (0.0, 0.0, 0.0)),
         operator_notes=_notes_in(header),
+        touch_ranges=touch_ranges,
     )
 
 
@@ -848,8 +857,11 @@ def _check(
     no_air: bool = False,
     spoilboard_is_error: bool = False,
     probed: np.ndarray | None = None,
-) -> None:
+) -> dict[int, tuple[tuple[float, ...], tuple[float, ...]]]:
     """Add the travel errors and the warnings of all motions to the collectors.
+
+    Returns the touch ranges of the probes whose zero later motions use
+    (:attr:`Simulation.touch_ranges`).
 
     ``probed``: per motion, the index of the probe move the work zero in force was
     set after (G92 or G10 L20 after G38.x), else -1 (:func:`_zero_after_probe`); a
@@ -990,7 +1002,12 @@ def _check(
     # after a zero set where a probe stopped, the moves shift with the touch: those
     # that fit the travel for some touch along the probe move are warned of, with
     # that range; only a program that fits for none is refused
-    touch_fits = _touch_ranges(table, paths, probed, low, high)
+    floor_z = (
+        float(machine.work_origin_mm[2])
+        if machine.spindle is not None and not machine.is_laser
+        else None
+    )
+    touch_fits = _touch_ranges(table, paths, probed, low, high, floor_z)
     shifted = np.zeros(kinds.size, bool)
     if touch_fits:
         shifted = np.isin(probed, np.fromiter(touch_fits, np.int64))
@@ -1196,10 +1213,19 @@ def _check(
     for k, into, kind, message, times, line in sorted(found, key=lambda f: f[0]):
         named = int(table.lines[k]) if line is None else line
         into.add(kind, named, message(k), times=times)
+    return {
+        int(table.lines[p]): (tuple(map(float, first)), tuple(map(float, last)))
+        for p, (first, last) in touch_fits.items()
+    }
 
 
 def _touch_ranges(
-    table: _MotionTable, paths: _Paths, probed: np.ndarray | None, low, high
+    table: _MotionTable,
+    paths: _Paths,
+    probed: np.ndarray | None,
+    low,
+    high,
+    floor_z: float | None = None,
 ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """Per probe move whose zero some motions use: where a touch fits them all.
 
@@ -1209,7 +1235,9 @@ def _touch_ranges(
     probe's zero share that ``u``; this finds the ``u`` for which all their paths lie
     inside the travel [``low``, ``high``] (an interval, per axis a pair of linear
     bounds). Returns, for each probe (motion index) with such a ``u``, the first and
-    the last touch point (machine mm) that fit; probes with none are left out.
+    the last touch point (machine mm) that fit; probes with none are left out. The
+    touch itself lies inside the travel, and no lower than ``floor_z`` (a router's
+    spoilboard top: the plate lies on the stock on it) when that is given.
     """
     if probed is None or not (probed >= 0).any():
         return {}
@@ -1222,6 +1250,20 @@ def _touch_ranges(
         lo, hi = lowest[group].min(axis=0), highest[group].max(axis=0)
         start, end = table.starts[p], table.ends[p]
         step = start - end
+        # a probe that itself starts from an earlier probe's zero (a second, slower
+        # touch after a retract) moves with that touch too: along the same line the
+        # shifts add up (a fast probe of 35 mm then a slow one of 5 mm: 40 mm)
+        q = int(probed[p])
+        while q >= 0:
+            earlier = table.starts[q] - table.ends[q]
+            if (
+                np.linalg.norm(np.cross(earlier, step))
+                > 1e-9 * (np.linalg.norm(earlier) * np.linalg.norm(step) + 1e-12)
+                or float(np.dot(earlier, step)) < 0
+            ):
+                break  # not along the same line: left as it was
+            step = step + earlier
+            q = int(probed[q])
         u_min, u_max = 0.0, 1.0
         for a in range(3):
             # low <= lo + u * step and hi + u * step <= high, within 1e-6 mm
@@ -1232,6 +1274,13 @@ def _touch_ranges(
                 continue
             lower, upper = room_low / step[a], room_high / step[a]
             if step[a] < 0:  # dividing by it turns the bounds round
+                lower, upper = upper, lower
+            u_min, u_max = max(u_min, lower), min(u_max, upper)
+            # and the touch point end + u * step itself where a touch can be
+            least = low[a] if a != 2 or floor_z is None else max(low[a], floor_z)
+            lower = (least - 1e-6 - end[a]) / step[a]
+            upper = (high[a] + 1e-6 - end[a]) / step[a]
+            if step[a] < 0:
                 lower, upper = upper, lower
             u_min, u_max = max(u_min, lower), min(u_max, upper)
         if u_min <= u_max:
@@ -1254,18 +1303,27 @@ def _zero_after_probe(table: _MotionTable, work_zeros, set_lines=None) -> np.nda
     bounds = [first for first, _ in work_zeros[1:]] + [n]
     lines = np.asarray(table.lines)
     sets = np.sort(np.asarray(set_lines if set_lines is not None else [], np.int64))
-    for (first, _), end in zip(work_zeros, bounds, strict=True):
+    previous, carried = None, -1
+    for (first, zero), end in zip(work_zeros, bounds, strict=True):
+        set_here = True
+        if set_lines is not None and 0 < first < n:
+            low, high = int(lines[first - 1]), int(lines[first])
+            hit = np.searchsorted(sets, low, side="right")
+            set_here = bool(hit < sets.size and sets[hit] <= high)
+        if previous is not None and not set_here and tuple(zero) == tuple(previous):
+            # the same zero again, no G92 / G10 L20 between (a G90/G91 or G20/G21
+            # switch recomputes it): it still rests on the probe it rested on
+            out[first:end] = carried
+            continue
+        previous, carried = zero, -1
         before = np.searchsorted(probes, first, side="left") - 1
         if not (0 < first < n and before >= 0):
             continue
-        if set_lines is not None:
-            # only a zero a G92 or G10 L20 set (where the probe left the tool): a
-            # G55 selected, or a G92.1, does not rest on the probe
-            low, high = int(lines[first - 1]), int(lines[first])
-            hit = np.searchsorted(sets, low, side="right")
-            if not (hit < sets.size and sets[hit] <= high):
-                continue
-        out[first:end] = probes[before]
+        # only a zero a G92 or G10 L20 set (where the probe left the tool): a
+        # G55 selected, or a G92.1, does not rest on the probe
+        if not set_here:
+            continue
+        out[first:end] = carried = probes[before]
     return out
 
 

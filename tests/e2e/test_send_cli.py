@@ -828,6 +828,38 @@ def test_a_touch_plate_program_runs_and_says_where_the_probe_touched(tmp_path, c
     assert event["mpos"][2] == pytest.approx(top)
 
 
+@pytest.mark.parametrize(
+    ("probe", "expected"),
+    [
+        # the plate's top is at machine Z -75; the cut 25 mm below the zero fits the
+        # travel (-100) only for a touch at -70 or higher
+        ("G38.2 Z-15 F300", "touched at machine X-745.000 Y-745.000 Z-75.000"),
+        # a probe that stops short of the plate finds nothing: the zero is wrong
+        ("G38.3 Z10 F300", "found nothing"),
+    ],
+)
+def test_send_stops_after_a_probe_whose_touch_the_program_does_not_fit(
+    tmp_path, capsys, probe, expected
+):
+    lines = ["G21 G90", "G0 X50 Y50 Z30", probe, "G92 Z5", "G0 Z5", "M3 S12000"]
+    lines += ["G1 Z-25 F300", "G1 X80 F600", "G0 Z5", "M5", "M30"]
+    nc = tmp_path / "plate.nc"
+    nc.write_text("\n".join(lines) + "\n")
+    with VirtualGrbl(MACHINE, speed="instant", touch_plate_mm=5.0) as vg:
+        vg.settings[20] = 0.0  # soft limits off: nothing but fabkit would stop it
+        assert main(["send", str(nc), "--port", vg.port, "--yes"]) == 1
+        received = list(vg.received)
+    err = capsys.readouterr().err
+    assert expected in err, err
+    assert "nothing after it was sent" in err, err
+    assert "last acknowledged line 3" in err, err
+    # the controller never got a line after the probe
+    assert clean_block(probe) in received
+    assert "G92Z5" not in received
+    if "G38.2" in probe:
+        assert "fit for a touch between machine Z -70.000 .. " in err, err
+
+
 def test_an_interrupted_homing_cycle_is_stopped_by_a_soft_reset(
     tmp_path, capsys, monkeypatch
 ):

@@ -119,6 +119,16 @@ def test_a_g92_offset_before_the_line_is_refused():
         resume_plan(text, 5, MACHINE)
 
 
+def test_a_g10_l20_zero_set_where_a_probe_stopped_is_refused_for_a_later_line():
+    # the zero rests on where the probe touched; set again from the program's own
+    # words it would be where the probe ends without a touch (7 mm deeper, say)
+    text = "G21 G90\nG0 X10 Y10 Z5\nG38.2 Z-10 F100\nG10 L20 P1 Z5\nG0 Z5\n"
+    text += "M3 S10000\nG1 Z-2 F300\nG1 X40\nG0 Z5\nM5\nM30\n"
+    with pytest.raises(InvalidInputError, match="probe on line 3"):
+        resume_plan(text, 8, MACHINE)
+    assert resume_plan(text, 3, MACHINE).line == 3  # from the probe on: it probes
+
+
 def test_comment_lines_move_the_start_to_the_next_block():
     text = "G21 G90\nG0 X10\n(next part)\n\nG1 X20 F300\n"
     assert resume_plan(text, 3, MACHINE).line == 5

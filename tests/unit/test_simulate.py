@@ -773,10 +773,12 @@ def test_the_touch_range_is_where_the_program_after_the_probe_fits(
 
     sim = simulate(text.replace("PROBE", f"G38.2 Z{end:.3f} F100"), ROUTER)
     warned = _travel(sim, "warnings")
+    # a touch is on the stock, so no lower than the spoilboard's top: work Z 0
     if _travel(sim, "errors"):
         assert not warned
-        for c in np.linspace(end, start, 41):  # no touch along the probe fits
-            assert _travel(touching(c), "errors")
+        for c in np.linspace(max(end, 0.0), max(start, 0.0), 41):  # none fits
+            if end <= c <= start:
+                assert _travel(touching(c), "errors")
     elif warned:
         low, high = map(
             float,
@@ -784,9 +786,35 @@ def test_the_touch_range_is_where_the_program_after_the_probe_fits(
                 r"between machine Z (\S+) \.\. (\S+):", warned[0].message
             ).groups(),
         )
-        assert -100.0 - 1e-3 <= low <= high <= 0.0 + 1e-3
+        assert -80.0 - 1e-3 <= low <= high <= 0.0 + 1e-3  # on the stock, in travel
         for c in (low, 0.5 * (low + high), high):
             assert not _travel(touching(c + 80.0), "errors"), c
         for c in (low - 0.01, high + 0.01):  # just outside, where the probe reaches
-            if end - 1e-9 <= c + 80.0 <= start + 1e-9:
+            if end - 1e-9 <= c + 80.0 <= start + 1e-9 and c > -80.0:
                 assert _travel(touching(c + 80.0), "errors"), c
+
+
+def test_a_mode_switch_after_a_probe_set_zero_keeps_it_resting_on_the_probe():
+    # G91 probing macro, then G90: the zero the interpreter records again at the mode
+    # switch is the same one, still set where the probe stopped
+    text = "G21 G90\nG0 Z15\nG0 X10 Y10\nG91\nG38.2 Z-35 F100\nG92 Z5\nG0 Z5\nG90\n"
+    text += "M3 S10000\nG1 Z-3 F300\nG1 X50\nG0 Z10\nM5\nM30\n"
+    sim = simulate(text, ROUTER)
+    assert not sim.errors, sim.errors[0].message
+    assert _travel(sim, "warnings")
+    assert set(sim.touch_ranges) == {5}
+
+
+def test_a_second_slower_probe_from_the_first_ones_zero_shifts_with_both():
+    # fast probe, zero, retract 2 mm, slow probe, zero again: the second probe starts
+    # from the first one's zero, so the two touches move the last zero together
+    text = "G21 G90\nG0 Z40\nG0 X10 Y10\nG38.2 Z-10 F100\nG92 Z5\nG91 G0 Z2\n"
+    text += "G38.2 Z-5 F25\nG92 Z5\nG90 G0 Z10\nM3 S10000\nG1 Z-10 F300\nG1 X50\n"
+    text += "G0 Z10\nM5\nM30\n"
+    sim = simulate(text, ROUTER)
+    assert not sim.errors, sim.errors[0].message
+    # as the machine runs it with both touches at machine Z -70 (G1 to the touch)
+    touched = text.replace("G38.2 Z-10 F100", "G1 Z10 F100").replace(
+        "G38.2 Z-5 F25", "G1 Z-2 F25"
+    )
+    assert not _travel(simulate(touched, ROUTER), "errors")
