@@ -81,10 +81,11 @@ def test_joint_and_part_checks_hold(meshes_dir, name, up):
         "labels in full on "
         f"{sum(p.label.count(' ') == 2 for p in parts)} of {len(beams.edges)}"
     )
-    # measured (2026-12-25): 0-32 of 196-212 joints have no room for a disk, clear
-    # of every part and with its ties' paths clear, within 30 mm of their ends (hand
-    # 32, fertility 13, kiss 11, armadillo 6, rocker-arm and teddy 5, the rest 0-2)
-    assert len(left_out) <= 0.2 * len(beams.v_minus)
+    # measured (2026-12-25, hull disks): 0-22 of 196-212 joints have no room for a
+    # disk, clear of every part and with its ties' paths clear, within 30 mm of their
+    # ends (hand 22, kiss and fertility 9, armadillo 4, the rest 0-2; round disks:
+    # hand 32, fertility 13, kiss 11, armadillo 6, rocker-arm and teddy 5)
+    assert len(left_out) <= 0.15 * len(beams.v_minus)
     assert np.all(s.radius <= 10.0)  # the joint angles keep the cylinders small
     # measured: the joint ids are engraved on 97-100 % of the beams (the rest, slanted
     # stubs, carry their own id only)
