@@ -1666,6 +1666,10 @@ class Streamer:
                 if self._hold_requested:
                     self._hold()
                 self._poll_if_due()
+                while any(b.number in self._probe_lines for _, b in self._in_flight):
+                    self._step()
+                if self._probe_stop is not None:
+                    raise _StoppedError
                 # "$" lines wait alone (EEPROM writes); so does a resume preamble's
                 # line: after one it refuses (say the move to the resume point),
                 # the spindle start and plunge behind it must not be in the
@@ -1675,10 +1679,6 @@ class Streamer:
                     self._send(index, block)
                     self._drain()
                     continue
-                while any(b.number in self._probe_lines for _, b in self._in_flight):
-                    self._step()
-                if self._probe_stop is not None:
-                    raise _StoppedError
                 while not _fits(self._bytes, block.size, self.rx_buffer):
                     self._step()
                 self._send(index, block)
