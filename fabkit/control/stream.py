@@ -719,6 +719,22 @@ def preflight_job(
             g30=frames["g30"],
         )
         problems += _resume_problems(text, resume, machine, frames, position, modal)
+    # the controller's check mode runs no probe cycle: the parser takes the probe to
+    # its end, as the dry run does, and soft limits still act there, so moves that
+    # fit only for a touch end check mode in ALARM:2, which wants a reset
+    probed = [
+        w
+        for w in simulation.warnings
+        if w.kind.startswith("travel-") and "probed" in w.kind
+    ]
+    if check and not problems and probed:
+        problems.append(
+            f"--check cannot run this program: the controller's check mode takes a "
+            f"probe to its end without a touch, and from the zero set there line "
+            f"{probed[0].line} leaves the travel, which would stop check mode with "
+            "ALARM:2; send it without --check (the dry run has checked it, and send "
+            "checks where the probe touches before it sends the next line)"
+        )
     if check and not problems:
         result = check_program(client, text, rx_buffer=machine.rx_buffer_bytes)
         problems += [f"controller check ($C): {e}" for e in result.errors]

@@ -828,6 +828,27 @@ def test_a_touch_plate_program_runs_and_says_where_the_probe_touched(tmp_path, c
     assert event["mpos"][2] == pytest.approx(top)
 
 
+def test_check_mode_is_not_asked_for_a_program_that_fits_only_for_a_touch(
+    tmp_path, capsys
+):
+    # GRBL's check mode runs no probe cycle: the probe goes to its end and the cut
+    # from the zero set there trips a soft limit (ALARM:2, then a reset); refused
+    # before $C, saying so
+    lines = ["G21 G90", "G0 X50 Y50 Z30", "G38.2 Z-15 F300", "G92 Z5", "G0 Z5"]
+    lines += ["M3 S12000", "G1 Z-20 F300", "G1 X80 F600", "G0 Z5", "M5", "M30"]
+    nc = tmp_path / "plate.nc"
+    nc.write_text("\n".join(lines) + "\n")
+    with VirtualGrbl(MACHINE, speed="instant", touch_plate_mm=5.0) as vg:
+        args = ["send", str(nc), "--port", vg.port, "--yes", "--check"]
+        assert main(args) == 3
+        received = list(vg.received)
+        assert main(args[:-1]) == 0  # without --check it runs: the touch fits
+    err = capsys.readouterr().err
+    assert "--check cannot run this program" in err, err
+    assert "line 7 leaves the travel" in err, err
+    assert "$C" not in received
+
+
 @pytest.mark.parametrize(
     ("probe", "expected"),
     [
