@@ -17,8 +17,10 @@ board answers on its USB serial port, so any sender (pyserial, ``fabkit stream
 - Overrides: feed (0x90-0x94) and spindle (0x99-0x9D) within 10-200 %, rapids
   (0x95-0x97) 100, 50 or 25 %, all back to 100 % on a soft reset. The block running
   and those after it go at the new rate from the moment the byte arrives (a feed
-  move's time over the feed override, a rapid's over the rapid one; jogs and dwells
-  keep theirs; acceleration is not re-planned), the report's feed is the nominal
+  move's time over the feed override, a rapid's over the rapid one; jogs, dwells
+  and probe moves keep theirs, as GRBL built without
+  ``ALLOW_FEED_OVERRIDE_DURING_PROBE_CYCLES`` does; acceleration is not re-planned),
+  the report's feed is the nominal
   feed times the override, and its spindle speed the programmed one times the
   spindle override, at most ``$30``.
 - A line ends at ``\n`` or ``\r`` (``\r\n`` is two lines, the empty one acked).
@@ -732,7 +734,8 @@ class VirtualGrbl:
     def _rate(self, segment: _Segment) -> float:
         """How much faster than planned ``segment`` runs under the overrides."""
         kind = segment.motion.kind
-        if segment.job.jog or kind == DWELL:  # GRBL: no override on jogs
+        # GRBL: no override on jogs, nor (as built by default) on probe cycles
+        if segment.job.jog or kind in (DWELL, PROBE):
             return 1.0
         return (self.overrides[1] if kind == RAPID else self.overrides[0]) / 100.0
 

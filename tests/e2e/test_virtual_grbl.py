@@ -462,6 +462,19 @@ def test_a_probe_off_the_plate_stops_where_the_tip_leaves_it(connect):
     assert command(port, "G38.4 Z40 F300") == ["ALARM:4"]
 
 
+def test_the_feed_override_leaves_a_probe_move_at_its_feed(connect):
+    # GRBL's default build keeps probe cycles out of the feed override
+    _grbl, port = connect(speed=1.0, stock_mm=STOCK_MM, touch_plate_mm=PLATE_MM)
+    port.write(b"G90 G38.2 Z-10 F60\n")  # 72 mm down at 1 mm/s: still running
+    running = wait_state(port, "Run")
+    port.write(b"\x91\x91\x91")  # feed +30 %
+    reports = [parse_response(status(port)) for _ in range(5)]
+    assert parse_response(running).feed == pytest.approx(60.0)
+    assert all(r.feed == pytest.approx(60.0) for r in reports if r.feed)
+    assert any(r.overrides is not None and r.overrides[0] == 130 for r in reports)
+    port.write(b"\x18")  # reset: stop the probe
+
+
 @hypothesis.settings(max_examples=25, deadline=None)
 @given(
     plate=st.floats(0.0, 30.0),
