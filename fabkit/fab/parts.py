@@ -489,20 +489,20 @@ def _disk_outline(centres, core: float, around: float, m: Material) -> np.ndarra
     ``round`` (:attr:`Material.disk_shape`): the circle through the point ``around``
     beyond the farthest hole centre. ``hull``: the convex hull of a circle of radius
     ``around`` about every hole centre and of the joint's cylinder (radius ``core``,
-    at least ``around``): as much disk round each hole, and under the beams' ends, as
-    the round one has, without the wood between the beams that the round one
-    reaches out with, which is where the neighbouring joints' beams and disks pass
-    (on the bundled model it leaves 11 joints without a disk where the round one
-    left 17, and nests on 6 sheets instead of 7).
+    at least ``around`` and at most the round disk's): as much disk round each hole,
+    and under the beams' ends, as the round one has, without the wood between the
+    beams that the round one reaches out with, which is where the neighbouring
+    joints' beams and disks pass (on the bundled model it leaves 11 joints without a
+    disk where the round one left 17, and nests on 6 sheets instead of 7).
     """
     a = 2 * np.pi * np.arange(DISK_SEGMENTS) / DISK_SEGMENTS
     ring = np.stack([np.cos(a), np.sin(a)], axis=1)
+    reach = max((float(np.linalg.norm(c)) for c in centres), default=core)
     if m.disk_shape == "round" or not centres:
-        reach = max((float(np.linalg.norm(c)) for c in centres), default=core)
         return (reach + around) * ring
-    points = np.vstack(
-        [c + around * ring for c in centres] + [max(core, around) * ring]
-    )
+    # the cylinder, but never past the round disk (holes lie outside it, as a rule)
+    middle = min(max(core, around), reach + around)
+    points = np.vstack([c + around * ring for c in centres] + [middle * ring])
     return points[ConvexHull(points).vertices]  # counter-clockwise in 2D
 
 
