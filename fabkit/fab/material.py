@@ -22,7 +22,7 @@ A profile is a TOML file with a schema version and units in the key names::
     label_cap_height_mm = 6.0          # engraved ids
     label_min_cap_height_mm = 3.0
     label_clearance_mm = 2.0
-    disk_margin_mm = 5.0               # support disk beyond its outermost holes
+    disk_margin_mm = 5.0               # support disk round each of its holes
     disk_shape = "hull"                # or "round": a circle round the joint axis
     stock_radii_mm = [8, 10, 12, 15, 20, 25, 30, 40]
     keep_grain = false                 # true: beams run along the sheet's width only
@@ -154,6 +154,21 @@ def _passes(value: int) -> str | None:
     )
 
 
+MIN_DISK_MARGIN_MM = 0.75
+"""The least wood a support disk keeps round each tie hole: as much as a beam keeps
+round its own (at 0 every hole of a hull disk breaks through its edge, and the parts
+check refused the job as a bug)."""
+
+
+def _disk_margin(value: float) -> str | None:
+    if value >= MIN_DISK_MARGIN_MM:
+        return None
+    return (
+        f"a number >= {MIN_DISK_MARGIN_MM:g} (the wood round each tie hole of a "
+        "support disk; less breaks out under a cable tie)"
+    )
+
+
 DISK_SHAPES = ("hull", "round")
 """``[parts] disk_shape``: the default first (see :attr:`Material.disk_shape`)."""
 
@@ -244,7 +259,7 @@ SCHEMA = {
             "label_min_cap_height_mm": Key(float, check=positive),
             "label_clearance_mm": Key(float, check=non_negative),
             "disk_margin_mm": Key(
-                float, check=non_negative, required=False, default=5.0
+                float, check=_disk_margin, required=False, default=5.0
             ),
             "disk_shape": Key(
                 str, choices=DISK_SHAPES, required=False, default=DISK_SHAPES[0]

@@ -441,11 +441,14 @@ def _disk_part(s: Structure, v: int, number: int, beam_holes, m: Material):
     frame = np.stack([x, y], axis=1)  # model mm -> the disk's plane
     spots: list[list[np.ndarray]] = []  # [centre, the beams' outward direction]
     ties: list[tuple[np.ndarray, int]] = []  # (a beam's tie hole, the disk hole)
+    # per hole: the side (+1 left, -1 right of its beam, seen along the axis) of each
+    # beam it serves; a tie goes down one side of its beam and up the other
+    sides: list[list[tuple[np.ndarray, np.ndarray, float]]] = []
     for e, p in beam_holes:
         q = (p - origin) @ frame
         u = _unit(s.direction[e, 0 if s.edges[e, 0] == v else 1] @ frame)
         w = np.array([-u[1], u[0]])
-        for c in (q + side * w, q - side * w):
+        for c, sign in ((q + side * w, 1.0), (q - side * w, -1.0)):
             near = [
                 k
                 for k, (o, _) in enumerate(spots)
@@ -455,9 +458,11 @@ def _disk_part(s: Structure, v: int, number: int, beam_holes, m: Material):
                 o, d = spots[near[0]]
                 spots[near[0]] = [0.5 * (o + c), _unit(d + u)]
                 ties.append((p, near[0]))
+                sides[near[0]].append((q, u, sign))
             else:
                 ties.append((p, len(spots)))
                 spots.append([c, u])
+                sides.append([(q, u, sign)])
     # every hole clear of every beam's slab (seen along the axis, a beam's slab is a
     # strip as wide as the material): a shared hole between two beams at a small angle,
     # or one beside a third beam, moves to the nearest point with room (_clear_of)
@@ -465,7 +470,7 @@ def _disk_part(s: Structure, v: int, number: int, beam_holes, m: Material):
     centres = [c for c, _ in spots]
     for k, (c, d) in enumerate(spots):
         others = np.array([o for i, o in enumerate(centres) if i != k]).reshape(-1, 2)
-        centres[k] = _clear_of(c, d, footprints, others, r_hole)
+        centres[k] = _clear_of(c, d, footprints, others, r_hole, sides[k])
     to_3d[:3, 3] = s.centre[v]  # place_disks moves it along the axis to its place
     outline = _disk_outline(centres, float(s.radius[v]), r_hole + m.disk_margin, m)
     holes = tuple(Hole(float(c[0]), float(c[1]), m.tie_hole_diameter) for c in centres)
@@ -526,7 +531,7 @@ def _footprint(s: Structure, e: int, origin, frame):
     return MultiPoint(corners).convex_hull.buffer(0.5 * s.thickness)
 
 
-def _clear_of(c, direction, footprints, others, r_hole: float) -> np.ndarray:
+def _clear_of(c, direction, footprints, others, r_hole: float, sides=()) -> np.ndarray:
     """Where a disk hole of radius ``r_hole`` near ``c`` has room, growing no disk.
 
     Room: :data:`DISK_HOLE_CLEAR` from every footprint and from the ``others`` holes.
@@ -541,9 +546,15 @@ def _clear_of(c, direction, footprints, others, r_hole: float) -> np.ndarray:
         pts = shapely.points(points)
         gap = np.min([shapely.distance(f, pts) for f in footprints], axis=0)
         apart = np.linalg.norm(points[:, None, :] - others[None, :, :], axis=2)
-        return (gap >= r_hole + DISK_HOLE_CLEAR - 1e-6) & (
-            apart >= 2 * r_hole + DISK_HOLE_CLEAR - 1e-6
-        ).all(axis=1)
+        keep = np.ones(len(points), bool)
+        for q, u, sign in sides:  # on the side of each beam it serves, as designed
+            rel = points - q
+            keep &= sign * (u[0] * rel[:, 1] - u[1] * rel[:, 0]) > 0
+        return (
+            keep
+            & (gap >= r_hole + DISK_HOLE_CLEAR - 1e-6)
+            & (apart >= 2 * r_hole + DISK_HOLE_CLEAR - 1e-6).all(axis=1)
+        )
 
     if room(c[None, :])[0]:  # most holes have room where they are
         return c

@@ -856,3 +856,16 @@ def test_a_disk_shape_is_hull_by_default_round_when_asked_and_else_refused(tmp_p
     assert "disk_shape" in message
     assert '"hull"' in message
     assert '"round"' in message
+
+
+def test_a_disk_margin_under_the_wood_a_hole_needs_is_refused(tmp_path):
+    # at 0 every hole of a hull disk broke through its edge and the parts check
+    # stopped the job as a bug
+    path = tmp_path / "m.toml"
+    path.write_text(GOOD.replace("[parts]\n", "[parts]\ndisk_margin_mm = 0\n", 1))
+    with pytest.raises(ProfileError) as info:
+        load_material(path)
+    message = str(info.value)
+    assert "\n" not in message
+    assert "disk_margin_mm" in message
+    assert "0.75" in message
