@@ -843,29 +843,30 @@ def test_a_program_made_for_a_copy_that_kept_the_bundled_name_asks_which(
     assert "shop.toml" in capsys.readouterr().err
 
 
-def test_a_disk_shape_is_hull_by_default_round_when_asked_and_else_refused(tmp_path):
+def test_a_disk_shape_is_hull_by_default_and_round_when_asked(tmp_path):
     assert load_material("plywood-6mm").disk_shape == "hull"
     path = tmp_path / "m.toml"
     path.write_text(GOOD.replace("[parts]\n", '[parts]\ndisk_shape = "round"\n', 1))
     assert load_material(path).disk_shape == "round"
-    path.write_text(GOOD.replace("[parts]\n", '[parts]\ndisk_shape = "oval"\n', 1))
-    with pytest.raises(ProfileError) as info:
-        load_material(path)
-    message = str(info.value)
-    assert "\n" not in message
-    assert "disk_shape" in message
-    assert '"hull"' in message
-    assert '"round"' in message
 
 
-def test_a_disk_margin_under_the_wood_a_hole_needs_is_refused(tmp_path):
-    # at 0 every hole of a hull disk broke through its edge and the parts check
-    # stopped the job as a bug
+@pytest.mark.parametrize(
+    ("line", "named"),
+    [
+        ('disk_shape = "oval"', ("disk_shape", '"hull"', '"round"')),
+        # at 0 every hole of a hull disk broke through its edge, and the parts check
+        # stopped the job as a bug
+        ("disk_margin_mm = 0", ("disk_margin_mm", "0.75")),
+    ],
+)
+def test_a_support_disk_setting_out_of_range_is_refused_in_one_line(
+    tmp_path, line, named
+):
     path = tmp_path / "m.toml"
-    path.write_text(GOOD.replace("[parts]\n", "[parts]\ndisk_margin_mm = 0\n", 1))
+    path.write_text(GOOD.replace("[parts]\n", f"[parts]\n{line}\n", 1))
     with pytest.raises(ProfileError) as info:
         load_material(path)
     message = str(info.value)
     assert "\n" not in message
-    assert "disk_margin_mm" in message
-    assert "0.75" in message
+    for text in named:
+        assert text in message
