@@ -691,6 +691,9 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
             "parts": len(parts_doc["parts"]),
             "beams": s["beams"],
             "disks": s["disks"],
+            # (parts.json of before 2026-12-25 says nothing: its disks were round)
+            "disk_shape": parts_doc["material"].get("disk_shape", "round"),
+            "disk_margin_mm": parts_doc["material"].get("disk_margin_mm"),
             "cable_ties": s["cable_ties"],
             "time_s": sum(sh["time_s"] for sh in sheets),
             "cut_mm": sum(sh["cut_mm"] for sh in sheets),
@@ -787,7 +790,8 @@ def write_report(
         f"every vertex valence 3: {'yes' if model['valence_3'] else 'NO'}, closed: "
         f"{'yes' if model['closed'] else 'NO'} |",
         f"| structure | {g['beams']} beams, {g['joints']} joints, {t['disks']} support "
-        f"disks, {t['cable_ties']} cable ties, {t['steps']} assembly steps |",
+        f"disks ({_disk_kind(t)}), {t['cable_ties']} cable ties, {t['steps']} "
+        "assembly steps |",
         f"| material | {mat['name']} ({mat['process']}, {mat['thickness_mm']:g} mm), "
         f"{counted(t['sheets'], 'sheet')} of {w:g} x {h:g} mm |",
         f"| material use | {100 * t['utilisation']:.1f} % of the sheets inside their "
@@ -883,3 +887,14 @@ def write_report(
 
 def _mm(value: float | None) -> str:
     return "-" if value is None else f"{value:.3f} mm"
+
+
+def _disk_kind(totals: dict) -> str:
+    """How report.md names the support disks' shape: "hull, 5 mm round each hole"."""
+    margin = totals.get("disk_margin_mm")
+    shape = (
+        "the hull of their holes"
+        if totals.get("disk_shape") == "hull"
+        else "round, the paper's"
+    )
+    return shape + (f", {margin:g} mm of wood round each hole" if margin else "")

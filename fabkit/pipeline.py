@@ -1425,6 +1425,9 @@ def parts(
             "margin_mm": mat.sheet_margin,
             "spacing_mm": mat.spacing,
             "tie_hole_diameter_mm": mat.tie_hole_diameter,
+            # how the support disks were shaped (a profile may be edited later)
+            "disk_shape": mat.disk_shape,
+            "disk_margin_mm": mat.disk_margin,
             # the file itself: a copy of a bundled profile may keep its name
             "profile": str(Path(mat.path).resolve()),
         },

@@ -153,8 +153,8 @@ def test_booklet_holds_every_id(job):
 
 
 def test_joints_without_room_for_a_disk_have_none_in_every_file(job):
-    # measured on the default job: 17 of 196 joints, other parts within 30 mm of
-    # their ends on both sides, or across the ties' paths
+    # measured on the default job: 11 of 196 joints (17 with round disks), other
+    # parts within 30 mm of their ends on both sides, or across the ties' paths
     doc = json.loads((job / "parts.json").read_text())
     out = doc["disks_left_out"]
     assert out, "the default job has a disk for every joint: the test shows nothing"
@@ -184,6 +184,11 @@ def test_report_has_the_figures_of_the_files(job, tmp_path):
     n = len(doc["sheets"])
     assert f"{n} sheets of 600 x 400 mm" in report
     assert f"{len(doc['beams'])} beams" in report
+    # how the disks were shaped, from the profile, in both files
+    assert doc["material"]["disk_shape"] == "hull"
+    assert doc["material"]["disk_margin_mm"] == 5.0
+    disks = doc["summary"]["disks"]
+    assert f"{disks} support disks (the hull of their holes, 5 mm of wood" in report
     assert "Planarity" in report
     assert "Approximation" in report
     angles = json.loads((job / "beams-report.json").read_text())["joint_angle_deg"]
