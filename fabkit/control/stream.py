@@ -54,7 +54,13 @@ from fabkit.gcode.machine import Machine
 from fabkit.gcode.parser import program_lines
 from fabkit.gcode.program import PROBE, Motion, g_name
 from fabkit.gcode.resume import Resume, resume_plan
-from fabkit.gcode.simulate import Simulation, made_for, simulate, stock_work_zero
+from fabkit.gcode.simulate import (
+    Simulation,
+    made_for,
+    simulate,
+    stock_work_zero,
+    touch_span,
+)
 
 __all__ = [
     "ABORT",
@@ -725,7 +731,7 @@ def preflight_job(
     probed = [
         w
         for w in simulation.warnings
-        if w.kind.startswith("travel-") and "probed" in w.kind
+        if w.kind.startswith("travel-") and w.kind.endswith("-probed")
     ]
     if check and not problems and probed:
         problems.append(
@@ -1682,7 +1688,9 @@ class Streamer:
                 if self._hold_requested:
                     self._hold()
                 self._poll_if_due()
-                while any(b.number in self._probe_lines for _, b in self._in_flight):
+                while self._probe_lines and any(
+                    b.number in self._probe_lines for _, b in self._in_flight
+                ):
                     self._step()
                 if self._probe_stop is not None:
                     raise _StoppedError
@@ -2095,15 +2103,10 @@ class Streamer:
             not min(f, g) - PROBE_TOUCH_TOL_MM <= v <= max(f, g) + PROBE_TOUCH_TOL_MM
             for f, g, v in zip(first, last, point, strict=False)
         ):
-            span = ", ".join(
-                f"{a} {f:.3f} .. {g:.3f}"
-                for a, f, g in zip("XYZ", first, last, strict=False)
-                if abs(f - g) > 1e-9
-            )
             self._probe_stop = (
                 f"the probe on line {number} touched at machine {where}, where the "
                 "moves from the zero the program sets there leave the travel (they "
-                f"fit for a touch between machine {span})"
+                f"fit for a touch between machine {touch_span(first, last)})"
             )
         if self._probe_stop is not None:
             self._emit(

@@ -154,17 +154,17 @@ def _passes(value: int) -> str | None:
     )
 
 
-MIN_DISK_MARGIN_MM = 0.75
-"""The least wood a support disk keeps round each tie hole: as much as a beam keeps
-round its own (at 0 every hole of a hull disk breaks through its edge, and the parts
-check refused the job as a bug)."""
+HOLE_WOOD_MM = 0.75
+"""The least wood round a tie hole, in a beam and (``disk_margin_mm``) in a support
+disk: less breaks out under a cable tie (at a margin of 0 every hole of a hull disk
+broke through its edge, and the parts check refused the job as a bug)."""
 
 
 def _disk_margin(value: float) -> str | None:
-    if value >= MIN_DISK_MARGIN_MM:
+    if value >= HOLE_WOOD_MM:
         return None
     return (
-        f"a number >= {MIN_DISK_MARGIN_MM:g} (the wood round each tie hole of a "
+        f"a number >= {HOLE_WOOD_MM:g} (the wood round each tie hole of a "
         "support disk; less breaks out under a cable tie)"
     )
 

@@ -39,7 +39,7 @@ from scipy.spatial import ConvexHull
 from fabkit.errors import DesignError
 from fabkit.fab.disks import DiskLeftOut, place_disks
 from fabkit.fab.labels import place_label
-from fabkit.fab.material import Material, engrave_width
+from fabkit.fab.material import HOLE_WOOD_MM, Material, engrave_width
 from fabkit.fab.part import Hole, Part, signed_area
 from fabkit.geometry.assembly import AssemblyOrder
 from fabkit.geometry.joints import Structure
@@ -164,7 +164,8 @@ def _beam_part(s: Structure, e: int, jid: dict, name: str, m: Material):
                 )
             what = (
                 f"is at most {across:.1f} mm across{sliver}, too narrow for a "
-                f"{m.tie_hole_diameter:g} mm tie hole with 0.75 mm of wood round it"
+                f"{m.tie_hole_diameter:g} mm tie hole with {HOLE_WOOD_MM:g} mm of wood "
+                "round it"
             )
         else:
             what = (
@@ -215,7 +216,7 @@ def _beam_part(s: Structure, e: int, jid: dict, name: str, m: Material):
 
 
 def _tie_holes(outline, mid_i, mid_j, m: Material) -> list[tuple[str, tuple]]:
-    """Where the two tie holes may go, best first, each with 0.75 mm of wood all round.
+    """Where the two tie holes may go, best first, each with ``HOLE_WOOD_MM`` of wood.
 
     Each is ``(layout, (hole i, hole j))``, layout "along" or "across" the beam.
 
@@ -231,7 +232,7 @@ def _tie_holes(outline, mid_i, mid_j, m: Material) -> list[tuple[str, tuple]]:
 
     r = 0.5 * m.tie_hole_diameter
     apart = 2 * r + 1.5
-    safe = Polygon(outline).buffer(-(r + 0.75))
+    safe = Polygon(outline).buffer(-(r + HOLE_WOOD_MM))
     if safe.is_empty or safe.area <= 0:
         return []
     length = float(np.linalg.norm(mid_j - mid_i))

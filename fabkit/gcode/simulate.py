@@ -1002,12 +1002,14 @@ def _check(
     # after a zero set where a probe stopped, the moves shift with the touch: those
     # that fit the travel for some touch along the probe move are warned of, with
     # that range; only a program that fits for none is refused
-    floor_z = (
+    # a router's spoilboard top (the profile's work origin Z): no touch is under it,
+    # and with spoilboard_is_error no cut may go far below it
+    board = (
         float(machine.work_origin_mm[2])
         if machine.spindle is not None and not machine.is_laser
         else None
     )
-    touch_fits = _touch_ranges(table, paths, probed, low, high, floor_z)
+    touch_fits = _touch_ranges(table, paths, probed, low, high, board)
     shifted = np.zeros(kinds.size, bool)
     if touch_fits:
         shifted = np.isin(probed, np.fromiter(touch_fits, np.int64))
@@ -1015,12 +1017,7 @@ def _check(
     def touch_note(axis, values):
         def message(k):
             p = int(probed[k])
-            first, last = touch_fits[p]
-            where = ", ".join(
-                f"{'XYZ'[a]} {first[a]:.3f} .. {last[a]:.3f}"
-                for a in range(3)
-                if abs(first[a] - last[a]) > 1e-9
-            )
+            where = touch_span(*touch_fits[p])
             return (
                 f"{'XYZ'[axis]} = {values[k]:.3f} mm (machine) is outside the travel "
                 f"{low[axis]:.3f} .. {high[axis]:.3f} mm of {machine.name} with the "
@@ -1038,10 +1035,9 @@ def _check(
         note(errors, f"travel-{axis}-{side}", mask & ~shifted, made)
         shift = touch_note(axis, values)
         note(warnings, f"travel-{axis}-{side}-probed", mask & shifted, shift)
-    if spoilboard_is_error and machine.spindle is not None and not machine.is_laser:
-        # the profile's work origin is the spoilboard's top (machine Z): a feed move
-        # far below it cuts the spoilboard, or the bed under it, whatever the travel
-        board = float(machine.work_origin_mm[2])
+    if spoilboard_is_error and board is not None:
+        # a feed move far below the spoilboard's top cuts it, or the bed under it,
+        # whatever the travel
         # each motion's own points (its end among them): the move that goes down is
         # the one named, not the next one that starts down there
         deepest = np.minimum.reduceat(paths.points[:, 2], paths.offsets[:-1])
@@ -1219,6 +1215,15 @@ def _check(
     }
 
 
+def touch_span(first: Sequence[float], last: Sequence[float]) -> str:
+    """A touch range as the messages say it, machine mm: ``Z -78.950 .. -70.000``."""
+    return ", ".join(
+        f"{'XYZ'[a]} {first[a]:.3f} .. {last[a]:.3f}"
+        for a in range(3)
+        if abs(first[a] - last[a]) > 1e-9
+    )
+
+
 def _touch_ranges(
     table: _MotionTable,
     paths: _Paths,
@@ -1272,17 +1277,16 @@ def _touch_ranges(
                 if room_low > 0 or room_high < 0:
                     u_min, u_max = 1.0, 0.0
                 continue
-            lower, upper = room_low / step[a], room_high / step[a]
-            if step[a] < 0:  # dividing by it turns the bounds round
-                lower, upper = upper, lower
-            u_min, u_max = max(u_min, lower), min(u_max, upper)
-            # and the touch point end + u * step itself where a touch can be
+            # the moves, and the touch point end + u * step itself, where they can be
             least = low[a] if a != 2 or floor_z is None else max(low[a], floor_z)
-            lower = (least - 1e-6 - end[a]) / step[a]
-            upper = (high[a] + 1e-6 - end[a]) / step[a]
-            if step[a] < 0:
-                lower, upper = upper, lower
-            u_min, u_max = max(u_min, lower), min(u_max, upper)
+            for below, above in (
+                (room_low, room_high),
+                (least - 1e-6 - end[a], high[a] + 1e-6 - end[a]),
+            ):
+                lower, upper = below / step[a], above / step[a]
+                if step[a] < 0:  # dividing by it turns the bounds round
+                    lower, upper = upper, lower
+                u_min, u_max = max(u_min, lower), min(u_max, upper)
         if u_min <= u_max:
             found[p] = (end + u_min * step, end + u_max * step)
     return found

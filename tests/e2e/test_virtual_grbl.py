@@ -470,7 +470,9 @@ def test_the_feed_override_leaves_a_probe_move_at_its_feed(connect):
     port.write(b"\x91\x91\x91")  # feed +30 %
     reports = [parse_response(status(port)) for _ in range(5)]
     assert parse_response(running).feed == pytest.approx(60.0)
-    assert all(r.feed == pytest.approx(60.0) for r in reports if r.feed)
+    feeds = [r.feed for r in reports if r.feed]
+    assert feeds  # the probe still runs: every report carries its feed
+    assert all(f == pytest.approx(60.0) for f in feeds)
     assert any(r.overrides is not None and r.overrides[0] == 130 for r in reports)
     port.write(b"\x18")  # reset: stop the probe
 
