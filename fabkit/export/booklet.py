@@ -129,13 +129,21 @@ class PartDoc:
         """Part-frame points (z = 0, the mid-plane) -> model space (mm)."""
         return in_model(points, self.to_3d)
 
-    @property
-    def length(self) -> float:
-        return float(np.ptp(self.outline[:, 0]))
+    @cached_property
+    def size(self) -> tuple[float, float]:
+        """The part's overall size (mm) as a ruler measures it.
 
-    @property
-    def height(self) -> float:
-        return float(np.ptp(self.outline[:, 1]))
+        A beam's is its length along its edge by its height. Any other part (a
+        support disk, whose hull has no frame of its own) gets its smallest box
+        at any angle: its own frame's box can be a quarter longer.
+        """
+        if self.kind == "beam":
+            length, height = np.ptp(self.outline, axis=0)
+            return float(length), float(height)
+        box = shapely.minimum_rotated_rectangle(shapely.Polygon(self.outline))
+        corners = np.asarray(box.exterior.coords)[:3]
+        sides = np.linalg.norm(np.diff(corners, axis=0), axis=1)
+        return float(sides.max()), float(sides.min())
 
     @property
     def cut_length(self) -> float:
@@ -898,7 +906,7 @@ class _Writer:
                     p.id,
                     p.label,
                     f"{a} - {b}",
-                    f"{p.length:.1f} x {p.height:.1f}",
+                    f"{p.size[0]:.1f} x {p.size[1]:.1f}",
                     str(p.sheet),
                     str(s.number),
                 ]
@@ -910,7 +918,7 @@ class _Writer:
                         p.id,
                         p.label,
                         disk_joint.get(p.id, "-"),
-                        f"{p.length:.1f} x {p.height:.1f}",
+                        f"{p.size[0]:.1f} x {p.size[1]:.1f}",
                         str(p.sheet),
                         str(job.step_of.get(p.id, "-")),
                     ]

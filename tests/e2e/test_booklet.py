@@ -87,6 +87,36 @@ def test_every_part_and_joint_id_is_in_the_parts_table(doc, pages):
             assert any(p["label"] in pages[n] for n in table), p["id"]
 
 
+def test_parts_table_gives_each_part_the_box_a_ruler_finds(doc, pages):
+    """A beam's size is along its edge by its height; a disk's is its smallest box.
+
+    The smallest box is found here by turning the outline through half a turn in
+    0.25 degree steps, not by the booklet's own means.
+    """
+    text = "\n".join(pages[n] for n in titled(pages, "Parts"))
+    printed = {
+        m[1]: (float(m[2]), float(m[3]))
+        for m in re.finditer(r"^([BD]\d+) .*?(\d+\.\d) x (\d+\.\d) ", text, re.M)
+    }
+    assert set(printed) == {p["id"] for p in doc["parts"]}
+    turns = np.radians(np.arange(0.0, 180.0, 0.25))
+    rotations = np.stack([np.cos(turns), np.sin(turns)], axis=1)
+    disks = 0
+    for p in doc["parts"]:
+        outline = np.asarray(p["outline_mm"], float)
+        if p["kind"] == "beam":
+            expected = tuple(np.ptp(outline, axis=0))
+        else:
+            disks += 1
+            along = outline @ rotations.T  # (points, turns)
+            across = outline @ np.stack([-rotations[:, 1], rotations[:, 0]], 1).T
+            a, b = np.ptp(along, axis=0), np.ptp(across, axis=0)
+            best = int(np.argmin(a * b))
+            expected = (max(a[best], b[best]), min(a[best], b[best]))
+        assert printed[p["id"]] == pytest.approx(expected, abs=0.15), p["id"]
+    assert disks > 0
+
+
 def test_each_sheet_map_names_the_parts_on_its_sheet(doc, pages):
     maps = titled(pages, "Sheet ")
     assert len(maps) == len(doc["sheets"])
