@@ -188,18 +188,19 @@ def long_program(n: int) -> str:
 
 
 @contextlib.contextmanager
-def _sending(tmp_path, stdin):
-    """``fabkit send`` of a 160-move job in a child process, at 20 times real speed.
+def _sending(tmp_path, stdin, program: str | None = None, **virtual):
+    """``fabkit send`` of a job (160 moves unless ``program``) in a child process.
 
+    The virtual GRBL runs at 20 times real speed, with ``virtual``'s settings.
     Yields (virtual GRBL, program path, child, its stderr as a :class:`_Reader`); the
     child's stdout is read to its end on leaving, into ``child.out``.
     """
     import subprocess
     import sys
 
-    vg = VirtualGrbl(MACHINE, speed=20).start()
+    vg = VirtualGrbl(MACHINE, speed=20, **virtual).start()
     nc = tmp_path / "job.nc"
-    nc.write_text(long_program(160))
+    nc.write_text(long_program(160) if program is None else program)
     child = subprocess.Popen(
         [sys.executable, "-m", "fabkit", "send", str(nc), "--port", vg.port, "--yes"],
         stdin=stdin,
@@ -306,6 +307,62 @@ def test_ctrl_c_then_abort_resets_and_names_the_line_to_resume_from(tmp_path):
     a, b = np.array(motions[0].start), np.array(motions[-1].end)
     t = np.clip(np.dot(p - a, b - a) / max(np.dot(b - a, b - a), 1e-12), 0, 1)
     assert np.linalg.norm(a + t * (b - a) - p) < 0.01
+
+
+@pytest.mark.parametrize("answer", ["r", "a"])
+def test_ctrl_c_during_a_probe_holds_it_and_the_answer_finishes_or_stops_it(
+    tmp_path, answer
+):
+    # the probe creeps 15 mm down to a plate at machine Z -65 (10 mm stock, 5 mm plate):
+    # Ctrl-C while it moves holds it there; resumed, it touches and the job runs on
+    # from the zero it set; aborted, nothing after it runs and the hint names it
+    import signal
+    import subprocess
+
+    lines = ["G21 G90", "G0 X50 Y50 Z30", "G38.2 Z0 F30", "G92 Z5", "G0 Z10"]
+    lines += ["M3 S12000", "G1 Z-1 F300", "G1 X60 F600", "G0 Z10", "M5", "M30"]
+    program = "\n".join(lines) + "\n"
+    with _sending(
+        tmp_path, subprocess.PIPE, program, stock_mm=10.0, touch_plate_mm=5.0
+    ) as (vg, nc, child, err):
+        deadline = time.monotonic() + 20
+        # on the probe move: the rapid down to Z30 (machine -50) is done
+        while not (vg.state == "Run" and vg.position_mm[2] < -50.5):
+            assert time.monotonic() < deadline, err.text
+            time.sleep(0.01)
+        child.send_signal(signal.SIGINT)
+        err.wait_for(lambda t: "[a]bort, then Enter: " in t)
+        held_z = vg.position_mm[2]
+        held = vg.state
+        child.stdin.write(answer.encode() + b"\n")
+        child.stdin.flush()
+        child.stdin.close()
+    assert held == "Hold:0", err.text
+    # held on the way down, above the plate: the tip had not reached it
+    assert -65.0 < held_z < -50.0 - 0.1, held_z
+    events = [json.loads(x) for x in nc.with_suffix(".log.jsonl").open()]
+    kinds = [e["event"] for e in events]
+    if answer == "r":
+        assert child.returncode == 0, err.text
+        assert "line 3: the probe touched at machine" in err.text, err.text
+        (probe,) = [e for e in events if e["event"] == "probe"]
+        assert probe["touched"]
+        assert probe["mpos"][2] == pytest.approx(-65.0)
+        # each line once, in order; the cut ran 1 mm under the plate's zero
+        assert [r for r in vg.received if not r.startswith("$")] == [
+            clean_block(x) for x in lines
+        ]
+        cut = [m for text, ms in vg.executed if text == "G1Z-1F300" for m in ms]
+        assert cut[-1].end[2] == pytest.approx(-65.0 - 5.0 - 1.0)
+        assert kinds.index("hold") < kinds.index("resume") < kinds.index("probe")
+    else:
+        assert child.returncode == 130, err.text
+        assert "aborted" in err.text
+        assert vg.resets >= 1
+        # nothing after the probe reached the controller, and the resume is the probe
+        assert "G92Z5" not in vg.received
+        assert "--resume-from 3" in err.text, err.text
+        assert "probe" not in kinds
 
 
 def test_keys_on_the_terminal_override_the_feed_and_a_hold_still_asks(tmp_path):
