@@ -348,9 +348,12 @@ def _beams_options(p: argparse.ArgumentParser, *, thickness: bool = True) -> Non
     )
     p.add_argument(
         "--keep-clear",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
+        default=True,
         help="lower beams (at their joints, at most to half height) where they come "
-        "closer than the sheet thickness to a beam they share no joint with",
+        "closer than the sheet thickness to a beam they share no joint with (the "
+        "default); --no-keep-clear keeps every height and leaves such pairs as they "
+        "are",
     )
     p.add_argument(
         "--hold-apart",

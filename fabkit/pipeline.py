@@ -274,7 +274,7 @@ class BeamsReport:
 def beam_options(
     size_mm: float,
     *,
-    keep_clear: bool = False,
+    keep_clear: bool = True,
     thickness_mm: float = 6.0,
     **options: Any,
 ):
@@ -431,7 +431,7 @@ def beams(
     parallel: bool = False,
     normals: str = "polygon",
     thickness_mm: float = 6.0,
-    keep_clear: bool = False,
+    keep_clear: bool = True,
     hold_apart: bool = True,
     progress: Progress | None = None,
     picture: bool = True,
@@ -783,9 +783,11 @@ class PartsReport:
 def clearance_line(clear: Mapping[str, Any]) -> str:
     """One line on what the beams stage did to keep beams apart (beams-report.json)."""
     n = len(clear["joints_lowered"])
+    found = clear["pairs_found"]
     text = (
-        f"clearance {clear['clearance_mm']:g} mm: {clear['pairs_found']} pairs of "
-        "beams with no joint in common came closer"
+        f"clearance {clear['clearance_mm']:g} mm: "
+        f"{counted(found, 'pair') if found else 'no pair'} of beams with no joint in "
+        f"common came closer"
     )
     if n:
         text += (
@@ -847,7 +849,12 @@ def clash_warning(
     helps = {
         "cell": "use fewer --sites, lower beams (--height) or a larger --size",
         "thin": "use lower beams (--height), a larger --size"
-        + ("" if kept_clear else ", or --keep-clear (lowers them at their joints)"),
+        + (
+            ""
+            if kept_clear
+            else ", or the default --keep-clear instead of --no-keep-clear (lowers "
+            "them at their joints)"
+        ),
         "moved": "it shifts joints to lengthen edges shorter than --min-length and to "
         "open narrow joint angles, which folds the structure where the cells are "
         "small for the least length; use "

@@ -661,10 +661,12 @@ def keep_clear(
         if not moved:
             break
         found = clashes()
-        if len(found) <= len(best[1]):
+        if len(found) < len(best[1]):
             best = (x.copy(), found)
-    # the state with the fewest pairs left: never more than before (two coincident
-    # joints, say, where lowering both beams opened a third pair)
+    # the first state with the fewest pairs left: never more than before (two
+    # coincident joints, say, where lowering both beams opened a third pair), and no
+    # beam lowered further for a pair that lowering does not part (beams whose
+    # polygon-mesh edges pass too close for any height)
     x, found = best
     length = np.linalg.norm(x[1::2] - x[0::2], axis=1)
     lowered = {

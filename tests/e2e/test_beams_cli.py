@@ -64,7 +64,9 @@ def _quads(path):
 def test_beams_are_planar_and_the_report_is_honest(
     design_dir, capsys, extra, stock, tol
 ):
-    assert main(["beams", str(design_dir), *extra]) == 0
+    # every height as the bounds make it (keeping clear lowers some on purpose: its
+    # own tests hold those to the normal edges' ratios)
+    assert main(["beams", str(design_dir), *extra, "--no-keep-clear"]) == 0
     out = capsys.readouterr().out
     quads = _quads(design_dir / "beams.obj")
     design = json.loads((design_dir / "design.json").read_text())
@@ -184,9 +186,12 @@ def test_a_closed_output_pipe_is_not_an_error(design_dir):
     assert b"Traceback" not in err
 
 
-def test_keep_clear_is_recorded_and_reported(design_dir, capsys):
+@pytest.mark.parametrize("flag", [[], ["--keep-clear"]])
+def test_keep_clear_is_the_default_and_is_recorded_and_reported(
+    design_dir, capsys, flag
+):
     argv = ["beams", str(design_dir), "--no-picture", "--thickness", "4"]
-    assert main([*argv, "--keep-clear"]) == 0
+    assert main([*argv, *flag]) == 0
     out = capsys.readouterr().out
     design = json.loads((design_dir / "design.json").read_text())
     report = json.loads((design_dir / "beams-report.json").read_text())
@@ -194,8 +199,8 @@ def test_keep_clear_is_recorded_and_reported(design_dir, capsys):
     assert design["beams"]["options"]["clearance_mm"] == 4.0
     assert clear["clearance_mm"] == 4.0
     assert 0 <= clear["pairs_left"] <= clear["pairs_found"]
-    assert f"clearance 4 mm: {clear['pairs_found']} pairs" in out
-    assert main(argv) == 0
+    assert f"clearance 4 mm: {clear['pairs_found'] or 'no'} pair" in out
+    assert main([*argv, "--no-keep-clear"]) == 0
     design = json.loads((design_dir / "design.json").read_text())
     assert design["beams"]["options"]["clearance_mm"] == 0.0
     assert (
@@ -272,7 +277,8 @@ def test_the_beams_stage_names_beams_that_pass_through_each_other(tmp_path, caps
     out = tmp_path / "job"
     argv = ["tessellate", *thin_capsule_args(tmp_path), "-o", str(out)]
     assert main([*argv, "--no-picture"]) == 0
-    assert main(["beams", str(out), "--no-picture", "--min-length", "0"]) == 0
+    argv = ["beams", str(out), "--no-picture", "--min-length", "0", "--no-keep-clear"]
+    assert main(argv) == 0
     printed = capsys.readouterr().out
     report = json.loads((out / "beams-report.json").read_text())
     edges = json.loads((out / "design.json").read_text())["beams"]["edges"]
@@ -318,9 +324,8 @@ def test_the_beams_stage_names_beams_that_pass_through_each_other(tmp_path, caps
         if not shared and abs(sampled - 40.0) < 0.5:
             continue  # the sampling cannot tell
         assert c["cause"] == want, (c, sampled)
-    # with --keep-clear the pairs left are the ones listed
-    argv = ["beams", str(out), "--no-picture", "--min-length", "0", "--keep-clear"]
-    assert main(argv) == 0
+    # keeping clear (the default) the pairs left are the ones listed
+    assert main(argv[:-1]) == 0
     report = json.loads((out / "beams-report.json").read_text())
     left = {tuple(c["beams"]) for c in report["clearance"]["left"]}
     assert {tuple(c["beams"]) for c in report["clashes"]} == left

@@ -96,7 +96,7 @@ def test_a_minimal_job_loads():
     job = load_job(minimal_parts(), {"source": {"file": "x.obj"}})
     assert job.model == "x.obj"
     assert job.steps[0].new_joints == ("J1", "J2")
-    assert job.parts["B1"].length == 80.0
+    assert job.parts["B1"].size[0] == 80.0
 
 
 @pytest.mark.parametrize(

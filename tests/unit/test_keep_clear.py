@@ -89,18 +89,42 @@ def test_two_beams_reaching_into_each_other_are_lowered_until_clear():
         assert after == pytest.approx(24.0)
 
 
-def test_a_pair_whose_mid_edges_are_too_close_is_left_at_half_height():
+def test_a_pair_whose_mid_edges_are_too_close_is_left_at_full_height():
+    # no height parts beams whose mid-edges lie 2 mm apart: lowering them to half
+    # height would give up their heights for nothing, so they keep them
     x = _facing(1.0, -1.0)
     out, record = keep_clear(x, EDGES, BeamOptions(clearance_mm=6.0, min_length_mm=0))
     _invariants(x, out)
     assert [c.beams for c in record.left] == [(0, 1)]
     assert record.left[0].distance_mm < 6.0
-    np.testing.assert_allclose(
-        np.linalg.norm(out[1::2] - out[0::2], axis=1), CLEAR_FLOOR * 40.0
-    )
+    assert record.steps >= round((1 - CLEAR_FLOOR) / 0.1)  # it tried to the floor
+    np.testing.assert_array_equal(out, x)
+    assert record.lowered == {}
     assert record.left == tuple(
         beam_clashes(beam_quads(out[0::2], out[1::2], EDGES), EDGES, 6.0)
     )
+
+
+def test_lowering_stops_at_the_first_height_that_parts_what_it_can():
+    # two pairs: one parted by lowering, one whose mid-edges lie 2 mm apart (no
+    # height parts it); its beams go no lower than the step that parted the first
+    edges = np.array([[0, 1], [2, 3], [4, 5], [6, 7]])
+    x = np.zeros((16, 3))
+    parted = [(0, 15), (100, 15), (0, -15), (100, -15)]
+    too_close = [(300, 1), (400, 1), (300, -1), (400, -1)]
+    for v, (px, z) in enumerate([*parted, *too_close]):
+        _joint(x, v, (px, 0, z), (0, 0, 1), 40.0)
+    out, record = keep_clear(x, edges, BeamOptions(clearance_mm=6.0, min_length_mm=0))
+    _invariants(x, out)
+    assert [c.beams for c in record.left] == [(2, 3)]
+    lengths = np.linalg.norm(out[1::2] - out[0::2], axis=1)
+    # the first pair parted, at the fewest steps (inner edges 30 - L apart: L <= 24)
+    assert 20.0 <= lengths[:4].max() <= 24.0 + 1e-9
+    assert _distance(out[:8]) >= 6.0 - 1e-9
+    # the second pair's joints went down in the same steps, and no further: not
+    # all of them to the floor, where going on to the last step would take them
+    assert lengths[4:].min() < 40.0
+    assert lengths[4:].max() > CLEAR_FLOOR * 40.0 + 1.0
 
 
 def test_no_step_shortens_an_offset_edge_below_the_least_length():
