@@ -1043,7 +1043,9 @@ def _check(
         deepest = np.minimum.reduceat(paths.points[:, 2], paths.offsets[:-1])
         depth = board - deepest
         # rapids too: a G0 into the spoilboard is worse than a feed move
-        below = np.isin(kinds, (RAPID, LINEAR, ARC)) & (
+        # (its own name: ``below``, the moves under the stock surface, is for the
+        # rapid and spindle-off warnings after this)
+        into_board = np.isin(kinds, (RAPID, LINEAR, ARC)) & (
             depth > SPOILBOARD_TOL_MM + 1e-9
         )
         # after a probe set the zero, the depth is the dry run's guess (it takes the
@@ -1060,8 +1062,8 @@ def _check(
                 + probe_hint(k, 2)
             )
 
-        note(errors, "below-spoilboard", below & ~assumed, spoilboard)
-        note(warnings, "below-spoilboard-probed", below & assumed, spoilboard)
+        note(errors, "below-spoilboard", into_board & ~assumed, spoilboard)
+        note(warnings, "below-spoilboard-probed", into_board & assumed, spoilboard)
     # a rapid straight up out of a cut is normal; one that ends below the surface
     # or moves sideways while below it runs the tool through the stock
     last_z = paths.points[paths.offsets[1:] - 1, 2] - z_zero

@@ -736,6 +736,34 @@ def test_a_rapid_into_the_spoilboard_is_refused_and_a_probed_zero_only_warned():
     assert any("spoilboard" in w.message for w in sim.warnings)
 
 
+@pytest.mark.parametrize(
+    ("text", "kinds"),
+    [
+        # spindle never on, then a rapid sideways out of the cut
+        (
+            "G21 G90\nG0 X10 Y10 Z5\nG1 Z-1 F300\nG1 X50\nG0 X60 Z5\nM30\n",
+            {"cut-spindle-off", "rapid-below"},
+        ),
+        # M3 without S: the spindle at S0
+        (
+            "G21 G90\nM3\nG0 X10 Y10 Z5\nG1 Z-1 F300\nG1 X50\nG0 Z5\nM5\nM30\n",
+            {"cut-spindle-off"},
+        ),
+    ],
+    ids=["spindle-off-and-rapid", "s0"],
+)
+def test_send_s_spoilboard_check_keeps_the_spindle_off_and_rapid_warnings(text, kinds):
+    # send dry-runs with spoilboard_is_error: the cut with the spindle off, the cut
+    # at S0 and the rapid out of the stock sideways must still be warned of there
+    # (the spoilboard check once took over the mask those warnings use)
+    stock_top = (-795.0, -795.0, -74.0)
+    plain = simulate(text, ROUTER, work_offset=stock_top)
+    sent = simulate(text, ROUTER, work_offset=stock_top, spoilboard_is_error=True)
+    assert kinds <= {w.kind for w in plain.warnings}
+    assert [w.kind for w in sent.warnings] == [w.kind for w in plain.warnings]
+    assert sent.errors == plain.errors == ()
+
+
 def test_the_probe_note_is_only_where_a_zero_was_set_from_the_probe():
     # a G55 selected, or a G92.1, after a probe; an X error after a Z probe
     g55 = "G21 G90\nG0 X10 Y10 Z5\nG38.3 Z-2 F100\nG0 Z5\nG55\nG0 X-2000\nM30\n"
