@@ -10,9 +10,11 @@ the spindle or laser off. A program that never moves Z (a laser's) is framed at 
 height the tool stands at.
 
 It leaves the controller in ``G21 G90 G94 G0 M5``, the power-up modes, and its feed
-rate set; the tool ends above the box's corner nearest machine zero. ``fabkit send``
-dry-runs and pre-flights the frame like any program, then pre-flights the job again
-from where the frame left the tool.
+rate set; the tool ends where it stood before the frame (the job's first move, and
+every move of a G91 job such as a laser tool's "current position" one, starts
+there: left at the box's corner, such a job would run that far from the box just
+traced). ``fabkit send`` dry-runs and pre-flights the frame like any program, then
+pre-flights the job again from where the frame left the tool.
 
 Examples
 --------
@@ -34,6 +36,7 @@ G53 G1 X-725.000 Y-775.000 F3000
 G53 G1 X-725.000 Y-755.000
 G53 G1 X-785.000 Y-755.000
 G53 G1 X-785.000 Y-775.000
+G53 G0 X0.000 Y0.000
 G0
 """
 
@@ -152,6 +155,11 @@ def frame_program(
         lines.append(
             f"G53 G1 X{x:.3f} Y{y:.3f}" + (f" F{format_number(feed)}" if k == 0 else "")
         )
+    # back to where the tool stood: the job's moves were dry-run from there
+    sx, sy, sz = (float(v) for v in simulation.start)
+    lines.append(f"G53 G0 X{sx:.3f} Y{sy:.3f}")
+    if z is not None and abs(sz - z) > 1e-9:
+        lines.append(f"G53 G0 Z{sz:.3f}")  # down where it was, above its own XY
     lines.append("G0")  # the power-up motion mode again
     return Frame(
         text="\n".join(lines) + "\n",

@@ -415,8 +415,10 @@ def test_frame_traces_the_jobs_box_spindle_off_then_sends_the_job(
     traced = [m for line, ms in grbl.executed if line in frame for m in ms]
     assert all(m.spindle == 0 for m in traced)
     corners = {
-        tuple(np.round(np.array(m.end[:2]) - origin[:2], 3)) for m in traced[-4:]
+        tuple(np.round(np.array(m.end[:2]) - origin[:2], 3)) for m in traced[-5:-1]
     }
+    # then back where the tool stood (homed: machine zero), where the job starts
+    assert np.allclose(traced[-1].end, (0.0, 0.0, 0.0))
     xs = [10 + (k % 50) * 2 for k in range(200)]
     ys = [10 + (k // 50) * 0.5 for k in range(200)]
     box = {(x, y) for x in (min(xs), max(xs)) for y in (min(ys), max(ys))}

@@ -68,3 +68,21 @@ def test_a_job_that_never_moves_z_is_framed_at_the_tools_height():
     assert "Z" not in frame.text.split(")", 1)[1]  # no Z word after the comment
     assert (frame.work_low, frame.work_high) == ((10.0, 10.0), (50.0, 40.0))
     assert "M5" in frame.text.splitlines()  # the laser off whatever was left on
+
+
+def test_the_frame_leaves_the_tool_where_a_g91_job_starts():
+    # a laser tool's "current position" job: all G91, so it runs from wherever the
+    # tool is; left at the box's corner by the frame, it ran 5 mm off what was traced
+    job = "G21 G91\nM4\nG0 X5 Y5\nG1 X20 S600 F1500\n"
+    job += "G1 Y20\nG1 X-20\nG1 Y-20\nM5\nG90\n"
+    start = (100.0, 100.0, 0.0)
+    sim = simulate(job, LASER, start=start)
+    frame = frame_program(sim, LASER)
+    traced = simulate(frame.text, LASER, start=start)
+    assert traced.ok, traced.errors
+    end = traced.motion_list[-1].end
+    assert np.allclose(end, start)
+    again = simulate(job, LASER, start=tuple(end))
+    assert np.allclose(
+        [m.end for m in again.motion_list], [m.end for m in sim.motion_list]
+    )
