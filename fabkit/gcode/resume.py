@@ -42,6 +42,7 @@ F1200
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -122,6 +123,11 @@ def _block(text: str, number: int) -> Block:
 
 def _is_empty(block: Block) -> bool:
     return not (block.g or block.m or block.words)
+
+
+_START_PROBE_MM = (-1.25, -2.5, -0.75)
+"""Another start for the lines before the resume point: where the position there
+moves with it, the resume cannot know it (machine mm, inside any travel)."""
 
 
 def resume_plan(
@@ -262,6 +268,34 @@ def resume_plan(
                 drop = m.start[2] - m.end[2]
                 length = math.dist(m.start, m.end)
                 plunge_mm_min = m.feed_mm_min * drop / length
+    # where line N starts must not depend on where the job started: after G91 moves
+    # (a laser tool's "current position" job) it does, and the dry run's start
+    # (machine zero) is not where the stopped job began; the preamble went there
+    shifted = Interpreter(
+        laser_mode=laser,
+        work_offsets=initial,
+        machine_position=_START_PROBE_MM,
+        **homes,
+    )
+    for block in blocks:
+        if block.line >= start:
+            break
+        with contextlib.suppress(GCodeError):  # the main pass names such errors
+            shifted.execute(block)
+    drifted = [
+        a
+        for a, here, there, done in zip(
+            "XYZ", state.work_position, shifted.work_position, moved, strict=True
+        )
+        if done and abs(here - there) > _TOL_MM
+    ]
+    if drifted:
+        raise InvalidInputError(
+            f"resume from line {start}: where it starts on {', '.join(drifted)} "
+            "depends on where the job started (its moves before it are relative, "
+            "G91), which a resume cannot know; resume from a line before the first "
+            "relative move, or write the program in absolute coordinates (G90)"
+        )
     if any(abs(v) > _TOL_MM for v in state.g92_offset) or (
         abs(state.tool_length_offset) > _TOL_MM
     ):

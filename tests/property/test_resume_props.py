@@ -89,7 +89,12 @@ def test_resumed_program_moves_as_the_whole_one(lines, data):
         whole, whole_moves = run(lines)
     except GCodeError:  # an arc that ends where it starts, say
         assume(False)
-    resume = resume_plan(text, start, MACHINE)
+    try:
+        resume = resume_plan(text, start, MACHINE)
+    except InvalidInputError as err:  # relative moves from an unknown start
+        if "depends on where the job started" not in str(err):
+            raise
+        assume(False)
     here = (0.0, -10.0, 0.0)  # where the machine stands when the resume starts
     before = [m for n, ms in whole_moves if n < resume.line for m in ms]
     still = [all(abs(m.end[k] - m.start[k]) <= 1e-6 for m in before) for k in range(3)]
@@ -127,6 +132,19 @@ def test_a_g10_l20_zero_set_where_a_probe_stopped_is_refused_for_a_later_line():
     with pytest.raises(InvalidInputError, match="probe on line 3"):
         resume_plan(text, 8, MACHINE)
     assert resume_plan(text, 3, MACHINE).line == 3  # from the probe on: it probes
+
+
+def test_a_line_whose_start_follows_the_job_s_start_is_refused():
+    # a laser tool's "current position" job is all G91: where line 8 starts depends
+    # on where the job began, and the preamble went there from machine zero
+    laser = load_machine("diode-laser-400")
+    text = "G21 G17 G54\nG91\nM4\nG0 X5 Y5\nG1 X20 S600 F1500\nG1 Y20\n"
+    text += "G1 X-20\nG1 Y-20 S0\nM5\nG90\nM2\n"
+    with pytest.raises(InvalidInputError, match="depends on where the job started"):
+        resume_plan(text, 7, laser)
+    # absolute moves first, relative after: the start no longer matters
+    anchored = text.replace("G0 X5 Y5", "G90 G0 X5 Y5\nG91")
+    assert resume_plan(anchored, 8, laser).line == 8
 
 
 def test_comment_lines_move_the_start_to_the_next_block():
