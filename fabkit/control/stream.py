@@ -1002,7 +1002,8 @@ def _same_motion(a: Motion, b: Motion) -> bool:
         return (m.clockwise, tuple(m.plane)) if m.centre is not None else ()
 
     def power(m: Motion) -> float:  # S matters with the spindle (or laser) on
-        return m.power if m.spindle else 0.0
+        # but not on a rapid in laser mode: GRBL never fires the laser during G0
+        return m.power if m.spindle and not (m.laser and m.kind == "rapid") else 0.0
 
     return (
         (a.kind, a.line, a.spindle, power(a), turning(a))

@@ -498,6 +498,25 @@ def test_preflight_lets_harmless_leftovers_be(connect, machine):
     assert preflight(client, machine, text) == []
 
 
+def test_preflight_lets_a_leftover_s_be_on_a_laser_s_rapids():
+    # a LightBurn-style job: M4, then a G0 before the first S word; in laser mode
+    # the G0 never fires, so the S an earlier job left changes nothing
+    laser = load_machine("diode-laser-400")
+    with VirtualGrbl(laser, speed="instant") as grbl:
+        client = GrblClient(grbl.port, timeout_s=DEADLINE_S)
+        try:
+            job = "G21 G90\nM4\nG0 X10 Y10\nG1 X60 S800 F1000\nG1 Y40\nM5\nM2\n"
+            assert preflight(client, laser, job) == []
+            assert isinstance(client.command("S800")[-1], Ok)
+            assert preflight(client, laser, job) == []
+            # where the leftover S does fire (a G1 before the first S), it is named
+            fires = job.replace("G0 X10 Y10", "G1 X10 Y10 F1000")
+            (problem,) = preflight(client, laser, fires)
+            assert "controller is in S800" in problem
+        finally:
+            client.close()
+
+
 @pytest.mark.parametrize(
     ("status", "words", "inch", "expected"),
     [
