@@ -1435,6 +1435,14 @@ def _stop_hint(machine, simulation, stop, *, unit_mm: float = 1.0) -> str:
         if refused is not None and refused <= last_line
         else ""
     )
+    if refused is not None and refused < last_line:
+        # off every move: most likely because the lines after the refused one ran
+        # from where it started, and that is what the operator must check first
+        before += (
+            f"; lines {refused + 1} to {last_line} were answered after it and may "
+            f"have run from where line {refused} started, not from where it ends: "
+            "check the work there"
+        )
     return (
         f"; the tool {'was last seen' if stale else 'stopped'} at work {where}, on "
         f"none of the last {planner + 1} moves up to line {seen}: find the line to "

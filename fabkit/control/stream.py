@@ -2062,6 +2062,20 @@ class Streamer:
             self._emit({"event": "reset", "t": time.time()})
         elif isinstance(response, Offsets) and response.name == "PRB":
             self._probe_result(response)
+        elif (
+            isinstance(response, Unknown)
+            and self._in_flight
+            and not (self._expect_banner or self._stopping or self._aborted)
+        ):
+            # a line that is no reply GRBL 1.1 sends, while blocks wait for theirs:
+            # most likely an ok or error:N garbled on the way; the count is off by
+            # one from here on, and a refused line would go unnoticed
+            self._emit({"event": "message", "t": time.time(), "text": str(response)})
+            raise self._lost(
+                f"an unreadable reply ({response.text!r}) while {len(self._in_flight)} "
+                "blocks wait for theirs: an ok or error:N garbled on the way (noise "
+                "on the cable?), so which line it answered is not known"
+            )
         else:  # [MSG:...] and the like acknowledge nothing
             self._emit({"event": "message", "t": time.time(), "text": str(response)})
 

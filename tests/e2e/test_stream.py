@@ -882,6 +882,18 @@ def test_doubled_oks_stop_the_job_early(connect):
     assert len(grbl.executed) < 400
 
 
+def test_a_garbled_reply_stops_the_job_at_once(connect):
+    """A reply garbled on the way (an ok, or an error:N) answers some line fabkit
+    cannot tell: every later ok would be taken for the line before its own, and a
+    refused line would go unnoticed. The job stops there, not at its end."""
+    grbl, client = connect(speed=5.0, faults=Faults(garble_reply_at=60))
+    events = []
+    with pytest.raises(ConnectionLostError, match="unreadable reply"):
+        stream(client, program(segments(2000)), log=events.append)
+    assert not any(e["event"] == "done" for e in events)
+    assert len(grbl.executed) < 400
+
+
 @pytest.mark.parametrize("at", [60, 700])
 def test_one_doubled_ok_stops_the_job_within_a_few_lines(connect, at):
     """One ``ok`` twice: fabkit takes the next line for answered, and from then on

@@ -109,6 +109,19 @@ def test_a_refused_line_is_not_named_when_the_tool_is_seen_far_before_it():
     assert f"--resume-from {on}" in deep, deep
 
 
+def test_a_tool_off_every_move_after_a_refused_line_names_the_lines_that_ran():
+    # error on a line in the middle: the lines after it ran from where it started,
+    # which is why the tool is on none of the dry run's moves; those lines are named
+    sim = simulate(_dense(), MACHINE)
+    status = Status(state=MachineState.IDLE)
+    refused = _line_of_x(30.0)
+    last = refused + 8
+    at = (55.0, 40.0, -1.0)  # nowhere on the program's path
+    hint = _hint(sim, last, status, at, last, refused=refused)
+    assert "--resume-from" not in hint, hint
+    assert f"lines {refused + 1} to {last} were answered after it" in hint, hint
+
+
 def test_a_machine_position_in_inches_is_read_as_inches():
     # no WCO before the stop: the hint takes the report's MPos less the profile's
     # origin, and with $13=1 that MPos is in inches
