@@ -177,7 +177,8 @@ def _tessellate_options(p: argparse.ArgumentParser) -> None:
         metavar="S",
         help="seed of the initial sites; same seed, same result (default 0; fabkit "
         "run without --seed tries seeds 1 and 2, then seed 0 with --isotropy 0.6 and "
-        "1, when a design's beams cannot all be cut)",
+        "1, when a design's beams cannot all be cut, and seeds 1 and 2 for the "
+        "fewest beams passing through each other)",
     )
     p.add_argument(
         "--size",

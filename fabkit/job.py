@@ -25,7 +25,13 @@ from pathlib import Path
 from typing import Any
 
 from fabkit import __version__, pipeline
-from fabkit.errors import DesignError, FabkitError, InvalidInputError, counted
+from fabkit.errors import (
+    DesignError,
+    FabkitError,
+    InvalidInputError,
+    SolverError,
+    counted,
+)
 
 __all__ = [
     "DEFAULT_MATERIALS",
@@ -46,6 +52,10 @@ all be made into parts (:class:`~fabkit.errors.DesignError`) and no seed was giv
 BEAMS_OFF_MODEL = 0.15
 """The report warns when the beams' mid-surface lies farther than this share of the
 model's diagonal from it (Spot at the defaults: 6 %; at 100 mm and 16 sites: 56 %)."""
+CLASH_SEEDS = 3
+"""Tessellation seeds ``run_job`` tries, from the first, while the beams of a design
+pass through each other (and no seed was given): it keeps the design with the fewest
+such pairs (bunny at the defaults: 11, 4 and 7 pairs for seeds 0-2)."""
 MORE_EVEN = (0.6, 1.0)
 """Isotropies ``run`` tries, from the first seed, once its seeds failed (unless the
 isotropy was given): more even cells, less of the paper's curvature alignment."""
@@ -380,30 +390,48 @@ def run_job(
             f"{mat.name}: run --from beams to make the beams for it"
         )
         log.warning(notes[-1])
+
+    def design(seed: int, isotropy: float | None) -> int:
+        """Tessellate and build the beams; the pairs of beams that clash."""
+        stage(
+            "tessellate",
+            lambda p: pipeline.tessellate(
+                mesh,
+                job,
+                progress=p,
+                picture=pictures,
+                seed=seed,
+                isotropy=isotropy,
+                **tess,
+            ),
+        )
+        stage(
+            "beams",
+            lambda p: pipeline.beams(
+                job,
+                thickness_mm=mat.thickness,
+                progress=p,
+                picture=pictures,
+                **dict(beams or {}),
+            ),
+        )
+        made = reports.get("beams") if "beams" in todo else None
+        return len(made.report.get("clashes") or ()) if made is not None else 0
+
+    searched = False  # seeds tried for fewer clashes: once, from the first design
     for attempt, (seed, isotropy) in enumerate(attempts):
         try:
-            stage(
-                "tessellate",
-                lambda p, seed=seed, isotropy=isotropy: pipeline.tessellate(
-                    mesh,
-                    job,
-                    progress=p,
-                    picture=pictures,
-                    seed=seed,
-                    isotropy=isotropy,
-                    **tess,
-                ),
-            )
-            stage(
-                "beams",
-                lambda p: pipeline.beams(
-                    job,
-                    thickness_mm=mat.thickness,
-                    progress=p,
-                    picture=pictures,
-                    **dict(beams or {}),
-                ),
-            )
+            clashes = design(seed, isotropy)  # each stage only if in todo
+            if clashes and not fixed_seed and not searched and CLASH_SEEDS > 1:
+                searched = True
+                seed, note = _fewest_clashes(
+                    job, design, seed, isotropy, clashes, reports
+                )
+                retries.append(note)
+                # should the kept design fail the parts stage, not made again
+                attempts[attempt + 1 :] = [
+                    a for a in attempts[attempt + 1 :] if a != (seed, isotropy)
+                ]
             stage(
                 "parts",
                 lambda p: pipeline.parts(
@@ -480,6 +508,86 @@ def run_job(
         booklet=booklet,
         report=report,
         summary=summary,
+    )
+
+
+_DESIGN_FILES = (*pipeline.TESSELLATE_OUTPUTS, *pipeline.STAGE_OUTPUTS["beams"])
+"""What the tessellate and beams stages leave in a job folder (exact names)."""
+
+
+def _fewest_clashes(
+    job: Path,
+    design: Callable[[int, float | None], int],
+    seed: int,
+    isotropy: float | None,
+    clashes: int,
+    reports: dict[str, Any],
+) -> tuple[int, str]:
+    """Try the next seeds while beams pass through each other; keep the fewest.
+
+    The design of ``seed`` (``clashes`` pairs) is in ``job``. ``design(seed,
+    isotropy)`` makes another there and returns its pairs. Up to
+    :data:`CLASH_SEEDS` seeds in all are tried, stopping at one with none; the files
+    of the best so far wait in a folder of their own inside ``job`` (removed on the
+    way out, whatever happens) and are put back if a later seed made the last
+    design, and so are the stages' entries in ``reports``. A seed whose design
+    fails (beams in line, a solver that gives up) is passed over. Returns the seed
+    kept and the note for the report.
+    """
+    import shutil
+    import tempfile
+
+    found: dict[int, int | str] = {seed: clashes}
+    best = last = seed
+    seeds = range(seed + 1, seed + CLASH_SEEDS)
+    log.warning(
+        "the beams of seed %d: %s through each other; tessellating with seed%s %s "
+        "too, to keep the design with the fewest",
+        seed,
+        counted(clashes, "pair passes", "pairs pass"),
+        "s" if len(seeds) > 1 else "",
+        " and ".join(str(s) for s in seeds),
+    )
+    with tempfile.TemporaryDirectory(dir=job, prefix=".fabkit-design-") as held:
+        kept = Path(held)
+        made = {}
+
+        def hold() -> None:
+            made.update((k, reports.get(k)) for k in ("tessellate", "beams"))
+            for old in kept.iterdir():
+                old.unlink()
+            for name in _DESIGN_FILES:
+                if (job / name).is_file():
+                    shutil.copy2(job / name, kept / name)
+
+        hold()
+        for other in seeds:
+            try:
+                found[other] = design(other, isotropy)
+            except (DesignError, SolverError) as err:
+                found[other] = f"failed: {err}"
+                log.warning("seed %d passed over: %s", other, err)
+                continue
+            last = other
+            if found[other] < found[best]:
+                best = other
+                hold()
+                if not found[other]:
+                    break
+        if best != last:  # the files of the best one back in place
+            for name in _DESIGN_FILES:
+                (job / name).unlink(missing_ok=True)
+            for path in kept.iterdir():
+                path.replace(job / path.name)
+            reports.update(made)
+    told = ", ".join(
+        f"seed {s}: {n if isinstance(n, int) else 'failed'}" for s, n in found.items()
+    )
+    at = f" at isotropy {isotropy:g}" if isotropy is not None else ""
+    return best, (
+        f"tessellated{at} with {len(found)} seeds for the fewest pairs of beams "
+        f"passing through each other ({told}) and kept seed {best} (--seed N makes "
+        "that one design only)"
     )
 
 

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import shapely
 
+from fabkit import job as jobs
 from fabkit.cli import main
 from fabkit.control.protocol import clean_block
 from fabkit.control.virtual import VirtualGrbl
@@ -240,7 +241,8 @@ def test_rerun_from_gcode_reuses_the_earlier_stages(job, capsys):
     argv = ["run", "-o", str(job), "--from", "gcode", "--no-pictures", "--jobs", "1"]
     assert main(argv) == 0
     out = capsys.readouterr().out
-    assert "tessellate" not in out.split("\n", 1)[1].split("parts on")[0]
+    stages = out.split("\n", 1)[1].split("parts on")[0]
+    assert not re.search(r"^\s*tessellate\b", stages, re.M)  # no such stage line
     assert (job / "design.json").stat().st_mtime_ns == design
     assert (job / "parts.json").stat().st_mtime_ns == parts
     # the same input gives the same programs, in one process as in several
@@ -365,6 +367,34 @@ def _seeds_tried(monkeypatch):
     return seeds
 
 
+def test_seeds_are_tried_for_the_fewest_beams_passing_through_each_other(job):
+    # the bundled job's seed 0 has beams that clash: seeds 1 and 2 are tried too,
+    # and the design kept is the one with the fewest pairs, which the parts stage
+    # then finds again on the trimmed beams it cuts
+    report = (job / "report.md").read_text()
+    found = re.search(
+        r"tessellated with (\d) seeds for the fewest pairs of beams passing through "
+        r"each other \(([^)]*)\) and kept seed (\d+)",
+        report,
+    )
+    if found is None:  # a design with none at its first seed needs no search
+        assert not json.loads((job / "beams-report.json").read_text())["clashes"]
+        return
+    counts = dict(re.findall(r"seed (\d+): (\d+|failed)", found[2]))
+    assert len(counts) == int(found[1]) <= jobs.CLASH_SEEDS
+    pairs = {int(s): int(n) for s, n in counts.items() if n != "failed"}
+    kept = int(found[3])
+    assert pairs[kept] == min(pairs.values())
+    assert kept == min(s for s, n in pairs.items() if n == pairs[kept])
+    design = json.loads((job / "design.json").read_text())
+    assert design["tessellation"]["seed"] == kept
+    beams = json.loads((job / "beams-report.json").read_text())
+    assert len(beams["clashes"]) == pairs[kept]
+    parts = json.loads((job / "parts.json").read_text())
+    assert len(parts["clashes"]) == pairs[kept]
+    assert not [p for p in job.iterdir() if p.name.startswith(".fabkit")]
+
+
 def test_a_design_that_cannot_be_cut_is_tessellated_again(
     monkeypatch, tmp_path, capsys
 ):
@@ -372,6 +402,7 @@ def test_a_design_that_cannot_be_cut_is_tessellated_again(
     from fabkit.errors import DesignError
 
     seeds = _seeds_tried(monkeypatch)
+    monkeypatch.setattr(jobs, "CLASH_SEEDS", 1)  # no seeds tried for fewer clashes
     real_parts = pipeline.parts
     calls = []
 
@@ -408,6 +439,7 @@ def test_a_design_that_never_can_be_cut_names_the_seeds_tried(
     from fabkit.errors import DesignError
 
     seeds = _seeds_tried(monkeypatch)
+    monkeypatch.setattr(jobs, "CLASH_SEEDS", 1)  # no seeds tried for fewer clashes
 
     def never(*args, **kwargs):
         raise DesignError("B7 (J3-J5): no room for two tie holes (on purpose)")

@@ -1,0 +1,83 @@
+"""fabkit.job._fewest_clashes: the seeds tried while beams pass through each other.
+
+A stand-in design stage writes each seed's files (their text names the seed) and
+returns a scripted number of clashing pairs; the files in the job folder, the
+reports and the note must be the kept seed's, and no folder of its own is left.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from fabkit import job as jobs
+from fabkit.errors import DesignError, SolverError
+
+
+def _stand_in(folder, counts, reports):
+    """design(seed, isotropy): seed's files in ``folder``; ``counts[seed]`` pairs."""
+    made = []
+
+    def design(seed, isotropy):
+        made.append(seed)
+        outcome = counts[seed]
+        if isinstance(outcome, BaseException):
+            raise outcome
+        for name in ("design.json", "polymesh.obj", "beams-report.json"):
+            (folder / name).write_text(f"seed {seed}")
+        reports["tessellate"] = reports["beams"] = f"report of seed {seed}"
+        return outcome
+
+    return design, made
+
+
+def _kept(folder):
+    texts = {
+        (folder / n).read_text()
+        for n in ("design.json", "polymesh.obj", "beams-report.json")
+    }
+    (text,) = texts  # one seed's files, not a mix
+    return int(text.split()[1])
+
+
+@pytest.mark.parametrize(
+    ("counts", "tried", "best"),
+    [
+        ({0: 3, 1: 5, 2: 7}, [1, 2], 0),  # the first was best: put back
+        ({0: 3, 1: 1, 2: 2}, [1, 2], 1),  # a middle one: put back over the last
+        ({0: 3, 1: 2, 2: 1}, [1, 2], 2),  # the last: left as it is
+        ({0: 3, 1: 0, 2: 9}, [1], 1),  # none at all: no need to look further
+        ({0: 3, 1: DesignError("in line"), 2: 1}, [1, 2], 2),  # a failed seed
+        ({0: 3, 1: 2, 2: SolverError("gave up")}, [1, 2], 1),  # failed last
+    ],
+)
+def test_the_design_with_the_fewest_pairs_is_the_one_left(
+    tmp_path, counts, tried, best
+):
+    reports = {}
+    design, made = _stand_in(tmp_path, counts, reports)
+    design(0, None)
+    kept, note = jobs._fewest_clashes(tmp_path, design, 0, None, counts[0], reports)
+    assert made[1:] == tried
+    assert kept == best == _kept(tmp_path)
+    assert reports == {
+        "tessellate": f"report of seed {best}",
+        "beams": f"report of seed {best}",
+    }
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "beams-report.json",
+        "design.json",
+        "polymesh.obj",
+    ]
+    for seed in [0, *tried]:
+        said = "failed" if isinstance(counts[seed], Exception) else counts[seed]
+        assert f"seed {seed}: {said}" in note
+    assert f"kept seed {best}" in note
+
+
+def test_an_interrupted_search_leaves_no_folder_of_its_own(tmp_path):
+    reports = {}
+    design, _ = _stand_in(tmp_path, {0: 3, 1: KeyboardInterrupt()}, reports)
+    design(0, None)
+    with pytest.raises(KeyboardInterrupt):
+        jobs._fewest_clashes(tmp_path, design, 0, None, 3, reports)
+    assert not [p for p in tmp_path.iterdir() if p.is_dir()]
