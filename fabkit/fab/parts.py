@@ -22,8 +22,9 @@ disk's centre where one is. Its id is ``D<n>`` for joint J<n>. Its outline
 profile's ``disk_margin_mm`` round each, and of the joint's cylinder, or (``round``)
 the paper's circle round the joint's axis.
 
-Where the surface folds by more than 90 degrees between two joints, a beam's two normal
-edges point to opposite sides of it (a "twisted" beam, see the beams report); its flat
+Where a beam's two normal edges point to opposite sides of it (a "twisted" beam, where
+the surface folds by more than 90 degrees between two joints or the beams stage turned
+a normal edge over on a very short polygon-mesh edge; see the beams report), its flat
 outline then joins v_i^+ to v_j^- and v_i^- to v_j^+, which is a simple quad in the
 same plane, and the part records ``twisted``.
 """

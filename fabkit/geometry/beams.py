@@ -233,10 +233,12 @@ def beam_quads(
 ) -> np.ndarray:
     """(E, 4, 3): the corners v_i^-, v_i^+, v_j^+, v_j^- of every beam quad.
 
-    Where the surface folds by more than 90 degrees between two joints, the beam's two
-    normal edges point to opposite sides of it ("twisted"): joining + to + would make a
-    bow tie, so a twisted beam joins v_i^+ to v_j^- instead, its corners are
-    v_i^-, v_i^+, v_j^-, v_j^+. The quad is the same plane either way.
+    Where the surface folds by more than 90 degrees between two joints, or where the
+    polish turned a normal edge over while it lengthened a polygon-mesh edge far
+    shorter than the least length, the beam's two normal edges point to opposite
+    sides of it ("twisted"): joining + to + would make a bow tie, so a twisted beam
+    joins v_i^+ to v_j^- instead, its corners are v_i^-, v_i^+, v_j^-, v_j^+. The
+    quad is the same plane either way.
     """
     i, j = edges[:, 0], edges[:, 1]
     quads = np.stack([v_minus[i], v_plus[i], v_plus[j], v_minus[j]], axis=1)
@@ -1876,9 +1878,30 @@ def _report(
         },
         "twisted": {
             "beams": np.flatnonzero(twisted).tolist(),
-            "note": "normal edges point to opposite sides of these beams (the "
-            "surface folds by more than 90 degrees along them): their quads join "
-            "v_i^+ to v_j^- and v_i^- to v_j^+",
+            # the angle between the start normals at a twisted beam's two ends, and
+            # its polygon-mesh edge: on a sphere the twisted beams are edges of a
+            # split corner (under 3 mm) that the polish lengthened, not folds
+            "fold_deg": [
+                round(
+                    float(np.degrees(np.arccos(np.clip(n_star[a] @ n_star[b], -1, 1)))),
+                    1,
+                )
+                for a, b in edges[twisted]
+            ],
+            "mesh_edge_mm": [
+                round(
+                    float(
+                        np.linalg.norm(beams.mesh.vertices[a] - beams.mesh.vertices[b])
+                    ),
+                    1,
+                )
+                for a, b in edges[twisted]
+            ],
+            "note": "normal edges point to opposite sides of these beams: their "
+            "quads join v_i^+ to v_j^- and v_i^- to v_j^+. Where fold_deg is over 90 "
+            "the surface folds along the beam; elsewhere the beam stage turned it "
+            "over while lengthening a polygon-mesh edge shorter than --min-length "
+            "(mesh_edge_mm)",
         },
         "unmet_reasons": reasons
         + [
@@ -1887,9 +1910,8 @@ def _report(
                 "why": "the quad is not simple (its normal edges cross), so it "
                 "cannot be cut as one part"
                 + (
-                    "; it is twisted (the surface folds by more than 90 degrees "
-                    "along it), which the mesh is too coarse to follow - use more "
-                    "--sites"
+                    "; it is twisted (its normal edges point to opposite sides of "
+                    "it: see twisted, fold_deg and mesh_edge_mm)"
                     if twisted[b]
                     else ""
                 ),

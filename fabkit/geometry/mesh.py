@@ -749,10 +749,11 @@ def _without_debris(
     if not piece_area[others].sum() < DEBRIS_SHARE * area.sum():  # by area
         return None  # a part of its own among them: refused as several components
     log.warning(
-        "%s: dropped %d stray pieces apart from the surface (%d faces, %.2g %% of "
+        "%s: dropped %d stray %s apart from the surface (%d faces, %.2g %% of "
         "its area)",
         name,
         len(others),
+        "piece" if len(others) == 1 else "pieces",
         int((label != main).sum()),
         100.0 * piece_area[others].sum() / area.sum(),
     )

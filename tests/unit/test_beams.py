@@ -234,3 +234,32 @@ def test_the_surface_distance_sees_cells_sag_between_their_joints():
     assert sag > 20.0  # a sag worth seeing: about 0.2 R
     chord_error = radius * (1 - np.cos(np.pi / (5 * 2**5)))  # the icosphere's faces
     assert result.report["surface_distance_mm"]["max"] >= sag - chord_error - 1.0
+
+
+def test_twisted_beams_say_how_far_the_surface_folds_along_them():
+    # the note said every twisted beam lies where "the surface folds by more than
+    # 90 degrees"; on a ball at 100 cells the twisted beams are split corners
+    # (polygon-mesh edges of a few mm) that the polish lengthened and turned over
+    from fabkit.geometry.cvt import CVTOptions
+    from fabkit.geometry.polymesh import build_base_mesh
+    from tests.shapes import _scaled
+
+    ball = trimesh.creation.icosphere(subdivisions=4)
+    surface = _scaled(ball.vertices, ball.faces, "ball")
+    mesh = build_base_mesh(surface, CVTOptions(n_sites=100, seed=0)).mesh
+    result = bm.optimize(mesh, surface, bm.BeamOptions())
+    tw = result.report["twisted"]
+    assert tw["beams"]  # there are some to explain
+    assert len(tw["fold_deg"]) == len(tw["beams"]) == len(tw["mesh_edge_mm"])
+    assert "fold_deg" in tw["note"]
+    # each figure, measured here: the polygon-mesh edge from the mesh, and the fold,
+    # which on a ball stays far under 90 degrees
+    for beam, edge_mm, fold in zip(
+        tw["beams"], tw["mesh_edge_mm"], tw["fold_deg"], strict=True
+    ):
+        a, b = result.edges[beam]
+        assert edge_mm == pytest.approx(
+            np.linalg.norm(mesh.vertices[a] - mesh.vertices[b]), abs=0.05
+        )
+        assert edge_mm < 10.0  # far under the least length (35 mm)
+        assert 0.0 <= fold < 60.0

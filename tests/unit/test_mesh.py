@@ -900,7 +900,7 @@ def test_a_stray_speck_apart_from_the_surface_is_dropped(
         surface = load_surface(
             _write_raw(tmp_path / "speck.obj", vertices, faces), size_mm=100.0
         )
-    assert "dropped 1 stray pieces apart from the surface" in caplog.text
+    assert "dropped 1 stray piece apart from the surface" in caplog.text
     assert len(surface.faces) == len(SPHERE_F)
     assert surface.genus == 0  # its corners went with it
     np.testing.assert_allclose(
