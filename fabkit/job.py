@@ -538,7 +538,7 @@ def _fewest_clashes(
     import tempfile
 
     found: dict[int, int | str] = {seed: clashes}
-    best = last = seed
+    best, last = seed, seed  # the best so far; the seed whose files are in job
     seeds = range(seed + 1, seed + CLASH_SEEDS)
     log.warning(
         "the beams of seed %d: %s through each other; tessellating with seed%s %s "
@@ -567,6 +567,7 @@ def _fewest_clashes(
             except (DesignError, SolverError) as err:
                 found[other] = f"failed: {err}"
                 log.warning("seed %d passed over: %s", other, err)
+                last = None  # the folder may hold a part of its design
                 continue
             last = other
             if found[other] < found[best]:

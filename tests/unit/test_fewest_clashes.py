@@ -20,10 +20,13 @@ def _stand_in(folder, counts, reports):
     def design(seed, isotropy):
         made.append(seed)
         outcome = counts[seed]
+        # a seed that fails may have made some of its files (its tessellation)
+        for name in ("design.json", "polymesh.obj", "beams-report.json")[
+            : 2 if isinstance(outcome, BaseException) else 3
+        ]:
+            (folder / name).write_text(f"seed {seed}")
         if isinstance(outcome, BaseException):
             raise outcome
-        for name in ("design.json", "polymesh.obj", "beams-report.json"):
-            (folder / name).write_text(f"seed {seed}")
         reports["tessellate"] = reports["beams"] = f"report of seed {seed}"
         return outcome
 
