@@ -118,6 +118,21 @@ def _straight_or_ramp(value: float) -> str | None:
     )
 
 
+MIN_FEED_MM_MIN = 1.0
+"""The slowest feed: the programs write F as whole mm/min, and 0.4 was written F0,
+which GRBL rejects (error 22)."""
+
+
+def _feed(value: float) -> str | None:
+    """A check: a feed of at least :data:`MIN_FEED_MM_MIN`."""
+    if value >= MIN_FEED_MM_MIN:
+        return None
+    return (
+        f"a number > 0, at least {MIN_FEED_MM_MIN:g} mm/min (the programs write F in whole "
+        "mm/min)"
+    )
+
+
 def _at_least_one(value: int) -> str | None:
     return None if value >= 1 else "a whole number >= 1"
 
@@ -190,6 +205,20 @@ def _thickness(value: float) -> str | None:
     )
 
 
+MIN_TOOL_MM = 0.5
+"""No cutting tool is thinner: 0.125 is a 1/8 in end mill written in inches, and the
+tool offsets made for it cut 1.5 mm into every part of a 3.175 mm one."""
+
+
+def _tool(value: float) -> str | None:
+    if value >= MIN_TOOL_MM:
+        return None
+    return (
+        f"a tool diameter of at least {MIN_TOOL_MM:g} mm (sizes are in mm: a 1/8 in "
+        "end mill is 3.175; inches given?)"
+    )
+
+
 def _sheet_side(value: float) -> str | None:
     if value >= MIN_SHEET_MM:
         return None
@@ -197,10 +226,10 @@ def _sheet_side(value: float) -> str | None:
 
 
 ROUTER_KEYS: Mapping[str, Key] = {
-    "tool_diameter_mm": Key(float, check=positive),
+    "tool_diameter_mm": Key(float, check=_tool),
     "spindle_rpm": Key(float, check=positive),
-    "feed_mm_min": Key(float, check=positive),
-    "plunge_mm_min": Key(float, check=positive),
+    "feed_mm_min": Key(float, check=_feed),
+    "plunge_mm_min": Key(float, check=_feed),
     "step_down_mm": Key(float, check=positive),
     "breakthrough_mm": Key(float, check=_between(0.0, 2.0)),
     "safe_z_mm": Key(float, check=positive),
@@ -211,8 +240,8 @@ ROUTER_KEYS: Mapping[str, Key] = {
     "tab_height_mm": Key(float, check=positive),
     "climb": Key(bool),
     "engrave_depth_mm": Key(float, check=positive),
-    "engrave_feed_mm_min": Key(float, check=positive),
-    "engrave_plunge_mm_min": Key(float, check=positive),
+    "engrave_feed_mm_min": Key(float, check=_feed),
+    "engrave_plunge_mm_min": Key(float, check=_feed),
     "spin_up_s": Key(
         float, check=_up_to(MAX_SPIN_UP_S, " s", "a VFD ramps up in seconds")
     ),
@@ -224,10 +253,10 @@ ROUTER_KEYS: Mapping[str, Key] = {
 
 LASER_KEYS: Mapping[str, Key] = {
     "cut_power_pct": Key(float, check=_between(0.0, 100.0, lo_open=True)),
-    "cut_speed_mm_min": Key(float, check=positive),
+    "cut_speed_mm_min": Key(float, check=_feed),
     "cut_passes": Key(int, check=_passes),
     "engrave_power_pct": Key(float, check=_between(0.0, 100.0, lo_open=True)),
-    "engrave_speed_mm_min": Key(float, check=positive),
+    "engrave_speed_mm_min": Key(float, check=_feed),
     "kerf_mm": Key(float, check=_between(0.0, 1.0, lo_open=True)),
     "air_assist": Key(bool),
     "laser_power_w": Key(float, check=positive, required=False),

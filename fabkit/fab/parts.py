@@ -360,8 +360,10 @@ def _label(text, name, outline, holes, m: Material, *, alone=True, fail=True):
     raise DesignError(
         f"{name} ({size[0]:.1f} x {size[1]:.1f} mm, {_narrowest(outline):.1f} mm "
         f"across at its narrowest) has no room for its label {name!r} at "
-        f"{m.label_min_cap_height:g} mm cap height beside its tie holes; use higher "
-        f"beams (--height), another --seed, or lower label_min_cap_height_mm in {where}"
+        f"{m.label_min_cap_height:g} mm cap height beside its tie holes, "
+        f"label_clearance_mm = {m.label_clearance:g} from its edges and holes; use "
+        f"higher beams (--height), another --seed, or lower label_min_cap_height_mm "
+        f"or label_clearance_mm in {where}"
     )
 
 

@@ -282,3 +282,21 @@ def test_an_outline_that_lost_a_corner_is_off_the_design():
     keep = np.linalg.norm(part.outline - part.outline[2], axis=1) > 1e-9
     lost = dataclasses.replace(part, outline=part.outline[keep])
     assert part_checks([lost], s, info, m.label_clearance)["off_design"] == ["B1"]
+
+
+def test_no_room_for_a_label_names_a_wide_label_clearance(tmp_path):
+    """A label that a wide label_clearance_mm crowds out names that key too."""
+    from fabkit.config import bundled_dir
+    from fabkit.errors import InvalidInputError
+    from fabkit.fab.parts import _label
+
+    text = (bundled_dir("profiles") / "plywood-6mm.toml").read_text()
+    own = tmp_path / "wide.toml"
+    own.write_text(
+        text.replace("label_clearance_mm = 1.5", "label_clearance_mm = 20.0")
+    )
+    m = load_material(str(own))
+    beam = np.array([[0.0, 0.0], [90.0, 0.0], [90.0, 38.0], [0.0, 38.0]])
+    with pytest.raises(InvalidInputError) as err:
+        _label("J1 B1 J2", "B1", beam, [], m)
+    assert "label_clearance_mm = 20" in str(err.value)

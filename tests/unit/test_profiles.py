@@ -262,7 +262,7 @@ CUTTING_MISTAKES = [
         "tool_diameter_mm = 3.175",
         "tool_diameter_mm = 0",
         "tool_diameter_mm",
-        "> 0",
+        "at least 0.5 mm",
     ),
     ("router", "step_down_mm = 2", "step_down_mm = 0", "step_down_mm", "> 0"),
     (
@@ -870,3 +870,45 @@ def test_a_support_disk_setting_out_of_range_is_refused_in_one_line(
     assert "\n" not in message
     for text in named:
         assert text in message
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [("engrave_speed_mm_min", "0.001"), ("cut_speed_mm_min", "0.4")],
+)
+def test_a_feed_below_one_mm_min_is_refused_not_written_as_f0(tmp_path, key, value):
+    """G-code writes feeds as whole mm/min: 0.4 became F0, which GRBL rejects."""
+    import re
+
+    from fabkit.config import bundled_dir
+    from fabkit.errors import ProfileError
+    from fabkit.fab.material import load_material
+
+    text = (bundled_dir("profiles") / "plywood-3mm.toml").read_text()
+    own = tmp_path / "slow.toml"
+    own.write_text(re.sub(rf"(?m)^{key} = .*$", f"{key} = {value}", text))
+    with pytest.raises(ProfileError, match=rf"{key} = {value}: expected"):
+        load_material(str(own))
+
+
+@pytest.mark.parametrize("value", ["0.125", "0.25"])
+def test_a_tool_diameter_in_inches_is_refused(tmp_path, value):
+    """1/8 in written as 0.125 mm passed, and every offset cut was made for it."""
+    import re
+
+    from fabkit.config import bundled_dir
+    from fabkit.errors import ProfileError
+    from fabkit.fab.material import load_material
+
+    text = (bundled_dir("profiles") / "plywood-6mm.toml").read_text()
+    own = tmp_path / "inch.toml"
+    own.write_text(
+        re.sub(r"(?m)^tool_diameter_mm = .*$", f"tool_diameter_mm = {value}", text)
+    )
+    with pytest.raises(
+        ProfileError, match=rf"tool_diameter_mm = {value}: expected"
+    ) as e:
+        load_material(str(own))
+    message = str(e.value)
+    assert "inches given?" in message
+    assert "\n" not in message
