@@ -586,6 +586,8 @@ def _cmd_parts(args: argparse.Namespace) -> int:
         print(("  warning: " if tie_holes_warn(r.tie_holes) else "  note: ") + holes)
     for line in disk_lines(r.disks_left_out, r.disk_clashes):
         print("  warning: " + line)
+    if r.thickness_note is not None:
+        print("  warning: " + r.thickness_note)
     parts_json = r.files[-1]
     print(
         f"  wrote {parts_json}, {parts_json.parent / 'parts.glb'} (every part in place) "

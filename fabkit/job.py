@@ -377,18 +377,12 @@ def run_job(
     tess.pop("isotropy", None)
     notes: list[str] = []
     retries: list[str] = []  # the designs tried first, in design.json once one is made
-    made_for = ((design or {}).get("beams") or {}).get("thickness_mm")
-    if (
-        "beams" in reused
-        and isinstance(made_for, int | float)
-        and abs(float(made_for) - mat.thickness) > 1e-9
-    ):
+    other = pipeline.thickness_note(
+        design or {}, mat, "run --from beams to make the beams for it"
+    )
+    if "beams" in reused and other is not None:
         # the beams were held apart (and beams.glb drawn) for another material
-        notes.append(
-            f"the beams in design.json were made for {made_for:g} mm material (held "
-            f"apart by that much); the parts are cut from {mat.thickness:g} mm "
-            f"{mat.name}: run --from beams to make the beams for it"
-        )
+        notes.append(other)
         log.warning(notes[-1])
 
     def design(seed: int, isotropy: float | None) -> int:

@@ -752,6 +752,26 @@ def _drop_downstream(out_dir: Path, stage: str, *, own: bool = False) -> None:
             folder.rmdir()
 
 
+def thickness_note(design: Mapping[str, Any], material: Any, remedy: str) -> str | None:
+    """The note when ``design``'s beams were made for another material thickness.
+
+    The beams stage holds beams apart, and keeps them clear, by the thickness it was
+    given; parts cut from other stock pass closer than that, or further apart than
+    needed. ``remedy``: how to make the beams again. None when they agree (or the
+    design does not say).
+    """
+    made_for = (design.get("beams") or {}).get("thickness_mm")
+    if not isinstance(made_for, int | float) or isinstance(made_for, bool):
+        return None
+    if abs(float(made_for) - material.thickness) <= 1e-9:
+        return None
+    return (
+        f"the beams in design.json were made for {made_for:g} mm material (held "
+        f"apart by that much); the parts are cut from {material.thickness:g} mm "
+        f"{material.name}: {remedy}"
+    )
+
+
 @dataclass(frozen=True, kw_only=True)
 class PartsReport:
     """What ``fabkit parts`` did, for the summary it prints."""
@@ -778,6 +798,8 @@ class PartsReport:
     """parts.json's ``disks_left_out``: disks with no place clear of other parts."""
     disk_clashes: tuple[tuple[str, str], ...] = ()
     """parts.json's ``disk_clashes``: (disk, part) pairs that overlap, in 3D."""
+    thickness_note: str | None = None
+    """:func:`thickness_note`: the beams were made for another material thickness."""
 
 
 def clearance_line(clear: Mapping[str, Any]) -> str:
@@ -1495,6 +1517,12 @@ def parts(
         tie_holes=doc["summary"]["tie_holes"],
         disks_left_out=tuple(doc["disks_left_out"]),
         disk_clashes=tuple(tuple(p) for p in disk_clashes),
+        thickness_note=thickness_note(
+            design,
+            mat,
+            f"run `fabkit beams {out_dir} --thickness {mat.thickness:g}` to make the "
+            "beams for it",
+        ),
     )
 
 

@@ -449,3 +449,25 @@ def test_parts_glb_holds_every_part_in_place_as_a_closed_slab(job):
         assert all(piece.is_watertight for piece in pieces)
         area = sum(abs(p.area) for p in parts)
         assert mesh.volume == pytest.approx(area * t, rel=1e-4)
+
+
+@pytest.mark.parametrize(
+    ("material", "warned"), [("plywood-4mm", True), ("plywood-6mm", False)]
+)
+def test_parts_from_other_stock_than_the_beams_were_made_for_are_warned_of(
+    job, tmp_path, capsys, material, warned
+):
+    # the beams were held apart by 6 mm (the design's --thickness); `fabkit run
+    # --from parts` said so for 4 mm stock, `fabkit parts` did not
+    import shutil
+
+    copy = tmp_path / "job"
+    shutil.copytree(job, copy)
+    capsys.readouterr()
+    argv = ["parts", str(copy), "--material", material, "--no-picture"]
+    assert main([*argv, "--nesting-effort", "0.2"]) == 0
+    out = capsys.readouterr().out
+    said = "the beams in design.json were made for 6 mm material"
+    assert (said in out) is warned, out
+    if warned:
+        assert f"fabkit beams {copy} --thickness 4" in out
