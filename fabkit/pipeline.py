@@ -1844,6 +1844,15 @@ def _check_reach(m, mat) -> None:
             "top, work_origin_mm); a smaller breakthrough_mm, a machine with more Z "
             f"travel, or its work_origin_mm Z higher{_copy_hint(mat)}"
         )
+    if t >= top - 1e-9:
+        # no safe height fits at all: the stock alone fills the Z travel above the
+        # spoilboard (a bound "at most -1" would read as a number to set)
+        raise InvalidInputError(
+            f"{key_at(mat, 'material', 'thickness_mm')} = {t:g}: {named} reaches "
+            f"{top:g} mm above its work zero (the spoilboard's top, work_origin_mm), "
+            "no higher than the stock's top, so no tool can pass above the stock; a "
+            f"machine with more Z travel, or its work_origin_mm Z lower{_copy_hint(mat)}"
+        )
     for key in ("safe_z_mm", "retract_z_mm"):
         value = getattr(cut, key)
         if value + t > top + 1e-9:

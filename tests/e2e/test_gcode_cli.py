@@ -328,8 +328,11 @@ def test_a_tool_too_wide_for_the_nests_spacing_is_one_line(tmp_path, capsys):
         # the work zero 0.1 mm above the bottom of the Z travel: the last pass's
         # 0.3 mm into the spoilboard cannot be reached
         (-9.9, 3.0, "breakthrough_mm = 0.3: the last pass goes that far through"),
-        # 5 mm of Z above the spoilboard: 4 mm above 6 mm stock is 10 mm above it
-        (-5.0, 4.0, "safe_z_mm = 4: the tool goes that far above the 6 mm stock, 10"),
+        # 7 mm of Z above the spoilboard: 4 mm above 6 mm stock is 10 mm above it
+        (-7.0, 4.0, "safe_z_mm = 4: the tool goes that far above the 6 mm stock, 10"),
+        # 5 mm of Z above the spoilboard: the 6 mm stock alone is higher, and no
+        # safe height fits (it said "expected at most -1")
+        (-5.0, 4.0, "thickness_mm = 6: shallow"),
     ],
 )
 def test_a_machine_too_shallow_for_the_cuts_is_a_profile_mismatch_not_a_bug(
