@@ -1738,10 +1738,22 @@ def check_machine_material(m, mat, nested: Path | None = None) -> None:
         or high[0] < mat.sheet_width
         or high[1] < mat.sheet_height
     ):
+        turned = (
+            low[0] <= 1e-9
+            and low[1] <= 1e-9
+            and high[0] >= mat.sheet_height
+            and high[1] >= mat.sheet_width
+        )
         raise InvalidInputError(
             f"--machine {m.name}: a {mat.sheet_width:g} x {mat.sheet_height:g} mm sheet "
             f"does not fit its work area X {low[0]:g} .. {high[0]:g}, Y {low[1]:g} .. "
-            f"{high[1]:g} mm (from its G54 origin); use a smaller sheet or another machine"
+            f"{high[1]:g} mm (from its G54 origin); "
+            + (
+                f"turned it fits: swap [sheet] width_mm and height_mm in {mat.path} "
+                "(width_mm lies along X)"
+                if turned
+                else "use a smaller sheet or another machine"
+            )
         )
     _check_reach(m, mat)
 

@@ -912,3 +912,24 @@ def test_a_tool_diameter_in_inches_is_refused(tmp_path, value):
     message = str(e.value)
     assert "inches given?" in message
     assert "\n" not in message
+
+
+@pytest.mark.parametrize(
+    ("sheet", "turned"), [((170.0, 290.0), True), ((290.0, 190.0), False)]
+)
+def test_a_sheet_that_fits_only_turned_says_to_swap_its_sides(sheet, turned):
+    import dataclasses
+
+    from fabkit.pipeline import check_machine_material
+
+    desk = load_machine("desktop-router-300")  # 297 x 177 mm from its origin
+    mat = dataclasses.replace(
+        load_material("plywood-4mm-desktop"),
+        sheet_width=sheet[0],
+        sheet_height=sheet[1],
+    )
+    with pytest.raises(InvalidInputError, match="does not fit its work area") as err:
+        check_machine_material(desk, mat)
+    message = str(err.value)
+    assert ("swap [sheet] width_mm and height_mm" in message) is turned, message
+    assert ("use a smaller sheet" in message) is not turned, message
