@@ -2112,6 +2112,19 @@ def _triple(text: str) -> tuple[float, float, float]:
     return values  # type: ignore[return-value]
 
 
+def _mm2(value: float) -> str:
+    """``value`` to 0.01 mm, never ``-0.00`` (a -1e-12 left by an arc's points).
+
+    >>> _mm2(-1e-12), _mm2(-0.004), _mm2(-0.006), _mm2(12.345)
+    ('0.00', '0.00', '-0.01', '12.35')
+    """
+    return f"{round(float(value), 2) + 0.0:.2f}"
+
+
+def _xyz(xyz: Sequence[float]) -> str:
+    return ",".join(f"{v:g}" for v in xyz)
+
+
 def _wcs(text: str) -> tuple[int, tuple[float, float, float]]:
     name, _, xyz = text.partition("=")
     name = name.strip().upper()
@@ -2145,13 +2158,21 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     laser = None if args.laser_mode is None else args.laser_mode == "on"
     if args.preview is not None:
         _check_picture_path(args.preview, "--preview")
+    given: dict[int, tuple[float, float, float]] = {}
+    for code, xyz in args.wcs:
+        if code in given and given[code] != xyz:
+            raise InvalidInputError(
+                f"--wcs G{code // 10} given twice, at {_xyz(given[code])} and "
+                f"{_xyz(xyz)}: give each coordinate system once"
+            )
+        given[code] = xyz
     args.machine = _machine_of(args.program, args.machine)
     sim = simulate_program(
         args.program,
         machine=args.machine,
         laser_mode=laser,
         work_origin=args.work_origin,
-        work_offsets=dict(args.wcs),
+        work_offsets=given,
         start=args.start,
         preview=args.preview,
     )
@@ -2205,7 +2226,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         lo, hi = sim.work_extents
         print(
             "  extents (work): "
-            + ", ".join(f"{a} {lo[k]:.2f} .. {hi[k]:.2f}" for k, a in enumerate("XYZ"))
+            + ", ".join(
+                f"{a} {_mm2(lo[k])} .. {_mm2(hi[k])}" for k, a in enumerate("XYZ")
+            )
             + " mm"
         )
     for w in sim.warnings:

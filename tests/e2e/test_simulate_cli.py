@@ -176,6 +176,23 @@ def test_other_coordinate_systems_are_given_with_wcs(tmp_path, capsys):
         main(["simulate", str(nc), "--wcs", "G54=1,2,3"])
     assert exit_info.value.code == 2
     assert "G55..G59=X,Y,Z" in capsys.readouterr().err
+    # one system given twice, at two places: refused, not the last one kept
+    twice = ["--wcs", "G55=-400,-400,-60", "--wcs", "G55=-300,-400,-60"]
+    assert main(["simulate", str(nc), *twice]) == 1
+    err = capsys.readouterr().err
+    assert "--wcs G55 given twice, at -400,-400,-60 and -300,-400,-60" in err
+    assert main(["simulate", str(nc), *twice[:2], *twice[:2]]) == 0  # the same: fine
+
+
+def test_the_extents_of_a_full_circle_are_its_box(tmp_path, capsys):
+    # its box, X 0 .. 10 and Y -5 .. 5, to 0.01 mm (never -0.00: see cli._mm2)
+    nc = tmp_path / "circle.nc"
+    nc.write_text("G21 G90\nG0 X0 Y0 Z5\nG1 Z-1 F300\nG2 X0 Y0 I5 J0\nG0 Z5\nM30\n")
+    assert main(["simulate", str(nc), "--machine", "generic-router-800"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    (line,) = [x for x in out if x.startswith("  extents (work)")]
+    assert "-0.00" not in line, line
+    assert "X 0.00 .. 10.00, Y -5.00 .. 5.00, Z -1.00 .. 5.00 mm" in line, line
 
 
 def test_a_tool_as_wide_as_the_sheet_is_refused_before_any_sweep(
