@@ -385,7 +385,7 @@ def run_job(
         notes.append(other)
         log.warning(notes[-1])
 
-    def design(seed: int, isotropy: float | None) -> int:
+    def design(seed: int, isotropy: float | None, drawn: bool = True) -> int:
         """Tessellate and build the beams; the pairs of beams that clash."""
         stage(
             "tessellate",
@@ -393,7 +393,7 @@ def run_job(
                 mesh,
                 job,
                 progress=p,
-                picture=pictures,
+                picture=pictures and drawn,
                 seed=seed,
                 isotropy=isotropy,
                 **tess,
@@ -405,7 +405,7 @@ def run_job(
                 job,
                 thickness_mm=mat.thickness,
                 progress=p,
-                picture=pictures,
+                picture=pictures and drawn,
                 **dict(beams or {}),
             ),
         )
@@ -419,7 +419,7 @@ def run_job(
             if clashes and not fixed_seed and not searched and CLASH_SEEDS > 1:
                 searched = True
                 seed, note = _fewest_clashes(
-                    job, design, seed, isotropy, clashes, reports
+                    job, design, seed, isotropy, clashes, reports, pictures
                 )
                 retries.append(note)
                 # should the kept design fail the parts stage, not made again
@@ -511,22 +511,24 @@ _DESIGN_FILES = (*pipeline.TESSELLATE_OUTPUTS, *pipeline.STAGE_OUTPUTS["beams"])
 
 def _fewest_clashes(
     job: Path,
-    design: Callable[[int, float | None], int],
+    design: Callable[[int, float | None, bool], int],
     seed: int,
     isotropy: float | None,
     clashes: int,
     reports: dict[str, Any],
+    pictures: bool = True,
 ) -> tuple[int, str]:
     """Try the next seeds while beams pass through each other; keep the fewest.
 
     The design of ``seed`` (``clashes`` pairs) is in ``job``. ``design(seed,
-    isotropy)`` makes another there and returns its pairs. Up to
-    :data:`CLASH_SEEDS` seeds in all are tried, stopping at one with none; the files
-    of the best so far wait in a folder of their own inside ``job`` (removed on the
-    way out, whatever happens) and are put back if a later seed made the last
-    design, and so are the stages' entries in ``reports``. A seed whose design
-    fails (beams in line, a solver that gives up) is passed over. Returns the seed
-    kept and the note for the report.
+    isotropy, pictures)`` makes another there and returns its pairs. Up to
+    :data:`CLASH_SEEDS` seeds in all are tried, without pictures, stopping at one
+    with none. The first design's files wait in a folder of their own inside
+    ``job`` (removed on the way out, whatever happens) and are put back, with its
+    entries in ``reports``, when it stays the best; a later seed that is the best
+    is made again, with its pictures (unless ``pictures`` is off and its files are
+    the ones in ``job``). A seed whose design fails (beams in line, a solver that
+    gives up) is passed over. Returns the seed kept and the note for the report.
     """
     import shutil
     import tempfile
@@ -544,20 +546,13 @@ def _fewest_clashes(
     )
     with tempfile.TemporaryDirectory(dir=job, prefix=".fabkit-design-") as held:
         kept = Path(held)
-        made = {}
-
-        def hold() -> None:
-            made.update((k, reports.get(k)) for k in ("tessellate", "beams"))
-            for old in kept.iterdir():
-                old.unlink()
-            for name in _DESIGN_FILES:
-                if (job / name).is_file():
-                    shutil.copy2(job / name, kept / name)
-
-        hold()
+        made = {k: reports.get(k) for k in ("tessellate", "beams")}
+        for name in _DESIGN_FILES:
+            if (job / name).is_file():
+                shutil.copy2(job / name, kept / name)
         for other in seeds:
             try:
-                found[other] = design(other, isotropy)
+                found[other] = design(other, isotropy, False)
             except (DesignError, SolverError) as err:
                 found[other] = f"failed: {err}"
                 log.warning("seed %d passed over: %s", other, err)
@@ -566,15 +561,16 @@ def _fewest_clashes(
             last = other
             if found[other] < found[best]:
                 best = other
-                hold()
                 if not found[other]:
                     break
-        if best != last:  # the files of the best one back in place
+        if best == seed and last != seed:  # the first design's files back in place
             for name in _DESIGN_FILES:
                 (job / name).unlink(missing_ok=True)
             for path in kept.iterdir():
                 path.replace(job / path.name)
             reports.update(made)
+    if best != seed and (pictures or last != best):
+        found[best] = design(best, isotropy, pictures)  # again, with its pictures
     told = ", ".join(
         f"seed {s}: {n if isinstance(n, int) else 'failed'}" for s, n in found.items()
     )

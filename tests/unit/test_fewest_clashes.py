@@ -17,14 +17,16 @@ def _stand_in(folder, counts, reports):
     """design(seed, isotropy): seed's files in ``folder``; ``counts[seed]`` pairs."""
     made = []
 
-    def design(seed, isotropy):
-        made.append(seed)
+    def design(seed, isotropy, pictures):
+        made.append((seed, pictures))
         outcome = counts[seed]
         # a seed that fails may have made some of its files (its tessellation)
-        for name in ("design.json", "polymesh.obj", "beams-report.json")[
-            : 2 if isinstance(outcome, BaseException) else 3
-        ]:
+        names = ("design.json", "polymesh.obj", "beams-report.json", "beams.png")
+        for name in names[: 2 if isinstance(outcome, BaseException) else 3]:
             (folder / name).write_text(f"seed {seed}")
+        (folder / "beams.png").unlink(missing_ok=True)  # an old design's picture
+        if pictures and not isinstance(outcome, BaseException):
+            (folder / "beams.png").write_text(f"seed {seed}")
         if isinstance(outcome, BaseException):
             raise outcome
         reports["tessellate"] = reports["beams"] = f"report of seed {seed}"
@@ -36,7 +38,7 @@ def _stand_in(folder, counts, reports):
 def _kept(folder):
     texts = {
         (folder / n).read_text()
-        for n in ("design.json", "polymesh.obj", "beams-report.json")
+        for n in ("design.json", "polymesh.obj", "beams-report.json", "beams.png")
     }
     (text,) = texts  # one seed's files, not a mix
     return int(text.split()[1])
@@ -58,9 +60,11 @@ def test_the_design_with_the_fewest_pairs_is_the_one_left(
 ):
     reports = {}
     design, made = _stand_in(tmp_path, counts, reports)
-    design(0, None)
+    design(0, None, True)
     kept, note = jobs._fewest_clashes(tmp_path, design, 0, None, counts[0], reports)
-    assert made[1:] == tried
+    # the other seeds without pictures; a later best made again, with its own
+    again = [(best, True)] if best else []
+    assert made[1:] == [(s, False) for s in tried] + again
     assert kept == best == _kept(tmp_path)
     assert reports == {
         "tessellate": f"report of seed {best}",
@@ -68,6 +72,7 @@ def test_the_design_with_the_fewest_pairs_is_the_one_left(
     }
     assert sorted(p.name for p in tmp_path.iterdir()) == [
         "beams-report.json",
+        "beams.png",
         "design.json",
         "polymesh.obj",
     ]
@@ -80,7 +85,20 @@ def test_the_design_with_the_fewest_pairs_is_the_one_left(
 def test_an_interrupted_search_leaves_no_folder_of_its_own(tmp_path):
     reports = {}
     design, _ = _stand_in(tmp_path, {0: 3, 1: KeyboardInterrupt()}, reports)
-    design(0, None)
+    design(0, None, True)
     with pytest.raises(KeyboardInterrupt):
         jobs._fewest_clashes(tmp_path, design, 0, None, 3, reports)
     assert not [p for p in tmp_path.iterdir() if p.is_dir()]
+
+
+def test_without_pictures_a_later_best_left_in_place_is_not_made_again(tmp_path):
+    reports = {}
+    counts = {0: 3, 1: 5, 2: 1}
+    design, made = _stand_in(tmp_path, counts, reports)
+    design(0, None, False)
+    kept, _ = jobs._fewest_clashes(
+        tmp_path, design, 0, None, 3, reports, pictures=False
+    )
+    assert kept == 2
+    assert made == [(0, False), (1, False), (2, False)]  # seed 2's files stay
+    assert (tmp_path / "design.json").read_text() == "seed 2"
