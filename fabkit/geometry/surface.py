@@ -281,7 +281,9 @@ def check_closed_manifold(vertices: np.ndarray, faces: np.ndarray, name: str) ->
             f"{name}: {counted(t['nonmanifold_vertices'], 'vertex', 'vertices')} "
             f"{'joins' if t['nonmanifold_vertices'] == 1 else 'join'} surface parts at "
             "a single point; "
-            "the surface must be a 2-manifold - split those vertices"
+            "the surface must be a 2-manifold - split those vertices (where two "
+            "shells touch or pass through each other there, join them with a "
+            "boolean union in the modeller first)"
         )
     if t["components"] != 1:
         raise TopologyError(

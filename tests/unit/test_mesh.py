@@ -521,7 +521,11 @@ TOPOLOGY_ERRORS = [
     ),
     pytest.param(
         _tetras_touching,
-        ["1 vertex joins surface parts at a single point", "split those vertices"],
+        [
+            "1 vertex joins surface parts at a single point",
+            "split those vertices",
+            "join them with a boolean union",
+        ],
         id="nonmanifold-vertex",
     ),
     pytest.param(
