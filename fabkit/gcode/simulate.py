@@ -992,9 +992,10 @@ def _check(
             if kinds[k] == PROBE:
                 what = probe_end
             return (
-                f"Z = {values[k]:.3f} mm (machine), work Z {values[k] - z_zero[k]:.3f}, "
+                f"Z = {values[k]:.3f} mm (machine), work Z {values[k] - z_zero[k]:.3f} "
+                "mm, "
                 f"is outside the travel {low[2]:.3f} .. {high[2]:.3f} mm of "
-                f"{machine.name}, which reaches work Z {reach:.3f} here; {what}"
+                f"{machine.name}, which reaches work Z {reach:.3f} mm here; {what}"
             )
 
         return message
@@ -1055,7 +1056,8 @@ def _check(
         def spoilboard(k):
             return (
                 f"the tool goes {depth[k]:.3f} mm below the spoilboard's top (machine Z "
-                f"{deepest[k]:.3f}, work Z {deepest[k] - z_zero[k]:.3f}; {machine.name} "
+                f"{deepest[k]:.3f}, work Z {deepest[k] - z_zero[k]:.3f} mm; "
+                f"{machine.name} "
                 f"puts the spoilboard's top at machine Z {board:g}, its work_origin_mm): "
                 "zero Z on the stock's top or cut less deep (or, if the spoilboard's "
                 "top is elsewhere, set work_origin_mm in the machine profile)"

@@ -302,7 +302,8 @@ def test_json_summary_has_the_figures():
 # ----------------------------------------- vectorised checks against a plain loop
 
 _TRAVEL = re.compile(
-    r"([XYZ]) = (-?[\d.]+) mm \(machine\)(?:, work Z -?[\d.]+,)? is outside the travel"
+    r"([XYZ]) = (-?[\d.]+) mm \(machine\)(?:, work Z -?[\d.]+ mm,)? is outside the "
+    r"travel"
 )
 _WARNING_KINDS = {
     "rapid (G0) below": "rapid-below",
@@ -637,7 +638,7 @@ def test_a_cut_below_the_z_travel_is_told_in_the_programs_own_z():
     (error,) = [e for e in sim.errors if "outside the travel" in e.message]
     assert error.line == 4
     assert "work Z -6.500" in error.message
-    assert "reaches work Z -5.000 here" in error.message
+    assert "reaches work Z -5.000 mm here" in error.message
     assert "cut less deep" in error.message
 
 
