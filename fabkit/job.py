@@ -533,7 +533,9 @@ def _fewest_clashes(
     import shutil
     import tempfile
 
-    found: dict[int, int | str] = {seed: clashes}
+    from fabkit.files import move_in
+
+    found: dict[int, int | None] = {seed: clashes}  # None: the seed's design failed
     best, last = seed, seed  # the best so far; the seed whose files are in job
     seeds = range(seed + 1, seed + CLASH_SEEDS)
     log.warning(
@@ -554,7 +556,7 @@ def _fewest_clashes(
             try:
                 found[other] = design(other, isotropy, False)
             except (DesignError, SolverError) as err:
-                found[other] = f"failed: {err}"
+                found[other] = None
                 log.warning("seed %d passed over: %s", other, err)
                 last = None  # the folder may hold a part of its design
                 continue
@@ -563,16 +565,15 @@ def _fewest_clashes(
                 best = other
                 if not found[other]:
                     break
-        if best == seed and last != seed:  # the first design's files back in place
+        if best == seed:  # the first design's files back in place (a later one's go)
             for name in _DESIGN_FILES:
                 (job / name).unlink(missing_ok=True)
-            for path in kept.iterdir():
-                path.replace(job / path.name)
+            move_in(kept, job)
             reports.update(made)
     if best != seed and (pictures or last != best):
         found[best] = design(best, isotropy, pictures)  # again, with its pictures
     told = ", ".join(
-        f"seed {s}: {n if isinstance(n, int) else 'failed'}" for s, n in found.items()
+        f"seed {s}: {'failed' if n is None else n}" for s, n in found.items()
     )
     at = f" at isotropy {isotropy:g}" if isotropy is not None else ""
     return best, (

@@ -1732,18 +1732,14 @@ def check_machine_material(m, mat, nested: Path | None = None) -> None:
         )
     _check_laser_power(m, mat)
     low, high = (np.asarray(b, float) for b in m.work_bounds)
-    if (
-        low[0] > 1e-9
-        or low[1] > 1e-9
-        or high[0] < mat.sheet_width
-        or high[1] < mat.sheet_height
-    ):
-        turned = (
-            low[0] <= 1e-9
-            and low[1] <= 1e-9
-            and high[0] >= mat.sheet_height
-            and high[1] >= mat.sheet_width
+
+    def fits(along_x: float, along_y: float) -> bool:
+        return (
+            bool(np.all(low[:2] <= 1e-9)) and high[0] >= along_x and high[1] >= along_y
         )
+
+    if not fits(mat.sheet_width, mat.sheet_height):
+        turned = fits(mat.sheet_height, mat.sheet_width)
         raise InvalidInputError(
             f"--machine {m.name}: a {mat.sheet_width:g} x {mat.sheet_height:g} mm sheet "
             f"does not fit its work area X {low[0]:g} .. {high[0]:g}, Y {low[1]:g} .. "

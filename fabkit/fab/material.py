@@ -123,14 +123,20 @@ MIN_FEED_MM_MIN = 1.0
 which GRBL rejects (error 22)."""
 
 
-def _feed(value: float) -> str | None:
-    """A check: a feed of at least :data:`MIN_FEED_MM_MIN`."""
-    if value >= MIN_FEED_MM_MIN:
-        return None
-    return (
-        f"a number > 0, at least {MIN_FEED_MM_MIN:g} mm/min (the programs write F in whole "
-        "mm/min)"
-    )
+def _at_least(least: float, expected: str) -> Callable[[Any], str | None]:
+    """A check: ``value >= least``; ``expected`` says what is, in the message."""
+
+    def check(value: float) -> str | None:
+        return None if value >= least else expected
+
+    return check
+
+
+_feed = _at_least(
+    MIN_FEED_MM_MIN,
+    f"a number > 0, at least {MIN_FEED_MM_MIN:g} mm/min (the programs write F in "
+    "whole mm/min)",
+)
 
 
 def _at_least_one(value: int) -> str | None:
@@ -175,13 +181,11 @@ disk: less breaks out under a cable tie (at a margin of 0 every hole of a hull d
 broke through its edge, and the parts check refused the job as a bug)."""
 
 
-def _disk_margin(value: float) -> str | None:
-    if value >= HOLE_WOOD_MM:
-        return None
-    return (
-        f"a number >= {HOLE_WOOD_MM:g} (the wood round each tie hole of a "
-        "support disk; less breaks out under a cable tie)"
-    )
+_disk_margin = _at_least(
+    HOLE_WOOD_MM,
+    f"a number >= {HOLE_WOOD_MM:g} (the wood round each tie hole of a support disk; "
+    "less breaks out under a cable tie)",
+)
 
 
 DISK_SHAPES = ("hull", "round")
@@ -196,13 +200,11 @@ MIN_THICKNESS_MM = 0.5
 in seven passes with a breakthrough six times the sheet)."""
 
 
-def _thickness(value: float) -> str | None:
-    if value >= MIN_THICKNESS_MM:
-        return None
-    return (
-        f"a thickness of at least {MIN_THICKNESS_MM:g} mm (sizes are in mm: metres "
-        "or inches given?)"
-    )
+_thickness = _at_least(
+    MIN_THICKNESS_MM,
+    f"a thickness of at least {MIN_THICKNESS_MM:g} mm (sizes are in mm: metres or "
+    "inches given?)",
+)
 
 
 MIN_TOOL_MM = 0.5
@@ -210,19 +212,17 @@ MIN_TOOL_MM = 0.5
 tool offsets made for it cut 1.5 mm into every part of a 3.175 mm one."""
 
 
-def _tool(value: float) -> str | None:
-    if value >= MIN_TOOL_MM:
-        return None
-    return (
-        f"a tool diameter of at least {MIN_TOOL_MM:g} mm (sizes are in mm: a 1/8 in "
-        "end mill is 3.175; inches given?)"
-    )
+_tool = _at_least(
+    MIN_TOOL_MM,
+    f"a tool diameter of at least {MIN_TOOL_MM:g} mm (sizes are in mm: a 1/8 in end "
+    "mill is 3.175; inches given?)",
+)
 
 
-def _sheet_side(value: float) -> str | None:
-    if value >= MIN_SHEET_MM:
-        return None
-    return f"a length of at least {MIN_SHEET_MM:g} mm (sizes are in mm: metres given?)"
+_sheet_side = _at_least(
+    MIN_SHEET_MM,
+    f"a length of at least {MIN_SHEET_MM:g} mm (sizes are in mm: metres given?)",
+)
 
 
 ROUTER_KEYS: Mapping[str, Key] = {

@@ -125,7 +125,7 @@ def _is_empty(block: Block) -> bool:
     return not (block.g or block.m or block.words)
 
 
-_START_PROBE_MM = (-1.25, -2.5, -0.75)
+_OTHER_START_MM = (-1.25, -2.5, -0.75)
 """Another start for the lines before the resume point: where the position there
 moves with it, the resume cannot know it (machine mm, inside any travel)."""
 
@@ -274,7 +274,7 @@ def resume_plan(
     shifted = Interpreter(
         laser_mode=laser,
         work_offsets=initial,
-        machine_position=_START_PROBE_MM,
+        machine_position=_OTHER_START_MM,
         **homes,
     )
     for block in blocks:

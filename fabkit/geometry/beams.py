@@ -1777,6 +1777,14 @@ def _report(
     # simple and can be cut; two against it is a bow tie, and no area at all is none
     not_simple = np.flatnonzero((turns <= 0).sum(axis=1) >= 2).tolist()
     twisted = _twisted(x, edges)
+    # the angle between the start normals at a twisted beam's two ends, and its
+    # polygon-mesh edge: on a sphere the twisted beams are edges of a split corner
+    # (under 3 mm) that the polish lengthened and turned over, not folds
+    t_i, t_j = edges[twisted].T
+    fold_cos = np.clip(np.einsum("ij,ij->i", n_star[t_i], n_star[t_j]), -1.0, 1.0)
+    mesh_edge = np.linalg.norm(
+        beams.mesh.vertices[t_i] - beams.mesh.vertices[t_j], axis=1
+    )
     joint_angle = smallest_joint_angles(beams.v_minus, beams.v_plus, edges)
     narrow = np.flatnonzero(joint_angle < options.min_joint_angle_deg - 1e-6).tolist()
     reasons = _why_unmet(
@@ -1878,25 +1886,8 @@ def _report(
         },
         "twisted": {
             "beams": np.flatnonzero(twisted).tolist(),
-            # the angle between the start normals at a twisted beam's two ends, and
-            # its polygon-mesh edge: on a sphere the twisted beams are edges of a
-            # split corner (under 3 mm) that the polish lengthened, not folds
-            "fold_deg": [
-                round(
-                    float(np.degrees(np.arccos(np.clip(n_star[a] @ n_star[b], -1, 1)))),
-                    1,
-                )
-                for a, b in edges[twisted]
-            ],
-            "mesh_edge_mm": [
-                round(
-                    float(
-                        np.linalg.norm(beams.mesh.vertices[a] - beams.mesh.vertices[b])
-                    ),
-                    1,
-                )
-                for a, b in edges[twisted]
-            ],
+            "fold_deg": np.round(np.degrees(np.arccos(fold_cos)), 1).tolist(),
+            "mesh_edge_mm": np.round(mesh_edge, 1).tolist(),
             "note": "normal edges point to opposite sides of these beams: their "
             "quads join v_i^+ to v_j^- and v_i^- to v_j^+. Where fold_deg is over 90 "
             "the surface folds along the beam; elsewhere the beam stage turned it "
