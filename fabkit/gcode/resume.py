@@ -195,6 +195,13 @@ def resume_plan(
         work_offsets=initial,
         **homes,
     )
+    # the same lines from another start, beside the dry run's (see ``drifted``)
+    shifted = Interpreter(
+        laser_mode=laser,
+        work_offsets=initial,
+        machine_position=_OTHER_START_MM,
+        **homes,
+    )
     first = it.state.work_offsets
     highest = -float("inf")
     plunge_mm_min = 0.0
@@ -214,6 +221,9 @@ def resume_plan(
             if block.line < start:
                 raise _not_run(block.line, err) from None
             break  # a later error is the dry run's business, not the preamble's
+        if block.line < start:
+            with contextlib.suppress(GCodeError):  # the dry run's pass names them
+                shifted.execute(block)
         if block.line < start and not _is_empty(block):
             if spun_up and 40 in block.g:
                 spin_dwell_s = max(spin_dwell_s, block.word("P") or 0.0)
@@ -271,17 +281,6 @@ def resume_plan(
     # where line N starts must not depend on where the job started: after G91 moves
     # (a laser tool's "current position" job) it does, and the dry run's start
     # (machine zero) is not where the stopped job began; the preamble went there
-    shifted = Interpreter(
-        laser_mode=laser,
-        work_offsets=initial,
-        machine_position=_OTHER_START_MM,
-        **homes,
-    )
-    for block in blocks:
-        if block.line >= start:
-            break
-        with contextlib.suppress(GCodeError):  # the main pass names such errors
-            shifted.execute(block)
     drifted = [
         a
         for a, here, there, done in zip(
