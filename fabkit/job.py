@@ -709,7 +709,9 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
         from fabkit.fab.material import legibility_note
 
         cut_with = _programs_material(programs, parts_doc, job)
-        if (note := legibility_note(cut_with)) is not None:
+        caps = [p.get("label_cap_mm") for p in parts_doc.get("parts", [])]
+        known = all(isinstance(c, int | float) for c in caps)  # older parts.json: none
+        if (note := legibility_note(cut_with, caps if known else None)) is not None:
             warnings.append(note)
     gap = design.get("polymesh", {}).get("surface_gap_mm")
     if isinstance(gap, dict) and (warning := pipeline.gap_warning(gap)) is not None:

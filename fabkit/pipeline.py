@@ -1428,6 +1428,7 @@ def parts(
                 "id": p.id,
                 "kind": p.kind,
                 "label": p.label,
+                "label_cap_mm": round(p.label_cap_height, 3),
                 "outline_mm": rounded(p.outline),
                 "holes_mm": [[h.x, h.y, h.diameter] for h in p.holes],
                 "engraving_mm": [rounded(st) for st in p.engraving],

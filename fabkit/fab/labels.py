@@ -365,6 +365,7 @@ def place_label(
     clearance: float,
     *,
     line_width: float = 0.0,
+    above: float = 0.0,
 ) -> tuple[list[np.ndarray], float] | None:
     """Place ``text`` horizontally inside ``outline``, clear of its edge and the keepouts.
 
@@ -390,12 +391,17 @@ def place_label(
         Least distance from every stroke to the outline and to every keepout, mm.
     line_width : float
         Width of the engraved line, mm; half of it is added to the clearance.
+    above : float
+        Only cap heights larger than this are tried, mm (the same sizes as without
+        it, the smaller ones left out): a caller comparing layouts asks each next
+        one only to beat the best so far.
 
     Returns
     -------
     (strokes, cap_height) or None
         The strokes of :func:`text_strokes` moved into place (every one within the
-        allowed region) and the cap height used; None if the text fits at no size.
+        allowed region) and the cap height used; None if the text fits at no size
+        (above ``above``).
 
     Raises
     ------
@@ -425,6 +431,8 @@ def place_label(
         if not math.isfinite(float(value)) or float(value) < 0:
             raise InvalidInputError(f"{where}: {name} = {value} mm; expected >= 0")
     _check_text(text, where)
+    if cap_height <= above:
+        return None
     points = np.asarray(outline, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 2 or len(points) < 3:
         raise InvalidInputError(
@@ -449,6 +457,8 @@ def place_label(
     centre_x = (polygon.bounds[0] + polygon.bounds[2]) / 2
     units = _text_units(text)
     for size_mm in _cap_heights(cap_height, min_cap_height):
+        if size_mm <= above:
+            return None
         if not units:
             return [], size_mm
         scale = size_mm / _font().cap_units  # what text_strokes(text, size_mm) uses

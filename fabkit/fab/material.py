@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -402,15 +402,30 @@ def least_spacing(process: str, cut_width: float) -> float:
     return 2 * cut_width + MIN_CLEARANCE_MM[process]
 
 
-def legibility_note(m: Material) -> str | None:
+def legibility_note(m: Material, caps: Sequence[float] | None = None) -> str | None:
     """A warning for labels too small for their strokes, or None.
 
     Under :data:`LEGIBLE_CAP_STROKES` stroke widths high, a letter's strokes run
-    together (3 mm letters cut with a 3.175 mm end mill are blobs).
+    together (3 mm letters cut with a 3.175 mm end mill are blobs). ``caps`` are the
+    cap heights of the labels made (``label_cap_mm`` in parts.json), mm; without
+    them the profile's smallest label height is the one judged.
     """
     stroke = engrave_width(m)
-    if stroke <= 0 or m.label_min_cap_height >= LEGIBLE_CAP_STROKES * stroke - 1e-9:
+    least = LEGIBLE_CAP_STROKES * stroke - 1e-9
+    if stroke <= 0:
         return None
+    if caps is None:
+        if m.label_min_cap_height >= least:
+            return None
+        which = f"labels down to {m.label_min_cap_height:g} mm high"
+    else:
+        small = [c for c in caps if 0 < c < least]
+        if not small:
+            return None
+        which = (
+            f"{len(small)} of {len(caps)} labels are under "
+            f"{LEGIBLE_CAP_STROKES * stroke:.1f} mm high (down to {min(small):.1f} mm)"
+        )
     tool = (
         "the cutting tool engraves them"
         if m.router is not None and not m.router.engraves_separately
@@ -420,12 +435,12 @@ def legibility_note(m: Material) -> str | None:
         "a V-bit of its own ([router] engrave_tool_diameter_mm, as plywood-6mm-vbit "
         "has) makes them legible"
         if m.router is not None and not m.router.engraves_separately
-        else "larger labels or a finer tool make them legible"
+        else "a finer engraving tool, or higher beams (--height), makes them legible"
     )
     return (
-        f"labels down to {m.label_min_cap_height:g} mm high with {stroke:g} mm strokes "
-        f"({tool}): under {LEGIBLE_CAP_STROKES:g} stroke widths the strokes of a "
-        f"letter run together; {fix}"
+        f"{which} with {stroke:g} mm strokes ({tool}): under "
+        f"{LEGIBLE_CAP_STROKES:g} stroke widths the strokes of a letter run together; "
+        f"{fix}"
     )
 
 

@@ -45,6 +45,9 @@ class Part:
         Part frame to model frame (mm), a rigid motion.
     label : str
         The text engraved on the part.
+    label_cap_height : float
+        Height of its capitals, mm (of the smaller line where it has two); 0 for a
+        part without a label.
     """
 
     id: str
@@ -54,6 +57,7 @@ class Part:
     engraving: tuple[np.ndarray, ...] = ()
     to_3d: np.ndarray = field(default_factory=lambda: np.eye(4))
     label: str = ""
+    label_cap_height: float = 0.0
 
     @property
     def area(self) -> float:

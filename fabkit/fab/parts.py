@@ -31,6 +31,7 @@ same plane, and the part records ``twisted``.
 
 from __future__ import annotations
 
+import functools
 import itertools
 from dataclasses import dataclass
 
@@ -188,7 +189,7 @@ def _beam_part(s: Structure, e: int, jid: dict, name: str, m: Material):
         last = alone and k == len(candidates) - 1
         labelled = _label(text, name, outline, holes, m, alone=alone, fail=last)
         if labelled is not None:
-            (strokes, label), hole_layout = labelled, layout
+            (strokes, label, cap), hole_layout = labelled, layout
             break
     part = Part(
         id=name,
@@ -198,6 +199,7 @@ def _beam_part(s: Structure, e: int, jid: dict, name: str, m: Material):
         engraving=tuple(strokes),
         to_3d=to_3d,
         label=label,
+        label_cap_height=cap,
     )
     hole_3d = tuple(origin + p[0] * x + p[1] * y for p in ends)
     insets = tuple(
@@ -303,18 +305,22 @@ clearance leaves no room (a 3.175 mm bit with 1.5 mm clearance: 0.09 mm)."""
 
 
 def _label(text, name, outline, holes, m: Material, *, alone=True, fail=True):
-    """The label's strokes, tried along x and along the part's longest extent.
+    """The label's strokes, its text and its cap height (mm), or None.
 
     The full text in one line, or on two lines (the beam id, and the joint ids left
-    and right); only where neither fits, the id alone, along and across. The groove
-    is as wide as the engraving tool, so each is tried first with the clearance kept
-    by the groove's edge (the centre line alone let a 3.175 mm bit nick 16 of 153
-    beam edges by up to 0.09 mm), then letting the groove cross by at most
-    :data:`LABEL_NICK_MM`: the joint ids are worth more to the person who puts the
-    beams together than a nick of a tenth of a millimetre.
+    and right), each along x and along the part's longest extent: the layout whose
+    smallest letters are largest wins, the earlier one on a tie (an id is read by its
+    smallest letters, and three widths of an end mill's groove is about the least
+    that stays legible). Only where none fits, the id alone, along and across. The
+    groove is as wide as the engraving tool, so each is tried first with the
+    clearance kept by the groove's edge (the centre line alone let a 3.175 mm bit
+    nick 16 of 153 beam edges by up to 0.09 mm), then letting the groove cross by at
+    most :data:`LABEL_NICK_MM`: the joint ids are worth more to the person who puts
+    the beams together than a nick of a tenth of a millimetre.
     """
     keep = [(h.x, h.y, 0.5 * h.diameter) for h in holes]
     slant = (_long_axis(outline) + 90.0) % 180.0 - 90.0  # keeps left on the left
+    along = tuple(dict.fromkeys((0.0, slant)))
     words = text.split()
     # the groove's edge keeps the clearance; failing that, it may nick the part's
     # edge by LABEL_NICK_MM at most (the centre line alone let a 20 mm tool's groove
@@ -326,25 +332,26 @@ def _label(text, name, outline, holes, m: Material, *, alone=True, fail=True):
         )
     )
 
-    def place_with(width):
-        return lambda label, o, k: _place(label, o, k, m, width)
+    def one_line(words_of):
+        return lambda place, o, k, above: place(words_of, o, k, above)
 
-    def full(place):
-        yield from ((a, lambda o, k: place(text, o, k)) for a in (0.0, slant))
-        if len(words) == 3:
-            yield from (
-                (a, lambda o, k: _apart(words, o, k, place)) for a in (0.0, slant)
-            )
-
-    def name_only(place):
-        yield from ((a, lambda o, k: place(name, o, k)) for a in (0.0, slant, 90.0))
-
+    full = [(a, one_line(text)) for a in along]
+    if len(words) == 3:
+        full += [(a, functools.partial(_apart, words)) for a in along]
+    name_only = [(a, one_line(name)) for a in (*along, 90.0)]
     for tries, label in ((full, text), (name_only, name))[: 2 if alone else 1]:
         for width in widths:
-            for angle, make in tries(place_with(width)):
-                placed = _turned(angle, outline, keep, make)
+            place = functools.partial(_place, m=m, width=width)
+            best = None
+            for angle, make in tries:
+                above = 0.0 if best is None else best[1]
+                placed = _turned(angle, outline, keep, make, place, above)
                 if placed is not None:
-                    return placed, label
+                    best = placed
+                    if best[1] >= m.label_cap_height - 1e-9:
+                        break  # as large as asked: no layout does better
+            if best is not None:
+                return best[0], label, best[1]
     if not fail:
         return None
     from fabkit.config import is_bundled
@@ -379,19 +386,28 @@ def _narrowest(outline: np.ndarray) -> float:
     return float(np.ptp(hull @ normals.T, axis=0).min())
 
 
-def _turned(angle, outline, keep, place):
-    """``place`` run on the part turned by -angle; its strokes turned back."""
+def _turned(angle, outline, keep, make, place, above):
+    """``make`` run on the part turned by -angle: its strokes turned back, its cap."""
     a = np.radians(angle)
     turn = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])  # rows @ turn
-    placed = place(
-        outline @ turn, [(*(np.array([x, y]) @ turn), r) for x, y, r in keep]
+    placed = make(
+        place,
+        outline @ turn,
+        [(*(np.array([x, y]) @ turn), r) for x, y, r in keep],
+        above,
     )
-    return None if placed is None else [st @ turn.T for st in placed]
+    if placed is None:
+        return None
+    strokes, cap = placed
+    return [st @ turn.T for st in strokes], cap
 
 
-def _place(text, outline, keep, m: Material, width: float):
-    """Strokes of ``text`` inside the part, as grooves ``width`` wide, or None."""
-    placed = place_label(
+def _place(text, outline, keep, above, *, m: Material, width: float):
+    """Strokes of ``text`` as grooves ``width`` wide inside the part, or None.
+
+    With them, their cap height (mm, larger than ``above``).
+    """
+    return place_label(
         text,
         outline,
         keep,
@@ -399,21 +415,32 @@ def _place(text, outline, keep, m: Material, width: float):
         m.label_min_cap_height,
         m.label_clearance,
         line_width=width,
+        above=above,
     )
-    return None if placed is None else placed[0]
 
 
-def _apart(words, outline, keep, place):
-    """The beam id on one line, the two joint ids (left, right) on another."""
+def _apart(words, place, outline, keep, above):
+    """The beam id on one line, the two joint ids (left, right) on another.
+
+    Whichever line goes first may take the room the other needed, so both orders are
+    tried; the cap height is the smaller line's.
+    """
     from shapely.geometry import LineString
 
     left_id, name, right_id = words
-    middle = place(name, outline, keep)
-    if middle is None:
-        return None
-    ink = [LineString(st) for st in middle if len(st) > 1]
-    ends = place(f"{left_id}  {right_id}", outline, [*keep, *ink])
-    return None if ends is None else [*middle, *ends]
+    ends_text = f"{left_id}  {right_id}"
+    best = None
+    for first, second in ((name, ends_text), (ends_text, name)):
+        floor = above if best is None else max(above, best[1])
+        one = place(first, outline, keep, floor)
+        if one is None:
+            continue
+        ink = [LineString(st) for st in one[0] if len(st) > 1]
+        two = place(second, outline, [*keep, *ink], floor)
+        if two is not None:
+            strokes = [*one[0], *two[0]] if first == name else [*two[0], *one[0]]
+            best = (strokes, min(one[1], two[1]))
+    return best
 
 
 def _disk_part(s: Structure, v: int, number: int, beam_holes, m: Material):
@@ -479,7 +506,7 @@ def _disk_part(s: Structure, v: int, number: int, beam_holes, m: Material):
     outline = _disk_outline(centres, float(s.radius[v]), r_hole + m.disk_margin, m)
     holes = tuple(Hole(float(c[0]), float(c[1]), m.tie_hole_diameter) for c in centres)
     name = f"D{number}"
-    strokes, label = _label(f"J{number}", name, outline, holes, m)
+    strokes, label, cap = _label(f"J{number}", name, outline, holes, m)
     part = Part(
         id=name,
         kind="disk",
@@ -488,6 +515,7 @@ def _disk_part(s: Structure, v: int, number: int, beam_holes, m: Material):
         engraving=tuple(strokes),
         to_3d=to_3d,
         label=label,
+        label_cap_height=cap,
     )
     return part, [(p, holes[k]) for p, k in ties]
 

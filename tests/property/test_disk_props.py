@@ -244,4 +244,7 @@ def test_a_hull_disk_keeps_its_margin_round_every_hole_and_is_no_larger(
     # everything it covers the round disk covers too (to the round one's sagitta)
     round_sag = (reach + around) * (1 - np.cos(np.pi / DISK_SEGMENTS)) + 1e-6
     assert Polygon(rounded).buffer(round_sag).contains(shape)
-    assert shape.area <= Polygon(rounded).area + 1e-6
+    # by area too: a hole's circle touching the round one from inside pokes past the
+    # round one's chords by up to that sagitta (one hole at (1, 2), margin 2 mm,
+    # cylinder 5 mm: 0.0007 mm^2 more)
+    assert shape.area <= Polygon(rounded).buffer(round_sag).area

@@ -300,3 +300,91 @@ def test_no_room_for_a_label_names_a_wide_label_clearance(tmp_path):
     with pytest.raises(InvalidInputError) as err:
         _label("J1 B1 J2", "B1", beam, [], m)
     assert "label_clearance_mm = 20" in str(err.value)
+
+
+def _ink_length(strokes) -> float:
+    return float(
+        sum(np.linalg.norm(np.diff(st, axis=0), axis=1).sum() for st in strokes)
+    )
+
+
+def _layout_caps(part, m):
+    """The cap heights of the one-line and the two-line label at 0°, each on its own
+    (None where it does not fit), with the first groove width ``_label`` tries."""
+    import functools
+
+    from fabkit.fab.labels import place_label
+    from fabkit.fab.parts import _apart, _place
+
+    keep = [(h.x, h.y, 0.5 * h.diameter) for h in part.holes]
+    one = place_label(
+        part.label,
+        part.outline,
+        keep,
+        m.label_cap_height,
+        m.label_min_cap_height,
+        m.label_clearance,
+        line_width=engrave_width(m),
+    )
+    place = functools.partial(_place, m=m, width=engrave_width(m))
+    two = _apart(part.label.split(), place, part.outline, keep, 0.0)
+    return (None if one is None else one[1]), (None if two is None else two[1])
+
+
+def test_the_label_takes_the_layout_with_the_largest_letters():
+    """On a 90 x 40 mm beam the one-line label fits only 6.4 mm high; on two lines
+    (the beam id, then the joint ids) it fits 9.7 mm, and that one is made.
+
+    The first layout that fitted used to win, so the one line was engraved.
+    """
+    m = dataclasses.replace(load_material("plywood-6mm"), label_cap_height=12.0)
+    s = _structure([(0, -20), (8, 20), (92, 20), (98, -20)])
+    part, _, _ = _beam_part(s, 0, JIDS, "B100", m)
+    one, two = _layout_caps(part, m)
+    assert one is not None
+    assert two is not None
+    assert two > one + 2.0
+    assert part.label_cap_height == pytest.approx(two)
+    # the two lines at two sizes at least as large: more ink than the text at the cap
+    from fabkit.fab.labels import text_strokes
+
+    ink = _ink_length(part.engraving)
+    assert (
+        ink
+        >= _ink_length(text_strokes("B100", two))
+        + _ink_length(text_strokes("J1  J2", two))
+        - 1e-6
+    )
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    length=st.floats(35.0, 160.0),
+    height=st.floats(25.0, 50.0),
+    lean=st.tuples(st.floats(-25.0, 25.0), st.floats(-25.0, 25.0)),
+)
+def test_no_single_layout_gives_larger_letters_than_the_label_made(
+    length, height, lean
+):
+    from hypothesis import assume
+
+    m = dataclasses.replace(load_material("plywood-6mm"), label_cap_height=14.0)
+    half = height / 2
+    shift = [height * np.tan(np.radians(a)) for a in lean]
+    s = _structure(
+        [
+            (0, -half),
+            (shift[0], half),
+            (length + shift[1], half),
+            (length, -half),
+        ]
+    )
+    try:
+        part, _, _ = _beam_part(s, 0, JIDS, "B12", m)
+    except DesignError:
+        assume(False)
+    assert m.label_min_cap_height <= part.label_cap_height <= m.label_cap_height
+    if part.label != "J1 B12 J2":
+        return  # the id alone: neither full layout fits
+    for cap in _layout_caps(part, m):
+        assert cap is None or cap <= part.label_cap_height + 1e-9

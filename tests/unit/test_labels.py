@@ -247,3 +247,21 @@ def test_free_intervals_match_the_shapely_difference(part, clearance, bands):
         want = shapely_free_intervals(allowed, y0, y1)
         assert got.shape == (len(want), 2)
         assert np.allclose(got, np.reshape(want, (-1, 2)), rtol=0, atol=1e-9)
+
+
+@given(
+    part=trapezoid_with_holes(),
+    text=st.text(alphabet="BJ0123456789 ", min_size=1, max_size=10),
+    above=st.floats(0.0, 30.0),
+)
+def test_above_leaves_out_the_smaller_sizes_only(part, text, above):
+    """With ``above``, the size found is the one found without it, if it is larger."""
+    outline, holes = part
+    plain = place_label(text, outline, holes, 30.0, 1.0, 1.0)
+    floored = place_label(text, outline, holes, 30.0, 1.0, 1.0, above=above)
+    if plain is None or plain[1] <= above:
+        assert floored is None
+    else:
+        assert floored is not None
+        assert floored[1] == plain[1]
+        assert [s.tolist() for s in floored[0]] == [s.tolist() for s in plain[0]]

@@ -218,6 +218,20 @@ def test_a_profile_by_path(tmp_path):
     assert load_material(path).keep_grain is True
 
 
+def test_the_legibility_warning_counts_the_labels_made():
+    """Given the labels' cap heights, the warning counts those under three strokes."""
+    m = load_material("plywood-6mm")  # the 3.175 mm cutting tool engraves
+    least = 3 * 3.175
+    assert legibility_note(m, [least, 12.0, 20.0]) is None
+    note = legibility_note(m, [3.0, 5.25, least - 0.01, 10.0, 12.0])
+    assert note.startswith("3 of 5 labels are under 9.5 mm high (down to 3.0 mm)")
+    assert "3.175 mm strokes (the cutting tool engraves them)" in note
+    assert "plywood-6mm-vbit" in note
+    # a V-bit of 0.7 mm: 3 mm letters read
+    assert legibility_note(load_material("plywood-6mm-vbit"), [3.0, 6.0]) is None
+    assert legibility_note(m, []) is None
+
+
 def test_a_laser_profile_by_path(tmp_path):
     path = tmp_path / "laser.toml"
     path.write_text(GOOD_LASER)
