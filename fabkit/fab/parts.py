@@ -422,8 +422,10 @@ def _place(text, outline, keep, above, *, m: Material, width: float):
 def _apart(words, place, outline, keep, above):
     """The beam id on one line, the two joint ids (left, right) on another.
 
-    Whichever line goes first may take the room the other needed, so both orders are
-    tried; the cap height is the smaller line's.
+    Whichever line goes first may take the room the other needed, so the other order
+    is tried too where the line placed second came out smaller; the cap height is the
+    smaller line's. (Where the first line is the smaller one, it cannot grow by going
+    second, among more ink.)
     """
     from shapely.geometry import LineString
 
@@ -434,12 +436,15 @@ def _apart(words, place, outline, keep, above):
         floor = above if best is None else max(above, best[1])
         one = place(first, outline, keep, floor)
         if one is None:
-            continue
+            return best  # alone it is no larger: second, it would be no larger either
         ink = [LineString(st) for st in one[0] if len(st) > 1]
         two = place(second, outline, [*keep, *ink], floor)
-        if two is not None:
-            strokes = [*one[0], *two[0]] if first == name else [*two[0], *one[0]]
-            best = (strokes, min(one[1], two[1]))
+        if two is None:
+            continue
+        strokes = [*one[0], *two[0]] if first == name else [*two[0], *one[0]]
+        best = (strokes, min(one[1], two[1]))
+        if two[1] >= one[1]:
+            return best
     return best
 
 
