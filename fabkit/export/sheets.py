@@ -151,7 +151,13 @@ class _Sheet:
 
     @property
     def usable(self) -> tuple[float, float, float, float] | None:
-        """(x0, y0, x1, y1) of the area inside the margin, or None if there is none."""
+        """(x0, y0, x1, y1) of the area inside the margin, or None if there is none.
+
+        Also None without a margin: the area is then the sheet itself, and its
+        rectangle drawn again on the border made two identical entities.
+        """
+        if self.margin <= 0:
+            return None
         x0, y0 = self.margin, self.margin
         x1, y1 = self.width - self.margin, self.height - self.margin
         return (x0, y0, x1, y1) if x1 > x0 and y1 > y0 else None
@@ -261,9 +267,12 @@ def write_sheet_dxf(
 
     Notes
     -----
-    ``$INSUNITS`` is 4 (mm). Outlines and label strokes are LWPOLYLINEs (closed and
-    open), holes CIRCLEs, ids TEXT centred on each part's centroid. Each layer has its
-    own colour; SHEET and IDS are marked not to plot.
+    ``$INSUNITS`` is 4 (mm); ``$EXTMIN`` / ``$EXTMAX`` hold the drawing's extents
+    (the sheet, unless a part sticks out of it), ``$LIMMIN`` / ``$LIMMAX`` the sheet,
+    and the file opens with the whole sheet in view. Outlines and label strokes are
+    LWPOLYLINEs (closed and open), holes CIRCLEs, ids TEXT centred on each part's
+    centroid. Each layer has its own colour, which every entity also carries as its
+    own; SHEET and IDS are marked not to plot.
     """
     import ezdxf
     from ezdxf import units
@@ -280,11 +289,16 @@ def write_sheet_dxf(
             layer.dxf.plot = 0
     msp = doc.modelspace()
 
+    def attribs(layer: str) -> dict:
+        # the layer's colour on every entity too, not BYLAYER only: importers that
+        # map colours to operations and read only an entity's own colour saw one
+        return {"layer": layer, "color": _ACI[layer]}
+
     def polyline(points: np.ndarray, *, close: bool, layer: str) -> None:
         # add_lwpolyline() appends the points one at a time, which took a third of
         # the writer's time on a full sheet; the same entity, given all at once as
         # (x, y, start width, end width, bulge) rows, the last three 0
-        entity = msp.add_lwpolyline((), close=close, dxfattribs={"layer": layer})
+        entity = msp.add_lwpolyline((), close=close, dxfattribs=attribs(layer))
         vertices = np.zeros((len(points), 5), dtype=np.float64)
         vertices[:, :2] = points
         entity.lwpoints.set(vertices)
@@ -295,19 +309,52 @@ def write_sheet_dxf(
     for outline in sheet.outlines:
         polyline(outline, close=True, layer="OUTLINE")
     for x, y, r in sheet.circles:
-        msp.add_circle((x, y), r, dxfattribs={"layer": "HOLES"})
+        msp.add_circle((x, y), r, dxfattribs=attribs("HOLES"))
     for stroke in sheet.strokes:
         polyline(stroke, close=False, layer="ENGRAVE")
     for text, x, y, height in sheet.ids:
-        msp.add_text(text, height=height, dxfattribs={"layer": "IDS"}).set_placement(
+        msp.add_text(text, height=height, dxfattribs=attribs("IDS")).set_placement(
             (x, y), align=TextEntityAlignment.MIDDLE_CENTER
         )
+
+    _set_dxf_extents(doc, sheet)
 
     def save(temporary: Path) -> None:
         with _fixed_dxf_metadata():
             doc.saveas(temporary)
 
     return write_atomically(path, save)
+
+
+def _set_dxf_extents(doc, sheet: _Sheet) -> None:
+    """Extents, limits and the opening view of a cut plan: the sheet and what is on it.
+
+    ezdxf leaves ``$EXTMIN`` / ``$EXTMAX`` at AutoCAD's "empty drawing" values
+    (+1e20 / -1e20), ``$LIMMAX`` at an A3 page (420 x 297) and the active view at
+    the origin; a viewer or CAM program that trusts the header (zoom to extents,
+    thumbnails, "fit to stock") then finds no drawing, or one A3 page of it.
+    """
+    corners = [np.array([[0.0, 0.0], [sheet.width, sheet.height]])]
+    corners += [o.reshape(-1, 2) for o in sheet.outlines]
+    corners += [s.reshape(-1, 2) for s in sheet.strokes]
+    if sheet.circles:
+        c = np.array(sheet.circles, dtype=np.float64).reshape(-1, 3)
+        corners += [c[:, :2] - c[:, 2:], c[:, :2] + c[:, 2:]]
+    every = np.vstack(corners)
+    (x0, y0), (x1, y1) = every.min(axis=0), every.max(axis=0)
+    extmin, extmax = (float(x0), float(y0), 0.0), (float(x1), float(y1), 0.0)
+    msp = doc.modelspace()
+    msp.reset_extents(extmin, extmax)
+    msp.reset_limits((0.0, 0.0), (sheet.width, sheet.height))
+    # set in the header too: on saving ezdxf copies the modelspace's extents there
+    # only when neither corner is (0, 0, 0), and a sheet's lower-left corner is
+    doc.header["$EXTMIN"] = extmin
+    doc.header["$EXTMAX"] = extmax
+    # the opening view: the whole drawing, a little room round it, on a 16:10 screen
+    # (the active VPORT ezdxf.new() made, changed in place: no handle moves)
+    view = doc.viewports.get("*Active")[0]
+    view.dxf.center = (0.5 * (x0 + x1), 0.5 * (y0 + y1))
+    view.dxf.height = 1.04 * max(y1 - y0, (x1 - x0) / 1.6)
 
 
 @contextlib.contextmanager

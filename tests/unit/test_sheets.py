@@ -166,6 +166,9 @@ def test_dxf_header_layers_and_entity_types(dxf):
     }
     assert closed == {"OUTLINE": True, "ENGRAVE": False}
     assert not doc.layers.get("IDS").dxf.plot
+    # every entity carries its layer's colour itself (256 is BYLAYER), for importers
+    # that map an entity's own colour to an operation
+    assert all(e.dxf.color == colours[e.dxf.layer] for e in doc.modelspace())
 
 
 def test_svg_has_the_layers_and_the_geometry(parts, layout, tmp_path):
@@ -262,3 +265,44 @@ def test_the_same_sheet_gives_the_same_dxf_bytes(parts, layout, tmp_path):
     write_sheet_dxf(second, layout, 0, parts)
     assert first.read_bytes() == second.read_bytes()
     assert len(read_dxf_parts(first)["outlines"]) > 0
+
+
+def test_dxf_header_extents_limits_and_view_are_the_sheet(dxf):
+    # ezdxf left $EXTMIN / $EXTMAX at +1e20 / -1e20 (an empty drawing), $LIMMAX at
+    # an A3 page (420 x 297) and the opening view at the origin, 1000 high: a
+    # program that zooms to the header's extents found no drawing
+    import ezdxf
+    from ezdxf import bbox
+
+    doc = ezdxf.readfile(dxf)
+    content = bbox.extents(doc.modelspace())
+
+    def xy(point):
+        return tuple(point)[:2]
+
+    assert np.allclose(xy(doc.header["$EXTMIN"]), xy(content.extmin), atol=1e-6)
+    assert np.allclose(xy(doc.header["$EXTMAX"]), xy(content.extmax), atol=1e-6)
+    assert np.allclose(xy(doc.header["$EXTMAX"]), (SHEET.width, SHEET.height))
+    assert np.allclose(xy(doc.header["$LIMMIN"]), (0.0, 0.0))
+    assert np.allclose(xy(doc.header["$LIMMAX"]), (SHEET.width, SHEET.height))
+    view = doc.viewports.get("*Active")[0]
+    assert np.allclose(xy(view.dxf.center), (SHEET.width / 2, SHEET.height / 2))
+    assert view.dxf.height >= SHEET.height
+
+
+def test_a_sheet_without_margin_has_its_border_once(parts, tmp_path):
+    # margin_mm = 0 (allowed) drew the usable area as a second rectangle exactly on
+    # the border: a duplicate entity in the DXF and the SVG
+    layout = Layout(
+        sheet=SheetSpec(width=600.0, height=400.0, margin=0.0),
+        spacing=5.0,
+        placements=(Placement("B1", 0, 0.0, 20.0, 20.0),),
+        n_sheets=1,
+        method="hand",
+    )
+    dxf = write_sheet_dxf(tmp_path / "m0.dxf", layout, 0, parts)
+    assert len(read_dxf_parts(dxf)["sheet"]) == 1
+    svg = write_sheet_svg(tmp_path / "m0.svg", layout, 0, parts)
+    group = ET.parse(svg).getroot().find(f"{SVG}g[@id='SHEET']")
+    assert len(group.findall(f"{SVG}polygon")) == 1
+    render_sheet_png(tmp_path / "m0.png", layout, 0, parts, dpi=20)
