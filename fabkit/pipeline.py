@@ -800,6 +800,9 @@ class PartsReport:
     """parts.json's ``disk_clashes``: (disk, part) pairs that overlap, in 3D."""
     thickness_note: str | None = None
     """:func:`thickness_note`: the beams were made for another material thickness."""
+    legibility_note: str | None = None
+    """:func:`~fabkit.fab.material.legibility_note` on the labels made: how many are
+    too small for the strokes the material's profile engraves them with."""
 
 
 def clearance_line(clear: Mapping[str, Any]) -> str:
@@ -1253,7 +1256,7 @@ def parts(
     from fabkit.export.beams import write_parts_glb
     from fabkit.export.sheets import render_sheet_png, write_sheet_dxf, write_sheet_svg
     from fabkit.fab.layout import SheetSpec
-    from fabkit.fab.material import load_material
+    from fabkit.fab.material import legibility_note, load_material
     from fabkit.fab.nest import CANDIDATES, lower_bound, nest, utilisation
     from fabkit.fab.parts import (
         beam_clashes_of,
@@ -1524,6 +1527,7 @@ def parts(
             f"run `fabkit beams {out_dir} --thickness {mat.thickness:g}` to make the "
             "beams for it",
         ),
+        legibility_note=legibility_note(mat, [p.label_cap_height for p in part_list]),
     )
 
 
