@@ -193,14 +193,7 @@ def describe_topology(vertices: np.ndarray, faces: np.ndarray) -> dict[str, int]
         )
         _, comp = connected_components(g, directed=False)
         holes = len(np.unique(comp[np.unique(b_edges)]))
-    # components: faces joined through shared edges
-    face_of = np.repeat(np.arange(m), 3)
-    order = np.argsort(inverse, kind="stable")
-    inv_sorted = inverse[order]
-    same = inv_sorted[1:] == inv_sorted[:-1]
-    a, b = face_of[order][:-1][same], face_of[order][1:][same]
-    g = sp.coo_matrix((np.ones(len(a)), (a, b)), shape=(m, m))
-    components = connected_components(g, directed=False)[0] if m else 0
+    components = _face_components(m, inverse)[0]
     # non-manifold vertices: the faces around a vertex must form one edge-connected fan
     nonmanifold_vertices = _count_split_fans(n, faces, inverse, uses)
     used = np.zeros(n, bool)
@@ -241,6 +234,69 @@ def _count_split_fans(
         np.unique(corner_v * (3 * m) + fan) // (3 * m), minlength=n
     )
     return int((fans_per_vertex > 1).sum())
+
+
+def _face_components(m: int, edge_of: np.ndarray) -> tuple[int, np.ndarray]:
+    """Faces joined through shared edges: (count, label per face).
+
+    ``edge_of``: the undirected edge of each of the 3 m half-edges (face k's are
+    3k, 3k + 1, 3k + 2).
+    """
+    if not m:
+        return 0, np.zeros(0, dtype=np.int64)
+    face_of = np.repeat(np.arange(m), 3)
+    order = np.argsort(edge_of, kind="stable")
+    sorted_edges = edge_of[order]
+    same = sorted_edges[1:] == sorted_edges[:-1]
+    a, b = face_of[order][:-1][same], face_of[order][1:][same]
+    g = sp.coo_matrix((np.ones(len(a)), (a, b)), shape=(m, m))
+    count, label = connected_components(g, directed=False)
+    return int(count), label
+
+
+def _components_remedy(vertices: np.ndarray, faces: np.ndarray) -> str:
+    """What to do about a mesh of several components, by how their boxes lie.
+
+    Boxes that overlap without one holding the other: shells that pass through each
+    other (parts modelled touching, exported unjoined), which a boolean union makes
+    one surface. A box inside another's: most likely a hollow model's inner wall,
+    or a part inside a part. Apart: separate parts.
+    """
+    n = len(vertices)
+    he = np.stack([faces, np.roll(faces, -1, axis=1)], axis=2).reshape(-1, 2)
+    edge = np.unique(he.min(axis=1) * n + he.max(axis=1), return_inverse=True)[1]
+    count, label = _face_components(len(faces), edge)
+    corners = vertices[faces]  # (m, 3, 3)
+    lo = np.full((count, 3), np.inf)
+    hi = np.full((count, 3), -np.inf)
+    np.minimum.at(lo, label, corners.min(axis=1))
+    np.maximum.at(hi, label, corners.max(axis=1))
+    sizes = np.bincount(label, minlength=count)
+    largest = int(np.argmax(sizes))
+    keep = f"keep the largest ({counted(int(sizes[largest]), 'face')} of {len(faces)})"
+    overlap = (lo[:, None] < hi[None]) & (lo[None] < hi[:, None])
+    overlap = overlap.all(axis=2) & ~np.eye(count, dtype=bool)
+    inside = (lo[:, None] >= lo[None]).all(axis=2) & (hi[:, None] <= hi[None]).all(
+        axis=2
+    )  # inside[i, j]: i's box within j's
+    crossing = overlap & ~inside & ~inside.T
+    if crossing.any():
+        pairs = int(crossing.sum()) // 2
+        which = (
+            "two of them overlap" if pairs == 1 else f"{pairs} pairs of them overlap"
+        )
+        return (
+            f"{which}, as shells that pass through each other do: join them with a "
+            f"boolean union in the modeller, or {keep}"
+        )
+    if (overlap & inside).any():
+        outer = int(np.argmax(np.prod(hi - lo, axis=1)))
+        return (
+            "one lies inside another (a hollow model's inner wall, or a part within a "
+            f"part): keep the outer surface ({counted(int(sizes[outer]), 'face')} of "
+            f"{len(faces)})"
+        )
+    return f"they lie apart: {keep}, or join them into one piece in the modeller"
 
 
 def check_closed_manifold(vertices: np.ndarray, faces: np.ndarray, name: str) -> None:
@@ -288,7 +344,7 @@ def check_closed_manifold(vertices: np.ndarray, faces: np.ndarray, name: str) ->
     if t["components"] != 1:
         raise TopologyError(
             f"{name}: {t['components']} separate components; fabkit builds one connected "
-            "surface - keep the largest part or join them"
+            f"surface - {_components_remedy(vertices, faces)}"
         )
     if t["flipped_edges"]:
         raise TopologyError(

@@ -429,6 +429,20 @@ def _two_spheres(tmp_path: Path) -> Path:
     return _write(tmp_path / "two_spheres.obj", vertices, faces)
 
 
+def _two_spheres_crossing(tmp_path: Path) -> Path:
+    # radius 8, 10 apart: two parts modelled overlapping and exported unjoined
+    vertices = np.vstack([SPHERE_V, SPHERE_V + np.array([10.0, 0, 0])])
+    faces = np.vstack([SPHERE_F, SPHERE_F + len(SPHERE_V)])
+    return _write(tmp_path / "crossing.obj", vertices, faces)
+
+
+def _sphere_in_a_sphere(tmp_path: Path) -> Path:
+    # a hollow ball: the inner wall (half the size, facing inwards) is a shell of its own
+    inner = SPHERE_F[:, ::-1] + len(SPHERE_V)
+    vertices = np.vstack([SPHERE_V, 0.5 * SPHERE_V])
+    return _write(tmp_path / "hollow.obj", vertices, np.vstack([SPHERE_F, inner]))
+
+
 def _fin(tmp_path: Path) -> Path:
     # a third triangle on one edge of the closed sphere
     a, b = SPHERE_F[0, :2]
@@ -511,8 +525,29 @@ TOPOLOGY_ERRORS = [
     ),
     pytest.param(
         _two_spheres,
-        ["2 separate components", "keep the largest part or join them"],
+        [
+            "2 separate components",
+            "they lie apart: keep the largest (320 faces of 640)",
+        ],
         id="components",
+    ),
+    pytest.param(
+        _two_spheres_crossing,
+        [
+            "2 separate components",
+            "two of them overlap, as shells that pass through each other do",
+            "boolean union",
+        ],
+        id="components-crossing",
+    ),
+    pytest.param(
+        _sphere_in_a_sphere,
+        [
+            "2 separate components",
+            "one lies inside another (a hollow model's inner wall",
+            "keep the outer surface (320 faces of 640)",
+        ],
+        id="components-nested",
     ),
     pytest.param(
         _fin,
