@@ -1256,7 +1256,7 @@ def parts(
     from fabkit.export.beams import write_parts_glb
     from fabkit.export.sheets import render_sheet_png, write_sheet_dxf, write_sheet_svg
     from fabkit.fab.layout import SheetSpec
-    from fabkit.fab.material import legibility_note, load_material
+    from fabkit.fab.material import engrave_width, legibility_note, load_material
     from fabkit.fab.nest import CANDIDATES, lower_bound, nest, utilisation
     from fabkit.fab.parts import (
         beam_clashes_of,
@@ -1355,7 +1355,9 @@ def parts(
             write_sheet_dxf(tmp / names[0], layout, k, by_id)
             write_sheet_svg(tmp / names[1], layout, k, by_id)
             if picture:
-                render_sheet_png(tmp / names[2], layout, k, by_id)
+                render_sheet_png(
+                    tmp / names[2], layout, k, by_id, groove_mm=engrave_width(mat)
+                )
             on = layout.on_sheet(k)
             area = sum(by_id[p.part].area for p in on)
             sheet_docs.append(

@@ -506,6 +506,7 @@ def render_sheet_png(
     sheet_index: int,
     parts: Mapping[str, Part],
     dpi: int = 150,
+    groove_mm: float = 0.0,
 ) -> Path:
     """Write a PNG preview of sheet ``sheet_index`` of ``layout``.
 
@@ -513,6 +514,8 @@ def render_sheet_png(
     holes, the engraving strokes and the part ids (each where it hides no engraving),
     titled ``sheet N of M: k parts, utilisation X %``. Utilisation is the parts'
     outline area (holes not subtracted) over the usable area inside the margin.
+    With ``groove_mm``, the strokes are drawn as wide as the tool engraves them, so
+    that labels too small for their groove show as the blots they will be.
 
     Parameters
     ----------
@@ -522,6 +525,9 @@ def render_sheet_png(
         As for :func:`write_sheet_dxf`.
     dpi : int
         Resolution; the picture is 10 inches wide.
+    groove_mm : float
+        Width of an engraved stroke, mm (the engraving tool, the end mill or the
+        kerf); 0 draws thin lines.
 
     Returns
     -------
@@ -602,9 +608,17 @@ def render_sheet_png(
             linewidths=0.7,
         )
     )
+    # points per mm on the sheet: the axes are 96 % of the 10 in width, the sheet
+    # and its pads across them
+    points_per_mm = 0.96 * width_in * 72.0 / (sheet.width + 2 * pad)
     ax.add_collection(
         LineCollection(
-            list(sheet.strokes), colors=_RGB["ENGRAVE"], linewidths=0.8, zorder=3
+            list(sheet.strokes),
+            colors=_RGB["ENGRAVE"],
+            linewidths=max(0.8, groove_mm * points_per_mm),
+            capstyle="round",
+            joinstyle="round",
+            zorder=3,
         )
     )
     # the ids as glyph outlines in one collection: 500 text artists, each laid out

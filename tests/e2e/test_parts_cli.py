@@ -121,37 +121,6 @@ def test_labels_carry_the_ids_of_the_assembly(job):
     }
 
 
-def test_label_sizes_are_recorded_and_the_small_ones_counted(job, capsys):
-    """``label_cap_mm`` is the height the label was engraved at (its ink is the
-    text's at that height or more, and at most at the profile's largest), and
-    ``fabkit parts`` counts the labels under three widths of the groove."""
-    from fabkit.fab.labels import text_strokes
-    from fabkit.fab.material import engrave_width, load_material
-
-    m = load_material("plywood-6mm")
-    assert main(["parts", str(job), "--no-picture"]) == 0
-    out = capsys.readouterr().out
-    doc = json.loads((job / "parts.json").read_text())
-
-    def ink(strokes):
-        return sum(
-            float(np.linalg.norm(np.diff(np.asarray(st), axis=0), axis=1).sum())
-            for st in strokes
-        )
-
-    for p in doc["parts"]:
-        cap = p["label_cap_mm"]
-        assert m.label_min_cap_height - 1e-3 <= cap <= m.label_cap_height + 1e-3
-        words = p["label"].split()
-        least = sum(ink(text_strokes(w, cap)) for w in words)
-        most = sum(ink(text_strokes(w, m.label_cap_height)) for w in words)
-        assert least - 0.05 <= ink(p["engraving_mm"]) <= most + 0.05, p["id"]
-    small = [p for p in doc["parts"] if p["label_cap_mm"] < 3 * engrave_width(m)]
-    counted = f"{len(small)} of {len(doc['parts'])} labels are under 9.5 mm high"
-    assert (counted in out) == bool(small)
-    assert ("labels are under" in out) == bool(small)
-
-
 def test_parts_json_puts_every_beam_part_back_onto_its_beam_within_1e6_mm(job):
     # to_3d was written to 6 decimals: its rotation's rounding put the far end of a
     # beam 1.2e-4 mm off, where the README promises 1e-6 mm
@@ -502,3 +471,38 @@ def test_parts_from_other_stock_than_the_beams_were_made_for_are_warned_of(
     assert (said in out) is warned, out
     if warned:
         assert f"fabkit beams {copy} --thickness 4" in out
+
+
+def test_label_sizes_are_recorded_and_the_small_ones_counted(job, capsys):
+    """``label_cap_mm`` is the height the label was engraved at (its ink is the
+    text's at that height or more, and at most at the profile's largest), and
+    ``fabkit parts`` counts the labels under three widths of the groove.
+
+    Last in the file: it makes the job's parts again without pictures, which the
+    tests before it read.
+    """
+    from fabkit.fab.labels import text_strokes
+    from fabkit.fab.material import engrave_width, load_material
+
+    m = load_material("plywood-6mm")
+    assert main(["parts", str(job), "--no-picture"]) == 0
+    out = capsys.readouterr().out
+    doc = json.loads((job / "parts.json").read_text())
+
+    def ink(strokes):
+        return sum(
+            float(np.linalg.norm(np.diff(np.asarray(st), axis=0), axis=1).sum())
+            for st in strokes
+        )
+
+    for p in doc["parts"]:
+        cap = p["label_cap_mm"]
+        assert m.label_min_cap_height - 1e-3 <= cap <= m.label_cap_height + 1e-3
+        words = p["label"].split()
+        least = sum(ink(text_strokes(w, cap)) for w in words)
+        most = sum(ink(text_strokes(w, m.label_cap_height)) for w in words)
+        assert least - 0.05 <= ink(p["engraving_mm"]) <= most + 0.05, p["id"]
+    small = [p for p in doc["parts"] if p["label_cap_mm"] < 3 * engrave_width(m)]
+    counted = f"{len(small)} of {len(doc['parts'])} labels are under 9.5 mm high"
+    assert (counted in out) == bool(small)
+    assert ("labels are under" in out) == bool(small)

@@ -228,6 +228,27 @@ def test_png_preview(parts, layout, tmp_path):
                 assert LineString(stroke).distance(Point(x, y)) > 1.0
 
 
+def test_png_preview_draws_the_engraving_as_wide_as_its_groove(parts, layout, tmp_path):
+    """With groove_mm the label strokes are drawn as wide as the tool cuts them: the
+    engraving's blue covers about the groove's area on the sheet."""
+    from PIL import Image
+
+    def engraved_mm2(groove):
+        path = tmp_path / f"g{groove}.png"
+        render_sheet_png(path, layout, 0, parts, dpi=100, groove_mm=groove)
+        rgb = np.asarray(Image.open(path).convert("RGB")).astype(int)
+        blue = (rgb[..., 2] > 180) & (rgb[..., 0] < 80) & (rgb[..., 1] < 80)
+        mm_per_pixel = (SHEET.width * 1.02) / (0.96 * 10.0 * 100)  # axes, padded
+        return blue.sum() * mm_per_pixel**2
+
+    sheet = sheets._collect(layout, 0, parts, "test")
+    ink = sum(LineString(st).length for st in sheet.strokes)
+    thin, wide = engraved_mm2(0.0), engraved_mm2(2.0)
+    assert thin < 1.0 * ink  # 0.8 pt lines, 0.7 mm on this sheet
+    # a 2 mm groove along every stroke, less where strokes cross, plus round caps
+    assert 0.5 * 2.0 * ink < wide < 1.5 * 2.0 * ink
+
+
 def test_writes_replace_the_file_atomically(parts, layout, tmp_path):
     path = tmp_path / "sheet.dxf"
     path.write_text("old")
