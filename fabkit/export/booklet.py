@@ -13,7 +13,8 @@ engraved on the parts), the booklet holds, in this order:
 3. the **sheet maps**, one page per sheet, every part drawn where it was cut with its
    id, so that parts can be found and sorted after cutting;
 4. the **steps** in assembly order, :data:`GRID` per page: a line drawing from one
-   fixed viewpoint with the beams already placed in grey, the new beam highlighted,
+   fixed viewpoint with the beams already placed in grey, the new beam highlighted
+   in its place among them (its outline dashed over the nearer ones that hide it),
    later beams as faint outlines under them, the joint ids at both of its ends, its
    outer edge drawn thick, and one line of text ("Step 12 of 294: beam B12 joins J5
    to J9 - 2 cable ties");
@@ -211,6 +212,36 @@ class BookletJob:
                     out[disk] = s.number
         return out
 
+    @cached_property
+    def joint_beams(self) -> dict[str, tuple[str, ...]]:
+        """Joint id -> the beams that meet there, in step order."""
+        out: dict[str, list[str]] = {}
+        for s in self.steps:
+            for j in (s.start, s.end):
+                out.setdefault(j, []).append(s.beam)
+        return {j: tuple(b) for j, b in out.items()}
+
+    @cached_property
+    def ties(self) -> dict[int, int]:
+        """Step number -> the cable ties put on at it.
+
+        At a joint with a support disk, each beam end is tied to the disk as it comes
+        (one tie, down one side of the beam and up the other). At a joint without
+        one, one tie goes through the tie holes of all its beams, at the step that
+        brings the last of them; the ends wait loose until then.
+        """
+
+        def ties_at(joint: str, beam: str) -> int:
+            there = self.joint_beams[joint]
+            if self.joints[joint].get("disk"):
+                return 1
+            return int(len(there) > 1 and there[-1] == beam)
+
+        return {
+            s.number: ties_at(s.start, s.beam) + ties_at(s.end, s.beam)
+            for s in self.steps
+        }
+
     @property
     def disk_joint(self) -> dict[str, str]:
         """Disk id -> the id of the joint it supports."""
@@ -372,9 +403,11 @@ def _paper(paper: str) -> tuple[float, float]:
 
 def step_caption(job: BookletJob, step: Step) -> str:
     """The one line under a step's drawing (also used by the assembly list's tests)."""
+    n = job.ties[step.number]
+    ties = "no cable ties yet" if n == 0 else f"{n} cable tie{'s' if n > 1 else ''}"
     return (
         f"Step {step.number} of {len(job.steps)}: beam {step.beam} joins {step.start} to "
-        f"{step.end} - 2 cable ties"
+        f"{step.end} - {ties}"
     )
 
 
@@ -396,6 +429,28 @@ def _disk_where(joint: Mapping) -> str:
     )
 
 
+def _disk_face(job: BookletJob, joint: str, disk: str) -> str:
+    """Which way a disk's engraved face looks: away from its beams or towards them.
+
+    Its engraving is on the sheet's top face, the part's +z; its beams lie from it
+    towards the joint's centre. Turned over, a hull disk's holes nearly line up
+    (1.5 mm off in the median), so the face is worth saying.
+    """
+    part, centre = job.parts.get(disk), job.joints[joint].get("centre_mm")
+    if part is None or centre is None:
+        return ""
+    to_3d = np.asarray(part.to_3d, float)
+    off = to_3d[:3, 3] - np.asarray(centre, float)
+    along = float(to_3d[:3, 2] @ off)
+    if abs(along) < 1e-6:  # in the joint's middle: no side to tell
+        return ""
+    return (
+        ", engraved face away from the beams"
+        if along > 0
+        else ", engraved face towards the beams"
+    )
+
+
 def _step_note(job: BookletJob, step: Step, named: int | None = None) -> str:
     """What a step's drawing says under its caption.
 
@@ -410,6 +465,7 @@ def _step_note(job: BookletJob, step: Step, named: int | None = None) -> str:
     disks = [
         (f'"{job.parts[d].label}" ({d})' if d in job.parts else d)
         + _disk_where(job.joints[j])
+        + _disk_face(job, j, d)
         for j in step.new_joints
         if (d := job.joints[j].get("disk"))
     ]
@@ -419,13 +475,25 @@ def _step_note(job: BookletJob, step: Step, named: int | None = None) -> str:
             + ", ".join(disks)
             + "."
         )
-    # a joint the parts stage found no room for a disk at, in a job with disks
-    bare = [j for j in step.new_joints if not job.joints[j].get("disk")]
-    if bare and (
-        job.summary.get("disks_left_out")  # every disk may be
-        or any(j.get("disk") for j in job.joints.values())
-    ):
-        note += f" {', '.join(bare)}: no disk (no room for one)."
+    # a joint without a disk: its beams are tied to each other, once all are there
+    with_disks = bool(job.summary.get("disks_left_out")) or any(
+        j.get("disk") for j in job.joints.values()
+    )
+    why = " (no room for one)" if with_disks else ""
+    for j in dict.fromkeys((step.start, step.end)):
+        if job.joints[j].get("disk"):
+            continue
+        there = job.joint_beams[j]
+        if len(there) < 2:
+            continue
+        if there[-1] == step.beam:
+            note += (
+                f" {j}: no disk{why}; one cable tie through the tie holes of "
+                f"{_listed(there)} at {j}."
+            )
+        else:
+            last = job.step_of[there[-1]]
+            note += f" {j}: no disk{why}; its beams are tied together at step {last}."
     # the beams put on before this one that it passes through: said where it happens
     before = _passed_before(job, step)
     if before:
@@ -439,6 +507,11 @@ def _step_note(job: BookletJob, step: Step, named: int | None = None) -> str:
             "designed: shift or trim where they meet."
         )
     return note
+
+
+def _listed(items: Sequence[str]) -> str:
+    """The ids in a sentence: B5; B5 and B9; B5, B9 and B20."""
+    return items[0] if len(items) == 1 else f"{', '.join(items[:-1])} and {items[-1]}"
 
 
 def _passed_before(job: BookletJob, step: Step) -> list[str]:
@@ -636,22 +709,29 @@ class _Structure:
         # placed beams in steps 2-10); then the placed ones, back to front
         later = [f"{_rgb(_LATER_EDGE)} RG 0.25 w"]
         built = []
+        pts = frame(self.flat[current]) if current is not None else None
         for b in self.back_to_front:
-            if b == current or b not in keep:
+            if b not in keep:
                 continue
-            if self.number[b] <= placed:
+            if b == current:
+                # filled in its place among the built beams, back to front: painted
+                # over them all, a beam on the far side of the structure looked as if
+                # it went in front (a third of the steps of the bunny at 200 cells)
+                i, k = _outer_edge(self.job.parts[current].outline)
+                new = f"{_rgb(_NEW_FILL)} rg {_rgb(_NEW_EDGE)} RG 0.8 w"
+                built.append(f"{new} {_path(pts)} h B")
+                built.append(f"1 J 2.6 w {_path(pts[[i, k]])} S 0 J")
+            elif self.number[b] <= placed:
                 style = f"{_rgb(self.shade[b])} rg {_rgb(_PLACED_EDGE)} RG 0.35 w"
                 built.append(f"{style} {_path(frame(self.flat[b]))} h B")
             else:
                 later.append(f"{_path(frame(self.flat[b]))} h S")
         ops = ["q 1 j", *later, *built]
         if current is not None:
-            pts = frame(self.flat[current])
-            ops.append(
-                f"{_rgb(_NEW_FILL)} rg {_rgb(_NEW_EDGE)} RG 0.8 w {_path(pts)} h B"
-            )
-            i, k = _outer_edge(self.job.parts[current].outline)
-            ops.append(f"1 J 2.6 w {_path(pts[[i, k]])} S")
+            # then its outline dashed over everything, as a hidden edge is drawn: where
+            # nearer beams cover it, it still shows where it goes, and that it is behind
+            dashed = f"[2 1.5] 0 d {_rgb(_NEW_EDGE)} RG 0.6 w"
+            ops.append(f"{dashed} {_path(pts)} h S [] 0 d")
         ops.append("Q")
         c.addLiteral("\n".join(ops))
         if zoomed:
@@ -858,7 +938,7 @@ class _Writer:
             ("Beams", str(len(beams))),
             ("Joints", str(len(job.joints))),
             ("Support disks", str(len(disks))),
-            ("Cable ties", str(2 * len(job.steps))),
+            ("Cable ties", str(sum(job.ties.values()))),
             ("Cut length (outlines and holes)", f"{cut / 1000:.2f} m"),
             ("Engraving length", f"{engrave / 1000:.2f} m"),
             ("Assembly steps", str(len(job.steps))),
@@ -1066,7 +1146,7 @@ class _Writer:
                     s.beam,
                     s.start,
                     s.end,
-                    "2",
+                    str(job.ties[s.number]),
                     str(job.parts[s.beam].sheet),
                     ", ".join(new),
                 ]

@@ -17,7 +17,8 @@ import shapely
 from fabkit.cli import main
 
 STEP_LINE = re.compile(
-    r"Step (\d+) of (\d+): beam (B\d+) joins (J\d+) to (J\d+) - 2 cable ties"
+    r"Step (\d+) of (\d+): beam (B\d+) joins (J\d+) to (J\d+) - "
+    r"(no cable ties yet|1 cable tie|2 cable ties)"
 )
 
 
@@ -174,7 +175,16 @@ def test_cover_bill_of_materials_matches_the_parts(doc, pages):
     assert value("Beams") == str(summary["beams"])
     assert value("Joints") == str(summary["joints"])
     assert value("Support disks") == str(summary["disks"])
-    assert value("Cable ties") == str(2 * summary["beams"])
+    # one tie from each beam end to its joint's disk; one through all the beams of a
+    # joint without a disk
+    beams_at = {}
+    for b in doc["beams"]:
+        for j in b["joints"]:
+            beams_at[j] = beams_at.get(j, 0) + 1
+    ties = sum(
+        n if j["disk"] else 1 for j in doc["joints"] for n in [beams_at[j["id"]]]
+    )
+    assert value("Cable ties") == str(ties)
     width, height = doc["material"]["sheet_mm"]
     assert value("Sheets") == f"{summary['sheets']} of {width:g} x {height:g} mm"
     cut = sum(
@@ -509,9 +519,16 @@ def test_a_step_that_starts_a_joint_without_a_disk_says_so(job, tmp_path):
     assert main(["booklet", str(copy)]) == 0
     reader = pypdf.PdfReader(copy / "assembly.pdf")
     text = " ".join(" ".join(p.extract_text().split()) for p in reader.pages)
-    assert text.count(f"{joint['id']}: no disk (no room for one).") == 1
-    assert text.count("no disk (no room") == 1  # the other joints have theirs
-    # and where none had room: every step that starts a joint says so
+    beams_at = {}
+    for b in doc["beams"]:
+        for j in b["joints"]:
+            beams_at.setdefault(j, []).append(b["id"])
+    jid = joint["id"]
+    # said at each of its beams' steps: the last ties them all, the others wait
+    assert text.count(f"{jid}: no disk (no room for one);") == len(beams_at[jid])
+    assert text.count("no disk (no room") == len(beams_at[jid])  # the others have one
+    assert text.count("one cable tie through the tie holes of") == 1
+    # and where none had room: every joint is tied once, when its last beam comes
     for j in doc["joints"]:
         j["disk"] = None
     doc["parts"] = [p for p in doc["parts"] if p["kind"] != "disk"]
@@ -522,11 +539,11 @@ def test_a_step_that_starts_a_joint_without_a_disk_says_so(job, tmp_path):
     assert main(["booklet", str(copy)]) == 0
     reader = pypdf.PdfReader(copy / "assembly.pdf")
     text = " ".join(" ".join(p.extract_text().split()) for p in reader.pages)
-    seen, starting = set(), 0  # the steps that reach a joint first
-    for s in doc["steps"]:
-        starting += bool({s["from"], s["to"]} - seen)
-        seen |= {s["from"], s["to"]}
-    assert text.count("no disk (no room for one).") == starting
+    assert text.count("one cable tie through the tie holes of") == len(doc["joints"])
+    waits = sum(len(b) - 1 for b in beams_at.values())
+    assert text.count("its beams are tied together at step") == waits
+    cover = reader.pages[0].extract_text()
+    assert re.search(rf"Cable ties\s*{len(doc['joints'])}\b", cover)
 
 
 def test_each_new_disk_is_said_where_it_goes(doc, pages):

@@ -256,3 +256,115 @@ def test_map_ids_of_upright_parts_all_read_upwards_and_disks_level(wobble, long,
     *_, angle, size = _id_placement(c, "J7", disk + wobble)
     assert angle == 0.0
     assert size == 7.0
+
+
+def test_a_new_beam_behind_a_built_one_is_drawn_behind_it_and_dashed_over_it():
+    # painted over everything, a new beam on the far side of the structure looked as
+    # if it went in front of the built beams that hide it
+    import io
+
+    from fabkit.export.booklet import _NEW_EDGE, _NEW_FILL, _rgb, _Structure
+
+    def slab(offset):  # part x -> model x, part y -> model z, at model y = offset
+        return [[1, 0, 0, 0], [0, 0, -1, offset], [0, 1, 0, 0], [0, 0, 0, 1]]
+
+    doc = minimal_parts()
+    second = dict(doc["parts"][0], id="B2", label="J3 B2 J4", to_3d=slab(30.0))
+    doc["parts"][0]["to_3d"] = slab(0.0)
+    doc["parts"].append(second)
+    doc["beams"].append({"id": "B2", "joints": ["J3", "J4"], "twisted": False})
+    doc["joints"] += [
+        {"id": "J3", "centre_mm": [0, 30, 0], "disk": None},
+        {"id": "J4", "centre_mm": [80, 30, 0], "disk": None},
+    ]
+    doc["steps"].append({"step": 2, "beam": "B2", "from": "J3", "to": "J4"})
+    doc["sheets"][0]["parts"].append("B2")
+    structure = _Structure(load_job(doc, {}))
+    polygons = structure.job.beam_polygons
+    if structure.view.depth(polygons["B2"]) > structure.view.depth(polygons["B1"]):
+        # seen from the other side: the other beam is the far one; swap them round
+        doc["parts"][0]["to_3d"], doc["parts"][1]["to_3d"] = slab(30.0), slab(0.0)
+        structure = _Structure(load_job(doc, {}))
+        polygons = structure.job.beam_polygons
+    view = structure.view
+    assert view.depth(polygons["B2"]) < view.depth(polygons["B1"])  # B2 is behind
+    overlap = shapely.Polygon(structure.flat["B1"]).intersection(
+        shapely.Polygon(structure.flat["B2"])
+    )
+    assert overlap.area > 0.3 * shapely.Polygon(structure.flat["B2"]).area
+
+    drawn = []
+    canvas = Canvas(io.BytesIO())
+    canvas.addLiteral = drawn.append
+    structure.draw(canvas, (0, 0, 300, 300), 2)  # step 2 puts on B2
+    ops = drawn[0].splitlines()
+    new_fill = next(k for k, op in enumerate(ops) if f"{_rgb(_NEW_FILL)} rg" in op)
+    built_fill = next(
+        k
+        for k, op in enumerate(ops)
+        if op.endswith(" h B") and f"{_rgb(_NEW_FILL)} rg" not in op
+    )
+    assert new_fill < built_fill  # the nearer built beam covers the new one
+    dashed = [k for k, op in enumerate(ops) if op.startswith("[2 ")]
+    assert dashed
+    assert min(dashed) > built_fill  # and its outline shows over it
+    assert _rgb(_NEW_EDGE) in ops[min(dashed)]
+
+
+def _star(disk_at_j1: bool):
+    """Three beams from J1 (to J2, J3, J4), put on in that order; J1's disk or none."""
+    doc = minimal_parts()
+    beam = doc["parts"][0]
+    doc["parts"] = [
+        {**beam, "id": f"B{k}", "label": f"J1 B{k} J{k + 1}"} for k in (1, 2, 3)
+    ]
+    doc["beams"] = [
+        {"id": f"B{k}", "joints": ["J1", f"J{k + 1}"], "twisted": False}
+        for k in (1, 2, 3)
+    ]
+    doc["joints"] = [
+        {"id": f"J{k}", "centre_mm": [0, 0, 0], "disk": None} for k in (1, 2, 3, 4)
+    ]
+    doc["steps"] = [
+        {"step": k, "beam": f"B{k}", "from": "J1", "to": f"J{k + 1}"} for k in (1, 2, 3)
+    ]
+    doc["sheets"] = [{"number": 1, "parts": ["B1", "B2", "B3"], "utilisation": 0.1}]
+    if disk_at_j1:
+        disk = {**beam, "id": "D1", "kind": "disk", "label": "J1"}
+        disk["to_3d"] = np.eye(4).tolist()
+        disk["to_3d"][2][3] = -10.0  # 10 mm below the joint; +z points at the beams
+        doc["parts"].append(disk)
+        doc["joints"][0]["disk"] = "D1"
+        doc["sheets"][0]["parts"].append("D1")
+    return load_job(doc, {"source": {"file": "x.obj"}})
+
+
+def test_a_joint_without_a_disk_is_tied_once_when_its_last_beam_comes():
+    from fabkit.export.booklet import _step_note, step_caption
+
+    job = _star(disk_at_j1=False)
+    # J2-J4 have one beam each: nothing to tie there; J1's three wait for B3
+    assert job.ties == {1: 0, 2: 0, 3: 1}
+    first, _, last = job.steps
+    assert step_caption(job, first).endswith("- no cable ties yet")
+    assert step_caption(job, last).endswith("- 1 cable tie")
+    assert "J1: no disk; its beams are tied together at step 3." in _step_note(
+        job, first
+    )
+    assert (
+        "J1: no disk; one cable tie through the tie holes of B1, B2 and B3 at J1."
+        in (_step_note(job, last))
+    )
+
+
+def test_a_disk_takes_one_tie_from_each_beam_and_its_face_is_named():
+    from fabkit.export.booklet import _step_note, step_caption
+
+    job = _star(disk_at_j1=True)
+    assert job.ties == {1: 1, 2: 1, 3: 1}
+    assert step_caption(job, job.steps[0]).endswith("- 1 cable tie")
+    # the disk lies below the joint, its engraved +z face up, towards the beams
+    assert '"J1" (D1), engraved face towards the beams.' in _step_note(
+        job, job.steps[0]
+    )
+    assert "no disk" not in _step_note(job, job.steps[2])
