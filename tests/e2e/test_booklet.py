@@ -549,6 +549,11 @@ def test_a_step_that_starts_a_joint_without_a_disk_says_so(job, tmp_path):
 def test_each_new_disk_is_said_where_it_goes(doc, pages):
     # a disk goes on the inner or the outer ends, some of them off the ends
     text = " ".join(" ".join(p.split()) for p in pages)
+    parts = {p["id"]: p for p in doc["parts"]}
+    beams_at = {}
+    for b in doc["beams"]:
+        for jid in b["joints"]:
+            beams_at.setdefault(jid, []).append(b["id"])
     for j in (j for j in doc["joints"] if j["disk"]):
         side = {"inside": "inner", "outside": "outer"}[j["disk_side"]]
         off = j["disk_off_ends_mm"]
@@ -558,6 +563,28 @@ def test_each_new_disk_is_said_where_it_goes(doc, pages):
             else f"{int(off + 0.5)} mm off the {side} ends"
         )
         assert re.search(rf'"{j["id"]}" \({j["disk"]}\),? {where}', text), j["id"]
+        # the engraved face is the disk's +z: away from its beams where they lie on
+        # its -z side (their tie holes at this joint, put back in the model)
+        disk = parts[j["disk"]]
+        to_3d = np.asarray(disk["to_3d"])
+        centre = np.asarray(j["centre_mm"])
+        lean = [
+            to_3d[:3, 2] @ (_hole_near(parts[b], centre) - to_3d[:3, 3])
+            for b in beams_at[j["id"]]
+        ]
+        assert all(v < 0 for v in lean) or all(v > 0 for v in lean), j["id"]
+        face = "away from" if lean[0] < 0 else "towards"
+        said = rf'"{j["id"]}" \({j["disk"]}\),? {where}, engraved face {face} the beams'
+        assert re.search(said, text), j["id"]
+
+
+def _hole_near(part, point):
+    """The part's tie hole nearest ``point``, in the model (mm)."""
+    holes = [
+        (np.asarray(part["to_3d"]) @ [x, y, 0.0, 1.0])[:3]
+        for x, y, _ in part["holes_mm"]
+    ]
+    return min(holes, key=lambda h: np.linalg.norm(h - point))
 
 
 def test_a_step_through_many_earlier_beams_names_some_and_counts_the_rest(
