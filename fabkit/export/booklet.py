@@ -27,7 +27,8 @@ readers can find them. The output is byte-for-byte the same for the same input
 
 Viewpoint: orthographic, 25° above the horizon of the job's up vector, from the
 azimuth (of 24 tried) at which the structure's outline covers the most area, so that
-the drawing shows the model's broad side.
+the drawing shows the model's broad side; a step whose new beam is edge-on from there
+(:data:`EDGE_ON`) is drawn from the nearest azimuth that shows its face.
 """
 
 from __future__ import annotations
@@ -95,6 +96,8 @@ _HEADER = 28.0  # page title band, points
 _FOOTER = 18.0  # page number band, points
 
 _INK = HexColor("#222222")
+_TURNED_INK = HexColor("#a05000")
+"""The note that a step is seen from another azimuth than the fixed one."""
 _PLACED_EDGE = HexColor("#4d4d4d")
 _LATER_EDGE = HexColor("#d9d9d9")
 _NEW_FILL = HexColor("#f08c00")
@@ -444,11 +447,7 @@ def _disk_face(job: BookletJob, joint: str, disk: str) -> str:
     along = float(to_3d[:3, 2] @ off)
     if abs(along) < 1e-6:  # in the joint's middle: no side to tell
         return ""
-    return (
-        ", engraved face away from the beams"
-        if along > 0
-        else ", engraved face towards the beams"
-    )
+    return "away from the beams" if along > 0 else "towards the beams"
 
 
 def _step_note(job: BookletJob, step: Step, named: int | None = None) -> str:
@@ -462,17 +461,20 @@ def _step_note(job: BookletJob, step: Step, named: int | None = None) -> str:
     if job.beams[step.beam].get("twisted"):
         note = f'Engraved "{beam.label}"; twisted: the thick edge faces out at {step.start}.'
     # a disk is engraved with its joint's id; its part id is the parts table's
+    new = [(j, d) for j in step.new_joints if (d := job.joints[j].get("disk"))]
+    faces = [_disk_face(job, j, d) for j, d in new]
+    same = len(set(faces)) == 1  # said once, after them all (the note is short)
     disks = [
         (f'"{job.parts[d].label}" ({d})' if d in job.parts else d)
         + _disk_where(job.joints[j])
-        + _disk_face(job, j, d)
-        for j in step.new_joints
-        if (d := job.joints[j].get("disk"))
+        + ("" if same or not face else f" (engraving {face})")
+        for (j, d), face in zip(new, faces, strict=True)
     ]
     if disks:
         note += (
             f" New disk{'s' if len(disks) > 1 else ''} engraved "
             + ", ".join(disks)
+            + (f"; engraving {faces[0]}" if same and faces[0] else "")
             + "."
         )
     # a joint without a disk: its beams are tied to each other, once all are there
@@ -586,16 +588,35 @@ def _view_from(up: np.ndarray, azimuth: float) -> _View:
 def choose_view(polygons: Sequence[np.ndarray], up: np.ndarray) -> _View:
     """The fixed viewpoint: the azimuth whose outline of the structure is largest."""
     up = np.asarray(up, float)
+    return _view_from(up / np.linalg.norm(up), _broadest(polygons, up) * _STEP_RAD)
+
+
+_STEP_RAD = 2 * math.pi / AZIMUTHS
+"""The angle between two neighbouring azimuths tried."""
+
+
+def _broadest(polygons: Sequence[np.ndarray], up: np.ndarray) -> int:
+    """The azimuth (0 .. AZIMUTHS - 1) whose outline of the structure is largest."""
+    up = np.asarray(up, float)
     up = up / np.linalg.norm(up)
     points = np.vstack(polygons)
-    best, best_area = None, -1.0
+    best, best_area = 0, -1.0
     for k in range(AZIMUTHS):
-        view = _view_from(up, 2 * math.pi * k / AZIMUTHS)
+        view = _view_from(up, k * _STEP_RAD)
         area = shapely.MultiPoint(view.project(points)).convex_hull.area
         if area > best_area * (1 + 1e-9):
-            best, best_area = view, area
-    assert best is not None
+            best, best_area = k, area
     return best
+
+
+EDGE_ON = 0.2
+"""A new beam whose plane's normal is closer than this (|cos|) to square with the
+line of sight is seen nearly edge-on, its face and outer edge lost: its step is drawn
+from the nearest azimuth that shows it at least :data:`FACE_ON` (from the fixed one,
+68 of the bundled job's 294 steps were edge-on, one of them a bare line; turned, 34
+of them by 30°, 6 by 90° at most)."""
+FACE_ON = 0.4
+"""How squarely (|cos|) a turned view must show the new beam."""
 
 
 # --- drawing ----------------------------------------------------------------------------
@@ -659,33 +680,110 @@ def _path(points: np.ndarray) -> str:
     return f"{xy[0]} m " + " ".join(f"{p} l" for p in xy[1:])
 
 
+@dataclass(frozen=True)
+class _Projection:
+    """The structure seen from one azimuth."""
+
+    view: _View
+    flat: dict[str, np.ndarray]  # beam id -> its outline projected, mm
+    back_to_front: list[str]
+    shade: dict[str, Color]  # the grey of a placed beam: lighter the squarer it faces
+    low: np.ndarray
+    high: np.ndarray
+    joint_xy: dict[str, np.ndarray]
+
+
 class _Structure:
-    """The beams of a job in the fixed view, for every step drawing."""
+    """The beams of a job in the fixed view, for every step drawing.
+
+    A step whose new beam the fixed view shows edge-on (:data:`EDGE_ON`) is drawn
+    from the nearest azimuth that shows it face-on enough (:data:`FACE_ON`).
+    """
 
     def __init__(self, job: BookletJob):
         self.job = job
         self.ids = [s.beam for s in job.steps]
         polygons = job.beam_polygons
-        self.view = choose_view(list(polygons.values()), job.up)
-        self.flat = {b: self.view.project(polygons[b]) for b in self.ids}
-        depth = {b: self.view.depth(polygons[b]) for b in self.ids}
-        self.back_to_front = sorted(self.ids, key=lambda b: (depth[b], b))
-        points = np.vstack(list(self.flat.values()))
-        self.low, self.high = points.min(axis=0), points.max(axis=0)
-        self.shade = {}
+        self.up = np.asarray(job.up, float) / np.linalg.norm(job.up)
+        self.azimuth = _broadest(list(polygons.values()), self.up)
+        self.normal = {}
         for b in self.ids:
             p = polygons[b]
             normal = np.cross(p[1] - p[0], p[-1] - p[0])
-            normal /= max(float(np.linalg.norm(normal)), 1e-12)
-            facing = abs(float(normal @ self.view.towards_eye))
-            self.shade[b] = Color(*(3 * [0.58 + 0.3 * facing]))
+            self.normal[b] = normal / max(float(np.linalg.norm(normal)), 1e-12)
+        self._projections: dict[int, _Projection] = {}
+        main = self.projection(self.azimuth)
+        self.view, self.flat = main.view, main.flat
+        self.back_to_front, self.low, self.high = (
+            main.back_to_front,
+            main.low,
+            main.high,
+        )
         self.number = {b: n for n, b in enumerate(self.ids, 1)}
         self.middle = np.array([polygons[b].mean(axis=0) for b in self.ids])
-        self.thumbnail_done = False
-        self.joint_xy = {
-            j: self.view.project(np.asarray(d["centre_mm"], float)[None])[0]
-            for j, d in job.joints.items()
-        }
+        self.thumbnail_done: set[int] = set()
+
+    def projection(self, azimuth: int) -> _Projection:
+        """The structure seen from ``azimuth`` (0 .. AZIMUTHS - 1), made once."""
+        if azimuth not in self._projections:
+            polygons = self.job.beam_polygons
+            view = _view_from(self.up, azimuth * _STEP_RAD)
+            flat = {b: view.project(polygons[b]) for b in self.ids}
+            depth = {b: view.depth(polygons[b]) for b in self.ids}
+            points = np.vstack(list(flat.values()))
+            self._projections[azimuth] = _Projection(
+                view=view,
+                flat=flat,
+                back_to_front=sorted(self.ids, key=lambda b: (depth[b], b)),
+                shade={
+                    b: Color(
+                        *(
+                            3
+                            * [
+                                0.58
+                                + 0.3 * abs(float(self.normal[b] @ view.towards_eye))
+                            ]
+                        )
+                    )
+                    for b in self.ids
+                },
+                low=points.min(axis=0),
+                high=points.max(axis=0),
+                joint_xy={
+                    j: view.project(np.asarray(d["centre_mm"], float)[None])[0]
+                    for j, d in self.job.joints.items()
+                },
+            )
+        return self._projections[azimuth]
+
+    def azimuth_for(self, beam: str | None) -> int:
+        """The azimuth ``beam``'s step is drawn from (the fixed one, unless edge-on)."""
+        if beam is None:
+            return self.azimuth
+
+        def facing(k: int) -> float:
+            eye = _view_from(self.up, k * _STEP_RAD).towards_eye
+            return abs(float(self.normal[beam] @ eye))
+
+        if facing(self.azimuth) >= EDGE_ON:
+            return self.azimuth
+        # the nearest turn either way that shows it squarely enough, else the squarest
+        for t in range(1, AZIMUTHS // 2 + 1):
+            for k in ((self.azimuth + t) % AZIMUTHS, (self.azimuth - t) % AZIMUTHS):
+                if facing(k) >= FACE_ON:
+                    return k
+        return max(range(AZIMUTHS), key=facing)
+
+    def turn_deg(self, beam: str) -> int:
+        """How far (degrees, -180 .. 180) ``beam``'s view is turned from the fixed one.
+
+        Positive: the viewer walked round to their right (the azimuth grows towards
+        the view's right vector).
+        """
+        t = (self.azimuth_for(beam) - self.azimuth) % AZIMUTHS
+        if t > AZIMUTHS // 2:
+            t -= AZIMUTHS
+        return round(t * 360 / AZIMUTHS)
 
     def draw(self, c: Canvas, box, placed: int, highlight: bool = True) -> _Frame:
         """Steps 1..placed built; step ``placed`` highlighted; later beams faint.
@@ -697,11 +795,14 @@ class _Structure:
         whole structure in a thumbnail that marks where the new beam goes.
         """
         current = self.ids[placed - 1] if highlight and placed else None
+        azimuth = self.azimuth_for(current)
+        seen = self.projection(azimuth)
+        flat = seen.flat
         shown = self.ids
         zoomed = current is not None and len(self.ids) > FULL_VIEW_MAX
         if zoomed:
             shown = self._near(current)
-        points = np.vstack([self.flat[b] for b in shown])
+        points = np.vstack([flat[b] for b in shown])
         frame = _Frame.fit(points.min(axis=0), points.max(axis=0), box)
         keep = set(shown)
         # the later beams first, as faint outlines only: filled, the ones nearer the
@@ -709,8 +810,8 @@ class _Structure:
         # placed beams in steps 2-10); then the placed ones, back to front
         later = [f"{_rgb(_LATER_EDGE)} RG 0.25 w"]
         built = []
-        pts = frame(self.flat[current]) if current is not None else None
-        for b in self.back_to_front:
+        pts = frame(flat[current]) if current is not None else None
+        for b in seen.back_to_front:
             if b not in keep:
                 continue
             if b == current:
@@ -722,10 +823,10 @@ class _Structure:
                 built.append(f"{new} {_path(pts)} h B")
                 built.append(f"1 J 2.6 w {_path(pts[[i, k]])} S 0 J")
             elif self.number[b] <= placed:
-                style = f"{_rgb(self.shade[b])} rg {_rgb(_PLACED_EDGE)} RG 0.35 w"
-                built.append(f"{style} {_path(frame(self.flat[b]))} h B")
+                style = f"{_rgb(seen.shade[b])} rg {_rgb(_PLACED_EDGE)} RG 0.35 w"
+                built.append(f"{style} {_path(frame(flat[b]))} h B")
             else:
-                later.append(f"{_path(frame(self.flat[b]))} h S")
+                later.append(f"{_path(frame(flat[b]))} h S")
         ops = ["q 1 j", *later, *built]
         if current is not None:
             # then its outline dashed over everything, as a hidden edge is drawn: where
@@ -735,7 +836,17 @@ class _Structure:
         ops.append("Q")
         c.addLiteral("\n".join(ops))
         if zoomed:
-            self._thumbnail(c, box, current)
+            self._thumbnail(c, box, current, azimuth)
+        if azimuth != self.azimuth:  # an edge-on beam: say the view is another
+            turn = self.turn_deg(current)
+            side = "right" if turn > 0 else "left"
+            c.setFillColor(_TURNED_INK)
+            c.setFont(SANS, 6.5)
+            c.drawString(
+                box[0],
+                box[1] + box[3] - 6.5,
+                f"seen {abs(turn)}\u00b0 round to the {side}",
+            )
         return frame
 
     def _near(self, beam: str) -> list[str]:
@@ -744,19 +855,21 @@ class _Structure:
         nearest = np.argsort(d, kind="stable")[:CONTEXT_BEAMS]
         return [self.ids[n] for n in sorted(nearest.tolist())]
 
-    def _thumbnail(self, c: Canvas, box, beam: str) -> None:
+    def _thumbnail(self, c: Canvas, box, beam: str, azimuth: int) -> None:
         """The whole structure, small, in the box's top-right corner, the beam marked."""
         x0, y0, w, h = box
         size = 0.28 * min(w, h)
         corner = (x0 + w - size, y0 + h - size, size, size)
-        if not self.thumbnail_done:
-            c.beginForm("fabkit-whole", 0, 0, 100, 100)
-            whole = _Frame.fit(self.low, self.high, (0, 0, 100, 100))
+        seen = self.projection(azimuth)
+        form = f"fabkit-whole-{azimuth}"
+        if azimuth not in self.thumbnail_done:
+            c.beginForm(form, 0, 0, 100, 100)
+            whole = _Frame.fit(seen.low, seen.high, (0, 0, 100, 100))
             ops = ["q 1 j 0.85 g 0.55 G 0.2 w"]
-            ops += [f"{_path(whole(self.flat[b]))} h B" for b in self.back_to_front]
+            ops += [f"{_path(whole(seen.flat[b]))} h B" for b in seen.back_to_front]
             c.addLiteral("\n".join([*ops, "Q"]))
             c.endForm()
-            self.thumbnail_done = True
+            self.thumbnail_done.add(azimuth)
         c.saveState()
         c.setFillColor(white)
         c.setStrokeColor(HexColor("#999999"))
@@ -764,9 +877,9 @@ class _Structure:
         c.rect(*corner, fill=1, stroke=1)
         c.translate(corner[0], corner[1])
         c.scale(size / 100, size / 100)
-        c.doForm("fabkit-whole")
-        whole = _Frame.fit(self.low, self.high, (0, 0, 100, 100))
-        at = whole(self.flat[beam]).mean(axis=0)
+        c.doForm(form)
+        whole = _Frame.fit(seen.low, seen.high, (0, 0, 100, 100))
+        at = whole(seen.flat[beam]).mean(axis=0)
         c.setFillColor(_NEW_FILL)
         c.setStrokeColor(_NEW_EDGE)
         c.circle(float(at[0]), float(at[1]), 4.0, fill=1, stroke=1)
@@ -781,7 +894,8 @@ class _Structure:
         drawing's cell): pushed a fixed 9 pt, the tags hid a short beam, each other,
         or crossed into the next cell.
         """
-        beam = shapely.Polygon(frame(self.flat[step.beam])).buffer(0.5)
+        seen = self.projection(self.azimuth_for(step.beam))
+        beam = shapely.Polygon(frame(seen.flat[step.beam])).buffer(0.5)
         mid = np.asarray(beam.centroid.coords[0])
         cell = (
             shapely.box(box[0], box[1], box[0] + box[2], box[1] + box[3])
@@ -791,7 +905,7 @@ class _Structure:
         taken: list[shapely.Polygon] = []
         c.setFont(SANS_BOLD, 7)
         for j in (step.start, step.end):
-            at = frame(self.joint_xy[j][None])[0]
+            at = frame(seen.joint_xy[j][None])[0]
             w = c.stringWidth(j, SANS_BOLD, 7) + 3.0
             away = at - mid
             base = math.atan2(away[1], away[0]) if np.hypot(*away) > 1e-9 else 0.0

@@ -574,7 +574,11 @@ def test_each_new_disk_is_said_where_it_goes(doc, pages):
         ]
         assert all(v < 0 for v in lean) or all(v > 0 for v in lean), j["id"]
         face = "away from" if lean[0] < 0 else "towards"
-        said = rf'"{j["id"]}" \({j["disk"]}\),? {where}, engraved face {face} the beams'
+        # said after its own place, or once after all the step's new disks
+        said = (
+            rf'"{j["id"]}" \({j["disk"]}\),? {where}( \(engraving {face} the beams\)'
+            rf"|[^.]*; engraving {face} the beams\.)"
+        )
         assert re.search(said, text), j["id"]
 
 
@@ -654,7 +658,10 @@ def test_joint_tags_cover_neither_their_beam_nor_each_other(job, monkeypatch):
         drawn.clear()
         structure.joint_tags(canvas, frame, step, box)
         a, b = (shapely.box(x, y, x + w, y + h) for x, y, w, h in drawn)
-        beam = shapely.Polygon(frame(structure.flat[step.beam]))
+        # the view the step is drawn from (a turned one where the fixed one shows
+        # the beam edge-on)
+        seen = structure.projection(structure.azimuth_for(step.beam))
+        beam = shapely.Polygon(frame(seen.flat[step.beam]))
         assert cell.contains(a), step.number
         assert cell.contains(b), step.number
         if a.intersects(b) or a.intersects(beam) or b.intersects(beam):

@@ -364,7 +364,73 @@ def test_a_disk_takes_one_tie_from_each_beam_and_its_face_is_named():
     assert job.ties == {1: 1, 2: 1, 3: 1}
     assert step_caption(job, job.steps[0]).endswith("- 1 cable tie")
     # the disk lies below the joint, its engraved +z face up, towards the beams
-    assert '"J1" (D1), engraved face towards the beams.' in _step_note(
-        job, job.steps[0]
-    )
+    assert '"J1" (D1); engraving towards the beams.' in _step_note(job, job.steps[0])
     assert "no disk" not in _step_note(job, job.steps[2])
+
+
+def test_a_beam_edge_on_in_the_fixed_view_is_drawn_from_a_turned_one():
+    """Four beams face +-y (the broad side, so the fixed view looks along y); a fifth
+    faces x and would be a bare line: its step is seen from the nearest azimuth
+    that shows it at least half face-on, and says so."""
+    import io
+
+    from fabkit.export.booklet import EDGE_ON, FACE_ON, _Structure, _view_from
+
+    def along_x(y):  # part x -> model x, part y -> model z, at model y
+        return [[1, 0, 0, 0], [0, 0, -1, y], [0, 1, 0, 0], [0, 0, 0, 1]]
+
+    def along_y(x):  # part x -> model y, part y -> model z, at model x
+        return [[0, 0, 1, x], [1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 0, 1]]
+
+    doc = minimal_parts()
+    beam = doc["parts"][0]
+    frames = [along_x(0), along_x(0), along_x(0), along_x(0), along_y(200)]
+    shifts = [0, 100, 200, 300, 0]
+    doc["parts"] = []
+    for k, (to_3d, dx) in enumerate(zip(frames, shifts, strict=True), 1):
+        t = np.array(to_3d, float)
+        t[0, 3] += dx
+        doc["parts"].append({**beam, "id": f"B{k}", "label": f"J{k} B{k} J{k + 1}"})
+        doc["parts"][-1]["to_3d"] = t.tolist()
+    doc["beams"] = [
+        {"id": f"B{k}", "joints": [f"J{k}", f"J{k + 1}"], "twisted": False}
+        for k in range(1, 6)
+    ]
+    doc["joints"] = [
+        {"id": f"J{k}", "centre_mm": [0, 0, 0], "disk": None} for k in range(1, 7)
+    ]
+    doc["steps"] = [
+        {"step": k, "beam": f"B{k}", "from": f"J{k}", "to": f"J{k + 1}"}
+        for k in range(1, 6)
+    ]
+    doc["sheets"][0]["parts"] = [f"B{k}" for k in range(1, 6)]
+    structure = _Structure(load_job(doc, {}))
+    up = np.array([0.0, 0.0, 1.0])
+
+    def facing(beam, azimuth):
+        eye = _view_from(up, 2 * np.pi * azimuth / 24).towards_eye
+        return abs(float(structure.normal[beam] @ eye))
+
+    assert facing("B5", structure.azimuth) < EDGE_ON
+    assert all(
+        structure.azimuth_for(f"B{k}") == structure.azimuth for k in (1, 2, 3, 4)
+    )
+    turned = structure.azimuth_for("B5")
+    assert facing("B5", turned) >= FACE_ON
+    # the nearest such azimuth: none closer to the fixed one, either way, will do
+    gap = abs(structure.turn_deg("B5")) // 15
+    for t in range(1, gap):
+        for k in (structure.azimuth + t, structure.azimuth - t):
+            assert facing("B5", k % 24) < FACE_ON
+    drawn = []
+    canvas = Canvas(io.BytesIO())
+    canvas.drawString = lambda x, y, text: drawn.append(text)
+    canvas.setFont = lambda *args: None  # the booklet registers its face; not here
+    structure.draw(canvas, (0, 0, 300, 300), 5)
+    assert drawn == [
+        f"seen {abs(structure.turn_deg('B5'))}\u00b0 round to the "
+        + ("right" if structure.turn_deg("B5") > 0 else "left")
+    ]
+    drawn.clear()
+    structure.draw(canvas, (0, 0, 300, 300), 4)
+    assert drawn == []
