@@ -1250,8 +1250,11 @@ class _Writer:
         job = self.job
         rows = []
         for s in job.steps:
+            # each new disk with its sheet: it is cut elsewhere than its beam often
             new = [
-                f"{j} ({job.joints[j]['disk']})" if job.joints[j].get("disk") else j
+                f"{j} ({d}, sheet {job.parts[d].sheet})"
+                if (d := job.joints[j].get("disk")) and d in job.parts
+                else (f"{j} ({d})" if d else j)
                 for j in s.new_joints
             ]
             rows.append(
@@ -1267,7 +1270,7 @@ class _Writer:
             )
         self._table_pages(
             "Assembly list",
-            ["Step", "Beam", "From", "To", "Ties", "Sheet", "New joints (disk)"],
+            ["Step", "Beam", "From", "To", "Ties", "Sheet", "New joints (disk, sheet)"],
             [40, 50, 50, 50, 40, 45, 180],
             rows,
         )

@@ -149,6 +149,12 @@ def test_page_count_is_cover_tables_sheet_maps_and_steps(doc, pages):
     )
     assert total_l == n_steps
     assert len(list_pages) == math.ceil(n_steps / per_page_l)
+    # each new disk with the sheet it is cut from
+    listed = " ".join(" ".join(pages[n].split()) for n in list_pages)
+    sheet_of = {p["id"]: p["sheet"] for p in doc["parts"]}
+    for j in doc["joints"]:
+        if j["disk"]:
+            assert f"{j['id']} ({j['disk']}, sheet {sheet_of[j['disk']]})" in listed
     step_pages = titled(pages, "Steps ")
     assert len(step_pages) == math.ceil(n_steps / 6)
     assert pages[0].startswith("Assembly booklet")
