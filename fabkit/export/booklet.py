@@ -670,6 +670,11 @@ def _outer_edge(outline: np.ndarray) -> tuple[int, int]:
     return k, (k + 1) % n
 
 
+def _grey(facing: float) -> Color:
+    """A placed beam's grey: lighter the more squarely it faces the viewer."""
+    return Color(*(3 * [0.58 + 0.3 * facing]))
+
+
 def _rgb(color: Color) -> str:
     return f"{color.red:.3f} {color.green:.3f} {color.blue:.3f}"
 
@@ -711,8 +716,14 @@ class _Structure:
             p = polygons[b]
             normal = np.cross(p[1] - p[0], p[-1] - p[0])
             self.normal[b] = normal / max(float(np.linalg.norm(normal)), 1e-12)
+        # towards the eye from each azimuth, and how squarely each beam faces it
+        eyes = np.array(
+            [_view_from(self.up, k * _STEP_RAD).towards_eye for k in range(AZIMUTHS)]
+        )
+        normals = np.array([self.normal[b] for b in self.ids]).reshape(-1, 3)
+        self._facings = dict(zip(self.ids, np.abs(normals @ eyes.T), strict=True))
         self._projections: dict[int, _Projection] = {}
-        main = self.projection(self.azimuth)
+        main = self.projection(self.azimuth)  # the fixed view's, kept as attributes
         self.view, self.flat = main.view, main.flat
         self.back_to_front, self.low, self.high = (
             main.back_to_front,
@@ -735,18 +746,7 @@ class _Structure:
                 view=view,
                 flat=flat,
                 back_to_front=sorted(self.ids, key=lambda b: (depth[b], b)),
-                shade={
-                    b: Color(
-                        *(
-                            3
-                            * [
-                                0.58
-                                + 0.3 * abs(float(self.normal[b] @ view.towards_eye))
-                            ]
-                        )
-                    )
-                    for b in self.ids
-                },
+                shade={b: _grey(self._facing(b, azimuth)) for b in self.ids},
                 low=points.min(axis=0),
                 high=points.max(axis=0),
                 joint_xy={
@@ -756,23 +756,20 @@ class _Structure:
             )
         return self._projections[azimuth]
 
+    def _facing(self, beam: str, azimuth: int) -> float:
+        """|cos| of the angle between ``beam``'s normal and the line of sight."""
+        return float(self._facings[beam][azimuth])
+
     def azimuth_for(self, beam: str | None) -> int:
         """The azimuth ``beam``'s step is drawn from (the fixed one, unless edge-on)."""
-        if beam is None:
-            return self.azimuth
-
-        def facing(k: int) -> float:
-            eye = _view_from(self.up, k * _STEP_RAD).towards_eye
-            return abs(float(self.normal[beam] @ eye))
-
-        if facing(self.azimuth) >= EDGE_ON:
+        if beam is None or self._facing(beam, self.azimuth) >= EDGE_ON:
             return self.azimuth
         # the nearest turn either way that shows it squarely enough, else the squarest
         for t in range(1, AZIMUTHS // 2 + 1):
             for k in ((self.azimuth + t) % AZIMUTHS, (self.azimuth - t) % AZIMUTHS):
-                if facing(k) >= FACE_ON:
+                if self._facing(beam, k) >= FACE_ON:
                     return k
-        return max(range(AZIMUTHS), key=facing)
+        return int(np.argmax(self._facings[beam]))
 
     def turn_deg(self, beam: str) -> int:
         """How far (degrees, -180 .. 180) ``beam``'s view is turned from the fixed one.

@@ -113,8 +113,7 @@ class Surface:
     @cached_property
     def half_edges(self) -> np.ndarray:
         """(m, 3, 2) int64: half-edge k of face f runs from corner k to corner k+1."""
-        f = self.faces
-        return np.stack([f, np.roll(f, -1, axis=1)], axis=2)
+        return _half_edges(self.faces).reshape(-1, 3, 2)
 
     @cached_property
     def face_adjacency(self) -> np.ndarray:
@@ -177,10 +176,9 @@ def describe_topology(vertices: np.ndarray, faces: np.ndarray) -> dict[str, int]
         direction), ``nonmanifold_vertices``, ``components``, ``unused_vertices``.
     """
     n, m = len(vertices), len(faces)
-    he = np.stack([faces, np.roll(faces, -1, axis=1)], axis=2).reshape(-1, 2)
-    lo, hi = he.min(axis=1), he.max(axis=1)
+    he = _half_edges(faces)
     undirected, inverse, uses = np.unique(
-        lo * n + hi, return_inverse=True, return_counts=True
+        he.min(axis=1) * n + he.max(axis=1), return_inverse=True, return_counts=True
     )
     _, d_uses = np.unique(he[:, 0] * n + he[:, 1], return_counts=True)
     boundary = uses == 1
@@ -236,6 +234,11 @@ def _count_split_fans(
     return int((fans_per_vertex > 1).sum())
 
 
+def _half_edges(faces: np.ndarray) -> np.ndarray:
+    """(3 m, 2): the half-edges of the faces, face k's at rows 3k, 3k + 1, 3k + 2."""
+    return np.stack([faces, np.roll(faces, -1, axis=1)], axis=2).reshape(-1, 2)
+
+
 def _face_components(m: int, edge_of: np.ndarray) -> tuple[int, np.ndarray]:
     """Faces joined through shared edges: (count, label per face).
 
@@ -263,7 +266,7 @@ def _components_remedy(vertices: np.ndarray, faces: np.ndarray) -> str:
     or a part inside a part. Apart: separate parts.
     """
     n = len(vertices)
-    he = np.stack([faces, np.roll(faces, -1, axis=1)], axis=2).reshape(-1, 2)
+    he = _half_edges(faces)
     edge = np.unique(he.min(axis=1) * n + he.max(axis=1), return_inverse=True)[1]
     count, label = _face_components(len(faces), edge)
     corners = vertices[faces]  # (m, 3, 3)
