@@ -257,6 +257,10 @@ def _face_components(m: int, edge_of: np.ndarray) -> tuple[int, np.ndarray]:
     return int(count), label
 
 
+COMPONENTS_COMPARED = 50
+"""The largest components whose boxes :func:`_components_remedy` compares."""
+
+
 def _components_remedy(vertices: np.ndarray, faces: np.ndarray) -> str:
     """What to do about a mesh of several components, by how their boxes lie.
 
@@ -277,6 +281,11 @@ def _components_remedy(vertices: np.ndarray, faces: np.ndarray) -> str:
     sizes = np.bincount(label, minlength=count)
     largest = int(np.argmax(sizes))
     keep = f"keep the largest ({counted(int(sizes[largest]), 'face')} of {len(faces)})"
+    # the largest pieces only: a scan in ten thousand fragments made pairwise tables
+    # of a hundred million entries
+    big = np.argsort(-sizes, kind="stable")[:COMPONENTS_COMPARED]
+    lo, hi, sizes = lo[big], hi[big], sizes[big]
+    count = len(big)
     overlap = (lo[:, None] < hi[None]) & (lo[None] < hi[:, None])
     overlap = overlap.all(axis=2) & ~np.eye(count, dtype=bool)
     inside = (lo[:, None] >= lo[None]).all(axis=2) & (hi[:, None] <= hi[None]).all(
