@@ -216,6 +216,13 @@ class BookletJob:
         return out
 
     @cached_property
+    def with_disks(self) -> bool:
+        """The job was made with support disks (even if none found room)."""
+        return bool(self.summary.get("disks_left_out")) or any(
+            j.get("disk") for j in self.joints.values()
+        )
+
+    @cached_property
     def joint_beams(self) -> dict[str, tuple[str, ...]]:
         """Joint id -> the beams that meet there, in step order."""
         out: dict[str, list[str]] = {}
@@ -478,10 +485,7 @@ def _step_note(job: BookletJob, step: Step, named: int | None = None) -> str:
             + "."
         )
     # a joint without a disk: its beams are tied to each other, once all are there
-    with_disks = bool(job.summary.get("disks_left_out")) or any(
-        j.get("disk") for j in job.joints.values()
-    )
-    why = " (no room for one)" if with_disks else ""
+    why = " (no room for one)" if job.with_disks else ""
     for j in dict.fromkeys((step.start, step.end)):
         if job.joints[j].get("disk"):
             continue
@@ -585,18 +589,15 @@ def _view_from(up: np.ndarray, azimuth: float) -> _View:
     return _View(right, np.cross(eye, right), eye)
 
 
-def choose_view(polygons: Sequence[np.ndarray], up: np.ndarray) -> _View:
-    """The fixed viewpoint: the azimuth whose outline of the structure is largest."""
-    up = np.asarray(up, float)
-    return _view_from(up / np.linalg.norm(up), _broadest(polygons, up) * _STEP_RAD)
-
-
 _STEP_RAD = 2 * math.pi / AZIMUTHS
 """The angle between two neighbouring azimuths tried."""
 
 
 def _broadest(polygons: Sequence[np.ndarray], up: np.ndarray) -> int:
-    """The azimuth (0 .. AZIMUTHS - 1) whose outline of the structure is largest."""
+    """The fixed viewpoint: the azimuth whose outline of the structure is largest.
+
+    An index, 0 .. AZIMUTHS - 1; the azimuths are :data:`_STEP_RAD` apart.
+    """
     up = np.asarray(up, float)
     up = up / np.linalg.norm(up)
     points = np.vstack(polygons)
@@ -723,16 +724,14 @@ class _Structure:
         normals = np.array([self.normal[b] for b in self.ids]).reshape(-1, 3)
         self._facings = dict(zip(self.ids, np.abs(normals @ eyes.T), strict=True))
         self._projections: dict[int, _Projection] = {}
-        main = self.projection(self.azimuth)  # the fixed view's, kept as attributes
-        self.view, self.flat = main.view, main.flat
-        self.back_to_front, self.low, self.high = (
-            main.back_to_front,
-            main.low,
-            main.high,
-        )
         self.number = {b: n for n, b in enumerate(self.ids, 1)}
         self.middle = np.array([polygons[b].mean(axis=0) for b in self.ids])
         self.thumbnail_done: set[int] = set()
+
+    @property
+    def fixed(self) -> _Projection:
+        """The structure from the fixed viewpoint."""
+        return self.projection(self.azimuth)
 
     def projection(self, azimuth: int) -> _Projection:
         """The structure seen from ``azimuth`` (0 .. AZIMUTHS - 1), made once."""

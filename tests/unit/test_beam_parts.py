@@ -355,6 +355,15 @@ def test_the_label_takes_the_layout_with_the_largest_letters():
         + _ink_length(text_strokes("J1  J2", two))
         - 1e-6
     )
+    # measured on the engraving itself: two lines of capitals and digits, one above
+    # the other, each as high as its cap; the lower one's height is the one recorded
+    ys = np.sort(np.concatenate([st[:, 1] for st in part.engraving]))
+    gap = int(np.argmax(np.diff(ys)))
+    lines = ys[: gap + 1], ys[gap + 1 :]
+    heights = [float(np.ptp(line)) for line in lines]
+    assert np.diff(ys)[gap] > 1.0  # two lines apart
+    assert min(heights) == pytest.approx(part.label_cap_height, abs=1e-6)
+    assert min(heights) > one + 2.0
 
 
 @settings(max_examples=40, deadline=None)

@@ -12,7 +12,14 @@ from hypothesis import strategies as st
 from reportlab.pdfgen.canvas import Canvas
 
 from fabkit.errors import InvalidInputError
-from fabkit.export.booklet import _outer_edge, _view_from, _wrap, choose_view, load_job
+from fabkit.export.booklet import (
+    _STEP_RAD,
+    _broadest,
+    _outer_edge,
+    _view_from,
+    _wrap,
+    load_job,
+)
 
 unit_vectors = st.tuples(*[st.floats(-1, 1)] * 3).filter(
     lambda v: 0.2 < math.hypot(*v) <= 1.0
@@ -36,7 +43,8 @@ def test_view_shows_the_broad_side_of_a_long_thin_structure():
     corners = np.array(
         [[x, y, z] for x in (0, 1000) for y in (0, 60) for z in (0, 300)], float
     )
-    view = choose_view([corners], np.array([0.0, 0.0, 1.0]))
+    up = np.array([0.0, 0.0, 1.0])
+    view = _view_from(up, _broadest([corners], up) * _STEP_RAD)
     assert abs(view.right[0]) > 0.95  # looking at the wall, not along it
     best = shapely.MultiPoint(view.project(corners)).convex_hull.area
     for a in np.linspace(0, 2 * math.pi, 720, endpoint=False):
@@ -281,17 +289,16 @@ def test_a_new_beam_behind_a_built_one_is_drawn_behind_it_and_dashed_over_it():
     doc["sheets"][0]["parts"].append("B2")
     structure = _Structure(load_job(doc, {}))
     polygons = structure.job.beam_polygons
-    if structure.view.depth(polygons["B2"]) > structure.view.depth(polygons["B1"]):
+    view = structure.fixed.view
+    if view.depth(polygons["B2"]) > view.depth(polygons["B1"]):
         # seen from the other side: the other beam is the far one; swap them round
         doc["parts"][0]["to_3d"], doc["parts"][1]["to_3d"] = slab(30.0), slab(0.0)
         structure = _Structure(load_job(doc, {}))
         polygons = structure.job.beam_polygons
-    view = structure.view
+    view, flat = structure.fixed.view, structure.fixed.flat
     assert view.depth(polygons["B2"]) < view.depth(polygons["B1"])  # B2 is behind
-    overlap = shapely.Polygon(structure.flat["B1"]).intersection(
-        shapely.Polygon(structure.flat["B2"])
-    )
-    assert overlap.area > 0.3 * shapely.Polygon(structure.flat["B2"]).area
+    overlap = shapely.Polygon(flat["B1"]).intersection(shapely.Polygon(flat["B2"]))
+    assert overlap.area > 0.3 * shapely.Polygon(flat["B2"]).area
 
     drawn = []
     canvas = Canvas(io.BytesIO())
@@ -407,9 +414,13 @@ def test_a_beam_edge_on_in_the_fixed_view_is_drawn_from_a_turned_one():
     structure = _Structure(load_job(doc, {}))
     up = np.array([0.0, 0.0, 1.0])
 
+    # the beams' planes by construction: B1-B4 in x-z (normal y), B5 in y-z (normal x)
+    normals = {f"B{k}": np.array([0.0, 1.0, 0.0]) for k in (1, 2, 3, 4)}
+    normals["B5"] = np.array([1.0, 0.0, 0.0])
+
     def facing(beam, azimuth):
         eye = _view_from(up, 2 * np.pi * azimuth / 24).towards_eye
-        return abs(float(structure.normal[beam] @ eye))
+        return abs(float(normals[beam] @ eye))
 
     assert facing("B5", structure.azimuth) < EDGE_ON
     assert all(

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 import shapely
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from fabkit.fab.bounds import strip_bound
@@ -113,6 +113,9 @@ def test_parallelograms_interlock_by_the_known_amount():
 )
 def test_never_above_a_real_strip(beams, spacing):
     outlines = [trapezoid(*b[:4]) for b in beams]
+    # both ends leaning in so far that the top edge turns back: a bow tie, no beam
+    # (50 x 44 mm at -17 and -40 degrees; GEOS refused the intersection)
+    assume(all(o[2, 0] > o[3, 0] for o in outlines))
     turns = [b[4] for b in beams]
     length, area = strip_of(outlines, turns, spacing)
     bound = strip_bound({f"B{i}": o for i, o in enumerate(outlines)}, SHEET, spacing)
