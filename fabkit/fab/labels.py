@@ -26,7 +26,16 @@ from shapely.geometry.base import BaseGeometry
 
 from fabkit.errors import InvalidInputError
 
-__all__ = ["FONT_NAME", "place_label", "text_size", "text_strokes"]
+__all__ = [
+    "FONT_NAME",
+    "LabelRoom",
+    "label_room",
+    "place_in",
+    "place_label",
+    "text_size",
+    "text_strokes",
+    "turn_matrix",
+]
 
 FONT_NAME = "futural"
 """The Hershey simplex roman font: one stroke per line, no serifs."""
@@ -356,6 +365,98 @@ def _fit(
     return None
 
 
+@dataclass(frozen=True, eq=False)
+class LabelRoom:
+    """Where a label's strokes may go on one part: :func:`label_room` makes it.
+
+    The allowed region is the outline shrunk by the clearance and half the stroke
+    width, minus every keepout grown by as much. Several texts and layouts tried on one
+    part share it: :meth:`without` takes more keepouts out (the strokes of a line
+    already placed), :meth:`turned` gives the same room for text along another
+    direction, neither building the region again.
+    """
+
+    outline: np.ndarray  # (n, 2) the part's polygon, mm
+    allowed: BaseGeometry  # prepared
+    edges: np.ndarray  # the allowed region's boundary edges (_boundary_edges)
+    distance: float  # clearance plus half the stroke width, mm
+
+    @classmethod
+    def _of(cls, outline: np.ndarray, allowed: BaseGeometry, distance: float):
+        shapely.prepare(allowed)  # for the final check of the strokes
+        return cls(outline, allowed, _boundary_edges(allowed), distance)
+
+    def without(self, keepouts: Sequence[BaseGeometry | tuple]) -> LabelRoom:
+        """The room less ``keepouts``, each grown by the room's distance."""
+        if not keepouts:
+            return self
+        grown = _keepout_region(keepouts, self.distance, "LabelRoom.without")
+        return LabelRoom._of(
+            self.outline, self.allowed.difference(grown), self.distance
+        )
+
+    def turned(self, degrees: float) -> LabelRoom:
+        """The room seen with the part turned by ``-degrees``.
+
+        Text along x in it runs along ``degrees`` on the part. Points map as
+        ``p @ turn``; strokes placed in the turned room go back with ``@ turn.T``
+        (:func:`turn_matrix`).
+        """
+        if degrees == 0.0:
+            return self
+        turn = turn_matrix(degrees)
+        allowed = shapely.transform(self.allowed, lambda xy: xy @ turn)
+        return LabelRoom._of(self.outline @ turn, allowed, self.distance)
+
+
+def turn_matrix(degrees: float) -> np.ndarray:
+    """(2, 2): row vectors ``p @ turn`` are turned by ``-degrees`` about the origin."""
+    a = math.radians(degrees)
+    return np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+
+
+def label_room(
+    outline: np.ndarray,
+    keepouts: Sequence[BaseGeometry | tuple[float, float, float]],
+    clearance: float,
+    *,
+    line_width: float = 0.0,
+) -> LabelRoom | None:
+    """The room a label has inside ``outline``, clear of its edge and the keepouts.
+
+    Arguments as for :func:`place_label`. None if no room is left at all.
+
+    Raises
+    ------
+    InvalidInputError
+        If ``outline`` is not a valid polygon of >= 3 points, or ``clearance`` or
+        ``line_width`` is negative.
+    """
+    where = "place_label"
+    for name, value in (("clearance", clearance), ("line_width", line_width)):
+        if not math.isfinite(float(value)) or float(value) < 0:
+            raise InvalidInputError(f"{where}: {name} = {value} mm; expected >= 0")
+    points = np.asarray(outline, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 2 or len(points) < 3:
+        raise InvalidInputError(
+            f"{where}: outline must be (n, 2) with n >= 3, got shape {points.shape}"
+        )
+    polygon = Polygon(points)
+    if not polygon.is_valid or polygon.area <= 0:
+        raise InvalidInputError(
+            f"{where}: outline is not a valid polygon ({shapely.is_valid_reason(polygon)})"
+        )
+    distance = float(clearance) + 0.5 * float(line_width)
+    if distance < 1e-12:  # GEOS buffers a polygon by -5e-324 to nothing
+        distance = 0.0
+    allowed = polygon.buffer(-distance * _CHORD, quad_segs=_QUAD_SEGS).difference(
+        _keepout_region(keepouts, distance, where)
+    )
+    if allowed.is_empty:
+        return None
+    return LabelRoom._of(points, allowed, distance)
+
+
 def place_label(
     text: str,
     outline: np.ndarray,
@@ -419,6 +520,19 @@ def place_label(
     >>> bool(np.vstack(strokes)[:, 0].min() > 15)  # clear of the hole at x = 10
     True
     """
+    cap_height, min_cap_height = _check_sizes(text, cap_height, min_cap_height)
+    if cap_height <= above:
+        return None
+    room = label_room(outline, keepouts, clearance, line_width=line_width)
+    if room is None:
+        return None
+    return place_in(room, text, cap_height, min_cap_height, above=above)
+
+
+def _check_sizes(
+    text: str, cap_height: float, min_cap_height: float
+) -> tuple[float, float]:
+    """The two cap heights as floats, checked with the text."""
     where = "place_label"
     cap_height = _check_positive(cap_height, "cap_height", where)
     min_cap_height = _check_positive(min_cap_height, "min_cap_height", where)
@@ -427,50 +541,58 @@ def place_label(
             f"{where}: min_cap_height = {min_cap_height} mm is above cap_height = "
             f"{cap_height} mm; expected min_cap_height <= cap_height"
         )
-    for name, value in (("clearance", clearance), ("line_width", line_width)):
-        if not math.isfinite(float(value)) or float(value) < 0:
-            raise InvalidInputError(f"{where}: {name} = {value} mm; expected >= 0")
     _check_text(text, where)
+    return cap_height, min_cap_height
+
+
+def place_in(
+    room: LabelRoom,
+    text: str,
+    cap_height: float,
+    min_cap_height: float,
+    *,
+    above: float = 0.0,
+) -> tuple[list[np.ndarray], float] | None:
+    """:func:`place_label` in a room made once (:func:`label_room`) for many texts."""
+    cap_height, min_cap_height = _check_sizes(text, cap_height, min_cap_height)
     if cap_height <= above:
         return None
-    points = np.asarray(outline, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 2 or len(points) < 3:
-        raise InvalidInputError(
-            f"{where}: outline must be (n, 2) with n >= 3, got shape {points.shape}"
-        )
-    polygon = Polygon(points)
-    if not polygon.is_valid or polygon.area <= 0:
-        raise InvalidInputError(
-            f"{where}: outline is not a valid polygon ({shapely.is_valid_reason(polygon)})"
-        )
-
-    distance = float(clearance) + 0.5 * float(line_width)
-    if distance < 1e-12:  # GEOS buffers a polygon by -5e-324 to nothing
-        distance = 0.0
-    allowed = polygon.buffer(-distance * _CHORD, quad_segs=_QUAD_SEGS).difference(
-        _keepout_region(keepouts, distance, where)
-    )
-    if allowed.is_empty:
-        return None
-    shapely.prepare(allowed)  # for the final check of the strokes
-    edges, bounds = _boundary_edges(allowed), allowed.bounds
-    centre_x = (polygon.bounds[0] + polygon.bounds[2]) / 2
+    bounds = room.allowed.bounds
+    centre_x = (room.outline[:, 0].min() + room.outline[:, 0].max()) / 2
     units = _text_units(text)
-    for size_mm in _cap_heights(cap_height, min_cap_height):
-        if size_mm <= above:
-            return None
-        if not units:
-            return [], size_mm
+    sizes = [size for size in _cap_heights(cap_height, min_cap_height) if size > above]
+    if not sizes:
+        return None
+    if not units:
+        return [], sizes[0]
+
+    def placed(size_mm: float) -> list[np.ndarray] | None:
         scale = size_mm / _font().cap_units  # what text_strokes(text, size_mm) uses
-        offset = _fit(edges, bounds, _size(text, scale), centre_x)
+        offset = _fit(room.edges, bounds, _size(text, scale), centre_x)
         if offset is None:
-            continue
+            return None
         shift = np.array(offset)
-        placed = [u * scale + shift for u in units]
-        n_points = [len(stroke) for stroke in placed]
+        strokes = [u * scale + shift for u in units]
+        n_points = [len(stroke) for stroke in strokes]
         lines = shapely.linestrings(
-            np.vstack(placed), indices=np.repeat(np.arange(len(placed)), n_points)
+            np.vstack(strokes), indices=np.repeat(np.arange(len(strokes)), n_points)
         )
-        if shapely.within(lines, allowed).all():
-            return placed, size_mm
-    return None
+        return strokes if shapely.within(lines, room.allowed).all() else None
+
+    # Whatever fits at a size fits at every smaller one: _fit's row k puts the text's
+    # box at the same fraction k / (_ROWS - 1) of the room left above it, so the
+    # smaller box of row k lies inside the larger one's. Bisection then finds the
+    # largest size that fits, trying the smallest first: a layout that must beat
+    # ``above`` mostly cannot, and then one try says so.
+    best = placed(sizes[-1])
+    if best is None:
+        return None
+    low, high = 0, len(sizes) - 1  # sizes[high] fits; the largest that does is in here
+    while low < high:
+        middle = (low + high) // 2
+        strokes = placed(sizes[middle])
+        if strokes is None:
+            low = middle + 1
+        else:
+            best, high = strokes, middle
+    return best, sizes[high]

@@ -40,7 +40,7 @@ from scipy.spatial import ConvexHull
 
 from fabkit.errors import DesignError
 from fabkit.fab.disks import DiskLeftOut, place_disks
-from fabkit.fab.labels import place_label
+from fabkit.fab.labels import label_room, place_in, turn_matrix
 from fabkit.fab.material import HOLE_WOOD_MM, Material, engrave_width
 from fabkit.fab.part import Hole, Part, signed_area
 from fabkit.geometry.assembly import AssemblyOrder
@@ -332,22 +332,30 @@ def _label(text, name, outline, holes, m: Material, *, alone=True, fail=True):
         )
     )
 
-    def one_line(words_of):
-        return lambda place, o, k, above: place(words_of, o, k, above)
-
-    full = [(a, one_line(text)) for a in along]
+    place = functools.partial(_place, m=m)
+    full = [(a, functools.partial(place, text)) for a in along]
     if len(words) == 3:
-        full += [(a, functools.partial(_apart, words)) for a in along]
-    name_only = [(a, one_line(name)) for a in (*along, 90.0)]
+        full += [(a, functools.partial(_apart, words, place)) for a in along]
+    name_only = [(a, functools.partial(place, name)) for a in (*along, 90.0)]
+
+    @functools.cache
+    def room(width, angle):  # the part's room for the label: one region per width
+        if angle != 0.0:
+            level = room(width, 0.0)
+            return None if level is None else level.turned(angle)
+        return label_room(outline, keep, m.label_clearance, line_width=width)
+
     for tries, label in ((full, text), (name_only, name))[: 2 if alone else 1]:
         for width in widths:
-            place = functools.partial(_place, m=m, width=width)
             best = None
             for angle, make in tries:
-                above = 0.0 if best is None else best[1]
-                placed = _turned(angle, outline, keep, make, place, above)
+                turned = room(width, angle)
+                if turned is None:
+                    break  # no room at all, whichever way the text runs
+                placed = make(turned, 0.0 if best is None else best[1])
                 if placed is not None:
-                    best = placed
+                    turn = turn_matrix(angle)
+                    best = [st @ turn.T for st in placed[0]], placed[1]
                     if best[1] >= m.label_cap_height - 1e-9:
                         break  # as large as asked: no layout does better
             if best is not None:
@@ -386,40 +394,15 @@ def _narrowest(outline: np.ndarray) -> float:
     return float(np.ptp(hull @ normals.T, axis=0).min())
 
 
-def _turned(angle, outline, keep, make, place, above):
-    """``make`` run on the part turned by -angle: its strokes turned back, its cap."""
-    a = np.radians(angle)
-    turn = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])  # rows @ turn
-    placed = make(
-        place,
-        outline @ turn,
-        [(*(np.array([x, y]) @ turn), r) for x, y, r in keep],
-        above,
-    )
-    if placed is None:
-        return None
-    strokes, cap = placed
-    return [st @ turn.T for st in strokes], cap
-
-
-def _place(text, outline, keep, above, *, m: Material, width: float):
-    """Strokes of ``text`` as grooves ``width`` wide inside the part, or None.
+def _place(text, room, above, *, m: Material):
+    """Strokes of ``text`` inside the part's ``room`` (a :class:`LabelRoom`), or None.
 
     With them, their cap height (mm, larger than ``above``).
     """
-    return place_label(
-        text,
-        outline,
-        keep,
-        m.label_cap_height,
-        m.label_min_cap_height,
-        m.label_clearance,
-        line_width=width,
-        above=above,
-    )
+    return place_in(room, text, m.label_cap_height, m.label_min_cap_height, above=above)
 
 
-def _apart(words, place, outline, keep, above):
+def _apart(words, place, room, above):
     """The beam id on one line, the two joint ids (left, right) on another.
 
     Whichever line goes first may take the room the other needed, so the other order
@@ -434,11 +417,11 @@ def _apart(words, place, outline, keep, above):
     best = None
     for first, second in ((name, ends_text), (ends_text, name)):
         floor = above if best is None else max(above, best[1])
-        one = place(first, outline, keep, floor)
+        one = place(first, room, floor)
         if one is None:
             return best  # alone it is no larger: second, it would be no larger either
         ink = [LineString(st) for st in one[0] if len(st) > 1]
-        two = place(second, outline, [*keep, *ink], floor)
+        two = place(second, room.without(ink), floor)
         if two is None:
             continue
         strokes = [*one[0], *two[0]] if first == name else [*two[0], *one[0]]

@@ -313,7 +313,7 @@ def _layout_caps(part, m):
     (None where it does not fit), with the first groove width ``_label`` tries."""
     import functools
 
-    from fabkit.fab.labels import place_label
+    from fabkit.fab.labels import label_room, place_label
     from fabkit.fab.parts import _apart, _place
 
     keep = [(h.x, h.y, 0.5 * h.diameter) for h in part.holes]
@@ -326,8 +326,10 @@ def _layout_caps(part, m):
         m.label_clearance,
         line_width=engrave_width(m),
     )
-    place = functools.partial(_place, m=m, width=engrave_width(m))
-    two = _apart(part.label.split(), place, part.outline, keep, 0.0)
+    room = label_room(
+        part.outline, keep, m.label_clearance, line_width=engrave_width(m)
+    )
+    two = _apart(part.label.split(), functools.partial(_place, m=m), room, 0.0)
     return (None if one is None else one[1]), (None if two is None else two[1])
 
 

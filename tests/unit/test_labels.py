@@ -265,3 +265,56 @@ def test_above_leaves_out_the_smaller_sizes_only(part, text, above):
         assert floored is not None
         assert floored[1] == plain[1]
         assert [s.tolist() for s in floored[0]] == [s.tolist() for s in plain[0]]
+
+
+@given(
+    part=trapezoid_with_holes(),
+    text=st.text(alphabet="BJ0123456789 ", min_size=1, max_size=10),
+    clearance=st.floats(0.0, 3.0),
+    cap=st.floats(3.0, 40.0),
+)
+def test_the_size_found_is_the_largest_on_the_ladder_that_fits(
+    part, text, clearance, cap
+):
+    """place_label bisects the sizes; trying each from the largest down finds the same
+    size and the same strokes (fitting at a size means fitting at every smaller one)."""
+    outline, holes = part
+    found = place_label(text, outline, holes, cap, 1.0, clearance)
+    for size in labels._cap_heights(cap, 1.0):  # largest first
+        alone = place_label(text, outline, holes, size, size, clearance)
+        if alone is not None:
+            assert found is not None
+            assert found[1] == size
+            assert [s.tolist() for s in found[0]] == [s.tolist() for s in alone[0]]
+            return
+    assert found is None
+
+
+@given(
+    part=trapezoid_with_holes(),
+    clearance=st.floats(0.0, 3.0),
+    degrees=st.floats(-90.0, 90.0),
+)
+def test_a_turned_room_is_the_room_of_the_turned_part(part, clearance, degrees):
+    """LabelRoom.turned turns the region once made; building it on the turned part
+    gives the same region, but for where the chords of the hole circles fall."""
+    outline, holes = part
+    room = labels.label_room(outline, holes, clearance)
+    if room is None:  # the clearance leaves no room at all
+        return
+    turn = labels.turn_matrix(degrees)
+    rebuilt = labels.label_room(
+        outline @ turn,
+        [(*(np.array([x, y]) @ turn), r) for x, y, r in holes],
+        clearance,
+    )
+    turned = room.turned(degrees)
+    assert np.allclose(turned.outline, outline @ turn)
+    assert turned.distance == rebuilt.distance
+    # a chord of a 16-segment quarter circle lies within 0.12 % of the radius of the
+    # arc: that is all two builds of one circle may differ by
+    slack = max((r + clearance) for _, _, r in holes) * 2.5e-3 if holes else 1e-9
+    assert turned.allowed.symmetric_difference(rebuilt.allowed).area <= (
+        slack * rebuilt.allowed.length
+    )
+    assert turned.allowed.buffer(-slack).within(rebuilt.allowed.buffer(1e-9))
