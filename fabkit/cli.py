@@ -588,6 +588,8 @@ def _cmd_parts(args: argparse.Namespace) -> int:
         print("  warning: " + line)
     if r.thickness_note is not None:
         print("  warning: " + r.thickness_note)
+    if r.unlabelled_note is not None:
+        print("  warning: " + r.unlabelled_note)
     if r.legibility_note is not None:
         print("  warning: " + r.legibility_note)
     parts_json = r.files[-1]

@@ -704,12 +704,16 @@ def job_summary(job: Path, *, booklet_pages: int | None = None) -> dict:
     clear = beams_report.get("clearance")
     if clear and clear["joints_lowered"]:
         warnings.append(pipeline.clearance_line(clear))
+    if (bare := pipeline.unlabelled_line(parts_doc)) is not None:
+        warnings.append(bare)
     cut_with = None  # the profile the programs were made with
     with contextlib.suppress(FabkitError):  # a profile gone: nothing to say
         from fabkit.fab.material import legibility_note
 
         cut_with = _programs_material(programs, parts_doc, job)
-        caps = [p.get("label_cap_mm") for p in parts_doc.get("parts", [])]
+        caps = [
+            p.get("label_cap_mm") for p in parts_doc.get("parts", []) if p.get("label")
+        ]
         known = all(isinstance(c, int | float) for c in caps)  # older parts.json: none
         if (note := legibility_note(cut_with, caps if known else None)) is not None:
             warnings.append(note)

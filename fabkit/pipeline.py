@@ -800,6 +800,8 @@ class PartsReport:
     """parts.json's ``disk_clashes``: (disk, part) pairs that overlap, in 3D."""
     thickness_note: str | None = None
     """:func:`thickness_note`: the beams were made for another material thickness."""
+    unlabelled_note: str | None = None
+    """:func:`unlabelled_line`: the parts with no room for even their id."""
     legibility_note: str | None = None
     """:func:`~fabkit.fab.material.legibility_note` on the labels made: how many are
     too small for the strokes the material's profile engraves them with."""
@@ -967,6 +969,56 @@ def disk_lines(left_out, clashes) -> list[str]:
             "disk_clashes); this is a bug - please report it with design.json"
         )
     return lines
+
+
+def unlabelled_line(parts_doc: Mapping[str, Any]) -> str | None:
+    """What to say of the parts cut without a label, or None when every part has one.
+
+    From parts.json's ``unlabelled`` (each part's id, sheet and size) and the cap
+    height, clearance and profile its ``material`` records.
+    """
+    from fabkit.config import is_bundled
+
+    bare = parts_doc.get("unlabelled") or []
+    if not bare:
+        return None
+    mat = parts_doc.get("material") or {}
+    cap, clear = mat.get("label_min_cap_mm"), mat.get("label_clearance_mm")
+    at = f" at {cap:g} mm cap height" if isinstance(cap, int | float) else ""
+    keep = f" {clear:g} mm" if isinstance(clear, int | float) else ""
+    where = profile = mat.get("profile")
+    if not isinstance(profile, str):
+        where = "the material profile"
+    elif is_bundled(profile, "profiles"):
+        where = f"a copy of {profile} (given with --material FILE.toml)"
+    first = bare[0]
+    if len(bare) == 1:
+        w, h = first["size_mm"]
+        what = (
+            f"{first['part']} ({w:.1f} x {h:.1f} mm, sheet {first['sheet']}) has no "
+            "room for even its id"
+        )
+        then = (
+            "it is cut without a label; write its id on it as it comes off the sheet "
+            f"(sheets/sheet-{first['sheet']:02d}.png and the booklet's sheet map show "
+            "where it lies)"
+        )
+    else:
+        shown = ", ".join(f"{b['part']} on sheet {b['sheet']}" for b in bare[:6])
+        what = (
+            f"{len(bare)} parts have no room for even their ids ({shown}"
+            f"{', ...' if len(bare) > 6 else ''})"
+        )
+        then = (
+            "they are cut without a label; write each id on its part as it comes off "
+            "the sheet (sheets/sheet-NN.png and the booklet's sheet maps show where "
+            "each lies)"
+        )
+    return (
+        f"{what}{at},{keep} clear of the edges and tie holes: {then}, or make room: "
+        "higher beams (--height), another --seed, or a lower label_min_cap_height_mm "
+        f"or label_clearance_mm in {where} (parts.json: unlabelled)"
+    )
 
 
 def tie_hole_line(holes: Mapping[str, Any]) -> str | None:
@@ -1444,6 +1496,15 @@ def parts(
                 "placement": {"angle_deg": pl.angle_deg, "x_mm": pl.x, "y_mm": pl.y},
             }
         )
+    unlabelled = [
+        {
+            "part": p.id,
+            "sheet": place[p.id].sheet + 1,
+            "size_mm": [round(float(w), 3) for w in np.ptp(p.outline, axis=0)],
+        }
+        for p in part_list
+        if not p.label
+    ]
     total = sum(p.area for p in part_list)
     lb = lower_bound(outlines, sheet)
     lb_spacing = lower_bound(outlines, sheet, mat.spacing)
@@ -1463,6 +1524,9 @@ def parts(
             # how the support disks were shaped (a profile may be edited later)
             "disk_shape": mat.disk_shape,
             "disk_margin_mm": mat.disk_margin,
+            # what a label had to reach to be engraved (unlabelled_line)
+            "label_min_cap_mm": mat.label_min_cap_height,
+            "label_clearance_mm": mat.label_clearance,
             # the file itself: a copy of a bundled profile may keep its name
             "profile": str(Path(mat.path).resolve()),
         },
@@ -1490,6 +1554,7 @@ def parts(
             "clashes": len(clashes),
             "disk_clashes": len(disk_clashes),
             "disks_left_out": len(left_out),
+            "unlabelled": len(unlabelled),
         },
         "clashes": clashes,
         "disk_clashes": disk_clashes,
@@ -1497,6 +1562,8 @@ def parts(
             {"disk": d.disk, "joint": jid[d.joint], "in_the_way": list(d.blocked_by)}
             for d in left_out
         ],
+        # parts with no room for even their id: cut without a label
+        "unlabelled": unlabelled,
         "checks": {
             "joints": {
                 "overlaps": len(jc["overlaps"]),
@@ -1529,7 +1596,10 @@ def parts(
             f"run `fabkit beams {out_dir} --thickness {mat.thickness:g}` to make the "
             "beams for it",
         ),
-        legibility_note=legibility_note(mat, [p.label_cap_height for p in part_list]),
+        legibility_note=legibility_note(
+            mat, [p.label_cap_height for p in part_list if p.label]
+        ),
+        unlabelled_note=unlabelled_line(doc),
     )
 
 

@@ -457,6 +457,14 @@ def _disk_face(job: BookletJob, joint: str, disk: str) -> str:
     return "away from the beams" if along > 0 else "towards the beams"
 
 
+def _disk_name(job: BookletJob, disk: str) -> str:
+    """A disk as its step note names it: by its engraving, with its part id."""
+    part = job.parts.get(disk)
+    if part is None:
+        return disk
+    return f'"{part.label}" ({disk})' if part.label else f"{disk} (not engraved)"
+
+
 def _step_note(job: BookletJob, step: Step, named: int | None = None) -> str:
     """What a step's drawing says under its caption.
 
@@ -464,15 +472,21 @@ def _step_note(job: BookletJob, step: Step, named: int | None = None) -> str:
     rest counted (a step that passed through six had its note shrunk to 4.5 pt).
     """
     beam = job.parts[step.beam]
-    note = f'Engraved "{beam.label}"; the thick edge faces out.'
+    # a part with no room for even its id is cut bare (parts.json: unlabelled)
+    engraved = (
+        f'Engraved "{beam.label}"'
+        if beam.label
+        else f"Not engraved (no room): write {beam.id} on it"
+    )
+    note = f"{engraved}; the thick edge faces out."
     if job.beams[step.beam].get("twisted"):
-        note = f'Engraved "{beam.label}"; twisted: the thick edge faces out at {step.start}.'
+        note = f"{engraved}; twisted: the thick edge faces out at {step.start}."
     # a disk is engraved with its joint's id; its part id is the parts table's
     new = [(j, d) for j in step.new_joints if (d := job.joints[j].get("disk"))]
     faces = [_disk_face(job, j, d) for j, d in new]
     same = len(set(faces)) == 1  # said once, after them all (the note is short)
     disks = [
-        (f'"{job.parts[d].label}" ({d})' if d in job.parts else d)
+        _disk_name(job, d)
         + _disk_where(job.joints[j])
         + ("" if same or not face else f" (engraving {face})")
         for (j, d), face in zip(new, faces, strict=True)
@@ -1094,7 +1108,7 @@ class _Writer:
             rows.append(
                 [
                     p.id,
-                    p.label,
+                    p.label or "(none)",
                     f"{a} - {b}",
                     f"{p.size[0]:.1f} x {p.size[1]:.1f}",
                     str(p.sheet),
@@ -1106,7 +1120,7 @@ class _Writer:
                 rows.append(
                     [
                         p.id,
-                        p.label,
+                        p.label or "(none)",
                         disk_joint.get(p.id, "-"),
                         f"{p.size[0]:.1f} x {p.size[1]:.1f}",
                         str(p.sheet),
@@ -1182,7 +1196,7 @@ class _Writer:
                 for cx, cy, r in circles:
                     c.circle(cx, cy, r, fill=0, stroke=1)
                 # what is engraved on it: a beam's id, a disk's joint
-                text = p.id if p.kind == "beam" else p.label
+                text = p.id if p.kind == "beam" or not p.label else p.label
                 cx, cy, angle, size = _id_placement(c, text, outline, circles)
                 c.saveState()
                 c.translate(cx, cy)

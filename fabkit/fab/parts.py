@@ -78,12 +78,14 @@ def make_parts(
     part stands for, and the disks left out for want of room (see
     :func:`fabkit.fab.disks.place_disks`).
 
+    A part with no room for even its id at the profile's smallest cap height is made
+    without a label (``label`` empty, no engraving); the parts stage warns of it.
+
     Raises
     ------
-    InvalidInputError
-        When a part is too small for its label at the profile's smallest cap height;
-        :class:`DesignError` (a kind of InvalidInputError) when a beam has no room for
-        its two tie holes or its trimmed ends cross. The message names the part.
+    DesignError
+        When a beam has no room for its two tie holes or its trimmed ends cross. The
+        message names the part.
     """
     jid, bid = order.joint_id, order.beam_id
     parts: list[Part] = []
@@ -181,16 +183,17 @@ def _beam_part(s: Structure, e: int, jid: dict, name: str, m: Material):
         )
     text = f"{jid[i]} {name} {jid[j]}"
     # the first hole layout that leaves room for the full label, else the first one
-    # that takes any label: the joint ids are worth more than holes where asked
-    for alone, (k, (layout, ends)) in itertools.product(
-        (False, True), enumerate(candidates)
-    ):
-        holes = tuple(Hole(float(p[0]), float(p[1]), m.tie_hole_diameter) for p in ends)
-        last = alone and k == len(candidates) - 1
-        labelled = _label(text, name, outline, holes, m, alone=alone, fail=last)
+    # that takes any label: the joint ids are worth more than holes where asked; where
+    # none takes even the id, the first layout, unlabelled (unlabelled_line says so)
+    hole_layout, ends = candidates[0]
+    strokes, label, cap = (), "", 0.0
+    for alone, (layout, at) in itertools.product((False, True), candidates):
+        holes = tuple(Hole(float(p[0]), float(p[1]), m.tie_hole_diameter) for p in at)
+        labelled = _label(text, name, outline, holes, m, alone=alone)
         if labelled is not None:
-            (strokes, label, cap), hole_layout = labelled, layout
+            (strokes, label, cap), hole_layout, ends = labelled, layout, at
             break
+    holes = tuple(Hole(float(p[0]), float(p[1]), m.tie_hole_diameter) for p in ends)
     part = Part(
         id=name,
         kind="beam",
@@ -304,8 +307,8 @@ LABEL_NICK_MM = 0.1
 clearance leaves no room (a 3.175 mm bit with 1.5 mm clearance: 0.09 mm)."""
 
 
-def _label(text, name, outline, holes, m: Material, *, alone=True, fail=True):
-    """The label's strokes, its text and its cap height (mm), or None.
+def _label(text, name, outline, holes, m: Material, *, alone=True):
+    """The label's strokes, its text and its cap height (mm), or None where none fits.
 
     The full text in one line, or on two lines (the beam id, and the joint ids left
     and right), each along x and along the part's longest extent: the layout whose
@@ -360,26 +363,7 @@ def _label(text, name, outline, holes, m: Material, *, alone=True, fail=True):
                         break  # as large as asked: no layout does better
             if best is not None:
                 return best[0], label, best[1]
-    if not fail:
-        return None
-    from fabkit.config import is_bundled
-
-    size = np.ptp(outline, axis=0)
-    where = (
-        f"a copy of {m.path} (give the copy with --material FILE.toml)"
-        if is_bundled(m.path, "profiles")
-        else str(m.path)
-    )
-    # a design error: another tessellation (fabkit run tries other seeds) may give
-    # no such sliver
-    raise DesignError(
-        f"{name} ({size[0]:.1f} x {size[1]:.1f} mm, {_narrowest(outline):.1f} mm "
-        f"across at its narrowest) has no room for its label {name!r} at "
-        f"{m.label_min_cap_height:g} mm cap height beside its tie holes, "
-        f"label_clearance_mm = {m.label_clearance:g} from its edges and holes; use "
-        f"higher beams (--height), another --seed, or lower label_min_cap_height_mm "
-        f"or label_clearance_mm in {where}"
-    )
+    return None
 
 
 def _narrowest(outline: np.ndarray) -> float:
@@ -494,7 +478,7 @@ def _disk_part(s: Structure, v: int, number: int, beam_holes, m: Material):
     outline = _disk_outline(centres, float(s.radius[v]), r_hole + m.disk_margin, m)
     holes = tuple(Hole(float(c[0]), float(c[1]), m.tie_hole_diameter) for c in centres)
     name = f"D{number}"
-    strokes, label, cap = _label(f"J{number}", name, outline, holes, m)
+    strokes, label, cap = _label(f"J{number}", name, outline, holes, m) or ((), "", 0.0)
     part = Part(
         id=name,
         kind="disk",
@@ -685,7 +669,8 @@ def part_checks(
       to its edge or a hole;
     - ``off_design``: beam parts whose corners, put back in 3D, are more than 1e-6 mm
       from the trimmed beam (the 2D-to-3D transform or the outline is wrong);
-    - ``unlabelled``: parts without engraving;
+    - ``unlabelled``: parts with a label but no engraving (a part with no room for
+      even its id has no label: :func:`unlabelled_line`);
     - ``disk_holes_blocked`` (with ``disk_joints``, disk id -> joint vertex): support
       disks with a tie hole less than :data:`DISK_HOLE_CLEAR` from a slab of one of
       the joint's beams (each put back in 3D and seen along the disk's axis) or from
@@ -724,7 +709,7 @@ def part_checks(
         )
         if not shapely.within(circles, poly.buffer(slack)).all():
             out["holes_outside"].append(p.id)
-        if not p.engraving:
+        if p.label and not p.engraving:
             out["unlabelled"].append(p.id)
         lines = np.array(
             [LineString(st) if len(st) > 1 else Point(st[0]) for st in p.engraving],

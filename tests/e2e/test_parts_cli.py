@@ -473,6 +473,62 @@ def test_parts_from_other_stock_than_the_beams_were_made_for_are_warned_of(
         assert f"fabkit beams {copy} --thickness 4" in out
 
 
+def test_a_part_with_no_room_for_its_id_is_cut_bare_and_named(job, tmp_path, capsys):
+    """A part with no room for even its id at the smallest cap height is made
+    without a label, and parts, parts.json and the booklet say which and where.
+
+    It used to stop the parts stage (and `fabkit run` tried two more seeds and two
+    isotropies first: fandisk at 400 cells took 6 min to refuse one 37 mm sliver).
+    """
+    import shutil
+
+    from fabkit.config import bundled_dir
+    from fabkit.export.booklet import _step_note, load_job
+
+    copy = tmp_path / "job"
+    shutil.copytree(job, copy)
+    profile = (bundled_dir("profiles") / "plywood-6mm.toml").read_text()
+    big = tmp_path / "big-ids.toml"  # 24 mm letters: on few of the 40 mm beams
+    big.write_text(
+        profile.replace(
+            "label_cap_height_mm = 12.0", "label_cap_height_mm = 24.0"
+        ).replace("label_min_cap_height_mm = 3.0", "label_min_cap_height_mm = 24.0")
+    )
+    capsys.readouterr()
+    argv = ["parts", str(copy), "--material", str(big), "--no-picture"]
+    assert main([*argv, "--nesting-effort", "0.2"]) == 0
+    out = capsys.readouterr().out
+    doc = json.loads((copy / "parts.json").read_text())
+    bare = [p for p in doc["parts"] if not p["label"]]
+    labelled = [p for p in doc["parts"] if p["label"]]
+    assert bare  # some parts, not all, have room for 24 mm letters
+    assert labelled
+    for p in bare:
+        assert p["engraving_mm"] == []
+        assert p["label_cap_mm"] == 0
+        assert len(p["holes_mm"]) == 2 or p["kind"] == "disk"
+    for p in labelled:
+        assert p["engraving_mm"]
+        assert p["label_cap_mm"] == pytest.approx(24.0)
+    sheet_of = {p["id"]: p["sheet"] for p in doc["parts"]}
+    assert [(b["part"], b["sheet"]) for b in doc["unlabelled"]] == [
+        (p["id"], sheet_of[p["id"]]) for p in bare
+    ]
+    assert doc["summary"]["unlabelled"] == len(bare)
+    assert doc["checks"]["parts"]["unlabelled"] == 0  # a label made of no strokes
+    assert doc["material"]["label_min_cap_mm"] == 24.0
+    said = f"{len(bare)} parts have no room for even their ids ("
+    assert said in out
+    first = bare[0]
+    assert f"{first['id']} on sheet {first['sheet']}" in out
+    assert "at 24 mm cap height, 1.5 mm clear of the edges and tie holes" in out
+    assert "they are cut without a label; write each id on its part" in out
+    # the booklet's step for a bare beam says to write its id on it
+    steps = load_job(doc, json.loads((copy / "design.json").read_text()))
+    step = next(s for s in steps.steps if s.beam in {p["id"] for p in bare})
+    assert f"Not engraved (no room): write {step.beam} on it" in _step_note(steps, step)
+
+
 def test_label_sizes_are_recorded_and_the_small_ones_counted(job, capsys):
     """``label_cap_mm`` is the height the label was engraved at (its ink is the
     text's at that height or more, and at most at the profile's largest), and

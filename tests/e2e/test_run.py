@@ -234,6 +234,26 @@ def test_report_has_the_figures_of_the_files(job, tmp_path):
         assert f"| {sheet['lines']} |" in row
 
 
+def test_the_report_names_parts_cut_without_a_label(job, tmp_path):
+    """report.md says which parts parts.json has cut bare, as `fabkit parts` does."""
+    import shutil
+
+    from fabkit.job import job_summary
+
+    copy = tmp_path / "job"
+    shutil.copytree(job, copy)
+    doc = json.loads((copy / "parts.json").read_text())
+    assert doc["unlabelled"] == []  # every part of the bundled job has its id
+    assert not any("cut without a label" in w for w in job_summary(copy)["warnings"])
+    doc["unlabelled"] = [{"part": "B7", "sheet": 2, "size_mm": [37.4, 27.3]}]
+    (copy / "parts.json").write_text(json.dumps(doc))
+    said = [w for w in job_summary(copy)["warnings"] if "cut without a label" in w]
+    assert len(said) == 1
+    assert said[0].startswith(
+        "B7 (37.4 x 27.3 mm, sheet 2) has no room for even its id at 3 mm cap height"
+    )
+
+
 def test_rerun_from_gcode_reuses_the_earlier_stages(job, capsys):
     design = (job / "design.json").stat().st_mtime_ns
     parts = (job / "parts.json").stat().st_mtime_ns

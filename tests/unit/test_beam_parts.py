@@ -223,11 +223,15 @@ def test_the_tie_hole_summary_counts_the_moved_beams_and_warns_past_half():
     assert "a smaller tie_hole_from_end_mm" in tie_hole_line(many)
 
 
+def _bare(part, sheet, size):
+    return {"part": part, "sheet": sheet, "size_mm": size}
+
+
 @pytest.mark.parametrize("bundled", [True, False])
-def test_no_room_for_a_label_says_what_to_change_and_where(tmp_path, bundled):
+def test_a_part_with_no_room_for_its_id_is_named_with_what_to_change(tmp_path, bundled):
     from fabkit.config import bundled_dir
-    from fabkit.errors import DesignError, InvalidInputError
     from fabkit.fab.parts import _label
+    from fabkit.pipeline import unlabelled_line
 
     m = load_material("plywood-6mm")
     if not bundled:  # the user's own profile: edit it
@@ -235,18 +239,58 @@ def test_no_room_for_a_label_says_what_to_change_and_where(tmp_path, bundled):
         own.write_text((bundled_dir("profiles") / "plywood-6mm.toml").read_text())
         m = load_material(str(own))
     strip = np.array([[0.0, 0.0], [40.0, 0.0], [40.0, 2.0], [0.0, 2.0]])  # 2 mm high
-    with pytest.raises(InvalidInputError) as err:
-        _label("B62 J1 J2", "B62", strip, [], m)
-    text = str(err.value)
-    assert "B62 (40.0 x 2.0 mm, 2.0 mm across at its narrowest) has no room" in text
-    assert "has no room for its label 'B62'" in text
+    assert _label("B62 J1 J2", "B62", strip, [], m) is None
+    doc = {
+        "material": {
+            "label_min_cap_mm": 3.0,
+            "label_clearance_mm": 1.5,
+            "profile": str(m.path),
+        },
+        "unlabelled": [_bare("B62", 3, [40.0, 2.0])],
+    }
+    text = unlabelled_line(doc)
+    assert text.startswith(
+        "B62 (40.0 x 2.0 mm, sheet 3) has no room for even its id at 3 mm cap "
+        "height, 1.5 mm clear of the edges and tie holes: it is cut without a label; "
+        "write its id on it as it comes off the sheet (sheets/sheet-03.png"
+    )
     assert "higher beams (--height), another --seed" in text
-    assert isinstance(err.value, DesignError)  # fabkit run tries other seeds for it
     if bundled:  # not the bundled file: a copy of it, given with --material
         assert f"in a copy of {m.path}" in text
         assert "--material FILE.toml" in text
     else:
-        assert f"in {own}" in text
+        assert f"in {own} (parts.json: unlabelled)" in text
+    assert unlabelled_line({**doc, "unlabelled": []}) is None
+    many = {**doc, "unlabelled": [_bare(f"B{k}", 1 + k % 2, [9, 9]) for k in range(8)]}
+    text = unlabelled_line(many)
+    assert (
+        "8 parts have no room for even their ids (B0 on sheet 1, B1 on sheet 2, "
+        in text
+    )
+    assert "B5 on sheet 2, ...) at 3 mm" in text
+    assert "B6" not in text
+
+
+def test_a_wide_label_clearance_leaves_no_room_and_is_named(tmp_path):
+    """A label that a wide label_clearance_mm crowds out names that key too."""
+    from fabkit.config import bundled_dir
+    from fabkit.fab.parts import _label
+    from fabkit.pipeline import unlabelled_line
+
+    text = (bundled_dir("profiles") / "plywood-6mm.toml").read_text()
+    own = tmp_path / "wide.toml"
+    own.write_text(
+        text.replace("label_clearance_mm = 1.5", "label_clearance_mm = 20.0")
+    )
+    m = load_material(str(own))
+    beam = np.array([[0.0, 0.0], [90.0, 0.0], [90.0, 38.0], [0.0, 38.0]])
+    assert _label("J1 B1 J2", "B1", beam, [], m) is None
+    doc = {
+        "material": {"label_min_cap_mm": 3.0, "label_clearance_mm": 20.0},
+        "unlabelled": [_bare("B1", 1, [90.0, 38.0])],
+    }
+    assert "20 mm clear of the edges" in unlabelled_line(doc)
+    assert "label_clearance_mm in the material profile" in unlabelled_line(doc)
 
 
 def test_a_wide_engraving_tool_nicks_an_edge_by_a_tenth_at_most():
@@ -282,24 +326,6 @@ def test_an_outline_that_lost_a_corner_is_off_the_design():
     keep = np.linalg.norm(part.outline - part.outline[2], axis=1) > 1e-9
     lost = dataclasses.replace(part, outline=part.outline[keep])
     assert part_checks([lost], s, info, m.label_clearance)["off_design"] == ["B1"]
-
-
-def test_no_room_for_a_label_names_a_wide_label_clearance(tmp_path):
-    """A label that a wide label_clearance_mm crowds out names that key too."""
-    from fabkit.config import bundled_dir
-    from fabkit.errors import InvalidInputError
-    from fabkit.fab.parts import _label
-
-    text = (bundled_dir("profiles") / "plywood-6mm.toml").read_text()
-    own = tmp_path / "wide.toml"
-    own.write_text(
-        text.replace("label_clearance_mm = 1.5", "label_clearance_mm = 20.0")
-    )
-    m = load_material(str(own))
-    beam = np.array([[0.0, 0.0], [90.0, 0.0], [90.0, 38.0], [0.0, 38.0]])
-    with pytest.raises(InvalidInputError) as err:
-        _label("J1 B1 J2", "B1", beam, [], m)
-    assert "label_clearance_mm = 20" in str(err.value)
 
 
 def _ink_length(strokes) -> float:
