@@ -13,8 +13,9 @@ engraved on the parts), the booklet holds, in this order:
 3. the **sheet maps**, one page per sheet, every part drawn where it was cut with its
    id, so that parts can be found and sorted after cutting;
 4. the **steps** in assembly order, :data:`GRID` per page: a line drawing from one
-   fixed viewpoint with the beams already placed in grey, the new beam highlighted
-   in its place among them (its outline dashed over the nearer ones that hide it),
+   fixed viewpoint with the beams already placed in grey and the support disks put
+   on in blue, the new beam (and any disk its step starts) highlighted in its place
+   among them (its outline dashed over the nearer ones that hide it),
    later beams as faint outlines under them, the joint ids at both of its ends, its
    outer edge drawn thick, and one line of text ("Step 12 of 294: beam B12 joins J5
    to J9 - 2 cable ties");
@@ -101,6 +102,8 @@ _TURNED_INK = HexColor("#a05000")
 _PLACED_EDGE = HexColor("#4d4d4d")
 _LATER_EDGE = HexColor("#d9d9d9")
 _NEW_FILL = HexColor("#f08c00")
+_DISK_FILL = HexColor("#9ec3e6")
+"""A support disk put on, blue as in parts.glb."""
 _NEW_EDGE = HexColor("#7a3d00")
 _HOLE = HexColor("#b3007d")
 
@@ -624,6 +627,9 @@ def _broadest(polygons: Sequence[np.ndarray], up: np.ndarray) -> int:
     return best
 
 
+DISK_SIMPLIFY = 0.002
+"""A support disk's outline is drawn simplified within this share of the structure's
+diagonal (1.1 mm on the bundled job, half a point on the page)."""
 EDGE_ON = 0.2
 """A new beam whose plane's normal is closer than this (|cos|) to square with the
 line of sight is seen nearly edge-on, its face and outer edge lost: its step is drawn
@@ -705,8 +711,8 @@ class _Projection:
     """The structure seen from one azimuth."""
 
     view: _View
-    flat: dict[str, np.ndarray]  # beam id -> its outline projected, mm
-    back_to_front: list[str]
+    flat: dict[str, np.ndarray]  # beam or disk id -> its outline projected, mm
+    back_to_front: list[str]  # beams and disks
     shade: dict[str, Color]  # the grey of a placed beam: lighter the squarer it faces
     low: np.ndarray
     high: np.ndarray
@@ -714,16 +720,35 @@ class _Projection:
 
 
 class _Structure:
-    """The beams of a job in the fixed view, for every step drawing.
+    """The beams and support disks of a job in the fixed view, for every step drawing.
 
     A step whose new beam the fixed view shows edge-on (:data:`EDGE_ON`) is drawn
-    from the nearest azimuth that shows it face-on enough (:data:`FACE_ON`).
+    from the nearest azimuth that shows it face-on enough (:data:`FACE_ON`). A disk
+    is drawn from the step that reaches its joint, the one whose note says to put
+    it on.
     """
 
     def __init__(self, job: BookletJob):
         self.job = job
         self.ids = [s.beam for s in job.steps]
         polygons = job.beam_polygons
+        # disk id -> the step that puts it on; its joint's beams, for a zoomed step
+        self.disks = {
+            d: n
+            for d, n in job.step_of.items()
+            if d in job.parts and job.parts[d].kind != "beam"
+        }
+        at = job.disk_joint
+        self.disk_beams = {d: job.joint_beams.get(at[d], ()) for d in self.disks}
+        # a disk's rounded outline (70 points on the bundled job) simplified to what
+        # a drawing shows: it made the booklet five times the size and time
+        points = np.vstack(list(polygons.values()))
+        tolerance = DISK_SIMPLIFY * float(np.linalg.norm(np.ptp(points, axis=0)))
+        self.polygons = dict(polygons)
+        for d in self.disks:
+            part = job.parts[d]
+            ring = shapely.simplify(shapely.Polygon(part.outline), tolerance)
+            self.polygons[d] = part.in_space(np.asarray(ring.exterior.coords)[:-1])
         self.up = np.asarray(job.up, float) / np.linalg.norm(job.up)
         self.azimuth = _broadest(list(polygons.values()), self.up)
         self.normal = {}
@@ -750,15 +775,15 @@ class _Structure:
     def projection(self, azimuth: int) -> _Projection:
         """The structure seen from ``azimuth`` (0 .. AZIMUTHS - 1), made once."""
         if azimuth not in self._projections:
-            polygons = self.job.beam_polygons
+            polygons = self.polygons
             view = _view_from(self.up, azimuth * _STEP_RAD)
-            flat = {b: view.project(polygons[b]) for b in self.ids}
-            depth = {b: view.depth(polygons[b]) for b in self.ids}
+            flat = {b: view.project(p) for b, p in polygons.items()}
+            depth = {b: view.depth(p) for b, p in polygons.items()}
             points = np.vstack(list(flat.values()))
             self._projections[azimuth] = _Projection(
                 view=view,
                 flat=flat,
-                back_to_front=sorted(self.ids, key=lambda b: (depth[b], b)),
+                back_to_front=sorted(polygons, key=lambda b: (depth[b], b)),
                 shade={b: _grey(self._facing(b, azimuth)) for b in self.ids},
                 low=points.min(axis=0),
                 high=points.max(axis=0),
@@ -799,6 +824,7 @@ class _Structure:
         """Steps 1..placed built; step ``placed`` highlighted; later beams faint.
 
         The later beams are outlines under the built ones, so they never hide them.
+        Support disks go with the steps that put them on, as beams do.
 
         A structure of more than :data:`FULL_VIEW_MAX` beams is drawn around the new
         beam only (its :data:`CONTEXT_BEAMS` nearest beams, same viewpoint), with the
@@ -812,37 +838,47 @@ class _Structure:
         zoomed = current is not None and len(self.ids) > FULL_VIEW_MAX
         if zoomed:
             shown = self._near(current)
-        points = np.vstack([flat[b] for b in shown])
-        frame = _Frame.fit(points.min(axis=0), points.max(axis=0), box)
         keep = set(shown)
+        # a disk with one of its joint's beams (all of them, unzoomed)
+        keep.update(
+            d for d, beams in self.disk_beams.items() if keep.intersection(beams)
+        )
+        new = {current} | {
+            d for d, n in self.disks.items() if highlight and n == placed
+        }
+        new.discard(None)
+        points = np.vstack([flat[b] for b in keep])
+        frame = _Frame.fit(points.min(axis=0), points.max(axis=0), box)
         # the later beams first, as faint outlines only: filled, the ones nearer the
         # eye hid what was built behind them (on fandisk at 150 cells 94 % of the
         # placed beams in steps 2-10); then the placed ones, back to front
         later = [f"{_rgb(_LATER_EDGE)} RG 0.25 w"]
         built = []
-        pts = frame(flat[current]) if current is not None else None
         for b in seen.back_to_front:
             if b not in keep:
                 continue
-            if b == current:
-                # filled in its place among the built beams, back to front: painted
+            pts = frame(flat[b])
+            if b in new:
+                # filled in its place among the built parts, back to front: painted
                 # over them all, a beam on the far side of the structure looked as if
                 # it went in front (a third of the steps of the bunny at 200 cells)
-                i, k = _outer_edge(self.job.parts[current].outline)
-                new = f"{_rgb(_NEW_FILL)} rg {_rgb(_NEW_EDGE)} RG 0.8 w"
-                built.append(f"{new} {_path(pts)} h B")
-                built.append(f"1 J 2.6 w {_path(pts[[i, k]])} S 0 J")
-            elif self.number[b] <= placed:
-                style = f"{_rgb(seen.shade[b])} rg {_rgb(_PLACED_EDGE)} RG 0.35 w"
-                built.append(f"{style} {_path(frame(flat[b]))} h B")
-            else:
-                later.append(f"{_path(frame(flat[b]))} h S")
+                style = f"{_rgb(_NEW_FILL)} rg {_rgb(_NEW_EDGE)} RG 0.8 w"
+                built.append(f"{style} {_path(pts)} h B")
+                if b == current:
+                    i, k = _outer_edge(self.job.parts[current].outline)
+                    built.append(f"1 J 2.6 w {_path(pts[[i, k]])} S 0 J")
+            elif self.disks.get(b, self.number.get(b)) <= placed:
+                fill = _DISK_FILL if b in self.disks else seen.shade[b]
+                style = f"{_rgb(fill)} rg {_rgb(_PLACED_EDGE)} RG 0.35 w"
+                built.append(f"{style} {_path(pts)} h B")
+            elif b not in self.disks:  # a later disk would only crowd the outline
+                later.append(f"{_path(pts)} h S")
         ops = ["q 1 j", *later, *built]
-        if current is not None:
-            # then its outline dashed over everything, as a hidden edge is drawn: where
-            # nearer beams cover it, it still shows where it goes, and that it is behind
-            dashed = f"[2 1.5] 0 d {_rgb(_NEW_EDGE)} RG 0.6 w"
-            ops.append(f"{dashed} {_path(pts)} h S [] 0 d")
+        # then the new parts' outlines dashed over everything, as a hidden edge is
+        # drawn: where nearer parts cover one, it still shows where it goes, and that
+        # it is behind
+        dashed = f"[2 1.5] 0 d {_rgb(_NEW_EDGE)} RG 0.6 w"
+        ops += [f"{dashed} {_path(frame(flat[b]))} h S [] 0 d" for b in sorted(new)]
         ops.append("Q")
         c.addLiteral("\n".join(ops))
         if zoomed:

@@ -452,8 +452,11 @@ def test_later_beams_are_outlines_under_the_placed_ones(job, monkeypatch):
     ops = drawn[0].splitlines()
     fills = [k for k, op in enumerate(ops) if op.endswith(" h B")]
     strokes = [k for k, op in enumerate(ops) if op.endswith(" h S")]
-    assert len(fills) == placed  # the placed beams and the new one are filled
-    assert len(strokes) == len(structure.ids) - placed  # the later ones are not
+    # the placed beams and the new one are filled, and the disks put on so far
+    disks = [d for d, step in structure.disks.items() if step <= placed]
+    assert disks  # the first steps reach joints with disks
+    assert len(fills) == placed + len(disks)
+    assert len(strokes) == len(structure.ids) - placed  # the later beams are not
     assert max(strokes) < min(fills)  # and lie under every one of them
 
 

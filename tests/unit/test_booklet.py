@@ -375,6 +375,44 @@ def test_a_disk_takes_one_tie_from_each_beam_and_its_face_is_named():
     assert "no disk" not in _step_note(job, job.steps[2])
 
 
+def _drawn(structure, placed, highlight=True):
+    """The PDF operators of one step drawing, one per line."""
+    import io
+
+    drawn = []
+    canvas = Canvas(io.BytesIO())
+    canvas.addLiteral = drawn.append
+    structure.draw(canvas, (0, 0, 300, 300), placed, highlight)
+    return drawn[0].splitlines()
+
+
+@pytest.mark.parametrize("disk", [True, False])
+def test_a_disk_is_drawn_from_the_step_that_puts_it_on(disk):
+    """The step that reaches a joint with a disk draws the disk as new, the later
+    steps as put on (blue), the cover too; a job without disks draws none."""
+    from fabkit.export.booklet import _DISK_FILL, _NEW_FILL, _rgb, _Structure
+
+    job = _star(disk_at_j1=disk)
+    structure = _Structure(job)
+    new, blue = f"{_rgb(_NEW_FILL)} rg", f"{_rgb(_DISK_FILL)} rg"
+
+    def count(ops, what):
+        return sum(what in op for op in ops)
+
+    first, second = _drawn(structure, 1), _drawn(structure, 2)
+    cover = _drawn(structure, 3, highlight=False)
+    dashed = [op for op in first if op.startswith("[2 ")]
+    assert count(first, new) == len(dashed) == (2 if disk else 1)
+    assert count(first, blue) == 0
+    assert count(second, new) == 1
+    assert count(second, blue) == count(cover, blue) == (1 if disk else 0)
+    assert count(cover, new) == 0
+    if disk:  # the disk's own outline, where it is: 10 mm below the beams
+        flat = structure.fixed.flat
+        assert set(flat) == {"B1", "B2", "B3", "D1"}
+        assert flat["D1"][:, 1].max() < flat["B1"][:, 1].max() - 5
+
+
 def test_a_beam_edge_on_in_the_fixed_view_is_drawn_from_a_turned_one():
     """Four beams face +-y (the broad side, so the fixed view looks along y); a fifth
     faces x and would be a bare line: its step is seen from the nearest azimuth
