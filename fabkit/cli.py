@@ -1282,12 +1282,52 @@ class _Hangup:
             signal.signal(sig, handler)
 
 
-def _ask_hold(display: _StreamDisplay, keys=None, hangup: _Hangup | None = None):
+_PAUSE_COMMENT_LINES = 3
+"""How many comment lines right above an M0 :func:`_pause_comments` reads."""
+
+
+def _pause_comments(text: str, line: int) -> str:
+    """What the comments at an M0 on ``line`` (1-based) say the pause is for.
+
+    The M0 line's own comments, else those of the comment-only lines right above it
+    (CAM posts write the tool change there: ``(T2 D=3.175 ...)``, ``(MSG, ...)``),
+    joined with "; "; "" when there are none. GRBL 1.1 shows no comment, so the
+    operator at the prompt learns it from here or not at all.
+    """
+    from fabkit.gcode.parser import outside_comments, program_lines
+
+    lines = program_lines(text)
+
+    def said(row: str) -> list[str]:
+        found = re.findall(r"\(([^)]*)\)?|;(.*)", row)
+        texts = [(a or b).strip() for a, b in found]
+        return [re.sub(r"(?i)^MSG\s*,\s*", "", t) for t in texts if t]
+
+    if not 1 <= line <= len(lines):
+        return ""
+    notes = said(lines[line - 1])
+    k = line - 1  # the line above, 1-based
+    while not notes and k >= 1 and line - k <= _PAUSE_COMMENT_LINES:
+        if outside_comments(lines[k - 1]).strip():
+            break  # a line of code: the comments above it are not the M0's
+        k -= 1
+    for row in lines[k : line - 1]:  # none where the M0 line has its own
+        notes += said(row)
+    return "; ".join(notes)
+
+
+def _ask_hold(
+    display: _StreamDisplay,
+    keys=None,
+    hangup: _Hangup | None = None,
+    text: str = "",
+):
     """The on_hold callback: ask the operator to resume or abort (abort on EOF, ^C).
 
     ``keys``: the :class:`~fabkit.control.keys.KeyReader` of the stream, paused
     while the question waits for a line. ``hangup``: once it has caught SIGHUP or
-    SIGTERM, the answer is abort, unasked.
+    SIGTERM, the answer is abort, unasked. ``text``: the program, whose comments
+    at an M0 say what the pause is for (:func:`_pause_comments`).
     """
     import signal
 
@@ -1298,6 +1338,8 @@ def _ask_hold(display: _StreamDisplay, keys=None, hangup: _Hangup | None = None)
             what = p.note
         elif p.paused_at is not None:  # the program's own M0 (a tool change)
             what = f"program paused by M0 on line {p.paused_at}"
+            if comment := _pause_comments(text, p.paused_at):
+                what += f" ({comment})"
         else:
             what = f"machine held after line {p.line}"
         print(f"\nfabkit: {what} ({display.describe(p)})", file=sys.stderr)
@@ -1730,6 +1772,13 @@ def _cmd_send(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return EXIT_ERROR
+    if result.aborted and result.paused_at is not None:
+        # held by the program's own M0: every line before it ran to its end, so the
+        # tool is not "on" an earlier line whose end it stands at
+        hint = (
+            f"; the program was paused by M0 on line {result.paused_at}, every line "
+            f"before it had run: continue with --resume-from {result.paused_at}"
+        )
     if result.aborted:
         print(
             f"fabkit: aborted: {args.program}: the controller was reset"
@@ -1788,7 +1837,7 @@ def _stream_job(
         rx_buffer=machine.rx_buffer_bytes,
         log=log,
         on_progress=display,
-        on_hold=_ask_hold(display, keys, hangup),
+        on_hold=_ask_hold(display, keys, hangup, text),
         on_notice=lambda text: print(f"\nfabkit: {text}", file=sys.stderr),
         simulation=simulation,
         resume=resume,

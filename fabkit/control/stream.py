@@ -975,8 +975,22 @@ def _mode_check(
         here = moves[first] if first < len(moves) else None
         then = theirs[first] if first < len(theirs) else None
         moved_line = (then or here).line
+    # a line refused from power-on that runs in the left modes (no F of its own):
+    # the motion it makes is the one to name, not the next line's it is paired with
+    refused_here = None
+    if (
+        moved_line is not None
+        and then is not None
+        and getattr(here, "line", 0) != then.line
+    ):
+        refused_here = next((f for f in simulation.errors if f.line == then.line), None)
     if new_errors and (moved_line is None or new_errors[0].line < moved_line):
         what = f"line {new_errors[0].line} would fail ({new_errors[0].message})"
+    elif refused_here is not None:
+        what = (
+            f"line {moved_line} would run ({_motion_text(then)}), where the dry run "
+            f"from power-on refuses it ({refused_here.message})"
+        )
     elif moved_line is not None:
         what = (
             f"line {moved_line} would run differently ({_motion_text(then)} "
@@ -1381,6 +1395,9 @@ class StreamResult:
     """Why streaming stopped after a probe line: it touched where the moves from the
     zero set there leave the travel, or found nothing where a zero follows; nothing
     after the probe was sent."""
+    paused_at: int | None = None
+    """The program line of the M0 the operator aborted at: GRBL holds there only once
+    every line before it has run to its end, so the job goes on from that line."""
 
     @property
     def ok(self) -> bool:
@@ -1585,6 +1602,7 @@ class Streamer:
         self._errors: list[LineError] = []
         self._alarm: Alarm | None = None
         self._aborted = False
+        self._paused_at: int | None = None  # the M0 the operator is asked about
         self._stopping = False
         self._resumed_pause: int | None = None  # the M0 block last asked about
         self._in_hold = False
@@ -1734,6 +1752,7 @@ class Streamer:
             work_position=self._work_position(),
             elapsed_s=time.monotonic() - self._start,
             probe_stop=self._probe_stop,
+            paused_at=self._paused_at if self._aborted else None,
         )
 
     # ------------------------------------------------------------ the loop
@@ -2288,7 +2307,9 @@ class Streamer:
             }
         )
         progress = replace(self._progress(), paused_at=block.number)
-        self._decide(self._ask(progress))
+        self._paused_at = block.number
+        self._decide(self._ask(progress))  # an abort does not come back
+        self._paused_at = None
 
     def _hold(self) -> None:
         self._hold_requested = False

@@ -81,6 +81,9 @@ ARC_TOLERANCE_MM = 0.005  # grbl/gcode.c: end radius may differ by this much ...
 ARC_TOLERANCE_MAX_MM = 0.5  # ... or by up to this much ...
 ARC_TOLERANCE_RATIO = 0.001  # ... if also within this fraction of the radius
 ARC_FULL_CIRCLE_RAD = 5e-7  # grbl/config.h ARC_ANGULAR_TRAVEL_EPSILON
+NEARLY_CLOSED_MM = 0.01
+"""An I/J/K arc that ends this close to its start, but not on it, and turns the short
+way is most likely a full circle whose end was rounded: GRBL runs the short arc."""
 
 _MOTION_AXES, _NONMODAL_AXES, _TLO_AXES = 1, 2, 3
 _PLANES = {170: (0, 1, 2), 180: (2, 0, 1), 190: (1, 2, 0)}
@@ -1191,6 +1194,22 @@ class Interpreter:
                     f"{r0:.4f} mm; the end must lie on the circle (within 0.005 mm, "
                     "or 0.5 mm and 0.1 %)",
                 )
+            gap = math.hypot(dx, dy)
+            if 0.0 < gap <= NEARLY_CLOSED_MM < r0:
+                ends, centre = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+                ends[a0], ends[a1], centre[a0], centre[a1] = dx, dy, ci, cj
+                sweep = _sweep_rad(_ORIGIN, ends, centre, a0, a1, motion == 20, 0)
+                if sweep < math.pi:
+                    self.notes.append(
+                        (
+                            line,
+                            "nearly-closed-arc",
+                            f"{name} ends {gap:.4f} mm from where it starts: GRBL "
+                            f"runs an arc of {sweep * r0:.4f} mm, not the full circle "
+                            f"of {2 * math.pi * r0:.3f} mm; for a full circle end it "
+                            "exactly where it starts",
+                        )
+                    )
         turns = 0
         if self._arc_turns and p is not None:
             if p != int(p) or p < 1:

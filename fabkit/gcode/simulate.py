@@ -1101,6 +1101,23 @@ def _check(
             )
         ),
     )
+    # a cut before any move in X or Y plunges (or runs) from wherever the tool stood
+    # when the job started (home, in a dry run): the extents leave that start out
+    home_xy = table.starts[0, :2]
+    left_home = np.any(np.abs(table.ends[:, :2] - home_xy) > 1e-9, axis=1)
+    at_home = ~np.concatenate(([False], np.logical_or.accumulate(left_home)[:-1]))
+    note(
+        warnings,
+        "cut-from-start",
+        np.isin(kinds, (LINEAR, ARC)) & (not machine.is_laser) & below & at_home,
+        lambda k: (
+            f"the tool goes below the stock surface (work Z {lowest[k]:.3f} mm) on a "
+            "feed move before any move in X or Y: it cuts from wherever the tool "
+            f"stands when the job starts (machine X {home_xy[0]:.3f} Y "
+            f"{home_xy[1]:.3f} in this dry run, left out of the extents); go to the "
+            "start with G0 above the stock first"
+        ),
+    )
     fires = np.isin(table.spindles, (3, 4)) & (table.powers > 0)
     note(
         warnings,

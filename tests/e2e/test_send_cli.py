@@ -604,8 +604,57 @@ def test_a_program_pause_is_named_and_resumed_from_the_prompt(tmp_path):
     finally:
         vg.stop()
     assert run.returncode == 0, run.stderr
-    assert "program paused by M0 on line 4" in run.stderr
+    # with what the pause is for: GRBL shows no comment, the prompt has to
+    assert "program paused by M0 on line 4 (change the bit)" in run.stderr
     assert [line for line, _ in vg.executed] == ["G0Z5", "G0X20"]
+
+
+def test_an_abort_at_a_pause_resumes_from_the_m0(tmp_path):
+    import subprocess
+    import sys
+
+    # GRBL holds at M0 only once every move before it has run: the tool stands at
+    # the end of line 4, which had been named as "answered but not run to its end"
+    vg = VirtualGrbl(MACHINE, speed="instant").start()
+    nc = tmp_path / "job.nc"
+    nc.write_text(
+        "G21 G90 G94\nG0 Z5\nG0 X10 Y10\nG0 Z10\nM5\nM0\nM3 S12000\nG0 X20\nM5\n"
+    )
+    try:
+        run = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "fabkit",
+                "send",
+                str(nc),
+                "--port",
+                vg.port,
+                "--yes",
+            ],
+            input="a\n",
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=False,
+        )
+    finally:
+        vg.stop()
+    assert run.returncode == 130, run.stderr
+    assert "paused by M0 on line 6, every line before it had run" in run.stderr
+    assert "continue with --resume-from 6" in run.stderr
+    assert "not run to their end" not in run.stderr
+
+
+def test_a_pause_is_named_with_the_comments_at_its_m0():
+    from fabkit.cli import _pause_comments
+
+    # a CAM post's tool change: the comments on the lines right above the M0
+    text = "G0 Z10\nM5\n(T2 D=3.175 - flat end mill)\n(MSG, put in T2)\nM0\nM3\n"
+    assert _pause_comments(text, 5) == "T2 D=3.175 - flat end mill; put in T2"
+    assert _pause_comments("G0 Z10\nM0 ; clamp the sheet\n", 2) == "clamp the sheet"
+    # a comment above a line of code is that line's, not the pause's
+    assert _pause_comments("(rough pass)\nG0 Z10\nM0\n", 3) == ""
 
 
 def test_the_port_defaults_to_the_machine_profiles(grbl, tmp_path, capsys):

@@ -488,6 +488,21 @@ def test_preflight_names_the_first_line_a_leftover_mode_breaks(connect, machine)
     assert "line 2 would fail" in problems[0]
 
 
+def test_preflight_names_a_line_that_runs_only_on_a_leftover_feed(connect, machine):
+    # no F before the G1 on line 4: refused from power-on (error 22), it cuts at the
+    # F an earlier job left; the message paired it with line 5's G0 as "instead of"
+    _grbl, client = connect()
+    text = "G21 G90 G17 G94\nG0 X10 Y10 Z5\nM3 S10000\nG1 Z-1\nG0 Z5\nM5\nM30\n"
+    assert isinstance(client.command("G1 X-0 F300")[-1], Ok)
+    wait_idle(client)
+    problems = [p for p in preflight(client, machine, text) if "controller is in" in p]
+    assert len(problems) == 1, problems
+    assert "line 4 would run (linear to" in problems[0]
+    assert "where the dry run from power-on refuses it" in problems[0]
+    assert "GRBL error 22" in problems[0]
+    assert "instead of rapid" not in problems[0]
+
+
 def test_preflight_lets_harmless_leftovers_be(connect, machine):
     _grbl, client = connect()
     # what any finished job leaves: the last F, and G1 as the motion mode

@@ -28,6 +28,11 @@ def run(body, machine=ROUTER, **kw):
     return simulate(head + body + tail, machine, **kw)
 
 
+def _but_cut_from_start(sim):
+    """The warnings but the one of a plunge at home, which many fixtures here make."""
+    return [w for w in sim.warnings if "before any move in X or Y" not in w.message]
+
+
 def kinds(sim):
     return [w.message.split(" ")[0] for w in sim.warnings]
 
@@ -176,12 +181,12 @@ def test_a_spindle_at_s0_is_named_as_maybe_standing_still():
     # stand in the stock (a relay-switched spindle runs, so the cut still counts)
     for body in ("M3 S0\nG1 Z-2 F200\nG1 X50\nG0 Z5\n", "S0\nG1 Z-2 F200\nG0 Z5\n"):
         sim = run(body)
-        (w,) = sim.warnings
+        (w,) = _but_cut_from_start(sim)
         assert w.message.startswith("feed move below the stock surface")
         assert "at S0, which GRBL turns off on a PWM spindle" in w.message
         assert sim.cut_mm > 0
     sim = run("S1\nG1 Z-2 F200\nG0 Z5\n")  # below $31's minimum GRBL runs at it
-    assert not sim.warnings
+    assert not _but_cut_from_start(sim)
     assert sim.cut_mm == pytest.approx(2.0)
 
 
@@ -228,13 +233,13 @@ def test_the_stock_surface_follows_the_programs_own_zero():
         body = f"G0 Z30\n{zero}\nG0 Z5\nM5\nG1 Z-2 F100\nG1 X10\nG0 Z5\n"
         sim = run(body)
         assert sim.ok
-        (w,) = sim.warnings
+        (w,) = _but_cut_from_start(sim)
         assert w.line == 8
         assert "spindle off" in w.message
         assert "work Z -2.000 mm" in w.message
         assert sim.cut_mm == 0.0  # nothing is cut with the spindle off
         sim = run(body.replace("M5\n", ""))
-        assert not sim.warnings
+        assert not _but_cut_from_start(sim)
         assert sim.cut_mm == pytest.approx(2.0 + 785.0)  # down 2, then X 795 -> 10
 
 
@@ -308,6 +313,7 @@ _TRAVEL = re.compile(
 _WARNING_KINDS = {
     "rapid (G0) below": "rapid-below",
     "feed move below": "cut-spindle-off",
+    "feed move before any move in X or Y": "cut-from-start",
     "the laser is on during G0": "laser-g0",
     "no feed move fires the laser": "laser-never-fires",
     "mm/min is above what the moving axes allow": "feed-above-max",
@@ -432,6 +438,14 @@ def _reference(sim, machine, text):
         still = m.spindle == 0 or m.power <= 0  # GRBL: S0 is off, even with M3
         if m.kind in (LINEAR, ARC) and not m.laser and still and is_below:
             note("cut-spindle-off", m.line)
+        home_xy = sim.motion_list[0].start[:2]
+        if (
+            m.kind in (LINEAR, ARC)
+            and not machine.is_laser
+            and is_below
+            and all(tuple(p.end[:2]) == tuple(home_xy) for p in sim.motion_list[:k])
+        ):
+            note("cut-from-start", m.line)
         if (
             m.kind == RAPID
             and machine.is_laser
@@ -847,3 +861,31 @@ def test_a_second_slower_probe_from_the_first_ones_zero_shifts_with_both():
         "G38.2 Z-5 F25", "G1 Z-2 F25"
     )
     assert not _travel(simulate(touched, ROUTER), "errors")
+
+
+def test_a_cut_before_any_xy_move_is_warned_of_as_cutting_from_the_start():
+    # no G0 to the start first: the plunge and the cut run from wherever the tool
+    # stood (home here), which the extents leave out
+    sim = run("G1 Z-1 F300\nG1 X10 Y10 F1000\nG1 X20\nG0 Z5\nM5\nM30\n")
+    (warning,) = [w for w in sim.warnings if "before any move in X or Y" in w.message]
+    assert warning.line == 4  # the plunge, after the 3 lines of HEAD
+    assert "machine X 0.000 Y 0.000" in warning.message
+    # going to the start above the stock first is the normal case: no warning
+    sim = run("G0 X10 Y10\nG1 Z-1 F300\nG1 X20 F1000\nG0 Z5\nM5\nM30\n")
+    assert not [w for w in sim.warnings if "before any move" in w.message]
+
+
+def test_a_circle_whose_end_was_rounded_off_its_start_is_warned_of():
+    # GRBL turns a G2 that ends 0.001 mm past its start (clockwise) the short way:
+    # a 0.001 mm arc where a hole of 31 mm round was meant; the other way round,
+    # and ending exactly on the start, it runs the whole circle
+    body = "G0 X100 Y100\nG1 Z-1 F300\nG2 X100 Y100.001 I5 J0 F1000\n"
+    sim = run(body + "G0 Z5\nM5\nM30\n")
+    (w,) = [w for w in sim.warnings if "from where it starts" in w.message]
+    assert w.line == 6
+    assert "arc of 0.0010 mm, not the full circle of 31.416 mm" in w.message
+    assert sim.cut_mm == pytest.approx(1.001, abs=1e-3)
+    for arc in ("G2 X100 Y99.999 I5 J0 F1000", "G2 X100 Y100 I5 J0 F1000"):
+        sim = run(body.replace("G2 X100 Y100.001 I5 J0 F1000", arc) + "G0 Z5\nM5\n")
+        assert not [w for w in sim.warnings if "from where it starts" in w.message]
+        assert sim.cut_mm > 30
