@@ -154,22 +154,31 @@ def _beam_part(s: Structure, e: int, jid: dict, name: str, m: Material):
     candidates = _tie_holes(outline, mid_i, mid_j, m)
     if not candidates:
         across = _widest_circle(outline)
-        if across < m.tie_hole_diameter + 1.5:
-            ends_2d = (hi_i - lo_i, hi_j - lo_j)
-            sliver = ""
-            if across < 0.5 * min(abs(float(d[1])) for d in ends_2d):
-                lean = [
-                    np.degrees(np.arccos(min(abs(d[0]) / np.linalg.norm(d), 1.0)))
-                    for d in ends_2d
-                ]
-                sliver = (
-                    f" (a sliver: its trimmed ends lie at {lean[0]:.0f} and "
-                    f"{lean[1]:.0f} degrees to the beam)"
-                )
+        hole = f"{m.tie_hole_diameter:g} mm tie hole"
+        wood = f"{HOLE_WOOD_MM:g} mm of wood round it"
+        ends_2d = (hi_i - lo_i, hi_j - lo_j)
+        sliver = ""
+        if across < 0.5 * min(abs(float(d[1])) for d in ends_2d):
+            lean = [
+                np.degrees(np.arccos(min(abs(d[0]) / np.linalg.norm(d), 1.0)))
+                for d in ends_2d
+            ]
+            sliver = (
+                f" (a sliver: its trimmed ends lie at {lean[0]:.0f} and "
+                f"{lean[1]:.0f} degrees to the beam)"
+            )
+        # two holes in a row: each with its wood, a hole and 1.5 mm apart
+        in_a_row = 2 * (m.tie_hole_diameter + HOLE_WOOD_MM) + 1.5
+        if across < m.tie_hole_diameter + 2 * HOLE_WOOD_MM:
             what = (
-                f"is at most {across:.1f} mm across{sliver}, too narrow for a "
-                f"{m.tie_hole_diameter:g} mm tie hole with {HOLE_WOOD_MM:g} mm of wood "
-                "round it"
+                f"is at most {across:.1f} mm across{sliver}, too narrow for a {hole} "
+                f"with {wood}"
+            )
+        elif length >= in_a_row:  # long enough: too narrow for a second hole
+            what = (
+                f"is {length:.1f} mm long between its joint cylinders but at most "
+                f"{across:.1f} mm across{sliver}: room for one {hole} with {wood}, "
+                "not for two"
             )
         else:
             what = (

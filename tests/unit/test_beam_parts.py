@@ -52,6 +52,35 @@ def test_a_beam_with_room_gets_two_holes_inside_it():
     assert xs[1] - xs[0] >= m.tie_hole_diameter + 1.5
 
 
+def test_a_long_sliver_with_room_for_one_hole_is_named_as_one():
+    """A beam of fandisk at 400 cells: its trimmed ends lean so far that the part is a
+    thin diamond 7.0 mm across at its widest, room for one tie hole, not two. It was
+    refused as '31.7 mm long: no room for two tie holes', which a larger --min-length
+    does not mend."""
+    from fabkit.fab.parts import _widest_circle
+
+    m = load_material("plywood-6mm")
+    lo_i, hi_i, hi_j, lo_j = (
+        (-29.66, -26.2),
+        (37.24, 13.4),
+        (67.08, 24.53),
+        (0.36, -16.58),
+    )
+    s = _structure([lo_i, hi_i, hi_j, lo_j])
+    across = _widest_circle(np.array([lo_i, lo_j, hi_j, hi_i]))
+    assert m.tie_hole_diameter + 1.5 < across < 2 * m.tie_hole_diameter + 3
+    with pytest.raises(DesignError) as err:
+        _beam_part(s, 0, JIDS, "B1", m)
+    text = str(err.value)
+    assert (
+        "is 31.7 mm long between its joint cylinders but at most 7.0 mm across" in text
+    )
+    assert f"room for one {m.tie_hole_diameter:g} mm tie hole with 0.75 mm of wood" in (
+        text
+    )
+    assert "not for two" in text
+
+
 def test_a_sliver_is_named_as_one_with_its_width():
     m = load_material("plywood-6mm")
     # ends leaning 30 degrees to the beam, the part 40 mm high but a few mm across
