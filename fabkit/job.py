@@ -386,7 +386,20 @@ def run_job(
         log.warning(notes[-1])
 
     def design(seed: int, isotropy: float | None, drawn: bool = True) -> int:
-        """Tessellate and build the beams; the pairs of beams that clash."""
+        """Tessellate and build the beams; the pairs of beams that clash.
+
+        A design made before in this run is put back instead (:class:`_Designs`).
+        """
+        if made_before.put_back((seed, isotropy), reports, pictures and drawn):
+            return len(reports["beams"].report.get("clashes") or ())
+        with made_before.failing((seed, isotropy)):
+            made_now(seed, isotropy, drawn)
+        made = reports.get("beams") if "beams" in todo else None
+        if made is not None:
+            made_before.keep((seed, isotropy), reports)
+        return len(made.report.get("clashes") or ()) if made is not None else 0
+
+    def made_now(seed: int, isotropy: float | None, drawn: bool) -> None:
         stage(
             "tessellate",
             lambda p: pipeline.tessellate(
@@ -409,70 +422,70 @@ def run_job(
                 **dict(beams or {}),
             ),
         )
-        made = reports.get("beams") if "beams" in todo else None
-        return len(made.report.get("clashes") or ()) if made is not None else 0
 
     searched = False  # seeds tried for fewer clashes: once, from the first design
-    for attempt, (seed, isotropy) in enumerate(attempts):
-        try:
-            clashes = design(seed, isotropy)  # each stage only if in todo
-            if clashes and not fixed_seed and not searched and CLASH_SEEDS > 1:
-                searched = True
-                seed, note = _fewest_clashes(
-                    job, design, seed, isotropy, clashes, reports, pictures
+    made_before = _Designs(job if "tessellate" in todo else None)
+    with made_before:
+        for attempt, (seed, isotropy) in enumerate(attempts):
+            try:
+                clashes = design(seed, isotropy)  # each stage only if in todo
+                if clashes and not fixed_seed and not searched and CLASH_SEEDS > 1:
+                    searched = True
+                    seed, note = _fewest_clashes(
+                        job, design, seed, isotropy, clashes, reports, pictures
+                    )
+                    retries.append(note)
+                    # should the kept design fail the parts stage, not made again
+                    attempts[attempt + 1 :] = [
+                        a for a in attempts[attempt + 1 :] if a != (seed, isotropy)
+                    ]
+                stage(
+                    "parts",
+                    lambda p: pipeline.parts(
+                        job,
+                        material=str(material or mat.name),
+                        progress=p,
+                        picture=pictures,
+                        jobs=jobs,
+                        **dict(parts or {}),
+                    ),
                 )
+                if retries:  # kept with the design: a later --from run reports them too
+                    _keep_retries(job, retries)
+                break
+            except DesignError as err:
+                if fixed_seed:
+                    raise DesignError(
+                        f"{err}; or tessellate with another --seed"
+                        if "tessellate" in todo
+                        else f"{err}; or run again with --from tessellate and another "
+                        "--seed"
+                    ) from None
+                if attempt == len(attempts) - 1:
+                    evener = (
+                        f", and seed {first_seed} at isotropy "
+                        + " and ".join(f"{iso:g}" for iso in MORE_EVEN)
+                        if len(attempts) > DESIGN_SEEDS
+                        else ""
+                    )
+                    raise DesignError(
+                        f"{err} (the tessellations of seeds {first_seed}-"
+                        f"{first_seed + DESIGN_SEEDS - 1}{evener} all gave such a beam)"
+                    ) from None
+                again, evener = attempts[attempt + 1]
+                note = (
+                    f"the design of seed {seed}"
+                    + (f" at isotropy {isotropy:g}" if isotropy is not None else "")
+                    + f" could not be made into parts ({err}); tessellated again with "
+                    f"seed {again}"
+                    + (
+                        f" and more even cells (isotropy {evener:g})"
+                        if evener != isotropy
+                        else ""
+                    )
+                )
+                log.warning(note)
                 retries.append(note)
-                # should the kept design fail the parts stage, not made again
-                attempts[attempt + 1 :] = [
-                    a for a in attempts[attempt + 1 :] if a != (seed, isotropy)
-                ]
-            stage(
-                "parts",
-                lambda p: pipeline.parts(
-                    job,
-                    material=str(material or mat.name),
-                    progress=p,
-                    picture=pictures,
-                    jobs=jobs,
-                    **dict(parts or {}),
-                ),
-            )
-            if retries:  # kept with the design: a later --from run reports them too
-                _keep_retries(job, retries)
-            break
-        except DesignError as err:
-            if fixed_seed:
-                raise DesignError(
-                    f"{err}; or tessellate with another --seed"
-                    if "tessellate" in todo
-                    else f"{err}; or run again with --from tessellate and another "
-                    "--seed"
-                ) from None
-            if attempt == len(attempts) - 1:
-                evener = (
-                    f", and seed {first_seed} at isotropy "
-                    + " and ".join(f"{iso:g}" for iso in MORE_EVEN)
-                    if len(attempts) > DESIGN_SEEDS
-                    else ""
-                )
-                raise DesignError(
-                    f"{err} (the tessellations of seeds {first_seed}-"
-                    f"{first_seed + DESIGN_SEEDS - 1}{evener} all gave such a beam)"
-                ) from None
-            again, evener = attempts[attempt + 1]
-            note = (
-                f"the design of seed {seed}"
-                + (f" at isotropy {isotropy:g}" if isotropy is not None else "")
-                + f" could not be made into parts ({err}); tessellated again with "
-                f"seed {again}"
-                + (
-                    f" and more even cells (isotropy {evener:g})"
-                    if evener != isotropy
-                    else ""
-                )
-            )
-            log.warning(note)
-            retries.append(note)
     stage(
         "gcode",
         lambda p: pipeline.gcode(
@@ -509,6 +522,104 @@ _DESIGN_FILES = (*pipeline.TESSELLATE_OUTPUTS, *pipeline.STAGE_OUTPUTS["beams"])
 """What the tessellate and beams stages leave in a job folder (exact names)."""
 
 
+def _put_back(held: Path, job: Path) -> None:
+    """The design files kept in ``held`` back in ``job``, design.json the last."""
+    import shutil
+
+    from fabkit.files import staging
+
+    with staging(job, ".fabkit-put-back-") as staged:
+        for name in _DESIGN_FILES:
+            if (held / name).is_file():
+                shutil.copy2(held / name, staged / name)
+            else:  # a picture the kept design has none of: no other design's
+                (job / name).unlink(missing_ok=True)
+        for made in sorted(staged.iterdir(), key=lambda f: f.name == "design.json"):
+            made.replace(job / made.name)
+
+
+class _Designs:
+    """The designs a run has made, kept aside in the job folder until it ends.
+
+    ``fabkit run`` comes back to a design it made: the clash search's best, made
+    there without its pictures, and a seed the search made, once the design kept
+    fails the parts stage. Each is put back from here rather than made again
+    (fandisk at 400 cells made 7 designs, 2 of them twice: 2 of its 7 minutes), and
+    its pictures are drawn then if they are wanted and it has none. ``job`` None (a
+    run that reuses the design): nothing is kept.
+    """
+
+    def __init__(self, job: Path | None):
+        self.job = job
+        self._folder = None  # made with the first design kept: the job's folder is
+        self._made: dict[tuple, tuple[Path, dict[str, Any]]] = {}  # there by then
+        self._failed: dict[tuple, FabkitError] = {}
+
+    def __enter__(self) -> _Designs:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._folder is not None:
+            self._folder.cleanup()
+            self._folder = None
+        self._made.clear()
+        self._failed.clear()
+
+    def keep(self, key: tuple, reports: Mapping[str, Any]) -> None:
+        """Keep the design now in the job folder, made as ``key`` (seed, isotropy)."""
+        import shutil
+        import tempfile
+
+        if self.job is None:
+            return
+        if self._folder is None:
+            self._folder = tempfile.TemporaryDirectory(
+                dir=self.job, prefix=".fabkit-designs-"
+            )
+        folder = Path(self._folder.name) / str(len(self._made))
+        folder.mkdir()
+        for name in _DESIGN_FILES:
+            if (self.job / name).is_file():
+                shutil.copy2(self.job / name, folder / name)
+        self._made[key] = folder, {k: reports.get(k) for k in ("tessellate", "beams")}
+
+    @contextlib.contextmanager
+    def failing(self, key: tuple) -> Iterator[None]:
+        """Remember a design that cannot be made, to say so again when asked again."""
+        try:
+            yield
+        except (DesignError, SolverError) as err:
+            self._failed[key] = err
+            raise
+
+    def put_back(self, key: tuple, reports: dict[str, Any], drawn: bool) -> bool:
+        """Put the design made as ``key`` back in the job folder; False if none was.
+
+        Its entries in ``reports`` too; ``drawn``: with its pictures.
+        """
+        if key in self._failed:
+            raise self._failed[key]  # as deterministic as the making: not again
+        if key not in self._made:
+            return False
+        import shutil
+
+        from fabkit.files import move_in, staging
+
+        folder, made = self._made[key]
+        _put_back(folder, self.job)
+        reports.update(made)
+        names = ("tessellation.png", "beams.png")
+        if drawn and not all((folder / n).is_file() for n in names):
+            with staging(self.job, ".fabkit-pictures-") as staged:
+                for name, stage in zip(names, ("tessellate", "beams"), strict=True):
+                    made[stage].draw(staged / name)
+                for name in names:  # for another time it is put back
+                    shutil.copy2(staged / name, folder / name)
+                move_in(staged, self.job)
+        log.info("design of seed %s put back, not made again", key[0])
+        return True
+
+
 def _fewest_clashes(
     job: Path,
     design: Callable[[int, float | None, bool], int],
@@ -526,14 +637,13 @@ def _fewest_clashes(
     with none. The first design's files wait in a folder of their own inside
     ``job`` (removed on the way out, whatever happens) and are put back, with its
     entries in ``reports``, when it stays the best; a later seed that is the best
-    is made again, with its pictures (unless ``pictures`` is off and its files are
-    the ones in ``job``). A seed whose design fails (beams in line, a solver that
+    is asked of ``design`` again, with its pictures (unless ``pictures`` is off and
+    its files are the ones in ``job``): run_job's puts it back and draws them
+    (:class:`_Designs`). A seed whose design fails (beams in line, a solver that
     gives up) is passed over. Returns the seed kept and the note for the report.
     """
     import shutil
     import tempfile
-
-    from fabkit.files import move_in
 
     found: dict[int, int | None] = {seed: clashes}  # None: the seed's design failed
     best, last = seed, seed  # the best so far; the seed whose files are in job
@@ -566,12 +676,11 @@ def _fewest_clashes(
                 if not found[other]:
                     break
         if best == seed:  # the first design's files back in place (a later one's go)
-            for name in _DESIGN_FILES:
-                (job / name).unlink(missing_ok=True)
-            move_in(kept, job)
+            _put_back(kept, job)
             reports.update(made)
     if best != seed and (pictures or last != best):
-        found[best] = design(best, isotropy, pictures)  # again, with its pictures
+        # put back with its pictures (run_job's design keeps what it made)
+        found[best] = design(best, isotropy, pictures)
     told = ", ".join(
         f"seed {s}: {'failed' if n is None else n}" for s, n in found.items()
     )

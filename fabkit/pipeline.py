@@ -14,7 +14,7 @@ import logging
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +55,9 @@ class TessellateReport:
     files: tuple[Path, ...]
     surface_gap: dict | None = None
     """:func:`surface_gap_stats`: how far the surface is from the polygon mesh."""
+    draw: Callable[[Path], None] | None = field(default=None, repr=False, compare=False)
+    """Renders this tessellation's picture to a path given (``fabkit run`` draws a
+    design made without it once it keeps that design)."""
 
 
 def tessellate(
@@ -171,21 +174,25 @@ def tessellate(
     # the OBJ and the picture are made aside and moved in just before design.json:
     # an interrupted run left the new mesh's files beside the old design.json,
     # which the later stages read
+
+    def draw(path: Path) -> None:
+        from fabkit.export.pictures import render_tessellation
+
+        render_tessellation(
+            tess.surface.vertices,
+            tess.surface.faces,
+            base.dual.face_cell,
+            path,
+            poly_vertices=poly.vertices,
+            poly_edges=poly.edges,
+            title=f"{surface.name}: {poly.n_faces} faces, valence 3",
+        )
+
     with staging(out_dir, ".tessellate-") as staged:
         write_atomic(staged / obj_path.name, obj_text.encode("utf-8"))
         if picture:
-            from fabkit.export.pictures import render_tessellation
-
             t1 = time.perf_counter()
-            render_tessellation(
-                tess.surface.vertices,
-                tess.surface.faces,
-                base.dual.face_cell,
-                staged / png_path.name,
-                poly_vertices=poly.vertices,
-                poly_edges=poly.edges,
-                title=f"{surface.name}: {poly.n_faces} faces, valence 3",
-            )
+            draw(staged / png_path.name)
             seconds["picture"] = time.perf_counter() - t1
             files.append(png_path)
         else:  # an old mesh's picture would pass for this one's
@@ -215,6 +222,7 @@ def tessellate(
         seconds=seconds,
         files=tuple(files),
         surface_gap=gap,
+        draw=draw,
     )
 
 
@@ -269,6 +277,8 @@ class BeamsReport:
     beams: int
     report: dict
     files: tuple[Path, ...]
+    draw: Callable[[Path], None] | None = field(default=None, repr=False, compare=False)
+    """Renders these beams' picture to a path given (see TessellateReport.draw)."""
 
 
 def beam_options(
@@ -572,6 +582,22 @@ def beams(
             len(quads) - len(cuttable),
         )
     files = [obj_path, glb_path]
+    stock = (
+        f"{', '.join(f'{h:g}' for h in heights_mm)} mm stock heights"
+        if heights_mm
+        else f"{height_mm:g} mm high"
+    )
+
+    def draw(path: Path) -> None:
+        render_beams(
+            path,
+            quads[cuttable],
+            thickness_mm,
+            surface_vertices=surface.vertices,
+            surface_faces=surface.faces,
+            title=f"{surface.name}: {len(quads)} beams, {stock}",
+        )
+
     # every file is made aside and moved in just before design.json: an interrupted
     # run left the new beams.obj and beams.glb beside the old report and design,
     # and the parts stage made parts of the old beams under the new files' names
@@ -582,19 +608,7 @@ def beams(
         )
         write_beams_glb(staged / glb_path.name, quads[cuttable], thickness_mm)
         if picture:
-            render_beams(
-                staged / png_path.name,
-                quads[cuttable],
-                thickness_mm,
-                surface_vertices=surface.vertices,
-                surface_faces=surface.faces,
-                title=f"{surface.name}: {len(quads)} beams, "
-                + (
-                    f"{', '.join(f'{h:g}' for h in heights_mm)} mm stock heights"
-                    if heights_mm
-                    else f"{height_mm:g} mm high"
-                ),
-            )
+            draw(staged / png_path.name)
             files.append(png_path)
         else:  # the old beams' picture would pass for these
             png_path.unlink(missing_ok=True)
@@ -628,7 +642,10 @@ def beams(
             },
         )
     return BeamsReport(
-        beams=len(quads), report=report, files=(*files, report_path, design_path)
+        beams=len(quads),
+        report=report,
+        files=(*files, report_path, design_path),
+        draw=draw,
     )
 
 

@@ -452,6 +452,54 @@ def test_a_design_that_cannot_be_cut_is_tessellated_again(
     assert "tessellated again" not in (out / "report.md").read_text()
 
 
+def test_a_design_made_once_is_put_back_not_made_again(monkeypatch, tmp_path):
+    """The clash search keeps seed 1 (made without pictures) and its parts fail;
+    seed 2, the next to try, failed in the search (two beams in line at 30 cells).
+    Seed 1 is put back from where the run kept it, its pictures drawn then; seed 2
+    is not made again to fail again; seed 0 at isotropy 0.6 is made and cut.
+
+    Before, seed 1 was made twice and seed 2 failed twice.
+    """
+    from fabkit import pipeline
+    from fabkit.errors import DesignError
+
+    seeds = _seeds_tried(monkeypatch)
+    built, drawn_for_parts = [], []
+    real_beams = pipeline.beams
+
+    def beams_with_pairs(*args, **kwargs):  # pairs as if seeds 0 and 1 had 3 and 1
+        made = real_beams(*args, **kwargs)
+        seed = json.loads((out / "design.json").read_text())["tessellation"]["seed"]
+        built.append((seed, kwargs.get("picture")))
+        made.report["clashes"] = [{"beams": ["B1", "B2"]}] * [3, 1, 2][seed]
+        return made
+
+    def parts_failing_for_seed_1(job, **kwargs):
+        seed = json.loads((job / "design.json").read_text())["tessellation"]["seed"]
+        drawn_for_parts.append(
+            (seed, (job / "tessellation.png").is_file(), (job / "beams.png").is_file())
+        )
+        if seed == 1:
+            raise DesignError("B7 (J3-J5): no room for two tie holes (on purpose)")
+        return "parts made"
+
+    def stop(*args, **kwargs):  # the rest of the job is not what this is about
+        raise DesignError("stopped after the parts (on purpose)")
+
+    monkeypatch.setattr(pipeline, "beams", beams_with_pairs)
+    monkeypatch.setattr(pipeline, "parts", parts_failing_for_seed_1)
+    monkeypatch.setattr(pipeline, "gcode", stop)
+    out = tmp_path / "again"
+    assert main(["run", "-o", str(out), "--sites", "30"]) == 1
+    assert seeds == [0, 1, 2, 0]  # seed 0 the second time at isotropy 0.6
+    assert built == [(0, True), (1, False), (0, True)]  # seed 2's beams failed
+    assert drawn_for_parts == [(1, True, True), (0, True, True)]
+    design = json.loads((out / "design.json").read_text())
+    assert design["tessellation"]["seed"] == 0
+    assert design["tessellation"]["isotropy"] == 0.6
+    assert not [p for p in out.iterdir() if p.name.startswith(".fabkit")]
+
+
 def test_a_design_that_never_can_be_cut_names_the_seeds_tried(
     monkeypatch, tmp_path, capsys
 ):
