@@ -892,15 +892,20 @@ _STAGE_UNITS = {
 }
 
 
+def _run_output(args: argparse.Namespace) -> Path:
+    """The job folder of ``fabkit run``: -o, or out/<model name>."""
+    if args.output is not None:
+        return args.output
+    return Path("out") / (args.mesh.stem if args.mesh is not None else "spot")
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     import shlex
 
     from fabkit.gcode.machine import DEFAULT_MACHINE
     from fabkit.job import STAGES, run_job
 
-    job = args.output
-    if job is None:
-        job = Path("out") / (args.mesh.stem if args.mesh is not None else "spot")
+    job = _run_output(args)
     _unused_run_options(args)
     # the tessellation reused, --up is the assembly order's (the parts stage's own)
     reuses_tessellation = args.from_stage in ("beams", "parts")
@@ -2564,11 +2569,15 @@ def _job_lock(args: argparse.Namespace):
     the other's beams, which the parts stage took).
 
     The lock is flock(2) on the folder itself (no lock file is left behind; it goes
-    when the process ends, however it ends). A folder that does not exist yet is not
-    locked (the command makes it).
+    when the process ends, however it ends). A folder that does not exist yet is made
+    here and locked (it was left unlocked for the command to make, and a second run
+    started on the same new folder a moment later took the lock and wrote it beside
+    the first); made empty and left empty (a refused command), it goes again.
     """
     name = JOB_WRITERS.get(args.command)
     job = getattr(args, name, None) if name else None
+    if args.command == "run":  # its default folder is locked too
+        job = _run_output(args)
     if job is not None and name == "design" and Path(job).exists():
         if not Path(job).is_dir():  # it had been told to tessellate into the file
             raise InvalidInputError(
@@ -2580,6 +2589,16 @@ def _job_lock(args: argparse.Namespace):
                 f"{job}: the job folder is not writable; copy it to a place you may "
                 "write to, or change its permissions"
             )
+    made: list[Path] = []  # the folders made here, the deepest first
+    if job is not None and name == "output" and not os.path.lexists(job):
+        missing = Path(job).absolute()
+        while not os.path.lexists(missing):
+            made.append(missing)
+            missing = missing.parent
+        try:
+            Path(job).mkdir(parents=True)
+        except OSError:  # a file in the way, no permission: the command names it
+            made.clear()
     if job is None or not Path(job).is_dir():
         yield
         return
@@ -2599,6 +2618,11 @@ def _job_lock(args: argparse.Namespace):
         yield
     finally:
         os.close(fd)
+        for folder in made:  # a refused command writes nothing, not even its folder
+            try:
+                folder.rmdir()
+            except OSError:  # the command wrote in it: the job stays
+                break
 
 
 def main(argv: Sequence[str] | None = None) -> int:

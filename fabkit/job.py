@@ -424,6 +424,7 @@ def run_job(
         )
 
     searched = False  # seeds tried for fewer clashes: once, from the first design
+    failed: list[tuple[int, float | None]] = []  # the designs the parts stage refused
     made_before = _Designs(job if "tessellate" in todo else None)
     with made_before:
         for attempt, (seed, isotropy) in enumerate(attempts):
@@ -435,9 +436,14 @@ def run_job(
                         job, design, seed, isotropy, clashes, reports, pictures
                     )
                     retries.append(note)
-                    # should the kept design fail the parts stage, not made again
-                    attempts[attempt + 1 :] = [
-                        a for a in attempts[attempt + 1 :] if a != (seed, isotropy)
+                    # should the kept design fail the parts stage: the others the
+                    # search made, fewest pairs first (put back, not made again),
+                    # then the designs not made yet
+                    others = made_before.by_fewest_clashes(but=(seed, isotropy))
+                    attempts[attempt + 1 :] = others + [
+                        a
+                        for a in attempts[attempt + 1 :]
+                        if a != (seed, isotropy) and a not in others
                     ]
                 stage(
                     "parts",
@@ -461,23 +467,22 @@ def run_job(
                         else f"{err}; or run again with --from tessellate and another "
                         "--seed"
                     ) from None
+                failed.append((seed, isotropy))  # the seed kept by the search, if any
                 if attempt == len(attempts) - 1:
-                    evener = (
-                        f", and seed {first_seed} at isotropy "
-                        + " and ".join(f"{iso:g}" for iso in MORE_EVEN)
-                        if len(attempts) > DESIGN_SEEDS
-                        else ""
-                    )
                     raise DesignError(
-                        f"{err} (the tessellations of seeds {first_seed}-"
-                        f"{first_seed + DESIGN_SEEDS - 1}{evener} all gave such a beam)"
+                        f"{err} (the tessellations of {_designs_named(failed)} all "
+                        "gave such a beam)"
                     ) from None
                 again, evener = attempts[attempt + 1]
+                went_on = (
+                    f"went on with seed {again}, made before"
+                    if made_before.has(attempts[attempt + 1])
+                    else f"tessellated again with seed {again}"
+                )
                 note = (
                     f"the design of seed {seed}"
                     + (f" at isotropy {isotropy:g}" if isotropy is not None else "")
-                    + f" could not be made into parts ({err}); tessellated again with "
-                    f"seed {again}"
+                    + f" could not be made into parts ({err}); {went_on}"
                     + (
                         f" and more even cells (isotropy {evener:g})"
                         if evener != isotropy
@@ -583,6 +588,18 @@ class _Designs:
                 shutil.copy2(self.job / name, folder / name)
         self._made[key] = folder, {k: reports.get(k) for k in ("tessellate", "beams")}
 
+    def has(self, key: tuple) -> bool:
+        """Whether the design ``key`` was made (or failed) in this run."""
+        return key in self._made or key in self._failed
+
+    def by_fewest_clashes(self, but: tuple) -> list[tuple]:
+        """The designs made, but ``but``, fewest pairs of clashing beams first."""
+
+        def pairs(key: tuple) -> int:
+            return len(self._made[key][1]["beams"].report.get("clashes") or ())
+
+        return sorted((k for k in self._made if k != but), key=pairs)
+
     @contextlib.contextmanager
     def failing(self, key: tuple) -> Iterator[None]:
         """Remember a design that cannot be made, to say so again when asked again."""
@@ -618,6 +635,31 @@ class _Designs:
                 move_in(staged, self.job)
         log.info("design of seed %s put back, not made again", key[0])
         return True
+
+
+def _designs_named(designs: list[tuple[int, float | None]]) -> str:
+    """The designs the parts stage refused, named as "seeds 0-2, and seed 0 at ...".
+
+    The seeds at the first isotropy, then the more even ones; named from the designs
+    the parts stage was given, not from the attempts planned: a seed kept by the
+    search for fewer clashes takes the place of the one it was searched from (seeds
+    1-2 where seed 0's search kept seed 1).
+    """
+    first = designs[0][1]
+    plain = sorted(s for s, iso in designs if iso == first)
+    if len(plain) > 1 and plain == list(range(plain[0], plain[0] + len(plain))):
+        named = f"seeds {plain[0]}-{plain[-1]}"
+    elif len(plain) > 1:
+        named = "seeds " + ", ".join(map(str, plain[:-1])) + f" and {plain[-1]}"
+    else:
+        named = f"seed {plain[0]}"
+    evener: dict[int, list[str]] = {}
+    for s, iso in designs:
+        if iso != first:
+            evener.setdefault(s, []).append(f"{iso:g}")
+    for s, isos in evener.items():
+        named += f", and seed {s} at isotropy " + " and ".join(isos)
+    return named
 
 
 def _fewest_clashes(

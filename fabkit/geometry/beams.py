@@ -1432,6 +1432,7 @@ def _gauss_newton(
         if np.abs(c).max() <= 1e-13:
             converged = True
             break
+        fresh = lu is None
         if lu is None:
             # factorised afresh only when the last step fell short: near the solution
             # J J^T hardly changes, and re-using it (a chord step) is much cheaper
@@ -1450,7 +1451,13 @@ def _gauss_newton(
                 break
             t *= 0.5
         else:
-            break
+            if fresh:
+                break
+            # a chord step on an old factorisation fell short: factorise afresh
+            # before giving up (a capsule's seed was refused 0.00029 mm off plane,
+            # which four fresh steps bring to rounding)
+            lu = None
+            continue
         if t < 1.0 or np.linalg.norm(c_new) > 0.1 * np.linalg.norm(c):
             lu = None
         x, c, J = y, c_new, J_new

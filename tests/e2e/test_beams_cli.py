@@ -7,6 +7,7 @@ import re
 
 import numpy as np
 import pytest
+import trimesh
 
 from fabkit.cli import main
 from fabkit.errors import counted
@@ -460,3 +461,20 @@ def test_beams_in_line_at_a_joint_are_refused_and_missed_angles_named_as_joints(
     line = next(x for x in printed.splitlines() if "NOT MET: joint_angle" in x)
     assert f"on {counted(len(named), 'joint')} (vertex ind" in line
     assert ", ".join(map(str, named[:12])) in line
+
+
+@pytest.mark.slow
+def test_a_stale_factorisation_does_not_give_up_planarity(tmp_path):
+    """A 10:1 capsule at 60 sites, seed 1: the exact finish's chord step fell short
+    on a factorisation kept from an earlier step, and the design was refused 0.00029
+    mm off plane on 3 beams ("lower the beams"), where a fresh factorisation reaches
+    rounding in four steps."""
+    mesh = tmp_path / "capsule.stl"
+    trimesh.creation.capsule(height=180, radius=10, count=[32, 32]).export(mesh)
+    out = tmp_path / "job"
+    args = ["design", str(mesh), "--sites", "60", "--seed", "1", "--no-picture"]
+    assert main([*args, "-o", str(out)]) == 0
+    report = json.loads((out / "beams-report.json").read_text())
+    assert report["solver"]["finish_converged"]
+    assert report["planarity_mm"]["max"] <= 1e-9
+    assert quad_planarity_mm(_quads(out / "beams.obj")).max() <= 1e-9

@@ -453,12 +453,13 @@ def test_a_design_that_cannot_be_cut_is_tessellated_again(
 
 
 def test_a_design_made_once_is_put_back_not_made_again(monkeypatch, tmp_path):
-    """The clash search keeps seed 1 (made without pictures) and its parts fail;
-    seed 2, the next to try, failed in the search (two beams in line at 30 cells).
-    Seed 1 is put back from where the run kept it, its pictures drawn then; seed 2
-    is not made again to fail again; seed 0 at isotropy 0.6 is made and cut.
+    """The clash search keeps seed 1 (made without pictures) and its parts fail.
+    Seed 1 is put back from where the run kept it, its pictures drawn then; seed 0,
+    which the search started from, is put back and cut; seed 2, which failed in the
+    search (two beams in line at 30 cells), is not made again.
 
-    Before, seed 1 was made twice and seed 2 failed twice.
+    Before, seed 1 was made twice, seed 0 was never tried again, and seed 2 was made
+    again to fail again.
     """
     from fabkit import pipeline
     from fabkit.errors import DesignError
@@ -491,13 +492,57 @@ def test_a_design_made_once_is_put_back_not_made_again(monkeypatch, tmp_path):
     monkeypatch.setattr(pipeline, "gcode", stop)
     out = tmp_path / "again"
     assert main(["run", "-o", str(out), "--sites", "30"]) == 1
-    assert seeds == [0, 1, 2, 0]  # seed 0 the second time at isotropy 0.6
-    assert built == [(0, True), (1, False), (0, True)]  # seed 2's beams failed
+    assert seeds == [0, 1, 2]  # each made once
+    assert built == [(0, True), (1, False)]  # seed 2's beams failed
+    # seed 1 put back with its pictures drawn; then seed 0, made with them, which
+    # the search had passed over for its 3 pairs (it was dropped once seed 1 failed)
     assert drawn_for_parts == [(1, True, True), (0, True, True)]
     design = json.loads((out / "design.json").read_text())
     assert design["tessellation"]["seed"] == 0
-    assert design["tessellation"]["isotropy"] == 0.6
     assert not [p for p in out.iterdir() if p.name.startswith(".fabkit")]
+
+
+def test_a_seed_kept_by_the_search_is_named_among_the_seeds_tried(
+    monkeypatch, tmp_path, capsys, caplog
+):
+    # seed 0's beams clash and its search keeps seed 1; when no design can be cut the
+    # error names the designs the parts stage was given (it named seeds 0-2 when seed
+    # 0 was never made into parts: now, the kept one refused, seed 0 is put back and
+    # tried before seed 2 is made)
+    from fabkit import pipeline
+    from fabkit.errors import DesignError
+
+    seeds = _seeds_tried(monkeypatch)
+    real_beams = pipeline.beams
+
+    def beams_clashing_on_seed_0(*args, **kwargs):
+        made = real_beams(*args, **kwargs)
+        made.report["clashes"] = [{"on purpose": True}] if seeds == [0] else []
+        return made
+
+    def search(job, design, seed, isotropy, clashes, reports, pictures=True):
+        design(seed + 1, isotropy, False)
+        return seed + 1, f"kept seed {seed + 1} (on purpose)"
+
+    def never(*args, **kwargs):
+        raise DesignError("B7 (J3-J5): no room for two tie holes (on purpose)")
+
+    monkeypatch.setattr(pipeline, "beams", beams_clashing_on_seed_0)
+    monkeypatch.setattr(jobs, "_fewest_clashes", search)
+    monkeypatch.setattr(pipeline, "parts", never)
+    out = tmp_path / "never"
+    argv = ["run", "-o", str(out), "--sites", "30", "--no-pictures"]
+    assert main(argv) == 1
+    assert seeds == [0, 1, 2, 0, 0]
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert err[-1].endswith(
+        "(the tessellations of seeds 0-2, and seed 0 at isotropy 0.6 and 1 all gave "
+        "such a beam)"
+    )
+    assert "seed 1 could not be made into parts (B7 (J3-J5): no room" in caplog.text
+    assert "(on purpose)); went on with seed 0, made before" in caplog.text
+    assert not (out / "report.md").exists()
 
 
 def test_a_design_that_never_can_be_cut_names_the_seeds_tried(
@@ -749,6 +794,49 @@ def test_a_second_fabkit_on_the_same_job_is_refused_while_the_first_writes(
         os.close(fd)
     assert (copy / "parts.json").read_bytes() == before
     assert main(["booklet", str(copy)]) == 0  # the lock went with its holder
+
+
+def test_a_new_job_folder_is_locked_while_the_first_command_writes_it(
+    monkeypatch, tmp_path, capsys
+):
+    # a folder that did not exist was left unlocked for the command to make: a
+    # second run started on it a moment later took the lock and wrote beside the first
+    import fcntl
+    import os
+
+    from fabkit import pipeline
+    from fabkit.errors import InvalidInputError
+
+    seen = []
+    real = pipeline.tessellate
+
+    def tessellate(mesh, out, **kwargs):
+        if not Path(out).is_dir():  # the command makes it: nothing holds it
+            seen.append("free")
+        else:
+            fd = os.open(out, os.O_RDONLY | os.O_DIRECTORY)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a second fabkit
+                seen.append("free")
+            except BlockingIOError:
+                seen.append("locked")
+            finally:
+                os.close(fd)
+        if kwargs.get("seed") == 99:
+            raise InvalidInputError("refused (on purpose)")
+        return real(mesh, out, **kwargs)
+
+    monkeypatch.setattr(pipeline, "tessellate", tessellate)
+    job = tmp_path / "new" / "job"
+    assert main(["tessellate", "--sites", "30", "--no-picture", "-o", str(job)]) == 0
+    assert seen == ["locked"]
+    assert (job / "design.json").is_file()
+    # run's default folder, out/<model>, is locked too; refused, it leaves no folder
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", "--sites", "30", "--seed", "99", "--no-pictures"]) == 1
+    assert seen == ["locked", "locked"]
+    assert "refused (on purpose)" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
 
 
 def test_an_interrupted_beams_stage_leaves_the_old_beams_whole(
