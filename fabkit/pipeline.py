@@ -174,18 +174,29 @@ def tessellate(
     # the OBJ and the picture are made aside and moved in just before design.json:
     # an interrupted run left the new mesh's files beside the old design.json,
     # which the later stages read
+    # the arrays the picture needs, not the tessellation's whole state: fabkit run
+    # keeps a few designs' reports until it has its design (TessellateReport.draw)
+    drawn_from = (
+        tess.surface.vertices,
+        tess.surface.faces,
+        base.dual.face_cell,
+        poly.vertices,
+        poly.edges,
+        f"{surface.name}: {poly.n_faces} faces, valence 3",
+    )
 
     def draw(path: Path) -> None:
         from fabkit.export.pictures import render_tessellation
 
+        vertices, faces, cells, poly_vertices, poly_edges, title = drawn_from
         render_tessellation(
-            tess.surface.vertices,
-            tess.surface.faces,
-            base.dual.face_cell,
+            vertices,
+            faces,
+            cells,
             path,
-            poly_vertices=poly.vertices,
-            poly_edges=poly.edges,
-            title=f"{surface.name}: {poly.n_faces} faces, valence 3",
+            poly_vertices=poly_vertices,
+            poly_edges=poly_edges,
+            title=title,
         )
 
     with staging(out_dir, ".tessellate-") as staged:
@@ -588,14 +599,22 @@ def beams(
         else f"{height_mm:g} mm high"
     )
 
+    drawn_from = (
+        quads[cuttable],
+        surface.vertices,
+        surface.faces,
+        f"{surface.name}: {len(quads)} beams, {stock}",
+    )  # the arrays the picture needs (see the tessellation's)
+
     def draw(path: Path) -> None:
+        drawn, vertices, faces, title = drawn_from
         render_beams(
             path,
-            quads[cuttable],
+            drawn,
             thickness_mm,
-            surface_vertices=surface.vertices,
-            surface_faces=surface.faces,
-            title=f"{surface.name}: {len(quads)} beams, {stock}",
+            surface_vertices=vertices,
+            surface_faces=faces,
+            title=title,
         )
 
     # every file is made aside and moved in just before design.json: an interrupted

@@ -416,10 +416,18 @@ def test_an_end_left_above_its_bound_is_held_up_by_the_least_length(
         assert ends[k] < high + 0.3  # lowered as far as the least length allows
 
 
-def test_beams_that_cannot_be_made_planar_are_refused(tmp_path, capsys):
+def test_beams_that_cannot_be_made_planar_are_refused(tmp_path, capsys, monkeypatch):
     # beams 200 mm high on 30 cells of a 500 mm Spot: the exact finish gave up with
     # quads 0.3 mm off their planes, and `beams` said so in one NOT MET line, exit 0;
-    # the parts stage, which does not check planarity, would have cut them flat
+    # the parts stage, which does not check planarity, would have cut them flat.
+    # Since the finish factorises afresh before giving up it makes even those
+    # planar: here it is given one step only, so that it gives up
+    from fabkit.geometry import beams as solver
+
+    def one_step(x, edges):
+        return solver._gauss_newton(x, edges, max_steps=1)
+
+    monkeypatch.setattr(solver, "_exact_finish", one_step)
     out = tmp_path / "tall"
     tess = ["tessellate", "--sites", "30", "--size", "500", "--no-picture", "-o"]
     assert main([*tess, str(out)]) == 0
