@@ -60,7 +60,7 @@ import rectpack
 import shapely
 import shapely.affinity
 
-from fabkit.errors import InvalidInputError, NestingError, SolverError
+from fabkit.errors import InvalidInputError, NestingError, SolverError, counted
 from fabkit.fab.circles import pack_circles
 from fabkit.fab.layout import Layout, Placement, SheetSpec
 from fabkit.fab.part import signed_area
@@ -911,7 +911,8 @@ def _check_fit(
             f"sheet's diagonal) and may fit them{fix.replace(';', ', or', 1)}"
         )
     raise NestingError(
-        f"{len(ids)} part(s) fit no sheet {how}: {sizes_mm}{more}; the usable "
+        f"{counted(len(ids), 'part fits', 'parts fit')} no sheet {how}: "
+        f"{sizes_mm}{more}; the usable "
         f"sheet area is {usable_w:g} x {usable_h:g} mm ({sheet.width:g} x "
         f"{sheet.height:g} mm sheet, margin {sheet.margin:g} mm){fix}",
         ids,

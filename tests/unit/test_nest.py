@@ -138,10 +138,16 @@ def test_part_bigger_than_the_sheet_is_named():
         nest(parts, SHEET, 6.0)
     assert err.value.part_ids == ("B7",)
     message = str(err.value)
+    assert message.startswith("1 part fits no sheet")  # it said "1 part(s) fit"
     assert "B7" in message
     assert "700.0 x 40.0 mm" in message
     assert "580 x 380 mm" in message
     assert "B1" not in message
+    two = {"B1": trapezoid(100.0, 40.0), "B7": trapezoid(700.0, 40.0)}
+    two["B9"] = two["B7"]
+    with pytest.raises(NestingError) as err:
+        nest(two, SHEET, 6.0)
+    assert str(err.value).startswith("2 parts fit no sheet")
 
 
 def test_a_bar_that_fits_only_across_the_diagonal_is_placed():
