@@ -1030,9 +1030,15 @@ def unlabelled_line(parts_doc: Mapping[str, Any]) -> str | None:
     first = bare[0]
     if len(bare) == 1:
         w, h = first["size_mm"]
+        narrowest = first.get("narrowest_mm")
+        across = (
+            f", {narrowest:.1f} mm across at its narrowest"
+            if isinstance(narrowest, int | float)
+            else ""
+        )
         what = (
-            f"{first['part']} ({w:.1f} x {h:.1f} mm, sheet {first['sheet']}) has no "
-            "room for even its id"
+            f"{first['part']} ({w:.1f} x {h:.1f} mm{across}, sheet {first['sheet']}) "
+            "has no room for even its id"
         )
         then = (
             "it is cut without a label; write its id on it as it comes off the sheet "
@@ -1350,6 +1356,7 @@ def parts(
         beam_clashes_of,
         disk_clashes_of,
         make_parts,
+        narrowest_width,
         part_checks,
     )
     from fabkit.files import staging, write_atomic
@@ -1537,6 +1544,7 @@ def parts(
             "part": p.id,
             "sheet": place[p.id].sheet + 1,
             "size_mm": [round(float(w), 3) for w in np.ptp(p.outline, axis=0)],
+            "narrowest_mm": round(narrowest_width(p.outline), 3),
         }
         for p in part_list
         if not p.label

@@ -46,7 +46,7 @@ from fabkit.fab.part import Hole, Part, signed_area
 from fabkit.geometry.assembly import AssemblyOrder
 from fabkit.geometry.joints import Structure
 
-__all__ = ["BeamInfo", "make_parts", "part_checks"]
+__all__ = ["BeamInfo", "make_parts", "narrowest_width", "part_checks"]
 
 DISK_SEGMENTS = 64
 
@@ -375,7 +375,7 @@ def _label(text, name, outline, holes, m: Material, *, alone=True):
     return None
 
 
-def _narrowest(outline: np.ndarray) -> float:
+def narrowest_width(outline: np.ndarray) -> float:
     """The least width of a polygon over all directions (of its convex hull), mm."""
     try:
         hull = outline[ConvexHull(outline).vertices]

@@ -515,6 +515,8 @@ def test_a_part_with_no_room_for_its_id_is_cut_bare_and_named(job, tmp_path, cap
         (p["id"], sheet_of[p["id"]]) for p in bare
     ]
     assert doc["summary"]["unlabelled"] == len(bare)
+    for b in doc["unlabelled"]:  # its least width across, at most its box's sides
+        assert 0 < b["narrowest_mm"] <= min(b["size_mm"]) + 1e-9
     assert doc["checks"]["parts"]["unlabelled"] == 0  # a label made of no strokes
     assert doc["material"]["label_min_cap_mm"] == 24.0
     said = f"{len(bare)} parts have no room for even their ids ("

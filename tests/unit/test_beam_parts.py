@@ -275,11 +275,12 @@ def test_a_part_with_no_room_for_its_id_is_named_with_what_to_change(tmp_path, b
             "label_clearance_mm": 1.5,
             "profile": str(m.path),
         },
-        "unlabelled": [_bare("B62", 3, [40.0, 2.0])],
+        "unlabelled": [{**_bare("B62", 3, [40.0, 2.0]), "narrowest_mm": 2.0}],
     }
     text = unlabelled_line(doc)
     assert text.startswith(
-        "B62 (40.0 x 2.0 mm, sheet 3) has no room for even its id at 3 mm cap "
+        "B62 (40.0 x 2.0 mm, 2.0 mm across at its narrowest, sheet 3) has no room for "
+        "even its id at 3 mm cap "
         "height, 1.5 mm clear of the edges and tie holes: it is cut without a label; "
         "write its id on it as it comes off the sheet (sheets/sheet-03.png"
     )
