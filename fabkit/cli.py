@@ -2079,13 +2079,15 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
         "--tool-diameter",
         type=_positive_float,
         metavar="MM",
-        help="router bit diameter, or the laser's kerf, for --verify-against",
+        help="router bit diameter, or the laser's kerf, for --verify-against (default: "
+        "the one a fabkit program's header names)",
     )
     p.add_argument(
         "--thickness",
         type=_positive_float,
         metavar="MM",
-        help="stock thickness (routers: moves at or below -MM cut through)",
+        help="stock thickness (routers: moves at or below -MM cut through; default: "
+        "the one a fabkit program's header names)",
     )
     p.add_argument(
         "--tolerance",
@@ -2236,17 +2238,24 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     )
     check = None
     if args.verify_against is not None:
-        if args.tool_diameter is None:
-            raise InvalidInputError(
-                "--verify-against needs --tool-diameter (the bit, or the laser's kerf)"
-            )
+        from fabkit.gcode.simulate import stock_of, tool_of
+        from fabkit.gcode.source import read_program
         from fabkit.pipeline import verify_program
 
+        # fabkit's programs name their tool (or kerf) and stock in the header
+        head = read_program(args.program)[:4096]
+        tool = args.tool_diameter if args.tool_diameter is not None else tool_of(head)
+        if tool is None:
+            raise InvalidInputError(
+                "--verify-against needs --tool-diameter (the bit, or the laser's kerf): "
+                f"{args.program} does not name it in a fabkit header"
+            )
+        thickness = args.thickness if args.thickness is not None else stock_of(head)
         check = verify_program(
             sim,
             args.verify_against,
-            tool_diameter_mm=args.tool_diameter,
-            thickness_mm=args.thickness,
+            tool_diameter_mm=tool,
+            thickness_mm=thickness,
         )
     verified = check is None or (
         not check.problems

@@ -52,6 +52,7 @@ __all__ = [
     "simulate",
     "stock_of",
     "stock_work_zero",
+    "tool_of",
 ]
 
 SURFACE_TOL_MM = 1e-6
@@ -814,6 +815,28 @@ def stock_of(text: str) -> float | None:
     """
     for line in program_lines(text[:4096])[:8]:
         if found := _STOCK.search(line):
+            return float(found.group(1))
+    return None
+
+
+_TOOL = re.compile(
+    r"^\((?:router [^\s,:()]+, tool|laser [^\s,:()]+: kerf) ([0-9]+(?:\.[0-9]*)?) mm"
+)
+
+
+def tool_of(text: str) -> float | None:
+    r"""The cutting tool's diameter (router) or the kerf (laser) a header names, mm.
+
+    fabkit's CAM writes ``(router NAME, tool 3.175 mm)`` or ``(laser NAME: kerf 0.2
+    mm, ...)``; None for a program without it.
+
+    >>> tool_of("(fabkit sheet 1 of 2)\n(router r800, tool 3.175 mm)\nG21\n")
+    3.175
+    >>> tool_of("(laser d400: kerf 0.2 mm, 2 passes)\n"), tool_of("G21\n")
+    (0.2, None)
+    """
+    for line in program_lines(text[:4096])[:8]:
+        if found := _TOOL.match(line.strip()):
             return float(found.group(1))
     return None
 

@@ -128,6 +128,40 @@ def test_simulate_tells_how_to_verify_a_program_with_tabs(job, capsys):
     assert "no errors" in capsys.readouterr().out
 
 
+def test_simulate_verifies_a_fabkit_program_with_the_tool_its_header_names(
+    job, capsys, tmp_path
+):
+    # --verify-against asked for --tool-diameter (and a router's --thickness) even
+    # where the program's header names them (models sweep, L1)
+    out, material, machine = job
+    _, files = programs(out)
+    argv = ["simulate", str(files[0]), "--verify-against"]
+    argv += [str(files[0].with_suffix(".dxf")), "--json"]
+    status = main(argv)
+    doc = json.loads(capsys.readouterr().out)
+    if machine.is_laser or not material.router.tab_count:
+        assert status == 0
+        assert doc["verification"]["ok"]
+    else:  # the stock's full thickness, which its tabs are not cut through
+        assert status == 1
+        problems = doc["verification"]["problems"]
+        assert problems
+        assert all(p.endswith(": not freed") for p in problems)
+    bare = tmp_path / "no-header.nc"  # the same program without fabkit's header
+    bare.write_text(
+        "".join(
+            line
+            for line in files[0].read_text().splitlines(keepends=True)
+            if not line.startswith(("(router", "(laser"))
+        )
+    )
+    argv[1] = str(bare)
+    assert main([*argv[:-1], "--machine", machine.name]) == 1
+    err = capsys.readouterr().err
+    assert "--verify-against needs --tool-diameter" in err
+    assert "does not name it in a fabkit header" in err
+
+
 def test_every_label_stroke_is_engraved_inside_its_part(job):
     out, material, machine = job
     doc, files = programs(out)
