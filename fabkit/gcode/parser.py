@@ -268,11 +268,22 @@ _NESTED = re.compile(r"\([^)]*\(")
 
 
 def _nested(text: str) -> str:
-    """A hint for a line whose comment holds parentheses of its own, else ""."""
+    """A hint for a line with a comment's parentheses gone wrong, else "".
+
+    Parentheses inside a comment, or a ')' that closes a comment opened on a line
+    before it (GRBL ends every comment at its line's end).
+    """
     if _NESTED.search(text):
         return (
             "; a comment in parentheses ends at the first ')' (GRBL has no nested "
             "comments): remove the inner parentheses"
+        )
+    close, start = text.find(")"), text.find("(")
+    if close >= 0 and (start < 0 or close < start):
+        return (
+            "; this ')' closes no '(' on its line: GRBL ends a comment at the end of "
+            "the line it opens on, so a comment cannot go on over two lines; close "
+            "it on its own line and open the next line's with '(' again"
         )
     return ""
 

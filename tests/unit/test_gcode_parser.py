@@ -174,6 +174,18 @@ def test_a_nested_comment_gets_a_hint_and_a_huge_line_number_reads():
     assert "N1.1111111e+23 is above" in str(errors[1])  # GRBL keeps 8 digits
 
 
+def test_a_comment_over_two_lines_gets_a_hint_on_the_second():
+    # GRBL ends a comment at its line's end: the second line's words fail there,
+    # with nothing said of the '(' left open on the line before (G-code sweep, L3)
+    _, errors = parse_program("G0 X1 (a comment\nthat goes on)\nG0 X2\n", strict=False)
+    assert [e.line_number for e in errors] == [2]
+    assert "this ')' closes no '(' on its line" in str(errors[0])
+    assert "cannot go on over two lines" in str(errors[0])
+    _, errors = parse_program("G0 X1 (fine) Q\n", strict=False)  # no such hint
+    assert errors
+    assert "closes no '('" not in str(errors[0])
+
+
 @pytest.mark.parametrize(
     ("text", "hint"),
     [("%", "remove those lines"), ("G1 X10 F100*57", "checksum, which GRBL does not")],
