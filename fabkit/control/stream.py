@@ -709,7 +709,9 @@ def preflight_job(
     on_profile = {"work_offset": stock_work_zero(text, machine)}
     if setup is not None:  # the dry run from the controller's state counts instead
         simulation = simulate(text, machine, **setup, spoilboard_is_error=True)
-        dry_run = _dry_run_problems(simulation, f"from the controller's {where}: ")
+        dry_run = _dry_run_problems(
+            simulation, f"from the controller's {where}: ", "from the same: "
+        )
     problems = dry_run + problems + offset_problems
     problems += _mode_check(text, machine, setup or on_profile, simulation, modal)
     resume = None
@@ -887,13 +889,20 @@ def _scale_problems(
     return problems, notes
 
 
-def _dry_run_problems(simulation: Simulation, prefix: str = "") -> list[str]:
+def _dry_run_problems(
+    simulation: Simulation, prefix: str = "", again: str | None = None
+) -> list[str]:
+    """One problem per dry-run error.
+
+    ``prefix`` goes on the first, ``again`` (default ``prefix``) on the rest: the
+    controller's frames, 150 characters, are said once, not on every line.
+    """
     return [
-        f"{prefix}program line {f.line}: "
+        f"{prefix if k == 0 or again is None else again}program line {f.line}: "
         + (f"error:{f.code}: " if f.code is not None else "")
         + f.message
         + (f" (and {counted(f.more, 'more line')})" if f.more else "")
-        for f in simulation.errors
+        for k, f in enumerate(simulation.errors)
     ]
 
 

@@ -403,3 +403,27 @@ def test_replies_from_other_firmware_and_noisy_lines(line, expected):
 )
 def test_a_status_report_cut_short_is_not_a_position(line):
     assert isinstance(p.parse_response(line), p.Unknown)
+
+
+def test_the_controllers_frames_are_said_once_over_the_lines_they_refuse():
+    # each refused line repeated the 150-character frame (G-code sweep, L4)
+    from types import SimpleNamespace
+
+    from fabkit.control.stream import _dry_run_problems
+
+    errors = [
+        SimpleNamespace(line=n, code=33, message="arc end off the circle", more=0)
+        for n in (3, 7, 9)
+    ]
+    said = _dry_run_problems(
+        SimpleNamespace(errors=errors), "from the controller's frames (X): ", "again: "
+    )
+    assert said == [
+        "from the controller's frames (X): program line 3: error:33: arc end off the "
+        "circle",
+        "again: program line 7: error:33: arc end off the circle",
+        "again: program line 9: error:33: arc end off the circle",
+    ]
+    assert _dry_run_problems(SimpleNamespace(errors=errors[:1]), "p: ") == [
+        "p: program line 3: error:33: arc end off the circle"
+    ]
