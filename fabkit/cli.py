@@ -2227,15 +2227,22 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             )
         given[code] = xyz
     args.machine = _machine_of(args.program, args.machine)
-    sim = simulate_program(
-        args.program,
-        machine=args.machine,
-        laser_mode=laser,
-        work_origin=args.work_origin,
-        work_offsets=given,
-        start=args.start,
-        preview=args.preview,
-    )
+    try:
+        sim = simulate_program(
+            args.program,
+            machine=args.machine,
+            laser_mode=laser,
+            work_origin=args.work_origin,
+            work_offsets=given,
+            start=args.start,
+            preview=args.preview,
+        )
+    except FabkitError as err:
+        if args.json:  # a script reading stdout gets an answer too, not nothing
+            error = {"line": None, "message": str(err), "code": None, "more": 0}
+            doc = {"program": str(args.program), "ok": False, "errors": [error]}
+            print(json.dumps(doc, indent=1))
+        raise
     check = None
     if args.verify_against is not None:
         from fabkit.gcode.simulate import stock_of, tool_of

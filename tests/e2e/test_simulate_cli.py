@@ -295,3 +295,20 @@ def test_without_machine_the_programs_header_names_it(tmp_path, capsys):
     plain.write_text(body.replace("M4", "M3"))  # no header: the default machine
     assert main(["simulate", str(plain)]) == 0
     assert "on generic-router-800" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("content", "said"), [(b"", "empty"), ("G21\n".encode("utf-16"), "UTF-16")]
+)
+def test_json_says_why_a_program_cannot_be_read(tmp_path, capsys, content, said):
+    # `simulate --json` printed nothing on stdout for such a file: a script that
+    # reads the JSON got no answer at all (G-code sweep, L1)
+    nc = tmp_path / "job.nc"
+    nc.write_bytes(content)
+    assert main(["simulate", str(nc), "--json"]) == 1
+    captured = capsys.readouterr()
+    doc = json.loads(captured.out)
+    assert doc["ok"] is False
+    assert doc["program"] == str(nc)
+    assert said in doc["errors"][0]["message"]
+    assert doc["errors"][0]["message"] in captured.err  # and the usual line
