@@ -770,15 +770,7 @@ def iter_blocks(text: str, errors: list[GCodeError] | None = None):
             if errors is None:
                 raise
             errors.append(err)
-            if raw.isascii():
-                continue
-            # GRBL drops the bytes above 127 from the line and runs the rest: the
-            # dry run goes on as it would (the F such a line sets had been lost, and
-            # every later line without one was refused too, wrongly)
-            try:
-                block = parse("".join(c for c in raw if c.isascii()), number)
-            except GCodeError:
-                continue  # refused anyway: said once
+            continue
         if block is not None:
             yield block
     return len(lines)

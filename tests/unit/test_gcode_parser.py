@@ -174,15 +174,6 @@ def test_a_nested_comment_gets_a_hint_and_a_huge_line_number_reads():
     assert "N1.1111111e+23 is above" in str(errors[1])  # GRBL keeps 8 digits
 
 
-def test_a_line_with_a_byte_above_127_is_refused_once_and_run_as_grbl_would():
-    # refused (GRBL takes the byte as a real-time command), but the dry run went on
-    # without the line's F, and refused the next G1 too: "G1 needs a feed rate"
-    blocks, errors = parse_program("G21\nG1 X20 F500 \u00b0\nG1 X30\n", strict=False)
-    assert [e.line_number for e in errors] == [2]
-    assert "not an ASCII character" in str(errors[0])
-    assert [b.line for b in blocks] == [1, 2, 3]  # line 2 without the byte, F500 in it
-
-
 def test_a_comment_over_two_lines_gets_a_hint_on_the_second():
     # GRBL ends a comment at its line's end: the second line's words fail there,
     # with nothing said of the '(' left open on the line before (G-code sweep, L3)
