@@ -67,6 +67,9 @@ JUNCTION_COS_LIMIT = 0.999999
 """Junctions this close to a reversal stop; this close to straight are unlimited."""
 MIN_BLOCK_MM = 1e-9
 """Shorter segments move no steps; GRBL drops such blocks and so does the planner."""
+CHUNK_BLOCKS = 1 << 18
+"""Blocks whose per-block work is done together: a program of millions of arc chords
+holds that work's temporaries for one chunk at a time, not for the whole program."""
 CONTINUITY_MM = 1e-6
 """Under ``TOL.strict``, a motion must start this close to where the previous ended."""
 
@@ -257,37 +260,58 @@ def plan(motions: Sequence[Motion], kinematics: Kinematics) -> Plan:
     kinds, starts, ends, feeds, sync = _gather(motions)
     is_rapid = kinds == _RAPID
 
-    seg_start, seg_end, seg_motion = _expand(
-        motions, kinds, starts, ends, kinematics.arc_tolerance_mm
-    )
-    delta = seg_end - seg_start
-    lengths = np.sqrt(np.einsum("ij,ij->i", delta, delta))
-    keep = lengths > MIN_BLOCK_MM
-    if not keep.all():
-        seg_start, seg_end, seg_motion = (
-            seg_start[keep],
-            seg_end[keep],
-            seg_motion[keep],
-        )
-        delta, lengths = delta[keep], lengths[keep]
+    arcs = _arcs(motions, kinds, starts, ends, kinematics.arc_tolerance_mm)
+    counts = (kinds != _DWELL).astype(np.int64)
+    counts[arcs.index] = arcs.chords
+    blocks = _Blocks(int(counts.sum()))
+    before = None  # the unit vector and nominal speed of the last block planned
+    for lo, hi in _chunks(counts, CHUNK_BLOCKS):
+        seg_end, seg_motion = _chord_ends(lo, hi, counts, arcs, ends)
+        if not seg_motion.size:
+            continue
+        delta = np.zeros_like(seg_end)
+        delta[0] = seg_end[0] - starts[seg_motion[0]]
+        np.subtract(seg_end[1:], seg_end[:-1], out=delta[1:])
+        lengths = np.sqrt(np.einsum("ij,ij->i", delta, delta))
+        keep = lengths > MIN_BLOCK_MM
+        if not keep.all():
+            seg_end, seg_motion = seg_end[keep], seg_motion[keep]
+            delta, lengths = delta[keep], lengths[keep]
+        if not lengths.size:
+            continue
+        # unit vectors as three contiguous rows, (3, k)
+        units = np.ascontiguousarray((delta / lengths[:, None]).T)
+        del delta
+        magnitudes = np.abs(units)
+        # the limit along a direction is the smallest limit_i / |u_i| over the axes
+        block_accel = 1.0 / np.max(magnitudes / accel[:, None], axis=0)
+        block_rate = 1.0 / np.max(magnitudes / rate[:, None], axis=0)
+        del magnitudes
+        nominal = np.minimum(feeds[seg_motion] / 60.0, block_rate)
+        rapid_blocks = is_rapid[seg_motion]
+        nominal[rapid_blocks] = block_rate[rapid_blocks]
+        np.maximum(nominal, kinematics.minimum_feed_mm_min / 60.0, out=nominal)
+        if before is None:  # the program's first block
+            max_entry = _max_entry_speeds_sq(
+                units, nominal, accel, kinematics.junction_deviation_mm
+            )
+            blocks.first_start = starts[seg_motion[0]]
+        else:  # its junction with the last block of the chunk before
+            max_entry = _max_entry_speeds_sq(
+                np.concatenate([before[0], units], axis=1),
+                np.r_[before[1], nominal],
+                accel,
+                kinematics.junction_deviation_mm,
+            )[1:]
+        before = (units[:, -1:].copy(), nominal[-1])
+        blocks.add(seg_end, seg_motion, nominal, block_accel, lengths, max_entry)
+    _, seg_motion, nominal, block_accel, lengths, max_entry_sq = blocks.arrays()
+    points = blocks.points()
 
-    # unit vectors as three contiguous rows, (3, k)
-    units = np.ascontiguousarray((delta / lengths[:, None]).T)
-    magnitudes = np.abs(units)
-    # the limit along a direction is the smallest limit_i / |u_i| over the moving axes
-    block_accel = 1.0 / np.max(magnitudes / accel[:, None], axis=0)
-    block_rate = 1.0 / np.max(magnitudes / rate[:, None], axis=0)
-    nominal = np.minimum(feeds[seg_motion] / 60.0, block_rate)
-    rapid_blocks = is_rapid[seg_motion]
-    nominal[rapid_blocks] = block_rate[rapid_blocks]
-    np.maximum(nominal, kinematics.minimum_feed_mm_min / 60.0, out=nominal)
-
-    max_entry_sq = _max_entry_speeds_sq(
-        units, nominal, accel, kinematics.junction_deviation_mm
-    )
     max_entry_sq[_stops_before(kinds, sync, seg_motion)] = 0.0
     reach_sq = 2.0 * block_accel * lengths
     speeds_sq = _plan_speeds_sq(max_entry_sq, reach_sq, kinematics.planner_blocks)
+    del max_entry_sq, reach_sq
     seg_time, peak = _profile_times(speeds_sq, nominal, block_accel, lengths)
 
     durations = np.bincount(seg_motion, weights=seg_time, minlength=n).astype(float)
@@ -304,14 +328,14 @@ def plan(motions: Sequence[Motion], kinematics: Kinematics) -> Plan:
     total = float(durations.sum())
     log.debug("planned %d motions as %d blocks: %.3f s", n, lengths.size, total)
 
-    speeds = np.sqrt(speeds_sq)
-    for array in (seg_start, seg_end, seg_motion, nominal, speeds, peak, block_accel):
+    speeds = np.sqrt(speeds_sq, out=speeds_sq)
+    for array in (points, seg_motion, nominal, speeds, peak, block_accel, lengths):
         array.flags.writeable = False  # ours: handed over without a copy
     for array in (seg_time, durations, motion_lengths, is_rapid):
         array.flags.writeable = False
     segments = PlannedSegments(
-        starts_mm=seg_start,
-        ends_mm=seg_end,
+        starts_mm=points[:-1],  # each block starts where the one before it ended
+        ends_mm=points[1:],
         motion_indices=seg_motion,
         nominal_mm_s=nominal,
         entry_mm_s=speeds[:-1],
@@ -320,6 +344,7 @@ def plan(motions: Sequence[Motion], kinematics: Kinematics) -> Plan:
         acceleration_mm_s2=block_accel,
         durations_s=seg_time,
     )
+    segments.__dict__["lengths_mm"] = lengths  # the cached property, known already
     return Plan(
         total_s=total,
         durations_s=durations,
@@ -412,28 +437,39 @@ def _gather(motions: Sequence[Motion]):
     return kinds, starts, ends, feeds, sync
 
 
-def _expand(motions, kinds, starts, ends, tolerance_mm: float):
-    """Straight segments of every motion: starts, ends (k, 3) and motion indices (k,).
+@dataclass(frozen=True, eq=False)
+class _Arcs:
+    """The arcs among the motions, one row each, as the chords need them."""
 
-    Lines, rapids and probes give one segment, dwells none, arcs the chords of
-    :func:`arc_segment_counts`.
-    """
-    n = kinds.size
+    index: np.ndarray
+    """(a,) int64, ascending: the motion each arc is."""
+    chords: np.ndarray
+    """(a,) int64: how many chords GRBL cuts it into (:func:`arc_segment_counts`)."""
+    axes: np.ndarray
+    """(a, 3) int64: the plane's two axes, then its linear axis."""
+    centre: np.ndarray
+    """(a, 2) float64, mm: the centre in the plane's two axes."""
+    radius: np.ndarray
+    """(a,) float64, mm."""
+    angle: np.ndarray
+    """(a,) float64, rad: the start's angle about the centre."""
+    sweep: np.ndarray
+    """(a,) float64, rad: signed, negative clockwise."""
+    linear: np.ndarray
+    """(a, 2) float64, mm: the linear axis at the start and at the end (a helix)."""
+
+
+def _arcs(motions, kinds, starts, ends, tolerance_mm: float) -> _Arcs:
+    """The :class:`_Arcs` of ``motions``, after checking that each has a finite centre."""
     arc_index = np.flatnonzero(kinds == _ARC)
-    if not arc_index.size:
-        moves = np.flatnonzero(kinds != _DWELL)
-        if moves.size == n:
-            return starts, ends, moves
-        return starts[moves], ends[moves], moves
-
     arcs = [motions[i] for i in arc_index]
     if missing := [m for m in arcs if m.centre is None]:
         raise InvalidInputError(
             f"line {missing[0].line}: arc motion without a centre; the interpreter "
             "must set Motion.centre for G2/G3"
         )
-    centre = np.array([m.centre for m in arcs], dtype=np.float64)
-    plane = np.array([m.plane for m in arcs], dtype=np.int64)
+    centre = np.array([m.centre for m in arcs], dtype=np.float64).reshape(-1, 3)
+    plane = np.array([m.plane for m in arcs], dtype=np.int64).reshape(-1, 3)
     clockwise = np.array([m.clockwise for m in arcs], dtype=bool)
     turns = np.array([m.turns for m in arcs], dtype=np.float64)
     if not np.isfinite(centre).all():
@@ -442,42 +478,109 @@ def _expand(motions, kinds, starts, ends, tolerance_mm: float):
     rows = np.arange(arc_index.size)
     a0, a1, lin = plane[:, 0], plane[:, 1], plane[:, 2]
     s, e = starts[arc_index], ends[arc_index]
-    rx, ry = s[rows, a0] - centre[rows, a0], s[rows, a1] - centre[rows, a1]
-    tx, ty = e[rows, a0] - centre[rows, a0], e[rows, a1] - centre[rows, a1]
+    c0, c1 = centre[rows, a0], centre[rows, a1]
+    rx, ry = s[rows, a0] - c0, s[rows, a1] - c1
+    tx, ty = e[rows, a0] - c0, e[rows, a1] - c1
     sweep = _arc_sweep_rad(rx, ry, tx, ty, clockwise, turns)
     radius = np.hypot(rx, ry)
-    n_chords = arc_segment_counts(sweep, radius, tolerance_mm)
+    return _Arcs(
+        index=arc_index.astype(np.int64),
+        chords=arc_segment_counts(sweep, radius, tolerance_mm),
+        axes=plane,
+        centre=np.stack([c0, c1], axis=1),
+        radius=radius,
+        angle=np.arctan2(ry, rx),
+        sweep=sweep,
+        linear=np.stack([s[rows, lin], e[rows, lin]], axis=1),
+    )
 
-    counts = (kinds != _DWELL).astype(np.int64)
-    counts[arc_index] = n_chords
-    seg_motion = np.repeat(np.arange(n, dtype=np.int64), counts)
+
+def _chunks(counts: np.ndarray, size: int):
+    """``(lo, hi)`` runs of motions with about ``size`` blocks each (``counts``: per motion).
+
+    A run ends at the first motion that takes it to ``size`` blocks or more, so a run
+    is never empty and holds more only by that one motion's blocks.
+    """
+    n = counts.size
+    if not n:
+        return
+    total = np.cumsum(counts)
+    lo = 0
+    while lo < n:
+        before = total[lo - 1] if lo else 0
+        hi = int(np.searchsorted(total, before + size, side="left")) + 1
+        hi = min(max(hi, lo + 1), n)
+        yield lo, hi
+        lo = hi
+
+
+def _chord_ends(lo: int, hi: int, counts, arcs: _Arcs, ends):
+    """Ends (k, 3) and motion indices (k,) of the straight segments of motions lo..hi-1.
+
+    Lines, rapids and probes give one segment ending at their end, dwells none, arcs
+    ``counts`` chords: the last ends on the arc's end point, the others on the arc at
+    equal steps of angle (and of the linear axis, for a helix).
+    """
+    local = counts[lo:hi]
+    seg_motion = np.repeat(np.arange(lo, hi, dtype=np.int64), local)
     seg_end = ends[seg_motion]
-    # 1-based number of each chord within its arc, for the chords that end inside it
-    first = np.cumsum(counts) - counts
-    ordinal = np.arange(seg_motion.size, dtype=np.int64) - first[seg_motion] + 1
-    arc_row = np.full(n, -1, dtype=np.int64)
-    arc_row[arc_index] = rows
-    row = arc_row[seg_motion]
-    inner = np.flatnonzero((row >= 0) & (ordinal < counts[seg_motion]))
-    r = row[inner]
-    fraction = ordinal[inner] / n_chords[r]
-    angle = np.arctan2(ry, rx)[r] + sweep[r] * fraction
-    along0 = centre[rows, a0][r] + radius[r] * np.cos(angle)
-    along1 = centre[rows, a1][r] + radius[r] * np.sin(angle)
-    s_lin, e_lin = s[rows, lin], e[rows, lin]
-    along_lin = s_lin[r] + (e_lin - s_lin)[r] * fraction
-    plane_code = (plane * np.array([9, 3, 1])).sum(axis=1)
-    codes = np.unique(plane_code)
-    for code in codes:  # one pass per plane in use (G17, G18, G19)
-        axes = plane[int(np.flatnonzero(plane_code == code)[0])]
-        here = slice(None) if codes.size == 1 else plane_code[r] == code
-        for axis, values in zip(axes, (along0, along1, along_lin), strict=True):
-            seg_end[inner[here], axis] = values[here]
-    seg_start = np.zeros_like(seg_end)
-    seg_start[1:] = seg_end[:-1]
-    if seg_motion.size:
-        seg_start[0] = starts[seg_motion[0]]
-    return seg_start, seg_end, seg_motion
+    a_lo, a_hi = np.searchsorted(arcs.index, (lo, hi))
+    if a_hi == a_lo:
+        return seg_end, seg_motion
+    rows = np.arange(a_lo, a_hi)
+    inner = arcs.chords[rows] - 1  # the chords that end inside each arc
+    first = np.cumsum(local) - local  # each motion's first segment in this run
+    row = np.repeat(rows, inner)
+    ordinal = np.arange(row.size, dtype=np.int64) + 1  # 1-based within its arc
+    ordinal -= np.repeat(np.cumsum(inner) - inner, inner)
+    where = np.repeat(first[arcs.index[rows] - lo], inner) + ordinal - 1
+    fraction = ordinal / arcs.chords[row]
+    angle = arcs.angle[row] + arcs.sweep[row] * fraction
+    radius = arcs.radius[row]
+    axes = arcs.axes[row]
+    seg_end[where, axes[:, 0]] = arcs.centre[row, 0] + radius * np.cos(angle)
+    seg_end[where, axes[:, 1]] = arcs.centre[row, 1] + radius * np.sin(angle)
+    start, end = arcs.linear[row, 0], arcs.linear[row, 1]
+    seg_end[where, axes[:, 2]] = start + (end - start) * fraction
+    return seg_end, seg_motion
+
+
+class _Blocks:
+    """The planner blocks of a program, filled in chunks into arrays made once.
+
+    ``capacity`` is the number of segments before zero-length ones are dropped, so
+    the arrays are never copied to grow; :meth:`arrays` gives views of the filled part.
+    """
+
+    def __init__(self, capacity: int) -> None:
+        self.first_start = np.zeros(3)
+        self._points = np.zeros((capacity + 1, 3))
+        self._motion = np.zeros(capacity, np.int64)
+        self._columns = [np.zeros(capacity) for _ in range(4)]
+        self._size = 0
+
+    def add(self, ends, motion, *columns) -> None:
+        """Append blocks: their ends, motion indices, nominal, accel, lengths, entry."""
+        k, at = motion.size, self._size
+        self._points[at + 1 : at + 1 + k] = ends
+        self._motion[at : at + k] = motion
+        for into, values in zip(self._columns, columns, strict=True):
+            into[at : at + k] = values
+        self._size += k
+
+    def points(self) -> np.ndarray:
+        """(k + 1, 3): where the first block starts, then where each block ends."""
+        self._points[0] = self.first_start
+        return self._points[: self._size + 1]
+
+    def arrays(self):
+        """Ends (k, 3), motion indices and the four columns, each (k,)."""
+        k = self._size
+        return (
+            self._points[1 : k + 1],
+            self._motion[:k],
+            *(column[:k] for column in self._columns),
+        )
 
 
 def _arc_sweep_rad(rx, ry, tx, ty, clockwise, turns):
@@ -598,14 +701,20 @@ def _plan_speeds_sq(max_entry_sq, reach_sq, planner_blocks: int) -> np.ndarray:
 
 
 def _profile_times(entry_sq, nominal, accel, lengths):
-    """Trapezoid (or triangle) time of each block, and its peak speed (mm/s)."""
-    v0_sq, v1_sq = entry_sq[:-1], entry_sq[1:]
-    peak_sq = np.minimum(
-        nominal * nominal, 0.5 * (2.0 * accel * lengths + v0_sq + v1_sq)
-    )
-    peak_sq = np.maximum(peak_sq, np.maximum(v0_sq, v1_sq))
-    peak = np.sqrt(peak_sq)
-    ramps = (2.0 * peak_sq - v0_sq - v1_sq) / (2.0 * accel)
-    cruise = np.maximum(lengths - ramps, 0.0)
-    times = (2.0 * peak - np.sqrt(v0_sq) - np.sqrt(v1_sq)) / accel + cruise / peak
+    """Trapezoid (or triangle) time of each block, and its peak speed (mm/s).
+
+    Worked out over chunks of :data:`CHUNK_BLOCKS`, each into the two results.
+    """
+    k = nominal.size
+    times, peak = np.zeros(k), np.zeros(k)
+    for lo in range(0, k, CHUNK_BLOCKS):
+        hi = min(lo + CHUNK_BLOCKS, k)
+        v0_sq, v1_sq = entry_sq[lo:hi], entry_sq[lo + 1 : hi + 1]
+        a, length, cap = accel[lo:hi], lengths[lo:hi], nominal[lo:hi]
+        peak_sq = np.minimum(cap * cap, 0.5 * (2.0 * a * length + v0_sq + v1_sq))
+        peak_sq = np.maximum(peak_sq, np.maximum(v0_sq, v1_sq))
+        top = np.sqrt(peak_sq, out=peak[lo:hi])
+        ramps = (2.0 * peak_sq - v0_sq - v1_sq) / (2.0 * a)
+        cruise = np.maximum(length - ramps, 0.0)
+        times[lo:hi] = (2.0 * top - np.sqrt(v0_sq) - np.sqrt(v1_sq)) / a + cruise / top
     return times, peak

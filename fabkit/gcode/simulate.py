@@ -40,7 +40,7 @@ from fabkit.errors import counted
 from fabkit.gcode.interpreter import ModalState, interpret
 from fabkit.gcode.machine import Machine
 from fabkit.gcode.parser import iter_blocks, outside_comments, program_lines
-from fabkit.gcode.planner import Plan, plan
+from fabkit.gcode.planner import CHUNK_BLOCKS, Plan, plan
 from fabkit.gcode.program import ARC, DWELL, LINEAR, PROBE, RAPID, Block, Motion
 
 __all__ = [
@@ -284,6 +284,28 @@ class _Paths:
         before[1:] = self.points[:-1]
         before[self.offsets[:-1]] = self.starts
         return before
+
+    def pieces(self, size: int | None = None):
+        """The pieces a chunk of ``size`` (:data:`CHUNK_BLOCKS`) at a time.
+
+        Yields ``(lo, hi, before, after)``.
+
+        ``before`` and ``after`` are (hi - lo, 3): where pieces ``lo .. hi - 1`` start
+        and end, as :attr:`previous` and :attr:`points` have them. A program of
+        millions of arc chords then holds one chunk's temporaries, not the whole
+        program's (and never the whole of :attr:`previous`).
+        """
+        p, size = self.points.shape[0], size or CHUNK_BLOCKS
+        firsts = self.offsets[:-1]
+        for lo in range(0, p, size):
+            hi = min(lo + size, p)
+            after = self.points[lo:hi]
+            before = np.zeros_like(after)
+            before[1:] = self.points[lo : hi - 1]
+            before[0] = self.points[lo - 1] if lo else self.starts[0]
+            a, b = np.searchsorted(firsts, (lo, hi))
+            before[firsts[a:b] - lo] = self.starts[a:b]
+            yield lo, hi, before, after
 
 
 def _paths(table: _MotionTable, timing: Plan | None) -> _Paths:
@@ -696,17 +718,24 @@ def _lengths(
     A move cuts when :func:`_cutting` says so: a laser move over its whole length, a
     router move where work Z < 0 (pieces crossing Z 0 are clipped there).
     """
-    lengths = np.linalg.norm(paths.points - paths.previous, axis=1)  # of each piece
-    per_motion = np.bincount(paths.owners, lengths, minlength=table.kinds.size)
+    n = table.kinds.size
+    per_motion, below = np.zeros(n), np.zeros(n)
+    owners = paths.owners
+    for lo, hi, before, after in paths.pieces():
+        lengths = np.linalg.norm(after - before, axis=1)  # of each piece
+        owner = owners[lo:hi]
+        per_motion += np.bincount(owner, lengths, minlength=n)
+        z1 = after[:, 2] - z_zero[owner]
+        z0 = before[:, 2] - z_zero[owner]
+        low, high = np.minimum(z0, z1), np.maximum(z0, z1)
+        span = high - low
+        with np.errstate(divide="ignore", invalid="ignore"):
+            part = np.where(
+                span > 0, np.clip(-low / span, 0.0, 1.0), (low < 0).astype(float)
+            )
+        below += np.bincount(owner, lengths * part, minlength=n)
     is_rapid = table.kinds == RAPID
     is_feed = np.isin(table.kinds, (LINEAR, ARC, PROBE))
-    z1 = paths.points[:, 2] - z_zero[paths.owners]
-    z0 = paths.previous[:, 2] - z_zero[paths.owners]
-    lo, hi = np.minimum(z0, z1), np.maximum(z0, z1)
-    span = hi - lo
-    with np.errstate(divide="ignore", invalid="ignore"):
-        part = np.where(span > 0, np.clip(-lo / span, 0.0, 1.0), (lo < 0).astype(float))
-    below = np.bincount(paths.owners, lengths * part, minlength=table.kinds.size)
     cutting = _cutting(table, _lowest_work_z(paths, z_zero), laser_machine)
     beam = _beams(table, laser_machine)
     cut = per_motion[cutting & beam].sum() + below[cutting & ~beam].sum()
@@ -923,11 +952,14 @@ def _check(
     # per axis and side, the motions whose path leaves the travel there, and how far
     # each goes (an arc's bulge, not its first point out: the origin must move by
     # that much): a move that takes Z out while X is out already is named for Z too
-    beyond = (paths.points < low - 1e-6, paths.points > high + 1e-6)
     leaving = []  # (axis, side, motions, each motion's farthest value out)
     for axis in range(3):
+        column = paths.points[:, axis]
         for high_side, side in enumerate(("low", "high")):
-            rows = np.flatnonzero(beyond[high_side][:, axis])
+            if high_side:
+                rows = np.flatnonzero(column > high[axis] + 1e-6)
+            else:
+                rows = np.flatnonzero(column < low[axis] - 1e-6)
             mask = np.zeros(kinds.size, bool)
             mask[paths.owners[rows]] = True
             values = np.zeros(kinds.size)
@@ -1173,11 +1205,9 @@ def _check(
     # GRBL limits each planned segment by its own direction: an arc's chords turn
     # with it (a full-circle helix is no Z move), so the slowest piece counts
     limits = np.full(kinds.size, np.inf)
-    np.minimum.at(
-        limits,
-        paths.owners,
-        _axis_limited_rates(paths.points - paths.previous, machine),
-    )
+    for lo, hi, before, after in paths.pieces():
+        rates = _axis_limited_rates(after - before, machine)
+        np.minimum.at(limits, paths.owners[lo:hi], rates)
     feeds = table.feeds_mm_min
     note(
         warnings,

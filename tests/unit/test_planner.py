@@ -7,8 +7,10 @@ simulation of GRBL's buffer written independently of the vectorised planner.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -16,6 +18,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from fabkit.errors import InvalidInputError
+from fabkit.gcode import planner
 from fabkit.gcode.planner import Plan, plan
 from fabkit.gcode.program import ARC, DWELL, LINEAR, PROBE, RAPID, Kinematics, Motion
 from fabkit.tolerances import TOL
@@ -755,30 +758,29 @@ def test_random_polylines_match_the_reference(steps, kin, sync_rate):
     _check_physics(result)
 
 
-@given(
-    steps=st.lists(
-        st.tuples(
-            st.floats(0.05, 20.0),  # radius
-            # end angle from the start; 0 is a full circle; angles within GRBL's
-            # 5e-7 rad of a full turn are left out (rounding decides those)
-            st.one_of(
-                st.just(0.0),
-                st.floats(-2 * math.pi, 2 * math.pi).filter(
-                    lambda t: min(abs(t), abs(abs(t) - 2 * math.pi)) > 1e-6
-                ),
+_arc_steps = st.lists(
+    st.tuples(
+        st.floats(0.05, 20.0),  # radius
+        # end angle from the start; 0 is a full circle; angles within GRBL's
+        # 5e-7 rad of a full turn are left out (rounding decides those)
+        st.one_of(
+            st.just(0.0),
+            st.floats(-2 * math.pi, 2 * math.pi).filter(
+                lambda t: min(abs(t), abs(abs(t) - 2 * math.pi)) > 1e-6
             ),
-            st.floats(0, 2 * math.pi),  # where on the circle the arc starts
-            st.booleans(),  # clockwise
-            st.sampled_from([0.0, 0.0, -1.0, 2.5]),  # helix travel
-            st.sampled_from([(0, 1, 2), (2, 0, 1), (1, 2, 0)]),  # G17, G18, G19
-            st.booleans(),  # a straight move after the arc
         ),
-        min_size=1,
-        max_size=8,
+        st.floats(0, 2 * math.pi),  # where on the circle the arc starts
+        st.booleans(),  # clockwise
+        st.sampled_from([0.0, 0.0, -1.0, 2.5]),  # helix travel
+        st.sampled_from([(0, 1, 2), (2, 0, 1), (1, 2, 0)]),  # G17, G18, G19
+        st.booleans(),  # a straight move after the arc
     ),
-    kin=_kinematics,
+    min_size=1,
+    max_size=8,
 )
-def test_random_arcs_match_the_reference(steps, kin):
+
+
+def _random_arcs(steps):
     motions, position = [], (0.0, 0.0, 0.0)
     for radius, turn, phase, clockwise, helix, plane, line_after in steps:
         a0, a1, axis = plane
@@ -796,8 +798,42 @@ def test_random_arcs_match_the_reference(steps, kin):
             nxt = (position[0] + 3.0, position[1] + 1.0, position[2])
             motions.append(_move(position, nxt, 2000.0))
             position = nxt
-    result = _check_against_reference(motions, kin)
+    return motions
+
+
+@given(steps=_arc_steps, kin=_kinematics)
+def test_random_arcs_match_the_reference(steps, kin):
+    result = _check_against_reference(_random_arcs(steps), kin)
     _check_physics(result)
+
+
+@given(
+    polyline=st.lists(_steps, min_size=1, max_size=25),
+    arcs=_arc_steps,
+    kin=_kinematics,
+    chunk=st.integers(1, 12),
+)
+def test_a_program_planned_in_chunks_matches_the_reference(polyline, arcs, kin, chunk):
+    # millions of arc chords are planned a chunk of blocks at a time: a chunk's
+    # first junction, its look-ahead and its profiles must not see the cut
+    motions = _random_polyline(polyline, 3)
+    shift = np.asarray(motions[-1].end if motions else (0.0, 0.0, 0.0))
+    for move in _random_arcs(arcs):  # on from where the polyline ended
+        centre = None if move.centre is None else tuple(np.add(move.centre, shift))
+        motions.append(
+            dataclasses.replace(
+                move,
+                start=tuple(np.add(move.start, shift)),
+                end=tuple(np.add(move.end, shift)),
+                centre=centre,
+            )
+        )
+    with mock.patch.object(planner, "CHUNK_BLOCKS", chunk):
+        result = _check_against_reference(motions, kin)
+    _check_physics(result)
+    whole = plan(motions, kin)
+    np.testing.assert_allclose(result.durations_s, whole.durations_s, rtol=1e-12)
+    np.testing.assert_array_equal(result.segments.ends_mm, whole.segments.ends_mm)
 
 
 @pytest.mark.parametrize("growth", [1.02, 1.1, 0.95])

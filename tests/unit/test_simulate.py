@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
 import re
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -12,6 +14,8 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from fabkit.control.protocol import clean_block
+from fabkit.gcode import planner
+from fabkit.gcode import simulate as simulate_module
 from fabkit.gcode.machine import load_machine
 from fabkit.gcode.program import ARC, DWELL, LINEAR, RAPID
 from fabkit.gcode.simulate import MAX_LISTED, simulate
@@ -494,11 +498,17 @@ def _kind_of(finding, machine):
     text=_PROGRAMS,
     machine=st.sampled_from([ROUTER, LASER]),
     laser_mode=st.sampled_from([None, False, True]),
+    chunk=st.sampled_from([None, 1, 2, 5]),
 )
 def test_lengths_and_findings_match_a_motion_by_motion_reference(
-    text, machine, laser_mode
+    text, machine, laser_mode, chunk
 ):
-    sim = simulate(text, machine, laser_mode=laser_mode)
+    # chunk: the planner and the dry run's checks take their blocks and pieces a
+    # chunk at a time (for programs of millions of arc chords); small chunks here
+    with contextlib.ExitStack() as chunks:
+        for module in (planner, simulate_module) if chunk else ():
+            chunks.enter_context(mock.patch.object(module, "CHUNK_BLOCKS", chunk))
+        sim = simulate(text, machine, laser_mode=laser_mode)
     assume(sim.motions and len(sim.errors) < MAX_LISTED)
     lengths, expected = _reference(sim, machine, text)
     assert (sim.cut_mm, sim.feed_mm, sim.rapid_mm) == pytest.approx(
