@@ -488,8 +488,8 @@ def _add_parts(sub: argparse._SubParsersAction) -> None:
     )
     _jobs_option(
         p,
-        "processes packing the default nester's candidates (the layout is the same "
-        "for any number)",
+        "processes packing the default nester's candidates and drawing the sheets' "
+        "cut plans (the layout and the files are the same for any number)",
     )
     p.set_defaults(func=_cmd_parts)
 
@@ -820,7 +820,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--no-pictures", "--no-picture", action="store_true", help="skip every PNG"
     )
-    _jobs_option(p, "processes for the nesting and the sheets' programs")
+    _jobs_option(p, "processes for the nesting, the cut plans and the programs")
     p.set_defaults(
         func=_cmd_run,
         option_defaults={a.dest: a.default for a in p._actions},

@@ -13,7 +13,7 @@ import contextlib
 import logging
 import math
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -1317,6 +1317,27 @@ def _joints(v_minus, v_plus, edges, mat, radius_policy="per-joint", up=None):
     return order, s
 
 
+def _sheet_file_names(k: int, picture: bool) -> list[str]:
+    """The cut plan's files of sheet ``k`` (from 0): DXF, SVG and, with a picture, PNG."""
+    stem = f"sheet-{k + 1:02d}"
+    return [f"{stem}.dxf", f"{stem}.svg"] + ([f"{stem}.png"] if picture else [])
+
+
+def _sheet_files(k: int, folder: Path, layout, parts: dict, groove_mm: float | None):
+    """Write sheet ``k``'s cut plan into ``folder``: DXF, SVG and (groove given) PNG.
+
+    ``parts``: the parts on the sheet, by id; ``groove_mm``: how wide the engraving
+    is drawn in the picture (None: no picture).
+    """
+    from fabkit.export.sheets import render_sheet_png, write_sheet_dxf, write_sheet_svg
+
+    names = _sheet_file_names(k, groove_mm is not None)
+    write_sheet_dxf(folder / names[0], layout, k, parts)
+    write_sheet_svg(folder / names[1], layout, k, parts)
+    if groove_mm is not None:
+        render_sheet_png(folder / names[2], layout, k, parts, groove_mm=groove_mm)
+
+
 def parts(
     out_dir: Path,
     *,
@@ -1348,7 +1369,6 @@ def parts(
 
     from fabkit.errors import SolverError
     from fabkit.export.beams import write_parts_glb
-    from fabkit.export.sheets import render_sheet_png, write_sheet_dxf, write_sheet_svg
     from fabkit.fab.layout import SheetSpec
     from fabkit.fab.material import engrave_width, legibility_note, load_material
     from fabkit.fab.nest import CANDIDATES, lower_bound, nest, utilisation
@@ -1442,29 +1462,40 @@ def parts(
     # made aside; on success the folder itself becomes sheets/ (with what else
     # sheets/ held), else it goes
     with staging(out_dir, ".sheets-") as tmp:
+        tasks = []
         for k in range(layout.n_sheets):
-            stem = f"sheet-{k + 1:02d}"
-            names = [f"{stem}.dxf", f"{stem}.svg"] + (
-                [f"{stem}.png"] if picture else []
-            )
-            write_sheet_dxf(tmp / names[0], layout, k, by_id)
-            write_sheet_svg(tmp / names[1], layout, k, by_id)
-            if picture:
-                render_sheet_png(
-                    tmp / names[2], layout, k, by_id, groove_mm=engrave_width(mat)
-                )
             on = layout.on_sheet(k)
-            area = sum(by_id[p.part].area for p in on)
+            tasks.append(
+                (
+                    k,
+                    tmp,
+                    layout,
+                    {p.part: by_id[p.part] for p in on},
+                    engrave_width(mat) if picture else None,
+                )
+            )
             sheet_docs.append(
                 {
                     "number": k + 1,
-                    "files": [f"sheets/{n}" for n in names],
+                    "files": [f"sheets/{n}" for n in _sheet_file_names(k, picture)],
                     "parts": [p.part for p in on],
-                    "utilisation": area / sheet.usable_area,
+                    "utilisation": sum(by_id[p.part].area for p in on)
+                    / sheet.usable_area,
                 }
             )
+        for done, _ in enumerate(
+            _each_in_processes(
+                _sheet_files,
+                tasks,
+                _workers(len(tasks), jobs),
+                lambda k: (
+                    f"the worker drawing sheet {k + 1}'s cut plan was stopped by the "
+                    "system (out of memory?); run fabkit parts with --jobs 1"
+                ),
+            )
+        ):
             if progress:
-                progress(k + 1, layout.n_sheets)
+                progress(done + 1, layout.n_sheets)
         # only now, with every part made, checked and nested, do the old parts,
         # sheets and booklet go: a design that cannot be cut keeps the last good run
         _drop_downstream(out_dir, "parts", own=True)
@@ -1824,6 +1855,34 @@ def _workers(tasks: int, jobs: int | None) -> int:
     return max(1, min(int(jobs), tasks))
 
 
+def _each_in_processes(
+    work: Callable, tasks: Sequence[tuple], workers: int, stopped: Callable[[Any], str]
+) -> Iterator[tuple[Any, Any]]:
+    """``(key, work(*task))`` for every task, in ``workers`` processes (1: here).
+
+    A task's first item is its key; results come as they are done. A worker the
+    system ends (out of memory, most likely) is a :class:`SolverError` saying
+    ``stopped(key)``, without a traceback.
+    """
+    if workers <= 1:
+        for task in tasks:
+            yield task[0], work(*task)
+        return
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
+    from fabkit.errors import SolverError, quiet_worker
+
+    with ProcessPoolExecutor(workers, initializer=quiet_worker) as pool:
+        futures = {pool.submit(work, *task): task[0] for task in tasks}
+        for future in as_completed(futures):
+            try:
+                result = future.result()
+            except BrokenProcessPool:
+                raise SolverError(stopped(futures[future])) from None
+            yield futures[future], result
+
+
 def check_machine_material(m, mat, nested: Path | None = None) -> None:
     """Refuse a machine and a material that cannot make a job together.
 
@@ -2159,10 +2218,7 @@ def gcode(
     first). Sheets are made in ``jobs`` processes (default: one per core).
     """
     import json
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    from concurrent.futures.process import BrokenProcessPool
 
-    from fabkit.errors import SolverError
     from fabkit.export.design import read_parts
     from fabkit.fab.material import load_material
     from fabkit.files import move_in, staging, write_atomic
@@ -2210,32 +2266,21 @@ def gcode(
             for k in range(1, n_sheets + 1)
         ]
         results: dict[int, SheetProgram] = {}
-        workers = _workers(len(tasks), jobs)
-        if workers == 1:
-            for task in tasks:
-                results[task[0]] = _sheet_program(*task)
-                if progress:
-                    progress(len(results), n_sheets)
-        else:
-            from fabkit.errors import quiet_worker
-
-            with ProcessPoolExecutor(workers, initializer=quiet_worker) as pool:
-                futures = {pool.submit(_sheet_program, *t): t[0] for t in tasks}
-                for future in as_completed(futures):
-                    try:
-                        results[futures[future]] = future.result()
-                    except BrokenProcessPool:
-                        # the system ended a worker (out of memory, most likely): no
-                        # traceback, but what to try
-                        raise SolverError(
-                            f"the worker making sheet {futures[future]}'s program "
-                            "was stopped by the system (out of memory?); run fabkit "
-                            "gcode with --jobs 1, and check the material's cut "
-                            "settings (a ramp or a step-down far smaller than usual "
-                            "makes very long programs)"
-                        ) from None
-                    if progress:
-                        progress(len(results), n_sheets)
+        for k, made in _each_in_processes(
+            _sheet_program,
+            tasks,
+            _workers(len(tasks), jobs),
+            # the system ended a worker (out of memory, most likely): what to try
+            lambda k: (
+                f"the worker making sheet {k}'s program was stopped by the system "
+                "(out of memory?); run fabkit gcode with --jobs 1, and check the "
+                "material's cut settings (a ramp or a step-down far smaller than "
+                "usual makes very long programs)"
+            ),
+        ):
+            results[k] = made
+            if progress:
+                progress(len(results), n_sheets)
         sheets_dir.mkdir(exist_ok=True)
         ordered = [results[k] for k in sorted(results)]
         move_in(tmp, sheets_dir)  # the programs and their pictures, together

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from collections import deque
 
 import ezdxf
@@ -156,6 +157,21 @@ def test_summary_and_sheet_files(job, capsys):
     umask = os.umask(0)
     os.umask(umask)
     assert (job / "sheets").stat().st_mode & 0o777 == 0o777 & ~umask
+
+
+def test_cut_plans_drawn_in_one_process_are_the_same_files(job, tmp_path):
+    # the sheets' files are drawn in --jobs processes: each by itself, the same bytes
+    copy = tmp_path / "job"
+    shutil.copytree(job, copy)
+    assert main(["parts", str(copy), "--material", "plywood-6mm", "--jobs", "1"]) == 0
+    files = sorted(p.name for p in (job / "sheets").iterdir())
+    assert sorted(p.name for p in (copy / "sheets").iterdir()) == files
+    assert any(f.endswith(".dxf") for f in files)
+    assert any(f.endswith(".png") for f in files)
+    for name in files:
+        assert (copy / "sheets" / name).read_bytes() == (
+            job / "sheets" / name
+        ).read_bytes(), name
 
 
 def _end_midpoints(outline):
