@@ -4,7 +4,14 @@ Every error a user can cause derives from :class:`FabkitError`; the command-line
 prints such an error as one line and exits with status 1. The builtin mixins keep
 ``except ValueError`` and ``except RuntimeError`` working for library callers.
 Messages name where the problem is, then what is wrong, then what was expected.
+And the process pools' own: a worker that Ctrl-C or the system ends says so in one
+line (:func:`quiet_worker`, :func:`each_in_processes`).
 """
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any
 
 __all__ = [
     "ConnectionLostError",
@@ -17,6 +24,8 @@ __all__ = [
     "SolverError",
     "TopologyError",
     "counted",
+    "each_in_processes",
+    "quiet_worker",
 ]
 
 
@@ -108,3 +117,35 @@ def quiet_worker() -> None:
 
     signal.signal(signal.SIGINT, lambda *_: os._exit(130))
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the CLI's handler, forked
+
+
+def each_in_processes(
+    work: Callable,
+    tasks: Sequence[tuple],
+    workers: int,
+    stopped: Callable[[Any], str],
+    *,
+    ordered: bool = False,
+) -> Iterator[tuple[Any, Any]]:
+    """``(key, work(*task))`` for every task, in ``workers`` processes (1: here).
+
+    A task's first item is its key. Results come as they are done, or, ``ordered``,
+    in the order of ``tasks`` (then the first task that raises raises, as it would
+    one after another here). A worker the system ends (out of memory, most likely)
+    is a :class:`SolverError` saying ``stopped(key)``, without a traceback.
+    """
+    if workers <= 1:
+        for task in tasks:
+            yield task[0], work(*task)
+        return
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
+    with ProcessPoolExecutor(workers, initializer=quiet_worker) as pool:
+        futures = {pool.submit(work, *task): task[0] for task in tasks}
+        for future in futures if ordered else as_completed(futures):
+            try:
+                result = future.result()
+            except BrokenProcessPool:
+                raise SolverError(stopped(futures[future])) from None
+            yield futures[future], result

@@ -13,7 +13,7 @@ import contextlib
 import logging
 import math
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,7 +21,13 @@ from typing import Any
 import numpy as np
 
 from fabkit import __version__
-from fabkit.errors import DesignError, InvalidInputError, ProfileError, counted
+from fabkit.errors import (
+    DesignError,
+    InvalidInputError,
+    ProfileError,
+    counted,
+    each_in_processes,
+)
 
 __all__ = ["BeamsReport", "TessellateReport", "beams", "tessellate"]
 
@@ -1412,7 +1418,9 @@ def parts(
             f"cylinder ({len(broken)} such joints); this is a bug - please report it "
             "with design.json"
         )
-    part_list, info, left_out = make_parts(s, order, mat, disks=disks)
+    part_list, info, left_out = make_parts(
+        s, order, mat, disks=disks, workers=_workers(len(edges), jobs)
+    )
     disk_joints = {f"D{n + 1}": int(v) for n, v in enumerate(order.joint_order)}
     no_disk = {d.disk for d in left_out}
     pc = part_checks(
@@ -1484,7 +1492,7 @@ def parts(
                 }
             )
         for done, _ in enumerate(
-            _each_in_processes(
+            each_in_processes(
                 _sheet_files,
                 tasks,
                 _workers(len(tasks), jobs),
@@ -1853,34 +1861,6 @@ def _workers(tasks: int, jobs: int | None) -> int:
         except AttributeError:  # not on Linux
             jobs = os.cpu_count() or 1
     return max(1, min(int(jobs), tasks))
-
-
-def _each_in_processes(
-    work: Callable, tasks: Sequence[tuple], workers: int, stopped: Callable[[Any], str]
-) -> Iterator[tuple[Any, Any]]:
-    """``(key, work(*task))`` for every task, in ``workers`` processes (1: here).
-
-    A task's first item is its key; results come as they are done. A worker the
-    system ends (out of memory, most likely) is a :class:`SolverError` saying
-    ``stopped(key)``, without a traceback.
-    """
-    if workers <= 1:
-        for task in tasks:
-            yield task[0], work(*task)
-        return
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    from concurrent.futures.process import BrokenProcessPool
-
-    from fabkit.errors import SolverError, quiet_worker
-
-    with ProcessPoolExecutor(workers, initializer=quiet_worker) as pool:
-        futures = {pool.submit(work, *task): task[0] for task in tasks}
-        for future in as_completed(futures):
-            try:
-                result = future.result()
-            except BrokenProcessPool:
-                raise SolverError(stopped(futures[future])) from None
-            yield futures[future], result
 
 
 def check_machine_material(m, mat, nested: Path | None = None) -> None:
@@ -2266,7 +2246,7 @@ def gcode(
             for k in range(1, n_sheets + 1)
         ]
         results: dict[int, SheetProgram] = {}
-        for k, made in _each_in_processes(
+        for k, made in each_in_processes(
             _sheet_program,
             tasks,
             _workers(len(tasks), jobs),

@@ -321,9 +321,22 @@ def write_sheet_dxf(
 
     def save(temporary: Path) -> None:
         with _fixed_dxf_metadata():
+            _classes_in_a_fixed_order(doc)
             doc.saveas(temporary)
 
     return write_atomically(path, save)
+
+
+def _classes_in_a_fixed_order(doc) -> None:
+    """The CLASSES section sorted, so that the same sheet is the same file every run.
+
+    ezdxf adds a class for each entity type in use when it saves, in the order of a
+    set of names, which changes with Python's hash seed from run to run (the LAYOUT
+    and ACDBPLACEHOLDER classes changed places). Added here first, then sorted, they
+    stay as they are when it saves; no reader depends on the order.
+    """
+    doc.classes.add_required_classes(doc.dxfversion)
+    doc.classes.classes = dict(sorted(doc.classes.classes.items()))
 
 
 def _set_dxf_extents(doc, sheet: _Sheet) -> None:

@@ -70,7 +70,12 @@ class BeamInfo:
 
 
 def make_parts(
-    s: Structure, order: AssemblyOrder, material: Material, *, disks: bool = True
+    s: Structure,
+    order: AssemblyOrder,
+    material: Material,
+    *,
+    disks: bool = True,
+    workers: int = 1,
 ) -> tuple[list[Part], dict[str, BeamInfo], list[DiskLeftOut]]:
     """Every beam (in assembly order) and, optionally, every joint's support disk.
 
@@ -80,6 +85,9 @@ def make_parts(
 
     A part with no room for even its id at the profile's smallest cap height is made
     without a label (``label`` empty, no engraving); the parts stage warns of it.
+
+    The beams, and then the disks, are made (their labels found) in ``workers``
+    processes; the parts are the same for any number.
 
     Raises
     ------
@@ -93,25 +101,61 @@ def make_parts(
     holes_3d: dict[int, list[tuple[int, np.ndarray]]] = {
         v: [] for v in range(len(s.centre))
     }
-    for e in order.beam_order:
-        e = int(e)
-        part, beam, holes = _beam_part(s, e, jid, bid[e], material)
+    edges = [int(e) for e in order.beam_order]
+    made = _made_in(_beam_parts, edges, workers, s, jid, bid, material)
+    for e, (part, beam, holes) in zip(edges, made, strict=True):
         parts.append(part)
         info[part.id] = beam
         holes_3d[beam.left].append((e, holes[0]))
         holes_3d[beam.right].append((e, holes[1]))
     left_out: list[DiskLeftOut] = []
     if disks:
-        blanks = []  # (disk, its joint, its ties)
-        for n, v in enumerate(order.joint_order):
-            disk, ties = _disk_part(s, int(v), n + 1, holes_3d[int(v)], material)
-            blanks.append((disk, int(v), ties))
+        joints = [(n + 1, int(v)) for n, v in enumerate(order.joint_order)]
+        made = _made_in(_disk_parts, joints, workers, s, holes_3d, material)
+        # (disk, its joint, its ties)
+        blanks = [(d, v, ties) for (_, v), (d, ties) in zip(joints, made, strict=True)]
         beams = [(p, (info[p.id].left, info[p.id].right)) for p in parts]
         placed, left_out = place_disks(
             blanks, beams, s.centre, s.axis, s.height, s.thickness
         )
         parts.extend(placed)
     return parts, info, left_out
+
+
+def _made_in(work, items: list, workers: int, *shared) -> list:
+    """``work`` over ``items`` in chunks, in ``workers`` processes: the results in order.
+
+    ``work(k, chunk, *shared)`` makes the list of a chunk's results; a few chunks
+    per worker even out parts that take longer than others.
+    """
+    from fabkit.errors import each_in_processes
+
+    n = max(1, min(len(items), 4 * workers)) if workers > 1 else 1
+    chunks = [c.tolist() for c in np.array_split(np.arange(len(items)), n)]
+    tasks = [(k, [items[i] for i in c], *shared) for k, c in enumerate(chunks)]
+    out: list = []
+    for _, made in each_in_processes(
+        work,
+        tasks,
+        min(workers, len(tasks)),
+        lambda _: (
+            "a process making the parts was stopped by the system (out of memory?); "
+            "run fabkit parts with --jobs 1"
+        ),
+        ordered=True,
+    ):
+        out.extend(made)
+    return out
+
+
+def _beam_parts(_k: int, edges: list[int], s: Structure, jid, bid, m: Material):
+    """:func:`_beam_part` of each of ``edges``, in order."""
+    return [_beam_part(s, e, jid, bid[e], m) for e in edges]
+
+
+def _disk_parts(_k: int, joints: list, s: Structure, holes_3d, m: Material):
+    """:func:`_disk_part` of each ``(number, joint)``, in order."""
+    return [_disk_part(s, v, n, holes_3d[v], m) for n, v in joints]
 
 
 def _beam_part(s: Structure, e: int, jid: dict, name: str, m: Material):

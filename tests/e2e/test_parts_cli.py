@@ -159,11 +159,13 @@ def test_summary_and_sheet_files(job, capsys):
     assert (job / "sheets").stat().st_mode & 0o777 == 0o777 & ~umask
 
 
-def test_cut_plans_drawn_in_one_process_are_the_same_files(job, tmp_path):
-    # the sheets' files are drawn in --jobs processes: each by itself, the same bytes
+def test_parts_and_cut_plans_made_in_one_process_are_the_same_files(job, tmp_path):
+    # the parts (their labels) and the sheets' files are made in --jobs processes:
+    # made in this one alone, the same bytes
     copy = tmp_path / "job"
     shutil.copytree(job, copy)
     assert main(["parts", str(copy), "--material", "plywood-6mm", "--jobs", "1"]) == 0
+    assert (copy / "parts.json").read_bytes() == (job / "parts.json").read_bytes()
     files = sorted(p.name for p in (job / "sheets").iterdir())
     assert sorted(p.name for p in (copy / "sheets").iterdir()) == files
     assert any(f.endswith(".dxf") for f in files)

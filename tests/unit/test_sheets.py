@@ -1,5 +1,9 @@
 """Tests of fabkit.export.sheets: DXF, SVG and PNG cut plans of one sheet."""
 
+import os
+import pickle
+import subprocess
+import sys
 import xml.etree.ElementTree as ET
 
 import numpy as np
@@ -286,6 +290,28 @@ def test_the_same_sheet_gives_the_same_dxf_bytes(parts, layout, tmp_path):
     write_sheet_dxf(second, layout, 0, parts)
     assert first.read_bytes() == second.read_bytes()
     assert len(read_dxf_parts(first)["outlines"]) > 0
+
+
+def test_the_same_sheet_gives_the_same_dxf_bytes_in_every_run(parts, layout, tmp_path):
+    # ezdxf lists the classes of the entity types in use in the order of a set:
+    # with another hash seed (another run) LAYOUT and ACDBPLACEHOLDER changed places
+    given = tmp_path / "sheet.pickle"
+    given.write_bytes(pickle.dumps((layout, parts)))
+    script = (
+        "import pickle, sys\n"
+        "from fabkit.export.sheets import write_sheet_dxf\n"
+        "layout, parts = pickle.loads(open(sys.argv[1], 'rb').read())\n"
+        "write_sheet_dxf(sys.argv[2], layout, 0, parts)\n"
+    )
+    made = []
+    for seed in map(str, range(1, 9)):
+        out = tmp_path / f"seed-{seed}.dxf"
+        env = {**os.environ, "PYTHONHASHSEED": seed}
+        subprocess.run(
+            [sys.executable, "-c", script, str(given), str(out)], check=True, env=env
+        )
+        made.append(out.read_bytes())
+    assert all(m == made[0] for m in made[1:])
 
 
 def test_dxf_header_extents_limits_and_view_are_the_sheet(dxf):
