@@ -1187,7 +1187,8 @@ class _Writer:
                 outline=(f"Sheet {k}", 0),
             )
             x, y, w, h = self._content
-            listing = " ".join(p.id for p in sorted(on, key=_natural))
+            # named as the map names them, by what is engraved on each
+            listing = " ".join(_engraved_id(p) for p in sorted(on, key=_natural))
             lines = _wrap(c, listing, SANS, 7.5, w)
             text_h = _ROW * (len(lines) + 1)
             frame = _Frame.fit(
@@ -1231,8 +1232,7 @@ class _Writer:
                 ]
                 for cx, cy, r in circles:
                     c.circle(cx, cy, r, fill=0, stroke=1)
-                # what is engraved on it: a beam's id, a disk's joint
-                text = p.id if p.kind == "beam" or not p.label else p.label
+                text = _engraved_id(p)
                 cx, cy, angle, size = _id_placement(c, text, outline, circles)
                 c.saveState()
                 c.translate(cx, cy)
@@ -1243,7 +1243,12 @@ class _Writer:
                 c.restoreState()
             c.setFillColor(_INK)
             c.setFont(SANS_BOLD, 8)
-            c.drawString(x, y + text_h - _ROW, f"On sheet {k} ({sw:g} x {sh:g} mm):")
+            c.drawString(
+                x,
+                y + text_h - _ROW,
+                f"On sheet {k} ({sw:g} x {sh:g} mm), by what is engraved (a support "
+                "disk: its joint's id):",
+            )
             c.setFont(SANS, 7.5)
             for n, line in enumerate(lines, 2):
                 c.drawString(x, y + text_h - n * _ROW, line)
@@ -1420,6 +1425,14 @@ def _draw_fitted(
     shown = _fitted_text(c, text, font, size, width)
     c.setFont(font, size)
     c.drawString(x, y, shown)
+
+
+def _engraved_id(part) -> str:
+    """How a sheet map names a part: a beam by its id, a disk by its joint's engraving.
+
+    A part cut bare (no room for a label) by its id, which the assembler writes on it.
+    """
+    return part.id if part.kind == "beam" or not part.label else part.label
 
 
 def _natural(part: PartDoc) -> tuple:

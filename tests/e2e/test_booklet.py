@@ -119,11 +119,21 @@ def test_parts_table_gives_each_part_the_box_a_ruler_finds(doc, pages):
 
 
 def test_each_sheet_map_names_the_parts_on_its_sheet(doc, pages):
+    # by what the assembler finds engraved on them: a beam its id, a disk its joint's
+    # (the list under the map named disks by their part ids, the map by their joints)
+    engraved = {
+        p["id"]: p["id"] if p["kind"] == "beam" or not p["label"] else p["label"]
+        for p in doc["parts"]
+    }
+    assert any(engraved[k] != k for k in engraved)  # disks engraved J.., not D..
     maps = titled(pages, "Sheet ")
     assert len(maps) == len(doc["sheets"])
     for n, sheet in zip(maps, doc["sheets"], strict=True):
         assert pages[n].startswith(f"Sheet {sheet['number']} of {len(doc['sheets'])}")
-        assert set(sheet["parts"]) <= words(pages[n])
+        listed = pages[n].split("engraved", 1)[1]  # the list under the map
+        named = [engraved[p] for p in sheet["parts"]]
+        assert sorted(set(named)) == sorted(set(named) & words(listed))
+        assert not {p for p in sheet["parts"] if engraved[p] != p} & words(listed)
 
 
 def table_pages_hold(pages, prefix, count_rows):
