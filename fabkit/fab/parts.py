@@ -122,15 +122,25 @@ def make_parts(
     return parts, info, left_out
 
 
+CHUNKS_PER_WORKER = 4
+"""Chunks of parts per process: a few even out parts that take longer than others."""
+PARALLEL_FROM = 128
+"""Fewer beams (or disks) than this are made in this process: starting the others
+costs about as much CPU as they save (a 40-cell design's 114 beams and 76 disks
+took 1.4-2 s more CPU in two processes, for 0-1 s less time)."""
+
+
 def _made_in(work, items: list, workers: int, *shared) -> list:
     """``work`` over ``items`` in chunks, in ``workers`` processes: the results in order.
 
-    ``work(k, chunk, *shared)`` makes the list of a chunk's results; a few chunks
-    per worker even out parts that take longer than others.
+    ``work(k, chunk, *shared)`` makes the list of a chunk's results. Fewer than
+    :data:`PARALLEL_FROM` items are worked on here.
     """
     from fabkit.errors import each_in_processes
 
-    n = max(1, min(len(items), 4 * workers)) if workers > 1 else 1
+    if len(items) < PARALLEL_FROM:
+        workers = 1
+    n = max(1, min(len(items), CHUNKS_PER_WORKER * workers)) if workers > 1 else 1
     chunks = [c.tolist() for c in np.array_split(np.arange(len(items)), n)]
     tasks = [(k, [items[i] for i in c], *shared) for k, c in enumerate(chunks)]
     out: list = []
