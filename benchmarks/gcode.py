@@ -5,6 +5,7 @@ Usage::
     python benchmarks/gcode.py                 # 100,000 lines, 3 repeats
     python benchmarks/gcode.py --lines 24000   # the size of LinuxCNC's quoted figure
     python benchmarks/gcode.py --keep prog.nc  # also write the program
+    python benchmarks/gcode.py --arcs 280000   # a dry run of 11 M arc chords: time, memory
 
 The program is what a CAM stage writes for a router sheet, generated deterministically:
 a preamble (G21 G90 G17 G94, spindle on, dwell), then parts one after another, each a
@@ -14,6 +15,12 @@ rapid to its start, a plunge, an outline of G1 moves at the feed, two holes as G
 fabkit's figures are the best of ``--repeats`` runs of each stage:
 ``parse_program`` (text -> blocks), ``interpret`` (blocks -> motions, GRBL's rules),
 ``plan`` (motions -> times, GRBL's planner with arcs split by $12) and all three.
+
+``--arcs N`` dry-runs (``fabkit.gcode.simulate.simulate``) a program of N quarter-circle
+arcs of 10 mm radius at GRBL's default $12 = 0.002 mm, 39 chords each, and prints the
+chords, the time and the process's peak resident memory, next to the figures of the
+code before the planner worked in chunks (2026-12-25, ``fabkit simulate`` on 280,000
+arcs: 3.14 GB, 18.8 s).
 
 The peer is LinuxCNC's stand-alone RS274NGC interpreter (``rs274``, Debian package
 linuxcnc-uspace): when it is on the PATH, the script runs it on the same program
@@ -120,13 +127,54 @@ def run_rs274(text: str, repeats: int = 1) -> float | None:
     return wall
 
 
+def arc_program(n_arcs: int) -> str:
+    """``n_arcs`` quarter circles of 10 mm radius round (50, 50), one after another."""
+    corners = [(60.0, 50.0), (50.0, 60.0), (40.0, 50.0), (50.0, 40.0)]
+    out = ["G21 G90 G17", "G0 Z5", "G0 X60 Y50", "M3 S10000", "G1 Z-1 F300", "F1000"]
+    for k in range(n_arcs):
+        (x0, y0), (x1, y1) = corners[k % 4], corners[(k + 1) % 4]
+        out.append(f"G3 X{x1:g} Y{y1:g} I{50.0 - x0:g} J{50.0 - y0:g}")
+    out += ["G0 Z5", "M5", "M2"]
+    return "\n".join(out) + "\n"
+
+
+def arcs_benchmark(n_arcs: int, machine_name: str) -> int:
+    """The dry run of :func:`arc_program`: chords, seconds and peak memory."""
+    import resource
+
+    from fabkit.gcode.simulate import simulate
+
+    text = arc_program(n_arcs)
+    machine = load_machine(machine_name)
+    t = time.perf_counter()
+    sim = simulate(text, machine)
+    seconds = time.perf_counter() - t
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(
+        f"program: {n_arcs:,} arcs, {len(sim.plan.segments):,} chords, {machine.name}"
+    )
+    print(f"dry run {seconds:.1f} s, peak resident memory {peak_mb:,.0f} MB")
+    print(
+        "before the chunked planner (2026-12-25, fabkit simulate): 280,000 arcs in "
+        "18.8 s, 3,140 MB"
+    )
+    if sim.errors:
+        print(f"errors: {sim.errors[0]}")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--lines", type=int, default=100_000)
+    ap.add_argument(
+        "--arcs", type=int, default=None, help="dry-run this many arcs instead"
+    )
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--machine", default="generic-router-800")
     ap.add_argument("--keep", type=Path, help="also write the program here")
     args = ap.parse_args()
+    if args.arcs is not None:
+        return arcs_benchmark(args.arcs, args.machine)
 
     text = make_program(args.lines)
     n = text.count("\n")
