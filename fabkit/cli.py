@@ -1299,25 +1299,19 @@ def _pause_comments(text: str, line: int) -> str:
     joined with "; "; "" when there are none. GRBL 1.1 shows no comment, so the
     operator at the prompt learns it from here or not at all.
     """
-    from fabkit.gcode.parser import outside_comments, program_lines
+    from fabkit.gcode.parser import comments, outside_comments, program_lines
 
     lines = program_lines(text)
-
-    def said(row: str) -> list[str]:
-        found = re.findall(r"\(([^)]*)\)?|;(.*)", row)
-        texts = [(a or b).strip() for a, b in found]
-        return [re.sub(r"(?i)^MSG\s*,\s*", "", t) for t in texts if t]
-
     if not 1 <= line <= len(lines):
         return ""
-    notes = said(lines[line - 1])
+    notes = comments(lines[line - 1])
     k = line - 1  # the line above, 1-based
     while not notes and k >= 1 and line - k <= _PAUSE_COMMENT_LINES:
         if outside_comments(lines[k - 1]).strip():
             break  # a line of code: the comments above it are not the M0's
         k -= 1
     for row in lines[k : line - 1]:  # none where the M0 line has its own
-        notes += said(row)
+        notes += comments(row)
     return "; ".join(notes)
 
 
@@ -1744,15 +1738,21 @@ def _cmd_send(args: argparse.Namespace) -> int:
                 hint = _stop_hint(machine, simulation, err.stop, unit_mm=unit)
             print(f"fabkit: error: {err}{hint}", file=sys.stderr)
             return EXIT_ERROR
-    hint = _stop_hint(
-        machine, simulation, result.stop, unit_mm=25.4 if checked.report_inches else 1.0
-    )
+
+    def stop_hint() -> str:  # where the tool stopped: worked out once it is said
+        return _stop_hint(
+            machine,
+            simulation,
+            result.stop,
+            unit_mm=25.4 if checked.report_inches else 1.0,
+        )
+
     tool = "laser" if machine.is_laser else "spindle"
     if result.error is not None:
         print(
             f"fabkit: error: {args.program}: {result.error}; the machine was held "
             f"and reset, {len(result.in_controller)} lines sent after it discarded"
-            f"{f', {tool} and coolant off' if result.switched_off else ''}{hint}",
+            f"{f', {tool} and coolant off' if result.switched_off else ''}{stop_hint()}",
             file=sys.stderr,
         )
         return EXIT_ERROR
@@ -1773,18 +1773,21 @@ def _cmd_send(args: argparse.Namespace) -> int:
         print(
             f"fabkit: error: {args.program}: ALARM:{result.alarm.code} "
             f"({result.alarm.meaning}); {last}; {_alarm_way_out(result.alarm.code)}"
-            f"{hint}",
+            f"{stop_hint()}",
             file=sys.stderr,
         )
         return EXIT_ERROR
-    if result.aborted and result.paused_at is not None:
-        # held by the program's own M0: every line before it ran to its end, so the
-        # tool is not "on" an earlier line whose end it stands at
-        hint = (
-            f"; the program was paused by M0 on line {result.paused_at}, every line "
-            f"before it had run: continue with --resume-from {result.paused_at}"
-        )
     if result.aborted:
+        if result.paused_at is not None:  # at the program's own M0
+            # every line before it ran to its end, so the tool is not "on" an
+            # earlier line whose end it stands at
+            hint = (
+                f"; the program was paused by M0 on line {result.paused_at}, every "
+                f"line before it had run: continue with --resume-from "
+                f"{result.paused_at}"
+            )
+        else:
+            hint = stop_hint()
         print(
             f"fabkit: aborted: {args.program}: the controller was reset"
             f"{f' and the {tool} switched off' if result.switched_off else ''}; "
@@ -2250,7 +2253,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         from fabkit.pipeline import verify_program
 
         # fabkit's programs name their tool (or kerf) and stock in the header
-        head = read_program(args.program)[:4096]
+        head = read_program(args.program)
         tool = args.tool_diameter if args.tool_diameter is not None else tool_of(head)
         if tool is None:
             raise InvalidInputError(

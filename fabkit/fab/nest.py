@@ -60,7 +60,12 @@ import rectpack
 import shapely
 import shapely.affinity
 
-from fabkit.errors import InvalidInputError, NestingError, SolverError, counted
+from fabkit.errors import (
+    InvalidInputError,
+    NestingError,
+    counted,
+    each_in_processes,
+)
 from fabkit.fab.circles import pack_circles
 from fabkit.fab.layout import Layout, Placement, SheetSpec
 from fabkit.fab.part import signed_area
@@ -1743,36 +1748,28 @@ def _best_default(
 
 def _packed(chosen, sizes, bin_size, turns, workers):
     """The packing of every candidate ``(level, spec)`` in ``chosen``, in order."""
-    specs = [spec for _, spec in chosen]
-    boxes = [sizes[level] for level, _ in chosen]
-    if workers <= 1 or len(chosen) < 2:
-        return [
-            _pack_candidate(sp, b, bin_size, turns)
-            for sp, b in zip(specs, boxes, strict=True)
-        ]
-    from concurrent.futures import ProcessPoolExecutor
-    from concurrent.futures.process import BrokenProcessPool
+    tasks = [
+        (k, spec, sizes[level], bin_size, turns)
+        for k, (level, spec) in enumerate(chosen)
+    ]
+    return [
+        packed
+        for _, packed in each_in_processes(
+            _pack_numbered,
+            tasks,
+            min(workers, len(chosen)),
+            lambda _: (
+                "a process packing the nesting candidates was stopped by the system "
+                "(out of memory?); run fabkit parts with --jobs 1"
+            ),
+            ordered=True,
+        )
+    ]
 
-    try:
-        from fabkit.errors import quiet_worker
 
-        with ProcessPoolExecutor(
-            min(workers, len(chosen)), initializer=quiet_worker
-        ) as pool:
-            return list(
-                pool.map(
-                    _pack_candidate,
-                    specs,
-                    boxes,
-                    itertools.repeat(bin_size),
-                    itertools.repeat(turns),
-                )
-            )
-    except BrokenProcessPool:
-        raise SolverError(
-            "a process packing the nesting candidates was stopped by the system (out "
-            "of memory?); run fabkit parts with --jobs 1"
-        ) from None
+def _pack_numbered(_k: int, spec, boxes, bin_size, turns):
+    """:func:`_pack_candidate`, for :func:`each_in_processes` (``_k``: its number)."""
+    return _pack_candidate(spec, boxes, bin_size, turns)
 
 
 # --- round parts: support disks packed staggered --------------------------------------

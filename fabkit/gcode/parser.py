@@ -337,6 +337,28 @@ def outside_comments(text: str) -> str:
     return _COMMENT.sub("", text) if "(" in text or ";" in text else text
 
 
+def comments(text: str) -> list[str]:
+    """What the ``( )`` and ``;`` comments of a line say, stripped, in order.
+
+    A ``(MSG, ...)`` comment says what follows ``MSG,``; empty comments say nothing.
+
+    Examples
+    --------
+    >>> comments("M0 (MSG, put in T2) ; then resume")
+    ['put in T2', 'then resume']
+    """
+    if "(" not in text and ";" not in text:
+        return []
+    said = []
+    for match in _COMMENT.finditer(text):
+        inner = match.group(1) if match.group(1) is not None else match.group(0)[1:]
+        if match.group(1) is not None and (msg := _MSG.match(inner)) is not None:
+            inner = msg.group(1)
+        if inner.strip():
+            said.append(inner.strip())
+    return said
+
+
 def _block_factory():
     """A Block maker that sets the slots directly.
 

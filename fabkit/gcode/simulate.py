@@ -842,7 +842,7 @@ def stock_of(text: str) -> float | None:
     origin is the spoilboard's top, so the dry run's Z0 belongs that much higher
     (:func:`stock_work_zero`). None for a program without it.
     """
-    for line in program_lines(text[:4096])[:8]:
+    for line in _header(text):
         if found := _STOCK.search(line):
             return float(found.group(1))
     return None
@@ -864,7 +864,7 @@ def tool_of(text: str) -> float | None:
     >>> tool_of("(laser d400: kerf 0.2 mm, 2 passes)\n"), tool_of("G21\n")
     (0.2, None)
     """
-    for line in program_lines(text[:4096])[:8]:
+    for line in _header(text):
         if found := _TOOL.match(line.strip()):
             return float(found.group(1))
     return None

@@ -574,15 +574,17 @@ def test_resume_from_past_the_end_is_one_line(grbl, tmp_path, capsys):
     assert grbl.executed == []
 
 
-def test_a_program_pause_is_named_and_resumed_from_the_prompt(tmp_path):
+def _answered_send(tmp_path, program: str, answer: str):
+    """``fabkit send`` of ``program`` in a child process, ``answer`` typed at its prompt.
+
+    Returns the virtual GRBL (instant) and the finished child.
+    """
     import subprocess
     import sys
 
     vg = VirtualGrbl(MACHINE, speed="instant").start()
     nc = tmp_path / "job.nc"
-    nc.write_text(
-        "G21 G90 G94\nG0 Z5\nM5\nM0 (change the bit)\nM3 S12000\nG0 X20\nM5\n"
-    )
+    nc.write_text(program)
     try:
         run = subprocess.run(
             [
@@ -595,7 +597,7 @@ def test_a_program_pause_is_named_and_resumed_from_the_prompt(tmp_path):
                 vg.port,
                 "--yes",
             ],
-            input="r\n",
+            input=answer + "\n",
             capture_output=True,
             text=True,
             timeout=60,
@@ -603,6 +605,15 @@ def test_a_program_pause_is_named_and_resumed_from_the_prompt(tmp_path):
         )
     finally:
         vg.stop()
+    return vg, run
+
+
+def test_a_program_pause_is_named_and_resumed_from_the_prompt(tmp_path):
+    vg, run = _answered_send(
+        tmp_path,
+        "G21 G90 G94\nG0 Z5\nM5\nM0 (change the bit)\nM3 S12000\nG0 X20\nM5\n",
+        "r",
+    )
     assert run.returncode == 0, run.stderr
     # with what the pause is for: GRBL shows no comment, the prompt has to
     assert "program paused by M0 on line 4 (change the bit)" in run.stderr
@@ -610,36 +621,13 @@ def test_a_program_pause_is_named_and_resumed_from_the_prompt(tmp_path):
 
 
 def test_an_abort_at_a_pause_resumes_from_the_m0(tmp_path):
-    import subprocess
-    import sys
-
     # GRBL holds at M0 only once every move before it has run: the tool stands at
     # the end of line 4, which had been named as "answered but not run to its end"
-    vg = VirtualGrbl(MACHINE, speed="instant").start()
-    nc = tmp_path / "job.nc"
-    nc.write_text(
-        "G21 G90 G94\nG0 Z5\nG0 X10 Y10\nG0 Z10\nM5\nM0\nM3 S12000\nG0 X20\nM5\n"
+    _, run = _answered_send(
+        tmp_path,
+        "G21 G90 G94\nG0 Z5\nG0 X10 Y10\nG0 Z10\nM5\nM0\nM3 S12000\nG0 X20\nM5\n",
+        "a",
     )
-    try:
-        run = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "fabkit",
-                "send",
-                str(nc),
-                "--port",
-                vg.port,
-                "--yes",
-            ],
-            input="a\n",
-            capture_output=True,
-            text=True,
-            timeout=60,
-            check=False,
-        )
-    finally:
-        vg.stop()
     assert run.returncode == 130, run.stderr
     assert "paused by M0 on line 6, every line before it had run" in run.stderr
     assert "continue with --resume-from 6" in run.stderr
